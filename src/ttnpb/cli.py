@@ -1,0 +1,47 @@
+"""The ``ttnpb`` command line. Each subcommand lives in its own module under ``ttnpb.commands`` with a
+``register(subparsers)`` function that adds its parser and sets ``func``; this file lists them."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ttnpb import __version__
+from ttnpb.errors import TTNPBError
+
+# module names under ttnpb.commands, in the order --help lists them (explicit: no import side effects)
+COMMAND_MODULES = ("sim", "data", "model", "recognize", "control", "reproduce", "hardware")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ttnpb",
+        description="Wiping with a tactile skin on a low-rigidity arm: simulate, collect, train, "
+        "recognise surfaces, control contact, reproduce the paper.",
+    )
+    parser.add_argument("--version", action="version", version=f"ttnpb {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"ttnpb.commands.{name}").register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except TTNPBError as err:
+        print(f"ttnpb: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ttnpb: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

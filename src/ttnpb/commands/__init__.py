@@ -1,0 +1,1 @@
+"""One module per ``ttnpb`` subcommand (see ``ttnpb.cli.COMMAND_MODULES``)."""

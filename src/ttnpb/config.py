@@ -1,0 +1,270 @@
+"""Typed configuration with the paper's defaults, loaded from YAML and validated.
+
+Each part of the system has one dataclass. Numbers carry their unit in the field comment. A config file
+is YAML whose top-level keys are the field names of :class:`TTNPBConfig` (or a subset); an unknown key, a
+value of the wrong type or out of range raises :class:`ConfigError`, which names the field path and the
+bad value. ``eval`` is never used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from ttnpb.errors import TTNPBError
+
+
+class ConfigError(TTNPBError, ValueError):
+    """A config value or file is wrong; the message names the field path and the value."""
+
+
+T = TypeVar("T")
+
+
+def _check(condition: bool, where: str, value: Any, expected: str) -> None:
+    if not condition:
+        raise ConfigError(f"{where} = {value!r}: expected {expected}")
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Convert ``value`` to the annotated type ``tp`` or raise ConfigError naming ``where``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        return from_dict(tp, value, where)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(arg, value, where)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(errors[0] if errors else f"{where} = {value!r}: unexpected value")
+    if origin is tuple:
+        _check(isinstance(value, (list, tuple)), where, value, "a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        _check(len(value) == len(args), where, value, f"a list of {len(args)} values")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    if origin is list:
+        _check(isinstance(value, (list, tuple)), where, value, "a list")
+        return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        _check(isinstance(value, dict), where, value, "a mapping")
+        return {str(k): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()}
+    if tp is float:
+        _check(isinstance(value, (int, float)) and not isinstance(value, bool), where, value, "a number")
+        _check(math.isfinite(float(value)), where, value, "a finite number")
+        return float(value)
+    if tp is int:
+        _check(isinstance(value, int) and not isinstance(value, bool), where, value, "an integer")
+        return int(value)
+    if tp is bool:
+        _check(isinstance(value, bool), where, value, "true or false")
+        return value
+    if tp is str:
+        _check(isinstance(value, str), where, value, "a string")
+        return value
+    if tp is Any:
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: Any, where: str = "config") -> T:
+    """Build dataclass ``cls`` from a mapping, failing on unknown keys and bad values."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} = {data!r}: expected a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(fields)}")
+    kwargs = {name: _convert(hints[name], value, f"{where}.{name}") for name, value in data.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def to_dict(obj: Any) -> Any:
+    """A dataclass as plain YAML/JSON-serialisable data (tuples become lists)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def load_yaml(path: str | Path) -> Any:
+    """Read a YAML file, turning syntax errors into a ConfigError that names the file and line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
+    try:
+        return yaml.safe_load(text) or {}
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}: not valid YAML{at}: {getattr(err, 'problem', err)}") from None
+
+
+def _positive(where: str, value: float) -> None:
+    _check(value > 0, where, value, "a positive number")
+
+
+# --------------------------------------------------------------------------------------------------
+# The paper's parts
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The clipped proportional controller of METHOD.md (runs every control step)."""
+
+    k_theta: float = 0.01  # [deg / (sensor unit * cm)] tilt gain on the moment error
+    k_z: float = 0.03  # [mm / sensor unit] press gain on the mean normal force error
+    dtheta_max: float = 3.0  # [deg] |Δθ| per step
+    theta_max: float = 5.0  # [deg] |θ_ref| for roll and pitch
+    dz_max: float = 5.0  # [mm] |Δx_z| per step
+
+    def __post_init__(self) -> None:
+        for name in ("k_theta", "k_z", "dtheta_max", "theta_max", "dz_max"):
+            _positive(f"controller.{name}", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class InputRange:
+    """Range of the control input u = (τ_ref_roll, τ_ref_pitch, f_ref_z) used in data collection."""
+
+    tau_max: float = 50.0  # [sensor unit * cm] |τ_ref|
+    f_min: float = 50.0  # [sensor unit] f_ref_z lower bound
+    f_max: float = 300.0  # [sensor unit] f_ref_z upper bound
+
+    def __post_init__(self) -> None:
+        _positive("input_range.tau_max", self.tau_max)
+        _check(0 <= self.f_min < self.f_max, "input_range.f_min", self.f_min, "0 <= f_min < f_max")
+
+    @property
+    def low(self) -> tuple[float, float, float]:
+        return (-self.tau_max, -self.tau_max, self.f_min)
+
+    @property
+    def high(self) -> tuple[float, float, float]:
+        return (self.tau_max, self.tau_max, self.f_max)
+
+
+BASIC_INPUT = (0.0, 0.0, 200.0)  # u of the Basic controller: τ_ref = 0, f_ref_z = 200
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """The back-and-forth wiping path along the world y axis (x_ref_x, x_ref_y of METHOD.md).
+
+    The pad centre moves as a triangle wave in y around (center_x, center_y), starting at the centre
+    and heading towards +y. Each trial starts with the pad at height ``start_z``, a few millimetres above
+    the surface (no contact), where the sensor offset is removed; the P-controller then presses down.
+    """
+
+    center_x: float = 190.0  # [mm] in the robot base frame
+    center_y: float = 0.0  # [mm]
+    amplitude: float = 40.0  # [mm] half stroke along y
+    speed: float = 20.0  # [mm/s] along y
+    start_z: float = 70.0  # [mm] pad centre height at the start of a trial, above the surface
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "speed"):
+            _positive(f"path.{name}", getattr(self, name))
+
+    def xy(self, time_s: float) -> tuple[float, float]:
+        """Path point [mm] at ``time_s`` seconds after the start of the trial."""
+        period = 4.0 * self.amplitude / self.speed  # [s] one full back and forth
+        phase = (time_s % period) / period  # in [0, 1)
+        # triangle wave: 0 -> +A -> 0 -> -A -> 0
+        if phase < 0.25:
+            offset = 4.0 * phase
+        elif phase < 0.75:
+            offset = 2.0 - 4.0 * phase
+        else:
+            offset = 4.0 * phase - 4.0
+        return self.center_x, self.center_y + self.amplitude * offset
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits that make the arm lift off and stop (METHOD.md, Safety)."""
+
+    max_taxel_force: float = 600.0  # [sensor unit] any taxel's |Fz| (about 3 N per taxel, see README)
+    max_total_force: float = 9000.0  # [sensor unit] sum of Fz over the 24 taxels
+    max_depth_below_contact: float = 25.0  # [mm] how far x_ref_z may go below the first contact
+    contact_threshold: float = 20.0  # [sensor unit] mean Fz above which the pad is in contact
+    workspace_min: tuple[float, float, float] = (60.0, -200.0, -20.0)  # [mm] x, y, z of the pose target
+    workspace_max: tuple[float, float, float] = (280.0, 200.0, 250.0)  # [mm]
+    lift_off_distance: float = 20.0  # [mm] along the pad normal
+    max_sensor_age: float = 0.1  # [s] a sensor frame older than this is stale (hardware)
+    max_step_overrun: float = 0.1  # [s] a control step later than its period by more than this
+
+    def __post_init__(self) -> None:
+        for name in ("max_taxel_force", "max_total_force", "max_depth_below_contact", "lift_off_distance",
+                     "max_sensor_age", "max_step_overrun", "contact_threshold"):
+            _positive(f"safety.{name}", getattr(self, name))
+        for i in range(3):
+            _check(self.workspace_min[i] < self.workspace_max[i], f"safety.workspace_min[{i}]",
+                   self.workspace_min[i], "below workspace_max")
+
+
+@dataclass(frozen=True)
+class ExplorationConfig:
+    """The clipped Gaussian random walk of u used for data collection (METHOD.md, Data collection)."""
+
+    sigma_theta: float = 10.0  # [sensor unit * cm] step std of τ_ref_roll and τ_ref_pitch
+    sigma_z: float = 30.0  # [sensor unit] step std of f_ref_z
+    start: tuple[float, float, float] = BASIC_INPUT  # u at the first step
+
+    def __post_init__(self) -> None:
+        _check(self.sigma_theta >= 0, "exploration.sigma_theta", self.sigma_theta, ">= 0")
+        _check(self.sigma_z >= 0, "exploration.sigma_z", self.sigma_z, ">= 0")
+
+
+PAPER_SIGMAS: dict[str, tuple[float, float]] = {"large": (10.0, 30.0), "small": (3.0, 10.0)}
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    control_period: float = 0.2  # [s] 5 Hz
+    physics_timestep: float = 0.002  # [s] simulation only
+
+    def __post_init__(self) -> None:
+        _positive("timing.control_period", self.control_period)
+        _positive("timing.physics_timestep", self.physics_timestep)
+
+
+@dataclass(frozen=True)
+class WipeConfig:
+    """Everything the closed wiping loop needs, whatever the backend."""
+
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    input_range: InputRange = field(default_factory=InputRange)
+    path: PathConfig = field(default_factory=PathConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> WipeConfig:
+        return from_dict(cls, load_yaml(path), where=str(path))

@@ -1,0 +1,76 @@
+"""The safety layer shared by every backend: force, depth, joint and workspace limits.
+
+:meth:`SafetyMonitor.check` looks at one observation (and the pose target about to be sent) and returns
+a :class:`SafetyViolation` naming the limit and the value, or ``None``. The wiping loop lifts the pad off
+along its normal and stops on the first violation. Hardware adds a watchdog (stale sensor frames, failed
+reads, missed control steps) on top of the same record.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ttnpb.config import SafetyConfig
+from ttnpb.robot.base import Observation, PoseTarget
+
+# vendor joint limits of the myCobot 280 [deg] (tighter set of the vendor docs, REFERENCE.md)
+JOINT_LIMITS_DEG = np.array([168.0, 135.0, 150.0, 145.0, 165.0, 180.0])
+
+
+@dataclass(frozen=True)
+class SafetyViolation:
+    limit: str  # which limit, e.g. "max_taxel_force"
+    value: float  # the measured or commanded value that broke it
+    bound: float  # the limit it broke
+    time: float  # [s] observation time
+    detail: str = ""
+
+    def __str__(self) -> str:
+        extra = f" ({self.detail})" if self.detail else ""
+        return f"safety limit {self.limit}: value {self.value:.4g} beyond {self.bound:.4g} at t={self.time:.2f} s{extra}"
+
+
+class SafetyMonitor:
+    """Checks each step against :class:`SafetyConfig`; remembers the height of the first contact."""
+
+    def __init__(self, config: SafetyConfig | None = None,
+                 joint_limits_deg: np.ndarray = JOINT_LIMITS_DEG) -> None:
+        self.config = config or SafetyConfig()
+        self.joint_limits_deg = np.asarray(joint_limits_deg, dtype=np.float64)
+        self.contact_z: float | None = None  # [mm] x_ref_z when contact was first made
+
+    def reset(self) -> None:
+        self.contact_z = None
+
+    def check(self, obs: Observation, target: PoseTarget | None = None) -> SafetyViolation | None:
+        c = self.config
+        fz = obs.forces[:, 2]
+        worst = int(np.argmax(np.abs(fz)))
+        if abs(fz[worst]) > c.max_taxel_force:
+            return SafetyViolation("max_taxel_force", float(fz[worst]), c.max_taxel_force, obs.time,
+                                   f"taxel {worst}")
+        total = float(fz.sum())
+        if total > c.max_total_force:
+            return SafetyViolation("max_total_force", total, c.max_total_force, obs.time)
+        over = np.abs(obs.joint_angles) - self.joint_limits_deg
+        if np.any(over > 0):
+            j = int(np.argmax(over))
+            return SafetyViolation("joint_limit", float(obs.joint_angles[j]), float(self.joint_limits_deg[j]),
+                                   obs.time, f"joint {j + 1}")
+        if self.contact_z is None and float(fz.mean()) > c.contact_threshold:
+            self.contact_z = obs.pose_target.z
+        if target is not None:
+            position = (target.x, target.y, target.z)
+            for axis, name in enumerate("xyz"):
+                if not c.workspace_min[axis] <= position[axis] <= c.workspace_max[axis]:
+                    bound = c.workspace_min[axis] if position[axis] < c.workspace_min[axis] else c.workspace_max[axis]
+                    return SafetyViolation("workspace", float(position[axis]), float(bound), obs.time,
+                                           f"pose target {name}")
+            if self.contact_z is not None:
+                depth = self.contact_z - target.z
+                if depth > c.max_depth_below_contact:
+                    return SafetyViolation("max_depth_below_contact", depth, c.max_depth_below_contact, obs.time,
+                                           "pose target z below first contact [mm]")
+        return None

@@ -1,0 +1,1 @@
+"""Exploration (the random walk of u) and the HDF5 dataset store."""

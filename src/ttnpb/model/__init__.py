@@ -1,0 +1,1 @@
+"""TTNPB: the tactile transition network with parametric bias, its training and online recognition."""

@@ -1,0 +1,119 @@
+"""The TTNPB network of METHOD.md: F_{t+1} = h(F_t, x_t, u_t, p).
+
+Layers (unit counts of each layer's output, the first being the input):
+{N_F+N_x+N_u+N_p, 300, 200, 100, 100 (LSTM), 100 (LSTM), 100, 200, 300, N_F}, i.e. FC in→300→200→100,
+two LSTM layers of 100, FC 100→100→200→300→N_F; tanh after every FC but the last. Inputs and outputs are
+normalised with statistics of the training data; the normaliser is part of the module (buffers), so it is
+saved in every checkpoint and the network takes and returns raw sensor units.
+
+Shapes: B batch, T time. forces (B, T, 72) [sensor unit], position (B, T, 3) [mm], inputs (B, T, 3) u,
+pb (B, 2) (one PB per sequence) or (B, T, 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    n_force: int = 72  # N_F: 24 taxels x 3 axes
+    n_position: int = 3  # N_x: hand position
+    n_input: int = 3  # N_u: (τ_ref_roll, τ_ref_pitch, f_ref_z)
+    n_pb: int = 2  # N_p: parametric bias
+    encoder_units: tuple[int, ...] = (300, 200, 100)
+    lstm_units: int = 100
+    lstm_layers: int = 2
+    decoder_units: tuple[int, ...] = (100, 200, 300)
+
+
+class Normalizer(nn.Module):
+    """Per-feature mean and std of F, x and u from the training data (buffers, saved with the model)."""
+
+    def __init__(self, n_force: int = 72, n_position: int = 3, n_input: int = 3) -> None:
+        super().__init__()
+        for name, n in (("force", n_force), ("position", n_position), ("input", n_input)):
+            self.register_buffer(f"{name}_mean", torch.zeros(n))
+            self.register_buffer(f"{name}_std", torch.ones(n))
+
+    @torch.no_grad()
+    def fit(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, min_std: float = 1e-3) -> None:
+        """Set the statistics from (N, 72), (N, 3), (N, 3) rows of training data."""
+        for name, data in (("force", forces), ("position", position), ("input", inputs)):
+            getattr(self, f"{name}_mean").copy_(data.mean(0))
+            getattr(self, f"{name}_std").copy_(data.std(0).clamp_min(min_std))
+
+    def encode(self, name: str, value: torch.Tensor) -> torch.Tensor:
+        return (value - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
+
+    def decode(self, name: str, value: torch.Tensor) -> torch.Tensor:
+        return value * getattr(self, f"{name}_std") + getattr(self, f"{name}_mean")
+
+
+def _mlp(sizes: list[int], last_activation: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        layers.append(nn.Linear(n_in, n_out))
+        if last_activation or i < len(sizes) - 2:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+class TTNPB(nn.Module):
+    def __init__(self, config: NetworkConfig | None = None) -> None:
+        super().__init__()
+        self.config = c = config or NetworkConfig()
+        n_in = c.n_force + c.n_position + c.n_input + c.n_pb
+        self.normalizer = Normalizer(c.n_force, c.n_position, c.n_input)
+        self.encoder = _mlp([n_in, *c.encoder_units], last_activation=True)
+        self.lstm = nn.LSTM(c.encoder_units[-1], c.lstm_units, num_layers=c.lstm_layers, batch_first=True)
+        self.decoder = _mlp([c.lstm_units, *c.decoder_units, c.n_force], last_activation=False)
+
+    def initial_state(self, batch: int) -> LSTMState:
+        c = self.config
+        zeros = torch.zeros(c.lstm_layers, batch, c.lstm_units, device=self.normalizer.force_mean.device)
+        return zeros, zeros.clone()
+
+    def forward(
+        self,
+        forces: torch.Tensor,
+        position: torch.Tensor,
+        inputs: torch.Tensor,
+        pb: torch.Tensor,
+        state: LSTMState | None = None,
+    ) -> tuple[torch.Tensor, LSTMState]:
+        """Predict F_{t+1} for every t of the sequence; returns ((B, T, 72) [sensor unit], LSTM state)."""
+        n = self.normalizer
+        if pb.dim() == 2:
+            pb = pb[:, None, :].expand(-1, forces.shape[1], -1)  # (B, T, 2)
+        features = torch.cat(
+            [n.encode("force", forces), n.encode("position", position), n.encode("input", inputs), pb], dim=-1
+        )  # (B, T, n_in)
+        hidden, state = self.lstm(self.encoder(features), state)  # (B, T, lstm_units)
+        return n.decode("force", self.decoder(hidden)), state
+
+    def rollout(
+        self,
+        forces: torch.Tensor,
+        position: torch.Tensor,
+        inputs: torch.Tensor,
+        pb: torch.Tensor,
+        state: LSTMState | None = None,
+    ) -> tuple[torch.Tensor, LSTMState]:
+        """Roll the model out H steps on its own predictions (h_expand of METHOD.md).
+
+        forces: (B, 72) F_t, the last measured forces; position: (B, H, 3) x for each step (held or
+        planned); inputs: (B, H, 3) u_t..u_{t+H-1}; pb: (B, 2). Returns (B, H, 72) F_{t+1}..F_{t+H} and
+        the LSTM state after the last step.
+        """
+        predictions = []
+        current = forces[:, None, :]  # (B, 1, 72)
+        for k in range(inputs.shape[1]):
+            current, state = self(current, position[:, k : k + 1], inputs[:, k : k + 1], pb, state)
+            predictions.append(current)
+        return torch.cat(predictions, dim=1), state

@@ -1,0 +1,1 @@
+"""The uSkin tactile sensor: taxel layout, moments, offset removal, and the XELA client (hardware)."""

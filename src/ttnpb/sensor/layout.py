@@ -1,0 +1,55 @@
+"""Geometry of the 4 x 6 uSkin pad and the maps METHOD.md defines on it.
+
+Pad frame: x forward (along the 51.5 mm side, the lines of 6 taxels), y left, z out of the skin (towards
+the surface when pressing). Taxel k = row * 6 + column, as the XELA server orders them (row by row from
+the top left): row 0 is the leftmost line (largest y), row 3 the rightmost; column 0 is the front (largest
+x). Every module that needs taxel positions, moments or the right/left split uses this file.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_ROWS = 4  # lines across y
+N_COLS = 6  # taxels along x in each line
+N_TAXELS = N_ROWS * N_COLS  # 24
+N_AXES = 3  # Fx, Fy, Fz
+N_FORCE = N_TAXELS * N_AXES  # 72: the flattened F of METHOD.md
+PAD_SIZE_MM = (51.5, 31.0)  # [mm] along x, along y
+PITCH_X_MM = 7.24  # [mm] between taxels along x (XELA's URDF)
+PITCH_Y_MM = 7.17  # [mm] between lines along y
+
+_rows, _cols = np.divmod(np.arange(N_TAXELS), N_COLS)
+TAXEL_XY_MM = np.stack(
+    [(2.5 - _cols) * PITCH_X_MM, (1.5 - _rows) * PITCH_Y_MM], axis=1
+)  # (24, 2) [mm] taxel centres in the pad frame
+TAXEL_XY_MM.setflags(write=False)
+TAXEL_XY_CM = TAXEL_XY_MM / 10.0  # (24, 2) [cm], the unit of the moments
+TAXEL_XY_CM.setflags(write=False)
+
+RIGHT_MASK = _rows == N_ROWS - 1  # (24,) the 6 taxels of the rightmost line (x forward)
+RIGHT_MASK.setflags(write=False)
+LEFT_MASK = ~RIGHT_MASK  # (24,) the other 18 ("left" in the paper's task 3)
+LEFT_MASK.setflags(write=False)
+
+
+def moments(fz: np.ndarray) -> np.ndarray:
+    """Moments (τ_roll, τ_pitch) of the normal forces about the pad's centre axes.
+
+    τ_roll = mean_i(Fz_i · y_i), τ_pitch = −mean_i(Fz_i · x_i), positions in cm (METHOD.md, Sensor).
+    A positive roll of the pad (about its x axis) presses the left side harder and raises τ_roll; a
+    positive pitch (about its y axis) presses the back harder and raises τ_pitch.
+
+    fz: (..., 24) [sensor unit] -> (..., 2) [sensor unit * cm]
+    """
+    fz = np.asarray(fz, dtype=np.float64)
+    tau_roll = (fz * TAXEL_XY_CM[:, 1]).mean(axis=-1)
+    tau_pitch = -(fz * TAXEL_XY_CM[:, 0]).mean(axis=-1)
+    return np.stack([tau_roll, tau_pitch], axis=-1)
+
+
+def as_grid(values: np.ndarray) -> np.ndarray:
+    """(..., 24) per-taxel values -> (..., 4, 6): grid row r is line r (row 0 left), column c is column c
+    (column 0 front), the XELA server's order."""
+    values = np.asarray(values)
+    return values.reshape(*values.shape[:-1], N_ROWS, N_COLS)
