@@ -183,10 +183,12 @@ class PathConfig:
     """
 
     center_x: float = 190.0  # [mm] in the robot base frame
-    center_y: float = 0.0  # [mm]
+    center_y: float = -63.4  # [mm] where joint 1 is at 0 on the myCobot 280 (its wrist is offset by
+    # d4 = 63.4 mm), so the stroke runs across the arm's plane and sideways friction barely moves z
     amplitude: float = 40.0  # [mm] half stroke along y
     speed: float = 20.0  # [mm/s] along y
-    start_z: float = 70.0  # [mm] pad centre height at the start of a trial, above the surface
+    start_z: float = 20.0  # [mm] pad centre height at the start of a trial, above the surface (the
+    # simulated desk top is at z = 0, the thickest preset's top at 5 mm)
 
     def __post_init__(self) -> None:
         for name in ("amplitude", "speed"):
@@ -210,11 +212,12 @@ class PathConfig:
 class SafetyConfig:
     """Limits that make the arm lift off and stop (METHOD.md, Safety)."""
 
-    max_taxel_force: float = 600.0  # [sensor unit] any taxel's |Fz| (about 3 N per taxel, see README)
+    max_taxel_force: float = 2400.0  # [sensor unit] any taxel's |Fz| (2.5 N at the simulator's 960 units/N;
+    # the vendor's limit is about 3 N per taxel)
     max_total_force: float = 9000.0  # [sensor unit] sum of Fz over the 24 taxels
     max_depth_below_contact: float = 25.0  # [mm] how far x_ref_z may go below the first contact
     contact_threshold: float = 20.0  # [sensor unit] mean Fz above which the pad is in contact
-    workspace_min: tuple[float, float, float] = (60.0, -200.0, -20.0)  # [mm] x, y, z of the pose target
+    workspace_min: tuple[float, float, float] = (60.0, -200.0, -40.0)  # [mm] x, y, z of the pose target
     workspace_max: tuple[float, float, float] = (280.0, 200.0, 250.0)  # [mm]
     lift_off_distance: float = 20.0  # [mm] along the pad normal
     max_sensor_age: float = 0.1  # [s] a sensor frame older than this is stale (hardware)

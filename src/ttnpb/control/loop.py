@@ -9,6 +9,7 @@ F_{t+1} = h(F_t, x_t, u_t) holds between consecutive records.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -17,8 +18,10 @@ import numpy as np
 
 from ttnpb.config import BASIC_INPUT, WipeConfig
 from ttnpb.control.proportional import ProportionalController
-from ttnpb.control.safety import SafetyMonitor, SafetyViolation
+from ttnpb.control.safety import SafetyMonitor, SafetyStop, SafetyViolation
 from ttnpb.robot.base import Observation, PoseTarget, Robot
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,103 @@ def start_pose(config: WipeConfig) -> PoseTarget:
     return PoseTarget(x, y, config.path.start_z, 0.0, 0.0)
 
 
+class WipeSession:
+    """The closed loop one control step at a time: the form a Gymnasium environment needs.
+
+    :func:`run_wipe` drives a session; an environment calls the same pieces in the same order, so the
+    P-controller, the safety layer and the path are shared. A control step is::
+
+        violation = session.check()        # safety on the current observation F_t, x_t
+        record = session.apply(u)          # clip u_t, P-controller, safety on the target, send, record
+        session.wait()                     # advance one control period
+        obs = session.observe()            # F_{t+1}, x_{t+1}
+
+    After a violation (``check`` returns it or ``apply`` returns ``None``; ``session.violation`` says
+    which) the caller lifts off with :meth:`lift_off`.
+    """
+
+    def __init__(self, robot: Robot, config: WipeConfig | None = None) -> None:
+        self.robot = robot
+        self.config = config or WipeConfig()
+        self.controller = ProportionalController(self.config.controller)
+        self.safety = SafetyMonitor(self.config.safety)
+        self.low = np.asarray(self.config.input_range.low, dtype=np.float64)  # (3,)
+        self.high = np.asarray(self.config.input_range.high, dtype=np.float64)  # (3,)
+        self.observation: Observation | None = None
+        self.violation: SafetyViolation | None = None
+        self.step_index = 0  # control steps applied since start()
+
+    def start(self, seed: int | None = None) -> Observation:
+        """Begin a trial: move to :func:`start_pose`, tare, reset controller and safety state."""
+        self.controller = ProportionalController(self.config.controller)
+        self.safety = SafetyMonitor(self.config.safety)
+        self.violation = None
+        self.step_index = 0
+        self.robot.configure_safety(self.config.safety)  # a hardware watchdog needs the same limits
+        self.observation = self.robot.start_trial(start_pose(self.config), seed=seed)
+        self.controller.reset(self.observation.pose_target)
+        return self.observation
+
+    def _current(self) -> Observation:
+        if self.observation is None:
+            raise RuntimeError("WipeSession.start() must be called before stepping")
+        return self.observation
+
+    def check(self) -> SafetyViolation | None:
+        """Safety check of the current observation; remembers and returns the violation, if any."""
+        violation = self.safety.check(self._current())
+        if violation is not None:
+            self.violation = violation
+        return violation
+
+    def apply(self, u: np.ndarray) -> StepRecord | None:
+        """Clip ``u`` (3,) to the input range, run the P-controller, check the target, send it and return
+        the step's record; ``None`` if the target broke a safety limit (nothing is sent then)."""
+        obs = self._current()
+        u = np.clip(np.asarray(u, dtype=np.float64), self.low, self.high)  # (3,)
+        period = self.robot.control_period
+        target = self.controller.step(obs.forces, u, self.config.path.xy((self.step_index + 1) * period))
+        violation = self.safety.check(obs, target)
+        if violation is not None:
+            self.violation = violation
+            return None
+        sent = self.robot.send_action(target)
+        record = StepRecord(
+            step=self.step_index,
+            time=obs.time,
+            forces=obs.forces.copy(),
+            hand_position=obs.hand_position.copy(),
+            u=u,
+            joint_angles=obs.joint_angles.copy(),
+            joint_targets=obs.joint_targets.copy(),
+            pose_target=sent.as_array(),
+            true_pad_pose=(obs.true_pad_pose.copy() if obs.true_pad_pose is not None
+                           else np.full(6, np.nan)),
+        )
+        self.step_index += 1
+        return record
+
+    def wait(self) -> float:
+        """Advance one control period; returns the lateness [s] the robot reports. A step later than
+        ``safety.max_step_overrun`` is a violation (``max_step_overrun``); the caller then lifts off."""
+        lateness = self.robot.wait_next_step()
+        overrun = self.config.safety.max_step_overrun  # [s]
+        if lateness > overrun and self.violation is None:
+            time_s = self._current().time + self.robot.control_period
+            self.violation = SafetyViolation("max_step_overrun", lateness, overrun, time_s,
+                                             "control step late [s]")
+        return lateness
+
+    def observe(self) -> Observation:
+        """Read the newest observation and make it the current one."""
+        self.observation = self.robot.get_observation()
+        return self.observation
+
+    def lift_off(self) -> None:
+        """Move the pad away from the surface along its normal (after a violation or an interrupt)."""
+        self.robot.lift_off(self.config.safety.lift_off_distance)
+
+
 def run_wipe(
     robot: Robot,
     policy: InputPolicy,
@@ -92,44 +192,19 @@ def run_wipe(
     A safety violation lifts the pad off and ends the trial with ``result.violation`` set; Ctrl-C lifts
     off, sets ``result.interrupted`` and returns (the caller decides how to report it).
     """
-    config = config or WipeConfig()
-    controller = ProportionalController(config.controller)
-    safety = SafetyMonitor(config.safety)
-    start = start_pose(config)
-    obs = robot.start_trial(start, seed=seed)
-    controller.reset(obs.pose_target)
+    session = WipeSession(robot, config)
+    obs = session.start(seed=seed)
     policy.reset(obs)
     result = WipeResult(steps=0)
-    period = robot.control_period
-    low = np.asarray(config.input_range.low)
-    high = np.asarray(config.input_range.high)
     try:
         for step in range(steps):
             if step > 0:
-                obs = robot.get_observation()
-            violation = safety.check(obs)
-            if violation is not None:
-                result.violation = violation
+                obs = session.observe()
+            if session.check() is not None:
                 break
-            u = np.clip(np.asarray(policy(step, obs), dtype=np.float64), low, high)  # (3,)
-            target = controller.step(obs.forces, u, config.path.xy((step + 1) * period))
-            violation = safety.check(obs, target)
-            if violation is not None:
-                result.violation = violation
+            record = session.apply(policy(step, obs))
+            if record is None:
                 break
-            sent = robot.send_action(target)
-            record = StepRecord(
-                step=step,
-                time=obs.time,
-                forces=obs.forces.copy(),
-                hand_position=obs.hand_position.copy(),
-                u=u,
-                joint_angles=obs.joint_angles.copy(),
-                joint_targets=obs.joint_targets.copy(),
-                pose_target=sent.as_array(),
-                true_pad_pose=(obs.true_pad_pose.copy() if obs.true_pad_pose is not None
-                               else np.full(6, np.nan)),
-            )
             result.steps += 1
             if keep_records:
                 result.records.append(record)
@@ -137,9 +212,17 @@ def run_wipe(
                 on_step(record)
             if progress is not None:
                 progress(1)
-            robot.wait_next_step()
+            session.wait()
+            if session.violation is not None:
+                break
+    except SafetyStop as stop:  # the backend's own watchdog stopped the arm (hardware)
+        session.violation = stop.violation
     except KeyboardInterrupt:
         result.interrupted = True
+    result.violation = session.violation
     if result.stopped_early:
-        robot.lift_off(config.safety.lift_off_distance)
+        when = session.observation.time if session.observation is not None else float("nan")
+        logger.warning("wipe stopped after %d steps: %s", result.steps,
+                       result.violation or f"interrupted (Ctrl-C) after t={when:.2f} s")
+        session.lift_off()
     return result

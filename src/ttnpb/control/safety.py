@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ttnpb.config import SafetyConfig
-from ttnpb.robot.base import Observation, PoseTarget
+from ttnpb.robot.base import Observation, PoseTarget, RobotError
 
 # vendor joint limits of the myCobot 280 [deg] (tighter set of the vendor docs, REFERENCE.md)
 JOINT_LIMITS_DEG = np.array([168.0, 135.0, 150.0, 145.0, 165.0, 180.0])
@@ -30,6 +30,16 @@ class SafetyViolation:
     def __str__(self) -> str:
         extra = f" ({self.detail})" if self.detail else ""
         return f"safety limit {self.limit}: value {self.value:.4g} beyond {self.bound:.4g} at t={self.time:.2f} s{extra}"
+
+
+class SafetyStop(RobotError):
+    """Raised by a backend whose own watchdog stopped the arm (stale sensor frames, a failed robot read,
+    a missed control step, a force limit between steps). The wiping loop records ``violation``, lifts
+    off and ends the trial, as for a violation it found itself."""
+
+    def __init__(self, violation: SafetyViolation) -> None:
+        super().__init__(str(violation))
+        self.violation = violation
 
 
 class SafetyMonitor:

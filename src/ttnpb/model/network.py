@@ -30,6 +30,11 @@ class NetworkConfig:
     lstm_units: int = 100
     lstm_layers: int = 2
     decoder_units: tuple[int, ...] = (100, 200, 300)
+    # **choice**: the last layer's N_F outputs are the change F_{t+1} - F_t (normalised by its own
+    # statistics) added to F_t, rather than F_{t+1} itself. Same layers and units as METHOD.md; measured
+    # reason: at 5 Hz F_{t+1} is close to F_t, and a tanh network learns the identity slowly, so the
+    # direct form stays worse than persistence (F_{t+1} = F_t) for many epochs (see the README).
+    predict_change: bool = True
 
 
 class Normalizer(nn.Module):
@@ -37,16 +42,22 @@ class Normalizer(nn.Module):
 
     def __init__(self, n_force: int = 72, n_position: int = 3, n_input: int = 3) -> None:
         super().__init__()
-        for name, n in (("force", n_force), ("position", n_position), ("input", n_input)):
+        for name, n in (("force", n_force), ("position", n_position), ("input", n_input),
+                        ("change", n_force)):
             self.register_buffer(f"{name}_mean", torch.zeros(n))
             self.register_buffer(f"{name}_std", torch.ones(n))
 
     @torch.no_grad()
-    def fit(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, min_std: float = 1e-3) -> None:
-        """Set the statistics from (N, 72), (N, 3), (N, 3) rows of training data."""
-        for name, data in (("force", forces), ("position", position), ("input", inputs)):
-            getattr(self, f"{name}_mean").copy_(data.mean(0))
-            getattr(self, f"{name}_std").copy_(data.std(0).clamp_min(min_std))
+    def fit(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor,
+            change: torch.Tensor | None = None, min_std: float = 1e-3) -> None:
+        """Set the statistics from (N, 72), (N, 3), (N, 3) rows of training data and, optionally, (M, 72)
+        one-step changes F_{t+1} - F_t (the output of a ``predict_change`` network)."""
+        data = {"force": forces, "position": position, "input": inputs}
+        if change is not None:
+            data["change"] = change
+        for name, values in data.items():
+            getattr(self, f"{name}_mean").copy_(values.mean(0))
+            getattr(self, f"{name}_std").copy_(values.std(0).clamp_min(min_std))
 
     def encode(self, name: str, value: torch.Tensor) -> torch.Tensor:
         return (value - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
@@ -95,7 +106,10 @@ class TTNPB(nn.Module):
             [n.encode("force", forces), n.encode("position", position), n.encode("input", inputs), pb], dim=-1
         )  # (B, T, n_in)
         hidden, state = self.lstm(self.encoder(features), state)  # (B, T, lstm_units)
-        return n.decode("force", self.decoder(hidden)), state
+        output = self.decoder(hidden)  # (B, T, 72) normalised
+        if self.config.predict_change:
+            return forces + n.decode("change", output), state
+        return n.decode("force", output), state
 
     def rollout(
         self,

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ttnpb.config import SafetyConfig
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_AXES, N_TAXELS
 
@@ -110,10 +111,25 @@ class Robot(abc.ABC):
             raise RobotError(f"{type(self).__name__} is not connected; call connect() first")
 
     # -- per trial ---------------------------------------------------------------------------------
+    def configure_safety(self, config: SafetyConfig) -> None:
+        """Receive the run's safety limits before a trial starts (the wiping loop calls this).
+
+        A backend with its own watchdog (hardware: sensor age, failed reads, missed steps, force limits
+        between steps) uses them; the default ignores them, as the loop's :class:`SafetyMonitor` checks
+        every step anyway.
+        """
+        return None
+
     @abc.abstractmethod
     def start_trial(self, start: PoseTarget, seed: int | None = None) -> Observation:
         """Move to ``start`` (above the surface, no contact), remove the sensor offset, and return the
         first observation. ``seed`` seeds the backend's randomness (sensor noise in the simulator)."""
+
+    @property
+    def sensor_offset(self) -> np.ndarray | None:
+        """(24, 3) the no-contact reading [raw sensor unit] removed at the last :meth:`start_trial`, or
+        None where the backend does not report it. Data collection stores it with every trial."""
+        return None
 
     # -- per control step --------------------------------------------------------------------------
     @abc.abstractmethod

@@ -1,0 +1,63 @@
+"""Time to train the TTNPB on the paper-scale set (5 surfaces x 2 σ x 1000 steps = 10 000 steps) to its
+early stop, on the configured number of CPU threads (default 2). Aim: under 5 minutes.
+
+    ttnpb collect --surfaces desk,foam,plastic,paper,cardboard --sigmas both --steps 1000 --workers 2 \\
+        --out data/train.h5
+    python benchmarks/bench_train.py data/train.h5 [--threads 2] [--epochs N]
+
+Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
+gradient step, and the held-out loss against persistence. Nothing here is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from ttnpb.model.training import TrainConfig, prepare_trials, read_dataset, train_on_trials
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", type=Path, help="HDF5 file from ttnpb collect (the paper-scale set)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--epochs", type=int, default=None, help="epoch limit (default: TrainConfig's)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    trials = read_dataset(args.dataset)
+    config = replace(TrainConfig(), num_threads=args.threads, seed=args.seed)
+    if args.epochs is not None:
+        config = replace(config, epochs=args.epochs)
+    sequences = prepare_trials(trials, config.validation_fraction)
+    n_steps = sum(len(t) for t in trials)
+    n_train = sum(s.n_train - 1 for s in sequences)
+    print(f"dataset: {len(trials)} trials, {n_steps} steps ({n_train} training transitions); "
+          f"torch {torch.__version__}, {args.threads} threads")
+    print(f"config: window {config.window}, segment {config.segment}, batch {config.batch}, lr {config.lr}, "
+          f"patience {config.patience}, max epochs {config.epochs}")
+    with tempfile.TemporaryDirectory() as folder:
+        started = time.perf_counter()
+        model = train_on_trials(trials, Path(folder) / "ttnpb.pt", config, progress=True)
+        wall = time.perf_counter() - started
+    meta = model.metadata
+    epochs = meta["epochs_run"]
+    per_epoch = statistics.median(meta["history"]["seconds"])  # [s] training + validation of one epoch
+    steps_per_epoch = n_train / (config.window * config.batch)  # Adam steps per epoch, about
+    print(f"wall time to {'early stop' if meta['stopped_early'] else 'epoch limit'}: {wall:.1f} s "
+          f"({epochs} epochs, best {meta['best_epoch']})")
+    print(f"median per epoch: {per_epoch:.2f} s; about {steps_per_epoch:.0f} gradient "
+          f"steps per epoch, {1000 * per_epoch / max(steps_per_epoch, 1):.1f} ms each")
+    print(f"held-out one-step loss {meta['validation_loss']:.4f} (persistence "
+          f"{meta['persistence_validation_loss']:.4f})")
+
+
+if __name__ == "__main__":
+    main()

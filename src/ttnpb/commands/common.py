@@ -1,0 +1,38 @@
+"""Arguments and helpers shared by the subcommands that move the arm (sim, collect, recognize, control)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ttnpb.config import WipeConfig
+from ttnpb.robot.base import Robot
+from ttnpb.robot.factory import BACKENDS, create_robot
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """--backend, --config (hardware YAML), --sim-config, --wipe-config."""
+    group = parser.add_argument_group("robot backend")
+    group.add_argument("--backend", choices=BACKENDS, default="sim",
+                       help="sim (MuJoCo, default) or mycobot (real arm and uSkin)")
+    group.add_argument("--config", type=Path, default=None, metavar="HW_YAML",
+                       help="hardware config for --backend mycobot (see examples/hw.yaml)")
+    group.add_argument("--sim-config", type=Path, default=None, metavar="YAML",
+                       help="simulator parameters (arm compliance, sensor model); defaults if omitted")
+    group.add_argument("--wipe-config", type=Path, default=None, metavar="YAML",
+                       help="controller gains, input range, wiping path, safety limits")
+
+
+def wipe_config_from_args(args: argparse.Namespace) -> WipeConfig:
+    path = getattr(args, "wipe_config", None)
+    return WipeConfig.from_yaml(path) if path else WipeConfig()
+
+
+def robot_from_args(args: argparse.Namespace, surface: object = None) -> Robot:
+    """The robot the arguments name; ``surface`` is used by the simulator only."""
+    sim_config = None
+    if args.backend == "sim" and getattr(args, "sim_config", None):
+        from ttnpb.sim.config import SimConfig
+
+        sim_config = SimConfig.from_yaml(args.sim_config)
+    return create_robot(args.backend, surface=surface, sim_config=sim_config, hardware_config=args.config)

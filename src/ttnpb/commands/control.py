@@ -1,0 +1,115 @@
+"""``ttnpb control``: contact control for a task by gradient MPC through the model, and
+``ttnpb control --study``: the paper's comparison of Basic, Correct, Wrong (and Adaptive) (issue 6).
+
+torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "control", help="control the contact for a task by gradient MPC through the model",
+        description="Run the closed loop MPC -> u -> P-controller -> IK -> robot for --task on --surface. "
+        "The task is 1, 2, 3 (the paper's: even normal force 200; even shear; force on the right line) "
+        "or a dotted import path to your own (package.module:name, see docs/tasks.md). --pb chooses the "
+        "parametric bias: a trained surface's name, 'online' (estimated while controlling, from 0), "
+        "'x,y', or 'basic' (no MPC: the constant input τ_ref = 0, f_ref_z = 200). Writes the per-step "
+        "log (log.npz, log.csv), E over time, E_ave and the task's most important input over time. "
+        "With --study: the paper's experiment (Basic, Correct, Wrong, Adaptive over seeds).")
+    parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--surface", default="foam", help="preset name or surface YAML (default foam)")
+    parser.add_argument("--task", default="1", help="1, 2, 3 or package.module:name (default 1)")
+    parser.add_argument("--pb", default=None,
+                        help="SURFACE | online | x,y | basic (default: the PB of --surface)")
+    parser.add_argument("--steps", type=int, default=100, help="control steps (5 Hz), default 100")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    parser.add_argument("--warmup", type=int, default=None,
+                        help="steps left out of E_ave (the approach), default 20")
+    study = parser.add_argument_group("the paper's experiment (--study)")
+    study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
+    study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
+    study.add_argument("--tasks", default="1,2,3", help="comma-separated tasks for --study")
+    study.add_argument("--controllers", default="basic,correct,wrong,adaptive",
+                       help="comma-separated controllers for --study")
+    study.add_argument("--seeds", type=int, default=3, help="seeds per controller (default 3)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ttnpb.experiments import control as experiment
+    from ttnpb.experiments.recognition import _progress_bar
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.planning.tasks import load_task
+
+    if args.steps < 1:
+        raise experiment.ControllerError(f"--steps = {args.steps}: expected at least 1")
+    warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
+    wipe_config = wipe_config_from_args(args)
+    if args.study:
+        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+        for task in tasks:
+            load_task(task)  # fail early on a bad task
+        controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        sim_config = None
+        if args.backend == "sim" and args.sim_config:
+            from ttnpb.sim.config import SimConfig
+
+            sim_config = SimConfig.from_yaml(args.sim_config)
+        results = experiment.run_control_study(
+            args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
+            controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
+            wipe_config=wipe_config, sim_config=sim_config, progress=not args.no_progress)
+        print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
+              f"Wrong = PB of {args.wrong_surface})")
+        print(experiment.format_control_table(results))
+        print(f"wrote {args.out / 'control.json'}, {args.out / 'e_ave.png'}")
+        return 0
+
+    model = load_model(args.model)
+    task = load_task(args.task)
+    pb_spec = args.pb if args.pb is not None else args.surface
+    experiment.resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
+    robot = robot_from_args(args, surface=args.surface)
+    args.out.mkdir(parents=True, exist_ok=True)
+    bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)
+    with robot:
+        run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
+                                      warmup=warmup, wipe_config=wipe_config, robot=robot,
+                                      progress=bar.update)
+    bar.close()
+    run_.save(args.out / "log.npz")
+    _write_csv(run_, args.out / "log.csv")
+    title = f"{task.name} on {run_.surface}, PB {pb_spec}: E_ave {run_.e_ave:.4g}"
+    experiment.plot_errors([run_], args.out / "errors.png", title=title)
+    experiment.plot_key_input([run_], args.out / "input.png", title=title)
+    summary = {"surface": run_.surface, "task": task.name, "pb": pb_spec, "seed": args.seed,
+               "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave, "stopped": run_.stopped}
+    (args.out / "control.json").write_text(json.dumps(summary, indent=2))
+    print(f"{task.name} on {run_.surface} with PB {pb_spec}: E_ave = {run_.e_ave:.4g} "
+          f"(mean of E over steps {warmup}..{len(run_.errors) - 1})")
+    if run_.stopped:
+        print(f"stopped early: {run_.stopped}")
+    print(f"wrote {args.out / 'log.npz'}, log.csv, errors.png, input.png")
+    return 1 if run_.stopped else 0
+
+
+def _write_csv(run_, path: Path) -> None:
+    from ttnpb.planning.tasks import INPUT_NAMES
+
+    header = ["step", "E", *INPUT_NAMES, "x_mm", "y_mm", "z_mm", "mean_fz", "pb_1", "pb_2"]
+    lines = [",".join(header)]
+    for t in range(len(run_.errors)):
+        pb = run_.pbs[t] if run_.pbs is not None else (float("nan"), float("nan"))
+        row = [t, run_.errors[t], *run_.inputs[t], *run_.positions[t], run_.forces[t, :, 2].mean(), *pb]
+        lines.append(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row))
+    path.write_text("\n".join(lines) + "\n")

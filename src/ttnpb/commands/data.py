@@ -1,0 +1,130 @@
+"""``ttnpb collect`` (record the random-walk trials) and ``ttnpb data info|validate`` (inspect a file)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from ttnpb.commands.common import add_backend_arguments, wipe_config_from_args
+from ttnpb.data.collection import DEFAULT_FLUSH_INTERVAL, CollectionInterrupted, collect_dataset
+from ttnpb.data.dataset import TrialHeader, read_root_attrs, summarize, validate
+from ttnpb.sim.materials import TRAINING_SURFACES
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    collect = subparsers.add_parser(
+        "collect", help="record random-walk trials (the paper's training data) into an HDF5 file",
+        description="Record one trial per surface and sigma setting: u performs the paper's clipped "
+        "Gaussian random walk through the P-controller and the safety layer. Steps are written as they "
+        "are recorded; a killed or interrupted run is continued with --resume.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    collect.add_argument("--surfaces", default=",".join(TRAINING_SURFACES),
+                         help="comma-separated surface presets or surface YAML files (sim); names (hardware)")
+    collect.add_argument("--sigmas", default="both", choices=("both", "large", "small"),
+                         help="random-walk step sizes (σ_θ, σ_z): large (10, 30), small (3, 10), or both")
+    collect.add_argument("--steps", type=int, default=1000, help="control steps per trial (5 Hz)")
+    collect.add_argument("--out", type=Path, required=True, help="the HDF5 file to write")
+    collect.add_argument("--seed", type=int, default=0, help="collection seed (each trial's derives from it)")
+    collect.add_argument("--workers", type=int, default=1,
+                         help="processes recording trials in parallel (sim)")
+    collect.add_argument("--resume", action="store_true",
+                         help="continue --out to the requested length (after a kill or Ctrl-C)")
+    collect.add_argument("--split", default="train", help="name of the mask listing this collection's trials")
+    collect.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL, metavar="S",
+                         help="[s] most wall time between writes of a running trial's steps")
+    collect.add_argument("--no-progress", action="store_true", help="no progress bars")
+    collect.add_argument("--yes", action="store_true",
+                         help="hardware: do not wait for Enter before each trial")
+    add_backend_arguments(collect)
+    collect.set_defaults(func=run_collect)
+
+    data = subparsers.add_parser("data", help="inspect or check a dataset file",
+                                 description="Inspect (info) or check (validate) a ttnpb HDF5 dataset.")
+    actions = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
+    info = actions.add_parser("info", help="print a table of the trials in FILE")
+    info.add_argument("file", type=Path, metavar="FILE")
+    info.set_defaults(func=run_info)
+    check = actions.add_parser("validate", help="check FILE; exit 1 with the reasons if anything is wrong")
+    check.add_argument("file", type=Path, metavar="FILE")
+    check.set_defaults(func=run_validate)
+
+
+def resume_command(args: argparse.Namespace) -> str:
+    """The ``ttnpb collect`` command line that continues the collection ``args`` describe."""
+    parts = ["ttnpb", "collect", "--surfaces", args.surfaces, "--sigmas", args.sigmas,
+             "--steps", str(args.steps), "--seed", str(args.seed), "--out", str(args.out)]
+    if args.workers != 1:
+        parts += ["--workers", str(args.workers)]
+    if args.split != "train":
+        parts += ["--split", args.split]
+    if args.backend != "sim":
+        parts += ["--backend", args.backend]
+    for flag, value in (("--config", args.config), ("--sim-config", args.sim_config),
+                        ("--wipe-config", args.wipe_config)):
+        if value is not None:
+            parts += [flag, str(value)]
+    parts.append("--resume")
+    return shlex.join(parts)
+
+
+def _ask_for_surface(header: TrialHeader) -> None:
+    input(f"{header.name}: put the surface '{header.surface}' under the pad (σ = {header.sigma_name}), "
+          "then press Enter (Ctrl-C stops) ")
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    sim_config = None
+    if args.backend == "sim" and args.sim_config is not None:
+        from ttnpb.sim.config import SimConfig
+
+        sim_config = SimConfig.from_yaml(args.sim_config)
+    try:
+        out = collect_dataset(
+            args.out, args.surfaces, args.sigmas, args.steps, seed=args.seed, workers=args.workers,
+            resume=args.resume, wipe_config=wipe_config_from_args(args), sim_config=sim_config,
+            progress=not args.no_progress, backend=args.backend, hardware_config=args.config,
+            split=args.split, flush_interval=args.flush_interval,
+            before_trial=_ask_for_surface if args.backend != "sim" and not args.yes else None)
+    except CollectionInterrupted as stopped:
+        print(f"ttnpb: {stopped}\nto continue, run:\n  {resume_command(args)}", file=sys.stderr)
+        return 130
+    rows = summarize(out)
+    print(f"{out}: {len(rows)} trials, {sum(r.steps for r in rows)} steps")
+    return 0
+
+
+def format_table(rows: list[list[str]]) -> str:
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    lines = ("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip() for row in rows)
+    return "\n".join(lines)
+
+
+def run_info(args: argparse.Namespace) -> int:
+    rows = summarize(args.file)
+    attrs = read_root_attrs(args.file)
+    print(f"{args.file}: {len(rows)} trials, {sum(r.steps for r in rows)} steps, "
+          f"backend {attrs.get('backend')}, "
+          f"split {attrs.get('split')}, seed {attrs.get('collection_seed')}, written by ttnpb "
+          f"{attrs.get('ttnpb_version')} on {attrs.get('created_utc', '?')}")
+    table = [["trial", "surface", "σ_θ", "σ_z", "seed", "steps", "time [s]", "status"]]
+    for r in rows:
+        table.append([r.name, r.surface, f"{r.sigma[0]:g}", f"{r.sigma[1]:g}", str(r.seed),
+                      f"{r.steps}/{r.steps_requested}", f"{r.duration:.1f}", r.status])
+    print(format_table(table))
+    return 0
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    problems = validate(args.file)
+    if problems:
+        print(f"{args.file}: {len(problems)} problem(s)", file=sys.stderr)
+        for problem in problems:
+            print(f"  {problem}", file=sys.stderr)
+        return 1
+    rows = summarize(args.file)
+    unfinished = [r.name for r in rows if r.steps < r.steps_requested]
+    note = f"; unfinished: {', '.join(unfinished)}" if unfinished else ""
+    print(f"{args.file}: ok ({len(rows)} trials, {sum(r.steps for r in rows)} steps{note})")
+    return 0

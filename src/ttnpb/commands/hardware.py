@@ -1,0 +1,143 @@
+"""``ttnpb hw check``: connect to the arm and the skin, show a live 4 x 6 table of the taxel forces and the
+joint angles, and report rates and latencies. The arm does not move (unless ``--start-pose``)."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ttnpb.config import WipeConfig
+from ttnpb.control.loop import start_pose
+from ttnpb.errors import TTNPBError
+from ttnpb.sensor.layout import N_COLS, N_ROWS, as_grid
+
+if TYPE_CHECKING:
+    from ttnpb.robot.mycobot import MyCobotRobot
+
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    hw = subparsers.add_parser("hw", help="real hardware: check the myCobot 280 and the uSkin",
+                               description="Tools for the real set-up (docs/hardware.md).")
+    actions = hw.add_subparsers(dest="hw_command", metavar="ACTION", required=True)
+    check = actions.add_parser(
+        "check", help="connect to arm and skin, show live taxel forces and joint angles, report rates",
+        description="Connect to the myCobot 280 and the XELA server named in the hardware config, tare the "
+        "skin (keep it free), then show a live 4 x 6 table of one force axis in the pad frame (row 0 is "
+        "the left line, column 0 the front) with the joint angles and the pad position from FK, and "
+        "finish with the measured rates and latencies. The arm does not move unless --start-pose is given.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    check.add_argument("--config", type=Path, required=True, metavar="HW_YAML",
+                       help="hardware config (see examples/hw.yaml)")
+    check.add_argument("--duration", type=float, default=10.0, metavar="S",
+                       help="[s] how long to watch; 0 runs until Ctrl-C")
+    check.add_argument("--refresh", type=float, default=5.0, metavar="HZ", help="[Hz] table refresh rate")
+    check.add_argument("--axis", choices=sorted(AXES), default="z", help="force axis shown in the table")
+    check.add_argument("--no-tare", action="store_true",
+                       help="show raw counts minus 32768 instead of taring first (the skin may be touched)")
+    check.add_argument("--start-pose", action="store_true",
+                       help="first move slowly to the trials' start pose (pad level, above the surface) and "
+                       "tare there, to check the taxel orientation in the pose the trials use")
+    check.add_argument("--wipe-config", type=Path, default=None, metavar="YAML",
+                       help="wiping path (start pose) and safety limits; defaults if omitted")
+    check.set_defaults(func=run_check)
+
+
+def force_table(values: np.ndarray, axis: str, units_per_newton: float) -> str:
+    """(24,) values of one axis [sensor unit] as the 4 x 6 pad grid, with the largest also in newtons."""
+    grid = as_grid(values)  # (4, 6)
+    header = "          " + "".join(f"{'front' if c == 0 else ('back' if c == N_COLS - 1 else ''):>8}"
+                                    for c in range(N_COLS))
+    lines = [f"F{axis} [sensor unit], pad frame (x forward, y left)", header]
+    for r in range(N_ROWS):
+        label = {0: "left", N_ROWS - 1: "right"}.get(r, "")
+        lines.append(f"row {r} {label:<5}" + "".join(f"{v:8.0f}" for v in grid[r]))
+    peak, total = float(np.max(np.abs(values))), float(np.sum(values))
+    lines.append(f"max |F{axis}| {peak:.0f} = {peak / units_per_newton:.2f} N, sum {total:.0f} = "
+                 f"{total / units_per_newton:.2f} N (skin.units_per_newton = {units_per_newton:g})")
+    return "\n".join(lines)
+
+
+def _milliseconds(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    ordered = sorted(values)
+    p95 = ordered[min(len(ordered) - 1, int(0.95 * len(ordered)))]
+    return (f"median {statistics.median(ordered) * 1e3:.1f} ms, p95 {p95 * 1e3:.1f} ms, "
+            f"max {ordered[-1] * 1e3:.1f} ms")
+
+
+def run_check(args: argparse.Namespace) -> int:
+    from ttnpb.robot.mycobot import MyCobotRobot  # imports pymycobot only now
+
+    if args.refresh <= 0:
+        raise TTNPBError(f"--refresh = {args.refresh}: expected a positive rate [Hz]")
+    wipe = WipeConfig.from_yaml(args.wipe_config) if args.wipe_config else WipeConfig()
+    robot = MyCobotRobot.from_config(args.config)
+    interactive = sys.stdout.isatty()
+    sensor_ages: list[float] = []
+    problems: list[str] = []
+    with robot:
+        arm, skin_config = robot.config.robot, robot.config.skin
+        print(f"connected: myCobot on {arm.serial_port} at {arm.serial_baudrate} baud, uSkin sensor "
+              f"{skin_config.sensor_id} at {skin_config.url}")
+        if args.start_pose:
+            start = start_pose(wipe)
+            print(f"moving to the start pose x {start.x:g} y {start.y:g} z {start.z:g} mm and taring for "
+                  f"{robot.config.skin.tare_duration:g} s: keep the skin free ...", flush=True)
+            robot.configure_safety(wipe.safety)
+            robot.start_trial(start)
+            robot.watchdog.disarm()  # the arm holds still from here: no control steps to watch
+        elif not args.no_tare:
+            print(f"taring for {robot.config.skin.tare_duration:g} s: keep the skin free ...", flush=True)
+            robot.skin.tare()
+        started = time.monotonic()
+        try:
+            while args.duration <= 0 or time.monotonic() - started < args.duration:
+                tick = time.monotonic()
+                text, problem = _snapshot(robot, args.axis)
+                if problem:
+                    problems.append(problem)
+                else:
+                    sensor_ages.append(robot.skin.age())
+                if interactive:
+                    sys.stdout.write("\x1b[H\x1b[J")  # redraw in place
+                print(text + "\n", flush=True)
+                time.sleep(max(0.0, 1.0 / args.refresh - (time.monotonic() - tick)))
+        except KeyboardInterrupt:
+            print("stopped (Ctrl-C)")
+        elapsed = time.monotonic() - started
+        skin, link = robot.skin.stats, robot.link.stats
+        print(f"uSkin: {skin.rate:.1f} frames/s, frame age when read {_milliseconds(sensor_ages)}, "
+              f"{skin.malformed} malformed, {skin.reconnects} reconnects")
+        print(f"myCobot: {link.read_rate:.1f} joint readings/s, get_angles latency "
+              f"{_milliseconds(list(link.latencies))}, {link.failed_reads} failed reads")
+        print(f"watched {elapsed:.1f} s")
+    if problems:
+        print(f"{len(problems)} problem(s); last: {problems[-1]}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _snapshot(robot: MyCobotRobot, axis: str) -> tuple[str, str]:
+    """The live table, and a problem line ('' when both streams are fresh). Before any taring the
+    skin's baseline is the mid-range count 32768, so untared values are raw counts minus 32768."""
+    try:
+        obs = robot.get_observation()
+    except TTNPBError as err:
+        return f"PROBLEM: {err}", str(err)
+    joints = " ".join(f"J{i + 1} {a:7.2f}" for i, a in enumerate(obs.joint_angles))
+    x, y, z = obs.hand_position
+    lines = [force_table(obs.forces[:, AXES[axis]], axis, robot.config.skin.units_per_newton),
+             f"joints [deg] {joints}",
+             f"pad centre from FK [mm] x {x:7.1f} y {y:7.1f} z {z:7.1f}",
+             f"frame age {obs.sensor_age * 1e3:.0f} ms, "
+             f"joint reading age {robot.link.read_age() * 1e3:.0f} ms"]
+    return "\n".join(lines), ""

@@ -1,0 +1,124 @@
+"""``ttnpb recognize``: online surface recognition while the arm moves at random on a surface, and
+``ttnpb recognize --study``: the measured-recognition table (issue 5).
+
+torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "recognize", help="recognise the surface online from the PB (random motion as in collection)",
+        description="Move the pad at random (the data-collection random walk) on --surface while the PB "
+        "estimator updates the model's parametric bias from the last 30 steps (weights frozen). Writes "
+        "the PB trajectory over the trained PB map (pb_trajectory.png, in the PCA plane of the trained "
+        "PBs) and pb_trajectory.csv with the nearest trained surface at each step. With --study: the "
+        "measured-recognition table over several surfaces and seeds, and a change of surface mid-run.")
+    parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--surface", default="thin_cardboard",
+                        help="preset name or surface YAML (simulator), default thin_cardboard")
+    parser.add_argument("--steps", type=int, default=200, help="control steps (5 Hz), default 200")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random walk and sensor noise")
+    parser.add_argument("--sigma", choices=("large", "small"), default="large",
+                        help="random-walk step sizes (σ_θ, σ_z): large (10, 30) or small (3, 10)")
+    parser.add_argument("--change-to", default=None, metavar="SURFACE",
+                        help="swap the simulated surface to this one after --change-at steps")
+    parser.add_argument("--change-at", type=int, default=None, metavar="STEP",
+                        help="step of the change of surface (default: half of --steps)")
+    parser.add_argument("--lr", type=float, default=None, help="PB learning rate (default 0.02)")
+    parser.add_argument("--momentum", type=float, default=None, help="PB momentum (default 0.9)")
+    study = parser.add_argument_group("the measured-recognition table (--study)")
+    study.add_argument("--study", action="store_true",
+                       help="run the table: each of --surfaces over --seeds seeds, plus --change")
+    study.add_argument("--surfaces", default="desk,foam,cardboard,thin_cardboard",
+                       help="comma-separated surfaces for --study")
+    study.add_argument("--seeds", type=int, default=5, help="seeds per surface for --study (default 5)")
+    study.add_argument("--change", default="desk:foam", metavar="FROM:TO",
+                       help="change of surface for --study ('none' to skip), default desk:foam")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def _recognition_config(args: argparse.Namespace):
+    import dataclasses
+
+    from ttnpb.model.recognition import RecognitionConfig
+
+    changes = {k: v for k, v in (("lr", args.lr), ("momentum", args.momentum)) if v is not None}
+    return dataclasses.replace(RecognitionConfig(), **changes)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ttnpb.experiments import recognition as experiment
+    from ttnpb.model.checkpoint import load_model
+
+    if args.steps < 1:
+        raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
+    config = _recognition_config(args)
+    wipe_config = wipe_config_from_args(args)
+    if args.study:
+        change = None
+        if args.change.lower() != "none":
+            source, sep, target = args.change.partition(":")
+            if not sep or not source or not target:
+                raise experiment.RecognitionError(
+                    f"--change {args.change!r}: expected FROM:TO, e.g. desk:foam")
+            change = (source, target)
+        surfaces = tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
+        sim_config = _sim_config(args)
+        results = experiment.run_recognition_study(
+            args.model, args.out, surfaces=surfaces, seeds=args.seeds, steps=args.steps, change=change,
+            change_steps=args.steps, recognition=config, sigma=args.sigma, wipe_config=wipe_config,
+            sim_config=sim_config, progress=not args.no_progress)
+        print(experiment.format_recognition_table(results))
+        print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
+        return 0
+
+    model = load_model(args.model)
+    change_at = args.change_at if args.change_at is not None else args.steps // 2
+    robot = robot_from_args(args, surface=args.surface)
+    args.out.mkdir(parents=True, exist_ok=True)
+    bar = experiment._progress_bar(args.steps, f"recognize on {args.surface}", not args.no_progress)
+    with robot:
+        run_ = experiment.run_recognition(
+            model, args.surface, args.steps, args.seed, change_to=args.change_to,
+            change_at=change_at if args.change_to else None, recognition=config, sigma=args.sigma,
+            wipe_config=wipe_config, robot=robot, progress=bar.update)
+    bar.close()
+    experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",
+                                    title=f"Online PB on {run_.surface} ({len(run_.nearest)} steps)")
+    experiment.write_trajectory_csv(model, run_, args.out / "pb_trajectory.csv")
+    summary = {"surface": run_.surface, "seed": args.seed, "steps": len(run_.nearest),
+               "final_pb": run_.final_pb.tolist(), "nearest": run_.final_nearest,
+               "distances": run_.distances, "stopped": run_.stopped}
+    if run_.change is not None:
+        experiment.plot_surface_change(model, run_, args.out / "surface_change.png")
+        summary["change"] = {**run_.change, "steps_to_switch": run_.steps_to_switch()}
+    (args.out / "recognition.json").write_text(json.dumps(summary, indent=2))
+    distances = ", ".join(f"{k} {v:.3f}" for k, v in sorted(run_.distances.items(), key=lambda kv: kv[1]))
+    print(f"{run_.surface}: final PB ({run_.final_pb[0]:.3f}, {run_.final_pb[1]:.3f}), nearest "
+          f"{run_.final_nearest}; distances {distances}")
+    if run_.change is not None:
+        print(f"change to {run_.change['to']} at step {run_.change['at']}: nearest after "
+              f"{summary['change']['steps_to_switch']} steps")
+    if run_.stopped:
+        print(f"stopped early: {run_.stopped}")
+    print(f"wrote {args.out / 'pb_trajectory.png'}, {args.out / 'pb_trajectory.csv'}")
+    return 1 if run_.stopped else 0
+
+
+def _sim_config(args: argparse.Namespace):
+    if args.backend != "sim" or not args.sim_config:
+        return None
+    from ttnpb.sim.config import SimConfig
+
+    return SimConfig.from_yaml(args.sim_config)

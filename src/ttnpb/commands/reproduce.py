@@ -1,0 +1,75 @@
+"""``ttnpb reproduce --out runs/NAME [--quick]``: the whole study in simulation, cached and resumable,
+ending in report.html, report.md and metrics.json (see :mod:`ttnpb.experiments.reproduce`)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from ttnpb.errors import TTNPBError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "reproduce",
+        help="run every experiment of the paper in simulation and write the report",
+        description="Collect the training set (surfaces x σ settings), train TTNPB, draw the PB map, run "
+        "online recognition and the control experiment (tasks 1-3 x Basic, Correct, Wrong, Adaptive), and "
+        "write report.html, report.md and metrics.json into --out. Each stage is cached in the run folder "
+        "and skipped when its inputs are unchanged; an interrupted run resumes when started again.",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR",
+                        help="run folder, e.g. runs/demo (created; reused to skip or resume stages)")
+    scale = parser.add_mutually_exclusive_group()
+    scale.add_argument("--quick", action="store_true",
+                       help="the same report on less data (about 3 minutes on 2 cores)")
+    scale.add_argument("--preset", choices=("full", "quick", "tiny"), default=None,
+                       help="full (the paper's scale, default), quick, or tiny (the CI end-to-end test)")
+    parser.add_argument("--config", type=Path, default=None, metavar="YAML",
+                        help="override fields of the preset (collect, train, recognition, control, render)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ttnpb.experiments.reproduce import ReproduceConfig, preset, reproduce
+
+    name = "quick" if args.quick else (args.preset or "full")
+    config = preset(name)
+    if args.config is not None:
+        config = ReproduceConfig.from_yaml(args.config, base=config)
+    command = ["ttnpb", "reproduce", "--out", str(args.out)] + (["--quick"] if args.quick else [])
+    if args.preset:
+        command += ["--preset", args.preset]
+    if args.config:
+        command += ["--config", str(args.config)]
+    print(f"ttnpb reproduce: preset {name}, run folder {args.out}", file=sys.stderr)
+    from ttnpb.data.collection import CollectionInterrupted
+
+    try:
+        result = reproduce(args.out, config, progress=not args.no_progress)
+    except (KeyboardInterrupt, CollectionInterrupted):
+        print(f"ttnpb reproduce: interrupted; finished stages are kept. Resume with: {shlex.join(command)}",
+              file=sys.stderr)
+        return 130
+    except TTNPBError:
+        print(f"ttnpb reproduce: stopped; finished stages are kept, the failed one resumes with: "
+              f"{shlex.join(command)}", file=sys.stderr)
+        raise
+    report = result.results["report"]
+    from ttnpb.experiments.report import load_metrics
+
+    metrics = load_metrics(args.out / report["metrics"])
+    claims = metrics["claims"]
+    held = sum(1 for c in claims if c["holds"] is True)
+    for claim in claims:
+        verdict = {True: "holds", False: "DOES NOT HOLD", None: "not checked"}[claim["holds"]]
+        print(f"  [{verdict}] {claim['topic']}: {claim['paper']} -- {claim['measured']}")
+    print(f"{held} of {len(claims)} claims hold; stages took {metrics['timing']['total_s']:.0f} s, "
+          f"peak memory {metrics['resources']['peak_rss_mb']:.0f} MiB "
+          f"({len(result.ran)} stages run, {len(result.skipped)} cached)")
+    print(f"report: {args.out / report['html']}  (also {args.out / report['markdown']}, "
+          f"{args.out / report['metrics']})")
+    return 0

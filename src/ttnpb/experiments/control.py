@@ -1,0 +1,327 @@
+"""Contact-control experiments (issue 6): the closed loop with the MPC for a task, and the paper's
+comparison of controllers.
+
+Controllers: **basic** (constant u: τ_ref = 0, f_ref_z = 200), **correct** (MPC with the PB learned for the
+surface under the pad), **wrong** (MPC with the PB learned for another surface), **adaptive** (MPC with
+the PB estimator running during control from p = 0, beyond the paper). A run's PB may also be given as a
+surface name, ``online`` or a pair ``x,y`` (:func:`resolve_pb`).
+
+E_ave is the mean of the task's evaluation value E over the steps after ``warmup`` (**choice**: 20 steps,
+the approach from the start height takes about 16 steps at the 5 mm/step limit of the P-controller, and is
+the same for every controller). Every run keeps its per-step log (forces, u, E, PB), so a report can draw
+taxel heat maps of any run.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ttnpb.config import WipeConfig
+from ttnpb.control.loop import ConstantInput, InputPolicy, StepRecord, run_wipe
+from ttnpb.errors import TTNPBError
+from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
+from ttnpb.planning.tasks import INPUT_NAMES, Task, load_task
+from ttnpb.robot.base import Robot
+
+CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
+WARMUP_STEPS = 20  # [steps] excluded from E_ave (the approach to the surface)
+
+
+class ControllerError(TTNPBError, ValueError):
+    """An unknown controller or PB specification."""
+
+
+@dataclass
+class ControlRun:
+    """The per-step log of one closed-loop run and its evaluation."""
+
+    surface: str
+    task: str
+    controller: str  # basic | correct | wrong | adaptive | the --pb text
+    seed: int
+    errors: np.ndarray  # (T,) E_t of the task on the measured forces
+    inputs: np.ndarray  # (T, 3) u_t applied
+    forces: np.ndarray  # (T, 24, 3) F_t [sensor unit]
+    positions: np.ndarray  # (T, 3) x_t [mm]
+    pbs: np.ndarray | None  # (T, 2) PB used at each step (None for basic)
+    warmup: int
+    key_input: int  # index of u that matters most for the task
+    stopped: str | None = None
+
+    @property
+    def e_ave(self) -> float:
+        """Mean E over the steps after the warm-up."""
+        tail = self.errors[self.warmup:]
+        return float(np.mean(tail if len(tail) else self.errors))
+
+    def save(self, path: str | Path) -> Path:
+        """The per-step log as .npz (forces, inputs, errors, positions, pbs) with the run's attributes."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, forces=self.forces, inputs=self.inputs, errors=self.errors,
+                            positions=self.positions,
+                            pbs=self.pbs if self.pbs is not None else np.zeros((0, 2)),
+                            attrs=json.dumps({"surface": self.surface, "task": self.task,
+                                              "controller": self.controller, "seed": self.seed,
+                                              "warmup": self.warmup, "e_ave": self.e_ave,
+                                              "key_input": INPUT_NAMES[self.key_input],
+                                              "stopped": self.stopped}))
+        return path
+
+
+def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None) -> np.ndarray | str | None:
+    """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
+
+    ``basic``/``none``; ``correct`` (the PB of ``surface``), ``wrong`` (the PB of ``wrong_surface``);
+    ``adaptive``/``online``; a trained surface's name; or ``x,y``.
+    """
+    text = str(spec).strip().lower()
+    if text in ("basic", "none"):
+        return None
+    if text in ("adaptive", "online"):
+        return "online"
+    if text == "correct":
+        return model.pb_for_surface(surface)
+    if text == "wrong":
+        if wrong_surface is None:
+            raise ControllerError("controller 'wrong' needs a wrong surface (e.g. --wrong-surface desk)")
+        return model.pb_for_surface(wrong_surface)
+    if "," in text:
+        try:
+            values = np.array([float(v) for v in text.split(",")])
+        except ValueError:
+            raise ControllerError(f"--pb {spec!r}: expected two numbers 'x,y'") from None
+        if values.shape != (2,) or not np.all(np.isfinite(values)):
+            raise ControllerError(f"--pb {spec!r}: expected two finite numbers 'x,y'")
+        return values
+    if text in model.surfaces:
+        return model.pb_for_surface(text)
+    raise ControllerError(f"--pb {spec!r}: expected basic, online, x,y or a trained surface "
+                          f"({', '.join(model.surfaces)})")
+
+
+def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: PlannerConfig | None = None,
+                recognition: RecognitionConfig | None = None,
+                wipe_config: WipeConfig | None = None) -> InputPolicy:
+    """The input policy for a resolved PB (:func:`resolve_pb`)."""
+    wipe_config = wipe_config or WipeConfig()
+    if pb is None:
+        return ConstantInput()
+    if isinstance(pb, str):
+        estimator = PBEstimator(model.network, recognition)
+        return MPCPolicy(model.network, task, estimator=estimator, planner=planner,
+                         input_range=wipe_config.input_range)
+    return MPCPolicy(model.network, task, pb=pb, planner=planner, input_range=wipe_config.input_range)
+
+
+def run_control(model, surface: Any, task: Task | int | str, controller: str = "correct", steps: int = 100,
+                seed: int = 0, *, wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
+                planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
+                wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
+                robot: Robot | None = None, progress: Any = None) -> ControlRun:
+    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``."""
+    from ttnpb.robot.factory import create_robot
+
+    task = load_task(task)
+    wipe_config = wipe_config or WipeConfig()
+    surface_name = str(getattr(surface, "name", surface))
+    pb = resolve_pb(model, controller, surface_name, wrong_surface)
+    policy = make_policy(model, task, pb, planner, recognition, wipe_config)
+    errors: list[float] = []
+    pbs: list[np.ndarray] = []
+
+    def on_step(record: StepRecord) -> None:
+        errors.append(task.evaluate(record.forces))
+        if isinstance(policy, MPCPolicy):
+            pbs.append(policy.pb)
+
+    own_robot = robot is None
+    if own_robot:
+        robot = create_robot(backend, surface=surface, sim_config=sim_config)
+        robot.connect()
+    try:
+        result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=on_step, progress=progress)
+    finally:
+        if own_robot:
+            robot.disconnect()
+    records = result.records
+    if not records:
+        raise RuntimeError(f"control on {surface_name!r} recorded no step ({result.violation})")
+    return ControlRun(
+        surface=surface_name, task=task.name, controller=str(controller), seed=seed,
+        errors=np.asarray(errors), inputs=np.stack([r.u for r in records]),
+        forces=np.stack([r.forces for r in records]), positions=np.stack([r.hand_position for r in records]),
+        pbs=np.stack(pbs) if pbs else None, warmup=warmup, key_input=task.key_input,
+        stopped=_stop_reason(result),
+    )
+
+
+def _stop_reason(result) -> str | None:
+    if result.violation is not None:
+        return str(result.violation)
+    return "interrupted" if result.interrupted else None
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_errors(runs: Sequence[ControlRun], path: str | Path, title: str = "") -> Path:
+    """E over time, mean over seeds (band: min..max) per controller."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(7.0, 3.8), constrained_layout=True)
+    for controller in dict.fromkeys(r.controller for r in runs):
+        group = [r.errors for r in runs if r.controller == controller]
+        length = min(len(g) for g in group)
+        stack = np.stack([g[:length] for g in group])  # (seeds, T)
+        line, = axes.plot(stack.mean(0), label=controller)
+        axes.fill_between(np.arange(length), stack.min(0), stack.max(0), color=line.get_color(), alpha=0.15)
+    warmup = runs[0].warmup
+    axes.axvline(warmup, color="grey", linestyle=":", linewidth=1)
+    tail = np.concatenate([r.errors[warmup:] for r in runs])
+    if len(tail):
+        axes.set_ylim(0, float(np.percentile(tail, 99)) * 1.3 + 1e-9)
+    axes.set_xlabel("step (5 Hz)")
+    axes.set_ylabel(f"E ({runs[0].task})")
+    axes.set_title(title, fontsize=9)
+    axes.legend(fontsize=8)
+    axes.grid(alpha=0.3)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return path
+
+
+def plot_key_input(runs: Sequence[ControlRun], path: str | Path, title: str = "") -> Path:
+    """The most important input of the task over time (f_ref_z for task 1, τ_ref_roll for 2 and 3)."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(7.0, 3.4), constrained_layout=True)
+    index = runs[0].key_input
+    for run in runs:
+        axes.plot(run.inputs[:, index], label=f"{run.controller} (seed {run.seed})", linewidth=1.2)
+    axes.set_xlabel("step (5 Hz)")
+    axes.set_ylabel(INPUT_NAMES[index])
+    axes.set_title(title, fontsize=9)
+    axes.legend(fontsize=8)
+    axes.grid(alpha=0.3)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return path
+
+
+def plot_e_ave_bars(results: dict[str, Any], path: str | Path, title: str = "") -> Path:
+    """E_ave per task and controller, mean with the spread over seeds (std) as error bars."""
+    plt = _pyplot()
+    tasks = [k for k in results if k != "settings"]
+    figure, axes_list = plt.subplots(1, len(tasks), figsize=(3.4 * len(tasks), 3.4), constrained_layout=True,
+                                     squeeze=False)
+    for axes, task in zip(axes_list[0], tasks, strict=True):
+        controllers = list(results[task])
+        means = [results[task][c]["mean"] for c in controllers]
+        stds = [results[task][c]["std"] for c in controllers]
+        axes.bar(controllers, means, yerr=stds, capsize=4, color=[f"C{i}" for i in range(len(controllers))])
+        axes.set_title(task, fontsize=9)
+        axes.set_ylabel("E_ave")
+        axes.tick_params(axis="x", labelsize=8)
+        axes.grid(alpha=0.3, axis="y")
+    figure.suptitle(title, fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# The study
+# --------------------------------------------------------------------------------------------------
+
+
+def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str = "foam",
+                      wrong_surface: str = "desk", tasks: Sequence[int | str] = (1, 2, 3),
+                      controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
+                      warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
+                      recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
+                      sim_config: Any = None, progress: bool = True) -> dict[str, Any]:
+    """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller.
+
+    Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
+    into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
+    log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``.
+    """
+    from ttnpb.experiments.recognition import _json_default, _progress_bar
+    from ttnpb.model.checkpoint import load_model
+
+    model = load_model(model_path)
+    if "correct" in controllers and surface not in model.surfaces:
+        raise ControllerError(f"surface {surface!r} has no trained PB, so 'correct' is undefined; "
+                                  f"trained: {', '.join(model.surfaces)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = _progress_bar(len(tasks) * len(controllers) * seeds * steps, f"control on {surface}", progress)
+    results: dict[str, Any] = {}
+    try:
+        for task_spec in tasks:
+            task = load_task(task_spec)
+            runs: list[ControlRun] = []
+            table: dict[str, Any] = {}
+            for controller in controllers:
+                group = []
+                for seed in range(seeds):
+                    run = run_control(model, surface, task, controller, steps, seed,
+                                      wrong_surface=wrong_surface, warmup=warmup, planner=planner,
+                                      recognition=recognition, wipe_config=wipe_config, sim_config=sim_config,
+                                      progress=bar.update)
+                    run.save(out / "runs" / f"{task.name}_{controller}_seed{seed}.npz")
+                    group.append(run)
+                runs.extend(group)
+                values = np.array([r.e_ave for r in group])
+                table[controller] = {"mean": float(values.mean()), "std": float(values.std()),
+                                     "per_seed": values.tolist(),
+                                     "stopped": [r.stopped for r in group if r.stopped]}
+            results[task.name] = table
+            label = f"{task.name} on {surface} (wrong PB: {wrong_surface})"
+            plot_errors(runs, out / f"{task.name}_errors.png", title=label)
+            plot_key_input([r for r in runs if r.seed == 0], out / f"{task.name}_input.png", title=label)
+    finally:
+        bar.close()
+    plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
+    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
+                           "warmup": warmup, "planner": vars(planner or PlannerConfig()),
+                           "recognition": vars(recognition or RecognitionConfig())}
+    (out / "control.json").write_text(json.dumps(results, indent=2, default=_json_default))
+    return results
+
+
+def format_control_table(results: dict[str, Any]) -> str:
+    """E_ave mean ± std per task (rows) and controller (columns)."""
+    tasks = [k for k, v in results.items() if k != "settings" and isinstance(v, dict)]
+    if not tasks:
+        return "(no results)"
+    controllers = list(results[tasks[0]])
+    header = f"{'task':<8}" + "".join(f"{c:>20}" for c in controllers)
+    lines = [header, "-" * len(header)]
+    for task in tasks:
+        cells = [f"{results[task][c]['mean']:.3g} ± {results[task][c]['std']:.2g}" for c in controllers]
+        lines.append(f"{task:<8}" + "".join(f"{cell:>20}" for cell in cells))
+    return "\n".join(lines)

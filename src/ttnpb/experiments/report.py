@@ -1,0 +1,623 @@
+"""The reproduction's report: ``metrics.json`` (schema-checked), ``report.md`` beside its PNG figures, and
+``report.html`` (one self-contained file, figures embedded as data URIs, no external resources).
+
+The paper's claims (METHOD.md) are checked against this run's figures in :func:`paper_claims`; the rules
+are stated with each claim, so a reader sees what "holds" means:
+
+- *PB map, σ pairs*: the nearest trained PB of each trial's PB belongs to the same surface for at least
+  :data:`NN_SAME_SURFACE_MIN` of the trials (``pb_map.nn_same_surface``), and the surfaces form clusters
+  (silhouette at least :data:`SILHOUETTE_MIN`).
+- *PB map, PC1 follows friction*: along PC1 the high-friction surfaces (Foam, Plastic) lie at one end,
+  apart from the low-friction ones (Desk, Paper, Cardboard).
+- *PB map, PC2 follows softness*: the rank correlation between the surfaces' PC2 coordinates and their
+  softness in the simulator (``pb_map.pc2_softness_spearman``, sign-free since a PC's sign is arbitrary)
+  is at least :data:`SOFTNESS_SPEARMAN_MIN` in magnitude.
+- *Recognition*: on Desk, Foam and Cardboard the online PB ends nearest the surface's own trained PB in
+  at least half of the runs (``correct_fraction`` ≥ 0.5); on the unseen Thin Cardboard it ends nearest
+  Cardboard.
+- *Control*: for every task, Correct has a smaller E_ave than Basic and than Wrong, each by more than
+  :data:`CLEAR_MARGIN` (relative); a smaller difference is not counted as a result.
+- A claim this run cannot check (a surface it needs was not trained, too few surfaces for a rank
+  correlation: fewer than :data:`MIN_SURFACES_FOR_RANKS`) is listed as "not checked".
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ttnpb.errors import TTNPBError
+
+METRICS_SCHEMA_VERSION = 1
+NN_SAME_SURFACE_MIN = 0.8
+SILHOUETTE_MIN = 0.5
+CORRECT_FRACTION_MIN = 0.5
+SOFTNESS_SPEARMAN_MIN = 0.7
+MIN_SURFACES_FOR_RANKS = 4  # with 3, a perfect rank correlation happens by chance 1 time in 3
+CLEAR_MARGIN = 0.01  # relative difference of E_ave below which two controllers count as equal
+PAPER_RECOGNISED = ("desk", "foam", "cardboard")  # surfaces whose online PB the paper shows converging
+HIGH_FRICTION = ("foam", "plastic")  # METHOD.md's surface table
+LOW_FRICTION = ("desk", "paper", "cardboard", "thin_cardboard")
+PREDICTION_KEYS = ("ttnpb_4step", "no_pb_4step", "persistence_4step")
+# an untrained surface counts as recognised when its online PB ends nearest this trained one (METHOD.md:
+# the unseen Thin Cardboard settles near Cardboard)
+EXPECTED_NEAREST = {"thin_cardboard": "cardboard"}
+CONTROLLER_LABELS = {"basic": "Basic", "correct": "Correct", "wrong": "Wrong", "adaptive": "Adaptive"}
+
+
+class ReportError(TTNPBError, ValueError):
+    """metrics.json does not match the schema; the message lists every missing or bad key."""
+
+
+# --------------------------------------------------------------------------------------------------
+# metrics.json
+# --------------------------------------------------------------------------------------------------
+
+
+def _get(data: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        if not isinstance(data, Mapping) or part not in data:
+            raise KeyError(dotted)
+        data = data[part]
+    return data
+
+
+def metrics_schema_errors(metrics: Any) -> list[str]:
+    """Every way ``metrics`` breaks the schema (empty when it is valid).
+
+    Required: ``schema_version``, ``config`` (with ``collect.surfaces``, ``recognition.surfaces``,
+    ``control.tasks``, ``control.controllers``, which say which of the keys below must be there);
+    ``pb_map.nn_same_surface``, ``pb_map.silhouette``;
+    ``prediction.<surface>.<ttnpb|no_pb|persistence>_4step`` for every trained surface;
+    ``recognition.<surface>.correct_fraction`` (number; null only for a surface marked ``trained: false``
+    that has no expected neighbour) and ``.nearest`` (string) for every recognition surface;
+    ``control.task<k>.<controller>.mean|std``; ``timing.<stage>_s`` for every stage and ``timing.total_s``;
+    ``resources.peak_rss_mb``; ``claims`` (a list).
+    Numbers must be finite (a NaN in a figure is an error, not a value).
+    """
+    errors: list[str] = []
+
+    def number(dotted: str) -> None:
+        try:
+            value = _get(metrics, dotted)
+        except KeyError:
+            errors.append(f"missing {dotted}")
+            return
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            errors.append(f"{dotted} = {value!r}: expected a finite number")
+
+    def string(dotted: str) -> None:
+        try:
+            value = _get(metrics, dotted)
+        except KeyError:
+            errors.append(f"missing {dotted}")
+            return
+        if not isinstance(value, str) or not value:
+            errors.append(f"{dotted} = {value!r}: expected a non-empty string")
+
+    if not isinstance(metrics, Mapping):
+        return [f"metrics is {type(metrics).__name__}, expected a mapping"]
+    if metrics.get("schema_version") != METRICS_SCHEMA_VERSION:
+        errors.append(f"schema_version = {metrics.get('schema_version')!r}: "
+                      f"expected {METRICS_SCHEMA_VERSION}")
+    try:
+        surfaces = list(_get(metrics, "config.collect.surfaces"))
+        recognised = list(_get(metrics, "config.recognition.surfaces"))
+        tasks = list(_get(metrics, "config.control.tasks"))
+        controllers = list(_get(metrics, "config.control.controllers"))
+    except (KeyError, TypeError):
+        errors.append("missing config.collect.surfaces, config.recognition.surfaces, config.control.tasks "
+                      "or config.control.controllers")
+        return errors
+    number("pb_map.nn_same_surface")
+    number("pb_map.silhouette")
+    for surface in surfaces:
+        for key in PREDICTION_KEYS:
+            number(f"prediction.{surface}.{key}")
+    for surface in recognised:
+        entry = metrics.get("recognition", {}).get(surface)
+        untrained = isinstance(entry, Mapping) and entry.get("trained") is False
+        if not (untrained and entry.get("correct_fraction", 0) is None):
+            number(f"recognition.{surface}.correct_fraction")
+        string(f"recognition.{surface}.nearest")
+    for task in tasks:
+        for controller in controllers:
+            number(f"control.task{task}.{controller}.mean")
+            number(f"control.task{task}.{controller}.std")
+    for stage in metrics.get("stages", []):
+        number(f"timing.{stage}_s")
+    number("timing.total_s")
+    number("resources.peak_rss_mb")
+    if not isinstance(metrics.get("claims"), list):
+        errors.append("missing claims (a list)")
+    return errors
+
+
+def validate_metrics(metrics: Any, where: str = "metrics.json") -> None:
+    """Raise :class:`ReportError` listing every schema problem of ``metrics`` (see
+    :func:`metrics_schema_errors`)."""
+    errors = metrics_schema_errors(metrics)
+    if errors:
+        shown = "; ".join(errors[:12]) + (f"; and {len(errors) - 12} more" if len(errors) > 12 else "")
+        raise ReportError(f"{where} does not match the schema: {shown}")
+
+
+def load_metrics(path: str | Path) -> dict[str, Any]:
+    """Read and validate a metrics.json."""
+    path = Path(path)
+    try:
+        metrics = json.loads(path.read_text())
+    except OSError as err:
+        raise ReportError(f"{path}: cannot read ({err.strerror})") from None
+    except json.JSONDecodeError as err:
+        raise ReportError(f"{path}: not valid JSON at line {err.lineno}: {err.msg}") from None
+    validate_metrics(metrics, str(path))
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# The paper's claims
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Claim:
+    topic: str
+    paper: str  # what the paper found
+    measured: str  # this run's figures
+    holds: bool | None  # None: this run cannot check it (e.g. the surfaces it needs were not trained)
+    rule: str  # what counts as "holds"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"topic": self.topic, "paper": self.paper, "measured": self.measured, "holds": self.holds,
+                "rule": self.rule}
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, (int, float)):
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def _unique(seq: Sequence[str]) -> list[str]:
+    seen: list[str] = []
+    for item in seq:
+        if item not in seen:
+            seen.append(item)
+    return seen
+
+
+def _ordered(keys: Sequence[str], preferred: Sequence[str]) -> list[str]:
+    """``keys`` with those in ``preferred`` first, in its order (JSON records are stored key-sorted)."""
+    keys = list(keys)
+    return [k for k in preferred if k in keys] + [k for k in keys if k not in preferred]
+
+
+PREDICTION_COLUMNS = ("ttnpb_1step", "no_pb_1step", "persistence_1step", "ttnpb_4step", "no_pb_4step",
+                      "persistence_4step")
+
+
+def _surface_order(pb_map: Mapping[str, Any], axis: str) -> list[str] | None:
+    """Surfaces in order along a PC: from ``pb_map.<axis>_order`` (a list of names, one per surface or per
+    trial)."""
+    order = pb_map.get(f"{axis}_order")
+    if isinstance(order, list) and order and all(isinstance(s, str) for s in order):
+        return _unique(order)
+    return None
+
+
+def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
+    """The paper's claims with this run's figures; the rules are in the module docstring."""
+    claims: list[Claim] = []
+    pb_map = metrics.get("pb_map", {})
+    nn, sil = pb_map.get("nn_same_surface"), pb_map.get("silhouette")
+    if isinstance(nn, (int, float)) and isinstance(sil, (int, float)):
+        claims.append(Claim(
+            "PB map", "the PBs of the two σ settings of one material lie close together",
+            f"nearest trained PB of the same surface: {nn:.0%}; silhouette by surface: {sil:.2f}",
+            bool(nn >= NN_SAME_SURFACE_MIN and sil >= SILHOUETTE_MIN),
+            f"nn_same_surface ≥ {NN_SAME_SURFACE_MIN} and silhouette ≥ {SILHOUETTE_MIN}"))
+    order = _surface_order(pb_map, "pc1")
+    rule = "along PC1, the high-friction surfaces (Foam, Plastic) lie together at one end"
+    if order is not None:
+        high = [s for s in order if s in HIGH_FRICTION]
+        low = [s for s in order if s in LOW_FRICTION]
+        if high and low:
+            ranks = sorted(order.index(s) for s in high)
+            first, last = list(range(len(high))), list(range(len(order) - len(high), len(order)))
+            at_end = ranks in (first, last)
+            claims.append(Claim("PB map", "PC1 follows friction: Cardboard, Desk, Paper together; Plastic, "
+                                "Foam apart", "PC1 order: " + " < ".join(order), bool(at_end), rule))
+        else:
+            claims.append(Claim("PB map", "PC1 follows friction", "PC1 order: " + " < ".join(order), None,
+                                rule + " (needs a high- and a low-friction surface in training)"))
+    rho = pb_map.get("pc2_softness_spearman")
+    if isinstance(rho, (int, float)):
+        order2 = _surface_order(pb_map, "pc2")
+        enough = order2 is None or len(order2) >= MIN_SURFACES_FOR_RANKS
+        claims.append(Claim(
+            "PB map", "PC2 follows softness",
+            f"Spearman(PC2, softness) = {rho:.2f}" + (f"; PC2 order: {' < '.join(order2)}" if order2 else ""),
+            bool(math.isfinite(rho) and abs(rho) >= SOFTNESS_SPEARMAN_MIN) if enough else None,
+            f"|Spearman(PC2, softness)| ≥ {SOFTNESS_SPEARMAN_MIN} (needs ≥ {MIN_SURFACES_FOR_RANKS} "
+            "trained surfaces)"))
+    recognition = metrics.get("recognition", {})
+    checked = [s for s in PAPER_RECOGNISED if isinstance(recognition.get(s), Mapping)]
+    if checked:
+        parts = [f"{s}: {_fmt(recognition[s].get('correct_fraction'), 2)} "
+                 f"(nearest {recognition[s].get('nearest')})" for s in checked]
+        holds = all(isinstance(recognition[s].get("correct_fraction"), (int, float))
+                    and recognition[s]["correct_fraction"] >= CORRECT_FRACTION_MIN for s in checked)
+        claims.append(Claim("Recognition", "the online PB from random motion on Desk, Foam and Cardboard "
+                            "moves towards their trained PBs", "; ".join(parts), holds,
+                            f"correct_fraction ≥ {CORRECT_FRACTION_MIN} on each"))
+    thin = recognition.get("thin_cardboard")
+    if isinstance(thin, Mapping):
+        trained = metrics.get("config", {}).get("collect", {}).get("surfaces", [])
+        nearest = thin.get("nearest")
+        claims.append(Claim("Recognition", "the unseen Thin Cardboard settles near Cardboard",
+                            f"nearest trained surface: {nearest}",
+                            (nearest == "cardboard") if "cardboard" in trained else None,
+                            "nearest == cardboard (needs Cardboard in training)"))
+    control = metrics.get("control", {})
+    for task_key in sorted(k for k in control if k.startswith("task")):
+        runs = control[task_key]
+        if not all(isinstance(runs.get(c), Mapping) for c in ("basic", "correct", "wrong")):
+            continue
+        means = {c: runs[c].get("mean") for c in _ordered(runs, tuple(CONTROLLER_LABELS))
+                 if isinstance(runs[c], Mapping)}
+        measured = ", ".join(f"{CONTROLLER_LABELS.get(c, c)} {_fmt(m, 4)} ± {_fmt(runs[c].get('std'), 2)}"
+                             for c, m in means.items())
+        best = means["correct"]
+        holds = all(best < (1.0 - CLEAR_MARGIN) * means[other] for other in ("basic", "wrong"))
+        claims.append(Claim("Control", f"{task_key}: Correct has the smallest E_ave", measured, bool(holds),
+                            f"E_ave(Correct) below E_ave(Basic) and E_ave(Wrong) by more than "
+                            f"{CLEAR_MARGIN:.0%}"))
+    return claims
+
+
+def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, Any]],
+                  timing_s: Mapping[str, float], peak_rss_mb: float, stages: Sequence[str],
+                  extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """metrics.json's content from the stage results (``evaluate``, ``recognition``, ``control``, ...)."""
+    evaluation = results.get("evaluate", {})
+    recognition: dict[str, Any] = {}
+    for surface, entry in results.get("recognition", {}).items():
+        entry = dict(entry) if isinstance(entry, Mapping) else entry
+        expected = EXPECTED_NEAREST.get(surface)
+        counts = entry.get("nearest_counts") if isinstance(entry, Mapping) else None
+        if expected and entry.get("correct_fraction") is None and isinstance(counts, Mapping) and counts:
+            entry["correct_fraction"] = counts.get(expected, 0) / sum(counts.values())
+            entry["correct_means"] = f"the online PB ends nearest {expected}"
+        recognition[surface] = entry
+    metrics: dict[str, Any] = {
+        "schema_version": METRICS_SCHEMA_VERSION,
+        "stages": list(stages),
+        "pb_map": dict(evaluation.get("pb_map", {})),
+        "prediction": dict(evaluation.get("prediction", {})),
+        "prediction_units": str(evaluation.get("units", "")),
+        "recognition": recognition,
+        "control": dict(results.get("control", {})),
+        "timing": {**{f"{name}_s": float(seconds) for name, seconds in timing_s.items()},
+                   "total_s": float(sum(timing_s.values()))},
+        "resources": {"peak_rss_mb": float(peak_rss_mb)},
+        "config": dict(config),
+    }
+    if extra:
+        metrics.update(extra)
+    metrics["claims"] = [c.as_dict() for c in paper_claims(metrics)]
+    return metrics
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures drawn from the results
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One figure of the report: a PNG under the run folder, or the reason it is absent."""
+
+    key: str
+    title: str
+    caption: str
+    path: Path | None = None  # absolute path of the PNG
+    absent: str | None = None  # why there is no figure (shown in its place)
+
+
+# --------------------------------------------------------------------------------------------------
+# report.md and report.html
+# --------------------------------------------------------------------------------------------------
+
+
+def _holds_text(holds: bool | None) -> str:
+    return {True: "holds", False: "does not hold", None: "not checked"}[holds]
+
+
+def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, rows) of every table in the report."""
+    tables = []
+    claims = metrics.get("claims", [])
+    tables.append(("The paper's claims and this run", ["topic", "paper", "this run", "verdict", "rule"],
+                   [[c["topic"], c["paper"], c["measured"], _holds_text(c["holds"]), c["rule"]]
+                    for c in claims]))
+    config = metrics.get("config", {})
+    prediction = metrics.get("prediction", {})
+    if prediction:
+        columns = _ordered(_unique([k for v in prediction.values() if isinstance(v, Mapping) for k in v]),
+                           PREDICTION_COLUMNS)
+        units = metrics.get("prediction_units", "")
+        surfaces = _ordered(prediction, config.get("collect", {}).get("surfaces", ()))
+        tables.append((f"Prediction error on held-out steps ({units or 'smaller is better'}); TTNPB "
+                       "against the same network without PB and against persistence (F_{t+k} = F_t)",
+                       ["surface", *columns],
+                       [[s, *(_fmt(prediction[s].get(c)) for c in columns)] for s in surfaces
+                        if isinstance(prediction[s], Mapping)]))
+    recognition = metrics.get("recognition", {})
+    rows = []
+    for s in _ordered(recognition, config.get("recognition", {}).get("surfaces", ())):
+        v = recognition[s]
+        if isinstance(v, Mapping) and "nearest" in v:
+            counts = v.get("nearest_counts")
+            shares = ", ".join(f"{k} {n}" for k, n in counts.items()) if isinstance(counts, Mapping) else ""
+            rows.append([s, _fmt(v.get("correct_fraction"), 2), str(v.get("correct_means", "its own PB")),
+                         str(v.get("nearest")), shares])
+    if rows:
+        tables.append(("Online recognition: where the online PB ends after random motion",
+                       ["surface", "correct fraction", "counted as correct", "most often nearest",
+                        "final nearest surface (runs)"], rows))
+    change = recognition.get("surface_change")
+    if isinstance(change, Mapping) and change:
+        keys = _ordered(change, ("from", "to", "change_at", "steps_to_switch", "switched_fraction"))
+        tables.append(("Change of surface during a run (steps until the online PB is nearest the new "
+                       "surface for good)", keys, [[_fmt(change[k]) for k in keys]]))
+    control = metrics.get("control", {})
+    tasks = sorted(k for k in control if k.startswith("task"))
+    if tasks:
+        controllers = _ordered(_unique([c for t in tasks for c in control[t]
+                                        if isinstance(control[t][c], Mapping)]),
+                               config.get("control", {}).get("controllers", tuple(CONTROLLER_LABELS)))
+        tables.append(("E_ave per task and controller (mean ± std over seeds; smaller is better)",
+                       ["task", *(CONTROLLER_LABELS.get(c, c) for c in controllers)],
+                       [[t, *(f"{_fmt(control[t][c]['mean'])} ± {_fmt(control[t][c]['std'], 2)}"
+                              if c in control[t] else "" for c in controllers)] for t in tasks]))
+    timing = metrics.get("timing", {})
+    resources = metrics.get("resources", {})
+    tables.append(("Time and memory", ["figure", "value"],
+                   [[k, f"{v:.1f} s"] for k, v in timing.items()]
+                   + [[k, f"{v:.0f} MiB"] for k, v in resources.items() if isinstance(v, (int, float))]))
+    return tables
+
+
+def write_markdown(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure], title: str) -> Path:
+    """report.md with figures linked relative to it (the PNGs lie beside it)."""
+    lines = [f"# {title}", "", _summary_line(metrics), ""]
+    for table_title, header, rows in _tables(metrics):
+        lines += [f"## {table_title}", "", "| " + " | ".join(header) + " |",
+                  "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
+        lines.append("")
+    lines += ["## Figures", ""]
+    for figure in figures:
+        lines += [f"### {figure.title}", ""]
+        if figure.path is not None:
+            relative = os.path.relpath(figure.path, path.parent)
+            lines += [f"![{figure.title}]({relative})", "", figure.caption, ""]
+        else:
+            lines += [f"*Absent: {figure.absent}*", ""]
+    lines += ["## Config", "", "```json", json.dumps(metrics.get("config", {}), indent=2), "```", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+def _summary_line(metrics: Mapping[str, Any]) -> str:
+    claims = metrics.get("claims", [])
+    held = sum(1 for c in claims if c["holds"] is True)
+    failed = sum(1 for c in claims if c["holds"] is False)
+    preset = metrics.get("config", {}).get("preset", "?")
+    total = metrics.get("timing", {}).get("total_s", float("nan"))
+    return (f"Preset **{preset}**: {held} of {len(claims)} claims of the paper hold in this run, {failed} do "
+            f"not; the stages took {total:.0f} s in all.")
+
+
+_CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 1100px; margin: 2em auto;
+       padding: 0 1em; color: #222; line-height: 1.45; }
+h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 1.8em; border-bottom: 1px solid #ddd; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
+th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; vertical-align: top; }
+th { background: #f3f3f3; }
+td.holds { color: #176317; font-weight: 600; } td.fails { color: #a11; font-weight: 600; }
+figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
+figcaption { font-size: 0.9em; color: #555; } .absent { color: #a15c00; font-style: italic; }
+pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
+"""
+
+
+def write_html(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure], title: str) -> Path:
+    """report.html: one file, figures embedded as base64 PNG data URIs, no scripts or external links."""
+    esc = html.escape
+    summary = _summary_line(metrics).replace("**", "")
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+             f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>",
+             f"<h1>{esc(title)}</h1>", f"<p>{esc(summary)}</p>"]
+    for table_title, header, rows in _tables(metrics):
+        parts.append(f"<h2>{esc(table_title)}</h2><table><tr>"
+                     + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
+        for row in rows:
+            cells = []
+            for cell in row:
+                cls = {"holds": ' class="holds"', "does not hold": ' class="fails"'}.get(cell, "")
+                cells.append(f"<td{cls}>{esc(cell)}</td>")
+            parts.append("<tr>" + "".join(cells) + "</tr>")
+        parts.append("</table>")
+    parts.append("<h2>Figures</h2>")
+    for figure in figures:
+        if figure.path is not None:
+            data = base64.b64encode(figure.path.read_bytes()).decode("ascii")
+            parts.append(f'<figure id="{esc(figure.key)}"><h3>{esc(figure.title)}</h3>'
+                         f'<img alt="{esc(figure.title)}" src="data:image/png;base64,{data}">'
+                         f"<figcaption>{esc(figure.caption)}</figcaption></figure>")
+        else:
+            parts.append(f'<figure id="{esc(figure.key)}"><h3>{esc(figure.title)}</h3>'
+                         f'<p class="absent">Absent: {esc(figure.absent or "")}</p></figure>')
+    parts.append("<h2>Config</h2><pre>" + esc(json.dumps(metrics.get("config", {}), indent=2)) + "</pre>")
+    parts.append("</body></html>")
+    path.write_text("\n".join(parts))
+    return path
+
+
+def write_report(out_dir: str | Path, metrics: Mapping[str, Any], figures: Sequence[Figure],
+                 title: str = "TTNPB wiping: reproduction of the paper in simulation") -> dict[str, Path]:
+    """Validate ``metrics`` and write metrics.json, report.md and report.html into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    validate_metrics(metrics)
+    for figure in figures:
+        if figure.path is not None and not figure.path.is_file():
+            raise ReportError(f"figure {figure.key!r}: {figure.path} does not exist")
+    metrics_path = out_dir / "metrics.json"
+    tmp = metrics_path.with_name("metrics.json.tmp")
+    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    os.replace(tmp, metrics_path)
+    return {"metrics": metrics_path,
+            "markdown": write_markdown(out_dir / "report.md", metrics, figures, title),
+            "html": write_html(out_dir / "report.html", metrics, figures, title)}
+
+
+# --------------------------------------------------------------------------------------------------
+# The report's figures, gathered from the stages' folders
+# --------------------------------------------------------------------------------------------------
+
+FIGURES_DIR = "figures"
+
+
+def _copied(run_dir: Path, source: str, name: str) -> Path | None:
+    path = run_dir / source
+    if not path.is_file():
+        return None
+    target = run_dir / FIGURES_DIR / name
+    shutil.copyfile(path, target)
+    return target
+
+
+def _found(key: str, title: str, caption: str, path: Path | None, why_absent: str) -> Figure:
+    return Figure(key, title, caption, path) if path is not None else Figure(key, title, caption,
+                                                                            absent=why_absent)
+
+
+def collect_figures(run_dir: str | Path, results: Mapping[str, Mapping[str, Any]]) -> list[Figure]:
+    """The report's figures in order, as PNGs under ``run_dir/figures`` (copied from the stages' folders or
+    drawn here from their results); a figure a stage did not make is listed with the reason."""
+    run_dir = Path(run_dir)
+    figures_dir = run_dir / FIGURES_DIR
+    if figures_dir.exists():
+        shutil.rmtree(figures_dir)
+    figures_dir.mkdir(parents=True)
+    figures = [
+        _found("pb_map", "PB map", "The trained PB of every trial in the plane of its two principal "
+               "components, coloured by surface and marked by σ setting (the paper's PB map).",
+               _copied(run_dir, "evaluate/pb_map.png", "pb_map.png"),
+               "the evaluate stage drew no pb_map.png"),
+        _found("pb_trajectories", "PB trajectories of online recognition",
+               "The PB estimated online from random motion on each surface, over the trained PB map.",
+               _copied(run_dir, "recognition/pb_trajectories.png", "pb_trajectories.png"),
+               "the recognition stage drew no pb_trajectories.png"),
+        _found("surface_change", "Change of surface during a run",
+               "The online PB when the surface changes in the middle of a run.",
+               _copied(run_dir, "recognition/surface_change.png", "surface_change.png"),
+               "the recognition stage ran no change of surface"),
+    ]
+    figures.append(_found("e_ave", "E_ave per task and controller",
+                          "Mean of E over the run after the approach (bars) and its spread over seeds "
+                          "(± std); smaller is better.",
+                          _copied(run_dir, "control/e_ave.png", "e_ave.png"),
+                          "the control stage drew no e_ave.png"))
+    figures += control_figures(run_dir, results)
+    render = results.get("render", {})
+    picture = render.get("picture") if isinstance(render, Mapping) else None
+    figures.append(_found("arm", "The arm wiping (simulation)",
+                          "The simulated myCobot 280 wiping Foam with the Basic input, MuJoCo offscreen.",
+                          _copied(run_dir, picture, "arm_wiping.png") if picture else None,
+                          str(render.get("reason") if isinstance(render, Mapping) else "") or "not rendered"))
+    return figures
+
+
+def _task_keys(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    control = results.get("control", {})
+    return [k for k in control if k.startswith("task")] if isinstance(control, Mapping) else []
+
+
+def control_figures(run_dir: Path, results: Mapping[str, Mapping[str, Any]]) -> list[Figure]:
+    """The control input over time per task and the taxel heat maps of a Basic and a Correct run."""
+    figures = []
+    for task in _task_keys(results):
+        figures.append(_found(f"{task}_input", f"{task}: the most important input over time",
+                              "f_ref_z for task 1, τ_ref_roll for tasks 2 and 3 (seed 0 of each controller), "
+                              "as the paper plots them.",
+                              _copied(run_dir, f"control/{task}_input.png", f"{task}_input.png"),
+                              f"the control stage drew no {task}_input.png"))
+    runs = run_dir / "control" / "runs"
+    pairs = [(t, runs / f"{t}_basic_seed0.npz", runs / f"{t}_correct_seed0.npz") for t in _task_keys(results)]
+    pairs = [p for p in pairs if p[1].is_file() and p[2].is_file()]
+    heat = plot_taxel_heatmaps(pairs, run_dir / FIGURES_DIR / "taxel_heatmaps.png") if pairs else None
+    figures.append(_found("taxel_heatmaps", "Taxel forces: Basic and Correct",
+                          "Mean force per taxel after the approach, on the 4 x 6 pad (line 0 is the left "
+                          "line, column 0 the front), of seed 0 of Basic and of Correct: F_z for tasks 1 "
+                          "and 3, F_y for task 2. One colour scale per task.",
+                          heat, "the control stage kept no Basic and Correct run logs"))
+    return figures
+
+
+def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> Path:
+    """One row per task: the mean taxel force of a Basic and of a Correct run as 4 x 6 heat maps.
+
+    ``pairs``: (task key, Basic run .npz, Correct run .npz), logs written by
+    :meth:`ttnpb.experiments.control.ControlRun.save` (``forces`` (T, 24, 3), ``attrs`` JSON).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from ttnpb.sensor.layout import as_grid
+
+    fig, axes = plt.subplots(len(pairs), 2, figsize=(7.2, 2.5 * len(pairs)), squeeze=False,
+                             constrained_layout=True)
+    for row, (task, *logs) in enumerate(pairs):
+        axis = 1 if task == "task2" else 2  # F_y for the shear task, F_z otherwise
+        grids, titles = [], []
+        for log in logs:
+            with np.load(log) as data:
+                attrs = json.loads(str(data["attrs"]))
+                forces = np.asarray(data["forces"])  # (T, 24, 3)
+            warmup = int(attrs.get("warmup", 0))
+            warmup = warmup if len(forces) > warmup else 0
+            grids.append(as_grid(forces[warmup:, :, axis].mean(axis=0)))  # (4, 6)
+            label = CONTROLLER_LABELS.get(attrs.get("controller"), attrs.get("controller"))
+            titles.append(f"{task} {label}: mean F{'xyz'[axis]} "
+                          f"(E_ave {attrs.get('e_ave', float('nan')):.3g})")
+        limit = max(float(np.abs(g).max()) for g in grids) or 1.0
+        low = -limit if axis == 1 else min(0.0, min(float(g.min()) for g in grids))
+        for col, (grid, title) in enumerate(zip(grids, titles, strict=True)):
+            ax = axes[row][col]
+            image = ax.imshow(grid, cmap="coolwarm" if axis == 1 else "viridis", vmin=low, vmax=limit)
+            ax.set_title(title, fontsize=8)
+            ax.set_xlabel("column (0 = front)", fontsize=7)
+            ax.set_ylabel("line (0 = left)", fontsize=7)
+            ax.tick_params(labelsize=7)
+        fig.colorbar(image, ax=list(axes[row]), shrink=0.85, label="sensor unit")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

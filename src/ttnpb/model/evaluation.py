@@ -1,0 +1,406 @@
+"""Proof that the TTNPB learned: prediction error with baselines, and the map of the trained PBs.
+
+Prediction error (issue 4). On the held-out part of every trial (the last ``validation_fraction`` of it,
+never trained on), from every start t the model is rolled out ``horizon`` steps on its own predictions
+with the true x and u (``TTNPB.rollout``, as the MPC uses it), the LSTM state warmed up by running the
+model teacher forced over all the preceding steps of the trial, and the trial's trained PB. The error is
+the RMSE [sensor unit] over the 72 force features and the ``h`` predicted steps F_{t+1}..F_{t+h}
+(``h = 1``: one-step, ``h = horizon``: the multi-step error). Baselines measured on the same starts:
+persistence (F_{t+k} = F_t) and the same network trained the same way without PB (p fixed to 0).
+
+PB map. PCA of the K trained PBs (:func:`pb_pca`); ``nn_same_surface`` is the fraction of trials whose
+nearest other trial (Euclidean, in PB space: PCA of 2-D points is a rotation, so distances are the same in
+the PCA plane) is of the same surface (with one trial per (surface, σ), that is the other σ);
+``silhouette`` is the silhouette score of the PBs grouped by surface (the usual definition; a surface with
+one trial scores 0). ``pc1_order``/``pc2_order`` list the surfaces by their mean coordinate on each axis.
+When the surfaces are the simulator's presets, the Spearman rank correlation of PC1 with friction and of
+PC2 with softness says whether the axes follow them as in METHOD.md (a PCA axis has no sign, so look at
+the magnitude).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ttnpb.data.trial import Trial
+from ttnpb.errors import TTNPBError
+from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model
+from ttnpb.model.network import TTNPB
+from ttnpb.model.training import (
+    Sequences,
+    TrainConfig,
+    no_pb_config,
+    prepare_trials,
+    read_dataset,
+    resume_path,
+    train_on_trials,
+)
+
+HORIZON = 4  # N_step of the MPC (METHOD.md)
+PREDICTORS = ("ttnpb", "no_pb", "persistence")
+
+
+class EvaluationError(TTNPBError, ValueError):
+    """The model and the dataset do not fit together (other trials, lengths); the message says which."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Prediction error
+# --------------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def rollout_squared_errors(network: TTNPB | None, pb: torch.Tensor, seq: Sequences,
+                           horizon: int = HORIZON) -> np.ndarray:
+    """Squared errors of h-step rollouts from every held-out start of one trial.
+
+    ``network`` None gives persistence. Returns (N_starts, horizon, 72) [sensor unit²], NaN where the
+    step t+k lies beyond the trial (starts near the end are kept for the shorter horizons).
+    """
+    length, first = len(seq), seq.n_train - 1  # first start: its F_{t+1} is the first held-out row
+    starts = torch.arange(first, length - 1)  # (N,) every start with at least one step to predict
+    steps = starts[:, None] + torch.arange(horizon)[None, :]  # (N, H) rows t..t+H-1 (inputs)
+    valid = steps + 1 < length  # (N, H) whether F_{t+k+1} exists
+    rows = steps.clamp(max=length - 2)  # (N, H) padded with the last row where it does not
+    if network is None:
+        predicted = seq.forces[starts][:, None, :].expand(-1, horizon, -1)  # (N, H, 72)
+    else:
+        pb_row = pb.reshape(1, -1)  # (1, 2)
+        # warm-up: teacher forced over rows 0..first-1, then one step at a time, keeping each start's state
+        state = None
+        if first > 0:
+            _, state = network(seq.forces[None, :first], seq.position[None, :first],
+                               seq.inputs[None, :first], pb_row)
+        if state is None:
+            state = network.initial_state(1)
+        hs, cs = [], []
+        for t in starts.tolist():
+            hs.append(state[0])
+            cs.append(state[1])
+            _, state = network(seq.forces[None, t : t + 1], seq.position[None, t : t + 1],
+                               seq.inputs[None, t : t + 1], pb_row, state)
+        warm = (torch.cat(hs, dim=1), torch.cat(cs, dim=1))  # each (layers, N, units)
+        predicted, _ = network.rollout(seq.forces[starts], seq.position[rows], seq.inputs[rows],
+                                       pb_row.expand(len(starts), -1), warm)  # (N, H, 72)
+    target = seq.forces[rows + 1]  # (N, H, 72)
+    errors = (predicted - target).pow(2).numpy().astype(np.float64)
+    errors[~valid.numpy()] = np.nan
+    return errors
+
+
+def rmse_over_horizon(squared: Sequence[np.ndarray], h: int) -> float:
+    """RMSE over the first ``h`` steps of every start that has all ``h`` steps inside its trial."""
+    pooled = []
+    for errors in squared:  # (N, H, 72)
+        part = errors[:, :h]
+        complete = ~np.isnan(part).any(axis=(1, 2))
+        pooled.append(part[complete].reshape(-1))
+    values = np.concatenate(pooled)
+    return float(math.sqrt(values.mean())) if values.size else math.nan
+
+
+def prediction_table(models: dict[str, TrainedModel | None], sequences: Sequence[Sequences],
+                     horizon: int = HORIZON, progress: bool = False) -> dict[str, dict[str, float]]:
+    """``{surface: {"<predictor>_1step", "<predictor>_<horizon>step", ...}}`` [sensor unit RMSE] for each
+    named model (None: persistence); a model's PB for a trial is its trained PB of that trial."""
+    per_surface: dict[str, dict[str, list[np.ndarray]]] = {}
+    work = [(name, k) for name in models for k in range(len(sequences))]
+    for name, k in tqdm(work, desc="evaluate", unit="trial", disable=not progress, dynamic_ncols=True):
+        model, seq = models[name], sequences[k]
+        if model is None:
+            errors = rollout_squared_errors(None, torch.zeros(2), seq, horizon)
+        else:
+            errors = rollout_squared_errors(model.network, model.pbs[k], seq, horizon)
+        per_surface.setdefault(seq.info.surface, {}).setdefault(name, []).append(errors)
+    table: dict[str, dict[str, float]] = {}
+    for surface in sorted(per_surface):
+        row = {}
+        for name in models:
+            squared = per_surface[surface][name]
+            row[f"{name}_1step"] = rmse_over_horizon(squared, 1)
+            row[f"{name}_{horizon}step"] = rmse_over_horizon(squared, horizon)
+        table[surface] = row
+    return table
+
+
+def format_prediction_table(table: dict[str, dict[str, float]], horizon: int = HORIZON) -> str:
+    """The prediction-error table as aligned text (RMSE [sensor unit]; * marks the best 4-step)."""
+    columns = [f"{p}_{h}step" for h in (1, horizon) for p in PREDICTORS]
+    header = f"{'surface':<16}" + "".join(f"{c:>20}" for c in columns)
+    lines = [header, "-" * len(header)]
+    for surface, row in table.items():
+        best = min(PREDICTORS, key=lambda p: row.get(f"{p}_{horizon}step", math.inf))
+        cells = []
+        for column in columns:
+            mark = "*" if column == f"{best}_{horizon}step" else " "
+            cells.append(f"{row.get(column, math.nan):>19.2f}{mark}")
+        lines.append(f"{surface:<16}" + "".join(cells))
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------
+# The PB map
+# --------------------------------------------------------------------------------------------------
+
+
+def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA of (K, D) points: (mean (D,), components (D, D) rows by decreasing variance, explained variance
+    ratio (D,)). Signs fixed so that each component's largest-magnitude entry is positive."""
+    points = np.asarray(points, dtype=np.float64)
+    mean = points.mean(axis=0)
+    centred = points - mean
+    covariance = centred.T @ centred / max(len(points) - 1, 1)  # (D, D)
+    variance, vectors = np.linalg.eigh(covariance)  # ascending
+    order = np.argsort(variance)[::-1]
+    variance, components = variance[order], vectors[:, order].T  # rows are the axes
+    signs = np.sign(components[np.arange(len(components)), np.abs(components).argmax(axis=1)])
+    components = components * np.where(signs == 0, 1.0, signs)[:, None]
+    total = variance.sum()
+    ratio = variance / total if total > 0 else np.full_like(variance, 1.0 / len(variance))
+    return mean, components, np.clip(ratio, 0.0, 1.0)
+
+
+def pb_pca(model: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
+    """The PCA plane of the trained PBs: (mean (2,), components (2, 2)); a PB p maps to
+    ``(p - mean) @ components.T`` (see :func:`project_pbs`), so online PB trajectories can be drawn over
+    the trained PB map."""
+    mean, components, _ = pca(model.pbs_numpy())
+    return mean, components
+
+
+def project_pbs(points: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
+    """(..., 2) PBs -> (..., 2) coordinates (PC1, PC2) in the plane of :func:`pb_pca`."""
+    return (np.asarray(points, dtype=np.float64) - mean) @ components.T
+
+
+def nearest_same_label_fraction(points: np.ndarray, labels: Sequence[str]) -> float:
+    """Fraction of points whose nearest other point (Euclidean) has the same label."""
+    points = np.asarray(points, dtype=np.float64)
+    distance = np.linalg.norm(points[:, None] - points[None, :], axis=-1)  # (K, K)
+    np.fill_diagonal(distance, np.inf)
+    nearest = distance.argmin(axis=1)
+    return float(np.mean([labels[i] == labels[j] for i, j in enumerate(nearest)]))
+
+
+def silhouette_score(points: np.ndarray, labels: Sequence[str]) -> float:
+    """Mean silhouette (b - a) / max(a, b) of the points grouped by label; a singleton scores 0.
+
+    a: mean distance to the other points of the same label; b: the smallest mean distance to the points
+    of another label. Needs at least two labels.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    labels = np.asarray(labels)
+    groups = sorted(set(labels.tolist()))
+    if len(groups) < 2:
+        raise ValueError("the silhouette score needs at least two groups")
+    distance = np.linalg.norm(points[:, None] - points[None, :], axis=-1)  # (K, K)
+    scores = []
+    for i, label in enumerate(labels):
+        same = (labels == label) & (np.arange(len(labels)) != i)
+        if not same.any():
+            scores.append(0.0)
+            continue
+        a = distance[i, same].mean()
+        b = min(distance[i, labels == other].mean() for other in groups if other != label)
+        scores.append(0.0 if max(a, b) == 0 else (b - a) / max(a, b))
+    return float(np.mean(scores))
+
+
+def spearman(x: Sequence[float], y: Sequence[float]) -> float:
+    """Spearman rank correlation (average ranks for ties); NaN when either side is constant."""
+    def ranks(values: Sequence[float]) -> np.ndarray:
+        values = np.asarray(values, dtype=np.float64)
+        order = values.argsort()
+        result = np.empty(len(values))
+        result[order] = np.arange(len(values), dtype=np.float64)
+        for value in np.unique(values):  # ties share their mean rank
+            tied = values == value
+            result[tied] = result[tied].mean()
+        return result
+
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return math.nan
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def surface_properties(surfaces: Sequence[str]) -> dict[str, dict[str, float]] | None:
+    """Friction and softness of the simulator's preset surfaces, or None if any is not a preset (or the
+    simulator is not installed). Softness: the stack's effective contact time constant [s] (MuJoCo
+    solref; the contact stiffness goes as its inverse square, so larger is softer)."""
+    try:
+        from ttnpb.sim.materials import PRESETS
+    except ImportError:
+        return None
+    if not all(s in PRESETS for s in surfaces):
+        return None
+    return {s: {"friction": float(PRESETS[s].friction), "softness": float(PRESETS[s].effective_timeconst)}
+            for s in surfaces}
+
+
+def pb_map_metrics(model: TrainedModel) -> dict[str, Any]:
+    """The PB map's figures (see the module docstring) and every trial's PCA coordinates."""
+    pbs = model.pbs_numpy()  # (K, 2)
+    surfaces = [t.surface for t in model.trials]
+    mean, components, explained = pca(pbs)
+    projected = project_pbs(pbs, mean, components)  # (K, 2)
+    centres = {s: projected[[i for i, t in enumerate(surfaces) if t == s]].mean(0) for s in model.surfaces}
+    result: dict[str, Any] = {
+        "nn_same_surface": nearest_same_label_fraction(pbs, surfaces),
+        "silhouette": silhouette_score(pbs, surfaces) if len(model.surfaces) > 1 else math.nan,
+        "pc1_order": sorted(model.surfaces, key=lambda s: centres[s][0]),
+        "pc2_order": sorted(model.surfaces, key=lambda s: centres[s][1]),
+        "explained_variance": explained.tolist(),
+        "mean": mean.tolist(),
+        "components": components.tolist(),
+        "points": [{"trial": t.name, "surface": t.surface, "sigma": list(t.sigma),
+                    "pb": pbs[i].tolist(), "pc": projected[i].tolist()} for i, t in enumerate(model.trials)],
+    }
+    properties = surface_properties(model.surfaces)
+    if properties is not None and len(model.surfaces) >= 3:
+        names = model.surfaces
+        result["pc1_friction_spearman"] = spearman([centres[s][0] for s in names],
+                                                   [properties[s]["friction"] for s in names])
+        result["pc2_softness_spearman"] = spearman([centres[s][1] for s in names],
+                                                   [properties[s]["softness"] for s in names])
+        result["surface_properties"] = properties
+    return result
+
+
+def plot_pb_map(model: TrainedModel, path: str | Path, metrics: dict[str, Any] | None = None) -> Path:
+    """The trained PBs in their PCA plane, coloured by surface, marked by σ (the paper's figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    metrics = metrics or pb_map_metrics(model)
+    points = metrics["points"]
+    sigmas = sorted({tuple(p["sigma"]) for p in points}, reverse=True)
+    markers = ["o", "^", "s", "D", "v", "P"]
+    colours = plt.get_cmap("tab10")
+    figure, axes = plt.subplots(figsize=(6.4, 5.2), constrained_layout=True)
+    for index, surface in enumerate(model.surfaces):
+        for point in (p for p in points if p["surface"] == surface):
+            marker = markers[sigmas.index(tuple(point["sigma"])) % len(markers)]
+            axes.scatter(*point["pc"], color=colours(index % 10), marker=marker, s=70, edgecolor="black",
+                         linewidth=0.5, zorder=3)
+            axes.annotate(f"{surface} σ=({point['sigma'][0]:g},{point['sigma'][1]:g})", point["pc"],
+                          textcoords="offset points", xytext=(5, 4), fontsize=7)
+    handles = [plt.Line2D([], [], color=colours(i % 10), marker="o", linestyle="", label=s)
+               for i, s in enumerate(model.surfaces)]
+    handles += [plt.Line2D([], [], color="grey", marker=markers[i % len(markers)], linestyle="",
+                           label=f"σ = ({s[0]:g}, {s[1]:g})") for i, s in enumerate(sigmas)]
+    axes.legend(handles=handles, fontsize=8, loc="best")
+    explained = metrics["explained_variance"]
+    axes.set_xlabel(f"PC1 ({100 * explained[0]:.0f}% of variance)")
+    axes.set_ylabel(f"PC2 ({100 * explained[1]:.0f}% of variance)" if len(explained) > 1 else "PC2")
+    axes.set_title(f"Trained PBs: nearest other trial same surface {metrics['nn_same_surface']:.2f}, "
+                   f"silhouette {metrics['silhouette']:.2f}", fontsize=9)
+    axes.grid(alpha=0.3)
+    axes.set_aspect("equal", adjustable="datalim")  # distances in the plane are distances between PBs
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=130)
+    plt.close(figure)
+    return path
+
+
+# --------------------------------------------------------------------------------------------------
+# The whole evaluation
+# --------------------------------------------------------------------------------------------------
+
+
+def _match_trials(model: TrainedModel, trials: Sequence[Trial], where: str) -> list[Trial]:
+    """The dataset's trials in the model's order; the same names and lengths the model was trained on."""
+    by_name = {t.name: t for t in trials}
+    missing = [t.name for t in model.trials if t.name not in by_name]
+    if missing:
+        raise EvaluationError(f"{where}: the model was trained on trials {missing} that the dataset lacks")
+    matched = [by_name[t.name] for t in model.trials]
+    lengths = model.metadata.get("trial_lengths")
+    if lengths is not None:
+        for trial, length in zip(matched, lengths, strict=True):
+            if len(trial) != length:
+                raise EvaluationError(f"{where}: trial {trial.name} has {len(trial)} steps, the model was "
+                                      f"trained on {length}: not the dataset the model was trained on")
+    return matched
+
+
+def no_pb_baseline(model: TrainedModel, trials: Sequence[Trial], path: str | Path,
+                   progress: bool = True) -> TrainedModel:
+    """The no-PB baseline for ``model``: its training config with ``use_pb=False``, trained on the same
+    trials, cached at ``path`` (a finished run there is reused; an unfinished one resumes)."""
+    config: TrainConfig = no_pb_config(model.config)
+    try:
+        return train_on_trials(trials, path, config, resume=True, progress=progress,
+                               dataset_label=str(model.metadata.get("dataset", "")))
+    except ModelFileError:  # a checkpoint from another config or dataset: train afresh
+        resume_path(path).unlink(missing_ok=True)
+        return train_on_trials(trials, path, config, resume=False, progress=progress,
+                               dataset_label=str(model.metadata.get("dataset", "")))
+
+
+def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,
+                    no_pb_model: TrainedModel | None = None, horizon: int = HORIZON,
+                    progress: bool = True) -> dict[str, Any]:
+    """:func:`evaluate` on in-memory trials (in any order; matched to the model's by name)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not model.uses_pb:
+        raise EvaluationError("the model to evaluate has no PB (it is a no-PB baseline)")
+    matched = _match_trials(model, trials, "dataset")
+    if no_pb_model is None:
+        no_pb_model = no_pb_baseline(model, matched, out_dir / "no_pb_model.pt", progress=progress)
+    elif no_pb_model.uses_pb:
+        raise EvaluationError("the no-PB baseline model was trained with PBs (use_pb is true)")
+    else:
+        if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
+            raise EvaluationError("the no-PB baseline was trained on other trials than the model")
+    sequences = prepare_trials(matched, model.config.validation_fraction)
+    table = prediction_table({"ttnpb": model, "no_pb": no_pb_model, "persistence": None}, sequences,
+                             horizon, progress=progress)
+    beats = {s: bool(row[f"ttnpb_{horizon}step"] < min(row[f"no_pb_{horizon}step"],
+                                                       row[f"persistence_{horizon}step"]))
+             for s, row in table.items()}
+    pb_map = pb_map_metrics(model)
+    plot_pb_map(model, out_dir / "pb_map.png", pb_map)
+    result = {
+        "prediction": table,
+        "prediction_beats_baselines": beats,
+        "pb_map": pb_map,
+        "horizon": horizon,
+        "units": "RMSE over the 72 force features and the predicted steps [sensor unit]",
+        "validation_fraction": model.config.validation_fraction,
+        "no_pb_validation_loss": no_pb_model.metadata.get("validation_loss"),
+        "ttnpb_validation_loss": model.metadata.get("validation_loss"),
+    }
+    (out_dir / "evaluation.json").write_text(json.dumps(result, indent=2, allow_nan=True))
+    return result
+
+
+def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Path,
+             no_pb_model_path: str | Path | None = None, horizon: int = HORIZON,
+             progress: bool = True) -> dict[str, Any]:
+    """Measure a trained model on the held-out parts of its dataset and draw its PB map.
+
+    Returns ``{"prediction": {surface: {"ttnpb_1step", "ttnpb_4step", "no_pb_1step", "no_pb_4step",
+    "persistence_1step", "persistence_4step"}}, "prediction_beats_baselines": {surface: bool},
+    "pb_map": {"nn_same_surface", "silhouette", "pc1_order", "pc2_order", "explained_variance", "mean",
+    "components", "points", ["pc1_friction_spearman", "pc2_softness_spearman"]}, ...}`` and writes
+    ``pb_map.png`` and ``evaluation.json`` into ``out_dir``. The no-PB baseline is read from
+    ``no_pb_model_path`` or else trained with the model's config (cached as ``out_dir/no_pb_model.pt``).
+    """
+    model = load_model(model_path)
+    no_pb_model = load_model(no_pb_model_path) if no_pb_model_path is not None else None
+    trials = read_dataset(dataset_path)
+    return evaluate_trials(model, trials, out_dir, no_pb_model=no_pb_model, horizon=horizon,
+                           progress=progress)

@@ -1,0 +1,157 @@
+"""Online recognition of the surface: the parametric bias re-estimated from the last steps
+(METHOD.md "Online recognition").
+
+Only p is updated; the weights W are frozen (never touched: the gradient is taken with respect to p
+alone). The estimator keeps the newest ``buffer_size`` = N_max = 30 transitions (F_t, x_t, u_t → F_{t+1});
+once it holds more than ``threshold`` = N_thre = 10 it runs ``epochs`` = 3 epochs of MomentumSGD on every
+new transition, each epoch one batch = the whole buffer. The buffer is one contiguous sequence, run
+through the network from the zero LSTM state (as training runs its windows), and the loss is the MSE of
+the predicted F_{t+1} in the model's normalised units (the training loss).
+
+**choices** (reported in the README): start value p0 = 0 (the PBs' start in training); learning rate
+0.02 and momentum 0.9 (PyTorch's SGD; the momentum is kept across steps, as one optimiser would). These
+were chosen on simulated data so that the PB moves between trained surfaces in a few tens of steps
+without oscillating; see :class:`RecognitionConfig`.
+
+A plain object: any loop (simulation, hardware, the MPC controller) feeds it step by step with
+:meth:`PBEstimator.observe` (one step's F_t, x_t, u_t) or :meth:`PBEstimator.add_transition`.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ttnpb.config import ConfigError
+from ttnpb.model.network import TTNPB
+from ttnpb.sensor.layout import N_FORCE
+
+
+@dataclass(frozen=True)
+class RecognitionConfig:
+    """Settings of the online PB estimator (the paper's N_max, N_thre, N_epoch; our lr, momentum, p0)."""
+
+    buffer_size: int = 30  # N_max: newest transitions kept
+    threshold: int = 10  # N_thre: updates run once more than this many transitions are held
+    epochs: int = 3  # N_epoch: SGD steps per new transition, each on the whole buffer
+    lr: float = 0.02  # learning rate of MomentumSGD on p (choice)
+    momentum: float = 0.9  # momentum of MomentumSGD (choice)
+    initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
+
+    def __post_init__(self) -> None:
+        if self.buffer_size < 1:
+            raise ConfigError(f"recognition.buffer_size = {self.buffer_size!r}: expected an integer >= 1")
+        if not 0 <= self.threshold < self.buffer_size:
+            raise ConfigError(f"recognition.threshold = {self.threshold!r}: expected 0 <= threshold < "
+                              f"buffer_size ({self.buffer_size})")
+        if self.epochs < 1:
+            raise ConfigError(f"recognition.epochs = {self.epochs!r}: expected an integer >= 1")
+        if not self.lr > 0:
+            raise ConfigError(f"recognition.lr = {self.lr!r}: expected a positive number")
+        if not 0 <= self.momentum < 1:
+            raise ConfigError(f"recognition.momentum = {self.momentum!r}: expected 0 <= momentum < 1")
+
+
+class PBEstimator:
+    """Estimates the PB of the surface under the pad from the newest transitions, weights frozen."""
+
+    def __init__(self, network: TTNPB, config: RecognitionConfig | None = None,
+                 initial_pb: np.ndarray | None = None) -> None:
+        self.network = network.eval()
+        self.config = config or RecognitionConfig()
+        n = self.config.buffer_size
+        self._forces: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_t
+        self._positions: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) x_t [mm]
+        self._inputs: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) u_t
+        self._targets: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_{t+1}
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last observed step
+        self.reset(initial_pb)
+
+    def reset(self, initial_pb: np.ndarray | None = None) -> None:
+        """Empty the buffer and start again from ``initial_pb`` (default ``config.initial_pb``)."""
+        start = self.config.initial_pb if initial_pb is None else initial_pb
+        self._pb = torch.nn.Parameter(torch.tensor(np.asarray(start, dtype=np.float32).reshape(1, 2)))
+        self._optimizer = torch.optim.SGD([self._pb], lr=self.config.lr, momentum=self.config.momentum)
+        for buffer in (self._forces, self._positions, self._inputs, self._targets):
+            buffer.clear()
+        self._pending = None
+        self._history: list[np.ndarray] = [self.pb]
+        self.losses: list[float] = []  # buffer loss before each update
+        self.updates = 0  # number of transitions after which the PB was updated
+
+    # -- feeding ------------------------------------------------------------------------------------
+    def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
+        """Feed one control step (F_t (24, 3) or (72,), x_t (3,) [mm], u_t (3,)). The transition from the
+        previous step completes here; returns whether the PB was updated."""
+        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
+                np.asarray(u, np.float32))
+        updated = False
+        if self._pending is not None:
+            updated = self.add_transition(*self._pending, step[0])
+        self._pending = step
+        return updated
+
+    def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
+                       next_forces: np.ndarray) -> bool:
+        """Feed one transition (F_t, x_t, u_t → F_{t+1}); updates the PB once the buffer holds more than
+        ``threshold`` transitions. Returns whether it did."""
+        self._forces.append(torch.as_tensor(np.asarray(forces, np.float32).reshape(N_FORCE)))
+        self._positions.append(torch.as_tensor(np.asarray(position, np.float32).reshape(3)))
+        self._inputs.append(torch.as_tensor(np.asarray(u, np.float32).reshape(3)))
+        self._targets.append(torch.as_tensor(np.asarray(next_forces, np.float32).reshape(N_FORCE)))
+        updated = len(self._forces) > self.config.threshold
+        if updated:
+            self.update()
+        self._history.append(self.pb)
+        return updated
+
+    # -- the update ----------------------------------------------------------------------------------
+    def buffer_loss(self, pb: torch.Tensor) -> torch.Tensor:
+        """MSE (normalised units) of the network's one-step predictions over the buffer with PB ``pb``
+        (1, 2); the buffer is one sequence from the zero LSTM state."""
+        forces = torch.stack(tuple(self._forces))[None]  # (1, N, 72)
+        positions = torch.stack(tuple(self._positions))[None]  # (1, N, 3)
+        inputs = torch.stack(tuple(self._inputs))[None]  # (1, N, 3)
+        targets = torch.stack(tuple(self._targets))[None]  # (1, N, 72)
+        predicted, _ = self.network(forces, positions, inputs, pb)  # (1, N, 72)
+        std = self.network.normalizer.force_std  # (72,)
+        return ((predicted - targets) / std).pow(2).mean()
+
+    def update(self) -> None:
+        """``epochs`` steps of MomentumSGD on p, each with the whole buffer as the batch."""
+        for epoch in range(self.config.epochs):
+            with torch.enable_grad():  # callers may run under no_grad
+                loss = self.buffer_loss(self._pb)
+                (grad,) = torch.autograd.grad(loss, self._pb)  # the weights get no gradient
+            if epoch == 0:
+                self.losses.append(float(loss.detach()))
+            self._pb.grad = grad
+            self._optimizer.step()
+        self.updates += 1
+
+    # -- results -------------------------------------------------------------------------------------
+    @property
+    def pb(self) -> np.ndarray:
+        """(2,) the current PB estimate."""
+        return self._pb.detach().numpy()[0].astype(np.float64)
+
+    @property
+    def history(self) -> np.ndarray:
+        """(n + 1, 2): the start value, then the PB after each transition fed (updated or not)."""
+        return np.stack(self._history)
+
+    def buffer(self) -> dict[str, np.ndarray]:
+        """Copies of the buffer, oldest first: forces (N, 72), position (N, 3), u (N, 3),
+        next_forces (N, 72)."""
+        names = ("forces", "position", "u", "next_forces")
+        buffers = (self._forces, self._positions, self._inputs, self._targets)
+        return {name: (torch.stack(tuple(b)).numpy().copy() if b else np.zeros((0, 0), np.float32))
+                for name, b in zip(names, buffers, strict=True)}
+
+    @property
+    def n_transitions(self) -> int:
+        """Transitions held in the buffer (at most ``buffer_size``)."""
+        return len(self._forces)

@@ -1,0 +1,467 @@
+"""Training of the TTNPB (METHOD.md, Training): one PB per trial, all starting at 0, learned together with
+the weights by Adam on the MSE of the predicted next-step forces. No labels are used.
+
+Data use (**choice**, see the README):
+
+- Each trial is split in time: its first ``1 - validation_fraction`` is for training, the rest (the last
+  20% by default) is held out. The trial's PB is learned on its training part and used on its held-out
+  part, so the validation loss measures prediction on unseen steps of a known surface.
+- Truncated BPTT on windows: every epoch each trial's training part is cut, at a random offset, into
+  consecutive *segments* of ``segment`` steps; a batch holds ``batch`` segments (from all trials,
+  shuffled, each carrying its trial's PB). The network runs over a segment ``window`` steps at a time
+  from a zero LSTM state, one Adam step per window, the state passed on (detached) to the next window of
+  the same segment. The default ``segment == window`` gives independent windows of 32 steps, 32 per
+  batch. Measured on the generated system of the tests (6 trials x 200 steps): 32 windows of 16 steps
+  per batch reached a held-out loss of 0.007 (persistence 0.038) in 100 epochs, where batches of 4
+  segments of 64 steps carried through windows of 16 were still at 0.029 after 60; and the validation
+  below (state warmed up over the whole trial, as in control) showed no harm from the short training
+  context. ``segment > window`` carries the state over longer stretches.
+- Loss: MSE of F_{t+1} in normalised units (per-feature mean and std of the training parts, stored in the
+  network's normaliser).
+- Validation: the network runs over each whole trial (teacher forced, state from the start) and the MSE
+  is taken over the held-out steps. Training stops when it has not improved by ``min_improvement``
+  (relative) for ``patience`` epochs; the model file holds the weights and PBs of the best epoch. The
+  learning rates are halved after ``lr_decay_patience`` epochs without improvement (the validation loss
+  of the sim data jumps by ±30% between epochs at a constant rate).
+
+The no-PB baseline is the same network and training with ``use_pb=False``: p is fixed to 0, not learned.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from ttnpb.config import _check, _positive, from_dict, load_yaml, to_dict
+from ttnpb.data.trial import Trial
+from ttnpb.errors import TTNPBError
+from ttnpb.model.checkpoint import (
+    ModelFileError,
+    TrainedModel,
+    TrialInfo,
+    atomic_torch_save,
+    model_from_payload,
+    model_payload,
+    read_torch_file,
+    save_model,
+)
+from ttnpb.model.network import TTNPB, LSTMState, NetworkConfig
+
+TRAIN_STATE_FORMAT = "ttnpb-train-state"
+TRAIN_STATE_VERSION = 1
+# fields of TrainConfig that may differ between a run and its resumption (they only say how long to go on)
+RESUMABLE_CHANGES = ("epochs", "patience", "checkpoint_interval", "num_threads")
+
+
+class TrainingDataError(TTNPBError, ValueError):
+    """The training data cannot be used (too short, not finite, no trials); the message names the trial."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How the TTNPB is trained. Defaults: the ones used for the paper-scale set (10 trials x 1000 steps)."""
+
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    window: int = 32  # [steps] truncated-BPTT length: one Adam step per window
+    segment: int = 32  # [steps] consecutive steps over which the LSTM state is carried (>= window)
+    batch: int = 32  # segments per batch (from all trials, shuffled)
+    epochs: int = 400  # maximum number of epochs (passes over every trial's training part)
+    lr: float = 1e-3  # Adam learning rate of the weights
+    pb_lr: float | None = None  # Adam learning rate of the PBs; None: the same as lr
+    validation_fraction: float = 0.2  # the last 20% of each trial is held out
+    patience: int = 25  # [epochs] early stop after this many epochs without improvement
+    lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
+    lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
+    min_improvement: float = 1e-3  # relative decrease of the validation loss that counts as improvement
+    grad_clip: float = 10.0  # max global gradient norm (weights and PBs)
+    seed: int = 0  # weight init and data order
+    use_pb: bool = True  # False: the no-PB baseline (p fixed to 0 and not learned)
+    num_threads: int = 2  # torch.set_num_threads during training; 0 leaves torch's setting
+    checkpoint_interval: float = 20.0  # [s] least time between checkpoint writes (always at the end)
+
+    def __post_init__(self) -> None:
+        for name in ("window", "segment", "batch", "epochs", "lr", "grad_clip"):
+            _positive(f"training.{name}", getattr(self, name))
+        if self.pb_lr is not None:
+            _positive("training.pb_lr", self.pb_lr)
+        _check(self.segment >= self.window, "training.segment", self.segment, f">= window ({self.window})")
+        _check(0.0 < self.validation_fraction < 1.0, "training.validation_fraction",
+               self.validation_fraction, "a fraction in (0, 1)")
+        _check(self.patience >= 1, "training.patience", self.patience, ">= 1")
+        _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
+        _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
+               "a factor in (0, 1]")
+        _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
+        _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
+        _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
+               ">= 0")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> TrainConfig:
+        """A TrainConfig from a YAML file of its fields (``network:`` nested); unknown keys fail."""
+        return from_dict(cls, load_yaml(path), where=str(path))
+
+
+@dataclass
+class Sequences:
+    """One trial as float32 tensors, with its train/held-out split."""
+
+    info: TrialInfo
+    forces: torch.Tensor  # (T, 72) [sensor unit] F_t, taxel-major
+    position: torch.Tensor  # (T, 3) [mm] x_t
+    inputs: torch.Tensor  # (T, 3) u_t
+    n_train: int  # rows [0, n_train) are the training part, [n_train, T) held out
+
+    def __len__(self) -> int:
+        return len(self.forces)
+
+
+def split_index(length: int, validation_fraction: float) -> int:
+    """Number of leading rows of a trial of ``length`` steps that belong to its training part."""
+    return length - max(1, int(round(length * validation_fraction)))
+
+
+def prepare_trials(trials: Sequence[Trial], validation_fraction: float, min_train_steps: int = 2,
+                   min_heldout_steps: int = 2) -> list[Sequences]:
+    """Trials as tensors with their split, checked (finite values, long enough parts)."""
+    if not trials:
+        raise TrainingDataError("no trials to train on")
+    prepared = []
+    for trial in trials:
+        forces = np.asarray(trial.flat_forces, dtype=np.float32)  # (T, 72)
+        arrays = {"forces": forces, "position": np.asarray(trial.position, dtype=np.float32),
+                  "inputs": np.asarray(trial.inputs, dtype=np.float32)}
+        for name, values in arrays.items():
+            bad = ~np.isfinite(values)
+            if bad.any():
+                row = int(np.argwhere(bad)[0][0])
+                raise TrainingDataError(f"trial {trial.name}: {name} is not finite at step {row}")
+        n_train = split_index(len(trial), validation_fraction)
+        if n_train < min_train_steps or len(trial) - n_train < min_heldout_steps:
+            raise TrainingDataError(
+                f"trial {trial.name}: {len(trial)} steps are too few for a training part of at least "
+                f"{min_train_steps} and a held-out part of at least {min_heldout_steps} steps"
+            )
+        info = TrialInfo(trial.name, trial.surface, (float(trial.sigma[0]), float(trial.sigma[1])))
+        prepared.append(Sequences(info, *(torch.from_numpy(v) for v in arrays.values()), n_train=n_train))
+    return prepared
+
+
+def read_dataset(dataset_path: str | Path) -> list[Trial]:
+    """Every trial of a dataset file written by ``ttnpb collect`` (ttnpb.data.dataset)."""
+    from ttnpb.data.dataset import read_trials
+
+    return read_trials(dataset_path)
+
+
+def fit_normalizer(network: TTNPB, sequences: Sequence[Sequences]) -> None:
+    """Set the network's normaliser from the training parts of all trials."""
+    rows = [(s.forces[: s.n_train], s.position[: s.n_train], s.inputs[: s.n_train],
+             s.forces[1 : s.n_train] - s.forces[: s.n_train - 1]) for s in sequences]
+    network.normalizer.fit(*(torch.cat(parts) for parts in zip(*rows, strict=True)))
+
+
+def normalized_mse(network: TTNPB, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of forces (..., 72) in the normaliser's units (each feature has unit std)."""
+    n = network.normalizer
+    return (n.encode("force", predicted) - n.encode("force", target)).pow(2).mean()
+
+
+@torch.no_grad()
+def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequences]) -> dict[str, float]:
+    """One-step MSE (normalised) over the held-out parts, teacher forced with the state warmed up from
+    the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence: F_{t+1} = F_t)."""
+    total = {"model": 0.0, "persistence": 0.0}
+    count = 0
+    for k, seq in enumerate(sequences):
+        predicted, _ = network(seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1],
+                               pbs[k : k + 1])  # (1, T-1, 72): prediction of rows 1..T-1
+        first = seq.n_train - 1  # transition t -> t+1 with t+1 the first held-out row
+        target = seq.forces[None, seq.n_train :]
+        n_rows = target.shape[1]
+        total["model"] += normalized_mse(network, predicted[:, first:], target).item() * n_rows
+        total["persistence"] += normalized_mse(network, seq.forces[None, first:-1], target).item() * n_rows
+        count += n_rows
+    return {name: value / count for name, value in total.items()}
+
+
+def init_model(config: TrainConfig, sequences: Sequence[Sequences]) -> tuple[TTNPB, nn.Parameter]:
+    """The untrained network (seeded init, normaliser fitted) and the K PBs, all 0 (METHOD.md); the PBs
+    are learnable unless ``config.use_pb`` is false (the no-PB baseline)."""
+    torch.manual_seed(config.seed)
+    network = TTNPB(config.network)
+    fit_normalizer(network, sequences)
+    pbs = nn.Parameter(torch.zeros(len(sequences), config.network.n_pb), requires_grad=config.use_pb)
+    return network, pbs
+
+
+def _segment_length(config: TrainConfig, sequences: Sequence[Sequences]) -> int:
+    """The segment length used: config.segment, shortened (to a multiple of the window where possible) so
+    that every trial's training part holds at least one segment after a random offset below a window."""
+    shortest = min(s.n_train - 1 for s in sequences)  # training transitions of the shortest trial
+    room = shortest - (config.window - 1)
+    if room < 1:
+        raise TrainingDataError(
+            f"the shortest training part has {shortest} transitions, too few for windows of "
+            f"{config.window} steps; use a shorter window or longer trials"
+        )
+    if room >= config.segment:
+        return config.segment
+    return (room // config.window) * config.window or room
+
+
+def _epoch_batches(config: TrainConfig, sequences: Sequence[Sequences], segment: int,
+                   generator: torch.Generator) -> list[list[tuple[int, int]]]:
+    """The (trial index, start row) of every segment of one epoch, shuffled and grouped into batches."""
+    items = []
+    for k, seq in enumerate(sequences):
+        n_transitions = seq.n_train - 1
+        max_offset = min(config.window, n_transitions - segment + 1)
+        offset = int(torch.randint(0, max_offset, (1,), generator=generator))
+        items += [(k, start) for start in range(offset, n_transitions - segment + 1, segment)]
+    order = torch.randperm(len(items), generator=generator).tolist()
+    shuffled = [items[i] for i in order]
+    return [shuffled[i : i + config.batch] for i in range(0, len(shuffled), config.batch)]
+
+
+def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optimizer, config: TrainConfig,
+                 sequences: Sequence[Sequences], segment: int, generator: torch.Generator) -> float:
+    """One pass over every trial's training part; returns the mean training loss (normalised MSE)."""
+    network.train()
+    losses = []
+    parameters = [*network.parameters(), pbs]
+    for batch in _epoch_batches(config, sequences, segment, generator):
+        def rows(name: str, shift: int, batch: list[tuple[int, int]] = batch) -> torch.Tensor:
+            return torch.stack([getattr(sequences[k], name)[s + shift : s + shift + segment]
+                                for k, s in batch])
+
+        forces, position, inputs = rows("forces", 0), rows("position", 0), rows("inputs", 0)  # (B, S, ·)
+        target = rows("forces", 1)  # (B, S, 72) F_{t+1}
+        pb = pbs[[k for k, _ in batch]]  # (B, 2)
+        state: LSTMState | None = None
+        for w in range(0, segment, config.window):
+            part = slice(w, w + config.window)
+            predicted, state = network(forces[:, part], position[:, part], inputs[:, part], pb, state)
+            loss = normalized_mse(network, predicted, target[:, part])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(parameters, config.grad_clip)
+            optimizer.step()
+            state = (state[0].detach(), state[1].detach())
+            pb = pbs[[k for k, _ in batch]]  # re-index: the PBs changed in the step
+            losses.append(loss.item())
+    network.eval()
+    return float(np.mean(losses))
+
+
+@contextmanager
+def _torch_threads(n: int):
+    previous = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def resume_path(out_path: str | Path) -> Path:
+    """Where training keeps its resume checkpoint for the model file ``out_path``."""
+    out_path = Path(out_path)
+    return out_path.with_name(f"{out_path.stem}.resume{out_path.suffix or '.pt'}")
+
+
+def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequence[Sequences],
+                     where: str) -> None:
+    if state.get("format") != TRAIN_STATE_FORMAT or state.get("version") != TRAIN_STATE_VERSION:
+        raise ModelFileError(f"{where}: not a ttnpb training checkpoint of version {TRAIN_STATE_VERSION}")
+    saved = dict(state["config"])
+    current = to_dict(config)
+    differing = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k])
+    if differing:
+        details = "; ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in differing)
+        raise ModelFileError(f"{where}: cannot resume with a different training config ({details})")
+    trials = [[s.info.name, len(s)] for s in sequences]
+    if [list(t) for t in state["trials"]] != trials:
+        raise ModelFileError(f"{where}: cannot resume: the dataset's trials (names, lengths) differ from "
+                             "the checkpoint's")
+
+
+def train_on_trials(
+    trials: Sequence[Trial],
+    out_path: str | Path,
+    config: TrainConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log_dir: str | Path | None = None,
+    dataset_label: str = "",
+) -> TrainedModel:
+    """Train on in-memory trials; the model file goes to ``out_path`` (see :func:`train`)."""
+    config = config or TrainConfig()
+    out_path = Path(out_path)
+    checkpoint_path = resume_path(out_path)
+    sequences = prepare_trials(trials, config.validation_fraction, min_train_steps=config.window + 1)
+    segment = _segment_length(config, sequences)
+    infos = [s.info for s in sequences]
+
+    with _torch_threads(config.num_threads):
+        network, pbs = init_model(config, sequences)
+        groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr}]
+        if config.use_pb:
+            groups.append({"params": [pbs], "lr": config.pb_lr or config.lr})
+        optimizer = torch.optim.Adam(groups)
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, mode="min", factor=config.lr_decay_factor, patience=config.lr_decay_patience,
+            threshold=config.min_improvement, threshold_mode="rel")
+        generator = torch.Generator().manual_seed(config.seed)
+
+        history: dict[str, list[float]] = {"train": [], "validation": [], "seconds": []}
+        epoch, best_loss, best_epoch, best_payload = 0, math.inf, 0, None
+        elapsed = 0.0
+        if resume and checkpoint_path.is_file():
+            state = read_torch_file(checkpoint_path, what="training checkpoint")
+            _check_resumable(state, config, sequences, str(checkpoint_path))
+            network.load_state_dict(state["network"])
+            with torch.no_grad():
+                pbs.copy_(state["pbs"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            generator.set_state(state["data_rng"])
+            torch.set_rng_state(state["torch_rng"])
+            epoch, best_loss, best_epoch = state["epoch"], state["best_loss"], state["best_epoch"]
+            best_payload, history, elapsed = state["best_model"], state["history"], state["elapsed_s"]
+        reference = heldout_losses(network, pbs.detach(), sequences)["persistence"]
+
+        writer = None
+        if log_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(log_dir=str(log_dir), purge_step=epoch + 1 if epoch else None)
+
+        def snapshot(val_loss: float, stopped_early: bool) -> TrainedModel:
+            metadata = {
+                "dataset": dataset_label, "trial_lengths": [len(s) for s in sequences],
+                "n_train": [s.n_train for s in sequences], "segment": segment, "best_epoch": best_epoch,
+                "epochs_run": epoch, "validation_loss": val_loss, "persistence_validation_loss": reference,
+                "stopped_early": stopped_early, "train_seconds": elapsed,
+                "history": {k: list(v) for k, v in history.items()},
+            }
+            return TrainedModel(network=network, pbs=pbs.detach().clone(), trials=infos, config=config,
+                                metadata=metadata)
+
+        def train_state() -> dict[str, Any]:
+            """The state after the last completed epoch (tensors copied: training goes on in place)."""
+            return {
+                "format": TRAIN_STATE_FORMAT, "version": TRAIN_STATE_VERSION, "config": to_dict(config),
+                "trials": [[s.info.name, len(s)] for s in sequences], "epoch": epoch,
+                "network": {k: v.detach().clone() for k, v in network.state_dict().items()},
+                "pbs": pbs.detach().clone(), "optimizer": copy.deepcopy(optimizer.state_dict()),
+                "scheduler": copy.deepcopy(scheduler.state_dict()),
+                "data_rng": generator.get_state(), "torch_rng": torch.get_rng_state(),
+                "best_loss": best_loss, "best_epoch": best_epoch, "best_model": best_payload,
+                "history": copy.deepcopy(history), "elapsed_s": elapsed,
+            }
+
+        def write_checkpoints(state: dict[str, Any]) -> None:
+            atomic_torch_save(state, checkpoint_path)
+            if state["best_model"] is not None:
+                atomic_torch_save(state["best_model"], out_path)
+
+        last_state = train_state()
+        last_write = time.perf_counter()
+        bar = tqdm(total=config.epochs, initial=epoch, desc="train", unit="epoch", disable=not progress,
+                   dynamic_ncols=True)
+        try:
+            while epoch < config.epochs and epoch - best_epoch < config.patience:
+                started = time.perf_counter()
+                train_loss = _train_epoch(network, pbs, optimizer, config, sequences, segment, generator)
+                val_loss = heldout_losses(network, pbs.detach(), sequences)["model"]
+                epoch += 1
+                elapsed += time.perf_counter() - started
+                history["train"].append(train_loss)
+                history["validation"].append(val_loss)
+                history["seconds"].append(time.perf_counter() - started)
+                if config.lr_decay_factor < 1.0:
+                    scheduler.step(val_loss)
+                if val_loss < best_loss * (1.0 - config.min_improvement):
+                    best_loss, best_epoch = val_loss, epoch
+                    best_payload = model_payload(snapshot(val_loss, stopped_early=False))
+                last_state = train_state()
+                if writer is not None:
+                    writer.add_scalar("loss/train", train_loss, epoch)
+                    writer.add_scalar("loss/validation", val_loss, epoch)
+                    writer.add_scalar("loss/validation_persistence", reference, epoch)
+                    writer.add_scalar("pb/mean_norm", pbs.detach().norm(dim=1).mean().item(), epoch)
+                    writer.add_scalar("lr", optimizer.param_groups[0]["lr"], epoch)
+                if time.perf_counter() - last_write >= config.checkpoint_interval:
+                    write_checkpoints(last_state)
+                    last_write = time.perf_counter()
+                bar.update(1)
+                bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=f"{best_loss:.4f}",
+                                persistence=f"{reference:.4f}")
+        finally:
+            # also on Ctrl-C or an error: the state of the last completed epoch, so --resume goes on from it
+            write_checkpoints(last_state)
+            bar.close()
+            if writer is not None:
+                writer.close()
+
+    if best_payload is None:
+        raise TrainingDataError("training ran no epoch (epochs is 0?)")
+    stopped_early = epoch < config.epochs
+    best_payload["metadata"].update(epochs_run=epoch, stopped_early=stopped_early, train_seconds=elapsed,
+                                    history={k: list(v) for k, v in history.items()})
+    model = model_from_payload(best_payload, where=str(out_path))
+    save_model(model, out_path)
+    return model
+
+
+def train(
+    dataset_path: str | Path,
+    out_path: str | Path,
+    config: TrainConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log_dir: str | Path | None = None,
+) -> TrainedModel:
+    """Train a TTNPB on every trial of ``dataset_path`` (written by ``ttnpb collect``).
+
+    The model file (best validation epoch) is written atomically to ``out_path`` whenever the validation
+    loss improves and at the end; the resume checkpoint (last epoch: weights, PBs, optimizer, RNG,
+    history) to :func:`resume_path` after every epoch. ``resume=True`` continues from that checkpoint
+    (``epochs`` and ``patience`` may be raised; any other change of the config is refused). TensorBoard
+    scalars go to ``log_dir`` when given. Returns the best model, as saved.
+    """
+    trials = read_dataset(dataset_path)
+    return train_on_trials(trials, out_path, config, resume=resume, progress=progress, log_dir=log_dir,
+                           dataset_label=str(dataset_path))
+
+
+def no_pb_config(config: TrainConfig) -> TrainConfig:
+    """The same training without PB: the baseline of the evaluation."""
+    return replace(config, use_pb=False)
+
+
+__all__ = [
+    "TrainConfig",
+    "TrainingDataError",
+    "heldout_losses",
+    "init_model",
+    "no_pb_config",
+    "prepare_trials",
+    "resume_path",
+    "split_index",
+    "train",
+    "train_on_trials",
+]

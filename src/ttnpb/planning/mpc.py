@@ -1,0 +1,274 @@
+"""Gradient MPC through the learned model (METHOD.md "Contact control").
+
+Three layers, as in mbrl-lib's ``trajectory_opt.py``:
+
+1. :class:`GradientOptimizer` — model-agnostic: ``optimize(loss_fn, u_init) -> u_opt`` where ``loss_fn``
+   maps a batch of sequences (B, H, D) to (B,) losses. Each iteration takes the gradient at the current
+   sequence, tries the N step sizes γ (γ = 0 included, so the loss never rises) **as one batch** of N
+   sequences, and keeps the best. The batch that evaluates the candidates also gives each candidate's
+   gradient (the losses are independent per batch element), so the next iteration needs no extra pass:
+   one forward/backward at B = 1 and ``iterations`` forward passes at B = N in all (the last one without
+   backward).
+2. The trajectory layer: :class:`InputScaler` (u <-> [-1, 1] by the collection range) and
+   :func:`shift_warm_start` (the previous plan shifted by one step, its last element duplicated).
+3. :class:`MPCPolicy` — an :class:`~ttnpb.control.loop.InputPolicy` that wraps the TTNPB model and a
+   :class:`~ttnpb.planning.tasks.Task`: it feeds every real transition (F_t, x_t, u_t → F_{t+1}) to the
+   LSTM state and, in adaptive mode, to the :class:`~ttnpb.model.recognition.PBEstimator`, plans
+   u_t..u_{t+H-1} from the current (F_t, x_t, LSTM state) and applies the first input, clipped.
+
+**choices**
+
+- Step sizes: γ_max = 0.1 on u scaled to [-1, 1]; the 5 values are 0 and γ_max · 10^-k for k = 3, 2, 1, 0,
+  i.e. {0, 1e-4, 1e-3, 1e-2, 1e-1} (exponentially spaced over three decades, 0 added so the loss never
+  rises). After each step the sequence is clipped to [-1, 1].
+- x beyond t is held at x_t: the model does not predict x, and the planner does not know the caller's
+  wiping path (a path-aware variant would only change ``MPCPolicy._positions``).
+- The warm start of the first step is the Basic input (τ_ref = 0, f_ref_z = 200) repeated H times.
+- Beyond the paper, off by default (``offset_gain = 0``): offset-free MPC in the manner of dynamic matrix
+  control. ``offset_gain`` in (0, 1] low-pass filters the model's last one-step error F_t − F̂_t and adds
+  it to every predicted step, so that a constant model bias does not become a constant control error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
+from ttnpb.model.network import TTNPB, LSTMState
+from ttnpb.planning.tasks import Task
+from ttnpb.robot.base import Observation
+from ttnpb.sensor.layout import N_AXES, N_FORCE, N_TAXELS
+
+SequenceLoss = Callable[[torch.Tensor], torch.Tensor]  # (B, H, D) -> (B,)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """The gradient MPC's settings (METHOD.md "Contact control"; the defaults are the paper's)."""
+
+    horizon: int = 4  # N_step: steps the model is rolled out
+    n_step_sizes: int = 5  # N_batch^control: values of γ tried per iteration (0 included)
+    gamma_max: float = 0.1  # largest γ, on u scaled to [-1, 1]
+    gamma_decades: float = 3.0  # the non-zero γ span gamma_max · [10^-decades, 1], log-spaced
+    iterations: int = 3  # N_epoch^control
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ConfigError(f"planner.horizon = {self.horizon!r}: expected an integer >= 1")
+        if self.n_step_sizes < 2:
+            raise ConfigError(f"planner.n_step_sizes = {self.n_step_sizes!r}: expected >= 2 (0 and γ_max)")
+        if not self.gamma_max > 0:
+            raise ConfigError(f"planner.gamma_max = {self.gamma_max!r}: expected a positive number")
+        if not self.gamma_decades >= 0:
+            raise ConfigError(f"planner.gamma_decades = {self.gamma_decades!r}: expected >= 0")
+        if self.iterations < 1:
+            raise ConfigError(f"planner.iterations = {self.iterations!r}: expected an integer >= 1")
+
+    def step_sizes(self) -> torch.Tensor:
+        """(n_step_sizes,) γ values: 0, then gamma_max · 10^-decades ... gamma_max, log-spaced."""
+        nonzero = self.gamma_max * torch.logspace(-self.gamma_decades, 0.0, self.n_step_sizes - 1)
+        return torch.cat([torch.zeros(1), nonzero])
+
+
+class GradientOptimizer:
+    """Model-agnostic gradient descent with a batched line search over fixed step sizes.
+
+    ``loss_fn`` must treat the batch elements independently (the loss of one sequence does not depend on
+    the others), which holds for any model applied per sequence.
+    """
+
+    def __init__(self, config: PlannerConfig | None = None, lower: float = -1.0, upper: float = 1.0) -> None:
+        self.config = config or PlannerConfig()
+        self.lower, self.upper = lower, upper
+        self.gammas = self.config.step_sizes()  # (N,)
+        self.losses: list[float] = []  # loss of the kept sequence: before, then after each iteration
+        self.chosen_gammas: list[float] = []  # γ kept at each iteration
+
+    def optimize(self, loss_fn: SequenceLoss, u_init: torch.Tensor) -> torch.Tensor:
+        """Minimise ``loss_fn`` from ``u_init`` (H, D); returns the best sequence found (H, D)."""
+        with torch.enable_grad():  # callers may run under no_grad
+            return self._optimize(loss_fn, u_init)
+
+    def _optimize(self, loss_fn: SequenceLoss, u_init: torch.Tensor) -> torch.Tensor:
+        gammas = self.gammas.to(u_init.dtype)[:, None, None]  # (N, 1, 1)
+        u = u_init.detach().clamp(self.lower, self.upper)[None].requires_grad_(True)  # (1, H, D)
+        loss = loss_fn(u)  # (1,)
+        (grad,) = torch.autograd.grad(loss.sum(), u)  # (1, H, D)
+        u = u.detach()
+        self.losses = [float(loss.detach()[0])]
+        self.chosen_gammas = []
+        for iteration in range(self.config.iterations):
+            candidates = (u - gammas * grad).clamp(self.lower, self.upper)  # (N, H, D)
+            if iteration < self.config.iterations - 1:
+                candidates.requires_grad_(True)
+                losses = loss_fn(candidates)  # (N,)
+                (grads,) = torch.autograd.grad(losses.sum(), candidates)  # (N, H, D) each its own
+            else:
+                with torch.no_grad():
+                    losses = loss_fn(candidates)
+                grads = None
+            best = int(torch.argmin(losses.detach()))
+            u = candidates.detach()[best : best + 1]
+            if grads is not None:
+                grad = grads[best : best + 1]
+            self.losses.append(float(losses.detach()[best]))
+            self.chosen_gammas.append(float(self.gammas[best]))
+        return u[0]
+
+
+def shift_warm_start(u_seq: torch.Tensor) -> torch.Tensor:
+    """The previous plan shifted by one step, the last element duplicated. (H, D) -> (H, D)."""
+    return torch.cat([u_seq[1:], u_seq[-1:]], dim=0)
+
+
+class InputScaler:
+    """u <-> [-1, 1] by the data-collection range (config.InputRange), per component."""
+
+    def __init__(self, input_range: InputRange | None = None) -> None:
+        r = input_range or InputRange()
+        low = torch.tensor(r.low, dtype=torch.float32)
+        high = torch.tensor(r.high, dtype=torch.float32)
+        self.center = (high + low) / 2  # (3,)
+        self.half_width = (high - low) / 2  # (3,)
+        self.low_np, self.high_np = np.asarray(r.low), np.asarray(r.high)
+
+    def scale(self, u: torch.Tensor) -> torch.Tensor:
+        return (u - self.center.to(u.dtype)) / self.half_width.to(u.dtype)
+
+    def unscale(self, u_scaled: torch.Tensor) -> torch.Tensor:
+        return u_scaled * self.half_width.to(u_scaled.dtype) + self.center.to(u_scaled.dtype)
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.low_np, self.high_np)
+
+
+def _expand_state(state: LSTMState, batch: int) -> LSTMState:
+    h, c = state  # each (layers, 1, units)
+    return h.expand(-1, batch, -1), c.expand(-1, batch, -1)
+
+
+class MPCPolicy:
+    """The MPC controller as an input policy for :func:`ttnpb.control.loop.run_wipe`.
+
+    ``pb``: the fixed parametric bias (2,) to plan with (Correct: the PB learned for this surface, Wrong:
+    another surface's). ``estimator``: a :class:`~ttnpb.model.recognition.PBEstimator` on the same network
+    (Adaptive: the PB is re-estimated from the real transitions every step and used at once). Give one of
+    the two. The network's weights are never changed. ``offset_gain``: see the module docstring.
+    """
+
+    def __init__(self, network: TTNPB, task: Task, *, pb: np.ndarray | None = None, estimator=None,
+                 planner: PlannerConfig | None = None, input_range: InputRange | None = None,
+                 initial_input: tuple[float, float, float] = BASIC_INPUT, offset_gain: float = 0.0) -> None:
+        if (pb is None) == (estimator is None):
+            raise ValueError("MPCPolicy needs exactly one of pb (fixed PB) or estimator (adaptive)")
+        if estimator is not None and estimator.network is not network:
+            raise ValueError("MPCPolicy: the estimator must run on the same network as the planner")
+        self.network = network.eval()
+        self.task = task
+        self.estimator = estimator
+        self.fixed_pb = None if pb is None else torch.as_tensor(np.asarray(pb, np.float64)).reshape(1, 2)
+        self.planner = planner or PlannerConfig()
+        self.optimizer = GradientOptimizer(self.planner)
+        self.scaler = InputScaler(input_range)
+        self.initial_input = torch.tensor(initial_input, dtype=torch.float32)
+        self.dtype = next(network.parameters()).dtype
+        self.state: LSTMState = self._initial_state()
+        self.plan: torch.Tensor = self._initial_plan()  # (H, 3) scaled, the warm start of the next call
+        self.solution: torch.Tensor | None = None  # (H, 3) scaled, the last optimised sequence
+        self._previous: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # F, x, u of t-1
+        self.plan_losses: list[list[float]] = []  # per step: the loss before and after each iteration
+        if not 0.0 <= offset_gain <= 1.0:
+            raise ValueError(f"MPCPolicy: offset_gain = {offset_gain!r}, expected 0 <= offset_gain <= 1")
+        self.offset_gain = offset_gain
+        self.offset = torch.zeros(1, N_FORCE, dtype=self.dtype)  # (1, 72) filtered one-step error [unit]
+
+    # -- InputPolicy --------------------------------------------------------------------------------
+    def reset(self, obs: Observation) -> None:
+        self.state = self._initial_state()
+        self.plan = self._initial_plan()
+        self._previous = None
+        self.solution = None
+        self.plan_losses = []
+        self.offset = torch.zeros(1, N_FORCE, dtype=self.dtype)
+        if self.estimator is not None:
+            self.estimator.reset()
+
+    def __call__(self, step: int, obs: Observation) -> np.ndarray:
+        forces, position = self._tensors(obs)
+        if self._previous is not None:
+            self._observe_transition(*self._previous, forces)
+        u_scaled = self.optimizer.optimize(self._loss_fn(forces, position), self.plan)  # (H, 3)
+        self.plan_losses.append(list(self.optimizer.losses))
+        u = self.scaler.clip(self.scaler.unscale(u_scaled[0]).numpy().astype(np.float64))  # (3,)
+        self.solution = u_scaled
+        self.plan = shift_warm_start(u_scaled)
+        self._previous = (forces, position, torch.as_tensor(u, dtype=self.dtype).reshape(1, 3))
+        return u
+
+    def sequence_loss(self, obs: Observation) -> SequenceLoss:
+        """The planner's loss of scaled u sequences (B, H, 3) -> (B,) from ``obs``'s F_t, x_t and the
+        current LSTM state and PB (what :meth:`__call__` minimises; for tests and diagnostics)."""
+        return self._loss_fn(*self._tensors(obs))
+
+    # -- internals ----------------------------------------------------------------------------------
+    def _tensors(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        forces = torch.as_tensor(obs.forces, dtype=self.dtype).reshape(1, N_FORCE)  # (1, 72)
+        position = torch.as_tensor(obs.hand_position, dtype=self.dtype).reshape(1, 3)  # (1, 3) [mm]
+        return forces, position
+
+    @property
+    def pb(self) -> np.ndarray:
+        """(2,) the PB the planner uses now."""
+        return self._pb().numpy()[0].astype(np.float64)
+
+    def _pb(self) -> torch.Tensor:  # (1, 2)
+        pb = self.fixed_pb if self.fixed_pb is not None else torch.as_tensor(self.estimator.pb)
+        return pb.to(self.dtype).reshape(1, 2)
+
+    def _initial_state(self) -> LSTMState:
+        h, c = self.network.initial_state(1)  # each (layers, 1, units)
+        return h.to(self.dtype), c.to(self.dtype)
+
+    def _initial_plan(self) -> torch.Tensor:
+        plan = self.scaler.scale(self.initial_input).expand(self.planner.horizon, 3)
+        return plan.to(self.dtype).clone()  # (H, 3)
+
+    def _observe_transition(self, forces: torch.Tensor, position: torch.Tensor, u: torch.Tensor,
+                            next_forces: torch.Tensor) -> None:
+        """Advance the LSTM state on the real (F_{t-1}, x_{t-1}, u_{t-1}); update the PB estimate."""
+        with torch.no_grad():
+            predicted, self.state = self.network(forces[:, None], position[:, None], u[:, None], self._pb(),
+                                                 self.state)  # (1, 1, 72) the model's F_t
+            if self.offset_gain:
+                error = next_forces - predicted[:, 0]  # (1, 72)
+                self.offset = self.offset + self.offset_gain * (error - self.offset)
+        if self.estimator is not None:
+            self.estimator.add_transition(forces[0].numpy(), position[0].numpy(), u[0].numpy(),
+                                          next_forces[0].numpy())
+
+    def _positions(self, position: torch.Tensor) -> torch.Tensor:
+        """x over the horizon: held at x_t (choice, see the module docstring). (1, 3) -> (1, H, 3)."""
+        return position[:, None, :].expand(-1, self.planner.horizon, -1)
+
+    def _loss_fn(self, forces: torch.Tensor, position: torch.Tensor) -> SequenceLoss:
+        pb = self._pb()
+        positions = self._positions(position)
+        state = self.state
+        horizon = self.planner.horizon
+        offset = self.offset[:, None, :] if self.offset_gain else None  # (1, 1, 72)
+
+        def loss_fn(u_scaled: torch.Tensor) -> torch.Tensor:  # (B, H, 3) -> (B,)
+            batch = u_scaled.shape[0]
+            predicted, _ = self.network.rollout(
+                forces.expand(batch, -1), positions.expand(batch, -1, -1), self.scaler.unscale(u_scaled),
+                pb.expand(batch, -1), _expand_state(state, batch),
+            )  # (B, H, 72)
+            if offset is not None:
+                predicted = predicted + offset
+            return self.task.objective(predicted.reshape(batch, horizon, N_TAXELS, N_AXES), u_scaled)
+
+        return loss_fn

@@ -1,0 +1,226 @@
+"""Task definitions for contact control: a loss on predicted forces (what the planner minimises) and an
+evaluation value on measured forces (what the experiments report), METHOD.md "Contact control".
+
+A task's loss is a plain callable ``loss(forces, u) -> (B,)`` with
+
+- ``forces``: (B, H, 24, 3) predicted F_{t+1}..F_{t+H} [sensor unit], taxel-major as the sensor gives it
+  (``forces[..., 2]`` is F_z of the 24 taxels, :data:`~ttnpb.sensor.layout.RIGHT_MASK` selects the right
+  line);
+- ``u``: (B, H, 3) the planned input sequence **scaled to [-1, 1]** by its data-collection range
+  (:class:`~ttnpb.config.InputRange`), the space the planner works in.
+
+The paper's three losses and the smoothing term are here; a user task is any :class:`Task` (or a bare loss
+function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md``.
+
+**choice** (loss scale): the paper's losses are squared norms in sensor units. Here each is divided by a
+constant (the number of taxels summed over and ``force_scale²``, default 100²) so that a loss is of order 1
+and γ_max = 0.1 on the [-1, 1]-scaled u gives steps of a sensible size; the minimiser is unchanged. Over the
+horizon the loss is averaged (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
+
+**choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 0.1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from ttnpb.errors import TTNPBError
+from ttnpb.sensor.layout import LEFT_MASK, N_AXES, N_TAXELS, RIGHT_MASK
+
+F_REF_Z = 200.0  # [sensor unit] target normal force on each taxel (tasks 1 and 3)
+FORCE_SCALE = 100.0  # [sensor unit] divides forces in the losses so that a loss is of order 1
+SMOOTHING_WEIGHT = 0.1  # weight of the smoothing term on the scaled u sequence
+
+# indices of u = (τ_ref_roll, τ_ref_pitch, f_ref_z), for Task.key_input
+TAU_REF_ROLL, TAU_REF_PITCH, F_REF = 0, 1, 2
+INPUT_NAMES = ("tau_ref_roll", "tau_ref_pitch", "f_ref_z")
+
+_RIGHT_MASK_T = torch.tensor(RIGHT_MASK.copy())  # (24,) bool
+
+LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (B, H, 24, 3), (B, H, 3) -> (B,)
+EvalFn = Callable[[np.ndarray], float]  # (24, 3) measured F -> E
+
+
+class TaskError(TTNPBError, ValueError):
+    """A task could not be found or loaded, or its loss returned the wrong shape."""
+
+
+# --------------------------------------------------------------------------------------------------
+# The smoothing term
+# --------------------------------------------------------------------------------------------------
+
+
+def smoothing(u: torch.Tensor) -> torch.Tensor:
+    """mean_k ||u_{k+1} − u_k||² over the horizon. u: (B, H, 3) scaled -> (B,); 0 for H = 1."""
+    if u.shape[1] < 2:
+        return u.new_zeros(u.shape[0])
+    return (u[:, 1:] - u[:, :-1]).pow(2).sum(-1).mean(-1)
+
+
+# --------------------------------------------------------------------------------------------------
+# The paper's three losses (on predicted forces) and E1-E3 (on one measured frame)
+# --------------------------------------------------------------------------------------------------
+
+
+def normal_force_loss(forces: torch.Tensor, u: torch.Tensor, f_ref: float = F_REF_Z,
+                      force_scale: float = FORCE_SCALE) -> torch.Tensor:
+    """Task 1: ||F_z,pred − F_ref_z||², F_ref_z on every taxel. (B, H, 24, 3) -> (B,)."""
+    err = (forces[..., 2] - f_ref) / force_scale  # (B, H, 24)
+    return err.pow(2).mean(-1).mean(-1)
+
+
+def shear_variance_loss(forces: torch.Tensor, u: torch.Tensor,
+                        force_scale: float = FORCE_SCALE) -> torch.Tensor:
+    """Task 2: Variance(F_y,pred) among the 24 taxels at each time, averaged over the horizon. -> (B,)."""
+    fy = forces[..., 1] / force_scale  # (B, H, 24)
+    return fy.var(dim=-1, unbiased=False).mean(-1)
+
+
+def right_line_loss(forces: torch.Tensor, u: torch.Tensor, f_ref: float = F_REF_Z,
+                    force_scale: float = FORCE_SCALE) -> torch.Tensor:
+    """Task 3: ||F_right-z,pred − F_ref||² + ||F_left-z,pred||² (force onto the right line). -> (B,)."""
+    fz = forces[..., 2] / force_scale  # (B, H, 24)
+    right = _RIGHT_MASK_T.to(forces.device)
+    err = torch.where(right, fz - f_ref / force_scale, fz)  # (B, H, 24)
+    return err.pow(2).mean(-1).mean(-1)
+
+
+def e1_normal_force(forces: np.ndarray, f_ref: float = F_REF_Z) -> float:
+    """E1 = ||F_z − F_ref_z||_2 over the 24 taxels. forces: (24, 3) [sensor unit]."""
+    return float(np.linalg.norm(forces[:, 2] - f_ref))
+
+
+def e2_shear_spread(forces: np.ndarray, eps: float = 1e-6) -> float:
+    """E2 = Std(F_y) / mean(|F_y|) over the 24 taxels (dimensionless)."""
+    fy = forces[:, 1]
+    return float(np.std(fy) / max(float(np.mean(np.abs(fy))), eps))
+
+
+def e3_right_line(forces: np.ndarray, f_ref: float = F_REF_Z) -> float:
+    """E3 = ||F_right-z − F_ref||_2 + ||F_left-z||_2."""
+    fz = forces[:, 2]
+    return float(np.linalg.norm(fz[RIGHT_MASK] - f_ref) + np.linalg.norm(fz[LEFT_MASK]))
+
+
+# --------------------------------------------------------------------------------------------------
+# Task
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Task:
+    """What the contact should be: the planner minimises :meth:`objective`; runs report :meth:`evaluate`.
+
+    ``loss`` (B, H, 24, 3), (B, H, 3) -> (B,) as in the module docstring; ``evaluate`` (24, 3) -> float,
+    smaller is better (None: the loss itself on the one measured frame, without the smoothing term);
+    ``key_input`` the index of u that the experiments plot over time (0 τ_ref_roll, 1 τ_ref_pitch,
+    2 f_ref_z).
+    """
+
+    name: str
+    loss: LossFn
+    evaluate_fn: EvalFn | None = None
+    key_input: int = F_REF
+    smoothing_weight: float = SMOOTHING_WEIGHT
+    description: str = ""
+    metadata: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not callable(self.loss):
+            raise TaskError(f"task {self.name!r}: loss must be callable, got {type(self.loss).__name__}")
+        if self.key_input not in (0, 1, 2):
+            raise TaskError(f"task {self.name!r}: key_input = {self.key_input!r}, expected 0, 1 or 2")
+        if not self.smoothing_weight >= 0:
+            raise TaskError(f"task {self.name!r}: smoothing_weight = {self.smoothing_weight!r}, "
+                            "expected >= 0")
+
+    def objective(self, forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """loss + smoothing_weight · smoothing(u). (B, H, 24, 3), (B, H, 3) -> (B,)."""
+        value = self.loss(forces, u)
+        if value.shape != (forces.shape[0],):
+            raise TaskError(f"task {self.name!r}: loss returned shape {tuple(value.shape)}, expected "
+                            f"({forces.shape[0]},) (one value per batch element)")
+        if self.smoothing_weight:
+            value = value + self.smoothing_weight * smoothing(u)
+        return value
+
+    def evaluate(self, forces: np.ndarray) -> float:
+        """The evaluation value E of one measured frame (24, 3) [sensor unit]."""
+        forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
+        if self.evaluate_fn is not None:
+            return float(self.evaluate_fn(forces))
+        with torch.no_grad():
+            f = torch.as_tensor(forces, dtype=torch.float32)[None, None]  # (1, 1, 24, 3)
+            return float(self.loss(f, torch.zeros(1, 1, 3))[0])
+
+    @property
+    def key_input_name(self) -> str:
+        return INPUT_NAMES[self.key_input]
+
+    def with_smoothing(self, weight: float) -> Task:
+        return replace(self, smoothing_weight=weight)
+
+
+TASK1 = Task("task1", normal_force_loss, e1_normal_force, key_input=F_REF,
+             description="the same normal force F_ref_z = 200 on every taxel")
+TASK2 = Task("task2", shear_variance_loss, e2_shear_spread, key_input=TAU_REF_ROLL,
+             description="even shear force F_y over the taxels")
+TASK3 = Task("task3", right_line_loss, e3_right_line, key_input=TAU_REF_ROLL,
+             description="press with the right line of taxels only (F_ref = 200 there, 0 elsewhere)")
+PAPER_TASKS: dict[int, Task] = {1: TASK1, 2: TASK2, 3: TASK3}
+
+
+def load_task(spec: int | str | Task) -> Task:
+    """A task from ``1``/``2``/``3`` (or ``"task1"``...) or a dotted import path.
+
+    The path is ``package.module:name`` or ``package.module.name``; ``name`` may be a :class:`Task`, a
+    function returning a Task (called with no arguments), or a bare loss function
+    ``loss(forces (B, H, 24, 3), u (B, H, 3)) -> (B,)`` (wrapped into a Task named after it, evaluated
+    by its own loss on the measured frame, smoothing added as for the paper's tasks).
+    """
+    if isinstance(spec, Task):
+        return spec
+    text = str(spec).strip()
+    key = text[4:] if text.lower().startswith("task") else text
+    if key.isdigit():
+        number = int(key)
+        if number not in PAPER_TASKS:
+            raise TaskError(f"task {spec!r}: the paper's tasks are 1, 2 and 3 (or give a dotted path "
+                            "package.module:name to your own)")
+        return PAPER_TASKS[number]
+    if ":" in text:
+        module_name, _, attr = text.partition(":")
+    else:
+        module_name, _, attr = text.rpartition(".")
+    if not module_name or not attr:
+        raise TaskError(f"task {spec!r}: expected 1, 2, 3 or a dotted path like 'mypkg.tasks:even_force'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise TaskError(f"task {spec!r}: cannot import module {module_name!r} ({err})") from None
+    try:
+        obj = getattr(module, attr)
+    except AttributeError:
+        raise TaskError(f"task {spec!r}: module {module_name!r} has no attribute {attr!r}") from None
+    if isinstance(obj, Task):
+        return obj
+    if isinstance(obj, type) or not callable(obj):
+        raise TaskError(f"task {spec!r}: {attr!r} is not a Task or a loss function")
+    # a factory returning a Task takes no arguments; a loss takes (forces, u)
+    try:
+        n_required = sum(1 for p in inspect.signature(obj).parameters.values()
+                         if p.default is p.empty and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD))
+    except (TypeError, ValueError):
+        n_required = 2
+    if n_required == 0:
+        task = obj()
+        if not isinstance(task, Task):
+            raise TaskError(f"task {spec!r}: {attr}() returned {type(task).__name__}, expected a Task")
+        return task
+    return Task(name=attr, loss=obj, description=(obj.__doc__ or "").strip().split("\n")[0])

@@ -1,0 +1,33 @@
+"""Make a robot backend by name, so commands and experiments never import a backend directly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from ttnpb.errors import TTNPBError
+from ttnpb.robot.base import Robot
+
+BACKENDS = ("sim", "mycobot")
+
+
+class UnknownBackendError(TTNPBError, ValueError):
+    pass
+
+
+def create_robot(backend: str = "sim", *, surface: Any = None, sim_config: Any = None,
+                 hardware_config: str | Path | Any = None) -> Robot:
+    """``backend`` "sim" (default): the MuJoCo myCobot 280 on ``surface`` (a preset name, a
+    :class:`ttnpb.sim.materials.SurfaceSpec`, or None for Desk). "mycobot": the real arm and skin
+    described by ``hardware_config`` (a YAML path or a config object). pymycobot is imported only then."""
+    if backend == "sim":
+        from ttnpb.robot.sim import SimRobot
+
+        return SimRobot(surface=surface if surface is not None else "desk", config=sim_config)
+    if backend == "mycobot":
+        from ttnpb.robot.mycobot import MyCobotRobot
+
+        if hardware_config is None:
+            raise UnknownBackendError("backend 'mycobot' needs a hardware config (--config hw.yaml)")
+        return MyCobotRobot.from_config(hardware_config)
+    raise UnknownBackendError(f"unknown backend {backend!r}; valid backends are {list(BACKENDS)}")

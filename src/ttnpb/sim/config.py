@@ -1,0 +1,166 @@
+"""Parameters of the simulated myCobot 280 and uSkin: arm compliance, sensor model, physics, surface.
+
+Every number has its unit beside it. ``SimConfig.from_yaml`` reads a YAML file whose keys are these field
+names (nested for ``arm`` and ``sensor``); an unknown key or a bad value raises
+:class:`ttnpb.config.ConfigError` naming the field.
+
+Why these values (see also :mod:`ttnpb.sim.model_builder`):
+
+* The P-controller of METHOD.md integrates ``k_z = 0.03 mm`` per sensor unit of force error each 0.2 s.
+  It settles without ringing only if the mean normal force rises by less than about 1 / k_z = 33 sensor
+  units per mm of commanded z (it diverges above 66). With the sensor gain below (5 N total -> mean
+  Fz 200, i.e. 40 units per newton of total force) that is a total stiffness from pose target to pad
+  of under 0.8 N/mm. The resin arm provides it: the servos' proportional stiffness ``servo_kp``, the
+  flex of the two long links and the soft skin mount (``skin_mount_stiffness``) give about 0.5 N/mm at
+  the pad in the wiping posture (about 10 mm of commanded travel from first contact to 5 N on the
+  Desk), so even on the rigid Desk F^ave_z rises by about 20 units per mm.
+* The tilt loop (k_θ = 0.01 deg per unit of τ) likewise needs τ to rise by well under 100 units per
+  degree of commanded tilt; the skin holder's tilt compliance (``skin_tilt_stiffness``) keeps it at
+  about 40-60 on the Desk.
+* The servos hold the arm's own weight (``servo_gravity_hold``); gravity and the pressing force still
+  bend the unmeasured flex hinges, take up the backlash and compress the skin mount, so the true pad
+  pose differs from FK of the measured (actuated) joint angles by a few millimetres and about a degree,
+  in a way that depends on posture and load (``ttnpb compliance`` prints it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ttnpb.config import ConfigError, from_dict, load_yaml
+from ttnpb.control.kinematics import DEFAULT_TOOL_OFFSET_MM
+
+Six = tuple[float, float, float, float, float, float]
+
+
+def _check_all(where: str, values: tuple[float, ...], minimum: float, strict: bool) -> None:
+    for i, value in enumerate(values):
+        if value < minimum or (strict and value == minimum):
+            relation = ">" if strict else ">="
+            raise ConfigError(f"{where}[{i}] = {value!r}: expected a number {relation} {minimum}")
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """Low rigidity of the resin arm: servo compliance, backlash, link and mount flex, masses."""
+
+    link_masses: Six = (0.20, 0.17, 0.14, 0.09, 0.09, 0.05)  # [kg] links 1..6 (moving parts, ~0.74 kg)
+    pad_mass: float = 0.05  # [kg] the printed holder on the flange
+    skin_mass: float = 0.03  # [kg] the uSkin module, on the skin mount (arm + pad about 0.82 kg)
+    skin_mount_stiffness: float = 2.0  # [N / mm] the soft skin and holder along the pad normal
+    skin_mount_damping: float = 8.0  # [N s / m] along the pad normal
+    skin_mount_travel: float = 8.0  # [mm] how far the skin can be pushed in before it bottoms out
+    # the holder also tilts about the skin's centre (pad x: roll, pad y: pitch); this keeps the tilt loop
+    # (k_θ = 0.01 deg per unit of τ) from ringing on rigid surfaces: τ must rise by well under 100 units
+    # per degree of commanded tilt, i.e. well under 1.4 N m / rad from pose target to pad
+    skin_tilt_stiffness: tuple[float, float] = (0.5, 0.8)  # [N m / rad] about pad x, pad y
+    skin_tilt_damping: float = 0.004  # [N m s / rad]
+    servo_kp: Six = (60.0, 90.0, 90.0, 60.0, 60.0, 20.0)  # [N m / rad] position servo stiffness
+    servo_kv: Six = (0.6, 0.6, 0.5, 0.3, 0.3, 0.15)  # [N m s / rad] servo velocity feedback
+    torque_limit: Six = (2.5, 2.5, 2.0, 1.0, 1.0, 0.6)  # [N m] servo force range
+    joint_damping: Six = (0.15, 0.15, 0.12, 0.05, 0.05, 0.03)  # [N m s / rad] gear friction, viscous
+    armature: Six = (0.004, 0.004, 0.003, 0.001, 0.001, 0.0005)  # [kg m^2] reflected rotor inertia
+    frictionloss: Six = (0.02, 0.02, 0.02, 0.01, 0.01, 0.005)  # [N m] dry friction of the gears
+    # [deg] half-width of the free play per joint (0: none, no extra hinge); by default on the shoulder and
+    # elbow, which carry the pressing load and where it shows most in the pad pose (every extra hinge
+    # costs physics time)
+    backlash_deg: Six = (0.0, 0.3, 0.3, 0.0, 0.0, 0.0)
+    link_flex_stiffness: tuple[float, float] = (120.0, 150.0)  # [N m / rad] bending of links 2 and 3
+    lateral_flex_stiffness: float = 80.0  # [N m / rad] out-of-plane bending of link 2
+    # [N m / rad] forward nod of the base mount about world y; None: a rigid mount (the default, the link
+    # flex already gives the arm its give, and each hinge costs physics time)
+    mount_stiffness: float | None = None
+    flex_damping: float = 0.3  # [N m s / rad] on every flex hinge
+    tool_offset_mm: float = DEFAULT_TOOL_OFFSET_MM  # [mm] flange to the skin surface
+    # share of the arm's own weight the servos hold without deflecting (their firmware's slow integral
+    # action, modelled as a gravity feed-forward on the actuated joints, updated every sensor sample);
+    # the pressing load is taken by the servos' proportional stiffness alone
+    servo_gravity_hold: float = 1.0  # [-]
+
+    def __post_init__(self) -> None:
+        _check_all("arm.link_masses", self.link_masses, 0.0, True)
+        _check_all("arm.servo_kp", self.servo_kp, 0.0, True)
+        _check_all("arm.torque_limit", self.torque_limit, 0.0, True)
+        for name in ("servo_kv", "joint_damping", "armature", "frictionloss", "backlash_deg"):
+            _check_all(f"arm.{name}", getattr(self, name), 0.0, False)
+        _check_all("arm.link_flex_stiffness", self.link_flex_stiffness, 0.0, True)
+        _check_all("arm.lateral_flex_stiffness", (self.lateral_flex_stiffness,), 0.0, True)
+        _check_all("arm.skin_tilt_stiffness", self.skin_tilt_stiffness, 0.0, True)
+        if self.mount_stiffness is not None:
+            _check_all("arm.mount_stiffness", (self.mount_stiffness,), 0.0, True)
+        for name in ("pad_mass", "skin_mass", "skin_mount_stiffness", "skin_mount_travel"):
+            _check_all(f"arm.{name}", (getattr(self, name),), 0.0, True)
+        _check_all("arm.skin_mount_damping", (self.skin_mount_damping,), 0.0, False)
+        _check_all("arm.skin_tilt_damping", (self.skin_tilt_damping,), 0.0, False)
+        _check_all("arm.flex_damping", (self.flex_damping,), 0.0, False)
+        _check_all("arm.tool_offset_mm", (self.tool_offset_mm,), 0.0, True)
+        if not 0.0 <= self.servo_gravity_hold <= 1.0:
+            raise ConfigError(f"arm.servo_gravity_hold = {self.servo_gravity_hold!r}: "
+                              "expected a share in [0, 1]")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """The simulated uSkin: contact force [N] -> gain -> offset + drift -> noise -> skin lag, at its rate.
+
+    ``gain`` is the one conversion from newtons to the dimensionless sensor unit: 960 units per newton on
+    a taxel, so 5 N spread over the 24 taxels reads as a mean Fz of 200.
+    """
+
+    gain: float = 960.0  # [sensor unit / N] per taxel and axis
+    offset_spread: float = 300.0  # [sensor unit] std of the per-taxel, per-axis no-contact offsets
+    noise_std: float = 1.5  # [sensor unit] white noise on each sample
+    drift_rate: float = 0.3  # [sensor unit / sqrt(s)] random-walk drift of each offset
+    sample_rate: float = 100.0  # [Hz] the sensor's own sampling rate (XELA server ~100 Hz)
+    lag_time_constant: float = 0.01  # [s] first-order lag of the silicone skin (0: none)
+    baseline_samples: int = 20  # no-contact samples averaged for the offset in start_trial
+
+    def __post_init__(self) -> None:
+        _check_all("sensor.gain", (self.gain,), 0.0, True)
+        _check_all("sensor.sample_rate", (self.sample_rate,), 0.0, True)
+        for name in ("offset_spread", "noise_std", "drift_rate", "lag_time_constant"):
+            _check_all(f"sensor.{name}", (getattr(self, name),), 0.0, False)
+        if self.baseline_samples < 1:
+            raise ConfigError(f"sensor.baseline_samples = {self.baseline_samples!r}: expected >= 1")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything the MuJoCo backend needs beyond the surface."""
+
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    physics_timestep: float = 0.002  # [s]
+    control_period: float = 0.2  # [s] one call of wait_next_step (5 Hz)
+    surface_height: float = 0.0  # [mm] top of the desk in the robot base frame (the base stands on it)
+    surface_center: tuple[float, float] = (190.0, -63.4)  # [mm] centre of the surface patch (x, y)
+    surface_size: tuple[float, float] = (160.0, 240.0)  # [mm] extent of the surface patch (x, y)
+    skin_friction: float = 0.05  # [-] the slippery tape; the surface's friction is the one that acts
+    # the uSkin's silicone over each taxel, in series with every surface (composed like a layer, see
+    # ttnpb.sim.materials): it lets a slightly tilted pad spread its load over the taxels on a rigid desk
+    skin_timeconst: float = 0.008  # [s] solref time constant of the silicone
+    skin_depth: float = 0.6  # [mm] solimp width of the silicone
+    settle_time: float = 0.4  # [s] physics run at start_trial before the offset is taken
+
+    def __post_init__(self) -> None:
+        _check_all("physics_timestep", (self.physics_timestep,), 0.0, True)
+        _check_all("control_period", (self.control_period,), 0.0, True)
+        ratio = self.control_period / self.physics_timestep
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(f"control_period = {self.control_period!r}: expected a whole multiple of "
+                              f"physics_timestep = {self.physics_timestep!r}")
+        _check_all("surface_size", self.surface_size, 0.0, True)
+        _check_all("skin_friction", (self.skin_friction,), 0.0, False)
+        _check_all("skin_timeconst", (self.skin_timeconst,), 0.0, False)
+        _check_all("skin_depth", (self.skin_depth,), 0.0, False)
+        _check_all("settle_time", (self.settle_time,), 0.0, False)
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control step (100 at 2 ms and 5 Hz)."""
+        return round(self.control_period / self.physics_timestep)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> SimConfig:
+        return from_dict(cls, load_yaml(path), where=str(path))

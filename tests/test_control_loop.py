@@ -1,0 +1,99 @@
+"""The closed loop with the MPC on the simulator and a small model trained here on simulated data:
+it beats the Basic controller, user tasks and the adaptive PB run end to end, and the commands work."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ttnpb.cli import main
+from ttnpb.data.collection import collect_dataset
+from ttnpb.experiments.control import run_control
+from ttnpb.model.checkpoint import load_model
+from ttnpb.model.network import NetworkConfig
+from ttnpb.model.training import TrainConfig, train
+from ttnpb.planning.tasks import Task
+
+SMALL = NetworkConfig(encoder_units=(96, 64, 48), lstm_units=48, decoder_units=(48, 64, 96))
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small TTNPB trained on 2 simulated surfaces x 150 steps of the paper's random walk."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    folder = tmp_path_factory.mktemp("small_model")
+    dataset = collect_dataset(folder / "train.h5", ["foam", "desk"], "large", 150, seed=0, progress=False)
+    config = TrainConfig(network=SMALL, window=16, segment=32, batch=4, epochs=40, patience=10, lr=2e-3,
+                         num_threads=1, seed=0)
+    train(dataset, folder / "model.pt", config, progress=False)
+    yield folder / "model.pt"
+    torch.set_num_threads(threads)
+
+
+def even_normal_force(forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Even normal force over all taxels: the variance of F_z over the taxels (a user-defined task)."""
+    return (forces[..., 2] / 100.0).var(dim=-1, unbiased=False).mean(-1)
+
+
+EVEN_FORCE = Task("even_force", even_normal_force, lambda f: float(np.std(f[:, 2])), key_input=0)
+
+
+def test_mpc_with_the_correct_pb_beats_basic_on_task_3(small_model: Path) -> None:
+    """Task 3 (force on the right line only): the Basic controller presses evenly, so its E3 stays near
+    ||200 - F_right|| + ||F_left|| ~ 880 whatever it does; the MPC must shift the force to beat it.
+    (Task 1 is not used here: in the simulator the Basic P-controller already regulates the mean normal
+    force to 200 with the pad flat, so a small model's bias decides the sign of the small difference.)"""
+    model = load_model(small_model)
+    basic = run_control(model, "foam", 3, "basic", steps=60, seed=0)
+    correct = run_control(model, "foam", 3, "correct", steps=60, seed=0)
+    assert basic.stopped is None and correct.stopped is None
+    assert correct.e_ave < 0.85 * basic.e_ave, (correct.e_ave, basic.e_ave)
+
+
+def test_a_user_defined_task_runs_end_to_end_from_the_command_line(small_model: Path, tmp_path: Path) -> None:
+    out = tmp_path / "even"
+    code = main(["control", "--model", str(small_model), "--surface", "foam", "--task",
+                 f"{__name__}:EVEN_FORCE", "--pb", "foam", "--steps", "25", "--out", str(out),
+                 "--no-progress"])
+    assert code == 0
+    summary = json.loads((out / "control.json").read_text())
+    assert summary["task"] == "even_force" and np.isfinite(summary["e_ave"])
+    log = np.load(out / "log.npz")
+    assert log["forces"].shape == (25, 24, 3) and log["inputs"].shape == (25, 3)
+    assert (out / "errors.png").stat().st_size > 0 and (out / "input.png").stat().st_size > 0
+
+
+def test_adaptive_control_estimates_the_pb_while_it_controls(small_model: Path) -> None:
+    model = load_model(small_model)
+    run = run_control(model, "foam", 3, "adaptive", steps=30, seed=1)
+    assert run.stopped is None
+    np.testing.assert_array_equal(run.pbs[:11], np.zeros((11, 2)))  # nothing before N_thre transitions
+    assert np.linalg.norm(run.pbs[-1]) > 0
+
+
+def test_recognize_writes_the_pb_trajectory_with_the_nearest_surface(small_model: Path,
+                                                                     tmp_path: Path) -> None:
+    out = tmp_path / "recognize"
+    code = main(["recognize", "--model", str(small_model), "--surface", "desk", "--steps", "24",
+                 "--change-to", "foam", "--change-at", "12", "--out", str(out), "--no-progress"])
+    assert code == 0
+    rows = (out / "pb_trajectory.csv").read_text().splitlines()
+    assert rows[0] == "step,pb_1,pb_2,pc_1,pc_2,nearest" and len(rows) == 25
+    assert {row.rsplit(",", 1)[1] for row in rows[1:]} <= {"desk", "foam"}
+    summary = json.loads((out / "recognition.json").read_text())
+    assert summary["change"]["to"] == "foam" and summary["change"]["at"] == 12
+    assert (out / "pb_trajectory.png").exists() and (out / "surface_change.png").exists()
+
+
+def test_bad_arguments_fail_with_one_clear_line(small_model: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["control", "--model", str(small_model), "--task", "nope.module:x", "--out",
+                 str(tmp_path)]) == 2
+    assert "cannot import module 'nope.module'" in capsys.readouterr().err
+    assert main(["control", "--model", str(small_model), "--pb", "granite", "--out", str(tmp_path)]) == 2
+    assert "expected basic, online, x,y or a trained surface (desk, foam)" in capsys.readouterr().err

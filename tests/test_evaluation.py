@@ -1,0 +1,216 @@
+"""Evaluation: the rollout harness, the baselines, the PB-map figures (PCA, nearest neighbour,
+silhouette, rank correlation), the whole evaluate() and its command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_data import make_trials, write_dataset
+from ttnpb.commands import model as model_command
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
+from ttnpb.model.evaluation import (
+    EvaluationError,
+    evaluate_trials,
+    format_prediction_table,
+    nearest_same_label_fraction,
+    no_pb_baseline,
+    pb_map_metrics,
+    pb_pca,
+    pca,
+    project_pbs,
+    rmse_over_horizon,
+    rollout_squared_errors,
+    silhouette_score,
+    spearman,
+)
+from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.training import TrainConfig, heldout_losses, prepare_trials, train_on_trials
+
+TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
+                   window=8, segment=16, batch=8, epochs=2, checkpoint_interval=0.0, num_threads=1)
+
+
+@pytest.fixture(scope="module")
+def trials():
+    return make_trials(steps=80)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(trials, tmp_path_factory) -> TrainedModel:
+    return train_on_trials(trials, tmp_path_factory.mktemp("m") / "ttnpb.pt", TINY, progress=False)
+
+
+def _model_with_pbs(pbs: list[list[float]], surfaces: list[str]) -> TrainedModel:
+    infos = [TrialInfo(f"trial_{i:03d}", s, (10.0, 30.0) if i % 2 == 0 else (3.0, 10.0))
+             for i, s in enumerate(surfaces)]
+    return TrainedModel(network=TTNPB(), pbs=torch.tensor(pbs), trials=infos, config=TrainConfig())
+
+
+# --- the prediction harness ------------------------------------------------------------------------
+
+
+def test_persistence_errors_are_the_plain_differences(trials) -> None:
+    seq = prepare_trials(trials, 0.2)[0]  # 80 steps: rows 64.. are held out
+    errors = rollout_squared_errors(None, torch.zeros(2), seq, horizon=4)  # (N, 4, 72)
+    assert errors.shape == (80 - 64, 4, 72)
+    forces = seq.forces.numpy().astype(np.float64)
+    t = 63  # the first start: F_64 is the first held-out row
+    np.testing.assert_allclose(errors[0, 2], (forces[t + 3] - forces[t]) ** 2, rtol=1e-5)
+    assert np.isnan(errors[-1, 1:]).all() and not np.isnan(errors[-1, 0]).any()  # beyond the trial
+    # the 4-step RMSE uses only starts with all 4 steps inside the trial
+    complete = errors[:-3, :4]
+    assert rmse_over_horizon([errors], 4) == pytest.approx(math.sqrt(complete.mean()))
+
+
+def test_model_rollout_first_step_is_the_teacher_forced_prediction(trials, tiny_model) -> None:
+    sequences = prepare_trials(trials, 0.2)
+    network, pbs = tiny_model.network, tiny_model.pbs
+    seq = sequences[2]
+    errors = rollout_squared_errors(network, pbs[2], seq, horizon=4)
+    with torch.no_grad():
+        inputs = (seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1])
+        predicted, _ = network(*inputs, pbs[2:3])
+    teacher = (predicted[0, seq.n_train - 1 :] - seq.forces[seq.n_train :]).pow(2).numpy()
+    np.testing.assert_allclose(errors[:, 0], teacher, rtol=2e-3, atol=1e-3)
+    # and its one-step error is what training's validation loss measures (there in normalised units)
+    std = network.normalizer.force_std.numpy()
+    normalised = np.concatenate([
+        (rollout_squared_errors(network, pbs[k], s, 1)[:, 0] / std**2) for k, s in enumerate(sequences)])
+    assert normalised.mean() == pytest.approx(heldout_losses(network, pbs, sequences)["model"], rel=1e-3)
+
+
+def test_format_prediction_table_marks_the_best() -> None:
+    table = {"foam": {"ttnpb_1step": 1.0, "no_pb_1step": 2.0, "persistence_1step": 3.0,
+                      "ttnpb_4step": 4.0, "no_pb_4step": 3.5, "persistence_4step": 9.0}}
+    text = format_prediction_table(table)
+    assert "foam" in text and "3.50*" in text and "4.00 " in text
+
+
+# --- the PB map ----------------------------------------------------------------------------------
+
+
+def test_pca_finds_the_main_axis_and_is_a_rotation() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(200, 2)) * [5.0, 0.5]
+    angle = 0.6
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    points = points @ rotation.T + [3.0, -1.0]
+    mean, components, explained = pca(points)
+    np.testing.assert_allclose(mean, points.mean(0))
+    np.testing.assert_allclose(components @ components.T, np.eye(2), atol=1e-12)
+    assert abs(abs(components[0] @ rotation[:, 0]) - 1.0) < 1e-2  # PC1 along the long axis
+    assert explained[0] > 0.95 and explained.sum() == pytest.approx(1.0)
+    projected = project_pbs(points, mean, components)
+    distance = np.linalg.norm(points[0] - points[1])
+    np.testing.assert_allclose(np.linalg.norm(projected[0] - projected[1]), distance)
+
+
+def test_nearest_neighbour_and_silhouette_on_known_clusters() -> None:
+    tight = [[0, 0], [0, 0.1], [5, 5], [5, 5.1], [-5, 5], [-5, 5.1]]
+    labels = ["a", "a", "b", "b", "c", "c"]
+    assert nearest_same_label_fraction(np.array(tight), labels) == 1.0
+    assert silhouette_score(np.array(tight), labels) > 0.95
+    mixed = [[0, 0], [5, 5], [0, 0.1], [5, 5.1]]
+    assert nearest_same_label_fraction(np.array(mixed), ["a", "a", "b", "b"]) == 0.0
+    assert silhouette_score(np.array(mixed), ["a", "a", "b", "b"]) < -0.4  # each is nearer the other group
+    # by hand: a at 0 and 1, b at 3 -> s(0) = (3-1)/3, s(1) = (2-1)/2, s(b) = 0 (a singleton)
+    points = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]])
+    assert silhouette_score(points, ["a", "a", "b"]) == pytest.approx((2 / 3 + 1 / 2 + 0) / 3)
+
+
+def test_spearman() -> None:
+    assert spearman([1, 2, 3, 4], [10, 20, 30, 45]) == pytest.approx(1.0)
+    assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert math.isnan(spearman([1, 2, 3], [5, 5, 5]))
+
+
+def test_pb_map_metrics_and_pca_plane() -> None:
+    model = _model_with_pbs([[0, 0], [0.1, 0.1], [1, 0.3], [1.1, 0.3], [3, 0], [3.1, 0.1]],
+                            ["desk", "desk", "paper", "paper", "foam", "foam"])
+    metrics = pb_map_metrics(model)
+    assert metrics["nn_same_surface"] == 1.0 and metrics["silhouette"] > 0.7
+    mean, components = pb_pca(model)
+    assert mean.shape == (2,) and components.shape == (2, 2)
+    coordinates = np.array([p["pc"] for p in metrics["points"]])
+    np.testing.assert_allclose(coordinates, project_pbs(model.pbs_numpy(), mean, components))
+    # PC1 is the long axis (x; its sign fixed so that its largest entry is positive)
+    assert metrics["pc1_order"] == ["desk", "paper", "foam"]
+    assert metrics["explained_variance"][0] > 0.95
+
+
+# --- the whole evaluation ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def evaluated(trials, tiny_model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("evaluation")
+    return evaluate_trials(tiny_model, list(reversed(trials)), out, progress=False), out
+
+
+def test_evaluate_writes_the_table_the_figure_and_json(trials, evaluated) -> None:
+    result, out = evaluated
+    assert set(result["prediction"]) == {t.surface for t in trials}
+    for row in result["prediction"].values():
+        assert set(row) == {f"{p}_{h}step" for p in ("ttnpb", "no_pb", "persistence") for h in (1, 4)}
+        assert all(np.isfinite(v) and v >= 0 for v in row.values())
+        assert row["persistence_4step"] > row["persistence_1step"]  # the forces drift: 4 steps err more
+    assert set(result["pb_map"]) >= {"nn_same_surface", "silhouette", "pc1_order", "pc2_order", "points"}
+    assert (out / "pb_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert saved["prediction"] == result["prediction"]
+
+
+def test_the_no_pb_baseline_is_trained_alike_and_cached(trials, tiny_model, evaluated) -> None:
+    _, out = evaluated
+    cached = out / "no_pb_model.pt"
+    baseline = load_model(cached)
+    assert not baseline.uses_pb and torch.count_nonzero(baseline.pbs) == 0
+    assert replace(baseline.config, use_pb=True) == tiny_model.config  # the model's config, p fixed to 0
+    stamp = cached.stat().st_mtime_ns
+    again = no_pb_baseline(tiny_model, trials, cached, progress=False)  # finished: nothing is retrained
+    assert again.metadata["epochs_run"] == baseline.metadata["epochs_run"]
+    assert torch.equal(again.network.state_dict()["decoder.0.weight"],
+                       baseline.network.state_dict()["decoder.0.weight"])
+    assert cached.stat().st_mtime_ns >= stamp
+
+
+def test_evaluate_refuses_a_mismatched_dataset_or_baseline(trials, tiny_model, tmp_path: Path) -> None:
+    with pytest.raises(EvaluationError, match=r"trials \['trial_005'\] that the dataset lacks"):
+        evaluate_trials(tiny_model, trials[:-1], tmp_path, progress=False)
+    shorter = make_trials(steps=70)
+    with pytest.raises(EvaluationError, match="trial_000 has 70 steps, the model was trained on 80"):
+        evaluate_trials(tiny_model, shorter, tmp_path, progress=False)
+    with pytest.raises(EvaluationError, match="trained with PBs"):
+        evaluate_trials(tiny_model, trials, tmp_path, no_pb_model=tiny_model, progress=False)
+    no_pb = replace(tiny_model, config=replace(tiny_model.config, use_pb=False))
+    with pytest.raises(EvaluationError, match="has no PB"):
+        evaluate_trials(no_pb, trials, tmp_path, progress=False)
+
+
+def test_evaluate_from_files_and_the_command(trials, tiny_model, evaluated, tmp_path: Path, capsys) -> None:
+    result, out = evaluated
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    model_path = save_model(tiny_model, tmp_path / "ttnpb.pt")
+    parser = argparse.ArgumentParser(prog="ttnpb")
+    model_command.register(parser.add_subparsers())
+    args = parser.parse_args(["evaluate", str(model_path), str(dataset), "--out", str(tmp_path / "cli"),
+                              "--no-pb-model", str(out / "no_pb_model.pt"), "--no-progress"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    assert "persistence_4step" in printed and "PB map" in printed and "silhouette" in printed
+    for surface in result["prediction"]:
+        assert surface in printed
+    saved = json.loads((tmp_path / "cli" / "evaluation.json").read_text())
+    assert saved["prediction"] == result["prediction"]  # the files give what the in-memory run gave
+    assert (tmp_path / "cli" / "pb_map.png").is_file()
+    with pytest.raises(SystemExit) as help_exit:
+        parser.parse_args(["evaluate", "--help"])
+    assert help_exit.value.code == 0

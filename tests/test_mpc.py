@@ -1,0 +1,198 @@
+"""The gradient MPC: the gradient through the model, the warm start, the batched step-size search."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
+from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.recognition import PBEstimator
+from ttnpb.planning.mpc import GradientOptimizer, InputScaler, MPCPolicy, PlannerConfig, shift_warm_start
+from ttnpb.planning.tasks import TASK1, TASK2, TASK3
+from ttnpb.robot.base import Observation, PoseTarget
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small matrices: one thread is fastest and keeps the shared CI cores free."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SMALL = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))
+
+
+def _network(seed: int = 0, dtype: torch.dtype = torch.float32) -> TTNPB:
+    torch.manual_seed(seed)
+    network = TTNPB(SMALL).to(dtype)
+    with torch.no_grad():  # realistic normaliser: forces of order 100, positions of order 100 mm
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.fill_(40.0)
+        network.normalizer.position_mean.copy_(torch.tensor([190.0, 0.0, 20.0]))
+        network.normalizer.position_std.fill_(20.0)
+        network.normalizer.input_mean.copy_(torch.tensor([0.0, 0.0, 175.0]))
+        network.normalizer.input_std.copy_(torch.tensor([25.0, 25.0, 60.0]))
+    return network.eval()
+
+
+def _observation(rng: np.random.Generator) -> Observation:
+    return Observation(forces=rng.normal(100.0, 30.0, size=(24, 3)), joint_angles=np.zeros(6),
+                       hand_position=np.array([190.0, rng.uniform(-30, 30), 20.0]), joint_targets=np.zeros(6),
+                       pose_target=PoseTarget(190.0, 0.0, 20.0), time=0.0)
+
+
+def test_step_sizes_are_zero_then_exponentially_spaced_up_to_gamma_max() -> None:
+    gammas = PlannerConfig().step_sizes()
+    np.testing.assert_allclose(gammas.numpy(), [0.0, 1e-4, 1e-3, 1e-2, 1e-1], rtol=1e-6)
+    with pytest.raises(ConfigError, match="planner.horizon = 0"):
+        PlannerConfig(horizon=0)
+    with pytest.raises(ConfigError, match="planner.gamma_max"):
+        PlannerConfig(gamma_max=-1.0)
+
+
+@pytest.mark.parametrize("task", [TASK1, TASK2, TASK3], ids=["task1", "task2", "task3"])
+def test_gradient_of_the_planning_loss_matches_finite_differences(task) -> None:
+    network = _network(dtype=torch.float64)
+    policy = MPCPolicy(network, task, pb=np.array([0.3, -0.2]))
+    rng = np.random.default_rng(0)
+    obs = _observation(rng)
+    policy.reset(obs)
+    policy(0, obs)  # one real step, so the LSTM state is not the zero state
+    loss_fn = policy.sequence_loss(_observation(rng))
+    u = torch.tensor(rng.uniform(-0.8, 0.8, size=(1, 4, 3)), requires_grad=True)
+    (grad,) = torch.autograd.grad(loss_fn(u).sum(), u)
+    eps = 1e-6
+    numeric = np.zeros((4, 3))
+    for k in range(4):
+        for d in range(3):
+            step = torch.zeros_like(u)
+            step[0, k, d] = eps
+            with torch.no_grad():
+                numeric[k, d] = float(loss_fn(u + step)[0] - loss_fn(u - step)[0]) / (2 * eps)
+    assert np.abs(numeric).max() > 1e-4  # the loss does depend on u
+    np.testing.assert_allclose(grad[0].numpy(), numeric, rtol=1e-5, atol=1e-9)
+
+
+def test_warm_start_shifts_by_one_and_duplicates_the_last_element() -> None:
+    plan = torch.arange(12.0).reshape(4, 3)
+    shifted = shift_warm_start(plan)
+    assert torch.equal(shifted[:3], plan[1:])
+    assert torch.equal(shifted[3], plan[3])
+
+    policy = MPCPolicy(_network(), TASK1, pb=np.zeros(2))
+    rng = np.random.default_rng(1)
+    obs = _observation(rng)
+    policy.reset(obs)
+    basic = InputScaler().scale(torch.tensor(BASIC_INPUT))
+    assert torch.allclose(policy.plan, basic.expand(4, 3))  # first warm start: the Basic input
+    for step in range(3):
+        u = policy(step, _observation(rng))
+        solution = policy.solution
+        np.testing.assert_allclose(u, InputScaler().unscale(solution[0]).numpy(), rtol=1e-6)
+        assert torch.equal(policy.plan[:3], solution[1:]) and torch.equal(policy.plan[3], solution[3])
+
+
+def test_the_best_step_size_is_kept_and_zero_when_every_step_overshoots() -> None:
+    target = torch.tensor([[0.2, -0.1, 0.4]]).expand(4, 3)
+    optimizer = GradientOptimizer(PlannerConfig(iterations=3))
+
+    # curvature 500: the exact minimiser along the gradient is γ = 1 / (2 · 500) = 1e-3, one of the five
+    def quadratic(u: torch.Tensor) -> torch.Tensor:  # (B, 4, 3) -> (B,)
+        return 500.0 * (u - target).pow(2).sum(dim=(1, 2))
+
+    solution = optimizer.optimize(quadratic, torch.zeros(4, 3))
+    assert optimizer.chosen_gammas[0] == pytest.approx(1e-3)
+    torch.testing.assert_close(solution, target)
+
+    # curvature 1e6: every γ > 0 jumps past the minimum and raises the loss, so γ = 0 is kept
+    def steep(u: torch.Tensor) -> torch.Tensor:
+        return 1e6 * (u - target).pow(2).sum(dim=(1, 2))
+
+    start = torch.full((4, 3), 0.5)
+    solution = optimizer.optimize(steep, start)
+    assert optimizer.chosen_gammas == [0.0, 0.0, 0.0]
+    assert torch.equal(solution, start)
+
+
+def test_candidates_are_evaluated_as_one_batch_per_iteration() -> None:
+    batches: list[int] = []
+
+    def loss(u: torch.Tensor) -> torch.Tensor:
+        batches.append(u.shape[0])
+        return u.pow(2).sum(dim=(1, 2))
+
+    GradientOptimizer(PlannerConfig()).optimize(loss, torch.ones(4, 3))
+    assert batches == [1, 5, 5, 5]  # the gradient at the start, then one batch of 5 γ per iteration
+
+
+def test_the_loss_never_rises_within_a_control_step() -> None:
+    rng = np.random.default_rng(2)
+    for task in (TASK1, TASK2, TASK3):
+        policy = MPCPolicy(_network(seed=3), task, pb=np.array([0.5, 0.5]))
+        policy.reset(_observation(rng))
+        for step in range(5):
+            policy(step, _observation(rng))
+            losses = np.array(policy.plan_losses[-1])  # before, then after each iteration
+            assert np.all(np.diff(losses) <= 1e-6 * np.abs(losses[:-1]) + 1e-9), losses
+
+
+def test_applied_input_is_clipped_to_the_collection_range() -> None:
+    narrow = InputRange(tau_max=5.0, f_min=190.0, f_max=195.0)
+    policy = MPCPolicy(_network(), TASK1, pb=np.zeros(2), input_range=narrow)
+    rng = np.random.default_rng(4)
+    policy.reset(_observation(rng))
+    for step in range(4):
+        u = policy(step, _observation(rng))
+        assert np.all(u >= np.array(narrow.low) - 1e-9) and np.all(u <= np.array(narrow.high) + 1e-9)
+
+
+def test_adaptive_mode_feeds_every_real_transition_to_the_estimator() -> None:
+    network = _network()
+    estimator = PBEstimator(network)
+    policy = MPCPolicy(network, TASK1, estimator=estimator)
+    rng = np.random.default_rng(5)
+    observations = [_observation(rng) for _ in range(14)]
+    policy.reset(observations[0])
+    inputs = [policy(step, obs) for step, obs in enumerate(observations)]
+    assert estimator.n_transitions == 13
+    buffer = estimator.buffer()
+    np.testing.assert_allclose(buffer["forces"][0], observations[0].forces.reshape(72), rtol=1e-6)
+    np.testing.assert_allclose(buffer["next_forces"][-1], observations[-1].forces.reshape(72), rtol=1e-6)
+    np.testing.assert_allclose(buffer["u"][-1], inputs[-2], rtol=1e-6)
+    assert estimator.updates == 3  # transitions 11, 12, 13
+    np.testing.assert_allclose(policy.pb, estimator.pb)
+
+
+def test_policy_needs_exactly_one_source_of_pb() -> None:
+    network = _network()
+    with pytest.raises(ValueError, match="exactly one"):
+        MPCPolicy(network, TASK1)
+    with pytest.raises(ValueError, match="exactly one"):
+        MPCPolicy(network, TASK1, pb=np.zeros(2), estimator=PBEstimator(network))
+
+
+def test_offset_correction_adds_the_last_one_step_error_to_the_predictions() -> None:
+    network = _network()
+    rng = np.random.default_rng(6)
+    first, second = _observation(rng), _observation(rng)
+    policy = MPCPolicy(network, TASK1, pb=np.zeros(2), offset_gain=1.0)
+    policy.reset(first)
+    u0 = policy(0, first)
+    with torch.no_grad():
+        predicted, _ = network(torch.as_tensor(first.forces, dtype=torch.float32).reshape(1, 1, 72),
+                               torch.as_tensor(first.hand_position, dtype=torch.float32).reshape(1, 1, 3),
+                               torch.as_tensor(u0, dtype=torch.float32).reshape(1, 1, 3), torch.zeros(1, 2))
+    policy(1, second)
+    expected = torch.as_tensor(second.forces, dtype=torch.float32).reshape(1, 72) - predicted[:, 0]
+    torch.testing.assert_close(policy.offset, expected)
+    plain = MPCPolicy(network, TASK1, pb=np.zeros(2))
+    plain.reset(first)
+    plain(0, first)
+    plain(1, second)
+    assert torch.count_nonzero(plain.offset) == 0  # off by default, as in the paper
+    with pytest.raises(ValueError, match="offset_gain"):
+        MPCPolicy(network, TASK1, pb=np.zeros(2), offset_gain=1.5)

@@ -1,0 +1,181 @@
+"""The myCobot 280 backend through pymycobot's own code against a fake arm on a pseudo-terminal (and the
+fake XELA server): fresh mode, asynchronous joint streaming with host IK, FK of the measured angles,
+failed reads that never block a step, the start move and taring, configs and clear errors."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fakes.rig import FakeRig
+from ttnpb.config import ConfigError, WipeConfig
+from ttnpb.control.kinematics import ArmKinematics
+from ttnpb.control.loop import start_pose
+from ttnpb.hardware.config import HardwareConfig, MyCobotConfig
+from ttnpb.robot.base import PoseTarget, RobotError
+from ttnpb.robot.factory import create_robot
+from ttnpb.robot.mycobot import MyCobotRobot, valid_angles
+
+START = start_pose(WipeConfig())  # the trials' start pose, above the fake surface
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with FakeRig() as rig:
+        yield rig
+
+
+@pytest.fixture(scope="module")
+def robot(rig):
+    robot = MyCobotRobot(rig.config())
+    robot.connect()
+    yield robot
+    robot.disconnect()
+
+
+@pytest.fixture(autouse=True)
+def healthy(rig):
+    rig.arm.silent, rig.arm.reply_delay = False, 0.0
+    yield
+
+
+def _start_unwatched(robot):
+    """start_trial, then disarm the watchdog: these tests pause between steps on purpose
+    (tests/test_watchdog.py covers the stops)."""
+    obs = robot.start_trial(START)
+    robot.watchdog.disarm()
+    return obs
+
+
+def _wait_for_fresh_reading(robot, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while robot.link.read_age() > 0.05 and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_connect_sets_fresh_mode_and_reads_the_joints(rig, robot):
+    assert rig.arm.fresh_mode == 1
+    assert robot.is_connected and robot.backend == "mycobot"
+    obs = robot.get_observation()
+    assert np.allclose(obs.joint_angles, rig.arm.current_angles(), atol=0.02)
+    time.sleep(0.3)
+    assert robot.link.stats.read_rate > 10.0  # the background thread keeps reading (read_rate 50 Hz)
+
+
+def test_start_trial_moves_to_the_start_pose_and_tares(rig, robot):
+    obs = _start_unwatched(robot)
+    assert np.allclose(obs.hand_position, [START.x, START.y, START.z], atol=0.5)
+    assert np.allclose(obs.forces, 0.0, atol=1e-9)  # no contact above the surface: tared to zero
+    assert robot.sensor_offset is not None and np.allclose(robot.sensor_offset[:, 2], rig.raw_counts(1)[:, 2])
+    assert rig.arm.sent[-1][2] == robot.config.robot.move_speed
+    robot.lift_off(5.0)
+
+
+def test_send_action_streams_host_ik_joint_targets_asynchronously(rig, robot):
+    _start_unwatched(robot)
+    target = PoseTarget(START.x + 5.0, START.y + 10.0, START.z - 4.0, roll=2.0, pitch=-1.5)
+    sent = robot.send_action(target)
+    assert sent == target  # reachable: nothing clipped
+    deadline = time.monotonic() + 1.0
+    while rig.arm.sent[-1][2] != robot.config.robot.speed and time.monotonic() < deadline:
+        time.sleep(0.01)
+    received = rig.arm.last_sent()  # what pymycobot put on the wire, degrees x 100 as int16
+    d_position, d_angle = ArmKinematics().pose_error(target, received)
+    assert d_position < 0.1 and d_angle < 0.05
+    assert np.allclose(received, robot.get_observation().joint_targets, atol=0.011)
+    robot.lift_off(5.0)
+
+
+def test_hand_position_is_fk_of_the_measured_angles_not_of_the_targets(rig, robot):
+    _start_unwatched(robot)
+    robot.send_action(START.replace(z=START.z - 10.0))
+    obs = robot.get_observation()  # the fake arm moves at a finite speed: measured lags the target
+    measured_fk, _ = ArmKinematics().fk(obs.joint_angles)
+    assert np.allclose(obs.hand_position, measured_fk)
+    time.sleep(0.4)
+    _wait_for_fresh_reading(robot)
+    assert robot.get_observation().hand_position[2] == pytest.approx(START.z - 10.0, abs=0.3)
+    robot.lift_off(5.0)
+
+
+def test_unreachable_target_returns_the_pose_really_commanded(robot):
+    _start_unwatched(robot)
+    sent = robot.send_action(START.replace(x=600.0))
+    assert sent.x < 400.0  # beyond the 280 mm reach: the pose the joint limits allow
+    reached = ArmKinematics().pad_pose(robot.get_observation().joint_targets)
+    assert np.allclose(sent.as_array(), reached[:5], atol=1e-6)
+    assert np.all(np.abs(robot.get_observation().joint_targets) <= robot.kinematics.joint_limits_deg)
+    robot.lift_off(5.0)
+
+
+def test_a_failed_read_never_blocks_the_control_step(rig, robot):
+    _start_unwatched(robot)
+    _wait_for_fresh_reading(robot)
+    rig.arm.silent = True  # pymycobot now retries and gives up after about 1.5 s with -1
+    time.sleep(0.1)
+    started = time.monotonic()
+    robot.get_observation()  # the newest good reading, still young enough
+    robot.send_action(START.replace(z=START.z - 2.0))
+    assert time.monotonic() - started < 0.05
+    time.sleep(0.35)
+    with pytest.raises(RobotError, match=r"joint reading is \d\.\d\d s old"):
+        robot.get_observation()
+    time.sleep(1.4)  # pymycobot's three tries of one read all go unanswered: it returns -1
+    rig.arm.silent = False
+    _wait_for_fresh_reading(robot)
+    assert robot.link.stats.failed_reads >= 1
+    assert "get_angles() failed (reply -1" in robot.link.stats.last_error
+    assert robot.get_observation().joint_angles.shape == (6,)
+
+
+@pytest.mark.parametrize(
+    "reply, ok",
+    [([1.0, 2, 3, 4, 5, 6], True), (-1, False), ([], False), ([1.0] * 5, False),
+     ([1.0] * 5 + [float("nan")], False), ([1.0] * 5 + [655.35], False), (None, False)],
+)
+def test_joint_replies_are_validated(reply, ok):
+    assert (valid_angles(reply) is not None) == ok
+
+
+def test_variants_give_port_and_baud():
+    assert (MyCobotConfig().serial_port, MyCobotConfig().serial_baudrate) == ("/dev/ttyUSB0", 115200)
+    pi = MyCobotConfig(variant="pi")
+    assert (pi.serial_port, pi.serial_baudrate) == ("/dev/ttyAMA0", 1000000)
+    custom = MyCobotConfig(variant="pi", port="/dev/ttyS3", baudrate=500000)
+    assert (custom.serial_port, custom.serial_baudrate) == ("/dev/ttyS3", 500000)
+
+
+def test_documented_example_config_loads_and_shows_the_defaults():
+    example = Path(__file__).resolve().parents[1] / "examples" / "hw.yaml"
+    assert HardwareConfig.from_yaml(example) == HardwareConfig()
+
+
+def test_factory_builds_the_backend_from_a_yaml_file(tmp_path, rig):
+    path = tmp_path / "hw.yaml"
+    path.write_text(f"robot:\n  port: {rig.arm.port}\n  variant: m5\nskin:\n  port: {rig.skin.port}\n")
+    robot = create_robot("mycobot", hardware_config=path)
+    assert isinstance(robot, MyCobotRobot) and not robot.is_connected
+    assert robot.config.robot.serial_port == rig.arm.port and robot.config.skin.port == rig.skin.port
+    with pytest.raises(RobotError, match="not connected"):
+        robot.get_observation()
+
+
+@pytest.mark.parametrize(
+    "text, where",
+    [("robot:\n  variant: uno\n", "robot.variant"), ("robot:\n  speed: 0\n", "robot.speed"),
+     ("skin:\n  port: 70000\n", "skin.port"), ("arm: {}\n", "unknown key"),
+     ("control_period: 0.2\nrobot:\n  read_rate: 2.0\n", "robot.read_rate")],
+)
+def test_bad_hardware_config_names_the_field(tmp_path, text, where):
+    path = tmp_path / "hw.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=where):
+        HardwareConfig.from_yaml(path)
+
+
+def test_missing_serial_port_is_a_clear_error(rig):
+    robot = MyCobotRobot(rig.config(robot={"port": "/dev/ttyUSB_not_there"}))
+    with pytest.raises(RobotError, match="cannot open serial port /dev/ttyUSB_not_there"):
+        robot.connect()
+    assert not robot.is_connected and not robot.skin.is_running

@@ -1,0 +1,148 @@
+"""The online PB estimator: only the PB moves, from the threshold on, over the newest 30 transitions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ttnpb.config import ConfigError
+from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small matrices: one thread is fastest and keeps the shared CI cores free."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SMALL = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))
+
+
+def _network(seed: int = 0, pb_gain: float = 1.0) -> TTNPB:
+    torch.manual_seed(seed)
+    network = TTNPB(SMALL)
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.fill_(40.0)
+        first = network.encoder[0].weight  # (48, 72 + 3 + 3 + 2): the PB's columns are the last two
+        first[:, -2:] *= pb_gain
+    return network.eval()
+
+
+def _transitions(n: int, seed: int = 0) -> list[tuple[np.ndarray, ...]]:
+    rng = np.random.default_rng(seed)
+    return [(rng.normal(80, 40, 72), rng.normal(0, 20, 3), rng.normal(0, 30, 3), rng.normal(80, 40, 72))
+            for _ in range(n)]
+
+
+def test_only_the_pb_changes_the_weights_stay_bit_identical() -> None:
+    network = _network()
+    before = {k: v.clone() for k, v in network.state_dict().items()}
+    estimator = PBEstimator(network)
+    for transition in _transitions(25):
+        estimator.add_transition(*transition)
+    assert estimator.updates == 15
+    assert not np.allclose(estimator.pb, 0.0)
+    for name, value in network.state_dict().items():
+        assert torch.equal(value, before[name]), name
+    assert all(p.grad is None for p in network.parameters())
+
+
+def test_no_update_until_more_than_the_threshold_is_held() -> None:
+    estimator = PBEstimator(_network(), RecognitionConfig(threshold=10))
+    transitions = _transitions(11)
+    for transition in transitions[:10]:
+        assert estimator.add_transition(*transition) is False
+    assert estimator.updates == 0
+    np.testing.assert_array_equal(estimator.history, np.zeros((11, 2)))
+    assert estimator.add_transition(*transitions[10]) is True
+    assert estimator.updates == 1
+    assert not np.array_equal(estimator.pb, np.zeros(2))
+    assert estimator.history.shape == (12, 2)
+
+
+def test_the_buffer_keeps_the_newest_transitions() -> None:
+    estimator = PBEstimator(_network(), RecognitionConfig(buffer_size=30))
+    transitions = _transitions(42)
+    for transition in transitions:
+        estimator.add_transition(*transition)
+    buffer = estimator.buffer()
+    assert estimator.n_transitions == 30 and buffer["forces"].shape == (30, 72)
+    np.testing.assert_allclose(buffer["forces"][0], transitions[12][0], rtol=1e-6)
+    np.testing.assert_allclose(buffer["next_forces"][-1], transitions[-1][3], rtol=1e-6)
+
+
+def test_observe_pairs_consecutive_steps_into_transitions() -> None:
+    estimator = PBEstimator(_network())
+    steps = _transitions(4, seed=3)
+    for forces, position, u, _ in steps:
+        estimator.observe(forces.reshape(24, 3), position, u)
+    buffer = estimator.buffer()
+    assert estimator.n_transitions == 3
+    np.testing.assert_allclose(buffer["forces"][1], steps[1][0], rtol=1e-6)
+    np.testing.assert_allclose(buffer["next_forces"][1], steps[2][0], rtol=1e-6)
+    np.testing.assert_allclose(buffer["u"][2], steps[2][2], rtol=1e-6)
+
+
+def _pb_sensitive_network() -> TTNPB:
+    """A small TTNPB fitted briefly to a system whose response depends on a known 2-D parameter.
+
+    F_{t+1} = F_t + (0.5 + 0.3 p_1) (g(u) − F_t) + 20 p_2, with g(u) a fixed map of u: the PB is a given
+    input here (not learned), so the fitted network depends on it clearly and smoothly.
+    """
+    torch.manual_seed(0)
+    network = TTNPB(SMALL)
+    rng = np.random.default_rng(0)
+    pbs = torch.tensor([[-1.0, -1.0], [-1.0, 1.0], [1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [0.5, -0.5]])
+    n, steps = len(pbs), 24
+    inputs = torch.as_tensor(rng.normal(0, 1, (n, steps, 3)), dtype=torch.float32)
+    position = torch.as_tensor(rng.normal(0, 1, (n, steps, 3)), dtype=torch.float32)
+    mixing = torch.as_tensor(rng.normal(0, 30, (3, 72)), dtype=torch.float32)
+    forces = torch.zeros(n, steps + 1, 72)
+    forces[:, 0] = 80.0
+    for t in range(steps):
+        gain = (0.5 + 0.3 * pbs[:, :1])  # (n, 1)
+        target = 80.0 + inputs[:, t] @ mixing  # (n, 72)
+        forces[:, t + 1] = forces[:, t] + gain * (target - forces[:, t]) + 20.0 * pbs[:, 1:]
+    network.normalizer.fit(forces[:, :-1].reshape(-1, 72), position.reshape(-1, 3), inputs.reshape(-1, 3),
+                           change=(forces[:, 1:] - forces[:, :-1]).reshape(-1, 72))
+    optimizer = torch.optim.Adam(network.parameters(), lr=3e-3)
+    for _ in range(250):
+        predicted, _ = network(forces[:, :-1], position, inputs, pbs)
+        loss = ((predicted - forces[:, 1:]) / 40.0).pow(2).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return network.eval()
+
+
+def test_recovers_a_known_pb_from_data_the_model_generated() -> None:
+    network = _pb_sensitive_network()
+    true_pb = torch.tensor([[0.4, -0.3]])
+    rng = np.random.default_rng(7)
+    forces = torch.as_tensor(rng.normal(80, 40, (1, 30, 72)), dtype=torch.float32)
+    position = torch.as_tensor(rng.normal(0, 1, (1, 30, 3)), dtype=torch.float32)
+    inputs = torch.as_tensor(rng.normal(0, 1, (1, 30, 3)), dtype=torch.float32)
+    with torch.no_grad():  # the model's own predictions with the true PB, from the zero state
+        predicted, _ = network(forces, position, inputs, true_pb)  # (1, 30, 72)
+    estimator = PBEstimator(network, RecognitionConfig(lr=0.1), initial_pb=np.array([-0.5, 0.6]))
+    for t in range(30):  # every prefix from the zero state is consistent with the full sequence
+        estimator.add_transition(forces[0, t].numpy(), position[0, t].numpy(), inputs[0, t].numpy(),
+                                 predicted[0, t].numpy())
+    for _ in range(100):  # more epochs on the full buffer, as further steps of the same data would give
+        estimator.update()
+    error = np.linalg.norm(estimator.pb - true_pb.numpy()[0])
+    assert error < 0.05, (estimator.pb, error)
+    assert estimator.losses[-1] < 0.01 * estimator.losses[0]
+
+
+def test_bad_settings_are_rejected() -> None:
+    with pytest.raises(ConfigError, match="recognition.threshold = 30"):
+        RecognitionConfig(buffer_size=30, threshold=30)
+    with pytest.raises(ConfigError, match="recognition.momentum"):
+        RecognitionConfig(momentum=1.0)

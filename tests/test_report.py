@@ -1,0 +1,230 @@
+"""The report: metrics.json's schema check, the paper's claims and their verdicts, and the files
+(report.html self-contained with every figure embedded, report.md linking PNGs that exist)."""
+
+from __future__ import annotations
+
+import base64
+import copy
+import json
+import math
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pytest  # noqa: E402
+
+from ttnpb.experiments.report import (  # noqa: E402
+    Figure,
+    ReportError,
+    build_metrics,
+    load_metrics,
+    metrics_schema_errors,
+    paper_claims,
+    validate_metrics,
+    write_report,
+)
+
+SURFACES = ["desk", "foam", "plastic", "paper", "cardboard"]
+CONTROLLERS = ["basic", "correct", "wrong", "adaptive"]
+
+
+def _config():
+    return {"preset": "test", "collect": {"surfaces": SURFACES},
+            "recognition": {"surfaces": ["desk", "foam", "thin_cardboard"]},
+            "control": {"tasks": [1, 2, 3], "controllers": CONTROLLERS}}
+
+
+def _results(correct_best=True):
+    control = {}
+    for k in (1, 2, 3):
+        correct = 1.0 if correct_best else 5.0
+        control[f"task{k}"] = {"basic": {"mean": 3.0, "std": 0.2}, "correct": {"mean": correct, "std": 0.1},
+                               "wrong": {"mean": 2.0, "std": 0.3}, "adaptive": {"mean": 1.5, "std": 0.2}}
+    return {
+        "evaluate": {
+            "prediction": {s: {"ttnpb_1step": 1.0, "ttnpb_4step": 2.0, "no_pb_1step": 1.5, "no_pb_4step": 3.0,
+                               "persistence_1step": 2.5, "persistence_4step": 4.0} for s in SURFACES},
+            "pb_map": {"nn_same_surface": 1.0, "silhouette": 0.7,
+                       "pc1_order": ["desk", "paper", "cardboard", "plastic", "foam"],
+                       "pc2_order": ["desk", "plastic", "paper", "foam", "cardboard"],
+                       "pc2_softness_spearman": -0.9},
+            "units": "RMSE [sensor unit]",
+        },
+        "recognition": {"desk": {"correct_fraction": 1.0, "nearest": "desk"},
+                        "foam": {"correct_fraction": 0.5, "nearest": "foam"},
+                        "thin_cardboard": {"correct_fraction": 0.0, "nearest": "cardboard"},
+                        "surface_change": {"from": "desk", "to": "foam", "steps_to_switch": 12}},
+        "control": control,
+    }
+
+
+STAGES = ["collect", "train", "evaluate", "report"]
+
+
+def _metrics(**kwargs):
+    return build_metrics(_config(), _results(**kwargs), {s: 1.5 for s in STAGES}, 812.0, STAGES)
+
+
+def test_built_metrics_hold_every_required_key():
+    metrics = _metrics()
+    validate_metrics(metrics)
+    assert metrics["prediction"]["foam"]["ttnpb_4step"] == 2.0
+    assert metrics["recognition"]["thin_cardboard"]["nearest"] == "cardboard"
+    assert metrics["control"]["task2"]["adaptive"] == {"mean": 1.5, "std": 0.2}
+    assert metrics["timing"]["train_s"] == 1.5 and metrics["timing"]["total_s"] == 6.0
+    assert metrics["resources"]["peak_rss_mb"] == 812.0
+    assert metrics["config"]["collect"]["surfaces"] == SURFACES
+    json.dumps(metrics, allow_nan=False)  # plain JSON
+
+
+@pytest.mark.parametrize(("path", "message"), [
+    (("prediction", "foam", "no_pb_4step"), "missing prediction.foam.no_pb_4step"),
+    (("recognition", "desk", "nearest"), "missing recognition.desk.nearest"),
+    (("control", "task3", "wrong", "std"), "missing control.task3.wrong.std"),
+    (("timing", "evaluate_s"), "missing timing.evaluate_s"),
+    (("pb_map", "silhouette"), "missing pb_map.silhouette"),
+])
+def test_schema_check_names_each_missing_key(path, message):
+    metrics = _metrics()
+    node = metrics
+    for key in path[:-1]:
+        node = node[key]
+    del node[path[-1]]
+    assert message in metrics_schema_errors(metrics)
+    with pytest.raises(ReportError, match=re.escape(message)):
+        validate_metrics(metrics)
+
+
+def test_schema_check_rejects_nan_and_wrong_types():
+    metrics = _metrics()
+    metrics["pb_map"]["silhouette"] = math.nan
+    metrics["recognition"]["foam"]["nearest"] = 3
+    errors = metrics_schema_errors(metrics)
+    assert "pb_map.silhouette = nan: expected a finite number" in errors
+    assert "recognition.foam.nearest = 3: expected a non-empty string" in errors
+    assert metrics_schema_errors([]) == ["metrics is list, expected a mapping"]
+
+
+def test_claims_hold_when_the_figures_say_so():
+    claims = {(c.topic, c.paper): c for c in paper_claims(_metrics())}
+    verdicts = [c.holds for c in claims.values()]
+    assert all(v is True for v in verdicts), [(c.paper, c.measured) for c in claims.values()]
+    topics = [c.topic for c in claims.values()]
+    assert topics.count("Control") == 3 and topics.count("PB map") == 3 and topics.count("Recognition") == 2
+
+
+def test_claims_fail_when_the_figures_disagree():
+    metrics = _metrics(correct_best=False)
+    metrics["pb_map"].update(nn_same_surface=0.4, pc1_order=["desk", "foam", "paper", "cardboard", "plastic"])
+    metrics["recognition"]["thin_cardboard"]["nearest"] = "foam"
+    claims = paper_claims(metrics)
+    control = [c for c in claims if c.topic == "Control"]
+    assert control and all(c.holds is False for c in control)
+    by_paper = {c.paper: c for c in claims}
+    assert by_paper["the PBs of the two σ settings of one material lie close together"].holds is False
+    assert next(c for c in claims if c.paper.startswith("PC1 follows friction")).holds is False
+    assert by_paper["the unseen Thin Cardboard settles near Cardboard"].holds is False
+
+
+def test_claims_that_this_run_cannot_check_say_so():
+    metrics = _metrics()
+    metrics["config"]["collect"]["surfaces"] = ["desk", "foam"]  # no Cardboard trained
+    thin = [c for c in paper_claims(metrics) if "Thin Cardboard" in c.paper]
+    assert thin[0].holds is None
+    metrics["pb_map"]["pc2_order"] = ["desk", "foam", "cardboard"]  # 3 surfaces: ranks say little
+    pc2 = [c for c in paper_claims(metrics) if c.paper == "PC2 follows softness"]
+    assert pc2[0].holds is None
+
+
+def test_a_difference_within_the_margin_does_not_count_for_correct():
+    metrics = _metrics()
+    metrics["control"]["task1"]["correct"]["mean"] = 0.995 * metrics["control"]["task1"]["wrong"]["mean"]
+    task1 = next(c for c in paper_claims(metrics) if c.paper.startswith("task1"))
+    assert task1.holds is False and "1%" in task1.rule
+
+
+def _png(path, colour):
+    fig, ax = plt.subplots(figsize=(2, 1.5))
+    ax.plot([0, 1], [0, 1], color=colour)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def test_report_files_are_self_contained_and_link_real_pngs(tmp_path):
+    metrics = _metrics()
+    figures_dir = tmp_path / "figures"
+    figures_dir.mkdir()
+    figures = [
+        Figure("e_ave", "E_ave", "mean ± std", _png(figures_dir / "e_ave.png", "blue")),
+        Figure("line", "A line", "a test figure", _png(figures_dir / "line.png", "red")),
+        Figure("arm", "The arm wiping", "", absent="no offscreen OpenGL here"),
+    ]
+    paths = write_report(tmp_path, metrics, figures)
+    html = paths["html"].read_text()
+    images = re.findall(r'<img alt="[^"]*" src="data:image/png;base64,([^"]+)">', html)
+    assert len(images) == 2
+    for data, figure in zip(images, figures[:2], strict=True):
+        assert base64.b64decode(data) == figure.path.read_bytes()
+    assert "Absent: no offscreen OpenGL here" in html
+    assert not re.search(r'(src|href)="(?!data:)', html)  # nothing loaded from elsewhere
+    assert "does not hold" not in html and html.count('class="holds"') == len(metrics["claims"])
+    markdown = paths["markdown"].read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
+    assert links == ["figures/e_ave.png", "figures/line.png"]
+    assert all((tmp_path / link).is_file() for link in links)
+    # the prediction table with its baselines, in the documented column order
+    assert ("| surface | ttnpb_1step | no_pb_1step | persistence_1step | ttnpb_4step | no_pb_4step | "
+            "persistence_4step |") in markdown
+    assert "| foam | 1 | 1.5 | 2.5 | 2 | 3 | 4 |" in markdown
+    assert load_metrics(paths["metrics"]) == json.loads(json.dumps(metrics))
+
+
+def test_an_invalid_metrics_or_missing_figure_writes_nothing(tmp_path):
+    metrics = copy.deepcopy(_metrics())
+    del metrics["control"]["task1"]["basic"]
+    with pytest.raises(ReportError, match="control.task1.basic.mean"):
+        write_report(tmp_path / "a", metrics, [])
+    assert not (tmp_path / "a" / "report.html").exists()
+    with pytest.raises(ReportError, match="does not exist"):
+        write_report(tmp_path / "b", _metrics(), [Figure("x", "X", "", tmp_path / "nope.png")])
+
+
+def test_load_metrics_reports_bad_json_with_its_line(tmp_path):
+    path = tmp_path / "metrics.json"
+    path.write_text('{"schema_version": 1,\n oops}')
+    with pytest.raises(ReportError, match="line 2"):
+        load_metrics(path)
+
+
+CHECK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "check_report_browser.py"
+needs_chromium = pytest.mark.skipif(shutil.which("chromium") is None,
+                                    reason="Debian's chromium is not installed (apt-get install -y chromium)")
+
+
+@needs_chromium
+def test_a_real_browser_decodes_every_figure_and_flags_a_broken_one(tmp_path):
+    figures_dir = tmp_path / "figures"
+    figures_dir.mkdir()
+    figures = [Figure("a", "Figure A", "", _png(figures_dir / "a.png", "red")),
+               Figure("b", "Figure B", "", _png(figures_dir / "b.png", "blue"))]
+    paths = write_report(tmp_path, _metrics(), figures)
+    shot = tmp_path / "shot.png"
+    done = subprocess.run([sys.executable, str(CHECK_SCRIPT), str(paths["html"]), "--screenshot", str(shot),
+                           "--size", "800x600"], capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "2 of 2 images decoded" in done.stdout
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    (figures_dir / "b.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    broken = write_report(tmp_path / "broken", _metrics(), figures)
+    done = subprocess.run([sys.executable, str(CHECK_SCRIPT), str(broken["html"])], capture_output=True,
+                          text=True, timeout=180)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "FAILED" in done.stdout and "Figure B" in done.stdout and "1 of 2 images decoded" in done.stdout

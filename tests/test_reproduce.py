@@ -1,0 +1,347 @@
+"""The reproduction pipeline: stage caching, invalidation, resume after a real kill, the run lock, presets,
+and an end-to-end run of the tiny preset whose report and metrics.json are checked against the schema."""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import fcntl
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from ttnpb.config import ConfigError
+from ttnpb.experiments.reproduce import (
+    PRESETS,
+    STAGE_DIR,
+    ControlSettings,
+    PipelineError,
+    ReproduceConfig,
+    Stage,
+    StageContext,
+    hash_code,
+    hash_output,
+    preset,
+    run_pipeline,
+)
+
+# --------------------------------------------------------------------------------------------------
+# Small real stages: a "dataset" of numbers, its sum, and a report line
+# --------------------------------------------------------------------------------------------------
+
+
+def _log_call(ctx: StageContext, name: str) -> None:
+    with (ctx.run_dir / "calls.log").open("a") as handle:
+        handle.write(f"{name} resume={ctx.resume}\n")
+
+
+def _make_numbers(ctx: StageContext) -> dict:
+    _log_call(ctx, "numbers")
+    n = ctx.config["n"]
+    ctx.path("data/numbers.txt").write_text("\n".join(str(i * i) for i in range(n)))
+    return {"count": n}
+
+
+def _sum_numbers(ctx: StageContext) -> dict:
+    _log_call(ctx, "total")
+    values = [int(v) for v in (ctx.run_dir / "data/numbers.txt").read_text().split()]
+    total = sum(values) * ctx.config["scale"]
+    ctx.path("total.txt").write_text(str(total))
+    return {"total": total, "count_seen": ctx.results["numbers"]["count"]}
+
+
+def _describe(ctx: StageContext) -> dict:
+    _log_call(ctx, "describe")
+    text = f"{ctx.results['total']['count_seen']} numbers sum to {ctx.results['total']['total']}"
+    ctx.path("report.txt").write_text(text)
+    return {"text": text}
+
+
+STAGES = [
+    Stage("numbers", _make_numbers, params=lambda c: {"n": c["n"]}, outputs=("data/numbers.txt",)),
+    Stage("total", _sum_numbers, params=lambda c: {"scale": c["scale"]}, after=("numbers",),
+          outputs=("total.txt",)),
+    Stage("describe", _describe, after=("total",), outputs=("report.txt",)),
+]
+
+
+def _calls(run_dir: Path) -> list[str]:
+    path = run_dir / "calls.log"
+    return path.read_text().split("\n")[:-1] if path.exists() else []
+
+
+def _quiet(line: str) -> None:
+    pass
+
+
+def test_pipeline_runs_stages_in_order_and_passes_results(tmp_path):
+    result = run_pipeline(STAGES, tmp_path, {"n": 4, "scale": 2}, log=_quiet)
+    assert result.ran == ["numbers", "total", "describe"]
+    assert result.results["total"]["total"] == 2 * (0 + 1 + 4 + 9)
+    assert (tmp_path / "report.txt").read_text() == "4 numbers sum to 28"
+    record = json.loads((tmp_path / STAGE_DIR / "total.json").read_text())
+    assert record["status"] == "done" and record["seconds"] >= 0 and record["peak_rss_mb"] > 0
+
+
+def test_second_run_skips_every_finished_stage(tmp_path):
+    config = {"n": 5, "scale": 1}
+    run_pipeline(STAGES, tmp_path, config, log=_quiet)
+    lines: list[str] = []
+    second = run_pipeline(STAGES, tmp_path, config, log=lines.append)
+    assert second.ran == [] and second.skipped == ["numbers", "total", "describe"]
+    assert _calls(tmp_path) == ["numbers resume=False", "total resume=False", "describe resume=False"]
+    assert second.results["describe"]["text"] == "5 numbers sum to 30"  # the cached result
+    assert all("cached" in line for line in lines)
+
+
+def test_a_changed_parameter_reruns_its_stage_and_the_ones_after_it_only(tmp_path):
+    run_pipeline(STAGES, tmp_path, {"n": 3, "scale": 1}, log=_quiet)
+    lines: list[str] = []
+    result = run_pipeline(STAGES, tmp_path, {"n": 3, "scale": 10}, log=lines.append)
+    assert result.skipped == ["numbers"] and result.ran == ["total", "describe"]
+    assert "[2/3] total: inputs changed since the last run (params)" in lines
+    assert "[3/3] describe: inputs changed since the last run (input total)" in lines
+    assert (tmp_path / "report.txt").read_text() == "3 numbers sum to 50"
+
+
+def test_an_edited_output_file_invalidates_its_stage(tmp_path):
+    config = {"n": 3, "scale": 1}
+    run_pipeline(STAGES, tmp_path, config, log=_quiet)
+    (tmp_path / "data/numbers.txt").write_text("100\n200")
+    lines: list[str] = []
+    result = run_pipeline(STAGES, tmp_path, config, log=lines.append)
+    assert "[1/3] numbers: its output files changed since the last run" in lines
+    # numbers is regenerated, not trusted; its new output is the same as before, so what reads it is cached
+    assert result.ran == ["numbers"] and result.skipped == ["total", "describe"]
+    assert (tmp_path / "data/numbers.txt").read_text() == "0\n1\n4"
+
+
+def test_a_stage_starting_afresh_removes_its_stale_outputs(tmp_path):
+    def writes_parts(ctx: StageContext) -> dict:
+        folder = ctx.path("parts/x").parent
+        existing = sorted(p.name for p in folder.iterdir())
+        for i in range(ctx.config["parts"]):
+            (folder / f"{i}.txt").write_text(str(i))
+        return {"existing_before": existing}
+
+    stage = [Stage("parts", writes_parts, params=lambda c: c, outputs=("parts",))]
+    run_pipeline(stage, tmp_path, {"parts": 3}, log=_quiet)
+    result = run_pipeline(stage, tmp_path, {"parts": 1}, log=_quiet)
+    assert result.results["parts"]["existing_before"] == []
+    assert sorted(p.name for p in (tmp_path / "parts").iterdir()) == ["0.txt"]
+
+
+def test_hashes_follow_content(tmp_path):
+    package = tmp_path / "pkg"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "b.py").write_text("y = 2\n")
+    before = hash_code(["a.py", "sub"], package_dir=package)
+    assert hash_code(["sub", "a.py"], package_dir=package) == before  # order does not matter
+    (package / "sub" / "b.py").write_text("y = 3\n")
+    assert hash_code(["a.py", "sub"], package_dir=package) != before
+    assert hash_output(package) != hash_output(package / "sub")
+    assert hash_output(tmp_path / "nothing") == "missing"
+
+
+def test_a_failing_stage_leaves_a_running_record_and_the_next_run_resumes_it(tmp_path):
+    attempts = []
+
+    def flaky(ctx: StageContext) -> dict:
+        attempts.append(ctx.resume)
+        if len(attempts) == 1:
+            raise RuntimeError("power cut")
+        return {"attempts": len(attempts)}
+
+    stages = [STAGES[0], Stage("flaky", flaky, after=("numbers",))]
+    with pytest.raises(RuntimeError, match="power cut"):
+        run_pipeline(stages, tmp_path, {"n": 2, "scale": 1}, log=_quiet)
+    result = run_pipeline(stages, tmp_path, {"n": 2, "scale": 1}, log=_quiet)
+    assert attempts == [False, True]
+    assert result.skipped == ["numbers"] and result.results["flaky"] == {"attempts": 2}
+
+
+def test_a_run_folder_in_use_is_refused(tmp_path):
+    tmp_path.mkdir(exist_ok=True)
+    with (tmp_path / ".lock").open("w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(PipelineError, match="in use by another"):
+            run_pipeline(STAGES, tmp_path, {"n": 1, "scale": 1}, log=_quiet)
+
+
+def test_a_stage_reading_a_later_stage_is_refused(tmp_path):
+    with pytest.raises(PipelineError, match="do not run before it"):
+        run_pipeline([STAGES[1], STAGES[0]], tmp_path, {"n": 1, "scale": 1}, log=_quiet)
+
+
+# --------------------------------------------------------------------------------------------------
+# Resume after SIGKILL, in a real subprocess
+# --------------------------------------------------------------------------------------------------
+
+_KILLABLE_RUN = textwrap.dedent('''
+    import sys, time
+    from pathlib import Path
+    from ttnpb.experiments.reproduce import Stage, run_pipeline
+
+    def first(ctx):
+        with (ctx.run_dir / "calls.log").open("a") as f:
+            f.write(f"first resume={ctx.resume}\\n")
+        ctx.path("first.txt").write_text("ok")
+        return {"ok": True}
+
+    def slow(ctx):
+        with (ctx.run_dir / "calls.log").open("a") as f:
+            f.write(f"slow resume={ctx.resume}\\n")
+        folder = ctx.path("slow/part").parent
+        done = {p.name for p in folder.iterdir()} if ctx.resume else set()
+        written = []
+        for i in range(8):
+            if f"{i}.txt" in done:
+                continue
+            time.sleep(float(sys.argv[2]))
+            (folder / f"{i}.txt").write_text(str(i))
+            written.append(i)
+        return {"written": written}
+
+    stages = [Stage("first", first, outputs=("first.txt",)),
+              Stage("slow", slow, after=("first",), outputs=("slow",))]
+    result = run_pipeline(stages, Path(sys.argv[1]), {}, log=lambda line: None)
+    print("ran", result.ran)
+''')
+
+
+def test_a_killed_run_resumes_where_it_stopped(tmp_path):
+    run_dir = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, "-c", _KILLABLE_RUN, str(run_dir), "0.3"])
+    deadline = time.monotonic() + 60
+    while not (run_dir / "slow" / "2.txt").exists():
+        assert process.poll() is None, "the run ended before it could be killed"
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait(timeout=10)
+    assert json.loads((run_dir / STAGE_DIR / "slow.json").read_text())["status"] == "running"
+    parts_before = {p.name for p in (run_dir / "slow").iterdir()}
+
+    done = subprocess.run([sys.executable, "-c", _KILLABLE_RUN, str(run_dir), "0"], capture_output=True,
+                          text=True, timeout=60, check=True)
+    assert "ran ['slow']" in done.stdout  # first was cached
+    assert _calls(run_dir) == ["first resume=False", "slow resume=False", "slow resume=True"]
+    record = json.loads((run_dir / STAGE_DIR / "slow.json").read_text())
+    assert record["status"] == "done" and record["resumed"] is True
+    assert set(record["result"]["written"]).isdisjoint(int(name[:-4]) for name in parts_before)
+    assert sorted(p.name for p in (run_dir / "slow").iterdir()) == [f"{i}.txt" for i in range(8)]
+
+
+# --------------------------------------------------------------------------------------------------
+# Presets and the config
+# --------------------------------------------------------------------------------------------------
+
+
+def test_presets_scale_as_documented():
+    full, quick, tiny = PRESETS["full"], PRESETS["quick"], PRESETS["tiny"]
+    assert full.collect.surfaces == ("desk", "foam", "plastic", "paper", "cardboard")
+    assert full.collect.sigmas == ("large", "small") and full.collect.steps == 1000
+    assert full.control.seeds >= 3 and full.control.controllers == ("basic", "correct", "wrong", "adaptive")
+    assert full.recognition.surfaces == ("desk", "foam", "cardboard", "thin_cardboard")
+    assert quick.collect.steps < full.collect.steps and tiny.collect.steps < quick.collect.steps
+    for config in (quick, tiny):  # the same report: every task and controller
+        assert config.control.tasks == (1, 2, 3) and config.control.controllers == full.control.controllers
+
+
+def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
+    with pytest.raises(ConfigError, match="valid presets are"):
+        preset("huge")
+    with pytest.raises(ConfigError, match="control.controllers"):
+        ControlSettings(controllers=("basic", "clever"))
+    with pytest.raises(ConfigError, match="control.wrong_surface"):
+        ReproduceConfig(control=ControlSettings(wrong_surface="thin_cardboard"))
+    path = tmp_path / "bad.yaml"
+    path.write_text("collect:\n  steps: -5\n")
+    with pytest.raises(ConfigError, match=r"collect.steps = -5"):
+        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
+    path.write_text("- a list\n")
+    with pytest.raises(ConfigError, match="expected a mapping"):
+        ReproduceConfig.from_yaml(path)
+    from ttnpb.experiments.reproduce import reproduce
+
+    with pytest.raises(ConfigError, match=r"reproduce.train: unknown key\(s\) \['epoch'\]"):
+        reproduce(tmp_path / "run", dataclasses.replace(PRESETS["tiny"], train={"epoch": 3}), log=_quiet)
+    assert not (tmp_path / "run").exists()  # failed before anything ran
+    path.write_text("control:\n  seeds: 2\n")
+    merged = ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
+    assert merged.control.seeds == 2 and merged.collect == PRESETS["tiny"].collect
+
+
+# --------------------------------------------------------------------------------------------------
+# End to end: the tiny preset through every real stage
+# --------------------------------------------------------------------------------------------------
+
+ALL_STAGES = ["collect", "train", "evaluate", "recognition", "control", "render", "report"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from ttnpb.experiments.reproduce import reproduce
+
+    out = tmp_path_factory.mktemp("reproduce") / "tiny"
+    lines: list[str] = []
+    result = reproduce(out, PRESETS["tiny"], progress=False, log=lines.append)
+    return out, result, lines
+
+
+def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
+    from ttnpb.experiments.report import load_metrics
+
+    out, result, lines = tiny_run
+    assert result.ran == ALL_STAGES
+    assert any("left in the run" in line for line in lines)  # progress with the time left
+    metrics = load_metrics(out / "metrics.json")  # raises on any schema problem
+    tiny = PRESETS["tiny"]
+    assert metrics["config"]["preset"] == "tiny"
+    assert sorted(metrics["prediction"]) == sorted(tiny.collect.surfaces)
+    for task in tiny.control.tasks:
+        assert set(metrics["control"][f"task{task}"]) >= set(tiny.control.controllers)
+    assert all(metrics["timing"][f"{stage}_s"] > 0 for stage in ALL_STAGES)
+    assert 0 < metrics["resources"]["peak_rss_mb"] < 4096
+    assert {c["topic"] for c in metrics["claims"]} == {"PB map", "Recognition", "Control"}
+
+    html = (out / "report.html").read_text()
+    embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
+    pngs = sorted((out / "figures").glob("*.png"))
+    assert len(embedded) == len(pngs) >= 8  # PB map, trajectories, E_ave, inputs, heat maps, ...
+    assert sorted(base64.b64decode(data) for data in embedded) == sorted(p.read_bytes() for p in pngs)
+    for key in ("pb_map", "pb_trajectories", "e_ave", "task1_input", "task2_input", "task3_input",
+                "taxel_heatmaps"):
+        assert f'<figure id="{key}"><h3>' in html and (out / "figures" / f"{key}.png").is_file()
+    arm = re.search(r'<figure id="arm">.*?</figure>', html, re.S).group(0)
+    assert "data:image/png" in arm or "Absent: " in arm  # a picture, or why there is none
+    markdown = (out / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
+    assert len(links) == len(pngs) and all((out / link).is_file() for link in links)
+
+
+def test_a_second_tiny_run_skips_every_stage_and_keeps_the_report(tiny_run):
+    from ttnpb.experiments.reproduce import reproduce
+
+    out, _, _ = tiny_run
+    before = (out / "metrics.json").read_bytes()
+    again = reproduce(out, PRESETS["tiny"], progress=False, log=_quiet)
+    assert again.ran == [] and again.skipped == ALL_STAGES
+    assert (out / "metrics.json").read_bytes() == before
+
+
+def test_the_command_line_has_help():
+    from ttnpb.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["reproduce", "--help"])
+    assert exit_info.value.code == 0

@@ -1,0 +1,98 @@
+"""Surface specs: presets, validation, YAML, layering, and the proxies' orderings (METHOD.md's table)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from ttnpb.config import ConfigError
+from ttnpb.sim.materials import (
+    FOAM,
+    PRESETS,
+    TRAINING_SURFACES,
+    SurfaceSpec,
+    UnknownSurfaceError,
+    check_orderings,
+    get_surface,
+    load_surface,
+    measure_surface_proxies,
+)
+
+
+def test_presets_and_training_set() -> None:
+    assert set(PRESETS) == {"desk", "foam", "plastic", "paper", "cardboard", "thin_cardboard"}
+    assert TRAINING_SURFACES == ("desk", "foam", "plastic", "paper", "cardboard")
+    assert PRESETS["plastic"].base is FOAM and PRESETS["paper"].base is FOAM
+    assert PRESETS["thin_cardboard"].base is FOAM and PRESETS["cardboard"].base is None
+
+
+def test_unknown_surface_lists_the_valid_names() -> None:
+    with pytest.raises(UnknownSurfaceError) as err:
+        get_surface("marble")
+    assert isinstance(err.value, ValueError)
+    for name in PRESETS:
+        assert name in str(err.value)
+
+
+@pytest.mark.parametrize(("field", "value"), [("friction", -0.2), ("timeconst", 0.001), ("thickness", -1.0),
+                                              ("compliant_depth", 0.0), ("base_transmission", 1.5),
+                                              ("friction", float("nan"))])
+def test_bad_parameter_names_the_field_and_value(field: str, value: float) -> None:
+    with pytest.raises(ConfigError) as err:
+        dataclasses.replace(PRESETS["desk"], **{field: value})
+    assert field in str(err.value) and repr(value) in str(err.value)
+
+
+def test_layer_adds_thickness_and_shows_the_base_softness() -> None:
+    plastic = PRESETS["plastic"]
+    assert plastic.total_thickness == pytest.approx(plastic.thickness + FOAM.thickness)
+    assert plastic.timeconst < plastic.effective_timeconst < FOAM.timeconst
+    stiff_plate = dataclasses.replace(plastic, base_transmission=0.0)
+    assert stiff_plate.effective_timeconst == pytest.approx(plastic.timeconst)
+    assert [layer.name for layer in plastic.layers()] == ["foam", "plastic"]
+
+
+def test_surface_from_yaml(tmp_path: Path) -> None:
+    path = tmp_path / "rubber_mat.yaml"
+    path.write_text("friction: 1.1\ntimeconst: 0.03\ncompliant_depth: 1.5\nthickness: 3\nbase: foam\n")
+    spec = get_surface(str(path))
+    assert spec == load_surface(path)
+    assert spec.name == "rubber_mat" and spec.base == FOAM and spec.friction == 1.1
+
+
+def test_surface_yaml_errors_name_the_field(tmp_path: Path) -> None:
+    unknown = tmp_path / "a.yaml"
+    unknown.write_text("friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\nroughness: 3\n")
+    with pytest.raises(ConfigError, match="roughness"):
+        load_surface(unknown)
+    bad = tmp_path / "b.yaml"
+    bad.write_text("friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\ntexture_amplitude: -1\n")
+    with pytest.raises(ConfigError, match=r"texture_amplitude = -1"):
+        load_surface(bad)
+    bad_base = tmp_path / "c.yaml"
+    bad_base.write_text("friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\nbase: granite\n")
+    with pytest.raises(ConfigError, match="base.*granite"):
+        load_surface(bad_base)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_surface(tmp_path / "missing.yaml")
+
+
+def test_spec_object_is_accepted_as_it_is() -> None:
+    spec = SurfaceSpec("felt", friction=0.6, timeconst=0.05, compliant_depth=2.0, thickness=3.0)
+    assert get_surface(spec) is spec
+
+
+def test_proxies_follow_the_table() -> None:
+    """Friction in |Fy|/Fz, softness in how far the pad sinks, texture in the F^ave_z changes."""
+    proxies = {name: measure_surface_proxies(name, steps=60) for name in PRESETS}
+    failed = [statement for statement, holds in check_orderings(proxies) if not holds]
+    assert not failed, f"{failed}: {proxies}"
+
+
+def test_too_short_a_run_is_a_clear_error() -> None:
+    from ttnpb.sim.materials import ProxyMeasurementError
+
+    with pytest.raises(ProxyMeasurementError, match="desk"):
+        measure_surface_proxies("desk", steps=8)
