@@ -26,8 +26,15 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
+# speed figures (never asserted in tests); run on a quiet machine. Needs data/train.h5 for bench_train.
 bench: setup
-	$(PYTHON) benchmarks/run_all.py
+	taskset -c 0 $(PYTHON) benchmarks/bench_sim.py
+	$(PYTHON) benchmarks/bench_control_step.py --threads 1
+	$(PYTHON) benchmarks/bench_collect.py --workers 2
+	test -f data/train.h5 || $(VENV)/bin/ttnpb collect --surfaces desk,foam,plastic,paper,cardboard \
+		--sigmas both --steps 1000 --workers 2 --out data/train.h5
+	$(PYTHON) benchmarks/bench_train.py data/train.h5 --threads 2
+	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info src/*.egg-info

@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     binary = find_chromium(args.chromium)
     if binary is None:
-        print("check_report_browser: no Chromium found (Debian: apt-get install -y chromium)", file=sys.stderr)
+        print("check_report_browser: no Chromium found (Debian: apt-get install -y chromium)",
+              file=sys.stderr)
         return 2
     try:
         records = check_images(args.report, binary, args.timeout)

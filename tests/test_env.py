@@ -189,7 +189,7 @@ def test_a_given_robot_is_used_on_its_own_surface():
     robot = SimRobot(surface="desk")
     environment = WipeEnv(robot=robot, max_steps=2)
     _, info = environment.reset(seed=0)
-    assert info["surface"] == "desk" and environment.unwrapped._robot is robot
+    assert info["surface"] == "desk" and environment.robot is robot
     _, info = environment.reset(seed=0, options={"surface": "foam"})
     assert info["surface"] == "foam" and robot.surface.name == "foam"  # changed in place
     environment.close()

@@ -87,6 +87,20 @@ def test_model_rollout_first_step_is_the_teacher_forced_prediction(trials, tiny_
     assert normalised.mean() == pytest.approx(heldout_losses(network, pbs, sequences)["model"], rel=1e-3)
 
 
+def test_short_history_warms_the_state_over_only_the_last_steps(trials, tiny_model) -> None:
+    seq = prepare_trials(trials, 0.2)[1]
+    network, pb = tiny_model.network, tiny_model.pbs[1]
+    errors = rollout_squared_errors(network, pb, seq, horizon=2, warmup=5)
+    t = seq.n_train + 3  # one start: the first-step prediction is the model run over rows t-5..t from 0
+    rows = slice(t - 5, t + 1)
+    with torch.no_grad():
+        predicted, _ = network(seq.forces[None, rows], seq.position[None, rows], seq.inputs[None, rows],
+                               pb[None])
+    expected = (predicted[0, -1] - seq.forces[t + 1]).pow(2).numpy()
+    np.testing.assert_allclose(errors[t - (seq.n_train - 1), 0], expected, rtol=2e-3, atol=1e-3)
+    assert not np.allclose(errors, rollout_squared_errors(network, pb, seq, horizon=2), equal_nan=True)
+
+
 def test_format_prediction_table_marks_the_best() -> None:
     table = {"foam": {"ttnpb_1step": 1.0, "no_pb_1step": 2.0, "persistence_1step": 3.0,
                       "ttnpb_4step": 4.0, "no_pb_4step": 3.5, "persistence_4step": 9.0}}
@@ -163,6 +177,8 @@ def test_evaluate_writes_the_table_the_figure_and_json(trials, evaluated) -> Non
         assert all(np.isfinite(v) and v >= 0 for v in row.values())
         assert row["persistence_4step"] > row["persistence_1step"]  # the forces drift: 4 steps err more
     assert set(result["pb_map"]) >= {"nn_same_surface", "silhouette", "pc1_order", "pc2_order", "points"}
+    assert set(result["prediction_short_history"]) == set(result["prediction"])
+    assert result["prediction_short_history"] != result["prediction"]
     assert (out / "pb_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     saved = json.loads((out / "evaluation.json").read_text())
     assert saved["prediction"] == result["prediction"]

@@ -45,7 +45,7 @@ def _results(correct_best=True):
     for k in (1, 2, 3):
         correct = 1.0 if correct_best else 5.0
         control[f"task{k}"] = {"basic": {"mean": 3.0, "std": 0.2}, "correct": {"mean": correct, "std": 0.1},
-                               "wrong": {"mean": 2.0, "std": 0.3}, "adaptive": {"mean": 1.5, "std": 0.2}}
+                               "wrong": {"mean": 2.0, "std": 0.3}, "adaptive": {"mean": 1.05, "std": 0.2}}
     return {
         "evaluate": {
             "prediction": {s: {"ttnpb_1step": 1.0, "ttnpb_4step": 2.0, "no_pb_1step": 1.5, "no_pb_4step": 3.0,
@@ -57,7 +57,7 @@ def _results(correct_best=True):
             "units": "RMSE [sensor unit]",
         },
         "recognition": {"desk": {"correct_fraction": 1.0, "nearest": "desk"},
-                        "foam": {"correct_fraction": 0.5, "nearest": "foam"},
+                        "foam": {"correct_fraction": 0.8, "nearest": "foam"},
                         "thin_cardboard": {"correct_fraction": 0.0, "nearest": "cardboard"},
                         "surface_change": {"from": "desk", "to": "foam", "steps_to_switch": 12}},
         "control": control,
@@ -76,7 +76,7 @@ def test_built_metrics_hold_every_required_key():
     validate_metrics(metrics)
     assert metrics["prediction"]["foam"]["ttnpb_4step"] == 2.0
     assert metrics["recognition"]["thin_cardboard"]["nearest"] == "cardboard"
-    assert metrics["control"]["task2"]["adaptive"] == {"mean": 1.5, "std": 0.2}
+    assert metrics["control"]["task2"]["adaptive"] == {"mean": 1.05, "std": 0.2}
     assert metrics["timing"]["train_s"] == 1.5 and metrics["timing"]["total_s"] == 6.0
     assert metrics["resources"]["peak_rss_mb"] == 812.0
     assert metrics["config"]["collect"]["surfaces"] == SURFACES
@@ -101,6 +101,16 @@ def test_schema_check_names_each_missing_key(path, message):
         validate_metrics(metrics)
 
 
+def test_nan_figures_become_null_and_fail_the_check_by_name():
+    results = _results()
+    results["evaluate"]["pb_map"]["silhouette"] = math.nan
+    results["evaluate"]["pb_map"]["pc1_friction_spearman"] = math.nan  # optional: just null
+    metrics = build_metrics(_config(), results, {s: 1.0 for s in STAGES}, 100.0, STAGES)
+    assert metrics["pb_map"]["pc1_friction_spearman"] is None
+    json.dumps(metrics, allow_nan=False)
+    assert metrics_schema_errors(metrics) == ["pb_map.silhouette = None: expected a finite number"]
+
+
 def test_schema_check_rejects_nan_and_wrong_types():
     metrics = _metrics()
     metrics["pb_map"]["silhouette"] = math.nan
@@ -113,16 +123,17 @@ def test_schema_check_rejects_nan_and_wrong_types():
 
 def test_claims_hold_when_the_figures_say_so():
     claims = {(c.topic, c.paper): c for c in paper_claims(_metrics())}
-    verdicts = [c.holds for c in claims.values()]
-    assert all(v is True for v in verdicts), [(c.paper, c.measured) for c in claims.values()]
     topics = [c.topic for c in claims.values()]
     assert topics.count("Control") == 3 and topics.count("PB map") == 3 and topics.count("Recognition") == 2
+    assert topics.count("Beyond the paper") == 1
+    assert all(c.holds is True for c in claims.values()), [(c.paper, c.measured) for c in claims.values()]
 
 
 def test_claims_fail_when_the_figures_disagree():
     metrics = _metrics(correct_best=False)
     metrics["pb_map"].update(nn_same_surface=0.4, pc1_order=["desk", "foam", "paper", "cardboard", "plastic"])
     metrics["recognition"]["thin_cardboard"]["nearest"] = "foam"
+    metrics["recognition"]["foam"]["correct_fraction"] = 0.5  # a coin flip is not recognition
     claims = paper_claims(metrics)
     control = [c for c in claims if c.topic == "Control"]
     assert control and all(c.holds is False for c in control)
@@ -130,6 +141,7 @@ def test_claims_fail_when_the_figures_disagree():
     assert by_paper["the PBs of the two σ settings of one material lie close together"].holds is False
     assert next(c for c in claims if c.paper.startswith("PC1 follows friction")).holds is False
     assert by_paper["the unseen Thin Cardboard settles near Cardboard"].holds is False
+    assert next(c for c in claims if "moves towards their trained PBs" in c.paper).holds is False
 
 
 def test_claims_that_this_run_cannot_check_say_so():
@@ -140,6 +152,14 @@ def test_claims_that_this_run_cannot_check_say_so():
     metrics["pb_map"]["pc2_order"] = ["desk", "foam", "cardboard"]  # 3 surfaces: ranks say little
     pc2 = [c for c in paper_claims(metrics) if c.paper == "PC2 follows softness"]
     assert pc2[0].holds is None
+
+
+def test_adaptive_close_to_correct_is_checked_beyond_the_paper():
+    metrics = _metrics()
+    beyond = [c for c in paper_claims(metrics) if c.topic == "Beyond the paper"]
+    assert beyond[0].holds is True and "task1 1.05" in beyond[0].measured
+    metrics["control"]["task2"]["adaptive"]["mean"] = 1.5  # 50% above Correct: not close
+    assert [c for c in paper_claims(metrics) if c.topic == "Beyond the paper"][0].holds is False
 
 
 def test_a_difference_within_the_margin_does_not_count_for_correct():

@@ -152,6 +152,20 @@ def test_hashes_follow_content(tmp_path):
     assert hash_output(tmp_path / "nothing") == "missing"
 
 
+def test_an_edited_stage_function_reruns_its_stage(tmp_path):
+    def version_one(ctx: StageContext) -> dict:
+        return {"v": 1}
+
+    def version_two(ctx: StageContext) -> dict:
+        return {"v": 2}
+
+    run_pipeline([Stage("s", version_one)], tmp_path, {}, log=_quiet)
+    assert run_pipeline([Stage("s", version_one)], tmp_path, {}, log=_quiet).ran == []
+    lines: list[str] = []
+    result = run_pipeline([Stage("s", version_two)], tmp_path, {}, log=lines.append)
+    assert result.results["s"] == {"v": 2} and "[1/1] s: inputs changed since the last run (code)" in lines
+
+
 def test_a_failing_stage_leaves_a_running_record_and_the_next_run_resumes_it(tmp_path):
     attempts = []
 
@@ -167,6 +181,17 @@ def test_a_failing_stage_leaves_a_running_record_and_the_next_run_resumes_it(tmp
     result = run_pipeline(stages, tmp_path, {"n": 2, "scale": 1}, log=_quiet)
     assert attempts == [False, True]
     assert result.skipped == ["numbers"] and result.results["flaky"] == {"attempts": 2}
+
+
+def test_memory_of_child_processes_is_counted_together(tmp_path):
+    def with_a_big_child(ctx: StageContext) -> dict:
+        hold = "x = bytearray(200 * 2**20); import time; time.sleep(1.5)"  # 200 MiB resident
+        subprocess.run([sys.executable, "-c", hold], check=True, timeout=60)
+        return {}
+
+    result = run_pipeline([Stage("big", with_a_big_child)], tmp_path, {}, log=_quiet)
+    record = result.outcomes[0].record
+    assert record.peak_total_rss_mb > 200  # the child's 200 MiB and this process's, together
 
 
 def test_a_run_folder_in_use_is_refused(tmp_path):
@@ -312,7 +337,7 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
         assert set(metrics["control"][f"task{task}"]) >= set(tiny.control.controllers)
     assert all(metrics["timing"][f"{stage}_s"] > 0 for stage in ALL_STAGES)
     assert 0 < metrics["resources"]["peak_rss_mb"] < 4096
-    assert {c["topic"] for c in metrics["claims"]} == {"PB map", "Recognition", "Control"}
+    assert {c["topic"] for c in metrics["claims"]} == {"PB map", "Recognition", "Control", "Beyond the paper"}
 
     html = (out / "report.html").read_text()
     embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', html)

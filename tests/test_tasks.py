@@ -74,7 +74,7 @@ def test_losses_are_scaled_squared_norms_averaged_over_the_horizon() -> None:
     expected = (((fz - 200.0) / 100.0) ** 2).mean(axis=(1, 2))  # (B,)
     np.testing.assert_allclose(TASK1.loss(forces, u).numpy(), expected, rtol=1e-12)
     fy = forces[..., 1].numpy()
-    np.testing.assert_allclose(TASK2.loss(forces, u).numpy(), (fy / 100.0).var(axis=-1).mean(-1), rtol=1e-12)
+    np.testing.assert_allclose(TASK2.loss(forces, u).numpy(), (fy / 10.0).var(axis=-1).mean(-1), rtol=1e-12)
     target = np.where(RIGHT_MASK, 200.0, 0.0)
     np.testing.assert_allclose(TASK3.loss(forces, u).numpy(),
                                (((fz - target) / 100.0) ** 2).mean(axis=(1, 2)), rtol=1e-12)

@@ -14,6 +14,7 @@ import torch
 from model_data import make_trials, write_dataset
 from ttnpb.commands import model as model_command
 from ttnpb.config import ConfigError
+from ttnpb.model import training
 from ttnpb.model.checkpoint import ModelFileError, load_model
 from ttnpb.model.network import NetworkConfig
 from ttnpb.model.training import (
@@ -125,6 +126,30 @@ def test_resume_continues_exactly(small_trials, tmp_path: Path) -> None:
     # resuming a finished run trains nothing more and returns the same model
     again = train_on_trials(small_trials, tmp_path / "cut.pt", TINY, resume=True, progress=False)
     assert again.metadata["epochs_run"] == 4 and torch.equal(again.pbs, resumed.pbs)
+
+
+def test_ctrl_c_saves_the_last_completed_epoch_and_resume_goes_on(small_trials, tmp_path: Path,
+                                                                  monkeypatch) -> None:
+    straight = train_on_trials(small_trials, tmp_path / "straight.pt", TINY, progress=False)
+    real_epoch = training._train_epoch
+    calls = []
+
+    def interrupted_in_epoch_3(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_epoch(*args, **kwargs)
+
+    monkeypatch.setattr(training, "_train_epoch", interrupted_in_epoch_3)
+    with pytest.raises(KeyboardInterrupt):
+        # checkpoints only at the end: what --resume finds was written on the way out
+        train_on_trials(small_trials, tmp_path / "m.pt", replace(TINY, checkpoint_interval=1e9),
+                        progress=False)
+    monkeypatch.undo()
+    assert load_model(tmp_path / "m.pt").metadata["epochs_run"] <= 2  # the best of the completed epochs
+    resumed = train_on_trials(small_trials, tmp_path / "m.pt", TINY, resume=True, progress=False)
+    assert resumed.metadata["history"]["validation"] == straight.metadata["history"]["validation"]
+    assert torch.equal(resumed.pbs, straight.pbs)
 
 
 def test_resume_refuses_another_config_or_dataset(small_trials, tmp_path: Path) -> None:

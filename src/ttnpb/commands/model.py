@@ -21,7 +21,7 @@ _TRAIN_FLAGS: dict[str, tuple[str, type, str]] = {
     "--segment": ("segment", int, "steps over which the LSTM state is carried (default 32)"),
     "--batch": ("batch", int, "segments per batch (default 32)"),
     "--lr": ("lr", float, "Adam learning rate (default 1e-3)"),
-    "--pb-lr": ("pb_lr", float, "Adam learning rate of the PBs (default: the same as --lr)"),
+    "--pb-lr": ("pb_lr", float, "Adam learning rate of the PBs (default 3e-3)"),
     "--validation-fraction": ("validation_fraction", float,
                               "held-out last part of each trial (default 0.2)"),
     "--seed": ("seed", int, "seed of the weight init and the data order (default 0)"),
@@ -64,6 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="a no-PB baseline from ttnpb train --no-pb (default: train one, "
                           "cached in --out)")
     evaluate.add_argument("--horizon", type=int, default=4, help="rollout steps of the multi-step error")
+    evaluate.add_argument("--short-history", type=int, default=30, metavar="STEPS",
+                          help="history of the second table (state warmed up over only this many steps "
+                          "before each start; 0 skips the table)")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bars")
     evaluate.set_defaults(func=run_evaluate)
 
@@ -131,13 +134,20 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from ttnpb.model.evaluation import evaluate, format_prediction_table
 
     result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
-                      horizon=args.horizon, progress=not args.no_progress)
+                      horizon=args.horizon, progress=not args.no_progress,
+                      short_history=args.short_history or None)
     h = result["horizon"]
-    print(f"prediction error on the held-out parts, RMSE [sensor unit] (* best {h}-step):")
-    print(format_prediction_table(result["prediction"], h))
-    failing = [s for s, ok in result["prediction_beats_baselines"].items() if not ok]
-    print(f"TTNPB beats both baselines on {h}-step error for "
-          + ("every surface" if not failing else f"all but {', '.join(failing)}"))
+    tables = [("prediction", "the LSTM state warmed up over the whole preceding trial")]
+    if "prediction_short_history" in result:
+        tables.append(("prediction_short_history",
+                       f"the state warmed up over only the last {result['short_history']} steps"))
+    for key, how in tables:
+        print(f"prediction error on the held-out parts, {how}; RMSE [sensor unit] (* best {h}-step):")
+        print(format_prediction_table(result[key], h))
+        failing = [s for s, ok in result[f"{key}_beats_baselines"].items() if not ok]
+        print(f"TTNPB beats both baselines on {h}-step error for "
+              + ("every surface" if not failing else f"{len(result[key]) - len(failing)} of "
+                 f"{len(result[key])} surfaces (not: {', '.join(failing)})") + "\n")
     pb = result["pb_map"]
     print(f"PB map: nearest other trial is the same surface for {pb['nn_same_surface']:.2f} of trials "
           f"(aim >= 0.8); silhouette by surface {pb['silhouette']:.2f} (aim >= 0.5)")

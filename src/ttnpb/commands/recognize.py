@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="swap the simulated surface to this one after --change-at steps")
     parser.add_argument("--change-at", type=int, default=None, metavar="STEP",
                         help="step of the change of surface (default: half of --steps)")
-    parser.add_argument("--lr", type=float, default=None, help="PB learning rate (default 0.02)")
+    parser.add_argument("--lr", type=float, default=None, help="PB learning rate (default 0.003)")
     parser.add_argument("--momentum", type=float, default=None, help="PB momentum (default 0.9)")
     study = parser.add_argument_group("the measured-recognition table (--study)")
     study.add_argument("--study", action="store_true",

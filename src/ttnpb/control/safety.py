@@ -29,7 +29,8 @@ class SafetyViolation:
 
     def __str__(self) -> str:
         extra = f" ({self.detail})" if self.detail else ""
-        return f"safety limit {self.limit}: value {self.value:.4g} beyond {self.bound:.4g} at t={self.time:.2f} s{extra}"
+        return (f"safety limit {self.limit}: value {self.value:.4g} beyond {self.bound:.4g} "
+                f"at t={self.time:.2f} s{extra}")
 
 
 class SafetyStop(RobotError):
@@ -75,12 +76,13 @@ class SafetyMonitor:
             position = (target.x, target.y, target.z)
             for axis, name in enumerate("xyz"):
                 if not c.workspace_min[axis] <= position[axis] <= c.workspace_max[axis]:
-                    bound = c.workspace_min[axis] if position[axis] < c.workspace_min[axis] else c.workspace_max[axis]
+                    below = position[axis] < c.workspace_min[axis]
+                    bound = c.workspace_min[axis] if below else c.workspace_max[axis]
                     return SafetyViolation("workspace", float(position[axis]), float(bound), obs.time,
                                            f"pose target {name}")
             if self.contact_z is not None:
                 depth = self.contact_z - target.z
                 if depth > c.max_depth_below_contact:
-                    return SafetyViolation("max_depth_below_contact", depth, c.max_depth_below_contact, obs.time,
-                                           "pose target z below first contact [mm]")
+                    return SafetyViolation("max_depth_below_contact", depth, c.max_depth_below_contact,
+                                           obs.time, "pose target z below first contact [mm]")
         return None

@@ -57,6 +57,7 @@ from ttnpb.data.dataset import (
 )
 from ttnpb.data.exploration import RandomWalkInput, trial_seed
 from ttnpb.errors import TTNPBError
+from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import create_robot
 
 if TYPE_CHECKING:
@@ -235,7 +236,7 @@ def _record_trial(job: TrialJob, settings: _Settings, emit: Emit, stop_requested
     emit(("end", worker, header.name, status))
 
 
-def _sensor_offset(robot: Any) -> np.ndarray | None:
+def _sensor_offset(robot: Robot) -> np.ndarray | None:
     """(24, 3) the no-contact reading the backend removed at start_trial, where it reports one."""
     offset = robot.sensor_offset
     return None if offset is None else np.asarray(offset, dtype=np.float64).copy()

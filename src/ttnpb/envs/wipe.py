@@ -158,6 +158,11 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         return parts
 
     # -- the robot --------------------------------------------------------------------------------
+    @property
+    def robot(self) -> Robot | None:
+        """The robot the environment runs on (made at the first ``reset()`` unless one was given)."""
+        return self._robot
+
     def _ensure_robot(self, surface: Any) -> Robot:
         if self._robot is None:
             from ttnpb.robot.factory import create_robot
@@ -262,15 +267,18 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
 
 class SimCamera:
     """Offscreen pictures of the simulated arm (MuJoCo ``Renderer``; needs OpenGL, e.g. ``MUJOCO_GL=egl``
-    or ``osmesa`` for software rendering). A free camera looks at the pad from the front left."""
+    or ``osmesa`` for software rendering). A free camera looks at the pad from the front left; with
+    ``follow=False`` it keeps the point it looked at in the first picture (a steady view for a strip)."""
 
     def __init__(self, robot: Robot, width: int = 480, height: int = 360, distance: float = 0.55,
-                 azimuth: float = 150.0, elevation: float = -22.0) -> None:
+                 azimuth: float = 150.0, elevation: float = -22.0, follow: bool = True) -> None:
         if getattr(robot, "backend", None) != "sim" or not hasattr(robot, "model"):
             raise EnvError(f"only the simulator can be drawn, not the {getattr(robot, 'backend', '?')} robot")
         self.robot = robot
         self.width, self.height = int(width), int(height)
         self.distance, self.azimuth, self.elevation = distance, azimuth, elevation
+        self.follow = follow
+        self._lookat: np.ndarray | None = None  # (3,) [m] where the camera looks
         self._renderer: Any = None
         self._model: Any = None
 
@@ -285,8 +293,10 @@ class SimCamera:
             self._model = robot.model
         camera = mujoco.MjvCamera()
         camera.type = mujoco.mjtCamera.mjCAMERA_FREE
-        pad = np.asarray(robot.true_pad_pose()[:3]) / 1000.0  # [m]
-        camera.lookat[:] = (pad[0] * 0.6, pad[1], pad[2] + 0.02)
+        if self.follow or self._lookat is None:
+            pad = np.asarray(robot.true_pad_pose()[:3]) / 1000.0  # [m]
+            self._lookat = np.array([pad[0] * 0.6, pad[1], pad[2] + 0.02])
+        camera.lookat[:] = self._lookat
         camera.distance, camera.azimuth, camera.elevation = self.distance, self.azimuth, self.elevation
         self._renderer.update_scene(robot.data, camera)
         return np.array(self._renderer.render(), dtype=np.uint8)  # a copy, not the renderer's buffer

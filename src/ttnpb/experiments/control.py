@@ -153,7 +153,7 @@ def run_control(model, surface: Any, task: Task | int | str, controller: str = "
             robot.disconnect()
     records = result.records
     if not records:
-        raise RuntimeError(f"control on {surface_name!r} recorded no step ({result.violation})")
+        raise ControllerError(f"control on {surface_name!r} recorded no step ({result.violation})")
     return ControlRun(
         surface=surface_name, task=task.name, controller=str(controller), seed=seed,
         errors=np.asarray(errors), inputs=np.stack([r.u for r in records]),

@@ -125,7 +125,7 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
         if own_robot:
             robot.disconnect()
     if not history:
-        raise RuntimeError(f"recognition on {surface!r} recorded no step ({result.violation})")
+        raise RecognitionError(f"recognition on {surface!r} recorded no step ({result.violation})")
     final = history[-1]
     return RecognitionRun(
         surface=_name(surface), seed=seed, pb_history=np.stack(history), nearest=nearest,

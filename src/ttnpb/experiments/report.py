@@ -13,10 +13,11 @@ are stated with each claim, so a reader sees what "holds" means:
   softness in the simulator (``pb_map.pc2_softness_spearman``, sign-free since a PC's sign is arbitrary)
   is at least :data:`SOFTNESS_SPEARMAN_MIN` in magnitude.
 - *Recognition*: on Desk, Foam and Cardboard the online PB ends nearest the surface's own trained PB in
-  at least half of the runs (``correct_fraction`` ≥ 0.5); on the unseen Thin Cardboard it ends nearest
-  Cardboard.
+  most runs (``correct_fraction`` > 0.5); on the unseen Thin Cardboard it ends nearest Cardboard.
 - *Control*: for every task, Correct has a smaller E_ave than Basic and than Wrong, each by more than
   :data:`CLEAR_MARGIN` (relative); a smaller difference is not counted as a result.
+- *Beyond the paper* (issue 6): Adaptive, which estimates the PB during control from 0, has an E_ave
+  within :data:`ADAPTIVE_MARGIN` of Correct's and below Basic's for every task.
 - A claim this run cannot check (a surface it needs was not trained, too few surfaces for a rank
   correlation: fewer than :data:`MIN_SURFACES_FOR_RANKS`) is listed as "not checked".
 """
@@ -43,6 +44,7 @@ CORRECT_FRACTION_MIN = 0.5
 SOFTNESS_SPEARMAN_MIN = 0.7
 MIN_SURFACES_FOR_RANKS = 4  # with 3, a perfect rank correlation happens by chance 1 time in 3
 CLEAR_MARGIN = 0.01  # relative difference of E_ave below which two controllers count as equal
+ADAPTIVE_MARGIN = 0.10  # "close to Correct": Adaptive's E_ave at most this much (relative) above Correct's
 PAPER_RECOGNISED = ("desk", "foam", "cardboard")  # surfaces whose online PB the paper shows converging
 HIGH_FRICTION = ("foam", "plastic")  # METHOD.md's surface table
 LOW_FRICTION = ("desk", "paper", "cardboard", "thin_cardboard")
@@ -257,10 +259,10 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
         parts = [f"{s}: {_fmt(recognition[s].get('correct_fraction'), 2)} "
                  f"(nearest {recognition[s].get('nearest')})" for s in checked]
         holds = all(isinstance(recognition[s].get("correct_fraction"), (int, float))
-                    and recognition[s]["correct_fraction"] >= CORRECT_FRACTION_MIN for s in checked)
+                    and recognition[s]["correct_fraction"] > CORRECT_FRACTION_MIN for s in checked)
         claims.append(Claim("Recognition", "the online PB from random motion on Desk, Foam and Cardboard "
                             "moves towards their trained PBs", "; ".join(parts), holds,
-                            f"correct_fraction ≥ {CORRECT_FRACTION_MIN} on each"))
+                            f"correct_fraction > {CORRECT_FRACTION_MIN} (most runs) on each"))
     thin = recognition.get("thin_cardboard")
     if isinstance(thin, Mapping):
         trained = metrics.get("config", {}).get("collect", {}).get("surfaces", [])
@@ -283,7 +285,28 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
         claims.append(Claim("Control", f"{task_key}: Correct has the smallest E_ave", measured, bool(holds),
                             f"E_ave(Correct) below E_ave(Basic) and E_ave(Wrong) by more than "
                             f"{CLEAR_MARGIN:.0%}"))
+    adaptive = [(k, control[k]) for k in sorted(control) if k.startswith("task")
+                and all(isinstance(control[k].get(c), Mapping) for c in ("basic", "correct", "adaptive"))]
+    if adaptive:
+        ratios = {k: runs["adaptive"]["mean"] / runs["correct"]["mean"] for k, runs in adaptive
+                  if runs["correct"]["mean"]}
+        below_basic = all(runs["adaptive"]["mean"] < (1.0 - CLEAR_MARGIN) * runs["basic"]["mean"]
+                          for _, runs in adaptive)
+        claims.append(Claim(
+            "Beyond the paper", "Adaptive (PB estimated during control from 0) comes close to Correct",
+            "E_ave(Adaptive) / E_ave(Correct): " + ", ".join(f"{k} {r:.2f}" for k, r in ratios.items()),
+            bool(below_basic and all(r <= 1.0 + ADAPTIVE_MARGIN for r in ratios.values())),
+            f"E_ave(Adaptive) ≤ (1 + {ADAPTIVE_MARGIN:.0%}) E_ave(Correct) and below Basic by more than "
+            f"{CLEAR_MARGIN:.0%}, for each task"))
     return claims
+
+
+def _cpus_available() -> int:
+    """CPU cores this process may run on (``taskset`` and container limits included)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, Any]],
@@ -310,13 +333,26 @@ def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, 
         "control": dict(results.get("control", {})),
         "timing": {**{f"{name}_s": float(seconds) for name, seconds in timing_s.items()},
                    "total_s": float(sum(timing_s.values()))},
-        "resources": {"peak_rss_mb": float(peak_rss_mb)},
+        "resources": {"peak_rss_mb": float(peak_rss_mb), "cpus_available": _cpus_available()},
         "config": dict(config),
     }
     if extra:
         metrics.update(extra)
+    metrics = _nan_to_null(metrics)
     metrics["claims"] = [c.as_dict() for c in paper_claims(metrics)]
     return metrics
+
+
+def _nan_to_null(value: Any) -> Any:
+    """NaN and ±inf become null, so metrics.json is strict JSON (a required figure that was NaN then
+    fails the schema check by name)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _nan_to_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_null(v) for v in value]
+    return value
 
 
 # --------------------------------------------------------------------------------------------------
@@ -395,7 +431,8 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
     resources = metrics.get("resources", {})
     tables.append(("Time and memory", ["figure", "value"],
                    [[k, f"{v:.1f} s"] for k, v in timing.items()]
-                   + [[k, f"{v:.0f} MiB"] for k, v in resources.items() if isinstance(v, (int, float))]))
+                   + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)] for k, v in resources.items()
+                      if isinstance(v, (int, float))]))
     return tables
 
 
@@ -426,8 +463,12 @@ def _summary_line(metrics: Mapping[str, Any]) -> str:
     failed = sum(1 for c in claims if c["holds"] is False)
     preset = metrics.get("config", {}).get("preset", "?")
     total = metrics.get("timing", {}).get("total_s", float("nan"))
-    return (f"Preset **{preset}**: {held} of {len(claims)} claims of the paper hold in this run, {failed} do "
-            f"not; the stages took {total:.0f} s in all.")
+    unchecked = len(claims) - held - failed
+    version = metrics.get("ttnpb_version")
+    made = f" (ttnpb {version}, {metrics.get('created', '')})" if version else ""
+    return (f"Preset **{preset}**{made}: {held} of {len(claims)} claims hold in this run, {failed} do not"
+            + (f", {unchecked} could not be checked" if unchecked else "")
+            + f"; the stages took {total:.0f} s in all.")
 
 
 _CSS = """
@@ -488,7 +529,7 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], figures: Seque
             raise ReportError(f"figure {figure.key!r}: {figure.path} does not exist")
     metrics_path = out_dir / "metrics.json"
     tmp = metrics_path.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False, allow_nan=False) + "\n")
     os.replace(tmp, metrics_path)
     return {"metrics": metrics_path,
             "markdown": write_markdown(out_dir / "report.md", metrics, figures, title),
@@ -614,6 +655,8 @@ def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> 
             ax = axes[row][col]
             image = ax.imshow(grid, cmap="coolwarm" if axis == 1 else "viridis", vmin=low, vmax=limit)
             ax.set_title(title, fontsize=8)
+            ax.set_xticks(range(grid.shape[1]))
+            ax.set_yticks(range(grid.shape[0]))
             ax.set_xlabel("column (0 = front)", fontsize=7)
             ax.set_ylabel("line (0 = left)", fontsize=7)
             ax.tick_params(labelsize=7)

@@ -24,6 +24,7 @@ import contextlib
 import dataclasses
 import fcntl
 import hashlib
+import inspect
 import json
 import os
 import resource
@@ -77,7 +78,7 @@ class CollectSettings:
     sigmas: tuple[str, ...] = ("large", "small")  # (σ_θ, σ_z) = (10, 30) and (3, 10)
     steps: int = 1000  # control steps per trial (0.2 s each)
     seed: int = 0
-    workers: int = 2  # processes collecting trials in parallel
+    workers: int = 2  # processes collecting trials in parallel (also: the train stage's two trainings)
 
     def __post_init__(self) -> None:
         _check_names("collect.surfaces", self.surfaces)
@@ -198,19 +199,19 @@ PRESETS: dict[str, ReproduceConfig] = {
     # the paper's scale: 5 surfaces x 2 σ x 1000 steps, recognition over 5 seeds, control over 3 seeds
     "full": ReproduceConfig(
         preset="full",
-        estimates_s={"collect": 120, "train": 300, "evaluate": 30, "recognition": 60, "control": 200,
+        estimates_s={"collect": 120, "train": 300, "evaluate": 30, "recognition": 60, "control": 150,
                      "render": 15, "report": 10},
     ),
-    # the same report on less data (< 3 min on 2 cores)
+    # the same report on less data (aim: < 3 min on 2 cores)
     "quick": ReproduceConfig(
         preset="quick",
-        collect=CollectSettings(steps=250),
-        train={"epochs": 30},
-        recognition=RecognitionSettings(seeds=2, steps=60, change_steps=60),
-        control=ControlSettings(seeds=2, steps=80),
+        collect=CollectSettings(steps=200),
+        train={"epochs": 20},
+        recognition=RecognitionSettings(seeds=2, steps=50, change_steps=50),
+        control=ControlSettings(seeds=2, steps=60),
         render=RenderSettings(steps=25),
-        estimates_s={"collect": 25, "train": 60, "evaluate": 10, "recognition": 20, "control": 40,
-                     "render": 10, "report": 8},
+        estimates_s={"collect": 25, "train": 40, "evaluate": 10, "recognition": 15, "control": 35,
+                     "render": 10, "report": 5},
     ),
     # the CI end-to-end test: every stage and every figure on the smallest data that still has them
     "tiny": ReproduceConfig(
@@ -286,7 +287,8 @@ class StageRecord:
     finished: str | None = None
     seconds: float | None = None  # [s] wall time of the attempt that finished it
     resumed: bool = False  # that attempt continued an interrupted one
-    peak_rss_mb: float | None = None  # [MiB] peak resident memory of the process (and its children)
+    peak_rss_mb: float | None = None  # [MiB] peak resident memory of the process or its largest child
+    peak_total_rss_mb: float | None = None  # [MiB] peak of the process and its children together (sampled)
     outputs: dict[str, str] = field(default_factory=dict)  # relative path -> SHA-256
     result: dict[str, Any] = field(default_factory=dict)
     key_parts: dict[str, str] = field(default_factory=dict)  # "params", "code", "input <stage>" -> SHA-256
@@ -355,6 +357,21 @@ def hash_code(paths: Sequence[str], package_dir: Path = PACKAGE_DIR) -> str:
     return digest.hexdigest()
 
 
+def function_fingerprint(function: Callable[..., Any]) -> str:
+    """SHA-256 of a stage function's source (its bytecode and constants where the source is not on disk),
+    so that editing the stage function itself also reruns the stage."""
+    def code_text(code: Any) -> str:  # nested code objects' reprs hold addresses: recurse instead
+        consts = [code_text(c) if inspect.iscode(c) else repr(c) for c in code.co_consts]
+        return code.co_code.hex() + "|" + "|".join(consts) + "|" + ",".join(code.co_names)
+
+    try:
+        text = inspect.getsource(function)
+    except (OSError, TypeError):
+        code = getattr(function, "__code__", None)
+        text = code_text(code) if code is not None else getattr(function, "__qualname__", repr(function))
+    return _sha256_text(text)
+
+
 def _json_default(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return to_dict(value)
@@ -383,6 +400,59 @@ def peak_rss_mb() -> float:
     return max(own, children) * scale
 
 
+def _tree_rss_mb(root: int) -> float:
+    """[MiB] resident memory of process ``root`` and all its descendants now (Linux /proc; 0 elsewhere)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    proc = Path("/proc")
+    if not proc.is_dir():
+        return 0.0
+    for entry in proc.iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # the process ended while we looked
+        pid, ppid, pages = int(entry.name), int(fields[1]), int(fields[21])  # fields after "(comm)"
+        children.setdefault(ppid, []).append(pid)
+        rss[pid] = pages
+    total, stack = 0, [root]
+    while stack:
+        pid = stack.pop()
+        total += rss.get(pid, 0)
+        stack.extend(children.get(pid, []))
+    return total * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class MemorySampler:
+    """Samples the resident memory of this process and its children (workers, renderers) together every
+    ``interval`` seconds on a background thread; ``peak_mb`` is the largest total seen."""
+
+    def __init__(self, interval: float = 0.5) -> None:
+        import threading
+
+        self.interval = interval
+        self.peak_mb = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="ttnpb-memory-sampler", daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            self.peak_mb = max(self.peak_mb, _tree_rss_mb(os.getpid()))
+            if self._stop.wait(self.interval):
+                return
+
+    def __enter__(self) -> MemorySampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_mb = max(self.peak_mb, _tree_rss_mb(os.getpid()))
+
+
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
@@ -403,11 +473,16 @@ def _read_record(path: Path) -> StageRecord | None:
 def _run_lock(run_dir: Path) -> Iterator[None]:
     """One run per folder; the lock dies with its process, so a killed run never blocks the next."""
     lock_path = run_dir / ".lock"
-    with lock_path.open("w") as handle:
+    with lock_path.open("a+") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise PipelineError(f"{run_dir} is in use by another ttnpb reproduce run") from None
+            handle.seek(0)
+            holder = handle.read().strip() or "?"
+            raise PipelineError(f"{run_dir} is in use by another ttnpb reproduce run "
+                                f"(process {holder})") from None
+        handle.seek(0)
+        handle.truncate()
         handle.write(str(os.getpid()))
         handle.flush()
         try:
@@ -462,7 +537,7 @@ def run_pipeline(
                         for name in stage.after}
             parts = {  # what the key is made of, each hashed, kept in the record to say why a stage reruns
                 "params": _sha256_text(stable_json(stage.params(config))),
-                "code": hash_code(stage.code) if stage.code else _sha256_text(__version__),
+                "code": _sha256_text(hash_code(stage.code) + function_fingerprint(stage.run)),
                 **{f"input {name}": _sha256_text(stable_json(value)) for name, value in upstream.items()},
             }
             key = _sha256_text(stable_json({"stage": stage.name, **parts}))
@@ -498,7 +573,8 @@ def run_pipeline(
                                results={name: records[name].result for name in records}, progress=progress,
                                records=dict(records))
             t0 = time.perf_counter()
-            result = stage.run(ctx)
+            with MemorySampler() as memory:
+                result = stage.run(ctx)
             seconds = time.perf_counter() - t0
             if not isinstance(result, dict):
                 raise PipelineError(f"stage {stage.name!r} returned {type(result).__name__}, expected a dict")
@@ -506,6 +582,7 @@ def run_pipeline(
             record.finished = _now()
             record.seconds = seconds
             record.peak_rss_mb = peak_rss_mb()
+            record.peak_total_rss_mb = memory.peak_mb
             record.outputs = {rel: hash_output(run_dir / rel) for rel in stage.outputs}
             record.result = json.loads(stable_json(result))
             _write_json_atomic(record_path, dataclasses.asdict(record))
@@ -523,6 +600,7 @@ def run_pipeline(
 
 DATASET = "data/train.h5"
 MODEL = "model/ttnpb.pt"
+NO_PB_MODEL = "model/no_pb.pt"  # the same network trained with p fixed to 0 (the evaluation's baseline)
 EVALUATION_DIR = "evaluate"
 RECOGNITION_DIR = "recognition"
 CONTROL_DIR = "control"
@@ -550,20 +628,51 @@ def _train_config(overrides: dict[str, Any]) -> Any:
     return from_dict(TrainConfig, dict(overrides), where="reproduce.train")
 
 
-def _train(ctx: StageContext) -> dict[str, Any]:
+def _train_model(dataset: str, out: str, config: Any, resume: bool, progress: bool) -> dict[str, Any]:
+    """Train one model (in this process or a worker) and return what the stage records of it."""
     from ttnpb.model.training import train
 
-    model = train(ctx.run_dir / DATASET, ctx.path(MODEL), _train_config(ctx.config.train), resume=ctx.resume,
-                  progress=ctx.progress)
-    return {"model": MODEL, "surfaces": model.surfaces, "trials": len(model.trials),
+    model = train(dataset, out, config, resume=resume, progress=progress)
+    return {"surfaces": model.surfaces, "trials": len(model.trials),
             "metadata": {k: v for k, v in model.metadata.items() if isinstance(v, (int, float, str))}}
+
+
+def _train(ctx: StageContext) -> dict[str, Any]:
+    """TTNPB and, for the evaluation, the same network without PB (``no_pb_config``).
+
+    With ``collect.workers`` ≥ 2 the two trainings run at once in two processes of one torch thread each
+    (**choice**: a batch of 8 windows is too small for two threads to speed up one training, so two
+    processes halve the stage's wall time on 2 cores); otherwise one after the other.
+    """
+    import concurrent.futures
+    import multiprocessing
+
+    from ttnpb.model.training import no_pb_config
+
+    config = _train_config(ctx.config.train)
+    dataset = str(ctx.run_dir / DATASET)
+    jobs = {"ttnpb": (str(ctx.path(MODEL)), config),
+            "no_pb": (str(ctx.path(NO_PB_MODEL)), no_pb_config(config))}
+    if ctx.config.collect.workers >= 2:
+        jobs = {name: (out, dataclasses.replace(cfg, num_threads=1)) for name, (out, cfg) in jobs.items()}
+        with concurrent.futures.ProcessPoolExecutor(
+                max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {name: pool.submit(_train_model, dataset, out, cfg, ctx.resume,
+                                         ctx.progress and name == "ttnpb")
+                       for name, (out, cfg) in jobs.items()}
+            trained = {name: future.result() for name, future in futures.items()}
+    else:
+        trained = {name: _train_model(dataset, out, cfg, ctx.resume, ctx.progress)
+                   for name, (out, cfg) in jobs.items()}
+    return {"model": MODEL, "no_pb_model": NO_PB_MODEL, **trained["ttnpb"],
+            "no_pb_metadata": trained["no_pb"]["metadata"]}
 
 
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
     from ttnpb.model.evaluation import evaluate
 
     return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
-                         progress=ctx.progress))
+                         no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress))
 
 
 @contextlib.contextmanager
@@ -619,25 +728,26 @@ def render_wiping_picture(out_path: str | Path, settings: RenderSettings) -> Pat
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from ttnpb.envs.wipe import WipeEnv, basic_agent
+    from ttnpb.envs.wipe import SimCamera, WipeEnv, basic_agent
 
-    env = WipeEnv(surface=settings.surface, max_steps=settings.steps, render_mode="rgb_array",
-                  render_size=(settings.width, settings.height))
+    env = WipeEnv(surface=settings.surface, max_steps=settings.steps)
     try:
         observation, _ = env.reset(seed=0)
+        camera = SimCamera(env.robot, settings.width, settings.height, follow=False)
         agent = basic_agent(env)
         every = max(1, settings.steps // settings.frames)
         frames, times = [], []
         for step in range(1, settings.steps + 1):
             observation, _, terminated, truncated, info = env.step(agent(observation))
             if step % every == 0 and len(frames) < settings.frames:
-                frames.append(env.render())
+                frames.append(camera.render())
                 times.append(step * env.config.timing.control_period)
             if terminated or truncated:
                 break
         if not frames:
-            frames.append(env.render())
+            frames.append(camera.render())
             times.append(env.elapsed_steps * env.config.timing.control_period)
+        camera.close()
     finally:
         env.close()
     aspect = settings.height / settings.width
@@ -687,12 +797,14 @@ def _report(ctx: StageContext) -> dict[str, Any]:
     t0 = time.perf_counter()
     timing = {name: float(record.seconds or 0.0) for name, record in ctx.records.items()}
     peak = max([peak_rss_mb(), *(r.peak_rss_mb or 0.0 for r in ctx.records.values())])
+    peak_total = max([0.0, *(r.peak_total_rss_mb or 0.0 for r in ctx.records.values())])
     figures = collect_figures(ctx.run_dir, ctx.results)
     names = [*ctx.records, "report"]
     timing["report"] = time.perf_counter() - t0  # figures drawn; writing the files takes a moment more
     metrics = build_metrics(to_dict(ctx.config), ctx.results, timing, peak, names,
                             extra={"ttnpb_version": __version__, "created": _now(),
                                    "render": ctx.results.get("render", {})})
+    metrics["resources"]["peak_total_rss_mb"] = peak_total
     paths = write_report(ctx.run_dir, metrics, figures)
     return {name: str(path.relative_to(ctx.run_dir)) for name, path in paths.items()}
 

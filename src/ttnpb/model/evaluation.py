@@ -41,10 +41,12 @@ from ttnpb.model.training import (
     prepare_trials,
     read_dataset,
     resume_path,
+    torch_threads,
     train_on_trials,
 )
 
 HORIZON = 4  # N_step of the MPC (METHOD.md)
+SHORT_HISTORY = 30  # [steps] of history in the short-history table: N_max of online recognition
 PREDICTORS = ("ttnpb", "no_pb", "persistence")
 
 
@@ -59,11 +61,13 @@ class EvaluationError(TTNPBError, ValueError):
 
 @torch.no_grad()
 def rollout_squared_errors(network: TTNPB | None, pb: torch.Tensor, seq: Sequences,
-                           horizon: int = HORIZON) -> np.ndarray:
+                           horizon: int = HORIZON, warmup: int | None = None) -> np.ndarray:
     """Squared errors of h-step rollouts from every held-out start of one trial.
 
-    ``network`` None gives persistence. Returns (N_starts, horizon, 72) [sensor unit²], NaN where the
-    step t+k lies beyond the trial (starts near the end are kept for the shorter horizons).
+    ``network`` None gives persistence. ``warmup`` None warms the LSTM state up over every preceding step
+    of the trial; an int uses only the last ``warmup`` steps before each start, from a zero state (a
+    short history, as right after a change of surface). Returns (N_starts, horizon, 72) [sensor unit²],
+    NaN where the step t+k lies beyond the trial (starts near the end are kept for shorter horizons).
     """
     length, first = len(seq), seq.n_train - 1  # first start: its F_{t+1} is the first held-out row
     starts = torch.arange(first, length - 1)  # (N,) every start with at least one step to predict
@@ -73,27 +77,41 @@ def rollout_squared_errors(network: TTNPB | None, pb: torch.Tensor, seq: Sequenc
     if network is None:
         predicted = seq.forces[starts][:, None, :].expand(-1, horizon, -1)  # (N, H, 72)
     else:
-        pb_row = pb.reshape(1, -1)  # (1, 2)
-        # warm-up: teacher forced over rows 0..first-1, then one step at a time, keeping each start's state
-        state = None
-        if first > 0:
-            _, state = network(seq.forces[None, :first], seq.position[None, :first],
-                               seq.inputs[None, :first], pb_row)
-        if state is None:
-            state = network.initial_state(1)
-        hs, cs = [], []
-        for t in starts.tolist():
-            hs.append(state[0])
-            cs.append(state[1])
-            _, state = network(seq.forces[None, t : t + 1], seq.position[None, t : t + 1],
-                               seq.inputs[None, t : t + 1], pb_row, state)
-        warm = (torch.cat(hs, dim=1), torch.cat(cs, dim=1))  # each (layers, N, units)
-        predicted, _ = network.rollout(seq.forces[starts], seq.position[rows], seq.inputs[rows],
-                                       pb_row.expand(len(starts), -1), warm)  # (N, H, 72)
+        pb_rows = pb.reshape(1, -1).expand(len(starts), -1)  # (N, 2)
+        if warmup is None:
+            warm = _warm_states_whole_trial(network, pb_rows[:1], seq, starts)
+        elif warmup == 0:
+            warm = network.initial_state(len(starts))
+        else:
+            history = (starts[:, None] - warmup + torch.arange(warmup)[None, :]).clamp(min=0)  # (N, W)
+            _, warm = network(seq.forces[history], seq.position[history], seq.inputs[history], pb_rows)
+        predicted, _ = network.rollout(seq.forces[starts], seq.position[rows], seq.inputs[rows], pb_rows,
+                                       warm)  # (N, H, 72)
     target = seq.forces[rows + 1]  # (N, H, 72)
     errors = (predicted - target).pow(2).numpy().astype(np.float64)
     errors[~valid.numpy()] = np.nan
     return errors
+
+
+def _warm_states_whole_trial(network: TTNPB, pb_row: torch.Tensor, seq: Sequences,
+                             starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The LSTM state before each start (consecutive rows), teacher forced from the start of the trial:
+    each (layers, N, units)."""
+    first = int(starts[0])
+    state = None
+    if first > 0:  # rows 0..first-1 in one call, then one step at a time, keeping each start's state
+        _, state = network(seq.forces[None, :first], seq.position[None, :first], seq.inputs[None, :first],
+                           pb_row)
+    if state is None:
+        state = network.initial_state(1)
+    hs, cs = [], []
+    for t in starts.tolist():
+        hs.append(state[0])
+        cs.append(state[1])
+        now = slice(t, t + 1)
+        _, state = network(seq.forces[None, now], seq.position[None, now], seq.inputs[None, now], pb_row,
+                           state)
+    return torch.cat(hs, dim=1), torch.cat(cs, dim=1)
 
 
 def rmse_over_horizon(squared: Sequence[np.ndarray], h: int) -> float:
@@ -108,7 +126,8 @@ def rmse_over_horizon(squared: Sequence[np.ndarray], h: int) -> float:
 
 
 def prediction_table(models: dict[str, TrainedModel | None], sequences: Sequence[Sequences],
-                     horizon: int = HORIZON, progress: bool = False) -> dict[str, dict[str, float]]:
+                     horizon: int = HORIZON, progress: bool = False,
+                     warmup: int | None = None) -> dict[str, dict[str, float]]:
     """``{surface: {"<predictor>_1step", "<predictor>_<horizon>step", ...}}`` [sensor unit RMSE] for each
     named model (None: persistence); a model's PB for a trial is its trained PB of that trial."""
     per_surface: dict[str, dict[str, list[np.ndarray]]] = {}
@@ -118,7 +137,7 @@ def prediction_table(models: dict[str, TrainedModel | None], sequences: Sequence
         if model is None:
             errors = rollout_squared_errors(None, torch.zeros(2), seq, horizon)
         else:
-            errors = rollout_squared_errors(model.network, model.pbs[k], seq, horizon)
+            errors = rollout_squared_errors(model.network, model.pbs[k], seq, horizon, warmup)
         per_surface.setdefault(seq.info.surface, {}).setdefault(name, []).append(errors)
     table: dict[str, dict[str, float]] = {}
     for surface in sorted(per_surface):
@@ -351,7 +370,7 @@ def no_pb_baseline(model: TrainedModel, trials: Sequence[Trial], path: str | Pat
 
 def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,
                     no_pb_model: TrainedModel | None = None, horizon: int = HORIZON,
-                    progress: bool = True) -> dict[str, Any]:
+                    progress: bool = True, short_history: int | None = SHORT_HISTORY) -> dict[str, Any]:
     """:func:`evaluate` on in-memory trials (in any order; matched to the model's by name)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -366,16 +385,22 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
         if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
             raise EvaluationError("the no-PB baseline was trained on other trials than the model")
     sequences = prepare_trials(matched, model.config.validation_fraction)
-    table = prediction_table({"ttnpb": model, "no_pb": no_pb_model, "persistence": None}, sequences,
-                             horizon, progress=progress)
-    beats = {s: bool(row[f"ttnpb_{horizon}step"] < min(row[f"no_pb_{horizon}step"],
-                                                       row[f"persistence_{horizon}step"]))
-             for s, row in table.items()}
+    predictors = {"ttnpb": model, "no_pb": no_pb_model, "persistence": None}
+    with torch_threads(model.config.num_threads):
+        table = prediction_table(predictors, sequences, horizon, progress=progress)
+        short = (prediction_table(predictors, sequences, horizon, progress=progress, warmup=short_history)
+                 if short_history is not None else None)
+
+    def beats(table: dict[str, dict[str, float]]) -> dict[str, bool]:
+        return {s: bool(row[f"ttnpb_{horizon}step"] < min(row[f"no_pb_{horizon}step"],
+                                                          row[f"persistence_{horizon}step"]))
+                for s, row in table.items()}
+
     pb_map = pb_map_metrics(model)
     plot_pb_map(model, out_dir / "pb_map.png", pb_map)
-    result = {
+    result: dict[str, Any] = {
         "prediction": table,
-        "prediction_beats_baselines": beats,
+        "prediction_beats_baselines": beats(table),
         "pb_map": pb_map,
         "horizon": horizon,
         "units": "RMSE over the 72 force features and the predicted steps [sensor unit]",
@@ -383,13 +408,16 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
         "no_pb_validation_loss": no_pb_model.metadata.get("validation_loss"),
         "ttnpb_validation_loss": model.metadata.get("validation_loss"),
     }
+    if short is not None:
+        result.update(short_history=short_history, prediction_short_history=short,
+                      prediction_short_history_beats_baselines=beats(short))
     (out_dir / "evaluation.json").write_text(json.dumps(result, indent=2, allow_nan=True))
     return result
 
 
 def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Path,
              no_pb_model_path: str | Path | None = None, horizon: int = HORIZON,
-             progress: bool = True) -> dict[str, Any]:
+             progress: bool = True, short_history: int | None = SHORT_HISTORY) -> dict[str, Any]:
     """Measure a trained model on the held-out parts of its dataset and draw its PB map.
 
     Returns ``{"prediction": {surface: {"ttnpb_1step", "ttnpb_4step", "no_pb_1step", "no_pb_4step",
@@ -398,9 +426,12 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Pa
     "components", "points", ["pc1_friction_spearman", "pc2_softness_spearman"]}, ...}`` and writes
     ``pb_map.png`` and ``evaluation.json`` into ``out_dir``. The no-PB baseline is read from
     ``no_pb_model_path`` or else trained with the model's config (cached as ``out_dir/no_pb_model.pt``).
+    ``prediction`` warms the LSTM state up over the whole preceding trial (as in a long control run);
+    ``prediction_short_history`` (same keys) over only the last ``short_history`` steps before each
+    start, from a zero state (as right after a change of surface; None: skip it).
     """
     model = load_model(model_path)
     no_pb_model = load_model(no_pb_model_path) if no_pb_model_path is not None else None
     trials = read_dataset(dataset_path)
     return evaluate_trials(model, trials, out_dir, no_pb_model=no_pb_model, horizon=horizon,
-                           progress=progress)
+                           progress=progress, short_history=short_history)

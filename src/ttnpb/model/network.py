@@ -6,6 +6,12 @@ two LSTM layers of 100, FC 100→100→200→300→N_F; tanh after every FC but 
 normalised with statistics of the training data; the normaliser is part of the module (buffers), so it is
 saved in every checkpoint and the network takes and returns raw sensor units.
 
+**choice** (``NetworkConfig.predict_change``, default on): the N_F outputs of the last layer are the
+normalised change F_{t+1} - F_t, added to F_t; the layers are unchanged. Reason, measured on the tests'
+generated system: the direct form (the output is F_{t+1}) started at a held-out loss of 1.22 against
+persistence's 0.14 and was still at 0.25 after 30 epochs; the change form started at persistence's level
+and went below it.
+
 Shapes: B batch, T time. forces (B, T, 72) [sensor unit], position (B, T, 3) [mm], inputs (B, T, 3) u,
 pb (B, 2) (one PB per sequence) or (B, T, 2).
 """
@@ -48,8 +54,8 @@ class Normalizer(nn.Module):
             self.register_buffer(f"{name}_std", torch.ones(n))
 
     @torch.no_grad()
-    def fit(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor,
-            change: torch.Tensor | None = None, min_std: float = 1e-3) -> None:
+    def fit(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, min_std: float = 1e-3,
+            *, change: torch.Tensor | None = None) -> None:
         """Set the statistics from (N, 72), (N, 3), (N, 3) rows of training data and, optionally, (M, 72)
         one-step changes F_{t+1} - F_t (the output of a ``predict_change`` network)."""
         data = {"force": forces, "position": position, "input": inputs}

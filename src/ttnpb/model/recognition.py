@@ -9,9 +9,11 @@ through the network from the zero LSTM state (as training runs its windows), and
 the predicted F_{t+1} in the model's normalised units (the training loss).
 
 **choices** (reported in the README): start value p0 = 0 (the PBs' start in training); learning rate
-0.02 and momentum 0.9 (PyTorch's SGD; the momentum is kept across steps, as one optimiser would). These
-were chosen on simulated data so that the PB moves between trained surfaces in a few tens of steps
-without oscillating; see :class:`RecognitionConfig`.
+0.003 and momentum 0.9 (PyTorch's SGD; the momentum is kept across steps, as one optimiser would). The
+learning rate was chosen on the simulated paper-scale model, whose trained PBs lie within about ±0.1:
+with 0.01 and more the online PB ran several times past the trained PBs within 100 steps (the 30-step
+buffer's minimum lies outside the trained map), with 0.003 it moves in the right direction at a pace of
+tens of steps. It scales with the trained PBs' spread: retune it for another model (``--lr``).
 
 A plain object: any loop (simulation, hardware, the MPC controller) feeds it step by step with
 :meth:`PBEstimator.observe` (one step's F_t, x_t, u_t) or :meth:`PBEstimator.add_transition`.
@@ -37,7 +39,7 @@ class RecognitionConfig:
     buffer_size: int = 30  # N_max: newest transitions kept
     threshold: int = 10  # N_thre: updates run once more than this many transitions are held
     epochs: int = 3  # N_epoch: SGD steps per new transition, each on the whole buffer
-    lr: float = 0.02  # learning rate of MomentumSGD on p (choice)
+    lr: float = 0.003  # learning rate of MomentumSGD on p (choice, see the module docstring)
     momentum: float = 0.9  # momentum of MomentumSGD (choice)
     initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
 

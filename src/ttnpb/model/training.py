@@ -24,6 +24,13 @@ Data use (**choice**, see the README):
   learning rates are halved after ``lr_decay_patience`` epochs without improvement (the validation loss
   of the sim data jumps by ±30% between epochs at a constant rate).
 
+- The PBs learn with a 3x larger Adam rate than the weights (``pb_lr`` 3e-3, **choice**). Measured on
+  the simulator's paper-scale set (10 trials x 1000 steps, seed 0), ``ttnpb evaluate``:
+  pb_lr 1e-3 (= lr): |p| ~ 0.15, surfaces not separated (nearest other trial same surface 0.6,
+  silhouette 0.21, first five trials); 3e-3: nearest 0.9, silhouette 0.57, TTNPB's 4-step error below
+  the no-PB network's on 4 of 5 surfaces; 1e-2: nearest 1.0, silhouette 0.86, but the 4-step error
+  1-12% above the no-PB network's on every surface.
+
 The no-PB baseline is the same network and training with ``use_pb=False``: p is fixed to 0, not learned.
 """
 
@@ -78,7 +85,7 @@ class TrainConfig:
     batch: int = 32  # segments per batch (from all trials, shuffled)
     epochs: int = 400  # maximum number of epochs (passes over every trial's training part)
     lr: float = 1e-3  # Adam learning rate of the weights
-    pb_lr: float | None = None  # Adam learning rate of the PBs; None: the same as lr
+    pb_lr: float | None = 3e-3  # Adam learning rate of the PBs (None: the same as lr); see the docstring
     validation_fraction: float = 0.2  # the last 20% of each trial is held out
     patience: int = 25  # [epochs] early stop after this many epochs without improvement
     lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
@@ -169,7 +176,8 @@ def fit_normalizer(network: TTNPB, sequences: Sequence[Sequences]) -> None:
     """Set the network's normaliser from the training parts of all trials."""
     rows = [(s.forces[: s.n_train], s.position[: s.n_train], s.inputs[: s.n_train],
              s.forces[1 : s.n_train] - s.forces[: s.n_train - 1]) for s in sequences]
-    network.normalizer.fit(*(torch.cat(parts) for parts in zip(*rows, strict=True)))
+    forces, position, inputs, change = (torch.cat(parts) for parts in zip(*rows, strict=True))
+    network.normalizer.fit(forces, position, inputs, change=change)
 
 
 def normalized_mse(network: TTNPB, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -266,7 +274,8 @@ def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optim
 
 
 @contextmanager
-def _torch_threads(n: int):
+def torch_threads(n: int):
+    """``torch.set_num_threads(n)`` inside the block (0: leave it), restored after."""
     previous = torch.get_num_threads()
     if n:
         torch.set_num_threads(n)
@@ -315,7 +324,7 @@ def train_on_trials(
     segment = _segment_length(config, sequences)
     infos = [s.info for s in sequences]
 
-    with _torch_threads(config.num_threads):
+    with torch_threads(config.num_threads):
         network, pbs = init_model(config, sequences)
         groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr}]
         if config.use_pb:

@@ -13,8 +13,11 @@ The paper's three losses and the smoothing term are here; a user task is any :cl
 function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md``.
 
 **choice** (loss scale): the paper's losses are squared norms in sensor units. Here each is divided by a
-constant (the number of taxels summed over and ``force_scale²``, default 100²) so that a loss is of order 1
-and γ_max = 0.1 on the [-1, 1]-scaled u gives steps of a sensible size; the minimiser is unchanged. Over the
+constant (the number of taxels summed over and ``force_scale²``: 100² for tasks 1 and 3, 10² for task 2)
+so that a loss is of order 1 and γ_max = 0.1 on the [-1, 1]-scaled u gives steps of a sensible size; the
+minimiser is unchanged. Measured reason for task 2's 10: F_y differs among the taxels by a few units only,
+so with 100² its loss was ~1e-3, the gradient steps moved u by almost nothing, and the MPC gave exactly
+the Basic E2 (0.052 on Foam); with 10² it moved and reached E2 = 0.043 on the same run. Over the
 horizon the loss is averaged (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
 
 **choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 0.1.
@@ -35,6 +38,7 @@ from ttnpb.sensor.layout import LEFT_MASK, N_AXES, N_TAXELS, RIGHT_MASK
 
 F_REF_Z = 200.0  # [sensor unit] target normal force on each taxel (tasks 1 and 3)
 FORCE_SCALE = 100.0  # [sensor unit] divides forces in the losses so that a loss is of order 1
+SHEAR_SCALE = 10.0  # [sensor unit] the same for task 2: F_y varies among taxels by a few units only
 SMOOTHING_WEIGHT = 0.1  # weight of the smoothing term on the scaled u sequence
 
 # indices of u = (τ_ref_roll, τ_ref_pitch, f_ref_z), for Task.key_input
@@ -76,7 +80,7 @@ def normal_force_loss(forces: torch.Tensor, u: torch.Tensor, f_ref: float = F_RE
 
 
 def shear_variance_loss(forces: torch.Tensor, u: torch.Tensor,
-                        force_scale: float = FORCE_SCALE) -> torch.Tensor:
+                        force_scale: float = SHEAR_SCALE) -> torch.Tensor:
     """Task 2: Variance(F_y,pred) among the 24 taxels at each time, averaged over the horizon. -> (B,)."""
     fy = forces[..., 1] / force_scale  # (B, H, 24)
     return fy.var(dim=-1, unbiased=False).mean(-1)

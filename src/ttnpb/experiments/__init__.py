@@ -1,0 +1,2 @@
+"""The paper's experiments as functions (recognition, control) and the one-command reproduction
+with its report."""
