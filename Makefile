@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 RUN ?= runs/demo
 
-.PHONY: setup demo quick test lint bench clean
+.PHONY: setup system-deps demo quick test lint bench clean
 
 setup: $(STAMP)
 
@@ -14,13 +14,24 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[sim,hardware,dev]'
 	touch $(STAMP)
 
+# Debian packages for the report's browser check (chromium) and offscreen pictures (OSMesa; EGL from Mesa
+# is used first where present). Installed when running as root with apt-get; elsewhere the tests that need
+# them are skipped with a message saying so.
+SYSTEM_PACKAGES := chromium libosmesa6
+system-deps:
+	@if command -v chromium >/dev/null 2>&1 && ldconfig -p | grep -q libOSMesa; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(SYSTEM_PACKAGES) >/dev/null) \
+		|| echo "note: could not install $(SYSTEM_PACKAGES); the browser check will be skipped"; \
+	else echo "note: $(SYSTEM_PACKAGES) not installed (needs root); the browser check will be skipped"; fi
+
 demo: setup
 	$(VENV)/bin/ttnpb reproduce --out $(RUN)
 
 quick: setup
 	$(VENV)/bin/ttnpb reproduce --quick --out runs/quick
 
-test: setup
+test: setup system-deps
 	$(PYTHON) -m pytest -q
 
 lint: setup

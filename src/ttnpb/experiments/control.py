@@ -28,6 +28,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.tasks import INPUT_NAMES, Task, load_task
+from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 
 CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
@@ -174,18 +175,9 @@ def _stop_reason(result) -> str | None:
 # --------------------------------------------------------------------------------------------------
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_errors(runs: Sequence[ControlRun], path: str | Path, title: str = "") -> Path:
     """E over time, mean over seeds (band: min..max) per controller."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(figsize=(7.0, 3.8), constrained_layout=True)
     for controller in dict.fromkeys(r.controller for r in runs):
         group = [r.errors for r in runs if r.controller == controller]
@@ -203,16 +195,12 @@ def plot_errors(runs: Sequence[ControlRun], path: str | Path, title: str = "") -
     axes.set_title(title, fontsize=9)
     axes.legend(fontsize=8)
     axes.grid(alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def plot_key_input(runs: Sequence[ControlRun], path: str | Path, title: str = "") -> Path:
     """The most important input of the task over time (f_ref_z for task 1, τ_ref_roll for 2 and 3)."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(figsize=(7.0, 3.4), constrained_layout=True)
     index = runs[0].key_input
     for run in runs:
@@ -222,16 +210,12 @@ def plot_key_input(runs: Sequence[ControlRun], path: str | Path, title: str = ""
     axes.set_title(title, fontsize=9)
     axes.legend(fontsize=8)
     axes.grid(alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def plot_e_ave_bars(results: dict[str, Any], path: str | Path, title: str = "") -> Path:
     """E_ave per task and controller, mean with the spread over seeds (std) as error bars."""
-    plt = _pyplot()
+    plt = pyplot()
     tasks = [k for k in results if k != "settings"]
     figure, axes_list = plt.subplots(1, len(tasks), figsize=(3.4 * len(tasks), 3.4), constrained_layout=True,
                                      squeeze=False)
@@ -245,11 +229,7 @@ def plot_e_ave_bars(results: dict[str, Any], path: str | Path, title: str = "") 
         axes.tick_params(axis="x", labelsize=8)
         axes.grid(alpha=0.3, axis="y")
     figure.suptitle(title, fontsize=9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 
 DEFAULT_SURFACES = ("desk", "foam", "cardboard", "thin_cardboard")
@@ -153,10 +154,7 @@ def _name(surface: Any) -> str:
 
 def plot_pb_trajectories(model, runs: Sequence[RecognitionRun], path: str | Path, title: str = "") -> Path:
     """Online PB trajectories drawn over the trained PBs, in the PCA plane of the trained PBs."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ttnpb.model.evaluation import pb_pca, project_pbs
 
@@ -185,19 +183,12 @@ def plot_pb_trajectories(model, runs: Sequence[RecognitionRun], path: str | Path
     axes.set_title(title or "Online PB over the trained PB map (o trained, x final)", fontsize=9)
     axes.legend(fontsize=7, loc="best")
     axes.grid(alpha=0.3)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def plot_surface_change(model, run: RecognitionRun, path: str | Path) -> Path:
     """Distance to each trained surface over time for a run with a change of surface."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     figure, axes = plt.subplots(figsize=(7.0, 3.8), constrained_layout=True)
     distances = [surface_distances(model, pb) for pb in run.pb_history]
@@ -212,10 +203,7 @@ def plot_surface_change(model, run: RecognitionRun, path: str | Path) -> Path:
     axes.set_ylabel("distance of the online PB to the surface's trained PB")
     axes.legend(fontsize=7)
     axes.grid(alpha=0.3)
-    path = Path(path)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def write_trajectory_csv(model, run: RecognitionRun, path: str | Path) -> Path:
