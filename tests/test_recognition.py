@@ -10,14 +10,7 @@ from ttnpb.config import ConfigError
 from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small matrices: one thread is fastest and keeps the shared CI cores free."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SMALL = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))

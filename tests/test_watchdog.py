@@ -237,7 +237,9 @@ def test_ctrl_c_lifts_off(rig, healthy, caplog):
 def test_next_trial_rearms_after_a_stop(rig, healthy):
     robot = healthy
     assert robot.watchdog.trips  # the tests above stopped it several times
+    trips_before = len(robot.watchdog.trips)
     result = _run(robot, ConstantInput(), steps=4)
     assert result.violation is None and result.steps == 4
-    assert not robot.lifted
+    assert len(robot.watchdog.trips) == trips_before  # a trial that ends normally trips nothing
+    assert robot.lifted  # the loop lifts the pad off at the end of every trial
     assert np.isfinite(result.records[-1].hand_position).all()

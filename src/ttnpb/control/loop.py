@@ -189,7 +189,8 @@ def run_wipe(
     """Run one trial of ``steps`` control steps on a connected robot.
 
     ``on_step`` receives each record as soon as it exists (the dataset writer flushes from there).
-    A safety violation lifts the pad off and ends the trial with ``result.violation`` set; Ctrl-C lifts
+    The pad is lifted off along its normal at the end of every trial. A safety violation ends the trial
+    early with ``result.violation`` set; Ctrl-C lifts
     off, sets ``result.interrupted`` and returns (the caller decides how to report it).
     """
     session = WipeSession(robot, config)
@@ -224,5 +225,7 @@ def run_wipe(
         when = session.observation.time if session.observation is not None else float("nan")
         logger.warning("wipe stopped after %d steps: %s", result.steps,
                        result.violation or f"interrupted (Ctrl-C) after t={when:.2f} s")
-        session.lift_off()
+    # every trial ends with the pad off the surface: an arm left pressing with no loop running is unsafe
+    # (and a hardware watchdog would otherwise report the end of the trial as a missed control step)
+    session.lift_off()
     return result
