@@ -215,13 +215,6 @@ def test_sim_config_yaml_errors(tmp_path: Path) -> None:
         SimConfig.from_yaml(path)
 
 
-def test_timing_must_agree_with_the_wipe_config() -> None:
-    from ttnpb.config import TimingConfig
-
-    with pytest.raises(ConfigError, match="control_period"):
-        SimRobot("desk", wipe=WipeConfig(timing=TimingConfig(control_period=0.1)))
-
-
 def test_unreachable_target_returns_the_reachable_pose(robot: SimRobot) -> None:
     robot.start_trial(CENTRE, seed=0)
     sent = robot.send_action(PoseTarget(400.0, 0.0, 0.0))

@@ -250,24 +250,14 @@ PAPER_SIGMAS: dict[str, tuple[float, float]] = {"large": (10.0, 30.0), "small": 
 
 
 @dataclass(frozen=True)
-class TimingConfig:
-    control_period: float = 0.2  # [s] 5 Hz
-    physics_timestep: float = 0.002  # [s] simulation only
-
-    def __post_init__(self) -> None:
-        _positive("timing.control_period", self.control_period)
-        _positive("timing.physics_timestep", self.physics_timestep)
-
-
-@dataclass(frozen=True)
 class WipeConfig:
-    """Everything the closed wiping loop needs, whatever the backend."""
+    """Everything the closed wiping loop needs, whatever the backend. The control period is the
+    backend's own (``Robot.control_period``, set by ``SimConfig`` or ``HardwareConfig``)."""
 
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     input_range: InputRange = field(default_factory=InputRange)
     path: PathConfig = field(default_factory=PathConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
-    timing: TimingConfig = field(default_factory=TimingConfig)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> WipeConfig:

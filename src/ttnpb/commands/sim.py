@@ -115,10 +115,9 @@ def records_to_arrays(records: list) -> dict[str, np.ndarray]:
 
 def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int = 12) -> list[Path]:
     """taxels.png: a 4 x 6 heat map of Fx, Fy, Fz at ``frames`` times; poses.png: target vs FK vs true."""
-    import matplotlib
+    from ttnpb.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     from ttnpb.sensor.layout import as_grid
 
@@ -141,8 +140,7 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int =
         fig.colorbar(image, ax=axes[axis, :].tolist(), fraction=0.02, pad=0.01, label="sensor unit")
     fig.suptitle(f"{title}: taxel forces (rows: lines 0 left .. 3 right; columns: front .. back)", fontsize=9)
     paths = [out / "taxels.png"]
-    fig.savefig(paths[0], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths[0], dpi=110)
 
     target, true = arrays["pose_target"], arrays["true_pad_pose"]
     from ttnpb.control.kinematics import ArmKinematics
@@ -166,8 +164,7 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int =
     fig.suptitle(f"{title}: pad pose and normal force", fontsize=10)
     fig.tight_layout()
     paths.append(out / "poses.png")
-    fig.savefig(paths[1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths[1], dpi=110)
     return paths
 
 

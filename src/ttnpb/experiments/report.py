@@ -626,10 +626,9 @@ def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> 
     ``pairs``: (task key, Basic run .npz, Correct run .npz), logs written by
     :meth:`ttnpb.experiments.control.ControlRun.save` (``forces`` (T, 24, 3), ``attrs`` JSON).
     """
-    import matplotlib
+    from ttnpb.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     from ttnpb.sensor.layout import as_grid
@@ -661,6 +660,4 @@ def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> 
             ax.set_ylabel("line (0 = left)", fontsize=7)
             ax.tick_params(labelsize=7)
         fig.colorbar(image, ax=list(axes[row]), shrink=0.85, label="sensor unit")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

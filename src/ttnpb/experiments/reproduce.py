@@ -722,10 +722,9 @@ render_wiping_picture(sys.argv[1], RenderSettings(**json.loads(sys.argv[2])))
 def render_wiping_picture(out_path: str | Path, settings: RenderSettings) -> Path:
     """Wipe ``settings.steps`` steps with the Basic input on the simulator and save ``settings.frames``
     offscreen frames, side by side, as one PNG. Needs OpenGL (``MUJOCO_GL`` set before mujoco loads)."""
-    import matplotlib
+    from ttnpb.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     from ttnpb.envs.wipe import SimCamera, WipeEnv, basic_agent
@@ -741,12 +740,12 @@ def render_wiping_picture(out_path: str | Path, settings: RenderSettings) -> Pat
             observation, _, terminated, truncated, info = env.step(agent(observation))
             if step % every == 0 and len(frames) < settings.frames:
                 frames.append(camera.render())
-                times.append(step * env.config.timing.control_period)
+                times.append(step * env.robot.control_period)
             if terminated or truncated:
                 break
         if not frames:
             frames.append(camera.render())
-            times.append(env.elapsed_steps * env.config.timing.control_period)
+            times.append(env.elapsed_steps * env.robot.control_period)
         camera.close()
     finally:
         env.close()
@@ -757,11 +756,7 @@ def render_wiping_picture(out_path: str | Path, settings: RenderSettings) -> Pat
         ax.set_title(f"t = {t:.1f} s", fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return save_figure(fig, out_path, dpi=110)
 
 
 def _render(ctx: StageContext) -> dict[str, Any]:

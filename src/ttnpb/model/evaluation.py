@@ -296,10 +296,9 @@ def pb_map_metrics(model: TrainedModel) -> dict[str, Any]:
 
 def plot_pb_map(model: TrainedModel, path: str | Path, metrics: dict[str, Any] | None = None) -> Path:
     """The trained PBs in their PCA plane, coloured by surface, marked by σ (the paper's figure)."""
-    import matplotlib
+    from ttnpb.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     metrics = metrics or pb_map_metrics(model)
     points = metrics["points"]
@@ -326,11 +325,7 @@ def plot_pb_map(model: TrainedModel, path: str | Path, metrics: dict[str, Any] |
                    f"silhouette {metrics['silhouette']:.2f}", fontsize=9)
     axes.grid(alpha=0.3)
     axes.set_aspect("equal", adjustable="datalim")  # distances in the plane are distances between PBs
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=130)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ttnpb.config import ConfigError, WipeConfig
+from ttnpb.config import WipeConfig
 from ttnpb.control.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_rpy
 from ttnpb.control.loop import start_pose
 from ttnpb.robot.base import Observation, PoseTarget, Robot
@@ -60,14 +60,6 @@ class SimRobot(Robot):
         super().__init__()
         self.config = config or SimConfig()
         self.wipe = wipe or WipeConfig()
-        timing = self.wipe.timing
-        if (abs(timing.control_period - self.config.control_period) > 1e-12
-                or abs(timing.physics_timestep - self.config.physics_timestep) > 1e-12):
-            raise ConfigError(
-                f"timing.control_period = {timing.control_period!r}, timing.physics_timestep = "
-                f"{timing.physics_timestep!r} (wipe config) differ from the simulator's control_period = "
-                f"{self.config.control_period!r}, physics_timestep = {self.config.physics_timestep!r}; "
-                "set both to the same values")
         self.surface = get_surface(surface)
         self.kinematics = ArmKinematics(self.config.arm.tool_offset_mm)
         self.skin = SimulatedSkin.from_config(self.config.sensor)
