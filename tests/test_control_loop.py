@@ -28,8 +28,10 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.set_num_threads(1)
     folder = tmp_path_factory.mktemp("small_model")
     dataset = collect_dataset(folder / "train.h5", ["foam", "desk"], "large", 150, seed=0, progress=False)
+    # the plain MSE of F (summary_weight 0): on 300 steps the summary term overfits from epoch 6 on and
+    # the model stays at persistence (see training's docstring)
     config = TrainConfig(network=SMALL, window=16, segment=32, batch=4, epochs=40, patience=10, lr=2e-3,
-                         num_threads=1, seed=0)
+                         num_threads=1, seed=0, summary_weight=0.0)
     train(dataset, folder / "model.pt", config, progress=False)
     yield folder / "model.pt"
     torch.set_num_threads(threads)

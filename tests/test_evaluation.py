@@ -17,9 +17,11 @@ from model_data import make_trials, write_dataset
 from ttnpb.commands import model as model_command
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
 from ttnpb.model.evaluation import (
+    SUMMARY_NAMES,
     EvaluationError,
     evaluate_trials,
     format_prediction_table,
+    format_seed_table,
     nearest_same_label_fraction,
     no_pb_baseline,
     pb_map_metrics,
@@ -28,11 +30,20 @@ from ttnpb.model.evaluation import (
     project_pbs,
     rmse_over_horizon,
     rollout_squared_errors,
+    seed_comparison,
+    seed_pairs,
     silhouette_score,
     spearman,
+    summary_change_r2,
 )
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.training import TrainConfig, heldout_losses, prepare_trials, train_on_trials
+from ttnpb.model.training import (
+    TrainConfig,
+    controlled_summary,
+    heldout_losses,
+    prepare_trials,
+    train_on_trials,
+)
 
 TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
                    window=8, segment=16, batch=8, epochs=2, checkpoint_interval=0.0, num_threads=1)
@@ -177,6 +188,11 @@ def test_evaluate_writes_the_table_the_figure_and_json(trials, evaluated) -> Non
         assert all(np.isfinite(v) and v >= 0 for v in row.values())
         assert row["persistence_4step"] > row["persistence_1step"]  # the forces drift: 4 steps err more
     assert set(result["pb_map"]) >= {"nn_same_surface", "silhouette", "pc1_order", "pc2_order", "points"}
+    for network in ("ttnpb", "no_pb"):
+        r2 = result["summary_change_r2"][network]
+        assert set(r2) == {t.surface for t in trials}
+        for row in r2.values():
+            assert set(row) == set(SUMMARY_NAMES) and all(v <= 1 for v in row.values())
     assert set(result["prediction_short_history"]) == set(result["prediction"])
     assert result["prediction_short_history"] != result["prediction"]
     assert (out / "pb_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -230,3 +246,109 @@ def test_evaluate_from_files_and_the_command(trials, tiny_model, evaluated, tmp_
     with pytest.raises(SystemExit) as help_exit:
         parser.parse_args(["evaluate", "--help"])
     assert help_exit.value.code == 0
+
+
+# --- over training seeds -------------------------------------------------------------------------
+
+
+def test_seed_comparison_summarises_every_seed(trials, tiny_model, evaluated) -> None:
+    _, out = evaluated
+    baseline = load_model(out / "no_pb_model.pt")
+    sequences = prepare_trials(trials, tiny_model.config.validation_fraction)
+    # the same pair under two seeds: the means are that pair's table and the spread is 0
+    comparison = seed_comparison({0: (tiny_model, baseline), 1: (tiny_model, baseline)}, sequences)
+    single = seed_comparison({0: (tiny_model, baseline)}, sequences)
+    assert comparison["seeds"] == [0, 1]
+    for surface, row in comparison["mean"].items():
+        for column, value in row.items():
+            assert value == pytest.approx(single["per_seed"]["0"][surface][column])
+            assert comparison["std"][surface][column] == pytest.approx(0.0, abs=1e-9)
+        ttnpb_wins = row["ttnpb_4step"] < row["no_pb_4step"]
+        assert comparison["ttnpb_wins"][surface] == (2 if ttnpb_wins else 0)
+        assert comparison["beats_baselines"][surface] == (
+            ttnpb_wins and row["ttnpb_4step"] < row["persistence_4step"])
+    assert set(seed_comparison({3: (tiny_model, baseline)}, sequences)["per_seed"]) == {"3"}  # JSON keys
+    text = format_seed_table(comparison)
+    assert all(surface in text for surface in comparison["mean"]) and "of 2" in text
+    with pytest.raises(EvaluationError, match="at least one seed"):
+        seed_comparison({}, sequences)
+
+
+def test_seed_pairs_train_both_networks_per_seed_and_are_reused(trials, tiny_model, tmp_path: Path) -> None:
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    folder = tmp_path / "seeds"
+    pairs = seed_pairs(tiny_model, dataset, folder, [5], workers=1, progress=False)
+    ttnpb, no_pb = pairs[5]
+    assert ttnpb.uses_pb and not no_pb.uses_pb
+    assert ttnpb.config == replace(tiny_model.config, seed=5)
+    assert no_pb.config == replace(tiny_model.config, seed=5, use_pb=False)
+    assert [t.name for t in ttnpb.trials] == [t.name for t in tiny_model.trials]
+    # another seed gives other weights
+    assert not torch.equal(ttnpb.network.state_dict()["decoder.0.weight"],
+                           tiny_model.network.state_dict()["decoder.0.weight"])
+    stamps = {p.name: p.stat().st_mtime_ns for p in folder.glob("*.pt")}
+    again = seed_pairs(tiny_model, dataset, folder, [5], workers=1, progress=False)  # finished: reused
+    assert {p.name: p.stat().st_mtime_ns for p in folder.glob("*.pt")} == stamps
+    assert torch.equal(again[5][0].pbs, ttnpb.pbs)
+    # a file from another config is not reused: it is trained afresh with the one asked for
+    longer = replace(tiny_model, config=replace(tiny_model.config, epochs=3))
+    retrained = seed_pairs(longer, dataset, folder, [5], workers=1, progress=False)
+    assert retrained[5][0].config.epochs == 3 and retrained[5][1].config.epochs == 3
+
+
+def test_evaluate_over_seeds_from_the_command(trials, tiny_model, tmp_path: Path, capsys) -> None:
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    model_path = save_model(tiny_model, tmp_path / "ttnpb.pt")
+    parser = argparse.ArgumentParser(prog="ttnpb")
+    model_command.register(parser.add_subparsers())
+    out = tmp_path / "eval"
+    args = parser.parse_args(["evaluate", str(model_path), str(dataset), "--out", str(out), "--seeds", "2",
+                              "--workers", "1", "--short-history", "0", "--no-progress"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    assert "over training seeds 0, 1" in printed and "of 2" in printed
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert saved["prediction_seeds"]["seeds"] == [0, 1]
+    for surface, row in saved["prediction"].items():  # seed 0 is the model itself
+        assert saved["prediction_seeds"]["per_seed"]["0"][surface]["ttnpb_4step"] == pytest.approx(
+            row["ttnpb_4step"])
+    assert sorted(p.name for p in (out / "seeds").glob("*_seed1.pt")) == ["no_pb_seed1.pt", "ttnpb_seed1.pt"]
+    args = parser.parse_args(["evaluate", str(model_path), str(dataset), "--out", str(out), "--seeds", "0"])
+    with pytest.raises(EvaluationError, match="seeds = 0"):
+        args.func(args)
+
+
+# --- what the model predicts of the controlled summaries ----------------------------------------
+
+
+class _FixedPrediction(TTNPB):
+    """A 'network' that returns a given prediction of F_{t+1} (the formula's known cases)."""
+
+    def __init__(self, predict) -> None:
+        super().__init__()
+        self.predict = predict
+
+    def forward(self, forces, position, inputs, pb, state=None):
+        return self.predict(forces), state
+
+
+def test_summary_change_r2_is_one_for_the_truth_and_at_most_zero_for_no_change(trials) -> None:
+    trial = trials[0]
+    sequences = prepare_trials([trial], 0.2)
+    seq = sequences[0]
+    info = [TrialInfo(trial.name, trial.surface, trial.sigma)]
+
+    def model(predict) -> TrainedModel:
+        return TrainedModel(network=_FixedPrediction(predict), pbs=torch.zeros(1, 2), trials=info,
+                            config=TrainConfig())
+
+    truth = summary_change_r2(model(lambda forces: seq.forces[None, 1:]), sequences)
+    assert list(truth) == [trial.surface]
+    assert all(value == pytest.approx(1.0) for value in truth[trial.surface].values())
+    # predicting no change (persistence): R² = -mean² / var of the true change, never above 0
+    still = summary_change_r2(model(lambda forces: forces), sequences)[trial.surface]
+    summary = controlled_summary(seq.forces[seq.n_train - 1 :]).numpy()
+    change = np.diff(summary, axis=0)  # (N, 3)
+    expected = -change.mean(0) ** 2 / change.var(0)
+    np.testing.assert_allclose([still[name] for name in SUMMARY_NAMES], expected, rtol=1e-4, atol=1e-6)
+    assert all(value <= 0 for value in still.values())

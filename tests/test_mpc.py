@@ -8,7 +8,7 @@ import torch
 
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.recognition import PBEstimator
+from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.planning.mpc import GradientOptimizer, InputScaler, MPCPolicy, PlannerConfig, shift_warm_start
 from ttnpb.planning.tasks import TASK1, TASK2, TASK3
 from ttnpb.robot.base import Observation, PoseTarget
@@ -47,10 +47,11 @@ def test_step_sizes_are_zero_then_exponentially_spaced_up_to_gamma_max() -> None
         PlannerConfig(gamma_max=-1.0)
 
 
+@pytest.mark.parametrize("folded", [True, False], ids=["folded", "reference"])
 @pytest.mark.parametrize("task", [TASK1, TASK2, TASK3], ids=["task1", "task2", "task3"])
-def test_gradient_of_the_planning_loss_matches_finite_differences(task) -> None:
+def test_gradient_of_the_planning_loss_matches_finite_differences(task, folded: bool) -> None:
     network = _network(dtype=torch.float64)
-    policy = MPCPolicy(network, task, pb=np.array([0.3, -0.2]))
+    policy = MPCPolicy(network, task, pb=np.array([0.3, -0.2]), folded=folded)
     rng = np.random.default_rng(0)
     obs = _observation(rng)
     policy.reset(obs)
@@ -189,3 +190,65 @@ def test_offset_correction_adds_the_last_one_step_error_to_the_predictions() -> 
     assert torch.count_nonzero(plain.offset) == 0  # off by default, as in the paper
     with pytest.raises(ValueError, match="offset_gain"):
         MPCPolicy(network, TASK1, pb=np.zeros(2), offset_gain=1.5)
+
+
+def _u_sensitive_network(dtype: torch.dtype) -> TTNPB:
+    """``_network`` with predictions that move with u by tens of sensor units, so that the plans move."""
+    network = _network(dtype=dtype)
+    with torch.no_grad():
+        network.normalizer.change_std.fill_(100.0)
+        network.encoder[0].weight[:, 75:78] *= 30.0  # the u columns
+    return network
+
+
+def _run_side_by_side(fast: MPCPolicy, reference: MPCPolicy, steps: int = 16):
+    """Both policies on the same scripted observations; yields after each step."""
+    assert fast.folded is not None and reference.folded is None
+    rng = np.random.default_rng(8)
+    observations = [_observation(rng) for _ in range(steps)]
+    for policy in (fast, reference):
+        policy.reset(observations[0])
+    for step, obs in enumerate(observations):
+        yield fast(step, obs), reference(step, obs)
+
+
+@pytest.mark.parametrize("gamma_max", [0.1, 30.0], ids=["paper_gamma", "large_gamma"])
+@pytest.mark.parametrize("task", [TASK1, TASK2], ids=["task1", "task2"])
+def test_the_folded_planner_chooses_the_reference_inputs(task, gamma_max: float) -> None:
+    """The default policy (folded network) and the reference (``TTNPB.rollout``) in float64, where
+    round-off cannot tip a choice: the same step size at every iteration and the same inputs. The large
+    γ_max makes the line search choose among several step sizes."""
+    network = _u_sensitive_network(torch.float64)
+    planner = PlannerConfig(gamma_max=gamma_max)
+    fast, reference = (MPCPolicy(network, task, pb=np.array([0.4, -0.3]), planner=planner, folded=folded)
+                       for folded in (True, False))
+    inputs, gammas = [], set()
+    for u_fast, u_reference in _run_side_by_side(fast, reference):
+        assert fast.optimizer.chosen_gammas == reference.optimizer.chosen_gammas
+        np.testing.assert_allclose(u_fast, u_reference, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(fast.plan_losses[-1], reference.plan_losses[-1], rtol=1e-9)
+        torch.testing.assert_close(fast.state, reference.state, rtol=1e-9, atol=1e-9)
+        inputs.append(u_reference)
+        gammas.update(reference.optimizer.chosen_gammas)
+    assert np.ptp(np.array(inputs), axis=0).max() > 1e-2  # the plans did move
+    assert len(gammas) > 1 or gamma_max == 0.1
+
+
+@pytest.mark.parametrize("task", [TASK1, TASK2], ids=["task1", "task2"])
+def test_the_folded_adaptive_policy_follows_the_reference_in_float32(task) -> None:
+    """Adaptive mode with offset correction, float32 (the PB estimator's dtype), the paper's planner: the
+    folded planner and PB update against the reference ones, step by step."""
+    network = _u_sensitive_network(torch.float32)
+    fast, reference = (
+        MPCPolicy(network, task, estimator=PBEstimator(network, RecognitionConfig(threshold=5, lr=1.0),
+                                                       folded=folded), folded=folded, offset_gain=0.5)
+        for folded in (True, False))
+    inputs = []
+    for u_fast, u_reference in _run_side_by_side(fast, reference):
+        assert fast.optimizer.chosen_gammas == reference.optimizer.chosen_gammas
+        np.testing.assert_allclose(u_fast, u_reference, rtol=1e-6, atol=1e-4)  # u of order 1 to 200
+        np.testing.assert_allclose(fast.plan_losses[-1], reference.plan_losses[-1], rtol=1e-5)
+        torch.testing.assert_close(fast.state, reference.state, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(fast.pb, reference.pb, rtol=1e-5, atol=1e-6)
+        inputs.append(u_reference)
+    assert np.ptp(np.array(inputs), axis=0).max() > 1e-2 and np.abs(reference.pb).max() > 1e-3

@@ -139,3 +139,31 @@ def test_bad_settings_are_rejected() -> None:
         RecognitionConfig(buffer_size=30, threshold=30)
     with pytest.raises(ConfigError, match="recognition.momentum"):
         RecognitionConfig(momentum=1.0)
+
+
+@pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
+def test_the_folded_update_gives_the_reference_pb_trajectory(predict_change: bool) -> None:
+    """The default update (folded network, first layer's F, x, u part once per transition) against the
+    reference (``buffer_loss`` through the network's forward and torch's SGD), over a full buffer's worth
+    of transitions and more, with a learning rate and PB weights large enough that the PB moves."""
+    config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
+                           predict_change=predict_change)
+    torch.manual_seed(1)
+    network = TTNPB(config)
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.fill_(40.0)
+        network.normalizer.change_std.fill_(10.0)
+        network.normalizer.input_std.fill_(30.0)
+        network.encoder[0].weight[:, -2:] *= 20.0  # a PB that matters
+    network.eval()
+    settings = RecognitionConfig(lr=1.0)
+    folded = PBEstimator(network, settings, initial_pb=np.array([0.2, -0.1]))
+    reference = PBEstimator(network, settings, initial_pb=np.array([0.2, -0.1]), folded=False)
+    assert folded.folded is not None and reference.folded is None
+    for transition in _transitions(45, seed=4):
+        assert folded.add_transition(*transition) == reference.add_transition(*transition)
+    assert folded.updates == reference.updates == 35
+    assert np.abs(reference.history[-1] - reference.history[0]).max() > 0.05  # the PB did move
+    np.testing.assert_allclose(folded.history, reference.history, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(folded.losses, reference.losses, rtol=1e-4)

@@ -310,7 +310,7 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
 # End to end: the tiny preset through every real stage
 # --------------------------------------------------------------------------------------------------
 
-ALL_STAGES = ["collect", "train", "evaluate", "recognition", "control", "render", "report"]
+ALL_STAGES = ["collect", "train", "seeds", "evaluate", "recognition", "control", "render", "report"]
 
 
 @pytest.fixture(scope="module")
@@ -333,6 +333,9 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     tiny = PRESETS["tiny"]
     assert metrics["config"]["preset"] == "tiny"
     assert sorted(metrics["prediction"]) == sorted(tiny.collect.surfaces)
+    over_seeds = metrics["prediction_seeds"]  # the model's seed and one more, each training both networks
+    assert over_seeds["seeds"] == [0, 1] and sorted(over_seeds["mean"]) == sorted(tiny.collect.surfaces)
+    assert sorted(p.name for p in (out / "seeds").glob("*_seed1.pt")) == ["no_pb_seed1.pt", "ttnpb_seed1.pt"]
     for task in tiny.control.tasks:
         assert set(metrics["control"][f"task{task}"]) >= set(tiny.control.controllers)
     assert all(metrics["timing"][f"{stage}_s"] > 0 for stage in ALL_STAGES)
@@ -350,6 +353,7 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     arm = re.search(r'<figure id="arm">.*?</figure>', html, re.S).group(0)
     assert "data:image/png" in arm or "Absent: " in arm  # a picture, or why there is none
     markdown = (out / "report.md").read_text()
+    assert "Prediction error over training seeds 0, 1" in markdown
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
     assert len(links) == len(pngs) and all((out / link).is_file() for link in links)
 

@@ -20,6 +20,8 @@ from ttnpb.model.network import NetworkConfig
 from ttnpb.model.training import (
     TrainConfig,
     TrainingDataError,
+    TrainingLoss,
+    controlled_summary,
     heldout_losses,
     init_model,
     normalized_mse,
@@ -29,13 +31,17 @@ from ttnpb.model.training import (
     train,
     train_on_trials,
 )
+from ttnpb.sensor.layout import TAXEL_XY_CM, moments
 
+TAXEL_Y_POSITIVE = TAXEL_XY_CM[:, 1] > 0  # (24,) the taxels on the left half of the pad
 # a small network for the mechanics tests (the learning test uses the paper's)
 TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
                    window=8, segment=16, batch=8, epochs=4, patience=50, checkpoint_interval=0.0,
                    num_threads=1)
-# what the learning test trains with: the paper's network on 3 surfaces x 2 σ x 200 steps
-LEARN = TrainConfig(window=16, segment=16, batch=32, epochs=60, patience=30, num_threads=1)
+# what the learning test trains with: the paper's network on 3 surfaces x 2 σ x 200 steps (summary weight
+# 0.5: this generated system's moments are large against its forces' changes, see training's docstring)
+LEARN = TrainConfig(window=16, segment=16, batch=32, epochs=60, patience=30, num_threads=1,
+                    summary_weight=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -78,12 +84,68 @@ def test_training_learns_well_below_persistence(learned) -> None:
     # the held-out one-step loss of the trained model, recomputed from the saved file
     loaded = load_model(out)
     sequences = prepare_trials(trials, LEARN.validation_fraction)
-    losses = heldout_losses(loaded.network, loaded.pbs, sequences)
+    objective = TrainingLoss.for_training(LEARN, sequences)  # what training minimised and validated with
+    losses = heldout_losses(loaded.network, loaded.pbs, sequences, objective)
     assert losses["persistence"] == pytest.approx(persistence)
     assert losses["model"] == pytest.approx(meta["validation_loss"], rel=1e-4)
-    assert losses["model"] < 0.4 * persistence, (losses, meta["history"]["validation"][-5:])
+    assert losses["model"] < 0.7 * persistence, (losses, meta["history"]["validation"][-5:])
+    plain = heldout_losses(loaded.network, loaded.pbs, sequences)  # the MSE of F alone
+    assert plain["model"] < 0.4 * plain["persistence"], plain
     assert loaded.pbs.norm(dim=1).min() > 1e-3  # every PB moved away from 0
     assert (out.parent / "tb").is_dir() and any((out.parent / "tb").iterdir())  # TensorBoard scalars
+
+
+def test_the_trained_model_predicts_how_the_inputs_move_the_moments(learned) -> None:
+    # the generated system's moments follow τ_ref: Δτ = 0.5 · rate · (τ_ref − τ). The one-step change of
+    # τ_roll that the model predicts on the held-out parts explains most of the true change
+    model, trials, _ = learned
+    r2 = []
+    for k, seq in enumerate(prepare_trials(trials, LEARN.validation_fraction)):
+        with torch.no_grad():
+            predicted, _ = model.network(seq.forces[None, :-1], seq.position[None, :-1],
+                                         seq.inputs[None, :-1], model.pbs[k : k + 1])
+        first = seq.n_train - 1
+        now = controlled_summary(seq.forces[first:-1])[:, 0]
+        true_change = controlled_summary(seq.forces[first + 1 :])[:, 0] - now
+        predicted_change = controlled_summary(predicted[0, first:])[:, 0] - now
+        r2.append(1 - float((true_change - predicted_change).pow(2).mean() / true_change.var()))
+    assert np.median(r2) > 0.5, r2
+
+
+def test_the_summary_term_of_the_loss(small_trials) -> None:
+    forces = torch.randn(5, 72, dtype=torch.float64) * 50 + 100  # (N, 72)
+    fz = forces.reshape(5, 24, 3)[..., 2].numpy()
+    summary = controlled_summary(forces).numpy()  # (N, 3): (τ_roll, τ_pitch, F^ave_z)
+    np.testing.assert_allclose(summary[:, :2], moments(fz), rtol=1e-5)
+    np.testing.assert_allclose(summary[:, 2], fz.mean(axis=1), rtol=1e-5)
+
+    config = replace(TINY, summary_weight=2.0)
+    sequences = prepare_trials(small_trials, config.validation_fraction)
+    loss = TrainingLoss.for_training(config, sequences)
+    # scaled so that persistence errs as much in the summary term as in the MSE of F
+    persistence = [(s.forces[: s.n_train - 1], s.forces[1 : s.n_train]) for s in sequences]
+    now, after = (torch.cat(rows) for rows in zip(*persistence, strict=True))
+    network, _ = init_model(config, sequences)
+    summary_error = (controlled_summary(now) - controlled_summary(after)) / torch.tensor(loss.summary_scale)
+    assert float(summary_error.pow(2).mean()) == pytest.approx(float(normalized_mse(network, now, after)),
+                                                               rel=0.05)
+
+    target = sequences[0].forces[None, 1:20]  # (1, 19, 72)
+    plain = TrainingLoss()
+    assert float(plain(network, target, target)) == 0.0 and float(loss(network, target, target)) == 0.0
+    # an error the summary does not see (Fx of every taxel) costs the same with and without the term
+    fx_error = target.clone()
+    fx_error[..., 0::3] += 5.0
+    plain_fx = float(normalized_mse(network, fx_error, target))
+    assert float(loss(network, fx_error, target)) == pytest.approx(plain_fx)
+    # an error of the left-right balance of Fz (the roll moment) costs more with the term, by its formula
+    roll_error = target.clone()
+    left = torch.tensor(TAXEL_Y_POSITIVE)
+    roll_error[..., 2::3] += torch.where(left, 5.0, -5.0)
+    extra = (controlled_summary(roll_error) - controlled_summary(target)) / torch.tensor(loss.summary_scale)
+    assert float(loss(network, roll_error, target)) == pytest.approx(
+        float(normalized_mse(network, roll_error, target) + 2.0 * extra.pow(2).mean()), rel=1e-5)
+    assert float(extra[..., 0].abs().min()) > 0
 
 
 def test_model_file_is_the_best_epoch(learned) -> None:
@@ -126,6 +188,17 @@ def test_resume_continues_exactly(small_trials, tmp_path: Path) -> None:
     # resuming a finished run trains nothing more and returns the same model
     again = train_on_trials(small_trials, tmp_path / "cut.pt", TINY, resume=True, progress=False)
     assert again.metadata["epochs_run"] == 4 and torch.equal(again.pbs, resumed.pbs)
+
+
+def test_constant_learning_rates_train_and_resume(small_trials, tmp_path: Path) -> None:
+    constant = replace(TINY, lr_decay_factor=1.0, lr_decay_patience=0)  # 1: no decay on a plateau
+    straight = train_on_trials(small_trials, tmp_path / "straight.pt", constant, progress=False)
+    train_on_trials(small_trials, tmp_path / "cut.pt", replace(constant, epochs=2), progress=False)
+    resumed = train_on_trials(small_trials, tmp_path / "cut.pt", constant, resume=True, progress=False)
+    assert resumed.metadata["history"]["validation"] == straight.metadata["history"]["validation"]
+    state = torch.load(resume_path(tmp_path / "cut.pt"), weights_only=True)
+    assert state["scheduler"] is None
+    assert [group["lr"] for group in state["optimizer"]["param_groups"]] == [constant.lr, constant.pb_lr]
 
 
 def test_ctrl_c_saves_the_last_completed_epoch_and_resume_goes_on(small_trials, tmp_path: Path,

@@ -67,6 +67,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--short-history", type=int, default=30, metavar="STEPS",
                           help="history of the second table (state warmed up over only this many steps "
                           "before each start; 0 skips the table)")
+    evaluate.add_argument("--seeds", type=int, default=1, metavar="N",
+                          help="also compare TTNPB and the no-PB network over N training seeds (the "
+                          "model's and the next N-1; both networks are trained for each other seed, "
+                          "cached in --out/seeds); default 1: the model's own seed only")
+    evaluate.add_argument("--workers", type=int, default=2,
+                          help="trainings run at once for --seeds (processes of one thread each)")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bars")
     evaluate.set_defaults(func=run_evaluate)
 
@@ -131,11 +137,11 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from ttnpb.model.evaluation import evaluate, format_prediction_table
+    from ttnpb.model.evaluation import SUMMARY_NAMES, evaluate, format_prediction_table, format_seed_table
 
     result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
                       horizon=args.horizon, progress=not args.no_progress,
-                      short_history=args.short_history or None)
+                      short_history=args.short_history or None, seeds=args.seeds, workers=args.workers)
     h = result["horizon"]
     tables = [("prediction", "the LSTM state warmed up over the whole preceding trial")]
     if "prediction_short_history" in result:
@@ -148,6 +154,24 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(f"TTNPB beats both baselines on {h}-step error for "
               + ("every surface" if not failing else f"{len(result[key]) - len(failing)} of "
                  f"{len(result[key])} surfaces (not: {', '.join(failing)})") + "\n")
+    r2 = result["summary_change_r2"]
+    print("how well each network predicts the one-step change of what u moves (R² on the held-out "
+          "steps; 1 is perfect, 0 no better than the mean change):")
+    print(f"{'surface':<16}" + "".join(f"{f'{net} {name}':>20}" for net in r2 for name in SUMMARY_NAMES))
+    for surface in r2["ttnpb"]:
+        print(f"{surface:<16}" + "".join(f"{r2[net][surface][name]:>20.2f}" for net in r2
+                                         for name in SUMMARY_NAMES))
+    print()
+    if "prediction_seeds" in result:
+        comparison = result["prediction_seeds"]
+        seeds = comparison["seeds"]
+        print(f"over training seeds {', '.join(map(str, seeds))} (each trains both networks): {h}-step RMSE "
+              "[sensor unit], mean ± std, and in how many seeds TTNPB beat the no-PB network:")
+        print(format_seed_table(comparison, h))
+        failing = [s for s, ok in comparison["beats_baselines"].items() if not ok]
+        print("on the means, TTNPB beats both baselines for "
+              + ("every surface" if not failing else f"{len(comparison['mean']) - len(failing)} of "
+                 f"{len(comparison['mean'])} surfaces (not: {', '.join(failing)})") + "\n")
     pb = result["pb_map"]
     print(f"PB map: nearest other trial is the same surface for {pb['nn_same_surface']:.2f} of trials "
           f"(aim >= 0.8); silhouette by surface {pb['silhouette']:.2f} (aim >= 0.5)")

@@ -329,6 +329,8 @@ def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, 
         "pb_map": dict(evaluation.get("pb_map", {})),
         "prediction": dict(evaluation.get("prediction", {})),
         "prediction_units": str(evaluation.get("units", "")),
+        "prediction_seeds": dict(evaluation.get("prediction_seeds", {})),
+        "summary_change_r2": dict(evaluation.get("summary_change_r2", {})),
         "recognition": recognition,
         "control": dict(results.get("control", {})),
         "timing": {**{f"{name}_s": float(seconds) for name, seconds in timing_s.items()},
@@ -399,6 +401,31 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
                        ["surface", *columns],
                        [[s, *(_fmt(prediction[s].get(c)) for c in columns)] for s in surfaces
                         if isinstance(prediction[s], Mapping)]))
+    over_seeds = metrics.get("prediction_seeds")
+    if isinstance(over_seeds, Mapping) and over_seeds.get("mean"):
+        seeds = over_seeds.get("seeds", [])
+        mean, std, wins = over_seeds["mean"], over_seeds.get("std", {}), over_seeds.get("ttnpb_wins", {})
+        steps = next((c for c in PREDICTION_COLUMNS[3:] if c in next(iter(mean.values()))), "ttnpb_4step")
+        horizon = steps.split("_")[-1]
+        columns = [f"{p}_{horizon}" for p in ("ttnpb", "no_pb", "persistence")]
+
+        def cell(surface: str, column: str) -> str:
+            return f"{_fmt(mean[surface].get(column), 3)} ± {_fmt(std.get(surface, {}).get(column), 2)}"
+
+        tables.append((f"Prediction error over training seeds {', '.join(map(str, seeds))} ({horizon}, "
+                       "mean ± std over seeds; each seed trains both networks)",
+                       ["surface", *columns, "seeds where TTNPB beat no-PB"],
+                       [[s, *(cell(s, c) for c in columns), f"{wins.get(s)} of {len(seeds)}"]
+                        for s in _ordered(mean, config.get("collect", {}).get("surfaces", ()))]))
+    r2 = metrics.get("summary_change_r2")
+    if isinstance(r2, Mapping) and r2.get("ttnpb"):
+        names = ("tau_roll", "tau_pitch", "f_ave_z")
+        nets = [n for n in ("ttnpb", "no_pb") if isinstance(r2.get(n), Mapping)]
+        tables.append(("How well the model predicts the one-step change of what u moves (R² on held-out "
+                       "steps: 1 perfect, 0 no better than the mean change)",
+                       ["surface", *(f"{n} {name}" for n in nets for name in names)],
+                       [[s, *(_fmt(r2[n].get(s, {}).get(name), 2) for n in nets for name in names)]
+                        for s in _ordered(r2["ttnpb"], config.get("collect", {}).get("surfaces", ()))]))
     recognition = metrics.get("recognition", {})
     rows = []
     for s in _ordered(recognition, config.get("recognition", {}).get("surfaces", ())):

@@ -1,7 +1,8 @@
 """The paper's study as one cached, resumable pipeline (what ``ttnpb reproduce`` and ``make demo`` run).
 
-Stages, in order: ``collect`` (the training set: surfaces x σ settings), ``train`` (TTNPB and its PBs),
-``evaluate`` (prediction errors with baselines, the PB map), ``recognition`` (online PB on Desk, Foam,
+Stages, in order: ``collect`` (the training set: surfaces x σ settings), ``train`` (TTNPB and its PBs,
+and the no-PB baseline), ``seeds`` (both networks again with other training seeds), ``evaluate``
+(prediction errors with baselines, also over the seeds; the PB map), ``recognition`` (online PB on Desk, Foam,
 Cardboard, Thin Cardboard), ``control`` (tasks 1–3 x Basic, Correct, Wrong, Adaptive over seeds),
 ``render`` (a picture of the arm wiping, where offscreen OpenGL exists) and ``report`` (report.html,
 report.md, metrics.json).
@@ -166,9 +167,13 @@ class ReproduceConfig:
     recognition: RecognitionSettings = field(default_factory=RecognitionSettings)
     control: ControlSettings = field(default_factory=ControlSettings)
     render: RenderSettings = field(default_factory=RenderSettings)
+    # training seeds of the evaluation's TTNPB vs no-PB comparison (the model's own and the next ones;
+    # each other seed trains both networks once more)
+    prediction_seeds: int = 3
     estimates_s: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        _check_positive("prediction_seeds", self.prediction_seeds)
         trained = set(self.collect.surfaces)
         for where, name in (("control.surface", self.control.surface),
                             ("control.wrong_surface", self.control.wrong_surface)):
@@ -199,8 +204,8 @@ PRESETS: dict[str, ReproduceConfig] = {
     # the paper's scale: 5 surfaces x 2 σ x 1000 steps, recognition over 5 seeds, control over 3 seeds
     "full": ReproduceConfig(
         preset="full",
-        estimates_s={"collect": 120, "train": 300, "evaluate": 30, "recognition": 60, "control": 150,
-                     "render": 15, "report": 10},
+        estimates_s={"collect": 120, "train": 210, "seeds": 420, "evaluate": 30, "recognition": 130,
+                     "control": 300, "render": 15, "report": 10},
     ),
     # the same report on less data (aim: < 3 min on 2 cores)
     "quick": ReproduceConfig(
@@ -210,7 +215,8 @@ PRESETS: dict[str, ReproduceConfig] = {
         recognition=RecognitionSettings(seeds=2, steps=50, change_steps=50),
         control=ControlSettings(seeds=2, steps=60),
         render=RenderSettings(steps=25),
-        estimates_s={"collect": 25, "train": 40, "evaluate": 10, "recognition": 15, "control": 35,
+        prediction_seeds=1,
+        estimates_s={"collect": 25, "train": 40, "seeds": 0, "evaluate": 10, "recognition": 15, "control": 35,
                      "render": 10, "report": 5},
     ),
     # the CI end-to-end test: every stage and every figure on the smallest data that still has them
@@ -222,7 +228,8 @@ PRESETS: dict[str, ReproduceConfig] = {
                                         change_steps=20),
         control=ControlSettings(seeds=1, steps=30),
         render=RenderSettings(steps=10, frames=2, width=240, height=180),
-        estimates_s={"collect": 6, "train": 10, "evaluate": 4, "recognition": 6, "control": 10,
+        prediction_seeds=2,
+        estimates_s={"collect": 6, "train": 10, "seeds": 10, "evaluate": 4, "recognition": 6, "control": 10,
                      "render": 5, "report": 6},
     ),
 }
@@ -601,6 +608,7 @@ def run_pipeline(
 DATASET = "data/train.h5"
 MODEL = "model/ttnpb.pt"
 NO_PB_MODEL = "model/no_pb.pt"  # the same network trained with p fixed to 0 (the evaluation's baseline)
+SEEDS_DIR = "seeds"  # both networks trained with the other seeds of the comparison over seeds
 EVALUATION_DIR = "evaluate"
 RECOGNITION_DIR = "recognition"
 CONTROL_DIR = "control"
@@ -628,51 +636,56 @@ def _train_config(overrides: dict[str, Any]) -> Any:
     return from_dict(TrainConfig, dict(overrides), where="reproduce.train")
 
 
-def _train_model(dataset: str, out: str, config: Any, resume: bool, progress: bool) -> dict[str, Any]:
-    """Train one model (in this process or a worker) and return what the stage records of it."""
-    from ttnpb.model.training import train
-
-    model = train(dataset, out, config, resume=resume, progress=progress)
+def _model_record(model: Any) -> dict[str, Any]:
+    """What a stage records of a trained model."""
     return {"surfaces": model.surfaces, "trials": len(model.trials),
             "metadata": {k: v for k, v in model.metadata.items() if isinstance(v, (int, float, str))}}
 
 
 def _train(ctx: StageContext) -> dict[str, Any]:
-    """TTNPB and, for the evaluation, the same network without PB (``no_pb_config``).
-
-    With ``collect.workers`` ≥ 2 the two trainings run at once in two processes of one torch thread each
-    (**choice**: a batch of 8 windows is too small for two threads to speed up one training, so two
-    processes halve the stage's wall time on 2 cores); otherwise one after the other.
-    """
-    import concurrent.futures
-    import multiprocessing
-
-    from ttnpb.model.training import no_pb_config
+    """TTNPB and, for the evaluation, the same network without PB (``no_pb_config``); with
+    ``collect.workers`` >= 2 both at once (:func:`ttnpb.model.training.train_models`)."""
+    from ttnpb.model.training import no_pb_config, train_models
 
     config = _train_config(ctx.config.train)
-    dataset = str(ctx.run_dir / DATASET)
-    jobs = {"ttnpb": (str(ctx.path(MODEL)), config),
-            "no_pb": (str(ctx.path(NO_PB_MODEL)), no_pb_config(config))}
-    if ctx.config.collect.workers >= 2:
-        jobs = {name: (out, dataclasses.replace(cfg, num_threads=1)) for name, (out, cfg) in jobs.items()}
-        with concurrent.futures.ProcessPoolExecutor(
-                max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {name: pool.submit(_train_model, dataset, out, cfg, ctx.resume,
-                                         ctx.progress and name == "ttnpb")
-                       for name, (out, cfg) in jobs.items()}
-            trained = {name: future.result() for name, future in futures.items()}
-    else:
-        trained = {name: _train_model(dataset, out, cfg, ctx.resume, ctx.progress)
-                   for name, (out, cfg) in jobs.items()}
-    return {"model": MODEL, "no_pb_model": NO_PB_MODEL, **trained["ttnpb"],
-            "no_pb_metadata": trained["no_pb"]["metadata"]}
+    jobs = {"ttnpb": (ctx.path(MODEL), config), "no_pb": (ctx.path(NO_PB_MODEL), no_pb_config(config))}
+    trained = train_models(ctx.run_dir / DATASET, jobs, workers=ctx.config.collect.workers,
+                           resume=ctx.resume, progress=ctx.progress)
+    return {"model": MODEL, "no_pb_model": NO_PB_MODEL, **_model_record(trained["ttnpb"]),
+            "no_pb_metadata": _model_record(trained["no_pb"])["metadata"]}
+
+
+def _other_seeds(config: ReproduceConfig) -> list[int]:
+    """The training seeds of the over-seeds comparison besides the model's own."""
+    first = int(_train_config(config.train).seed)
+    return list(range(first + 1, first + config.prediction_seeds))
+
+
+def _seeds(ctx: StageContext) -> dict[str, Any]:
+    """TTNPB and no-PB networks of the other training seeds (``prediction_seeds`` - 1 pairs), for the
+    evaluation's comparison over seeds; in their own folder, so the train stage's outputs stay as they
+    are."""
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.evaluation import seed_pairs
+
+    seeds = _other_seeds(ctx.config)
+    if not seeds:
+        return {"seeds": []}
+    folder = ctx.path(f"{SEEDS_DIR}/x").parent
+    pairs = seed_pairs(load_model(ctx.run_dir / MODEL), ctx.run_dir / DATASET, folder, seeds,
+                       workers=ctx.config.collect.workers, progress=ctx.progress)
+    return {"seeds": seeds, "validation_loss": {str(seed): [pair[0].metadata.get("validation_loss"),
+                                                            pair[1].metadata.get("validation_loss")]
+                                                for seed, pair in pairs.items()}}
 
 
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
     from ttnpb.model.evaluation import evaluate
 
     return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
-                         no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress))
+                         no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress,
+                         seeds=ctx.config.prediction_seeds, seed_folder=ctx.run_dir / SEEDS_DIR,
+                         workers=ctx.config.collect.workers))
 
 
 @contextlib.contextmanager
@@ -811,8 +824,10 @@ def paper_stages() -> list[Stage]:
               code=(*_MOVING_CODE, "data")),
         Stage("train", _train, params=lambda c: dict(c.train), after=("collect",),
               outputs=(str(Path(MODEL).parent),), code=_MODEL_CODE),
-        Stage("evaluate", _evaluate, after=("collect", "train"), outputs=(EVALUATION_DIR,),
-              code=(*_MODEL_CODE, "sensor")),
+        Stage("seeds", _seeds, params=lambda c: {"train": dict(c.train), "seeds": _other_seeds(c)},
+              after=("collect", "train"), outputs=(SEEDS_DIR,), code=_MODEL_CODE),
+        Stage("evaluate", _evaluate, params=lambda c: {"prediction_seeds": c.prediction_seeds},
+              after=("collect", "train", "seeds"), outputs=(EVALUATION_DIR,), code=(*_MODEL_CODE, "sensor")),
         Stage("recognition", _recognition, params=lambda c: to_dict(c.recognition), after=("train",),
               outputs=(RECOGNITION_DIR,),
               code=(*_MOVING_CODE, *_MODEL_CODE, "data", "experiments/recognition.py")),
@@ -822,7 +837,7 @@ def paper_stages() -> list[Stage]:
         Stage("render", _render, params=lambda c: to_dict(c.render), outputs=(RENDER_DIR,),
               code=(*_MOVING_CODE, "envs", "experiments/reproduce.py")),
         Stage("report", _report, params=lambda c: {k: v for k, v in to_dict(c).items() if k != "estimates_s"},
-              after=("collect", "train", "evaluate", "recognition", "control", "render"),
+              after=("collect", "train", "seeds", "evaluate", "recognition", "control", "render"),
               outputs=("figures", "report.md", "report.html", "metrics.json"),
               code=("experiments/report.py", "experiments/reproduce.py")),
     ]

@@ -8,6 +8,13 @@ the RMSE [sensor unit] over the 72 force features and the ``h`` predicted steps 
 (``h = 1``: one-step, ``h = horizon``: the multi-step error). Baselines measured on the same starts:
 persistence (F_{t+k} = F_t) and the same network trained the same way without PB (p fixed to 0).
 
+Over seeds (:func:`seed_comparison`). One training of each network is one draw: on the simulator's
+paper-scale set the 4-step error of one network on one surface moved by up to 15% between training seeds
+(weight init and data order), more than the gap between the two networks. So the comparison is also made
+over several seeds, each seed training both networks; the table gives each predictor's mean and spread
+over the seeds and in how many seeds TTNPB beat the no-PB network, and "TTNPB beats both baselines" is
+judged on the means.
+
 PB map. PCA of the K trained PBs (:func:`pb_pca`); ``nn_same_surface`` is the fraction of trials whose
 nearest other trial (Euclidean, in PB space: PCA of 2-D points is a rotation, so distances are the same in
 the PCA plane) is of the same surface (with one trial per (surface, σ), that is the other σ);
@@ -30,18 +37,22 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
-from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model
+from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model, read_torch_file
 from ttnpb.model.network import TTNPB
 from ttnpb.model.training import (
     Sequences,
     TrainConfig,
+    controlled_summary,
     no_pb_config,
     prepare_trials,
     read_dataset,
     resume_path,
+    seed_pair_configs,
     torch_threads,
+    train_models,
     train_on_trials,
 )
 
@@ -163,6 +174,134 @@ def format_prediction_table(table: dict[str, dict[str, float]], horizon: int = H
             cells.append(f"{row.get(column, math.nan):>19.2f}{mark}")
         lines.append(f"{surface:<16}" + "".join(cells))
     return "\n".join(lines)
+
+
+
+SUMMARY_NAMES = ("tau_roll", "tau_pitch", "f_ave_z")  # the columns of controlled_summary
+
+
+@torch.no_grad()
+def summary_change_r2(model: TrainedModel, sequences: Sequence[Sequences]) -> dict[str, dict[str, float]]:
+    """How well the model predicts what the controller changes: per surface, the R² (1 − SSE / SST,
+    pooled over the surface's held-out steps) of the predicted one-step change of τ_roll, τ_pitch and
+    F^ave_z (teacher forced, state warmed up from the start of the trial, the trial's PB).
+
+    The P-controller moves these three with u; a model that predicts F well in MSE can still miss how u
+    moves them (R² near 0), and then the MPC cannot use u for tasks 2 and 3.
+    """
+    pooled: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {}
+    for k, seq in enumerate(sequences):
+        predicted, _ = model.network(seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1],
+                                     model.pbs[k : k + 1])  # (1, T-1, 72): F_{t+1} for t = 0..T-2
+        first = seq.n_train - 1
+        now = controlled_summary(seq.forces[first:-1])  # (N, 3)
+        true_change = controlled_summary(seq.forces[first + 1 :]) - now
+        predicted_change = controlled_summary(predicted[0, first:]) - now
+        pooled.setdefault(seq.info.surface, []).append((true_change, predicted_change))
+    table = {}
+    for surface, parts in pooled.items():
+        true_change, predicted_change = (torch.cat(p) for p in zip(*parts, strict=True))
+        sse = (true_change - predicted_change).pow(2).sum(0)
+        sst = (true_change - true_change.mean(0)).pow(2).sum(0).clamp_min(1e-12)
+        table[surface] = {name: float(v) for name, v in zip(SUMMARY_NAMES, 1.0 - sse / sst, strict=True)}
+    return dict(sorted(table.items()))
+
+
+# --------------------------------------------------------------------------------------------------
+# Over training seeds
+# --------------------------------------------------------------------------------------------------
+
+SeedPairs = dict[int, tuple[TrainedModel, TrainedModel]]  # seed -> (TTNPB, no-PB network)
+
+
+def seed_comparison(pairs: SeedPairs, sequences: Sequence[Sequences], horizon: int = HORIZON,
+                    progress: bool = False) -> dict[str, Any]:
+    """The prediction table of every seed's (TTNPB, no-PB) pair and its summary over the seeds.
+
+    Returns ``{"seeds": [...], "per_seed": {seed: table}, "mean": {surface: {column: value}},
+    "std": {...} (over seeds, ddof 0), "ttnpb_wins": {surface: seeds where TTNPB's <horizon>-step error is
+    below the no-PB network's}, "beats_baselines": {surface: bool, on the means}}``; the columns are those
+    of :func:`prediction_table` [sensor unit RMSE]. Persistence has no seed: it is measured once.
+    """
+    if not pairs:
+        raise EvaluationError("a comparison over seeds needs at least one seed's pair of models")
+    seeds = sorted(pairs)
+    persistence = prediction_table({"persistence": None}, sequences, horizon)
+    per_seed = {}
+    for seed in seeds:
+        ttnpb, no_pb = pairs[seed]
+        table = prediction_table({"ttnpb": ttnpb, "no_pb": no_pb}, sequences, horizon, progress=progress)
+        per_seed[seed] = {s: {**row, **persistence[s]} for s, row in table.items()}
+    surfaces = list(persistence)
+    columns = list(per_seed[seeds[0]][surfaces[0]])
+    mean = {s: {c: float(np.mean([per_seed[k][s][c] for k in seeds])) for c in columns} for s in surfaces}
+    std = {s: {c: float(np.std([per_seed[k][s][c] for k in seeds])) for c in columns} for s in surfaces}
+    key = f"{{}}_{horizon}step"
+    wins = {s: sum(per_seed[k][s][key.format("ttnpb")] < per_seed[k][s][key.format("no_pb")] for k in seeds)
+            for s in surfaces}
+    beats = {s: bool(mean[s][key.format("ttnpb")] < min(mean[s][key.format("no_pb")],
+                                                        mean[s][key.format("persistence")]))
+             for s in surfaces}
+    return {"seeds": seeds, "per_seed": {str(k): v for k, v in per_seed.items()}, "mean": mean, "std": std,
+            "ttnpb_wins": wins, "beats_baselines": beats}
+
+
+def format_seed_table(comparison: dict[str, Any], horizon: int = HORIZON) -> str:
+    """The over-seeds table as aligned text: mean ± std of each predictor's <horizon>-step error."""
+    n = len(comparison["seeds"])
+    header = (f"{'surface':<16}" + "".join(f"{p + f'_{horizon}step':>24}" for p in PREDICTORS)
+              + f"{'TTNPB better':>14}")
+    lines = [header, "-" * len(header)]
+    for surface, row in comparison["mean"].items():
+        spread = comparison["std"][surface]
+        cells = [f"{row[f'{p}_{horizon}step']:>15.2f} ± {spread[f'{p}_{horizon}step']:<6.2f}"
+                 for p in PREDICTORS]
+        lines.append(f"{surface:<16}" + "".join(cells)
+                     + f"{comparison['ttnpb_wins'][surface]:>8d} of {n}")
+    return "\n".join(lines)
+
+
+def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
+    """Whether the model file at ``path`` is a finished training with ``config`` on these trials (a file
+    written while training still ran has neither stopped early nor run every epoch)."""
+    try:
+        model = load_model(path)
+    except ModelFileError:
+        return False
+    metadata = model.metadata
+    finished = bool(metadata.get("stopped_early")) or metadata.get("epochs_run", 0) >= config.epochs
+    same = to_dict(model.config) == to_dict(config) and [t.name for t in model.trials] == trial_names
+    return finished and same
+
+
+def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path, seeds: Sequence[int], *,
+               workers: int = 1, progress: bool = True) -> SeedPairs:
+    """For each seed, the TTNPB and the no-PB network trained with ``model``'s config and that seed on the
+    dataset, in ``folder`` (``ttnpb_seed<s>.pt``, ``no_pb_seed<s>.pt``). A model file already there from
+    the same config and trials is reused, an interrupted training resumes, anything else is trained
+    afresh; ``workers`` >= 2 trains that many at once (:func:`~ttnpb.model.training.train_models`)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    trial_names = [t.name for t in model.trials]
+    configs = seed_pair_configs(model.config, seeds)
+    jobs = {}
+    for name, config in configs.items():
+        path = folder / f"{name}.pt"
+        if _reusable(path, config, trial_names):
+            continue
+        checkpoint = resume_path(path)
+        if checkpoint.is_file():
+            try:
+                stale = read_torch_file(checkpoint, "training checkpoint").get("config") != to_dict(config)
+            except ModelFileError:
+                stale = True
+            if stale:
+                checkpoint.unlink()
+        jobs[name] = (path, config)
+    if jobs:
+        train_models(dataset_path, jobs, workers=workers, resume=True, progress=progress)
+    models = {name: load_model(folder / f"{name}.pt") for name in configs}
+    return {int(seed): (models[f"ttnpb_seed{seed}"], models[f"no_pb_seed{seed}"]) for seed in seeds}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -365,8 +504,13 @@ def no_pb_baseline(model: TrainedModel, trials: Sequence[Trial], path: str | Pat
 
 def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,
                     no_pb_model: TrainedModel | None = None, horizon: int = HORIZON,
-                    progress: bool = True, short_history: int | None = SHORT_HISTORY) -> dict[str, Any]:
-    """:func:`evaluate` on in-memory trials (in any order; matched to the model's by name)."""
+                    progress: bool = True, short_history: int | None = SHORT_HISTORY,
+                    other_seeds: SeedPairs | None = None) -> dict[str, Any]:
+    """:func:`evaluate` on in-memory trials (in any order; matched to the model's by name).
+
+    ``other_seeds``: (TTNPB, no-PB) pairs of other training seeds (:func:`seed_pairs`); with them the
+    result also holds ``prediction_seeds`` (:func:`seed_comparison` over these and the model's own pair).
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not model.uses_pb:
@@ -385,6 +529,8 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
         table = prediction_table(predictors, sequences, horizon, progress=progress)
         short = (prediction_table(predictors, sequences, horizon, progress=progress, warmup=short_history)
                  if short_history is not None else None)
+        summary_r2 = {"ttnpb": summary_change_r2(model, sequences),
+                      "no_pb": summary_change_r2(no_pb_model, sequences)}
 
     def beats(table: dict[str, dict[str, float]]) -> dict[str, bool]:
         return {s: bool(row[f"ttnpb_{horizon}step"] < min(row[f"no_pb_{horizon}step"],
@@ -399,6 +545,7 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
         "pb_map": pb_map,
         "horizon": horizon,
         "units": "RMSE over the 72 force features and the predicted steps [sensor unit]",
+        "summary_change_r2": summary_r2,
         "validation_fraction": model.config.validation_fraction,
         "no_pb_validation_loss": no_pb_model.metadata.get("validation_loss"),
         "ttnpb_validation_loss": model.metadata.get("validation_loss"),
@@ -406,13 +553,23 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
     if short is not None:
         result.update(short_history=short_history, prediction_short_history=short,
                       prediction_short_history_beats_baselines=beats(short))
+    if other_seeds:
+        pairs = {**other_seeds, int(model.config.seed): (model, no_pb_model)}
+        for seed, (ttnpb, no_pb) in pairs.items():
+            if [t.name for t in ttnpb.trials] != [t.name for t in model.trials] or not ttnpb.uses_pb \
+                    or no_pb.uses_pb or [t.name for t in no_pb.trials] != [t.name for t in model.trials]:
+                raise EvaluationError(f"seed {seed}: the pair must be a TTNPB and a no-PB network trained on "
+                                      "the model's trials")
+        with torch_threads(model.config.num_threads):
+            result["prediction_seeds"] = seed_comparison(pairs, sequences, horizon, progress=progress)
     (out_dir / "evaluation.json").write_text(json.dumps(result, indent=2, allow_nan=True))
     return result
 
 
 def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Path,
              no_pb_model_path: str | Path | None = None, horizon: int = HORIZON,
-             progress: bool = True, short_history: int | None = SHORT_HISTORY) -> dict[str, Any]:
+             progress: bool = True, short_history: int | None = SHORT_HISTORY, seeds: int = 1,
+             seed_folder: str | Path | None = None, workers: int = 1) -> dict[str, Any]:
     """Measure a trained model on the held-out parts of its dataset and draw its PB map.
 
     Returns ``{"prediction": {surface: {"ttnpb_1step", "ttnpb_4step", "no_pb_1step", "no_pb_4step",
@@ -424,9 +581,21 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Pa
     ``prediction`` warms the LSTM state up over the whole preceding trial (as in a long control run);
     ``prediction_short_history`` (same keys) over only the last ``short_history`` steps before each
     start, from a zero state (as right after a change of surface; None: skip it).
+
+    ``seeds`` > 1 also compares the two networks over that many training seeds (the model's seed and the
+    next ``seeds - 1``): the other seeds' pairs are trained with the model's config into ``seed_folder``
+    (default ``out_dir/seeds``; reused when already there), ``workers`` at once, and the result holds
+    ``prediction_seeds`` (:func:`seed_comparison`).
     """
+    if seeds < 1:
+        raise EvaluationError(f"seeds = {seeds!r}: expected a positive number of training seeds")
     model = load_model(model_path)
     no_pb_model = load_model(no_pb_model_path) if no_pb_model_path is not None else None
     trials = read_dataset(dataset_path)
+    other = None
+    if seeds > 1:
+        first = int(model.config.seed)
+        other = seed_pairs(model, dataset_path, seed_folder or Path(out_dir) / "seeds",
+                           range(first + 1, first + seeds), workers=workers, progress=progress)
     return evaluate_trials(model, trials, out_dir, no_pb_model=no_pb_model, horizon=horizon,
-                           progress=progress, short_history=short_history)
+                           progress=progress, short_history=short_history, other_seeds=other)

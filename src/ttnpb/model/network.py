@@ -130,6 +130,9 @@ class TTNPB(nn.Module):
         forces: (B, 72) F_t, the last measured forces; position: (B, H, 3) x for each step (held or
         planned); inputs: (B, H, 3) u_t..u_{t+H-1}; pb: (B, 2). Returns (B, H, 72) F_{t+1}..F_{t+H} and
         the LSTM state after the last step.
+
+        This is the definition; the planner runs the same function faster with
+        :class:`~ttnpb.model.folded.FoldedTTNPB`, which tests/test_folded.py proves equal to it.
         """
         predictions = []
         current = forces[:, None, :]  # (B, 1, 72)

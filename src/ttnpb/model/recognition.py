@@ -17,17 +17,29 @@ tens of steps. It scales with the trained PBs' spread: retune it for another mod
 
 A plain object: any loop (simulation, hardware, the MPC controller) feeds it step by step with
 :meth:`PBEstimator.observe` (one step's F_t, x_t, u_t) or :meth:`PBEstimator.add_transition`.
+
+Speed (``folded``, default on): :meth:`PBEstimator.buffer_loss` is the definition of the loss; the update
+computes the same loss with :class:`~ttnpb.model.folded.FoldedTTNPB`, whose first layer is split by
+input: its F, x, u part over the buffer does not depend on p, so it is computed once per new transition
+and only the p term is recomputed in each of the 3 epochs; the normalisers are folded into the first and
+last Linear. The LSTM is the network's own ``nn.LSTM`` over the whole buffer, as in the reference.
+tests/test_recognition.py checks that both give the same PB trajectory. Measured on one core
+(benchmarks/bench_control_step.py): 15.9 -> 13.8 ms per update; most of what remains is the nn.LSTM's
+forward and backward over the 30 steps (oneDNN, about 2.4 ms per epoch) and the other layers' matrix
+products at N = 30, which run near the core's peak.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from ttnpb.config import ConfigError
+from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
@@ -61,8 +73,9 @@ class PBEstimator:
     """Estimates the PB of the surface under the pad from the newest transitions, weights frozen."""
 
     def __init__(self, network: TTNPB, config: RecognitionConfig | None = None,
-                 initial_pb: np.ndarray | None = None) -> None:
+                 initial_pb: np.ndarray | None = None, *, folded: bool = True) -> None:
         self.network = network.eval()
+        self.folded = FoldedTTNPB(network) if folded else None  # None: the update runs buffer_loss
         self.config = config or RecognitionConfig()
         n = self.config.buffer_size
         self._forces: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_t
@@ -122,11 +135,34 @@ class PBEstimator:
         std = self.network.normalizer.force_std  # (72,)
         return ((predicted - targets) / std).pow(2).mean()
 
+    def _folded_buffer_loss(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """:meth:`buffer_loss` computed with the folded network, for the current buffer: the first layer's
+        F, x, u part is computed here, once; the returned function of p (1, 2) adds the p term."""
+        folded = self.folded
+        assert folded is not None
+        folded.refresh()  # a no-op unless the network's weights changed
+        forces = torch.stack(tuple(self._forces))  # (N, 72)
+        targets = torch.stack(tuple(self._targets))  # (N, 72)
+        with torch.no_grad():
+            fixed = folded.first_layer(forces, torch.stack(tuple(self._positions)),
+                                       torch.stack(tuple(self._inputs)))  # (N, E) without p
+        std = self.network.normalizer.force_std  # (72,)
+        lstm = self.network.lstm
+
+        def loss(pb: torch.Tensor) -> torch.Tensor:  # (1, 2) -> ()
+            encoded = folded.encode(fixed + folded.pb_term(pb))  # (N, 100)
+            hidden, _ = lstm(encoded[None])  # (1, N, U), from the zero state
+            predicted = folded.decode(hidden[0], forces)  # (N, 72) F_{t+1}
+            return ((predicted - targets) / std).pow(2).mean()
+
+        return loss
+
     def update(self) -> None:
         """``epochs`` steps of MomentumSGD on p, each with the whole buffer as the batch."""
+        loss_fn = self.buffer_loss if self.folded is None else self._folded_buffer_loss()
         for epoch in range(self.config.epochs):
             with torch.enable_grad():  # callers may run under no_grad
-                loss = self.buffer_loss(self._pb)
+                loss = loss_fn(self._pb)
                 (grad,) = torch.autograd.grad(loss, self._pb)  # the weights get no gradient
             if epoch == 0:
                 self.losses.append(float(loss.detach()))

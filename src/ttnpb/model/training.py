@@ -17,12 +17,27 @@ Data use (**choice**, see the README):
   below (state warmed up over the whole trial, as in control) showed no harm from the short training
   context. ``segment > window`` carries the state over longer stretches.
 - Loss: MSE of F_{t+1} in normalised units (per-feature mean and std of the training parts, stored in the
-  network's normaliser).
-- Validation: the network runs over each whole trial (teacher forced, state from the start) and the MSE
-  is taken over the held-out steps. Training stops when it has not improved by ``min_improvement``
-  (relative) for ``patience`` epochs; the model file holds the weights and PBs of the best epoch. The
-  learning rates are halved after ``lr_decay_patience`` epochs without improvement (the validation loss
-  of the sim data jumps by ±30% between epochs at a constant rate).
+  network's normaliser), plus (**choice**, ``summary_weight`` 1) the MSE of the three quantities the
+  P-controller acts on, computed from the same predicted F_{t+1}: (τ_roll, τ_pitch, F^ave_z)
+  (:func:`controlled_summary`). Each is scaled so that persistence (F_{t+1} = F_t) errs as much in this
+  term as in the MSE of F; the term is 0 exactly when the prediction of F is, so the minimiser is the
+  same for a perfect model. Measured reason (``ttnpb evaluate``'s R² of the predicted one-step change,
+  held-out parts of the paper-scale set, seed 0): with the MSE of F alone, R² of τ_roll was −0.06 to 0.08
+  on every surface (τ_pitch 0.18–0.55, F^ave_z 0.87–0.91): the roll moment is a small part of the
+  72-feature MSE, and the network stopped before learning how τ_ref moves it. The MPC then had no
+  gradient to use τ_ref: ``scripts/check_input_effect.py`` (4 steps of τ_ref_roll = 0 / −50 / 50 from
+  one state on Foam) gave a predicted task-3 loss of 0.764 / 0.765 / 0.763 where the simulator gives
+  0.749 / 0.618 / 0.869. With weight 1: R² of τ_roll 0.60–0.83, the same predicted losses 0.722 / 0.620
+  / 0.888, and the 4-step RMSE within −12%..+5% of the MSE-only network's per surface. Weight 0.5 gave R²
+  0.54–0.77 and 0.776 / 0.665 / 0.938; on the tests' generated system weight 2 lost most of the F
+  prediction (held-out MSE 0.76 of persistence's, 0.24 at weight 0 and 0.5). The term needs data: on a
+  small set (2 surfaces x 150 steps) it overfitted from epoch 6 on and the held-out loss stayed at 0.94
+  of persistence's (0.72 with weight 0), so train small sets with ``summary_weight: 0``.
+- Validation: the network runs over each whole trial (teacher forced, state from the start) and the
+  training loss is taken over the held-out steps. Training stops when it has not improved by
+  ``min_improvement`` (relative) for ``patience`` epochs; the model file holds the weights and PBs of
+  the best epoch. The learning rates are halved after ``lr_decay_patience`` epochs without improvement
+  (the validation loss of the sim data jumps by ±30% between epochs at a constant rate).
 
 - The PBs learn with a 3x larger Adam rate than the weights (``pb_lr`` 3e-3, **choice**). Measured on
   the simulator's paper-scale set (10 trials x 1000 steps, seed 0), ``ttnpb evaluate``:
@@ -58,12 +73,14 @@ from ttnpb.model.checkpoint import (
     TrainedModel,
     TrialInfo,
     atomic_torch_save,
+    load_model,
     model_from_payload,
     model_payload,
     read_torch_file,
     save_model,
 )
 from ttnpb.model.network import TTNPB, LSTMState, NetworkConfig
+from ttnpb.sensor.layout import FORCE_SUMMARY
 
 TRAIN_STATE_FORMAT = "ttnpb-train-state"
 TRAIN_STATE_VERSION = 1
@@ -92,6 +109,9 @@ class TrainConfig:
     lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
     min_improvement: float = 1e-3  # relative decrease of the validation loss that counts as improvement
     grad_clip: float = 10.0  # max global gradient norm (weights and PBs)
+    # weight of the controlled-summary term of the loss (τ_roll, τ_pitch, F^ave_z of the predicted F;
+    # **choice**, see the module docstring); 0: the plain MSE of F
+    summary_weight: float = 1.0
     seed: int = 0  # weight init and data order
     use_pb: bool = True  # False: the no-PB baseline (p fixed to 0 and not learned)
     num_threads: int = 2  # torch.set_num_threads during training; 0 leaves torch's setting
@@ -110,6 +130,7 @@ class TrainConfig:
         _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
                "a factor in (0, 1]")
         _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
+        _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
         _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
         _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
                ">= 0")
@@ -186,10 +207,53 @@ def normalized_mse(network: TTNPB, predicted: torch.Tensor, target: torch.Tensor
     return (n.encode("force", predicted) - n.encode("force", target)).pow(2).mean()
 
 
+_FORCE_SUMMARY = torch.tensor(FORCE_SUMMARY, dtype=torch.float32)  # (72, 3) F -> (τ_roll, τ_pitch, F^ave_z)
+
+
+def controlled_summary(forces: torch.Tensor) -> torch.Tensor:
+    """(τ_roll, τ_pitch, F^ave_z) of forces (..., 72) -> (..., 3): what the P-controller acts on."""
+    return forces @ _FORCE_SUMMARY.to(forces.dtype)
+
+
+@dataclass(frozen=True)
+class TrainingLoss:
+    """What training minimises and validation measures (see the module docstring): the normalised MSE of
+    the predicted F_{t+1} plus ``summary_weight`` x the MSE of its controlled summary (τ_roll, τ_pitch,
+    F^ave_z), each summary divided by its ``summary_scale``. The default is the plain normalised MSE."""
+
+    summary_weight: float = 0.0
+    summary_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # [sensor unit·cm, sensor unit·cm, unit]
+
+    @classmethod
+    def for_training(cls, config: TrainConfig, sequences: Sequence[Sequences]) -> TrainingLoss:
+        """The loss of ``config``, its summary scales from the trials' training parts: each chosen so that
+        persistence (F_{t+1} = F_t) has the same error in the summary term as in the MSE of F, so
+        ``summary_weight`` is the summary's weight relative to the forces', whatever the data."""
+        forces = torch.cat([s.forces[: s.n_train] for s in sequences])  # (N, 72)
+        force_changes = torch.cat([s.forces[1 : s.n_train] - s.forces[: s.n_train - 1] for s in sequences])
+        # persistence's normalised MSE of F: the mean over features of (std of change / std of level)²
+        persistence_mse = (force_changes.std(0) / forces.std(0).clamp_min(1e-3)).pow(2).mean()
+        summaries = [controlled_summary(s.forces[: s.n_train]) for s in sequences]  # each (n_train, 3)
+        changes = torch.cat([summary[1:] - summary[:-1] for summary in summaries])  # (N - K, 3)
+        scale = changes.std(0).clamp_min(1e-3) / persistence_mse.clamp_min(1e-9).sqrt()
+        return cls(config.summary_weight, tuple(float(v) for v in scale))
+
+    def __call__(self, network: TTNPB, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        loss = normalized_mse(network, predicted, target)
+        if self.summary_weight:
+            scale = torch.tensor(self.summary_scale, dtype=predicted.dtype)
+            error = (controlled_summary(predicted) - controlled_summary(target)) / scale  # (..., 3)
+            loss = loss + self.summary_weight * error.pow(2).mean()
+        return loss
+
+
 @torch.no_grad()
-def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequences]) -> dict[str, float]:
-    """One-step MSE (normalised) over the held-out parts, teacher forced with the state warmed up from
-    the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence: F_{t+1} = F_t)."""
+def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequences],
+                   loss: TrainingLoss | None = None) -> dict[str, float]:
+    """One-step ``loss`` (default: the normalised MSE) over the held-out parts, teacher forced with the
+    state warmed up from the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence:
+    F_{t+1} = F_t)."""
+    loss = loss or TrainingLoss()
     total = {"model": 0.0, "persistence": 0.0}
     count = 0
     for k, seq in enumerate(sequences):
@@ -198,8 +262,8 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
         first = seq.n_train - 1  # transition t -> t+1 with t+1 the first held-out row
         target = seq.forces[None, seq.n_train :]
         n_rows = target.shape[1]
-        total["model"] += normalized_mse(network, predicted[:, first:], target).item() * n_rows
-        total["persistence"] += normalized_mse(network, seq.forces[None, first:-1], target).item() * n_rows
+        total["model"] += loss(network, predicted[:, first:], target).item() * n_rows
+        total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * n_rows
         count += n_rows
     return {name: value / count for name, value in total.items()}
 
@@ -244,7 +308,8 @@ def _epoch_batches(config: TrainConfig, sequences: Sequence[Sequences], segment:
 
 
 def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optimizer, config: TrainConfig,
-                 sequences: Sequence[Sequences], segment: int, generator: torch.Generator) -> float:
+                 sequences: Sequence[Sequences], segment: int, generator: torch.Generator,
+                 loss_fn: TrainingLoss) -> float:
     """One pass over every trial's training part; returns the mean training loss (normalised MSE)."""
     network.train()
     losses = []
@@ -261,7 +326,7 @@ def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optim
         for w in range(0, segment, config.window):
             part = slice(w, w + config.window)
             predicted, state = network(forces[:, part], position[:, part], inputs[:, part], pb, state)
-            loss = normalized_mse(network, predicted, target[:, part])
+            loss = loss_fn(network, predicted, target[:, part])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(parameters, config.grad_clip)
@@ -330,9 +395,11 @@ def train_on_trials(
         if config.use_pb:
             groups.append({"params": [pbs], "lr": config.pb_lr or config.lr})
         optimizer = torch.optim.Adam(groups)
-        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            optimizer, mode="min", factor=config.lr_decay_factor, patience=config.lr_decay_patience,
-            threshold=config.min_improvement, threshold_mode="rel")
+        scheduler = None  # lr_decay_factor 1: constant rates (torch's scheduler refuses a factor of 1)
+        if config.lr_decay_factor < 1.0:
+            scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+                optimizer, mode="min", factor=config.lr_decay_factor, patience=config.lr_decay_patience,
+                threshold=config.min_improvement, threshold_mode="rel")
         generator = torch.Generator().manual_seed(config.seed)
 
         history: dict[str, list[float]] = {"train": [], "validation": [], "seconds": []}
@@ -345,12 +412,14 @@ def train_on_trials(
             with torch.no_grad():
                 pbs.copy_(state["pbs"])
             optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
+            if scheduler is not None:
+                scheduler.load_state_dict(state["scheduler"])
             generator.set_state(state["data_rng"])
             torch.set_rng_state(state["torch_rng"])
             epoch, best_loss, best_epoch = state["epoch"], state["best_loss"], state["best_epoch"]
             best_payload, history, elapsed = state["best_model"], state["history"], state["elapsed_s"]
-        reference = heldout_losses(network, pbs.detach(), sequences)["persistence"]
+        loss_fn = TrainingLoss.for_training(config, sequences)
+        reference = heldout_losses(network, pbs.detach(), sequences, loss_fn)["persistence"]
 
         writer = None
         if log_dir is not None:
@@ -364,6 +433,7 @@ def train_on_trials(
                 "n_train": [s.n_train for s in sequences], "segment": segment, "best_epoch": best_epoch,
                 "epochs_run": epoch, "validation_loss": val_loss, "persistence_validation_loss": reference,
                 "stopped_early": stopped_early, "train_seconds": elapsed,
+                "summary_scale": list(loss_fn.summary_scale),
                 "history": {k: list(v) for k, v in history.items()},
             }
             return TrainedModel(network=network, pbs=pbs.detach().clone(), trials=infos, config=config,
@@ -376,7 +446,7 @@ def train_on_trials(
                 "trials": [[s.info.name, len(s)] for s in sequences], "epoch": epoch,
                 "network": {k: v.detach().clone() for k, v in network.state_dict().items()},
                 "pbs": pbs.detach().clone(), "optimizer": copy.deepcopy(optimizer.state_dict()),
-                "scheduler": copy.deepcopy(scheduler.state_dict()),
+                "scheduler": None if scheduler is None else copy.deepcopy(scheduler.state_dict()),
                 "data_rng": generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "best_loss": best_loss, "best_epoch": best_epoch, "best_model": best_payload,
                 "history": copy.deepcopy(history), "elapsed_s": elapsed,
@@ -394,14 +464,15 @@ def train_on_trials(
         try:
             while epoch < config.epochs and epoch - best_epoch < config.patience:
                 started = time.perf_counter()
-                train_loss = _train_epoch(network, pbs, optimizer, config, sequences, segment, generator)
-                val_loss = heldout_losses(network, pbs.detach(), sequences)["model"]
+                train_loss = _train_epoch(network, pbs, optimizer, config, sequences, segment, generator,
+                                          loss_fn)
+                val_loss = heldout_losses(network, pbs.detach(), sequences, loss_fn)["model"]
                 epoch += 1
                 elapsed += time.perf_counter() - started
                 history["train"].append(train_loss)
                 history["validation"].append(val_loss)
                 history["seconds"].append(time.perf_counter() - started)
-                if config.lr_decay_factor < 1.0:
+                if scheduler is not None:
                     scheduler.step(val_loss)
                 if val_loss < best_loss * (1.0 - config.min_improvement):
                     best_loss, best_epoch = val_loss, epoch
@@ -462,15 +533,63 @@ def no_pb_config(config: TrainConfig) -> TrainConfig:
     return replace(config, use_pb=False)
 
 
+def seed_pair_configs(config: TrainConfig, seeds: Sequence[int]) -> dict[str, TrainConfig]:
+    """For each seed, the training and its no-PB baseline with that seed (weight init and data order):
+    ``{"ttnpb_seed<s>": ..., "no_pb_seed<s>": ...}``. Used to measure how much a comparison of the two
+    depends on the seed."""
+    configs: dict[str, TrainConfig] = {}
+    for seed in seeds:
+        configs[f"ttnpb_seed{seed}"] = replace(config, seed=int(seed), use_pb=True)
+        configs[f"no_pb_seed{seed}"] = replace(config, seed=int(seed), use_pb=False)
+    return configs
+
+
+def _train_job(dataset_path: str, out_path: str, config: TrainConfig, resume: bool, progress: bool) -> str:
+    """One training of :func:`train_models` (in this process or a worker); returns the model file."""
+    train(dataset_path, out_path, config, resume=resume, progress=progress)
+    return out_path
+
+
+def train_models(dataset_path: str | Path, jobs: dict[str, tuple[str | Path, TrainConfig]], *,
+                 workers: int = 1, resume: bool = False, progress: bool = True) -> dict[str, TrainedModel]:
+    """Train several models on one dataset: ``jobs`` maps a name to (model file, config).
+
+    With ``workers`` >= 2 the trainings run in that many processes of one torch thread each (**choice**:
+    measured on 2 cores, two one-thread trainings at once took 209 s where one alone took 202 s, so
+    processes, not threads, share the cores); otherwise one after the other in this process.
+    ``resume`` continues each training from its resume checkpoint where there is one (a finished one is
+    returned as it is). Returns the trained models by name, read back from their files.
+    """
+    import concurrent.futures
+    import multiprocessing
+
+    dataset = str(dataset_path)
+    if workers >= 2 and len(jobs) >= 2:
+        with concurrent.futures.ProcessPoolExecutor(
+                max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {name: pool.submit(_train_job, dataset, str(out), replace(cfg, num_threads=1), resume,
+                                         progress and i == 0)
+                       for i, (name, (out, cfg)) in enumerate(jobs.items())}
+            paths = {name: future.result() for name, future in futures.items()}
+    else:
+        paths = {name: _train_job(dataset, str(out), cfg, resume, progress)
+                 for name, (out, cfg) in jobs.items()}
+    return {name: load_model(path) for name, path in paths.items()}
+
+
 __all__ = [
     "TrainConfig",
     "TrainingDataError",
+    "TrainingLoss",
+    "controlled_summary",
     "heldout_losses",
     "init_model",
     "no_pb_config",
     "prepare_trials",
     "resume_path",
+    "seed_pair_configs",
     "split_index",
     "train",
+    "train_models",
     "train_on_trials",
 ]

@@ -15,6 +15,11 @@ Three layers, as in mbrl-lib's ``trajectory_opt.py``:
    :class:`~ttnpb.planning.tasks.Task`: it feeds every real transition (F_t, x_t, u_t → F_{t+1}) to the
    LSTM state and, in adaptive mode, to the :class:`~ttnpb.model.recognition.PBEstimator`, plans
    u_t..u_{t+H-1} from the current (F_t, x_t, LSTM state) and applies the first input, clipped.
+   By default it rolls the model out with :class:`~ttnpb.model.folded.FoldedTTNPB` (the same function
+   as ``TTNPB.rollout``: normalisers and the [-1, 1] scaling of u folded into the weights, the F_t, x
+   and p terms and the state's recurrent terms computed once per plan, explicit LSTM cells), about half
+   the time of the reference rollout; the optimiser still only sees a loss callable and gets its
+   gradients from autograd. ``folded=False`` runs the reference rollout (tests and benchmarks compare).
 
 **choices**
 
@@ -38,6 +43,7 @@ import numpy as np
 import torch
 
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
+from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.planning.tasks import Task
 from ttnpb.robot.base import Observation
@@ -107,8 +113,8 @@ class GradientOptimizer:
                 candidates.requires_grad_(True)
                 losses = loss_fn(candidates)  # (N,)
                 (grads,) = torch.autograd.grad(losses.sum(), candidates)  # (N, H, D) each its own
-            else:
-                with torch.no_grad():
+            else:  # the last iteration needs no gradient
+                with torch.inference_mode():
                     losses = loss_fn(candidates)
                 grads = None
             best = int(torch.argmin(losses.detach()))
@@ -158,16 +164,22 @@ class MPCPolicy:
     another surface's). ``estimator``: a :class:`~ttnpb.model.recognition.PBEstimator` on the same network
     (Adaptive: the PB is re-estimated from the real transitions every step and used at once). Give one of
     the two. The network's weights are never changed. ``offset_gain``: see the module docstring.
+    ``folded`` (default): roll the model out with :class:`~ttnpb.model.folded.FoldedTTNPB` (the same
+    function as ``TTNPB.rollout`` in fewer operations, x and p terms computed once per plan); False: with
+    the reference ``TTNPB.rollout`` (for tests and benchmarks).
     """
 
     def __init__(self, network: TTNPB, task: Task, *, pb: np.ndarray | None = None, estimator=None,
                  planner: PlannerConfig | None = None, input_range: InputRange | None = None,
-                 initial_input: tuple[float, float, float] = BASIC_INPUT, offset_gain: float = 0.0) -> None:
+                 initial_input: tuple[float, float, float] = BASIC_INPUT, offset_gain: float = 0.0,
+                 folded: bool = True) -> None:
         if (pb is None) == (estimator is None):
             raise ValueError("MPCPolicy needs exactly one of pb (fixed PB) or estimator (adaptive)")
         if estimator is not None and estimator.network is not network:
             raise ValueError("MPCPolicy: the estimator must run on the same network as the planner")
         self.network = network.eval()
+        shared = getattr(estimator, "folded", None)  # the estimator's folded copy of the same network
+        self.folded = (shared or FoldedTTNPB(network)) if folded else None
         self.task = task
         self.estimator = estimator
         self.fixed_pb = None if pb is None else torch.as_tensor(np.asarray(pb, np.float64)).reshape(1, 2)
@@ -198,6 +210,8 @@ class MPCPolicy:
             self.estimator.reset()
 
     def __call__(self, step: int, obs: Observation) -> np.ndarray:
+        if self.folded is not None:
+            self.folded.refresh()  # a no-op unless the network's weights changed since the last step
         forces, position = self._tensors(obs)
         if self._previous is not None:
             self._observe_transition(*self._previous, forces)
@@ -241,10 +255,14 @@ class MPCPolicy:
                             next_forces: torch.Tensor) -> None:
         """Advance the LSTM state on the real (F_{t-1}, x_{t-1}, u_{t-1}); update the PB estimate."""
         with torch.no_grad():
-            predicted, self.state = self.network(forces[:, None], position[:, None], u[:, None], self._pb(),
-                                                 self.state)  # (1, 1, 72) the model's F_t
+            if self.folded is not None:
+                predicted, self.state = self.folded.step(forces, position, u, self._pb(), self.state)
+            else:
+                predicted, self.state = self.network(forces[:, None], position[:, None], u[:, None],
+                                                     self._pb(), self.state)
+                predicted = predicted[:, 0]  # (1, 72) the model's F_t
             if self.offset_gain:
-                error = next_forces - predicted[:, 0]  # (1, 72)
+                error = next_forces - predicted  # (1, 72)
                 self.offset = self.offset + self.offset_gain * (error - self.offset)
         if self.estimator is not None:
             self.estimator.add_transition(forces[0].numpy(), position[0].numpy(), u[0].numpy(),
@@ -254,19 +272,33 @@ class MPCPolicy:
         """x over the horizon: held at x_t (choice, see the module docstring). (1, 3) -> (1, H, 3)."""
         return position[:, None, :].expand(-1, self.planner.horizon, -1)
 
+    def _rollout(self, forces: torch.Tensor, positions: torch.Tensor, pb: torch.Tensor,
+                 state: LSTMState) -> Callable[[torch.Tensor], torch.Tensor]:
+        """h_expand from F_t (1, 72), x over the horizon (1, H, 3), p (1, 2) and the LSTM state, as a
+        function of scaled input sequences (B, H, 3) -> (B, H, 72) F_{t+1}..F_{t+H}."""
+        if self.folded is not None:
+            folded, scaler = self.folded, self.scaler
+            # once per plan: the F_t, x and p terms, the state's recurrent terms, the unscaling of u
+            start = folded.start(forces, positions, pb, state, input_scale=scaler.half_width,
+                                 input_offset=scaler.center)
+            return lambda u_scaled: folded.rollout_from(start, u_scaled)[0]
+
+        def reference(u_scaled: torch.Tensor) -> torch.Tensor:
+            batch = u_scaled.shape[0]
+            return self.network.rollout(forces.expand(batch, -1), positions.expand(batch, -1, -1),
+                                        self.scaler.unscale(u_scaled), pb.expand(batch, -1),
+                                        _expand_state(state, batch))[0]
+
+        return reference
+
     def _loss_fn(self, forces: torch.Tensor, position: torch.Tensor) -> SequenceLoss:
-        pb = self._pb()
-        positions = self._positions(position)
-        state = self.state
+        rollout = self._rollout(forces, self._positions(position), self._pb(), self.state)
         horizon = self.planner.horizon
         offset = self.offset[:, None, :] if self.offset_gain else None  # (1, 1, 72)
 
         def loss_fn(u_scaled: torch.Tensor) -> torch.Tensor:  # (B, H, 3) -> (B,)
             batch = u_scaled.shape[0]
-            predicted, _ = self.network.rollout(
-                forces.expand(batch, -1), positions.expand(batch, -1, -1), self.scaler.unscale(u_scaled),
-                pb.expand(batch, -1), _expand_state(state, batch),
-            )  # (B, H, 72)
+            predicted = rollout(u_scaled)  # (B, H, 72)
             if offset is not None:
                 predicted = predicted + offset
             return self.task.objective(predicted.reshape(batch, horizon, N_TAXELS, N_AXES), u_scaled)

@@ -33,6 +33,16 @@ LEFT_MASK = ~RIGHT_MASK  # (24,) the other 18 ("left" in the paper's task 3)
 LEFT_MASK.setflags(write=False)
 
 
+# (24, 3) weights of the normal forces in the three quantities the P-controller acts on:
+# fz @ FZ_SUMMARY = (τ_roll, τ_pitch, F^ave_z) = (mean(Fz·y), −mean(Fz·x), mean(Fz)), positions in cm
+FZ_SUMMARY = np.stack([TAXEL_XY_CM[:, 1], -TAXEL_XY_CM[:, 0], np.ones(N_TAXELS)], axis=1) / N_TAXELS
+FZ_SUMMARY.setflags(write=False)
+# the same on the flat F (72,), taxel-major (Fx, Fy, Fz of taxel 0, then taxel 1, ...): F @ FORCE_SUMMARY
+FORCE_SUMMARY = np.zeros((N_FORCE, 3))
+FORCE_SUMMARY[2::N_AXES] = FZ_SUMMARY
+FORCE_SUMMARY.setflags(write=False)
+
+
 def moments(fz: np.ndarray) -> np.ndarray:
     """Moments (τ_roll, τ_pitch) of the normal forces about the pad's centre axes.
 
@@ -42,10 +52,7 @@ def moments(fz: np.ndarray) -> np.ndarray:
 
     fz: (..., 24) [sensor unit] -> (..., 2) [sensor unit * cm]
     """
-    fz = np.asarray(fz, dtype=np.float64)
-    tau_roll = (fz * TAXEL_XY_CM[:, 1]).mean(axis=-1)
-    tau_pitch = -(fz * TAXEL_XY_CM[:, 0]).mean(axis=-1)
-    return np.stack([tau_roll, tau_pitch], axis=-1)
+    return np.asarray(fz, dtype=np.float64) @ FZ_SUMMARY[:, :2]
 
 
 def as_grid(values: np.ndarray) -> np.ndarray:

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""Does a model know what an input does? Its predicted task loss for a few held inputs against the
+simulator's, from the same state.
+
+    .venv/bin/python scripts/check_input_effect.py --model runs/demo/model/ttnpb.pt --surface foam
+
+How: the simulator runs a start input (default the constant (0, 0, 50)) for ``--before`` steps; from the
+state it reached, each candidate input is held for ``--horizon`` steps (the MPC's N_step), once in the
+simulator (the same seed, so everything up to the switch is identical) and once in the model (its LSTM
+state warmed up, teacher forced, over the same ``--before`` steps, the PB of ``--pb``, x held, as the MPC
+rolls it out). Both losses are the task's loss on F_{t+1}..F_{t+H} (without the smoothing term). The
+MPC can only use an input whose effect the model predicts: a model whose column is flat where the
+simulator's changes gives the planner no gradient for that input.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from ttnpb.control.loop import run_wipe
+from ttnpb.model.checkpoint import load_model
+from ttnpb.planning.tasks import load_task
+from ttnpb.robot.factory import create_robot
+
+CANDIDATES = ((0.0, 0.0, 50.0), (-50.0, 0.0, 50.0), (50.0, 0.0, 50.0), (0.0, -50.0, 50.0),
+              (0.0, 50.0, 50.0), (0.0, 0.0, 100.0))
+
+
+class _SwitchAt:
+    """The input policy: ``start`` until step ``at``, then ``after``."""
+
+    def __init__(self, start: np.ndarray, after: np.ndarray, at: int) -> None:
+        self.start, self.after, self.at = start, after, at
+
+    def reset(self, obs) -> None:
+        pass
+
+    def __call__(self, step: int, obs) -> np.ndarray:
+        return self.after if step >= self.at else self.start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", required=True, help="model file from ttnpb train")
+    parser.add_argument("--surface", default="foam", help="simulated surface (default foam)")
+    parser.add_argument("--pb", default=None,
+                        help="trained surface whose PB the model uses (default --surface)")
+    parser.add_argument("--task", default="3", help="task whose loss is compared (default 3)")
+    parser.add_argument("--start", default="0,0,50", help="input before the switch (default 0,0,50)")
+    parser.add_argument("--before", type=int, default=60, help="steps before the switch (default 60)")
+    parser.add_argument("--horizon", type=int, default=4, help="steps each candidate is held (default 4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    model = load_model(args.model)
+    task = load_task(args.task)
+    start = np.array([float(v) for v in args.start.split(",")])
+    pb = (torch.tensor(model.pb_for_surface(args.pb or args.surface), dtype=torch.float32)[None]
+          if model.uses_pb else torch.zeros(1, 2))
+    steps = args.before + args.horizon + 1
+
+    def simulate(after: np.ndarray) -> list:
+        robot = create_robot("sim", surface=args.surface)
+        robot.connect()
+        try:
+            return run_wipe(robot, _SwitchAt(start, after, args.before), steps, seed=args.seed).records
+        finally:
+            robot.disconnect()
+
+    history = simulate(start)
+    forces = torch.tensor(np.stack([r.forces.reshape(72) for r in history]), dtype=torch.float32)[None]
+    position = torch.tensor(np.stack([r.hand_position for r in history]), dtype=torch.float32)[None]
+    inputs = torch.tensor(np.stack([r.u for r in history]), dtype=torch.float32)[None]
+    t, h = args.before, args.horizon
+    with torch.no_grad():
+        _, state = model.network(forces[:, :t], position[:, :t], inputs[:, :t], pb)
+    print(f"{task.name} loss over {h} steps from step {t} on {args.surface} (start input {args.start}):")
+    print(f"{'held input u':<26}{'simulator':>12}{'model':>12}")
+    for candidate in CANDIDATES:
+        u = np.asarray(candidate)
+        records = simulate(u)
+        measured = torch.tensor(np.stack([r.forces for r in records[t + 1 : t + 1 + h]]),
+                                dtype=torch.float32)[None]  # (1, H, 24, 3) F_{t+1}..F_{t+H}
+        u_seq = torch.tensor(u, dtype=torch.float32)[None, None].expand(1, h, 3)
+        with torch.no_grad():
+            predicted, _ = model.network.rollout(forces[:, t], position[:, t : t + 1].expand(1, h, 3), u_seq,
+                                                 pb, state)
+        true_loss = float(task.loss(measured, u_seq))
+        model_loss = float(task.loss(predicted.reshape(1, h, 24, 3), u_seq))
+        print(f"{str(tuple(float(v) for v in u)):<26}{true_loss:>12.3f}{model_loss:>12.3f}")
+
+
+if __name__ == "__main__":
+    main()
