@@ -211,7 +211,8 @@ PRESETS: dict[str, ReproduceConfig] = {
     "quick": ReproduceConfig(
         preset="quick",
         collect=CollectSettings(steps=200),
-        train={"epochs": 20},
+        # 20 epochs took 4 s on this set and left the held-out loss at 0.73 of persistence's, still falling
+        train={"epochs": 80},
         recognition=RecognitionSettings(seeds=2, steps=50, change_steps=50),
         control=ControlSettings(seeds=2, steps=60),
         render=RenderSettings(steps=25),

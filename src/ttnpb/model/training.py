@@ -32,7 +32,9 @@ Data use (**choice**, see the README):
   0.54–0.77 and 0.776 / 0.665 / 0.938; on the tests' generated system weight 2 lost most of the F
   prediction (held-out MSE 0.76 of persistence's, 0.24 at weight 0 and 0.5). The term needs data: on a
   small set (2 surfaces x 150 steps) it overfitted from epoch 6 on and the held-out loss stayed at 0.94
-  of persistence's (0.72 with weight 0), so train small sets with ``summary_weight: 0``.
+  of persistence's (0.72 with weight 0), so train sets of a few hundred steps with ``summary_weight: 0``;
+  on the quick preset's 2000 steps weight 1 was still the better (task 3 E_ave of Correct 536 against
+  606 with ``train: {summary_weight: 0}``).
 - Validation: the network runs over each whole trial (teacher forced, state from the start) and the
   training loss is taken over the held-out steps. Training stops when it has not improved by
   ``min_improvement`` (relative) for ``patience`` epochs; the model file holds the weights and PBs of
