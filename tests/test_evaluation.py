@@ -290,6 +290,11 @@ def test_seed_pairs_train_both_networks_per_seed_and_are_reused(trials, tiny_mod
     again = seed_pairs(tiny_model, dataset, folder, [5], workers=1, progress=False)  # finished: reused
     assert {p.name: p.stat().st_mtime_ns for p in folder.glob("*.pt")} == stamps
     assert torch.equal(again[5][0].pbs, ttnpb.pbs)
+    # how a training is run (threads, checkpoint interval; workers train with one thread) is no reason
+    run_otherwise = replace(tiny_model.config, num_threads=2, checkpoint_interval=5.0)
+    two_threads = replace(tiny_model, config=run_otherwise)
+    seed_pairs(two_threads, dataset, folder, [5], workers=2, progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in folder.glob("*.pt")} == stamps
     # a file from another config is not reused: it is trained afresh with the one asked for
     longer = replace(tiny_model, config=replace(tiny_model.config, epochs=3))
     retrained = seed_pairs(longer, dataset, folder, [5], workers=1, progress=False)

@@ -354,6 +354,8 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert "data:image/png" in arm or "Absent: " in arm  # a picture, or why there is none
     markdown = (out / "report.md").read_text()
     assert "Prediction error over training seeds 0, 1" in markdown
+    assert "How well the model predicts the one-step change of what u moves" in markdown
+    assert set(metrics["summary_change_r2"]) == {"ttnpb", "no_pb"}
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
     assert len(links) == len(pngs) and all((out / link).is_file() for link in links)
 

@@ -261,6 +261,16 @@ def format_seed_table(comparison: dict[str, Any], horizon: int = HORIZON) -> str
     return "\n".join(lines)
 
 
+# fields of TrainConfig that do not change what a training gives (how it is run)
+_HOW_TO_RUN = ("num_threads", "checkpoint_interval")
+
+
+def _what_trains(config: TrainConfig | dict[str, Any]) -> dict[str, Any]:
+    """The config's fields that decide the trained model (all but how it is run)."""
+    fields = to_dict(config) if isinstance(config, TrainConfig) else dict(config)
+    return {k: v for k, v in fields.items() if k not in _HOW_TO_RUN}
+
+
 def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
     """Whether the model file at ``path`` is a finished training with ``config`` on these trials (a file
     written while training still ran has neither stopped early nor run every epoch)."""
@@ -270,7 +280,8 @@ def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
         return False
     metadata = model.metadata
     finished = bool(metadata.get("stopped_early")) or metadata.get("epochs_run", 0) >= config.epochs
-    same = to_dict(model.config) == to_dict(config) and [t.name for t in model.trials] == trial_names
+    same = (_what_trains(model.config) == _what_trains(config)
+            and [t.name for t in model.trials] == trial_names)
     return finished and same
 
 
@@ -292,7 +303,8 @@ def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path
         checkpoint = resume_path(path)
         if checkpoint.is_file():
             try:
-                stale = read_torch_file(checkpoint, "training checkpoint").get("config") != to_dict(config)
+                saved = read_torch_file(checkpoint, "training checkpoint").get("config") or {}
+                stale = _what_trains(saved) != _what_trains(config)
             except ModelFileError:
                 stale = True
             if stale:

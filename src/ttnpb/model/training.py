@@ -27,10 +27,12 @@ Data use (**choice**, see the README):
   72-feature MSE, and the network stopped before learning how τ_ref moves it. The MPC then had no
   gradient to use τ_ref: ``scripts/check_input_effect.py`` (4 steps of τ_ref_roll = 0 / −50 / 50 from
   one state on Foam) gave a predicted task-3 loss of 0.764 / 0.765 / 0.763 where the simulator gives
-  0.749 / 0.618 / 0.869. With weight 1: R² of τ_roll 0.60–0.83, the same predicted losses 0.722 / 0.620
-  / 0.888, and the 4-step RMSE within −12%..+5% of the MSE-only network's per surface. Weight 0.5 gave R²
-  0.54–0.77 and 0.776 / 0.665 / 0.938; on the tests' generated system weight 2 lost most of the F
-  prediction (held-out MSE 0.76 of persistence's, 0.24 at weight 0 and 0.5). The term needs data: on a
+  0.749 / 0.618 / 0.869. With weight 1 (``make demo``): R² of τ_roll 0.64–0.84 (τ_pitch 0.69–0.94,
+  F^ave_z 0.90–0.95), the same predicted losses 0.714 / 0.623 / 0.881, and the 4-step RMSE per surface
+  5–16% below the MSE-only network's (seed 0; persistence's errors, hence the data, are the same). In a
+  trial run weight 0.5 gave R² of τ_roll 0.54–0.77 and 0.776 / 0.665 / 0.938; on the tests' generated
+  system weight 2 lost most of the F prediction (held-out MSE 0.76 of persistence's, 0.24 at weight 0 and
+  0.5). The term needs data: on a
   small set (2 surfaces x 150 steps) it overfitted from epoch 6 on and the held-out loss stayed at 0.94
   of persistence's (0.72 with weight 0), so train sets of a few hundred steps with ``summary_weight: 0``;
   on the quick preset's 2000 steps weight 1 was still the better (task 3 E_ave of Correct 536 against
