@@ -71,13 +71,13 @@ def test_losses_are_scaled_squared_norms_averaged_over_the_horizon() -> None:
     forces = torch.as_tensor(rng.normal(100.0, 50.0, size=(3, 4, 24, 3)))  # (B, H, 24, 3)
     u = torch.zeros(3, 4, 3, dtype=torch.float64)
     fz = forces[..., 2].numpy()
-    expected = (((fz - 200.0) / 100.0) ** 2).mean(axis=(1, 2))  # (B,)
+    expected = (((fz - 200.0) / 20.0) ** 2).mean(axis=(1, 2))  # (B,)
     np.testing.assert_allclose(TASK1.loss(forces, u).numpy(), expected, rtol=1e-12)
     fy = forces[..., 1].numpy()
     np.testing.assert_allclose(TASK2.loss(forces, u).numpy(), (fy / 10.0).var(axis=-1).mean(-1), rtol=1e-12)
     target = np.where(RIGHT_MASK, 200.0, 0.0)
     np.testing.assert_allclose(TASK3.loss(forces, u).numpy(),
-                               (((fz - target) / 100.0) ** 2).mean(axis=(1, 2)), rtol=1e-12)
+                               (((fz - target) / 20.0) ** 2).mean(axis=(1, 2)), rtol=1e-12)
 
 
 def test_smoothing_penalises_changes_of_u_only() -> None:

@@ -13,12 +13,18 @@ The paper's three losses and the smoothing term are here; a user task is any :cl
 function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md``.
 
 **choice** (loss scale): the paper's losses are squared norms in sensor units. Here each is divided by a
-constant (the number of taxels summed over and ``force_scale²``: 100² for tasks 1 and 3, 10² for task 2)
-so that a loss is of order 1 and γ_max = 0.1 on the [-1, 1]-scaled u gives steps of a sensible size; the
-minimiser is unchanged. Measured reason for task 2's 10: F_y differs among the taxels by a few units only,
-so with 100² its loss was ~1e-3, the gradient steps moved u by almost nothing, and the MPC gave exactly
-the Basic E2 (0.052 on Foam); with 10² it moved and reached E2 = 0.043 on the same run. Over the
-horizon the loss is averaged (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
+constant (the number of taxels summed over and ``force_scale²``: 20² for tasks 1 and 3, 10² for task 2);
+the minimiser is unchanged, but with the paper's step sizes (γ_max = 0.1 on the [-1, 1]-scaled u) the
+scale sets how far u can move in one control step (scaling a loss by c is scaling every γ by c). Measured
+on Foam (``make demo``'s model, seed 0, 150 steps, E_ave of Correct / Wrong), with γ_max raised instead
+of the scale lowered, starting from 100² (γ_max 0.1): task 1 53.8 / 58.8 (Basic 59.0), task 3 502 / 418
+(Basic 873: Correct stopped at τ_ref_roll ≈ −14, short of the −50 that the model and the simulator
+prefer); γ_max 1.0: task 1 40.3 / 56.8, task 3 358 / 360; γ_max 3.0 (the scale 100/√30 ≈ 18): task 1
+32.5 / 47.5, task 3 342 / 358; γ_max 10: task 1 39.8 / 53.1, task 3 345 / 359. Hence 20 (γ_max 2.5 in
+those terms). Task 2 keeps 10²: F_y differs among the taxels by a few units only; with 100² its loss was
+~1e-3 and the MPC gave exactly the Basic E2 (0.052 on Foam), and larger steps than 10²'s made it worse
+(γ_max 1.0 in the terms above: Correct 0.523 against 0.271). Over the horizon the loss is averaged
+(METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
 
 **choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 0.1.
 """
@@ -37,7 +43,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import LEFT_MASK, N_AXES, N_TAXELS, RIGHT_MASK
 
 F_REF_Z = 200.0  # [sensor unit] target normal force on each taxel (tasks 1 and 3)
-FORCE_SCALE = 100.0  # [sensor unit] divides forces in the losses so that a loss is of order 1
+FORCE_SCALE = 20.0  # [sensor unit] divides forces in the losses of tasks 1 and 3 (see the docstring)
 SHEAR_SCALE = 10.0  # [sensor unit] the same for task 2: F_y varies among taxels by a few units only
 SMOOTHING_WEIGHT = 0.1  # weight of the smoothing term on the scaled u sequence
 
