@@ -99,3 +99,14 @@ def test_bad_arguments_fail_with_one_clear_line(small_model: Path, tmp_path: Pat
     assert "cannot import module 'nope.module'" in capsys.readouterr().err
     assert main(["control", "--model", str(small_model), "--pb", "granite", "--out", str(tmp_path)]) == 2
     assert "expected basic, online, x,y or a trained surface (desk, foam)" in capsys.readouterr().err
+    assert main(["control", "--model", str(small_model), "--gamma-max", "0", "--out", str(tmp_path)]) == 2
+    assert "planner.gamma_max = 0.0: expected a positive number" in capsys.readouterr().err
+
+
+def test_the_step_size_option_reaches_the_planner(small_model: Path, tmp_path: Path) -> None:
+    # with steps a billion times smaller the plan cannot leave its start, the Basic input
+    out = tmp_path / "tiny_steps"
+    assert main(["control", "--model", str(small_model), "--task", "1", "--steps", "15",
+                 "--gamma-max", "1e-10", "--out", str(out), "--no-progress"]) == 0
+    inputs = np.load(out / "log.npz")["inputs"]
+    np.testing.assert_allclose(inputs, np.tile([0.0, 0.0, 200.0], (15, 1)), atol=1e-3)

@@ -33,6 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument("--warmup", type=int, default=None,
                         help="steps left out of E_ave (the approach), default 20")
+    parser.add_argument("--gamma-max", type=float, default=None,
+                        help="largest MPC step size on u scaled to [-1, 1] (default 0.1, the paper's)")
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
     study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
@@ -49,12 +51,14 @@ def run(args: argparse.Namespace) -> int:
     from ttnpb.experiments import control as experiment
     from ttnpb.experiments.recognition import _progress_bar
     from ttnpb.model.checkpoint import load_model
+    from ttnpb.planning.mpc import PlannerConfig
     from ttnpb.planning.tasks import load_task
 
     if args.steps < 1:
         raise experiment.ControllerError(f"--steps = {args.steps}: expected at least 1")
     warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
     wipe_config = wipe_config_from_args(args)
+    planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
     if args.study:
         tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
         for task in tasks:
@@ -67,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             sim_config = SimConfig.from_yaml(args.sim_config)
         results = experiment.run_control_study(
             args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
-            controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
+            controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup, planner=planner,
             wipe_config=wipe_config, sim_config=sim_config, progress=not args.no_progress)
         print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
               f"Wrong = PB of {args.wrong_surface})")
@@ -84,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
     bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)
     with robot:
         run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
-                                      warmup=warmup, wipe_config=wipe_config, robot=robot,
-                                      progress=bar.update)
+                                      warmup=warmup, planner=planner, wipe_config=wipe_config,
+                                      robot=robot, progress=bar.update)
     bar.close()
     run_.save(args.out / "log.npz")
     _write_csv(run_, args.out / "log.csv")

@@ -15,15 +15,16 @@ function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md
 **choice** (loss scale): the paper's losses are squared norms in sensor units. Here each is divided by a
 constant (the number of taxels summed over and ``force_scale²``: 20² for tasks 1 and 3, 10² for task 2);
 the minimiser is unchanged, but with the paper's step sizes (γ_max = 0.1 on the [-1, 1]-scaled u) the
-scale sets how far u can move in one control step (scaling a loss by c is scaling every γ by c). Measured
-on Foam (``make demo``'s model, seed 0, 150 steps, E_ave of Correct / Wrong), with γ_max raised instead
-of the scale lowered, starting from 100² (γ_max 0.1): task 1 53.8 / 58.8 (Basic 59.0), task 3 502 / 418
-(Basic 873: Correct stopped at τ_ref_roll ≈ −14, short of the −50 that the model and the simulator
-prefer); γ_max 1.0: task 1 40.3 / 56.8, task 3 358 / 360; γ_max 3.0 (the scale 100/√30 ≈ 18): task 1
-32.5 / 47.5, task 3 342 / 358; γ_max 10: task 1 39.8 / 53.1, task 3 345 / 359. Hence 20 (γ_max 2.5 in
-those terms). Task 2 keeps 10²: F_y differs among the taxels by a few units only; with 100² its loss was
-~1e-3 and the MPC gave exactly the Basic E2 (0.052 on Foam), and larger steps than 10²'s made it worse
-(γ_max 1.0 in the terms above: Correct 0.523 against 0.271). Over the horizon the loss is averaged
+scale sets how far u can move in one control step (scaling the loss by c moves u as scaling every γ by c
+would, with the smoothing term c times lighter). Measured on Foam with 100² (``make demo``, 3 seeds,
+E_ave of Correct / Wrong): task 1 53.8 / 58.8 (Basic 59.0), task 3 502 / 418 (Basic 873; Correct stopped
+at τ_ref_roll ≈ −14, short of the −50 that the model and the simulator prefer). Raising γ_max instead
+(``ttnpb control --study --tasks 1,3 --controllers correct,wrong --seeds 1 --steps 150 --gamma-max G``
+with 100², seed 0): G = 1: task 1 40.3 / 56.8, task 3 358 / 360; G = 3 (the scale 100/√30 ≈ 18):
+32.5 / 47.5, 342 / 358; G = 10: 39.8 / 53.1, 345 / 359. Hence 20 (G = 2.5); ``make demo`` with it:
+task 1 33.7 / 50.6, task 3 344 / 358. Task 2 keeps 10²: F_y differs among the taxels by a few units only;
+with 100² its loss was ~1e-3 and the MPC gave exactly the Basic E2 (0.052 on Foam), and larger steps
+made it worse (G = 1 in the terms above: Correct 0.523 against 0.271). Over the horizon the loss is averaged
 (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
 
 **choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 0.1.
