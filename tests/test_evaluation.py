@@ -17,7 +17,6 @@ from model_data import make_trials, write_dataset
 from ttnpb.commands import model as model_command
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
 from ttnpb.model.evaluation import (
-    SUMMARY_NAMES,
     EvaluationError,
     evaluate_trials,
     format_prediction_table,
@@ -44,6 +43,7 @@ from ttnpb.model.training import (
     prepare_trials,
     train_on_trials,
 )
+from ttnpb.sensor.layout import SUMMARY_NAMES
 
 TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
                    window=8, segment=16, batch=8, epochs=2, checkpoint_interval=0.0, num_threads=1)
@@ -258,7 +258,7 @@ def test_seed_comparison_summarises_every_seed(trials, tiny_model, evaluated) ->
     # the same pair under two seeds: the means are that pair's table and the spread is 0
     comparison = seed_comparison({0: (tiny_model, baseline), 1: (tiny_model, baseline)}, sequences)
     single = seed_comparison({0: (tiny_model, baseline)}, sequences)
-    assert comparison["seeds"] == [0, 1]
+    assert comparison["seeds"] == [0, 1] and comparison["horizon"] == 4
     for surface, row in comparison["mean"].items():
         for column, value in row.items():
             assert value == pytest.approx(single["per_seed"]["0"][surface][column])

@@ -137,7 +137,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from ttnpb.model.evaluation import SUMMARY_NAMES, evaluate, format_prediction_table, format_seed_table
+    from ttnpb.model.evaluation import evaluate, format_prediction_table, format_seed_table
+    from ttnpb.sensor.layout import SUMMARY_NAMES
 
     result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
                       horizon=args.horizon, progress=not args.no_progress,

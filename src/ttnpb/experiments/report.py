@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from ttnpb.errors import TTNPBError
+from ttnpb.sensor.layout import SUMMARY_NAMES
 
 METRICS_SCHEMA_VERSION = 1
 NN_SAME_SURFACE_MIN = 0.8
@@ -405,8 +406,7 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
     if isinstance(over_seeds, Mapping) and over_seeds.get("mean"):
         seeds = over_seeds.get("seeds", [])
         mean, std, wins = over_seeds["mean"], over_seeds.get("std", {}), over_seeds.get("ttnpb_wins", {})
-        steps = next((c for c in PREDICTION_COLUMNS[3:] if c in next(iter(mean.values()))), "ttnpb_4step")
-        horizon = steps.split("_")[-1]
+        horizon = f"{over_seeds.get('horizon', 4)}step"
         columns = [f"{p}_{horizon}" for p in ("ttnpb", "no_pb", "persistence")]
 
         def cell(surface: str, column: str) -> str:
@@ -419,7 +419,7 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
                         for s in _ordered(mean, config.get("collect", {}).get("surfaces", ()))]))
     r2 = metrics.get("summary_change_r2")
     if isinstance(r2, Mapping) and r2.get("ttnpb"):
-        names = ("tau_roll", "tau_pitch", "f_ave_z")
+        names = SUMMARY_NAMES
         nets = [n for n in ("ttnpb", "no_pb") if isinstance(r2.get(n), Mapping)]
         tables.append(("How well the model predicts the one-step change of what u moves (R² on held-out "
                        "steps: 1 perfect, 0 no better than the mean change)",

@@ -55,6 +55,7 @@ from ttnpb.model.training import (
     train_models,
     train_on_trials,
 )
+from ttnpb.sensor.layout import SUMMARY_NAMES
 
 HORIZON = 4  # N_step of the MPC (METHOD.md)
 SHORT_HISTORY = 30  # [steps] of history in the short-history table: N_max of online recognition
@@ -177,7 +178,6 @@ def format_prediction_table(table: dict[str, dict[str, float]], horizon: int = H
 
 
 
-SUMMARY_NAMES = ("tau_roll", "tau_pitch", "f_ave_z")  # the columns of controlled_summary
 
 
 @torch.no_grad()
@@ -218,10 +218,11 @@ def seed_comparison(pairs: SeedPairs, sequences: Sequence[Sequences], horizon: i
                     progress: bool = False) -> dict[str, Any]:
     """The prediction table of every seed's (TTNPB, no-PB) pair and its summary over the seeds.
 
-    Returns ``{"seeds": [...], "per_seed": {seed: table}, "mean": {surface: {column: value}},
-    "std": {...} (over seeds, ddof 0), "ttnpb_wins": {surface: seeds where TTNPB's <horizon>-step error is
-    below the no-PB network's}, "beats_baselines": {surface: bool, on the means}}``; the columns are those
-    of :func:`prediction_table` [sensor unit RMSE]. Persistence has no seed: it is measured once.
+    Returns ``{"seeds": [...], "horizon": horizon, "per_seed": {seed: table},
+    "mean": {surface: {column: value}}, "std": {...} (over seeds, ddof 0), "ttnpb_wins": {surface: seeds
+    where TTNPB's <horizon>-step error is below the no-PB network's}, "beats_baselines": {surface: bool,
+    on the means}}``; the columns are those of :func:`prediction_table` [sensor unit RMSE]. Persistence
+    has no seed: it is measured once.
     """
     if not pairs:
         raise EvaluationError("a comparison over seeds needs at least one seed's pair of models")
@@ -242,8 +243,8 @@ def seed_comparison(pairs: SeedPairs, sequences: Sequence[Sequences], horizon: i
     beats = {s: bool(mean[s][key.format("ttnpb")] < min(mean[s][key.format("no_pb")],
                                                         mean[s][key.format("persistence")]))
              for s in surfaces}
-    return {"seeds": seeds, "per_seed": {str(k): v for k, v in per_seed.items()}, "mean": mean, "std": std,
-            "ttnpb_wins": wins, "beats_baselines": beats}
+    return {"seeds": seeds, "horizon": horizon, "per_seed": {str(k): v for k, v in per_seed.items()},
+            "mean": mean, "std": std, "ttnpb_wins": wins, "beats_baselines": beats}
 
 
 def format_seed_table(comparison: dict[str, Any], horizon: int = HORIZON) -> str:

@@ -37,6 +37,7 @@ LEFT_MASK.setflags(write=False)
 # fz @ FZ_SUMMARY = (τ_roll, τ_pitch, F^ave_z) = (mean(Fz·y), −mean(Fz·x), mean(Fz)), positions in cm
 FZ_SUMMARY = np.stack([TAXEL_XY_CM[:, 1], -TAXEL_XY_CM[:, 0], np.ones(N_TAXELS)], axis=1) / N_TAXELS
 FZ_SUMMARY.setflags(write=False)
+SUMMARY_NAMES = ("tau_roll", "tau_pitch", "f_ave_z")  # the columns of FZ_SUMMARY and FORCE_SUMMARY
 # the same on the flat F (72,), taxel-major (Fx, Fy, Fz of taxel 0, then taxel 1, ...): F @ FORCE_SUMMARY
 FORCE_SUMMARY = np.zeros((N_FORCE, 3))
 FORCE_SUMMARY[2::N_AXES] = FZ_SUMMARY
