@@ -1,6 +1,6 @@
 """One control step at the paper's settings on one core, as the MPC policy runs it: the PB update on a full
-buffer (N_max = 30, 3 epochs of MomentumSGD) plus the gradient MPC (N_step = 4, 5 step sizes as one batch,
-3 iterations) and the LSTM state advance.
+buffer (N_max = 30, 3 epochs of MomentumSGD) plus the gradient MPC (N_step = 4, 5 step sizes: γ = 0 known, the
+other 4 as one batch; 3 iterations) and the LSTM state advance.
 
     taskset -c 0 .venv/bin/python benchmarks/bench_control_step.py --threads 1 [--steps 100]
         [--model runs/demo/model/ttnpb.pt]
@@ -11,9 +11,27 @@ own ``TTNPB.rollout`` and ``forward``) and the default folded path (:mod:`ttnpb.
 median and p99 [ms] of the whole step and of its two parts for each, and the ratio of the medians
 (folded / reference) and the largest difference of the applied inputs between the two. Without --model
 the paper-size TTNPB with random weights is used (the cost does not depend on the weights). The 5 Hz budget
-is 200 ms; the aim is a median under 10 ms. On one core of a 2-core AMD EPYC VM (torch 2.13, MKL) the
-folded step took 32.7 ms against the reference's 56.6 ms (ratio 0.58; PB update 13.8 vs 15.9 ms, MPC 18.9
-vs 40.6 ms). The PB update's nn.LSTM forward and backward over the buffer alone costs about 7 ms there.
+is 200 ms; the aim is a median under 10 ms.
+
+It also prints the **arithmetic floor**: the matrix products one control step needs at the least
+(:func:`_products`: the PB update's 3 x (forward + input-gradient backward) over the 30-step buffer at
+batch 1, the first layer's F, x, u part once, the LSTM's recurrent products one step at a time; the MPC's
+rollouts of 4 steps, one at B = 1 with backward, two at B = 4 with the kept candidate's backward, one at
+B = 4 without, plus the state advance; no weight gradients) and the time they take at this core's
+measured sgemm speed for each shape (``torch.mm``, one thread).
+
+Measured on one core of a 2-core AMD EPYC VM (Zen 1, torch 2.13, MKL), ``taskset -c 0 ... --model
+runs/demo/model/ttnpb.pt --threads 1 --steps 100``, quiet machine, one run: the folded step took 28.7 ms
+median, 32.2 ms p99, against the reference's 55.4 / 61.7 ms (ratio 0.52; PB update 13.4 vs 15.9 ms, MPC
+15.3 vs 39.5 ms; the largest difference of the applied inputs 9e-5). The floor: 177 MFLOP per step (PB
+update 128, MPC 49); sgemm on this core reaches 37.8 GFLOP/s at the best of these shapes (M = 30) and
+11-22 GFLOP/s at M = 1-4, 21.2 GFLOP/s over the step's products, so the products alone take 8.3 ms (PB
+update 5.2, MPC 3.1): the step is 3.4 times its floor (PB update 2.6, MPC 5.0). A median under 10 ms would
+need nearly all of the rest to vanish: about 1500 tensor operations at 3-5 µs each whatever their size,
+the oneDNN LSTM's 360 sequential cell steps per PB update (~7.3 ms), autograd's nodes for the task's loss.
+With ``--threads 2``: 30.0 ms (reference 59.5 ms). Before this round (5 candidates per iteration, autograd
+through the rollout and through the PB update's encoder and decoder) the folded step took 32.6 ms (PB
+update 13.8, MPC 18.8).
 """
 
 from __future__ import annotations
@@ -31,6 +49,74 @@ from ttnpb.planning.tasks import TASK1
 from ttnpb.robot.base import Observation, PoseTarget
 
 WARM_UP = 40  # the buffer is full (30 transitions) from step 31 on; skip these steps
+
+Product = tuple[int, int, int, int]  # (M, K, N, count): count products (M, K) @ (K, N) per control step
+
+
+def _products(network: TTNPB, buffer: int, epochs: int, horizon: int, batch: int, iterations: int
+              ) -> tuple[list[Product], list[Product]]:
+    """The matrix products one control step needs at the least (the arithmetic floor): the PB update's
+    ``epochs`` x (forward + input-gradient backward) over the buffer at batch 1 (the first layer's F, x, u
+    part once, the LSTM's recurrent products one step at a time), and the MPC's rollouts of ``horizon``
+    steps (one at B = 1 with backward, ``iterations`` - 1 at B = ``batch`` with the backward of the kept
+    candidate only, one at B = batch without) plus the LSTM state advance (one step at B = 1). Weight
+    gradients are not needed.
+    Returns the PB update's products and the MPC's."""
+    c = network.config
+    n_in = c.n_force + c.n_position + c.n_input + c.n_pb
+    units, layers = c.lstm_units, c.lstm_layers
+    encoder = list(zip(c.encoder_units[:-1], c.encoder_units[1:], strict=True))  # after the first
+    decoder_sizes = (c.lstm_units, *c.decoder_units, c.n_force)
+    decoder = list(zip(decoder_sizes[:-1], decoder_sizes[1:], strict=True))
+    lstm_in = [c.encoder_units[-1]] + [units] * (layers - 1)
+
+    def forward(m: int, count: int, first_in: int) -> list[Product]:
+        """One model step for m rows, ``count`` times; the first layer with ``first_in`` inputs."""
+        out = [(m, first_in, c.encoder_units[0], count)] + [(m, k, n, count) for k, n in encoder]
+        out += [(m, k, 4 * units, count) for k in lstm_in] + [(m, units, 4 * units, count)] * layers
+        return out + [(m, k, n, count) for k, n in decoder]
+
+    def backward(m: int, count: int, first_in: int) -> list[Product]:
+        """The input gradients of :func:`forward`'s products: the same products transposed."""
+        return [(rows, n, k, times) for rows, k, n, times in forward(m, count, first_in)]
+
+    n = buffer
+    # PB update: the first layer's F, x, u part once; per epoch all layers but the first at M = N, except
+    # the LSTM's recurrent products, one per step at M = 1 (the p term and its gradient are negligible)
+    pb = [(n, n_in - c.n_pb, c.encoder_units[0], 1)]
+    per_epoch = [(n, k, nn, epochs) for k, nn in encoder]
+    per_epoch += [(n, k, 4 * units, epochs) for k in lstm_in] + [(1, units, 4 * units, n * epochs)] * layers
+    per_epoch += [(n, k, nn, epochs) for k, nn in decoder]
+    pb += per_epoch + [(m, nn, k, count) for m, k, nn, count in per_epoch]
+    # MPC: per rollout step the first layer's F and u columns (x, p once per plan)
+    first_in = c.n_force + c.n_input
+    searched = horizon * (iterations - 1)  # rollout steps of the batches with a gradient (kept row only)
+    mpc = forward(1, horizon, first_in) + backward(1, horizon, first_in)
+    mpc += forward(batch, searched, first_in) + backward(1, searched, first_in)
+    mpc += forward(batch, horizon, first_in) + forward(1, 1, n_in)
+    return pb, mpc
+
+
+def _gemm_floor(products: list[Product], repeats: int = 300) -> tuple[float, float, float, float]:
+    """(GFLOP of the products, [ms] their time at this core's measured sgemm speed for each shape (torch.mm,
+    one thread, median of ``repeats``), the sgemm rate [GFLOP/s] over them, the best rate over the shapes)."""
+    times: dict[tuple[int, int, int], float] = {}
+    for m, k, n, _ in products:
+        if (m, k, n) in times:
+            continue
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(20):
+            torch.mm(a, b)
+        samples = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            torch.mm(a, b)
+            samples.append(time.perf_counter() - start)
+        times[(m, k, n)] = float(np.median(samples))
+    flops = sum(2.0 * m * k * n * count for m, k, n, count in products)
+    seconds = sum(times[(m, k, n)] * count for m, k, n, count in products)
+    best = max(2.0 * m * k * n / t for (m, k, n), t in times.items())
+    return flops / 1e9, seconds * 1e3, flops / seconds / 1e9, best / 1e9
 
 
 def _observation(rng: np.random.Generator) -> Observation:
@@ -116,6 +202,16 @@ def main() -> None:
     print(f"folded / reference (medians): step {ratios[0]:.3f}, PB update {ratios[1]:.3f}, "
           f"MPC {ratios[2]:.3f}")
     print(f"largest difference of the applied inputs u between the two paths: {largest_difference:.3g}")
+    config = runs["folded"].estimator.config
+    pb, mpc = _products(network, buffer, config.epochs, planner.horizon, planner.n_step_sizes - 1,
+                        planner.iterations)
+    folded = medians["folded"]
+    for name, products, measured in (("PB update", pb, folded[1]), ("MPC", mpc, folded[2]),
+                                     ("control step", pb + mpc, folded[0])):
+        gflop, floor_ms, rate, best = _gemm_floor(products)
+        print(f"arithmetic floor, {name}: {gflop * 1e3:.0f} MFLOP of matrix products; at this core's sgemm "
+              f"speed per shape ({rate:.1f} GFLOP/s over them, best shape {best:.1f}) {floor_ms:.2f} ms; "
+              f"folded median / floor {measured / floor_ms:.1f}")
 
 
 if __name__ == "__main__":

@@ -54,11 +54,16 @@ def main() -> None:
     parser.add_argument("--before", type=int, default=60, help="steps before the switch (default 60)")
     parser.add_argument("--horizon", type=int, default=4, help="steps each candidate is held (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated sensor noise")
+    parser.add_argument("--candidates", default=None,
+                        help="held inputs to compare, 'a,b,c;d,e,f' (default: 0 and ±50 on each τ at "
+                             "f_ref_z 50, and f_ref_z 100)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     model = load_model(args.model)
     task = load_task(args.task)
     start = np.array([float(v) for v in args.start.split(",")])
+    candidates = (CANDIDATES if args.candidates is None else
+                  [tuple(float(v) for v in c.split(",")) for c in args.candidates.split(";")])
     pb = (torch.tensor(model.pb_for_surface(args.pb or args.surface), dtype=torch.float32)[None]
           if model.uses_pb else torch.zeros(1, 2))
     steps = args.before + args.horizon + 1
@@ -80,7 +85,7 @@ def main() -> None:
         _, state = model.network(forces[:, :t], position[:, :t], inputs[:, :t], pb)
     print(f"{task.name} loss over {h} steps from step {t} on {args.surface} (start input {args.start}):")
     print(f"{'held input u':<26}{'simulator':>12}{'model':>12}")
-    for candidate in CANDIDATES:
+    for candidate in candidates:
         u = np.asarray(candidate)
         records = simulate(u)
         measured = torch.tensor(np.stack([r.forces for r in records[t + 1 : t + 1 + h]]),

@@ -170,3 +170,13 @@ def test_import_ttnpb_does_not_import_torch() -> None:
     code = ("import sys, ttnpb; assert 'torch' not in sys.modules; ttnpb.load_model; "
             "assert 'torch' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_a_file_from_before_the_summary_fields_loads_with_the_plain_loss(tmp_path: Path) -> None:
+    # files written before summary_weight / summary_axes existed were trained on the MSE of F alone
+    payload = model_payload(_model())
+    del payload["config"]["training"]["summary_weight"], payload["config"]["training"]["summary_axes"]
+    path = tmp_path / "old.pt"
+    torch.save(payload, path)
+    config = load_model(path).config
+    assert config.summary_weight == 0.0 and config.summary_axes == "z"

@@ -60,11 +60,12 @@ def test_mpc_with_the_correct_pb_beats_basic_on_task_3(small_model: Path) -> Non
 def test_a_user_defined_task_runs_end_to_end_from_the_command_line(small_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "even"
     code = main(["control", "--model", str(small_model), "--surface", "foam", "--task",
-                 f"{__name__}:EVEN_FORCE", "--pb", "foam", "--steps", "25", "--out", str(out),
-                 "--no-progress"])
+                 f"{__name__}:EVEN_FORCE", "--pb", "foam", "--steps", "25", "--smoothing", "0.5",
+                 "--out", str(out), "--no-progress"])
     assert code == 0
     summary = json.loads((out / "control.json").read_text())
     assert summary["task"] == "even_force" and np.isfinite(summary["e_ave"])
+    assert summary["smoothing"] == 0.5  # --smoothing replaced the task's own weight
     log = np.load(out / "log.npz")
     assert log["forces"].shape == (25, 24, 3) and log["inputs"].shape == (25, 3)
     assert (out / "errors.png").stat().st_size > 0 and (out / "input.png").stat().st_size > 0
@@ -101,6 +102,8 @@ def test_bad_arguments_fail_with_one_clear_line(small_model: Path, tmp_path: Pat
     assert "expected basic, online, x,y or a trained surface (desk, foam)" in capsys.readouterr().err
     assert main(["control", "--model", str(small_model), "--gamma-max", "0", "--out", str(tmp_path)]) == 2
     assert "planner.gamma_max = 0.0: expected a positive number" in capsys.readouterr().err
+    assert main(["control", "--model", str(small_model), "--smoothing", "-1", "--out", str(tmp_path)]) == 2
+    assert "--smoothing = -1.0: expected a weight >= 0" in capsys.readouterr().err
 
 
 def test_the_step_size_option_reaches_the_planner(small_model: Path, tmp_path: Path) -> None:

@@ -145,3 +145,89 @@ def test_refresh_rebuilds_only_when_the_network_changed() -> None:
     _assert_rollouts_match(network, folded, case)
     # the folded weights are copies: they never require or receive gradients
     assert all(not p.requires_grad for p in (folded.w_force, folded.w_out, *folded.lstm[0]))
+
+
+@pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
+@pytest.mark.parametrize("batch", [1, 4])
+@pytest.mark.parametrize("held", [True, False], ids=["held_x", "per_step_x"])
+def test_the_written_out_backward_equals_autograd(predict_change: bool, batch: int, held: bool) -> None:
+    """rollout_from with a gradient to u only runs the hand-written backward (one autograd node); it
+    equals autograd through the reference rollout and through the folded operations themselves."""
+    network = _network(predict_change)
+    folded = FoldedTTNPB(network)
+    case = _case(batch, seed=6)
+    scale, offset = torch.tensor([50.0, 50.0, 125.0]), torch.tensor([0.0, 0.0, 175.0])
+    position = case["position"][:, None].expand(-1, HORIZON, -1)  # (B, H, 3)
+    if not held:
+        position = position + torch.linspace(-5.0, 5.0, HORIZON)[None, :, None]
+    start = folded.start(case["forces"], case["position"] if held else position, case["pb"], case["state"],
+                         input_scale=scale, input_offset=offset)
+    u_scaled = (case["inputs"] - offset) / scale  # (B, H, 3)
+    u_new, u_ref = (u_scaled.clone().requires_grad_(True) for _ in range(2))
+    predicted, _ = folded.rollout_from(start, u_new)
+    assert type(predicted.grad_fn).__name__ == "_RolloutBackward"  # the written-out backward
+    reference, _ = network.rollout(case["forces"], position, u_ref * scale + offset, case["pb"],
+                                   case["state"])
+    torch.testing.assert_close(predicted, reference, rtol=1e-5, atol=2e-4)
+    (grad_new,) = torch.autograd.grad((predicted * case["weights"]).sum(), u_new)
+    (grad_ref,) = torch.autograd.grad((reference * case["weights"]).sum(), u_ref)
+    assert grad_ref.abs().max() > 1e-5
+    torch.testing.assert_close(grad_new, grad_ref, rtol=1e-4, atol=1e-5 * float(grad_ref.abs().max()))
+    # autograd through the folded operations (what a gradient to a start tensor uses) agrees as well
+    u_auto = u_scaled.clone().requires_grad_(True)
+    auto = torch.stack(folded._forward(start, u_auto, False, False)[0], dim=1)
+    (grad_auto,) = torch.autograd.grad((auto * case["weights"]).sum(), u_auto)
+    torch.testing.assert_close(grad_new, grad_auto, rtol=1e-5, atol=1e-6 * float(grad_auto.abs().max()))
+
+
+def test_gradients_to_the_start_still_flow_through_autograd() -> None:
+    """With p requiring a gradient, rollout_from records autograd (no hand-written node) and both the p and
+    the u gradients equal the reference's; without any gradient the results are ordinary tensors."""
+    network = _network(True)
+    folded = FoldedTTNPB(network)
+    case = _case(2, seed=8)
+    position = case["position"][:, None].expand(-1, HORIZON, -1)
+    pb_new, pb_ref = (case["pb"].clone().requires_grad_(True) for _ in range(2))
+    u_new, u_ref = (case["inputs"].clone().requires_grad_(True) for _ in range(2))
+    start = folded.start(case["forces"], case["position"], pb_new, case["state"])
+    predicted, _ = folded.rollout_from(start, u_new)
+    assert type(predicted.grad_fn).__name__ != "_RolloutBackward"
+    reference, _ = network.rollout(case["forces"], position, u_ref, pb_ref, case["state"])
+    grads_new = torch.autograd.grad((predicted * case["weights"]).sum(), (pb_new, u_new))
+    grads_ref = torch.autograd.grad((reference * case["weights"]).sum(), (pb_ref, u_ref))
+    for new, ref in zip(grads_new, grads_ref, strict=True):
+        torch.testing.assert_close(new, ref, rtol=1e-4, atol=1e-5 * float(ref.abs().max()))
+    with torch.no_grad():
+        plain, state = folded.rollout_from(folded.start(case["forces"], case["position"], case["pb"]),
+                                           case["inputs"], return_state=True)
+    assert not plain.is_inference() and not state[0].is_inference()
+    plain.add_(1.0)  # an ordinary tensor: in-place use outside inference mode works
+
+
+def test_the_backward_of_one_row_alone_equals_the_full_backward() -> None:
+    """The planner backpropagates only the kept candidate's loss: the node then runs that row alone (the
+    other rows' gradient is zero); the result equals the row of the full batch's gradient."""
+    network = _network(True)
+    folded = FoldedTTNPB(network)
+    case = _case(1, seed=9)
+    start = folded.start(case["forces"], case["position"], case["pb"], case["state"])
+    g = torch.Generator().manual_seed(10)
+    inputs = case["inputs"].expand(4, -1, -1) + 5.0 * torch.randn(4, HORIZON, 3, generator=g)  # (4, H, 3)
+    weights = torch.randn(4, HORIZON, 72, generator=g)
+    u_row, u_all = (inputs.clone().requires_grad_(True) for _ in range(2))
+    losses = (folded.rollout_from(start, u_row)[0] * weights).sum(dim=(1, 2))  # (4,)
+    (grad_row,) = torch.autograd.grad(losses[2], u_row)
+    losses_all = (folded.rollout_from(start, u_all)[0] * weights).sum(dim=(1, 2))
+    (grad_all,) = torch.autograd.grad(losses_all.sum(), u_all)
+    assert torch.count_nonzero(grad_row[[0, 1, 3]]) == 0
+    torch.testing.assert_close(grad_row[2], grad_all[2], rtol=1e-5, atol=1e-5 * float(grad_all.abs().max()))
+    u_zero = inputs.clone().requires_grad_(True)
+    (zero,) = torch.autograd.grad(folded.rollout_from(start, u_zero)[0], u_zero, torch.zeros(4, HORIZON, 72))
+    assert zero.shape == (4, HORIZON, 3) and torch.count_nonzero(zero) == 0
+    # two rows of four: each gets its own gradient, the others none
+    u_two = inputs.clone().requires_grad_(True)
+    losses_two = (folded.rollout_from(start, u_two)[0] * weights).sum(dim=(1, 2))
+    (grad_two,) = torch.autograd.grad(losses_two[1] + losses_two[3], u_two)
+    assert torch.count_nonzero(grad_two[[0, 2]]) == 0
+    torch.testing.assert_close(grad_two[[1, 3]], grad_all[[1, 3]], rtol=1e-5,
+                               atol=1e-5 * float(grad_all.abs().max()))

@@ -120,7 +120,51 @@ def test_candidates_are_evaluated_as_one_batch_per_iteration() -> None:
         return u.pow(2).sum(dim=(1, 2))
 
     GradientOptimizer(PlannerConfig()).optimize(loss, torch.ones(4, 3))
-    assert batches == [1, 5, 5, 5]  # the gradient at the start, then one batch of 5 γ per iteration
+    # the gradient at the start, then one batch per iteration of the 4 non-zero γ (γ = 0 is the kept
+    # sequence, whose loss and gradient are known)
+    assert batches == [1, 4, 4, 4]
+
+
+def _optimize_over_all_step_sizes(config: PlannerConfig, loss_fn, u_init: torch.Tensor):
+    """The line search as it was defined: all N step sizes, γ = 0 included, as one batch; argmin."""
+    gammas = config.step_sizes().to(u_init.dtype)[:, None, None]  # (N, 1, 1)
+    u = u_init.clamp(-1.0, 1.0)[None].requires_grad_(True)
+    loss = loss_fn(u)
+    (grad,) = torch.autograd.grad(loss.sum(), u)
+    u, losses_kept, chosen = u.detach(), [float(loss.detach()[0])], []
+    for _ in range(config.iterations):
+        candidates = (u - gammas * grad).clamp(-1.0, 1.0).requires_grad_(True)  # (N, H, D)
+        losses = loss_fn(candidates)
+        (grads,) = torch.autograd.grad(losses.sum(), candidates)
+        best = int(torch.argmin(losses.detach()))
+        u, grad = candidates.detach()[best : best + 1], grads[best : best + 1]
+        losses_kept.append(float(losses.detach()[best]))
+        chosen.append(float(config.step_sizes()[best]))
+    return u[0], losses_kept, chosen
+
+
+@pytest.mark.parametrize("curvature", [30.0, 500.0, 3e3, 1e6], ids=["small", "exact", "large", "steep"])
+def test_skipping_the_zero_step_size_makes_the_same_choices(curvature: float) -> None:
+    """Evaluating only the non-zero γ and comparing with the known loss of the kept sequence gives the
+    same sequence, losses and γ as the search over all N (per-row sums: batch-independent in float)."""
+    target = torch.tensor([[0.2, -0.1, 0.4], [0.0, 0.3, -0.2], [0.1, 0.1, 0.1], [-0.3, 0.2, 0.0]],
+                          dtype=torch.float64)
+    scale = torch.tensor([1.0, 0.3, 3.0], dtype=torch.float64)
+
+    def loss(u: torch.Tensor) -> torch.Tensor:  # (B, 4, 3) -> (B,), anisotropic: γ = 0 wins sometimes
+        return curvature * ((u - target).pow(2) * scale).sum(dim=(1, 2)) + (u.pow(4)).sum(dim=(1, 2))
+
+    config = PlannerConfig(iterations=5)
+    for start in (torch.zeros(4, 3, dtype=torch.float64), torch.full((4, 3), 0.9, dtype=torch.float64)):
+        optimizer = GradientOptimizer(config)
+        solution = optimizer.optimize(loss, start)
+        expected, losses, chosen = _optimize_over_all_step_sizes(config, loss, start)
+        assert optimizer.chosen_gammas == chosen
+        assert optimizer.losses == losses
+        assert torch.equal(solution, expected)
+        assert all(b <= a for a, b in zip(optimizer.losses, optimizer.losses[1:], strict=False))
+    if curvature == 1e6:
+        assert optimizer.chosen_gammas == [0.0] * 5  # every γ > 0 overshoots
 
 
 def test_the_loss_never_rises_within_a_control_step() -> None:

@@ -167,3 +167,30 @@ def test_the_folded_update_gives_the_reference_pb_trajectory(predict_change: boo
     assert np.abs(reference.history[-1] - reference.history[0]).max() > 0.05  # the PB did move
     np.testing.assert_allclose(folded.history, reference.history, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(folded.losses, reference.losses, rtol=1e-4)
+
+
+@pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
+def test_the_folded_loss_and_its_written_out_gradient_equal_autograd_through_buffer_loss(
+        predict_change: bool) -> None:
+    config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
+                           predict_change=predict_change)
+    torch.manual_seed(2)
+    network = TTNPB(config)
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.copy_(20.0 + 40.0 * torch.rand(72))
+        network.normalizer.change_std.fill_(10.0)
+        network.encoder[0].weight[:, -2:] *= 20.0
+    network.eval()
+    estimator = PBEstimator(network)
+    for transition in _transitions(30, seed=5):
+        estimator.add_transition(*transition)
+    pb = torch.tensor([[0.3, -0.2]], requires_grad=True)
+    loss_ref = estimator.buffer_loss(pb)
+    (grad_ref,) = torch.autograd.grad(loss_ref, pb)
+    loss, grad = estimator._folded_buffer_loss()(pb.detach())
+    torch.testing.assert_close(loss, loss_ref.detach(), rtol=1e-5, atol=0.0)
+    assert grad_ref.abs().max() > 1e-6  # the loss does depend on p
+    torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-5 * float(grad_ref.abs().max()))
+    assert all(p.requires_grad for p in network.parameters())  # the network is left as it was
+    assert all(p.grad is None for p in network.parameters())

@@ -31,7 +31,7 @@ from ttnpb.model.training import (
     train,
     train_on_trials,
 )
-from ttnpb.sensor.layout import TAXEL_XY_CM, moments
+from ttnpb.sensor.layout import FORCE_SUMMARY, TAXEL_XY_CM, force_modes, moments
 
 TAXEL_Y_POSITIVE = TAXEL_XY_CM[:, 1] > 0  # (24,) the taxels on the left half of the pad
 # a small network for the mechanics tests (the learning test uses the paper's)
@@ -39,9 +39,11 @@ TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, d
                    window=8, segment=16, batch=8, epochs=4, patience=50, checkpoint_interval=0.0,
                    num_threads=1)
 # what the learning test trains with: the paper's network on 3 surfaces x 2 σ x 200 steps (summary weight
-# 0.5: this generated system's moments are large against its forces' changes, see training's docstring)
+# 0.5: this generated system's moments are large against its forces' changes, see training's docstring;
+# the summary of F_z alone: with all three axes' modes, 60 epochs on these 960 steps left the R² of τ_roll
+# at −0.08, the network busy with F_y's modes, which follow the path's phase)
 LEARN = TrainConfig(window=16, segment=16, batch=32, epochs=60, patience=30, num_threads=1,
-                    summary_weight=0.5)
+                    summary_weight=0.5, summary_axes="z")
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +121,7 @@ def test_the_summary_term_of_the_loss(small_trials) -> None:
     np.testing.assert_allclose(summary[:, :2], moments(fz), rtol=1e-5)
     np.testing.assert_allclose(summary[:, 2], fz.mean(axis=1), rtol=1e-5)
 
-    config = replace(TINY, summary_weight=2.0)
+    config = replace(TINY, summary_weight=2.0, summary_axes="z")
     sequences = prepare_trials(small_trials, config.validation_fraction)
     loss = TrainingLoss.for_training(config, sequences)
     # scaled so that persistence errs as much in the summary term as in the MSE of F
@@ -146,6 +148,41 @@ def test_the_summary_term_of_the_loss(small_trials) -> None:
     assert float(loss(network, roll_error, target)) == pytest.approx(
         float(normalized_mse(network, roll_error, target) + 2.0 * extra.pow(2).mean()), rel=1e-5)
     assert float(extra[..., 0].abs().min()) > 0
+
+
+def test_the_summary_term_over_all_axes(small_trials) -> None:
+    # force_modes: per axis (mean(f·y), −mean(f·x), mean(f)); its z columns are the controlled summary
+    modes = force_modes("xyz")  # (72, 9)
+    assert modes.shape == (72, 9)
+    np.testing.assert_array_equal(modes[:, 6:], FORCE_SUMMARY)
+    forces = torch.randn(4, 72, dtype=torch.float64) * 30 + 50
+    fy = forces.reshape(4, 24, 3)[..., 1].numpy()
+    projected = forces.numpy() @ modes
+    np.testing.assert_allclose(projected[:, 3:5], moments(fy), rtol=1e-6)
+    np.testing.assert_allclose(projected[:, 5], fy.mean(axis=1), rtol=1e-6)
+
+    sequences = prepare_trials(small_trials, TINY.validation_fraction)
+    network, _ = init_model(TINY, sequences)
+    z_only = TrainingLoss.for_training(replace(TINY, summary_weight=1.0, summary_axes="z"), sequences)
+    every_axis = TrainingLoss.for_training(replace(TINY, summary_weight=1.0, summary_axes="xyz"), sequences)
+    assert len(z_only.summary_scale) == 3 and len(every_axis.summary_scale) == 9
+    assert every_axis.summary_scale[6:] == pytest.approx(z_only.summary_scale)  # the same modes, same data
+    # a left-right gradient of Fy: invisible to the z-only summary, costed by the all-axes one
+    target = sequences[0].forces[None, 1:20]  # (1, 19, 72)
+    fy_gradient = target.clone()
+    fy_gradient[..., 1::3] += torch.where(torch.tensor(TAXEL_Y_POSITIVE), 5.0, -5.0)
+    plain = float(normalized_mse(network, fy_gradient, target))
+    assert float(z_only(network, fy_gradient, target)) == pytest.approx(plain)
+    assert float(every_axis(network, fy_gradient, target)) > plain * 1.01
+    assert float(every_axis(network, target, target)) == 0.0
+
+
+def test_bad_summary_axes_are_refused() -> None:
+    for bad in ("", "w", "zz", 3):
+        with pytest.raises(ConfigError, match="summary_axes"):
+            replace(TINY, summary_axes=bad)
+    with pytest.raises(ValueError, match="axes"):
+        force_modes("q")
 
 
 def test_model_file_is_the_best_epoch(learned) -> None:

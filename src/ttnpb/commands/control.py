@@ -35,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="steps left out of E_ave (the approach), default 20")
     parser.add_argument("--gamma-max", type=float, default=None,
                         help="largest MPC step size on u scaled to [-1, 1] (default 0.1, the paper's)")
+    parser.add_argument("--smoothing", type=float, default=None,
+                        help="weight of the smoothing term on u added to the task's loss (default: the "
+                             "task's own, 1 for the paper's tasks)")
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
     study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
@@ -59,10 +62,15 @@ def run(args: argparse.Namespace) -> int:
     warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
     wipe_config = wipe_config_from_args(args)
     planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
+    if args.smoothing is not None and not args.smoothing >= 0:
+        raise experiment.ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
+
+    def task_from(spec: str):
+        task = load_task(spec)  # fails early on a bad task
+        return task if args.smoothing is None else task.with_smoothing(args.smoothing)
+
     if args.study:
-        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
-        for task in tasks:
-            load_task(task)  # fail early on a bad task
+        tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
         sim_config = None
         if args.backend == "sim" and args.sim_config:
@@ -80,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     model = load_model(args.model)
-    task = load_task(args.task)
+    task = task_from(args.task)
     pb_spec = args.pb if args.pb is not None else args.surface
     experiment.resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
     robot = robot_from_args(args, surface=args.surface)
@@ -96,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     title = f"{task.name} on {run_.surface}, PB {pb_spec}: E_ave {run_.e_ave:.4g}"
     experiment.plot_errors([run_], args.out / "errors.png", title=title)
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
-    summary = {"surface": run_.surface, "task": task.name, "pb": pb_spec, "seed": args.seed,
+    summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
+               "seed": args.seed,
                "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave, "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))
     print(f"{task.name} on {run_.surface} with PB {pb_spec}: E_ave = {run_.e_ave:.4g} "

@@ -33,7 +33,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
         "train", help="train the TTNPB (one PB per trial) on a dataset file",
         description="Train the TTNPB of METHOD.md on every trial of DATASET: one 2-D PB per trial, all "
-        "starting at 0, learned with the weights by Adam on the next-step force MSE (truncated BPTT), "
+        "starting at 0, learned with the weights by Adam on the next-step force MSE plus the MSE of its low "
+        "spatial modes (summary_weight, summary_axes in --config; truncated BPTT), "
         "the last part of each trial held out for validation and early stopping. The model file is "
         "written atomically; a resume checkpoint beside it lets --resume continue an interrupted run.")
     train.add_argument("dataset", type=Path, metavar="DATASET", help="HDF5 file written by ttnpb collect")

@@ -238,7 +238,7 @@ def plot_e_ave_bars(results: dict[str, Any], path: str | Path, title: str = "") 
 
 
 def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str = "foam",
-                      wrong_surface: str = "desk", tasks: Sequence[int | str] = (1, 2, 3),
+                      wrong_surface: str = "desk", tasks: Sequence[int | str | Task] = (1, 2, 3),
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
@@ -288,6 +288,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
     results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
+                           "smoothing": {load_task(t).name: load_task(t).smoothing_weight for t in tasks},
                            "recognition": vars(recognition or RecognitionConfig())}
     (out / "control.json").write_text(json.dumps(results, indent=2, default=_json_default))
     return results

@@ -175,6 +175,7 @@ def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
         config_data = dict(payload["config"]["training"])
         config_data["network"] = payload["config"]["network"]
         config_data.setdefault("summary_weight", 0.0)  # files from before the field: the plain MSE
+        config_data.setdefault("summary_axes", "z")  # files from before the field: the normal forces only
         config = from_dict(TrainConfig, config_data, where="config.training")
         trials = [
             TrialInfo(str(t["name"]), str(t["surface"]), (float(t["sigma"][0]), float(t["sigma"][1])))

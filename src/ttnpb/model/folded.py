@@ -28,11 +28,26 @@ same function with:
 For a whole sequence (the PB update's 30-step buffer) the LSTM stays the network's own ``nn.LSTM`` (one
 oneDNN call per layer, much cheaper there than 30 explicit steps).
 
-Measured (benchmarks/bench_control_step.py, one core of a 2-core AMD EPYC VM, torch 2.13): the planner's
-part of a control step (4 rollouts of 4 steps, 3 of them with backward) fell from 40.5 to 18.9 ms, one
-rollout at B = 5 with backward from about 11 to 5 ms. What remains is about 33 operations per step and
-layer-sized matrix products at B = 5 (MKL reaches only ~15 GFLOP/s there); the autograd backward is about
-half of it.
+**The planner's gradient is written out.** When only the inputs u need a gradient (the planner: the plan's
+F_t, x, p and state are constants), :meth:`FoldedTTNPB.rollout_from` is one autograd node (``_Rollout``):
+its forward records nothing and keeps, per step, the tanh outputs of every layer and per LSTM layer the
+gates' factors ``s (1 - s) ⊙ (tanh z_g, c, i, tanh c')`` (one ``cat`` and one ``sigmoid_backward``), dh/dc'
+= o (1 - tanh² c') and f; its backward (:meth:`FoldedTTNPB._backward`) runs the steps in reverse with one
+product per layer, (B, out) @ W (out, in) on (out, in)-contiguous copies of the weights, the LSTM's
+``[W_ih | W_hh]`` in one product (its g rows scaled by 4, exact, so no factor 2 is applied per step).
+Both run in inference mode inside (cheaper per op), the results are stacked outside it (ordinary
+tensors). With a gradient to a tensor of the start (p, F_t, the state) or with ``return_state`` the
+same operations are recorded by autograd as before. tests/test_folded.py proves the written-out gradient
+equal to autograd's through :meth:`TTNPB.rollout` and through the folded operations.
+
+Measured (benchmarks/bench_control_step.py, one core of a 2-core AMD EPYC VM, torch 2.13, ``--threads 1``,
+the demo model): the planner's part of a control step (with :mod:`ttnpb.planning.mpc`'s 4-candidate
+batches and kept-row backward) took 15.3 ms against the reference's 39.5 ms (18.8 ms with 5 candidates
+and autograd through the rollout). What remains is about 40 operations per step forward
+and 35 backward (3-5 µs each on this core, whatever their size) and layer-sized matrix products at
+B <= 4, where MKL reaches only 11-22 GFLOP/s: their arithmetic alone takes 3.1 ms of the 15.3 at those
+speeds (the benchmark prints this floor). Tried and dropped: one product ``[x | h] [W_ih; W_hh]`` per
+LSTM layer (saves a product but needs a copy of h: no gain at B <= 4).
 
 The folded weights are detached float64-folded copies in the network's dtype, so results equal the
 reference to round-off of that dtype (tests/test_folded.py proves it for predictions and gradients);
@@ -52,8 +67,12 @@ from itertools import chain
 
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from ttnpb.model.network import TTNPB, LSTMState
+
+_tanh_backward = torch.ops.aten.tanh_backward  # (grad, tanh(z)) -> grad (1 - tanh(z)^2)
+_sigmoid_backward = torch.ops.aten.sigmoid_backward  # (grad, sigmoid(z)) -> grad s (1 - s)
 
 
 @dataclass(frozen=True)
@@ -66,6 +85,7 @@ class RolloutStart:
     input_weight: torch.Tensor  # (3, E) W_u, or W_u diag(scale) for inputs given as u = scale v + offset
     recurrent: tuple[torch.Tensor, ...]  # per LSTM layer (Bc, 4U): h_t W_hh + b_ih + b_hh of step 0
     cells: tuple[torch.Tensor, ...]  # per LSTM layer (Bc, U): the cell state c_t
+    first_back: torch.Tensor  # (E, 72 + 3) [W_F | input_weight]^T: the first layer's backward to F and u
 
 
 def _signature(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
@@ -118,6 +138,7 @@ class FoldedTTNPB:
         norm = net.normalizer
         dtype = next(net.parameters()).dtype
         self.predict_change = c.predict_change
+        self._minus_one = torch.tensor(-1.0, dtype=dtype)
 
         def fold(t: torch.Tensor) -> torch.Tensor:  # float64 folding, one rounding to the network's dtype
             return t.to(dtype).contiguous()
@@ -164,6 +185,22 @@ class FoldedTTNPB:
         self.w_out = fold(f64(decoder[-1].weight).T * scale)  # (U_dec, 72)
         self.b_out = fold(f64(decoder[-1].bias) * scale + offset)  # (72,)
 
+        # the same weights as (out, in) matrices for the analytic backward of rollout_from (row-vector
+        # gradients times W^T without a transposed view, which MKL runs slower at these sizes)
+        self._back_encoder = [fold(f64(m.weight)) for m in encoder[1:]]  # (out, in)
+        self._back_decoder = [fold(f64(m.weight)) for m in decoder[:-1]]  # (out, in)
+        self._back_out = fold(f64(decoder[-1].weight) * scale[:, None])  # (72, U_dec)
+        # per LSTM layer [W_ih | W_hh] (4U, in + U): a gate gradient (B, 4U) times it gives the gradients
+        # of the layer's input and of the previous h in one product. The g rows are scaled by 4: 2 for the
+        # doubled pre-activation, 2 for d(2 s - 1)/ds, so the backward leaves both factors out (exact)
+        back_scale = gate_scale * gate_scale
+        self._back_lstm = [
+            fold(torch.cat([f64(getattr(lstm, f"weight_ih_l{k}")), f64(getattr(lstm, f"weight_hh_l{k}"))],
+                           dim=1) * back_scale[:, None])
+            for k in range(lstm.num_layers)
+        ]
+        self._back_lstm_input = [w[:, : w.shape[1] - units].contiguous() for w in self._back_lstm]  # (4U, in)
+
     # -- pieces -------------------------------------------------------------------------------------------
     def first_layer(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """The first layer's pre-activation without the PB term: W_F F + W_x x + W_u u + b.
@@ -206,7 +243,7 @@ class FoldedTTNPB:
         held = self.pb_term(pb) + self.b_first  # (Bc, E)
         input_weight = self.w_input  # (3, E)
         if input_offset is not None:
-            held = torch.addmm(held, input_offset.to(held.dtype).reshape(1, -1), input_weight)  # (Bc, E)
+            held = held + input_offset.to(held.dtype).reshape(1, -1) @ input_weight  # (Bc, E)
         if input_scale is not None:
             input_weight = input_weight * input_scale.to(held.dtype)[:, None]  # (3, E)
         if position.dim() == 2:
@@ -214,38 +251,128 @@ class FoldedTTNPB:
         else:
             held = (position @ self.w_position) + held[:, None]  # (Bc, H, E)
         recurrent = tuple(torch.addmm(b, h[k], w_hh) for k, (_, w_hh, b) in enumerate(self.lstm))  # (Bc, 4U)
+        first_back = torch.cat([self.w_force, input_weight.detach()], dim=0).T.contiguous()  # (E, 75)
         return RolloutStart(forces=forces, forces_term=forces @ self.w_force, held_term=held,
-                            input_weight=input_weight, recurrent=recurrent, cells=tuple(c.unbind(0)))
+                            input_weight=input_weight, recurrent=recurrent, cells=tuple(c.unbind(0)),
+                            first_back=first_back)
 
     def rollout_from(self, start: RolloutStart, inputs: torch.Tensor,
                      return_state: bool = False) -> tuple[torch.Tensor, LSTMState | None]:
         """Roll out on the model's own predictions from ``start`` with inputs (B, H, 3) u_t..u_{t+H-1};
-        returns (B, H, 72) F_{t+1}..F_{t+H} and, with ``return_state``, the LSTM state after the last step."""
-        # the first layer without F: W_u u_k + W_x x_k + W_p p + b, H x (B, E)
-        first = (inputs @ start.input_weight + start.held_term).unbind(1)
-        horizon = len(first)
-        forces, recurrent, cells = start.forces, list(start.recurrent), list(start.cells)
-        hidden: list[torch.Tensor] = []
-        predictions = []
-        for k in range(horizon):
-            if k == 0:
-                out = self.encode(first[0] + start.forces_term)  # (B, 100)
-            else:
-                out = self.encode(torch.addmm(first[k], forces, self.w_force))  # (B, 100)
-            hidden = []
-            for layer, (w_ih, w_hh, b) in enumerate(self.lstm):
-                gates = torch.sigmoid(torch.addmm(recurrent[layer], out, w_ih))  # (B, 4U)
-                i, f, g, o = gates.chunk(4, dim=1)  # each (B, U); g = sigmoid(2 z_g)
-                # c' = f c + i tanh(z_g) = f c - i + 2 i g
-                cells[layer] = torch.addcmul(f * cells[layer] - i, i, g, value=2.0)  # (B, U)
-                out = o * torch.tanh(cells[layer])  # (B, U) h
-                hidden.append(out)
-                if k < horizon - 1 or return_state:  # the next step's recurrent term
-                    recurrent[layer] = torch.addmm(b, out, w_hh)  # (B, 4U)
-            forces = self.decode(out, forces)  # (B, 72) F_{t+k+1}
-            predictions.append(forces)
+        returns (B, H, 72) F_{t+1}..F_{t+H} and, with ``return_state``, the LSTM state after the last step.
+
+        Three ways to the same numbers: without a gradient to compute, the plain forward (in inference
+        mode inside); with a gradient to ``inputs`` only (the planner's case), one autograd node whose
+        forward records nothing and whose backward is written out (:class:`_Rollout`, :meth:`_backward`);
+        with a gradient to a tensor of ``start`` (p, F_t, the state) or with ``return_state``, autograd
+        through the same operations."""
+        start_grad = any(t.requires_grad for t in (start.forces, start.held_term, start.input_weight,
+                                                    *start.recurrent, *start.cells))
+        if not torch.is_grad_enabled() or not (inputs.requires_grad or start_grad):
+            with torch.inference_mode():
+                predictions, hidden, cells, _ = self._forward(start, inputs, return_state, False)
+        elif start_grad or return_state:  # autograd records the same operations
+            predictions, hidden, cells, _ = self._forward(start, inputs, return_state, False)
+        else:
+            return _Rollout.apply(inputs, self, start), None
+        # stacked outside inference mode: the results are ordinary tensors
         state = (torch.stack(hidden), torch.stack(cells)) if return_state else None  # (layers, B, U)
         return torch.stack(predictions, dim=1), state  # (B, H, 72)
+
+    def _forward(self, start: RolloutStart, inputs: torch.Tensor, return_state: bool, keep: bool
+                 ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list]:
+        """The rollout's forward: per step the prediction (B, 72); the last step's h and c per layer (B, U).
+        With ``keep``, per step also what :meth:`_backward` needs (see there)."""
+        # the first layer without F: W_u u_k + W_x x_k + W_p p + b, H x (B, E)
+        first = (inputs @ start.input_weight + start.held_term).unbind(1)
+        horizon, units = len(first), self.lstm[0][1].shape[0]
+        forces, recurrent, cells = start.forces, list(start.recurrent), list(start.cells)
+        hidden: list[torch.Tensor] = []
+        predictions, cache = [], []
+        for k in range(horizon):
+            if k == 0:
+                out = torch.tanh(first[0] + start.forces_term)  # (B, E)
+            else:
+                out = torch.tanh(torch.addmm(first[k], forces, self.w_force))  # (B, E)
+            encoder_out = [out]
+            for w, b in self.encoder:
+                out = torch.tanh(torch.addmm(b, out, w))
+                encoder_out.append(out)
+            hidden, lstm_cache = [], []
+            for layer, (w_ih, w_hh, b) in enumerate(self.lstm):
+                gates = torch.sigmoid(torch.addmm(recurrent[layer], out, w_ih))  # (B, 4U)
+                i, f, g, o = gates.view(-1, 4, units).unbind(1)  # each (B, U); g = sigmoid(2 z_g)
+                previous = cells[layer]
+                if keep:  # c' = f c + i tanh(z_g), tanh(z_g) = 2 g - 1
+                    tanh_g = torch.add(self._minus_one, g, alpha=2.0)  # (no Python-scalar tensor)
+                    cells[layer] = torch.addcmul(f * previous, i, tanh_g)  # (B, U)
+                else:  # the same in one op fewer: c' = f c - i + 2 i g
+                    cells[layer] = torch.addcmul(f * previous - i, i, g, value=2.0)  # (B, U)
+                tanh_c = torch.tanh(cells[layer])
+                out = o * tanh_c  # (B, U) h
+                hidden.append(out)
+                if keep:
+                    # the gates' pre-activation gradient is (dc' dc' dc' dh) * factors: with
+                    # c' = f c + i tanh_g and h = o tanh(c'), d(i f g o)/dz = s (1 - s) (g's 2 2 in W)
+                    factors = _sigmoid_backward(torch.cat((tanh_g, previous.expand_as(i), i, tanh_c), 1),
+                                                gates)  # (B, 4U)
+                    lstm_cache.append((factors, _tanh_backward(o, tanh_c), f))  # dc'/dh = o (1 - tanh²)
+                if k < horizon - 1 or return_state:  # the next step's recurrent term
+                    recurrent[layer] = torch.addmm(b, out, w_hh)  # (B, 4U)
+            decoder_out = []
+            for w, b in self.decoder:
+                out = torch.tanh(torch.addmm(b, out, w))
+                decoder_out.append(out)
+            # (B, 72) F_{t+k+1}; the last Linear de-normalises (change: + F_t+k)
+            forces = torch.addmm(self.b_out, out, self.w_out).add_(forces) if self.predict_change \
+                else torch.addmm(self.b_out, out, self.w_out)
+            predictions.append(forces)
+            if keep:
+                cache.append((encoder_out, lstm_cache, decoder_out))
+        return predictions, hidden, cells, cache
+
+    def _backward(self, start: RolloutStart, cache: list, grad: torch.Tensor) -> list[torch.Tensor]:
+        """dL/du_k, H x (B, 3), from dL/dF (B, H, 72) of the predictions: the reverse of :meth:`_forward`
+        step by step, the weights and ``start`` constants. ``cache`` per step: the encoder's tanh outputs
+        (B, E), (B, 200), (B, 100); per LSTM layer the gates' factors (B, 4U), dh/dc' o (1 - tanh² c')
+        (B, U) and f (B, U); the decoder's tanh outputs (B, 100), (B, 200), (B, 300).
+        tests/test_folded.py proves it equal to autograd's gradient through :meth:`TTNPB.rollout`."""
+        horizon, units = grad.shape[1], self.lstm[0][1].shape[0]
+        n_force = self.w_force.shape[0]
+        grads = grad.unbind(1)  # H x (B, 72)
+        grad_inputs = []
+        grad_force = None  # dL/dF_{t+k+1} through step k + 1 (its first layer and the residual), (B, 72)
+        grad_h: list[torch.Tensor | None] = [None] * len(self.lstm)  # through step k + 1's recurrent term
+        grad_c: list[torch.Tensor | None] = [None] * len(self.lstm)  # through step k + 1's f c
+        for k in reversed(range(horizon)):
+            encoder_out, lstm_cache, decoder_out = cache[k]
+            g_force = grads[k] if grad_force is None else grads[k] + grad_force  # (B, 72) dL/dF_{t+k+1}
+            g = g_force.mm(self._back_out)  # (B, 300)
+            for w, out in zip(reversed(self._back_decoder[1:]), reversed(decoder_out[1:]), strict=True):
+                g = _tanh_backward(g, out).mm(w)  # through tanh, then the Linear: (B, in)
+            g = _tanh_backward(g, decoder_out[0])  # the decoder's first Linear, plus the recurrent term:
+            top = grad_h[-1]  # dL/dh of the top LSTM layer (B, U)
+            g = g.mm(self._back_decoder[0]) if top is None else torch.addmm(top, g, self._back_decoder[0])
+            for layer in reversed(range(len(self.lstm))):  # g: dL/dh of this layer (B, U)
+                factors, dc_dh, f = lstm_cache[layer]
+                if layer < len(self.lstm) - 1 and grad_h[layer] is not None:
+                    g = g + grad_h[layer]
+                # dL/dc' (B, U): through h, plus through step k + 1's f c
+                g_c = g * dc_dh if grad_c[layer] is None else torch.addcmul(grad_c[layer], g, dc_dh)
+                g_gates = torch.cat((g_c, g_c, g_c, g), 1).mul_(factors)  # (B, 4U) dL/dz
+                if k > 0:
+                    both = g_gates.mm(self._back_lstm[layer])  # (B, in + U): [dL/d input | dL/dh_prev]
+                    grad_h[layer], grad_c[layer] = both[:, -units:], g_c * f
+                    g = both[:, :-units]  # (B, in) dL/d(the layer's input)
+                else:  # the state before step 0 is a constant: the input's gradient only
+                    g = g_gates.mm(self._back_lstm_input[layer])  # (B, in)
+            for w, out in zip(reversed(self._back_encoder), reversed(encoder_out[1:]), strict=True):
+                g = _tanh_backward(g, out).mm(w)
+            both = _tanh_backward(g, encoder_out[0]).mm(start.first_back)  # (B, 72 + 3)
+            grad_inputs.append(both[:, n_force:])  # (B, 3) dL/du_k
+            if k > 0:  # F_{t+k} of step k is the prediction of step k - 1 (F_t is a constant)
+                grad_force = both[:, :n_force] + g_force if self.predict_change else both[:, :n_force]
+        return grad_inputs[::-1]
 
     def rollout(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, pb: torch.Tensor,
                 state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
@@ -262,3 +389,46 @@ class FoldedTTNPB:
         the LSTM state after it (each (layers, B, U))."""
         predictions, state = self.rollout(forces, position, inputs[:, None], pb, state)
         return predictions[:, 0], state
+
+
+class _Rollout(torch.autograd.Function):
+    """:meth:`FoldedTTNPB.rollout_from` as one autograd node: the forward without recording, the backward
+    written out (:meth:`FoldedTTNPB._backward`); gradients to the inputs only. Both run in inference mode
+    inside (cheaper per op); their results are stacked outside it, so they are ordinary tensors."""
+
+    @staticmethod
+    def forward(ctx, inputs: torch.Tensor, model: FoldedTTNPB, start: RolloutStart) -> torch.Tensor:
+        with torch.inference_mode():
+            predictions, _, _, cache = model._forward(start, inputs, False, True)
+        ctx.model, ctx.start, ctx.cache = model, start, cache
+        return torch.stack(predictions, dim=1)  # (B, H, 72)
+
+    @staticmethod
+    @once_differentiable  # a second derivative through it is refused (not written out)
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        batch, horizon = grad.shape[:2]
+        with torch.inference_mode():
+            rows = grad.flatten(1).any(1).nonzero()[:, 0].tolist() if batch > 1 else [0]
+            if len(rows) != 1:  # all rows (or none: zeros) in one batch
+                grad_inputs = ctx.model._backward(ctx.start, ctx.cache, grad) if rows else None  # H x (B, 3)
+            else:  # rows with a zero output gradient have a zero input gradient (a row's backward depends on
+                # its own row only); the planner backpropagates the kept candidate alone
+                row = rows[0]
+                cache = ctx.cache if batch == 1 else _rows(ctx.cache, row)
+                grad_inputs = ctx.model._backward(ctx.start, cache, grad[row : row + 1])  # H x (1, 3)
+        if grad_inputs is None:
+            return grad.new_zeros(batch, horizon, ctx.start.input_weight.shape[0]), None, None
+        stacked = torch.stack(grad_inputs, dim=1)  # (B or 1, H, 3)
+        if stacked.shape[0] == batch:
+            return stacked, None, None
+        result = grad.new_zeros(batch, horizon, stacked.shape[2])  # (B, H, 3)
+        result[rows[0]] = stacked[0]
+        return result, None, None
+
+
+def _rows(cache, row: int):
+    """The cache of :meth:`FoldedTTNPB._forward` for batch row ``row`` alone (nested lists and tuples of
+    (B, ...) tensors)."""
+    if isinstance(cache, torch.Tensor):
+        return cache[row : row + 1]
+    return type(cache)(_rows(item, row) for item in cache)

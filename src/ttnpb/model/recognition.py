@@ -22,11 +22,23 @@ Speed (``folded``, default on): :meth:`PBEstimator.buffer_loss` is the definitio
 computes the same loss with :class:`~ttnpb.model.folded.FoldedTTNPB`, whose first layer is split by
 input: its F, x, u part over the buffer does not depend on p, so it is computed once per new transition
 and only the p term is recomputed in each of the 3 epochs; the normalisers are folded into the first and
-last Linear. The LSTM is the network's own ``nn.LSTM`` over the whole buffer, as in the reference.
-tests/test_recognition.py checks that both give the same PB trajectory. Measured on one core
-(benchmarks/bench_control_step.py): 15.9 -> 13.8 ms per update; most of what remains is the nn.LSTM's
-forward and backward over the 30 steps (oneDNN, about 2.4 ms per epoch) and the other layers' matrix
-products at N = 30, which run near the core's peak.
+last Linear. The LSTM is the network's own ``nn.LSTM`` over the whole buffer, as in the reference, and
+is the only part that autograd differentiates: the encoder, the decoder and the loss are differentiated
+by hand, batched over the buffer (dL/dp = (Σ_t dL/dz1_t) W_p^T, z1 the first layer's pre-activation); the
+MomentumSGD step is torch.optim.SGD's, as in the reference. tests/test_recognition.py
+checks the loss and gradient against autograd through ``buffer_loss`` and that both paths give the same PB
+trajectory. ``torch.autograd.grad`` asks the LSTM for dL/d(input) only; switching its weights'
+requires_grad off does not make the oneDNN backward cheaper (measured: 2.47 vs 2.44 ms per 30-step forward
++ backward; its backward primitive appears to compute the weight gradients either way), so they are left
+as they are.
+
+Measured on one core (benchmarks/bench_control_step.py, ``--threads 1``, the demo model, quiet machine):
+15.9 -> 13.4 ms per update (reference -> folded; before the encoder/decoder gradient was written out,
+13.8 ms). About 7.3 ms of it is the nn.LSTM's forward and backward
+over the 30 steps (oneDNN: ~0.42 ms forward and ~0.8 ms backward per layer and epoch, 180 sequential cell
+steps each way per update; explicit cells in Python would cost more per step); the other layers' products
+at N = 30 run near the core's sgemm peak (~37 GFLOP/s); the arithmetic floor of the update is 128 MFLOP,
+5.5 ms at this core's speed per shape.
 """
 
 from __future__ import annotations
@@ -135,39 +147,77 @@ class PBEstimator:
         std = self.network.normalizer.force_std  # (72,)
         return ((predicted - targets) / std).pow(2).mean()
 
-    def _folded_buffer_loss(self) -> Callable[[torch.Tensor], torch.Tensor]:
-        """:meth:`buffer_loss` computed with the folded network, for the current buffer: the first layer's
-        F, x, u part is computed here, once; the returned function of p (1, 2) adds the p term."""
+    def _folded_buffer_loss(self) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """:meth:`buffer_loss` and its gradient with respect to p, computed with the folded network for the
+        current buffer: the first layer's F, x, u part is computed here, once; the returned function of
+        p (1, 2) gives (loss (), dL/dp (1, 2)). Autograd runs only through the network's ``nn.LSTM`` (one
+        oneDNN call per layer); the encoder, decoder and loss are differentiated by hand (batched over the
+        buffer; tests/test_recognition.py proves the result equal to autograd's through buffer_loss)."""
         folded = self.folded
         assert folded is not None
         folded.refresh()  # a no-op unless the network's weights changed
         forces = torch.stack(tuple(self._forces))  # (N, 72)
         targets = torch.stack(tuple(self._targets))  # (N, 72)
+        std = self.network.normalizer.force_std  # (72,)
         with torch.no_grad():
             fixed = folded.first_layer(forces, torch.stack(tuple(self._positions)),
                                        torch.stack(tuple(self._inputs)))  # (N, E) without p
-        std = self.network.normalizer.force_std  # (72,)
+            # d mean(((F̂ - F) / s)²) / dF̂ = (F̂ - F) · 2 / (N · 72 · s²), per column (72,)
+            coefficient = 2.0 / targets.numel() / std / std
+            w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
         lstm = self.network.lstm
 
-        def loss(pb: torch.Tensor) -> torch.Tensor:  # (1, 2) -> ()
-            encoded = folded.encode(fixed + folded.pb_term(pb))  # (N, 100)
-            hidden, _ = lstm(encoded[None])  # (1, N, U), from the zero state
-            predicted = folded.decode(hidden[0], forces)  # (N, 72) F_{t+1}
-            return ((predicted - targets) / std).pow(2).mean()
+        def loss_and_grad(pb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (1, 2) -> (), (1, 2)
+            with torch.no_grad():
+                pre = fixed + folded.pb_term(pb)  # (N, E)
+                encoder_out = [torch.tanh(pre)]  # (N, E), (N, 200), (N, 100)
+                for w, b in folded.encoder:
+                    encoder_out.append(torch.tanh(torch.addmm(b, encoder_out[-1], w)))
+            encoded = encoder_out[-1].requires_grad_(True)  # (N, 100) the LSTM input
+            with torch.enable_grad():
+                hidden, _ = lstm(encoded[None])  # (1, N, U), from the zero state
+            with torch.no_grad():
+                out = hidden.detach()[0]  # (N, U)
+                decoder_out = []  # (N, 100), (N, 200), (N, 300)
+                for w, b in folded.decoder:
+                    out = torch.tanh(torch.addmm(b, out, w))
+                    decoder_out.append(out)
+                predicted = torch.addmm(folded.b_out, out, folded.w_out)  # (N, 72) change or F_{t+1}
+                if folded.predict_change:
+                    predicted += forces
+                error = predicted - targets  # (N, 72)
+                loss = (error / std).pow(2).mean()
+                g = (error * coefficient).mm(folded._back_out)  # (N, 300) dL/d(the last tanh output)
+                for w, out in zip(reversed(folded._back_decoder), reversed(decoder_out), strict=True):
+                    g = torch.ops.aten.tanh_backward(g, out).mm(w)  # (N, in)
+            (g,) = torch.autograd.grad(hidden, encoded, g[None])  # (N, 100) through the nn.LSTM
+            with torch.no_grad():
+                for w, out in zip(reversed(folded._back_encoder), reversed(encoder_out[1:]), strict=True):
+                    g = torch.ops.aten.tanh_backward(g, out).mm(w)
+                g = torch.ops.aten.tanh_backward(g, encoder_out[0])  # (N, E) dL/d(pre-activation)
+                return loss, g.sum(0, keepdim=True).mm(w_pb_t)  # (), (1, 2): p enters every row
 
-        return loss
+        return loss_and_grad
 
     def update(self) -> None:
         """``epochs`` steps of MomentumSGD on p, each with the whole buffer as the batch."""
-        loss_fn = self.buffer_loss if self.folded is None else self._folded_buffer_loss()
-        for epoch in range(self.config.epochs):
-            with torch.enable_grad():  # callers may run under no_grad
-                loss = loss_fn(self._pb)
-                (grad,) = torch.autograd.grad(loss, self._pb)  # the weights get no gradient
-            if epoch == 0:
-                self.losses.append(float(loss.detach()))
-            self._pb.grad = grad
-            self._optimizer.step()
+        if self.folded is None:
+            for epoch in range(self.config.epochs):
+                with torch.enable_grad():  # callers may run under no_grad
+                    loss = self.buffer_loss(self._pb)
+                    (grad,) = torch.autograd.grad(loss, self._pb)  # the weights get no gradient
+                if epoch == 0:
+                    self.losses.append(float(loss.detach()))
+                self._pb.grad = grad
+                self._optimizer.step()
+        else:
+            loss_and_grad = self._folded_buffer_loss()
+            for epoch in range(self.config.epochs):
+                loss, grad = loss_and_grad(self._pb.detach())
+                if epoch == 0:
+                    self.losses.append(float(loss))
+                self._pb.grad = grad
+                self._optimizer.step()
         self.updates += 1
 
     # -- results -------------------------------------------------------------------------------------

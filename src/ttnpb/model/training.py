@@ -37,6 +37,17 @@ Data use (**choice**, see the README):
   of persistence's (0.72 with weight 0), so train sets of a few hundred steps with ``summary_weight: 0``;
   on the quick preset's 2000 steps weight 1 was still the better (task 3 E_ave of Correct 536 against
   606 with ``train: {summary_weight: 0}``).
+- The summary term's quantities (**choice**, ``summary_axes`` "xyz"): the same three spatial modes
+  (mean(f·y), −mean(f·x), mean(f)) of each axis of F, 9 in all (:func:`~ttnpb.sensor.layout.force_modes`);
+  "z" alone is the controlled summary above. Reason: over the simulated control runs those modes hold
+  86-95% of each axis's spread among the taxels (``scripts/spatial_modes_share.py`` on the task-2 logs of
+  ``make demo``), and task 2 (the spread of F_y) depends on F_y's. Measured with
+  ``scripts/check_input_effect.py --task 2 --start 0,0,200 --candidates
+  "0,0,200;-30,0,200;30,0,200;0,-30,200;0,30,200;0,0,120;0,0,280"`` on Foam (simulator: 0.473, 3.430,
+  0.686, 3.089, 1.567, 2.888, 0.777): the "z" model of ``make demo`` predicted 0.308, 0.377, 0.225, 0.240,
+  0.430, 1.190, 0.220 (nearly flat: the MPC tilted the pad and E2 rose to 5x Basic's), a model trained on
+  the same data with "xyz" (``ttnpb train ... --threads 1``) 0.512, 2.390, 0.381, 3.062, 1.500, 2.602,
+  0.941.
 - Validation: the network runs over each whole trial (teacher forced, state from the start) and the
   training loss is taken over the held-out steps. Training stops when it has not improved by
   ``min_improvement`` (relative) for ``patience`` epochs; the model file holds the weights and PBs of
@@ -84,7 +95,7 @@ from ttnpb.model.checkpoint import (
     save_model,
 )
 from ttnpb.model.network import TTNPB, LSTMState, NetworkConfig
-from ttnpb.sensor.layout import FORCE_SUMMARY
+from ttnpb.sensor.layout import AXIS_NAMES, FORCE_SUMMARY, force_modes
 
 TRAIN_STATE_FORMAT = "ttnpb-train-state"
 TRAIN_STATE_VERSION = 1
@@ -113,9 +124,12 @@ class TrainConfig:
     lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
     min_improvement: float = 1e-3  # relative decrease of the validation loss that counts as improvement
     grad_clip: float = 10.0  # max global gradient norm (weights and PBs)
-    # weight of the controlled-summary term of the loss (τ_roll, τ_pitch, F^ave_z of the predicted F;
+    # weight of the summary term of the loss (the spatial modes of the predicted F, see summary_axes;
     # **choice**, see the module docstring); 0: the plain MSE of F
     summary_weight: float = 1.0
+    # axes whose spatial modes (mean and the two first moments over the pad) the summary term holds:
+    # "z" is the controlled summary alone, "xyz" (**choice**, see the module docstring) all three axes
+    summary_axes: str = "xyz"
     seed: int = 0  # weight init and data order
     use_pb: bool = True  # False: the no-PB baseline (p fixed to 0 and not learned)
     num_threads: int = 2  # torch.set_num_threads during training; 0 leaves torch's setting
@@ -135,6 +149,10 @@ class TrainConfig:
                "a factor in (0, 1]")
         _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
         _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
+        _check(isinstance(self.summary_axes, str) and bool(self.summary_axes)
+               and set(self.summary_axes) <= set(AXIS_NAMES)
+               and len(set(self.summary_axes)) == len(self.summary_axes), "training.summary_axes",
+               self.summary_axes, f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
         _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
         _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
                ">= 0")
@@ -222,31 +240,46 @@ def controlled_summary(forces: torch.Tensor) -> torch.Tensor:
 @dataclass(frozen=True)
 class TrainingLoss:
     """What training minimises and validation measures (see the module docstring): the normalised MSE of
-    the predicted F_{t+1} plus ``summary_weight`` x the MSE of its controlled summary (τ_roll, τ_pitch,
-    F^ave_z), each summary divided by its ``summary_scale``. The default is the plain normalised MSE."""
+    the predicted F_{t+1} plus ``summary_weight`` x the MSE of its spatial modes
+    (:func:`~ttnpb.sensor.layout.force_modes` of ``summary_axes``; "z" alone is the controlled summary
+    τ_roll, τ_pitch, F^ave_z), each mode divided by its ``summary_scale``. The default is the plain
+    normalised MSE."""
 
     summary_weight: float = 0.0
-    summary_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)  # [sensor unit·cm, sensor unit·cm, unit]
+    summary_axes: str = "z"
+    summary_scale: tuple[float, ...] = (1.0, 1.0, 1.0)  # per mode [sensor unit·cm, sensor unit·cm, unit]
+
+    def __post_init__(self) -> None:
+        modes = force_modes(self.summary_axes)  # checks the axes
+        if len(self.summary_scale) != modes.shape[1]:
+            raise ValueError(f"TrainingLoss: {len(self.summary_scale)} scales for the "
+                             f"{modes.shape[1]} modes of axes {self.summary_axes!r}")
+        object.__setattr__(self, "_modes", torch.tensor(modes, dtype=torch.float32))  # (72, 3·axes)
+
+    def modes(self, forces: torch.Tensor) -> torch.Tensor:
+        """The summary term's spatial modes of forces (..., 72) -> (..., 3·len(summary_axes))."""
+        return forces @ self._modes.to(forces.dtype)
 
     @classmethod
     def for_training(cls, config: TrainConfig, sequences: Sequence[Sequences]) -> TrainingLoss:
-        """The loss of ``config``, its summary scales from the trials' training parts: each chosen so that
-        persistence (F_{t+1} = F_t) has the same error in the summary term as in the MSE of F, so
+        """The loss of ``config``, its mode scales from the trials' training parts: each chosen so that
+        persistence (F_{t+1} = F_t) has the same error in each mode as in the MSE of F, so
         ``summary_weight`` is the summary's weight relative to the forces', whatever the data."""
         forces = torch.cat([s.forces[: s.n_train] for s in sequences])  # (N, 72)
         force_changes = torch.cat([s.forces[1 : s.n_train] - s.forces[: s.n_train - 1] for s in sequences])
         # persistence's normalised MSE of F: the mean over features of (std of change / std of level)²
         persistence_mse = (force_changes.std(0) / forces.std(0).clamp_min(1e-3)).pow(2).mean()
-        summaries = [controlled_summary(s.forces[: s.n_train]) for s in sequences]  # each (n_train, 3)
-        changes = torch.cat([summary[1:] - summary[:-1] for summary in summaries])  # (N - K, 3)
+        unscaled = cls(config.summary_weight, config.summary_axes, (1.0,) * 3 * len(config.summary_axes))
+        summaries = [unscaled.modes(s.forces[: s.n_train]) for s in sequences]  # each (n_train, M)
+        changes = torch.cat([summary[1:] - summary[:-1] for summary in summaries])  # (N - K, M)
         scale = changes.std(0).clamp_min(1e-3) / persistence_mse.clamp_min(1e-9).sqrt()
-        return cls(config.summary_weight, tuple(float(v) for v in scale))
+        return cls(config.summary_weight, config.summary_axes, tuple(float(v) for v in scale))
 
     def __call__(self, network: TTNPB, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         loss = normalized_mse(network, predicted, target)
         if self.summary_weight:
             scale = torch.tensor(self.summary_scale, dtype=predicted.dtype)
-            error = (controlled_summary(predicted) - controlled_summary(target)) / scale  # (..., 3)
+            error = (self.modes(predicted) - self.modes(target)) / scale  # (..., M)
             loss = loss + self.summary_weight * error.pow(2).mean()
         return loss
 

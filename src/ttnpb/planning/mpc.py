@@ -4,11 +4,15 @@ Three layers, as in mbrl-lib's ``trajectory_opt.py``:
 
 1. :class:`GradientOptimizer` — model-agnostic: ``optimize(loss_fn, u_init) -> u_opt`` where ``loss_fn``
    maps a batch of sequences (B, H, D) to (B,) losses. Each iteration takes the gradient at the current
-   sequence, tries the N step sizes γ (γ = 0 included, so the loss never rises) **as one batch** of N
-   sequences, and keeps the best. The batch that evaluates the candidates also gives each candidate's
-   gradient (the losses are independent per batch element), so the next iteration needs no extra pass:
-   one forward/backward at B = 1 and ``iterations`` forward passes at B = N in all (the last one without
-   backward).
+   sequence, tries the N step sizes γ (γ = 0 included, so the loss never rises) and keeps the best. The
+   γ = 0 candidate is the current sequence, whose loss and gradient are already known, so only the N − 1
+   non-zero step sizes are evaluated, **as one batch** of N − 1 sequences, and the current sequence is
+   kept (γ = 0) unless one of them has a lower loss: the same choice as an argmin over all N with γ = 0
+   first. The batch that evaluates the candidates also gives the kept candidate's gradient: the losses
+   are independent per batch element, so backpropagating the kept candidate's loss alone through the
+   batch's graph gives its gradient (no backward at all when γ = 0 is kept), and the next iteration needs
+   no extra pass: one forward/backward at B = 1 and ``iterations`` forward passes at B = N − 1 in all
+   (the last one without backward). The folded rollout's backward skips the rows whose gradient is zero.
 2. The trajectory layer: :class:`InputScaler` (u <-> [-1, 1] by the collection range) and
    :func:`shift_warm_start` (the previous plan shifted by one step, its last element duplicated).
 3. :class:`MPCPolicy` — an :class:`~ttnpb.control.loop.InputPolicy` that wraps the TTNPB model and a
@@ -17,9 +21,12 @@ Three layers, as in mbrl-lib's ``trajectory_opt.py``:
    u_t..u_{t+H-1} from the current (F_t, x_t, LSTM state) and applies the first input, clipped.
    By default it rolls the model out with :class:`~ttnpb.model.folded.FoldedTTNPB` (the same function
    as ``TTNPB.rollout``: normalisers and the [-1, 1] scaling of u folded into the weights, the F_t, x
-   and p terms and the state's recurrent terms computed once per plan, explicit LSTM cells), about half
-   the time of the reference rollout; the optimiser still only sees a loss callable and gets its
-   gradients from autograd. ``folded=False`` runs the reference rollout (tests and benchmarks compare).
+   and p terms and the state's recurrent terms computed once per plan, explicit LSTM cells, the rollout's
+   gradient to u written out as one autograd node): the planner's part of a control step took 15.3 ms
+   against the reference rollout's 39.5 ms on one core (benchmarks/bench_control_step.py); the optimiser
+   still only sees a loss callable and gets its gradients from autograd (through the task's loss, then the
+   rollout's node).
+   ``folded=False`` runs the reference rollout (tests and benchmarks compare).
 
 **choices**
 
@@ -100,29 +107,38 @@ class GradientOptimizer:
             return self._optimize(loss_fn, u_init)
 
     def _optimize(self, loss_fn: SequenceLoss, u_init: torch.Tensor) -> torch.Tensor:
-        gammas = self.gammas.to(u_init.dtype)[:, None, None]  # (N, 1, 1)
+        # the γ = 0 candidate is the kept sequence, whose loss and gradient are known: only the N - 1
+        # non-zero step sizes are evaluated, and the kept sequence stays unless one of them is lower
+        # (argmin over all N with γ = 0 first, as ties go to the first index)
+        gammas = self.gammas[1:].to(u_init.dtype)[:, None, None]  # (N - 1, 1, 1), all > 0
         u = u_init.detach().clamp(self.lower, self.upper)[None].requires_grad_(True)  # (1, H, D)
         loss = loss_fn(u)  # (1,)
         (grad,) = torch.autograd.grad(loss.sum(), u)  # (1, H, D)
         u = u.detach()
-        self.losses = [float(loss.detach()[0])]
+        current = float(loss.detach()[0])
+        self.losses = [current]
         self.chosen_gammas = []
         for iteration in range(self.config.iterations):
-            candidates = (u - gammas * grad).clamp(self.lower, self.upper)  # (N, H, D)
-            if iteration < self.config.iterations - 1:
+            candidates = (u - gammas * grad).clamp(self.lower, self.upper)  # (N - 1, H, D)
+            last = iteration == self.config.iterations - 1
+            if not last:
                 candidates.requires_grad_(True)
-                losses = loss_fn(candidates)  # (N,)
-                (grads,) = torch.autograd.grad(losses.sum(), candidates)  # (N, H, D) each its own
+                losses = loss_fn(candidates)  # (N - 1,)
             else:  # the last iteration needs no gradient
                 with torch.inference_mode():
                     losses = loss_fn(candidates)
-                grads = None
             best = int(torch.argmin(losses.detach()))
-            u = candidates.detach()[best : best + 1]
-            if grads is not None:
-                grad = grads[best : best + 1]
-            self.losses.append(float(losses.detach()[best]))
-            self.chosen_gammas.append(float(self.gammas[best]))
+            best_loss = float(losses.detach()[best])
+            if best_loss < current:  # else γ = 0: u, its loss and its gradient stay
+                u, current = candidates.detach()[best : best + 1], best_loss
+                if not last:  # the kept candidate's gradient, from the batch's graph: the losses are
+                    # independent per row, so the chosen loss alone gives its row's gradient
+                    (grads,) = torch.autograd.grad(losses[best], candidates)  # (N - 1, H, D), one row used
+                    grad = grads[best : best + 1]
+                self.chosen_gammas.append(float(self.gammas[best + 1]))
+            else:
+                self.chosen_gammas.append(float(self.gammas[0]))
+            self.losses.append(current)
         return u[0]
 
 

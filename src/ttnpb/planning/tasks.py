@@ -16,7 +16,8 @@ function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md
 constant (the number of taxels summed over and ``force_scale²``: 20² for tasks 1 and 3, 10² for task 2);
 the minimiser is unchanged, but with the paper's step sizes (γ_max = 0.1 on the [-1, 1]-scaled u) the
 scale sets how far u can move in one control step (scaling the loss by c moves u as scaling every γ by c
-would, with the smoothing term c times lighter). Measured on Foam with 100² (``make demo``, 3 seeds,
+would, with the smoothing term c times lighter). Measured on Foam with 100² (smoothing 0.1, the model
+trained with the summary of F_z alone, ``make demo``, 3 seeds,
 E_ave of Correct / Wrong): task 1 53.8 / 58.8 (Basic 59.0), task 3 502 / 418 (Basic 873; Correct stopped
 at τ_ref_roll ≈ −14, short of the −50 that the model and the simulator prefer). Raising γ_max instead
 (``ttnpb control --study --tasks 1,3 --controllers correct,wrong --seeds 1 --steps 150 --gamma-max G``
@@ -27,7 +28,14 @@ with 100² its loss was ~1e-3 and the MPC gave exactly the Basic E2 (0.052 on Fo
 made it worse (G = 1 in the terms above: Correct 0.523 against 0.271). Over the horizon the loss is averaged
 (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
 
-**choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 0.1.
+**choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 1.
+Measured on Foam with the model of ``ttnpb train runs/demo/data/train.h5 --out M --threads 1`` (the
+all-axes summary term) and ``ttnpb control --study --model M --surface foam --tasks 2 --controllers correct
+--seeds 2 --steps 150 --smoothing W``: task 2 Correct E_ave 0.055 / 0.046 (seeds 0 / 1) with W = 0.1,
+0.038 / 0.040 with 1, 0.040 / 0.039 with 10, against Basic's 0.054 (seed 0). With 0.1 the planner swung
+f_ref_z from step to step, and E2 peaked at each reversal of the wiping direction, where mean |F_y| passes
+through 0, higher than Basic's peaks there (the study's ``task2_errors.png``). With 1, tasks 1 and 3 were
+unchanged (``--tasks 1,3 --seeds 1``: Correct 35.2 and 364, as with 0.1).
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ from ttnpb.sensor.layout import LEFT_MASK, N_AXES, N_TAXELS, RIGHT_MASK
 F_REF_Z = 200.0  # [sensor unit] target normal force on each taxel (tasks 1 and 3)
 FORCE_SCALE = 20.0  # [sensor unit] divides forces in the losses of tasks 1 and 3 (see the docstring)
 SHEAR_SCALE = 10.0  # [sensor unit] the same for task 2: F_y varies among taxels by a few units only
-SMOOTHING_WEIGHT = 0.1  # weight of the smoothing term on the scaled u sequence
+SMOOTHING_WEIGHT = 1.0  # weight of the smoothing term on the scaled u sequence (see the docstring)
 
 # indices of u = (τ_ref_roll, τ_ref_pitch, f_ref_z), for Task.key_input
 TAU_REF_ROLL, TAU_REF_PITCH, F_REF = 0, 1, 2

@@ -33,14 +33,31 @@ LEFT_MASK = ~RIGHT_MASK  # (24,) the other 18 ("left" in the paper's task 3)
 LEFT_MASK.setflags(write=False)
 
 
-# (24, 3) weights of the normal forces in the three quantities the P-controller acts on:
-# fz @ FZ_SUMMARY = (τ_roll, τ_pitch, F^ave_z) = (mean(Fz·y), −mean(Fz·x), mean(Fz)), positions in cm
+# (24, 3) weights of one axis's forces in its three lowest spatial modes over the pad:
+# f @ FZ_SUMMARY = (mean(f·y), −mean(f·x), mean(f)), positions in cm. For the normal forces these are the
+# three quantities the P-controller acts on, (τ_roll, τ_pitch, F^ave_z).
 FZ_SUMMARY = np.stack([TAXEL_XY_CM[:, 1], -TAXEL_XY_CM[:, 0], np.ones(N_TAXELS)], axis=1) / N_TAXELS
 FZ_SUMMARY.setflags(write=False)
+AXIS_NAMES = "xyz"  # the axes of F, in the order of the sensor's frame (Fx, Fy, Fz)
+
+
+def force_modes(axes: str = AXIS_NAMES) -> np.ndarray:
+    """(72, 3·len(axes)) weights of the flat F (72,), taxel-major (Fx, Fy, Fz of taxel 0, then taxel 1,
+    ...), in the spatial modes (FZ_SUMMARY's columns) of each of ``axes`` ("x", "y", "z"), in that order.
+    A pad pressed flat or tilted has forces that vary about linearly over it, so these modes hold most of
+    each axis's spread among the taxels (``scripts/spatial_modes_share.py`` measures how much)."""
+    unknown = set(axes) - set(AXIS_NAMES)
+    if not axes or unknown or len(set(axes)) != len(axes):
+        raise ValueError(f"force_modes: axes = {axes!r}, expected distinct letters of {AXIS_NAMES!r}")
+    weights = np.zeros((N_FORCE, 3 * len(axes)))
+    for k, axis in enumerate(axes):
+        weights[AXIS_NAMES.index(axis)::N_AXES, 3 * k : 3 * k + 3] = FZ_SUMMARY
+    return weights
+
+
 SUMMARY_NAMES = ("tau_roll", "tau_pitch", "f_ave_z")  # the columns of FZ_SUMMARY and FORCE_SUMMARY
-# the same on the flat F (72,), taxel-major (Fx, Fy, Fz of taxel 0, then taxel 1, ...): F @ FORCE_SUMMARY
-FORCE_SUMMARY = np.zeros((N_FORCE, 3))
-FORCE_SUMMARY[2::N_AXES] = FZ_SUMMARY
+# the controlled summary on the flat F (72,): F @ FORCE_SUMMARY = (τ_roll, τ_pitch, F^ave_z)
+FORCE_SUMMARY = force_modes("z")
 FORCE_SUMMARY.setflags(write=False)
 
 
