@@ -211,8 +211,11 @@ PRESETS: dict[str, ReproduceConfig] = {
     "quick": ReproduceConfig(
         preset="quick",
         collect=CollectSettings(steps=200),
-        # 20 epochs took 4 s on this set and left the held-out loss at 0.73 of persistence's, still falling
-        train={"epochs": 80},
+        # 20 epochs took 4 s on this set and left the held-out loss at 0.73 of persistence's, still falling.
+        # The summary term of F_z's modes alone: on these 2000 steps the all-axes term ("xyz", the full
+        # preset's) gave 0 of 9 claims with 80 epochs and 1 with 200 (the PB map unordered; task 1 Correct
+        # E_ave 122 and 80 against Basic's 61), "z" 2 of 9 (PC1, PC2) with task 1 Correct 82
+        train={"epochs": 80, "summary_axes": "z"},
         recognition=RecognitionSettings(seeds=2, steps=50, change_steps=50),
         control=ControlSettings(seeds=2, steps=60),
         render=RenderSettings(steps=25),

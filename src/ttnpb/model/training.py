@@ -47,7 +47,10 @@ Data use (**choice**, see the README):
   0.686, 3.089, 1.567, 2.888, 0.777): the "z" model of ``make demo`` predicted 0.308, 0.377, 0.225, 0.240,
   0.430, 1.190, 0.220 (nearly flat: the MPC tilted the pad and E2 rose to 5x Basic's), a model trained on
   the same data with "xyz" (``ttnpb train ... --threads 1``) 0.512, 2.390, 0.381, 3.062, 1.500, 2.602,
-  0.941.
+  0.941. With "xyz" each of F_z's modes weighs a third of what it did with "z"; weight 3 instead of 1
+  (``--config`` with ``summary_weight: 3``, both networks, seed 0, ``ttnpb evaluate``) raised the R² of
+  τ_roll from 0.46–0.71 to 0.63–0.81 but left TTNPB's 4-step error above the no-PB network's on 4 of 5
+  surfaces (foam 16.2 against 14.1), so the weight stays 1.
 - Validation: the network runs over each whole trial (teacher forced, state from the start) and the
   training loss is taken over the held-out steps. Training stops when it has not improved by
   ``min_improvement`` (relative) for ``patience`` epochs; the model file holds the weights and PBs of
