@@ -141,22 +141,28 @@ def test_bad_settings_are_rejected() -> None:
         RecognitionConfig(momentum=1.0)
 
 
+def _small_network(predict_change: bool, seed: int) -> TTNPB:
+    """A small TTNPB in eval mode whose PB matters (its first-layer PB columns scaled up), forces around 80."""
+    config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
+                           predict_change=predict_change)
+    torch.manual_seed(seed)
+    network = TTNPB(config)
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.change_std.fill_(10.0)
+        network.encoder[0].weight[:, -2:] *= 20.0  # a PB that matters
+    return network.eval()
+
+
 @pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
 def test_the_folded_update_gives_the_reference_pb_trajectory(predict_change: bool) -> None:
     """The default update (folded network, first layer's F, x, u part once per transition) against the
     reference (``buffer_loss`` through the network's forward and torch's SGD), over a full buffer's worth
     of transitions and more, with a learning rate and PB weights large enough that the PB moves."""
-    config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
-                           predict_change=predict_change)
-    torch.manual_seed(1)
-    network = TTNPB(config)
+    network = _small_network(predict_change, seed=1)
     with torch.no_grad():
-        network.normalizer.force_mean.fill_(80.0)
         network.normalizer.force_std.fill_(40.0)
-        network.normalizer.change_std.fill_(10.0)
         network.normalizer.input_std.fill_(30.0)
-        network.encoder[0].weight[:, -2:] *= 20.0  # a PB that matters
-    network.eval()
     settings = RecognitionConfig(lr=1.0)
     folded = PBEstimator(network, settings, initial_pb=np.array([0.2, -0.1]))
     reference = PBEstimator(network, settings, initial_pb=np.array([0.2, -0.1]), folded=False)
@@ -172,16 +178,9 @@ def test_the_folded_update_gives_the_reference_pb_trajectory(predict_change: boo
 @pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
 def test_the_folded_loss_and_its_written_out_gradient_equal_autograd_through_buffer_loss(
         predict_change: bool) -> None:
-    config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
-                           predict_change=predict_change)
-    torch.manual_seed(2)
-    network = TTNPB(config)
+    network = _small_network(predict_change, seed=2)
     with torch.no_grad():
-        network.normalizer.force_mean.fill_(80.0)
         network.normalizer.force_std.copy_(20.0 + 40.0 * torch.rand(72))
-        network.normalizer.change_std.fill_(10.0)
-        network.encoder[0].weight[:, -2:] *= 20.0
-    network.eval()
     estimator = PBEstimator(network)
     for transition in _transitions(30, seed=5):
         estimator.add_transition(*transition)
