@@ -62,8 +62,14 @@ def main() -> None:
     model = load_model(args.model)
     task = load_task(args.task)
     start = np.array([float(v) for v in args.start.split(",")])
-    candidates = (CANDIDATES if args.candidates is None else
-                  [tuple(float(v) for v in c.split(",")) for c in args.candidates.split(";")])
+    candidates = CANDIDATES
+    if args.candidates is not None:
+        try:
+            candidates = [tuple(float(v) for v in c.split(",")) for c in args.candidates.split(";")]
+        except ValueError:
+            parser.error(f"--candidates {args.candidates!r}: expected numbers like '0,0,200;-30,0,200'")
+        if any(len(c) != 3 for c in candidates):
+            parser.error(f"--candidates {args.candidates!r}: each input needs 3 values (τ_roll, τ_pitch, f)")
     pb = (torch.tensor(model.pb_for_surface(args.pb or args.surface), dtype=torch.float32)[None]
           if model.uses_pb else torch.zeros(1, 2))
     steps = args.before + args.horizon + 1

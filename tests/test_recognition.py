@@ -142,7 +142,7 @@ def test_bad_settings_are_rejected() -> None:
 
 
 def _small_network(predict_change: bool, seed: int) -> TTNPB:
-    """A small TTNPB in eval mode whose PB matters (its first-layer PB columns scaled up), forces around 80."""
+    """A small TTNPB in eval mode whose PB matters (its first-layer PB columns scaled up), forces ~80."""
     config = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48),
                            predict_change=predict_change)
     torch.manual_seed(seed)

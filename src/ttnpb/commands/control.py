@@ -105,8 +105,8 @@ def run(args: argparse.Namespace) -> int:
     experiment.plot_errors([run_], args.out / "errors.png", title=title)
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
     summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
-               "seed": args.seed,
-               "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave, "stopped": run_.stopped}
+               "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
+               "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))
     print(f"{task.name} on {run_.surface} with PB {pb_spec}: E_ave = {run_.e_ave:.4g} "
           f"(mean of E over steps {warmup}..{len(run_.errors) - 1})")
