@@ -39,9 +39,10 @@ Data use (**choice**, see the README):
   606 with ``train: {summary_weight: 0}``).
 - The summary term's quantities (**choice**, ``summary_axes`` "xyz"): the same three spatial modes
   (mean(f·y), −mean(f·x), mean(f)) of each axis of F, 9 in all (:func:`~ttnpb.sensor.layout.force_modes`);
-  "z" alone is the controlled summary above. Reason: over the simulated control runs those modes hold
-  86-95% of each axis's spread among the taxels (``scripts/spatial_modes_share.py`` on the task-2 logs of
-  ``make demo``), and task 2 (the spread of F_y) depends on F_y's. Measured with
+  "z" alone is the controlled summary above. Reason: those modes hold 85-96% of each axis's spread among
+  the taxels in the task-2 runs of ``make demo`` (71-81% in task 3's, where one line is pressed;
+  ``scripts/spatial_modes_share.py runs/demo/control/runs/task2_*_seed0.npz``), and task 2 (the spread of
+  F_y) depends on F_y's. Measured with
   ``scripts/check_input_effect.py --task 2 --start 0,0,200 --candidates
   "0,0,200;-30,0,200;30,0,200;0,-30,200;0,30,200;0,0,120;0,0,280"`` on Foam (simulator: 0.473, 3.430,
   0.686, 3.089, 1.567, 2.888, 0.777): the "z" model of ``make demo`` predicted 0.308, 0.377, 0.225, 0.240,
