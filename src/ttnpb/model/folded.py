@@ -213,19 +213,43 @@ class FoldedTTNPB:
         """W_p p. (B, 2) -> (B, E)."""
         return pb @ self.w_pb
 
-    def encode(self, pre_activation: torch.Tensor) -> torch.Tensor:
-        """From the first layer's pre-activation to the LSTM input. (B, E) -> (B, 100)."""
+    def encode(self, pre_activation: torch.Tensor, outputs: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """From the first layer's pre-activation to the LSTM input. (B, E) -> (B, 100). With ``outputs``,
+        every tanh output is appended to it (what :meth:`encode_backward` needs)."""
         out = torch.tanh(pre_activation)
+        if outputs is not None:
+            outputs.append(out)
         for w, b in self.encoder:
             out = torch.tanh(torch.addmm(b, out, w))
+            if outputs is not None:
+                outputs.append(out)
         return out
 
-    def decode(self, hidden: torch.Tensor, forces: torch.Tensor) -> torch.Tensor:
-        """From the LSTM output to F_{t+1} [sensor unit]. (B, U), (B, 72) F_t -> (B, 72)."""
+    def decode(self, hidden: torch.Tensor, forces: torch.Tensor,
+               outputs: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """From the LSTM output to F_{t+1} [sensor unit]. (B, U), (B, 72) F_t -> (B, 72). With ``outputs``,
+        every tanh output is appended to it (what :meth:`decode_backward` needs)."""
         for w, b in self.decoder:
             hidden = torch.tanh(torch.addmm(b, hidden, w))
+            if outputs is not None:
+                outputs.append(hidden)
         out = torch.addmm(self.b_out, hidden, self.w_out)  # (B, 72) change or force, de-normalised
         return out + forces if self.predict_change else out
+
+    def encode_backward(self, grad: torch.Tensor, outputs: list[torch.Tensor]) -> torch.Tensor:
+        """dL/d(the first layer's pre-activation) (B, E) from dL/d(the LSTM input) (B, 100), ``outputs``
+        those :meth:`encode` kept. The weights are constants."""
+        for w, out in zip(reversed(self._back_encoder), reversed(outputs[1:]), strict=True):
+            grad = _tanh_backward(grad, out).mm(w)  # through tanh, then the Linear: (B, in)
+        return _tanh_backward(grad, outputs[0])
+
+    def decode_backward(self, grad: torch.Tensor, outputs: list[torch.Tensor]) -> torch.Tensor:
+        """dL/d(the LSTM output) (B, U) from dL/dF_{t+1} (B, 72) (the direct path only, not through F_t),
+        ``outputs`` those :meth:`decode` kept. The weights are constants."""
+        grad = grad.mm(self._back_out)  # (B, last decoder width)
+        for w, out in zip(reversed(self._back_decoder), reversed(outputs), strict=True):
+            grad = _tanh_backward(grad, out).mm(w)  # through tanh, then the Linear: (B, in)
+        return grad
 
     # -- one step and the rollout ------------------------------------------------------------------------
     def start(self, forces: torch.Tensor, position: torch.Tensor, pb: torch.Tensor,
@@ -290,14 +314,10 @@ class FoldedTTNPB:
         hidden: list[torch.Tensor] = []
         predictions, cache = [], []
         for k in range(horizon):
-            if k == 0:
-                out = torch.tanh(first[0] + start.forces_term)  # (B, E)
-            else:
-                out = torch.tanh(torch.addmm(first[k], forces, self.w_force))  # (B, E)
-            encoder_out = [out]
-            for w, b in self.encoder:
-                out = torch.tanh(torch.addmm(b, out, w))
-                encoder_out.append(out)
+            # the first layer's pre-activation (B, E): step 0's force term was computed once per plan
+            pre = first[0] + start.forces_term if k == 0 else torch.addmm(first[k], forces, self.w_force)
+            encoder_out: list[torch.Tensor] = []
+            out = self.encode(pre, encoder_out if keep else None)  # (B, 100)
             hidden, lstm_cache = [], []
             for layer, (w_ih, w_hh, b) in enumerate(self.lstm):
                 gates = torch.sigmoid(torch.addmm(recurrent[layer], out, w_ih))  # (B, 4U)
@@ -319,13 +339,8 @@ class FoldedTTNPB:
                     lstm_cache.append((factors, _tanh_backward(o, tanh_c), f))  # dc'/dh = o (1 - tanh²)
                 if k < horizon - 1 or return_state:  # the next step's recurrent term
                     recurrent[layer] = torch.addmm(b, out, w_hh)  # (B, 4U)
-            decoder_out = []
-            for w, b in self.decoder:
-                out = torch.tanh(torch.addmm(b, out, w))
-                decoder_out.append(out)
-            # (B, 72) F_{t+k+1}; the last Linear de-normalises (change: + F_t+k)
-            forces = torch.addmm(self.b_out, out, self.w_out).add_(forces) if self.predict_change \
-                else torch.addmm(self.b_out, out, self.w_out)
+            decoder_out: list[torch.Tensor] = []
+            forces = self.decode(out, forces, decoder_out if keep else None)  # (B, 72) F_{t+k+1}
             predictions.append(forces)
             if keep:
                 cache.append((encoder_out, lstm_cache, decoder_out))
@@ -347,15 +362,10 @@ class FoldedTTNPB:
         for k in reversed(range(horizon)):
             encoder_out, lstm_cache, decoder_out = cache[k]
             g_force = grads[k] if grad_force is None else grads[k] + grad_force  # (B, 72) dL/dF_{t+k+1}
-            g = g_force.mm(self._back_out)  # (B, 300)
-            for w, out in zip(reversed(self._back_decoder[1:]), reversed(decoder_out[1:]), strict=True):
-                g = _tanh_backward(g, out).mm(w)  # through tanh, then the Linear: (B, in)
-            g = _tanh_backward(g, decoder_out[0])  # the decoder's first Linear, plus the recurrent term:
-            top = grad_h[-1]  # dL/dh of the top LSTM layer (B, U)
-            g = g.mm(self._back_decoder[0]) if top is None else torch.addmm(top, g, self._back_decoder[0])
+            g = self.decode_backward(g_force, decoder_out)  # (B, U) dL/dh of the top LSTM layer
             for layer in reversed(range(len(self.lstm))):  # g: dL/dh of this layer (B, U)
                 factors, dc_dh, f = lstm_cache[layer]
-                if layer < len(self.lstm) - 1 and grad_h[layer] is not None:
+                if grad_h[layer] is not None:  # plus through step k + 1's recurrent term
                     g = g + grad_h[layer]
                 # dL/dc' (B, U): through h, plus through step k + 1's f c
                 g_c = g * dc_dh if grad_c[layer] is None else torch.addcmul(grad_c[layer], g, dc_dh)
@@ -366,9 +376,7 @@ class FoldedTTNPB:
                     g = both[:, :-units]  # (B, in) dL/d(the layer's input)
                 else:  # the state before step 0 is a constant: the input's gradient only
                     g = g_gates.mm(self._back_lstm_input[layer])  # (B, in)
-            for w, out in zip(reversed(self._back_encoder), reversed(encoder_out[1:]), strict=True):
-                g = _tanh_backward(g, out).mm(w)
-            both = _tanh_backward(g, encoder_out[0]).mm(start.first_back)  # (B, 72 + 3)
+            both = self.encode_backward(g, encoder_out).mm(start.first_back)  # (B, 72 + 3)
             grad_inputs.append(both[:, n_force:])  # (B, 3) dL/du_k
             if k > 0:  # F_{t+k} of step k is the prediction of step k - 1 (F_t is a constant)
                 grad_force = both[:, :n_force] + g_force if self.predict_change else both[:, :n_force]

@@ -168,33 +168,21 @@ class PBEstimator:
         lstm = self.network.lstm
 
         def loss_and_grad(pb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (1, 2) -> (), (1, 2)
+            encoder_out: list[torch.Tensor] = []  # (N, E), (N, 200), (N, 100)
             with torch.no_grad():
-                pre = fixed + folded.pb_term(pb)  # (N, E)
-                encoder_out = [torch.tanh(pre)]  # (N, E), (N, 200), (N, 100)
-                for w, b in folded.encoder:
-                    encoder_out.append(torch.tanh(torch.addmm(b, encoder_out[-1], w)))
-            encoded = encoder_out[-1].requires_grad_(True)  # (N, 100) the LSTM input
+                encoded = folded.encode(fixed + folded.pb_term(pb), encoder_out)  # (N, 100) the LSTM input
+            encoded.requires_grad_(True)
             with torch.enable_grad():
                 hidden, _ = lstm(encoded[None])  # (1, N, U), from the zero state
             with torch.no_grad():
-                out = hidden.detach()[0]  # (N, U)
-                decoder_out = []  # (N, 100), (N, 200), (N, 300)
-                for w, b in folded.decoder:
-                    out = torch.tanh(torch.addmm(b, out, w))
-                    decoder_out.append(out)
-                predicted = torch.addmm(folded.b_out, out, folded.w_out)  # (N, 72) change or F_{t+1}
-                if folded.predict_change:
-                    predicted += forces
+                decoder_out: list[torch.Tensor] = []  # (N, 100), (N, 200), (N, 300)
+                predicted = folded.decode(hidden.detach()[0], forces, decoder_out)  # (N, 72) F_{t+1}
                 error = predicted - targets  # (N, 72)
                 loss = (error / std).pow(2).mean()
-                g = (error * coefficient).mm(folded._back_out)  # (N, 300) dL/d(the last tanh output)
-                for w, out in zip(reversed(folded._back_decoder), reversed(decoder_out), strict=True):
-                    g = torch.ops.aten.tanh_backward(g, out).mm(w)  # (N, in)
+                g = folded.decode_backward(error * coefficient, decoder_out)  # (N, U) dL/d(LSTM output)
             (g,) = torch.autograd.grad(hidden, encoded, g[None])  # (N, 100) through the nn.LSTM
             with torch.no_grad():
-                for w, out in zip(reversed(folded._back_encoder), reversed(encoder_out[1:]), strict=True):
-                    g = torch.ops.aten.tanh_backward(g, out).mm(w)
-                g = torch.ops.aten.tanh_backward(g, encoder_out[0])  # (N, E) dL/d(pre-activation)
+                g = folded.encode_backward(g, encoder_out)  # (N, E) dL/d(pre-activation)
                 return loss, g.sum(0, keepdim=True).mm(w_pb_t)  # (), (1, 2): p enters every row
 
         return loss_and_grad
