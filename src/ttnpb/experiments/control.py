@@ -288,7 +288,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
     results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
-                           "smoothing": {load_task(t).name: load_task(t).smoothing_weight for t in tasks},
+                           "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
                            "recognition": vars(recognition or RecognitionConfig())}
     (out / "control.json").write_text(json.dumps(results, indent=2, default=_json_default))
     return results

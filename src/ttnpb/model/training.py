@@ -99,7 +99,7 @@ from ttnpb.model.checkpoint import (
     save_model,
 )
 from ttnpb.model.network import TTNPB, LSTMState, NetworkConfig
-from ttnpb.sensor.layout import AXIS_NAMES, FORCE_SUMMARY, force_modes
+from ttnpb.sensor.layout import AXIS_NAMES, FORCE_SUMMARY, force_modes, valid_axes
 
 TRAIN_STATE_FORMAT = "ttnpb-train-state"
 TRAIN_STATE_VERSION = 1
@@ -153,10 +153,8 @@ class TrainConfig:
                "a factor in (0, 1]")
         _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
         _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
-        _check(isinstance(self.summary_axes, str) and bool(self.summary_axes)
-               and set(self.summary_axes) <= set(AXIS_NAMES)
-               and len(set(self.summary_axes)) == len(self.summary_axes), "training.summary_axes",
-               self.summary_axes, f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
+        _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
+               f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
         _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
         _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
                ">= 0")

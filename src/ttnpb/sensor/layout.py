@@ -41,13 +41,20 @@ FZ_SUMMARY.setflags(write=False)
 AXIS_NAMES = "xyz"  # the axes of F, in the order of the sensor's frame (Fx, Fy, Fz)
 
 
+def valid_axes(axes: object) -> bool:
+    """Whether ``axes`` names axes of F for :func:`force_modes`: a non-empty string of distinct letters of
+    AXIS_NAMES."""
+    if not isinstance(axes, str) or not axes:
+        return False
+    return set(axes) <= set(AXIS_NAMES) and len(set(axes)) == len(axes)
+
+
 def force_modes(axes: str = AXIS_NAMES) -> np.ndarray:
     """(72, 3·len(axes)) weights of the flat F (72,), taxel-major (Fx, Fy, Fz of taxel 0, then taxel 1,
     ...), in the spatial modes (FZ_SUMMARY's columns) of each of ``axes`` ("x", "y", "z"), in that order.
     A pad pressed flat or tilted has forces that vary about linearly over it, so these modes hold most of
     each axis's spread among the taxels (``scripts/spatial_modes_share.py`` measures how much)."""
-    unknown = set(axes) - set(AXIS_NAMES)
-    if not axes or unknown or len(set(axes)) != len(axes):
+    if not valid_axes(axes):
         raise ValueError(f"force_modes: axes = {axes!r}, expected distinct letters of {AXIS_NAMES!r}")
     weights = np.zeros((N_FORCE, 3 * len(axes)))
     for k, axis in enumerate(axes):
