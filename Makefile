@@ -11,7 +11,7 @@ setup: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PYTHON) || python3 -m venv $(VENV)
-	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[sim,hardware,dev]'
+	$(PYTHON) -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[sim,hardware,cluster,dev]'
 	touch $(STAMP)
 
 # Debian packages for the report's browser check (chromium) and offscreen pictures (OSMesa; EGL from Mesa
