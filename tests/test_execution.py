@@ -1,0 +1,55 @@
+"""The local executor: results in order or as they finish, the same in one process and in several,
+one torch thread per worker, and a clear error for bad settings."""
+
+import os
+
+import pytest
+
+from ttnpb.execution import ExecutionError, LocalExecutor, make_executor
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _torch_threads(_: int) -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def _fails_on_two(x: int) -> int:
+    if x == 2:
+        raise ValueError("unit 2 failed")
+    return x
+
+
+def _pid(_: int) -> int:
+    return os.getpid()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_map_keeps_the_order_of_the_items(workers):
+    assert LocalExecutor(workers).map(_square, [3, 1, 2, 5]) == [9, 1, 4, 25]
+
+
+def test_as_completed_yields_every_index_once():
+    pairs = list(LocalExecutor(2).as_completed(_square, list(range(6))))
+    assert sorted(pairs) == [(i, i * i) for i in range(6)]
+
+
+def test_workers_run_in_other_processes_with_one_torch_thread():
+    assert set(LocalExecutor(2).map(_pid, [0, 1, 2, 3])).isdisjoint({os.getpid()})
+    assert LocalExecutor(2).map(_torch_threads, [0, 1]) == [1, 1]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_unit_raises_its_own_error(workers):
+    with pytest.raises(ValueError, match="unit 2 failed"):
+        LocalExecutor(workers).map(_fails_on_two, [0, 1, 2, 3])
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
+def test_bad_worker_counts_are_refused(bad):
+    with pytest.raises(ExecutionError, match="workers"):
+        make_executor(bad)
