@@ -42,11 +42,12 @@ import time
 import numpy as np
 import torch
 
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.model.network import TTNPB
 from ttnpb.model.recognition import PBEstimator
 from ttnpb.planning.mpc import MPCPolicy
 from ttnpb.planning.tasks import TASK1
-from ttnpb.robot.base import Observation, PoseTarget
+from ttnpb.robot.base import Observation
 
 WARM_UP = 40  # the buffer is full (30 transitions) from step 31 on; skip these steps
 

@@ -18,10 +18,10 @@ import numpy as np
 
 from fakes.rig import FakeRig
 from fakes.xela_server import encode_data, idle_source
+from ttnpb.arm.pose import start_pose
 from ttnpb.config import WipeConfig, from_dict
-from ttnpb.control.loop import start_pose
-from ttnpb.robot.mycobot import MyCobotRobot
-from ttnpb.sensor.xela import parse_message
+from ttnpb.robot.mycobot.robot import MyCobotRobot
+from ttnpb.robot.mycobot.xela import parse_message
 
 N_PARSE = 2000
 N_STEPS = 50

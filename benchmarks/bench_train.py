@@ -20,7 +20,8 @@ from pathlib import Path
 
 import torch
 
-from ttnpb.model.training import TrainConfig, prepare_trials, read_dataset, train_on_trials
+from ttnpb.model.config import TrainConfig
+from ttnpb.model.training import prepare_trials, read_dataset, train_on_trials
 
 
 def main() -> None:

@@ -22,8 +22,8 @@ from ttnpb.model.checkpoint import (
     model_payload,
     save_model,
 )
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.training import TrainConfig
 
 TRIALS = [TrialInfo("trial_000", "foam", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0)),
           TrialInfo("trial_002", "desk", (10.0, 30.0)), TrialInfo("trial_003", "desk", (3.0, 10.0))]

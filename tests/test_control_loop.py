@@ -14,8 +14,9 @@ from ttnpb.cli import main
 from ttnpb.data.collection import collect_dataset
 from ttnpb.experiments.control import run_control
 from ttnpb.model.checkpoint import load_model
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
-from ttnpb.model.training import TrainConfig, train
+from ttnpb.model.training import train
 from ttnpb.planning.tasks import Task
 
 SMALL = NetworkConfig(encoder_units=(96, 64, 48), lstm_units=48, decoder_units=(48, 64, 96))

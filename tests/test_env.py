@@ -20,9 +20,9 @@ from ttnpb.control.loop import ConstantInput
 from ttnpb.envs import WIPE_ENV_ID, register_envs
 from ttnpb.envs.wipe import EnvError, PolicyAgent, WipeEnv, basic_agent, mpc_agent, run_episode
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
 from ttnpb.model.recognition import RecognitionConfig
-from ttnpb.model.training import TrainConfig
 from ttnpb.planning.tasks import TASK1, Task
 
 STEPS = 12

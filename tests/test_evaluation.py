@@ -15,8 +15,7 @@ import torch
 
 from model_data import make_trials, write_dataset
 from ttnpb.commands import model as model_command
-from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
-from ttnpb.model.evaluation import (
+from ttnpb.experiments.evaluation import (
     EvaluationError,
     evaluate_trials,
     format_prediction_table,
@@ -35,14 +34,10 @@ from ttnpb.model.evaluation import (
     spearman,
     summary_change_r2,
 )
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.training import (
-    TrainConfig,
-    controlled_summary,
-    heldout_losses,
-    prepare_trials,
-    train_on_trials,
-)
+from ttnpb.model.training import controlled_summary, heldout_losses, prepare_trials, train_on_trials
 from ttnpb.sensor.layout import SUMMARY_NAMES
 
 TINY = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),

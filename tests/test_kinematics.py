@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ttnpb.control.kinematics import (
+from ttnpb.arm.kinematics import (
     DH_TABLE,
+    JOINT_LIMITS_DEG,
     PAD_IN_FLANGE,
     READY_POSTURE_DEG,
     ArmKinematics,
     rotation_to_rpy,
 )
-from ttnpb.control.safety import JOINT_LIMITS_DEG
-from ttnpb.robot.base import PoseTarget, pad_rotation
+from ttnpb.arm.pose import PoseTarget, pad_rotation
 
 
 @pytest.fixture(scope="module")

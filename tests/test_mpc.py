@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
 from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.planning.mpc import GradientOptimizer, InputScaler, MPCPolicy, PlannerConfig, shift_warm_start
 from ttnpb.planning.tasks import TASK1, TASK2, TASK3
-from ttnpb.robot.base import Observation, PoseTarget
+from ttnpb.robot.base import Observation
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from fakes.rig import FakeRig
+from ttnpb.arm.kinematics import ArmKinematics
+from ttnpb.arm.pose import PoseTarget, start_pose
 from ttnpb.config import ConfigError, WipeConfig
-from ttnpb.control.kinematics import ArmKinematics
-from ttnpb.control.loop import start_pose
-from ttnpb.hardware.config import HardwareConfig, MyCobotConfig
-from ttnpb.robot.base import PoseTarget, RobotError
+from ttnpb.robot.base import RobotError
 from ttnpb.robot.factory import create_robot
-from ttnpb.robot.mycobot import MyCobotRobot, valid_angles
+from ttnpb.robot.mycobot.config import HardwareConfig, MyCobotConfig
+from ttnpb.robot.mycobot.robot import MyCobotRobot, valid_angles
 
 START = start_pose(WipeConfig())  # the trials' start pose, above the fake surface
 

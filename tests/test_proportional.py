@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from ttnpb.arm.pose import PoseTarget, pad_normal, pad_rotation
 from ttnpb.config import ControllerConfig
 from ttnpb.control.proportional import PRESS_DIRECTION, ProportionalController
-from ttnpb.robot.base import PoseTarget, pad_normal, pad_rotation
 from ttnpb.sensor.layout import TAXEL_XY_MM, moments
 
 

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import SafetyConfig
-from ttnpb.control.safety import SafetyMonitor
-from ttnpb.robot.base import Observation, PoseTarget
+from ttnpb.robot.base import Observation
+from ttnpb.robot.safety import SafetyMonitor
 
 
 def _obs(fz=0.0, joints=None, z=60.0):

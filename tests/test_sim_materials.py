@@ -8,16 +8,15 @@ from pathlib import Path
 import pytest
 
 from ttnpb.config import ConfigError
+from ttnpb.experiments.surface_proxies import check_orderings, measure_surface_proxies
 from ttnpb.sim.materials import (
     FOAM,
     PRESETS,
     TRAINING_SURFACES,
     SurfaceSpec,
     UnknownSurfaceError,
-    check_orderings,
     get_surface,
     load_surface,
-    measure_surface_proxies,
 )
 
 
@@ -92,7 +91,7 @@ def test_proxies_follow_the_table() -> None:
 
 
 def test_too_short_a_run_is_a_clear_error() -> None:
-    from ttnpb.sim.materials import ProxyMeasurementError
+    from ttnpb.experiments.surface_proxies import ProxyMeasurementError
 
     with pytest.raises(ProxyMeasurementError, match="desk"):
         measure_surface_proxies("desk", steps=8)

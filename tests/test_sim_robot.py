@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ttnpb.arm.pose import PoseTarget, start_pose
 from ttnpb.config import ConfigError, WipeConfig
-from ttnpb.control.loop import ConstantInput, run_wipe, start_pose
-from ttnpb.robot.base import PoseTarget, Robot
+from ttnpb.control.loop import ConstantInput, run_wipe
+from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import create_robot
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sensor.layout import TAXEL_XY_MM, as_grid, moments

@@ -16,9 +16,9 @@ from ttnpb.commands import model as model_command
 from ttnpb.config import ConfigError
 from ttnpb.model import training
 from ttnpb.model.checkpoint import ModelFileError, load_model
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
 from ttnpb.model.training import (
-    TrainConfig,
     TrainingDataError,
     TrainingLoss,
     controlled_summary,

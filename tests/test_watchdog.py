@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from fakes.rig import FakeRig
+from ttnpb.arm.kinematics import ArmKinematics
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import WipeConfig, from_dict
-from ttnpb.control.kinematics import ArmKinematics
 from ttnpb.control.loop import ConstantInput, run_wipe
-from ttnpb.control.safety import SafetyStop, SafetyViolation
-from ttnpb.hardware.watchdog import Watchdog
-from ttnpb.robot.base import PoseTarget
-from ttnpb.robot.mycobot import MyCobotRobot, lifted_target
+from ttnpb.robot.mycobot.robot import MyCobotRobot, lifted_target
+from ttnpb.robot.mycobot.watchdog import Watchdog
+from ttnpb.robot.safety import SafetyStop, SafetyViolation
 
 # -- the latch and the heartbeat, on a clock the test drives -----------------------------------------
 
@@ -180,7 +180,7 @@ def test_hardware_faults_lift_off_and_say_which_and_when(rig, healthy, caplog, c
     assert result.violation is not None and result.violation.limit == limit
     assert 6 <= result.steps < 12  # stopped within the allowed age (0.25 s) of the fault
     _assert_lifted_off(rig, robot, result)
-    logged = [r.getMessage() for r in caplog.records if r.name == "ttnpb.hardware.watchdog"]
+    logged = [r.getMessage() for r in caplog.records if r.name == "ttnpb.robot.mycobot.watchdog"]
     assert any(limit in message and " at t=" in message for message in logged)
     if case == "missing sensor":
         assert "closed" in result.violation.detail

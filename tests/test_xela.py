@@ -9,9 +9,8 @@ import pytest
 
 from fakes.xela_server import FakeXelaServer, idle_source
 from ttnpb.config import ConfigError, from_dict
-from ttnpb.hardware.config import XelaConfig
-from ttnpb.sensor.layout import TAXEL_XY_MM, as_grid
-from ttnpb.sensor.xela import (
+from ttnpb.robot.mycobot.config import XelaConfig
+from ttnpb.robot.mycobot.xela import (
     RAW_ZERO,
     StaleFrameError,
     XelaClient,
@@ -22,6 +21,7 @@ from ttnpb.sensor.xela import (
     parse_message,
     to_pad_order,
 )
+from ttnpb.sensor.layout import TAXEL_XY_MM, as_grid
 from ttnpb.sim.config import SensorConfig
 
 FAST = dict(tare_duration=0.2, min_tare_frames=5, connect_timeout=2.0, reconnect_interval=0.05)

@@ -7,8 +7,8 @@ import argparse
 import importlib
 import sys
 
-from ttnpb import __version__
 from ttnpb.errors import TTNPBError
+from ttnpb.version import __version__
 
 # module names under ttnpb.commands, in the order --help lists them (explicit: no import side effects)
 COMMAND_MODULES = ("sim", "data", "model", "recognize", "control", "reproduce", "hardware")

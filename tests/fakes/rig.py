@@ -10,11 +10,10 @@ import numpy as np
 
 from fakes.mycobot import FakeMyCobot
 from fakes.xela_server import FakeXelaServer, idle_source
+from ttnpb.arm.kinematics import ArmKinematics
+from ttnpb.arm.pose import PoseTarget, start_pose
 from ttnpb.config import WipeConfig, from_dict
-from ttnpb.control.kinematics import ArmKinematics
-from ttnpb.control.loop import start_pose
-from ttnpb.hardware.config import HardwareConfig
-from ttnpb.robot.base import PoseTarget
+from ttnpb.robot.mycobot.config import HardwareConfig
 from ttnpb.sensor.layout import TAXEL_XY_MM
 
 # joint angles [deg] of a level pad in front of the base, as the IK's warm start for the start pose

@@ -15,7 +15,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
-from ttnpb.sensor.xela import RAW_ZERO, from_pad_order
+from ttnpb.robot.mycobot.xela import RAW_ZERO, from_pad_order
 
 Source = Callable[[int], np.ndarray]  # sensor id -> (24, 3) raw counts in pad order
 

@@ -55,15 +55,16 @@ def run(args: argparse.Namespace) -> int:
     from ttnpb.experiments.recognition import _progress_bar
     from ttnpb.model.checkpoint import load_model
     from ttnpb.planning.mpc import PlannerConfig
+    from ttnpb.planning.policies import ControllerError, resolve_pb
     from ttnpb.planning.tasks import load_task
 
     if args.steps < 1:
-        raise experiment.ControllerError(f"--steps = {args.steps}: expected at least 1")
+        raise ControllerError(f"--steps = {args.steps}: expected at least 1")
     warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
     wipe_config = wipe_config_from_args(args)
     planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
     if args.smoothing is not None and not args.smoothing >= 0:
-        raise experiment.ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
+        raise ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
 
     def task_from(spec: str):
         task = load_task(spec)  # fails early on a bad task
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     task = task_from(args.task)
     pb_spec = args.pb if args.pb is not None else args.surface
-    experiment.resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
+    resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
     robot = robot_from_args(args, surface=args.surface)
     args.out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)

@@ -12,13 +12,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ttnpb.arm.pose import start_pose
 from ttnpb.config import WipeConfig
-from ttnpb.control.loop import start_pose
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_COLS, N_ROWS, as_grid
 
 if TYPE_CHECKING:
-    from ttnpb.robot.mycobot import MyCobotRobot
+    from ttnpb.robot.mycobot.robot import MyCobotRobot
 
 AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -75,7 +75,7 @@ def _milliseconds(values: list[float]) -> str:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from ttnpb.robot.mycobot import MyCobotRobot  # imports pymycobot only now
+    from ttnpb.robot.mycobot.robot import MyCobotRobot  # imports pymycobot only now
 
     if args.refresh <= 0:
         raise TTNPBError(f"--refresh = {args.refresh}: expected a positive rate [Hz]")

@@ -81,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def train_config_from_args(args: argparse.Namespace) -> Any:
     """The TrainConfig of ``--config`` (or the defaults) with the flags that were given applied."""
     from ttnpb.config import ConfigError
-    from ttnpb.model.training import TrainConfig
+    from ttnpb.model.config import TrainConfig
 
     config = TrainConfig.from_yaml(args.config) if args.config else TrainConfig()
     given = {field: getattr(args, flag[2:].replace("-", "_")) for flag, (field, _, _) in _TRAIN_FLAGS.items()}
@@ -138,7 +138,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from ttnpb.model.evaluation import evaluate, format_prediction_table, format_seed_table
+    from ttnpb.experiments.evaluation import evaluate, format_prediction_table, format_seed_table
     from ttnpb.sensor.layout import SUMMARY_NAMES
 
     result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,

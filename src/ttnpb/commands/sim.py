@@ -143,7 +143,7 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int =
     save_figure(fig, paths[0], dpi=110)
 
     target, true = arrays["pose_target"], arrays["true_pad_pose"]
-    from ttnpb.control.kinematics import ArmKinematics
+    from ttnpb.arm.kinematics import ArmKinematics
 
     kinematics = ArmKinematics()
     fk = np.array([kinematics.pad_pose(q) for q in arrays["joint_angles"]])  # (T, 6)
@@ -215,7 +215,7 @@ def _pose_row(label: str, target: np.ndarray, fk: np.ndarray, true: np.ndarray, 
 
 
 def run_compliance(args: argparse.Namespace) -> int:
-    from ttnpb.control.kinematics import ArmKinematics
+    from ttnpb.arm.kinematics import ArmKinematics
 
     _check_steps(args.steps)
     _, result, wipe = _wipe(args, args.steps, f"compliance {args.surface}")
@@ -259,7 +259,8 @@ def run_compliance(args: argparse.Namespace) -> int:
 def run_surfaces(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ttnpb.sim.materials import PRESETS, check_orderings, get_surface, measure_surface_proxies
+    from ttnpb.experiments.surface_proxies import check_orderings, measure_surface_proxies
+    from ttnpb.sim.materials import PRESETS, get_surface
 
     _check_steps(args.steps)
     wipe = wipe_config_from_args(args)

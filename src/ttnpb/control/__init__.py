@@ -1,1 +1,1 @@
-"""The paper's clipped P-controller, the safety layer and the closed wiping loop."""
+"""The paper's clipped P-controller and the closed wiping loop."""

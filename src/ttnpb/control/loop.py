@@ -16,10 +16,11 @@ from typing import Protocol
 
 import numpy as np
 
+from ttnpb.arm.pose import start_pose
 from ttnpb.config import BASIC_INPUT, WipeConfig
 from ttnpb.control.proportional import ProportionalController
-from ttnpb.control.safety import SafetyMonitor, SafetyStop, SafetyViolation
-from ttnpb.robot.base import Observation, PoseTarget, Robot
+from ttnpb.robot.base import Observation, Robot
+from ttnpb.robot.safety import SafetyMonitor, SafetyStop, SafetyViolation
 
 logger = logging.getLogger(__name__)
 
@@ -70,12 +71,6 @@ class WipeResult:
     @property
     def stopped_early(self) -> bool:
         return self.violation is not None or self.interrupted
-
-
-def start_pose(config: WipeConfig) -> PoseTarget:
-    """Where every trial starts: the path's first point, ``start_z`` high, pad level."""
-    x, y = config.path.xy(0.0)
-    return PoseTarget(x, y, config.path.start_z, 0.0, 0.0)
 
 
 class WipeSession:

@@ -2,7 +2,7 @@
 
 All sign conventions live here:
 - a positive roll step raises τ_roll and a positive pitch step raises τ_pitch (see
-  :func:`ttnpb.sensor.layout.moments` and :func:`ttnpb.robot.base.pad_rotation`), so the tilt steps are
+  :func:`ttnpb.sensor.layout.moments` and :func:`ttnpb.arm.pose.pad_rotation`), so the tilt steps are
   ``+k_θ (τ_ref − τ)``;
 - pressing harder means moving the pad down in world z, so ``x_ref_z`` moves by ``PRESS_DIRECTION · Δx_z``
   with ``Δx_z = clip(k_z (f_ref_z − F^ave_z))``, positive when the force is too low.
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import ControllerConfig
-from ttnpb.robot.base import PoseTarget
 from ttnpb.sensor.layout import moments
 
 PRESS_DIRECTION = -1.0  # world z moves this way [per mm of Δx_z] to press harder

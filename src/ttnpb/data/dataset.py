@@ -47,10 +47,10 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ttnpb import __version__
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_AXES, N_TAXELS
+from ttnpb.version import __version__
 
 FORMAT_NAME = "ttnpb-dataset"
 FORMAT_VERSION = 1

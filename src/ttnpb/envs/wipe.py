@@ -346,7 +346,7 @@ def basic_agent(env: gym.Env) -> PolicyAgent:
 def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, wrong_surface: str | None = None,
               planner: Any = None, recognition: Any = None) -> PolicyAgent:
     """The paper's controllers on the environment's task as an agent, built as ``ttnpb control`` builds
-    them (:func:`ttnpb.experiments.control.resolve_pb` and ``make_policy``): the gradient MPC
+    them (:func:`ttnpb.planning.policies.resolve_pb` and ``make_policy``): the gradient MPC
     (:class:`ttnpb.planning.mpc.MPCPolicy`) or, for ``"basic"``, the constant Basic input.
 
     ``model``: a :class:`~ttnpb.model.checkpoint.TrainedModel` or a model file path. ``pb``: ``"correct"``
@@ -354,8 +354,8 @@ def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, wro
     ``"adaptive"``/``"online"`` (estimated during the run from 0, with ``recognition`` settings), a trained
     surface's name, ``"x,y"``, a (2,) PB, or ``"basic"``.
     """
-    from ttnpb.experiments.control import make_policy, resolve_pb
     from ttnpb.model.checkpoint import load_model
+    from ttnpb.planning.policies import make_policy, resolve_pb
 
     base = env.unwrapped
     if not isinstance(base, WipeEnv):

@@ -23,20 +23,16 @@ from typing import Any
 import numpy as np
 
 from ttnpb.config import WipeConfig
-from ttnpb.control.loop import ConstantInput, InputPolicy, StepRecord, run_wipe
-from ttnpb.errors import TTNPBError
-from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.control.loop import StepRecord, run_wipe
+from ttnpb.model.recognition import RecognitionConfig
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
+from ttnpb.planning.policies import ControllerError, make_policy, resolve_pb
 from ttnpb.planning.tasks import INPUT_NAMES, Task, load_task
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 
 CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
 WARMUP_STEPS = 20  # [steps] excluded from E_ave (the approach to the surface)
-
-
-class ControllerError(TTNPBError, ValueError):
-    """An unknown controller or PB specification."""
 
 
 @dataclass
@@ -75,51 +71,6 @@ class ControlRun:
                                               "key_input": INPUT_NAMES[self.key_input],
                                               "stopped": self.stopped}))
         return path
-
-
-def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None) -> np.ndarray | str | None:
-    """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
-
-    ``basic``/``none``; ``correct`` (the PB of ``surface``), ``wrong`` (the PB of ``wrong_surface``);
-    ``adaptive``/``online``; a trained surface's name; or ``x,y``.
-    """
-    text = str(spec).strip().lower()
-    if text in ("basic", "none"):
-        return None
-    if text in ("adaptive", "online"):
-        return "online"
-    if text == "correct":
-        return model.pb_for_surface(surface)
-    if text == "wrong":
-        if wrong_surface is None:
-            raise ControllerError("controller 'wrong' needs a wrong surface (e.g. --wrong-surface desk)")
-        return model.pb_for_surface(wrong_surface)
-    if "," in text:
-        try:
-            values = np.array([float(v) for v in text.split(",")])
-        except ValueError:
-            raise ControllerError(f"--pb {spec!r}: expected two numbers 'x,y'") from None
-        if values.shape != (2,) or not np.all(np.isfinite(values)):
-            raise ControllerError(f"--pb {spec!r}: expected two finite numbers 'x,y'")
-        return values
-    if text in model.surfaces:
-        return model.pb_for_surface(text)
-    raise ControllerError(f"--pb {spec!r}: expected basic, online, x,y or a trained surface "
-                          f"({', '.join(model.surfaces)})")
-
-
-def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: PlannerConfig | None = None,
-                recognition: RecognitionConfig | None = None,
-                wipe_config: WipeConfig | None = None) -> InputPolicy:
-    """The input policy for a resolved PB (:func:`resolve_pb`)."""
-    wipe_config = wipe_config or WipeConfig()
-    if pb is None:
-        return ConstantInput()
-    if isinstance(pb, str):
-        estimator = PBEstimator(model.network, recognition)
-        return MPCPolicy(model.network, task, estimator=estimator, planner=planner,
-                         input_range=wipe_config.input_range)
-    return MPCPolicy(model.network, task, pb=pb, planner=planner, input_range=wipe_config.input_range)
 
 
 def run_control(model, surface: Any, task: Task | int | str, controller: str = "correct", steps: int = 100,

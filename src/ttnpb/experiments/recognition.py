@@ -156,7 +156,7 @@ def plot_pb_trajectories(model, runs: Sequence[RecognitionRun], path: str | Path
     """Online PB trajectories drawn over the trained PBs, in the PCA plane of the trained PBs."""
     plt = pyplot()
 
-    from ttnpb.model.evaluation import pb_pca, project_pbs
+    from ttnpb.experiments.evaluation import pb_pca, project_pbs
 
     mean, components = pb_pca(model)
     trained = project_pbs(model.pbs_numpy(), mean, components)  # (K, 2)
@@ -208,7 +208,7 @@ def plot_surface_change(model, run: RecognitionRun, path: str | Path) -> Path:
 
 def write_trajectory_csv(model, run: RecognitionRun, path: str | Path) -> Path:
     """step, pb_1, pb_2, pc_1, pc_2, nearest: the PB trajectory with the nearest surface at each step."""
-    from ttnpb.model.evaluation import pb_pca, project_pbs
+    from ttnpb.experiments.evaluation import pb_pca, project_pbs
 
     mean, components = pb_pca(model)
     pcs = project_pbs(run.pb_history, mean, components)

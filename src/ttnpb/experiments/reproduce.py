@@ -38,9 +38,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb import __version__
 from ttnpb.config import ConfigError, from_dict, load_yaml, to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.version import __version__
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # src/ttnpb
 STAGE_DIR = ".stages"  # under the run folder: one JSON record per stage
@@ -156,7 +156,7 @@ class RenderSettings:
 class ReproduceConfig:
     """Everything the reproduction depends on; stored in metrics.json as ``config``.
 
-    ``train`` holds overrides of :class:`ttnpb.model.training.TrainConfig` fields (checked against it
+    ``train`` holds overrides of :class:`ttnpb.model.config.TrainConfig` fields (checked against it
     when the train stage runs). ``estimates_s`` are rough stage durations on 2 cores, used only for the
     time-left figure of the progress lines.
     """
@@ -620,7 +620,7 @@ RENDER_DIR = "render"
 ARM_PICTURE = f"{RENDER_DIR}/arm_wiping.png"
 
 # the package source each stage runs (relative to src/ttnpb); a change there reruns the stage
-_MOVING_CODE = ("config.py", "errors.py", "sim", "robot", "control", "sensor")
+_MOVING_CODE = ("config.py", "errors.py", "arm", "sim", "robot", "control", "sensor")
 _MODEL_CODE = ("config.py", "errors.py", "model", "data/trial.py", "data/dataset.py")
 
 
@@ -635,7 +635,7 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
 
 
 def _train_config(overrides: dict[str, Any]) -> Any:
-    from ttnpb.model.training import TrainConfig
+    from ttnpb.model.config import TrainConfig
 
     return from_dict(TrainConfig, dict(overrides), where="reproduce.train")
 
@@ -669,8 +669,8 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
     """TTNPB and no-PB networks of the other training seeds (``prediction_seeds`` - 1 pairs), for the
     evaluation's comparison over seeds; in their own folder, so the train stage's outputs stay as they
     are."""
+    from ttnpb.experiments.evaluation import seed_pairs
     from ttnpb.model.checkpoint import load_model
-    from ttnpb.model.evaluation import seed_pairs
 
     seeds = _other_seeds(ctx.config)
     if not seeds:
@@ -684,7 +684,7 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
 
 
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
-    from ttnpb.model.evaluation import evaluate
+    from ttnpb.experiments.evaluation import evaluate
 
     return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
                          no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress,
@@ -829,9 +829,11 @@ def paper_stages() -> list[Stage]:
         Stage("train", _train, params=lambda c: dict(c.train), after=("collect",),
               outputs=(str(Path(MODEL).parent),), code=_MODEL_CODE),
         Stage("seeds", _seeds, params=lambda c: {"train": dict(c.train), "seeds": _other_seeds(c)},
-              after=("collect", "train"), outputs=(SEEDS_DIR,), code=_MODEL_CODE),
+              after=("collect", "train"), outputs=(SEEDS_DIR,),
+              code=(*_MODEL_CODE, "experiments/evaluation.py")),
         Stage("evaluate", _evaluate, params=lambda c: {"prediction_seeds": c.prediction_seeds},
-              after=("collect", "train", "seeds"), outputs=(EVALUATION_DIR,), code=(*_MODEL_CODE, "sensor")),
+              after=("collect", "train", "seeds"), outputs=(EVALUATION_DIR,),
+              code=(*_MODEL_CODE, "sensor", "experiments/evaluation.py")),
         Stage("recognition", _recognition, params=lambda c: to_dict(c.recognition), after=("train",),
               outputs=(RECOGNITION_DIR,),
               code=(*_MOVING_CODE, *_MODEL_CODE, "data", "experiments/recognition.py")),

@@ -24,18 +24,16 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
 
-from ttnpb import __version__
 from ttnpb.config import ConfigError, from_dict, to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
-
-if TYPE_CHECKING:
-    from ttnpb.model.training import TrainConfig
+from ttnpb.version import __version__
 
 MODEL_FORMAT = "ttnpb-model"
 MODEL_FORMAT_VERSION = 1
@@ -158,8 +156,6 @@ def read_torch_file(path: str | Path, what: str = "model file") -> dict[str, Any
 
 def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
     """Rebuild a TrainedModel from :func:`model_payload` data; ``where`` names the source in errors."""
-    from ttnpb.model.training import TrainConfig
-
     if payload.get("format") != MODEL_FORMAT:
         raise ModelFileError(f"{where}: not a ttnpb model file (format {payload.get('format')!r})")
     version = payload.get("version")

@@ -75,7 +75,7 @@ import math
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -84,7 +84,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ttnpb.config import _check, _positive, from_dict, load_yaml, to_dict
+from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.model.checkpoint import (
@@ -98,8 +98,9 @@ from ttnpb.model.checkpoint import (
     read_torch_file,
     save_model,
 )
-from ttnpb.model.network import TTNPB, LSTMState, NetworkConfig
-from ttnpb.sensor.layout import AXIS_NAMES, FORCE_SUMMARY, force_modes, valid_axes
+from ttnpb.model.config import TrainConfig
+from ttnpb.model.network import TTNPB, LSTMState
+from ttnpb.sensor.layout import FORCE_SUMMARY, force_modes
 
 TRAIN_STATE_FORMAT = "ttnpb-train-state"
 TRAIN_STATE_VERSION = 1
@@ -109,60 +110,6 @@ RESUMABLE_CHANGES = ("epochs", "patience", "checkpoint_interval", "num_threads")
 
 class TrainingDataError(TTNPBError, ValueError):
     """The training data cannot be used (too short, not finite, no trials); the message names the trial."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """How the TTNPB is trained. Defaults: the ones used for the paper-scale set (10 trials x 1000 steps)."""
-
-    network: NetworkConfig = field(default_factory=NetworkConfig)
-    window: int = 32  # [steps] truncated-BPTT length: one Adam step per window
-    segment: int = 32  # [steps] consecutive steps over which the LSTM state is carried (>= window)
-    batch: int = 32  # segments per batch (from all trials, shuffled)
-    epochs: int = 400  # maximum number of epochs (passes over every trial's training part)
-    lr: float = 1e-3  # Adam learning rate of the weights
-    pb_lr: float | None = 3e-3  # Adam learning rate of the PBs (None: the same as lr); see the docstring
-    validation_fraction: float = 0.2  # the last 20% of each trial is held out
-    patience: int = 25  # [epochs] early stop after this many epochs without improvement
-    lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
-    lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
-    min_improvement: float = 1e-3  # relative decrease of the validation loss that counts as improvement
-    grad_clip: float = 10.0  # max global gradient norm (weights and PBs)
-    # weight of the summary term of the loss (the spatial modes of the predicted F, see summary_axes;
-    # **choice**, see the module docstring); 0: the plain MSE of F
-    summary_weight: float = 1.0
-    # axes whose spatial modes (mean and the two first moments over the pad) the summary term holds:
-    # "z" is the controlled summary alone, "xyz" (**choice**, see the module docstring) all three axes
-    summary_axes: str = "xyz"
-    seed: int = 0  # weight init and data order
-    use_pb: bool = True  # False: the no-PB baseline (p fixed to 0 and not learned)
-    num_threads: int = 2  # torch.set_num_threads during training; 0 leaves torch's setting
-    checkpoint_interval: float = 20.0  # [s] least time between checkpoint writes (always at the end)
-
-    def __post_init__(self) -> None:
-        for name in ("window", "segment", "batch", "epochs", "lr", "grad_clip"):
-            _positive(f"training.{name}", getattr(self, name))
-        if self.pb_lr is not None:
-            _positive("training.pb_lr", self.pb_lr)
-        _check(self.segment >= self.window, "training.segment", self.segment, f">= window ({self.window})")
-        _check(0.0 < self.validation_fraction < 1.0, "training.validation_fraction",
-               self.validation_fraction, "a fraction in (0, 1)")
-        _check(self.patience >= 1, "training.patience", self.patience, ">= 1")
-        _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
-        _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
-               "a factor in (0, 1]")
-        _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
-        _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
-        _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
-               f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
-        _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
-        _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
-               ">= 0")
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> TrainConfig:
-        """A TrainConfig from a YAML file of its fields (``network:`` nested); unknown keys fail."""
-        return from_dict(cls, load_yaml(path), where=str(path))
 
 
 @dataclass

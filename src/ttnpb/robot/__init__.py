@@ -1,5 +1,8 @@
-"""Robot backends behind one interface: the MuJoCo simulation (default) and the real myCobot 280."""
+"""Robot backends behind one interface: the MuJoCo simulation (default) and the real myCobot 280.
 
-from ttnpb.robot.base import Observation, PoseTarget, Robot, RobotError
+Pose targets (:class:`ttnpb.arm.pose.PoseTarget`) belong to the arm model below this package.
+"""
 
-__all__ = ["Observation", "PoseTarget", "Robot", "RobotError"]
+from ttnpb.robot.base import Observation, Robot, RobotError
+
+__all__ = ["Observation", "Robot", "RobotError"]

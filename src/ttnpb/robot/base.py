@@ -12,11 +12,11 @@ its physics for that long; hardware sleeps until the next tick and reports overr
 from __future__ import annotations
 
 import abc
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
+from ttnpb.arm.pose import PoseTarget, pad_normal
 from ttnpb.config import SafetyConfig
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_AXES, N_TAXELS
@@ -24,32 +24,6 @@ from ttnpb.sensor.layout import N_AXES, N_TAXELS
 
 class RobotError(TTNPBError, RuntimeError):
     """A backend failed: not connected, a failed read, a bad reply. The message says what and where."""
-
-
-@dataclass(frozen=True)
-class PoseTarget:
-    """A pad pose target in the robot base frame; yaw is fixed at 0 (METHOD.md).
-
-    roll and pitch rotate the pad about its own x and y axes, away from the nominal pressing pose (pad
-    facing straight down, pad x along world x).
-    """
-
-    x: float  # [mm]
-    y: float  # [mm]
-    z: float  # [mm]
-    roll: float = 0.0  # [deg]
-    pitch: float = 0.0  # [deg]
-
-    def as_array(self) -> np.ndarray:
-        return np.array([self.x, self.y, self.z, self.roll, self.pitch], dtype=np.float64)  # (5,)
-
-    @classmethod
-    def from_array(cls, values: np.ndarray) -> PoseTarget:
-        x, y, z, roll, pitch = (float(v) for v in np.asarray(values).reshape(5))
-        return cls(x, y, z, roll, pitch)
-
-    def replace(self, **changes: float) -> PoseTarget:
-        return dataclasses.replace(self, **changes)
 
 
 @dataclass(frozen=True)
@@ -167,21 +141,3 @@ class Robot(abc.ABC):
         for _ in range(steps):
             self.send_action(lifted)
             self.wait_next_step()
-
-
-def pad_rotation(roll_deg: float, pitch_deg: float) -> np.ndarray:
-    """Rotation (3, 3) from the pad frame to the world frame for a pose target's roll and pitch.
-
-    Nominal pose: pad x = world x, pad z (out of the skin) = world −z, so pad y = world −y; roll and
-    pitch then rotate about the pad's own x and y axes: R = R_nominal · Rx(roll) · Ry(pitch).
-    """
-    r, p = np.deg2rad(roll_deg), np.deg2rad(pitch_deg)
-    nominal = np.diag([1.0, -1.0, -1.0])
-    rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
-    ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
-    return nominal @ rx @ ry
-
-
-def pad_normal(target: PoseTarget) -> np.ndarray:
-    """(3,) unit vector out of the skin (towards the surface) in the world frame."""
-    return pad_rotation(target.roll, target.pitch)[:, 2]

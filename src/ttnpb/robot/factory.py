@@ -25,7 +25,7 @@ def create_robot(backend: str = "sim", *, surface: Any = None, sim_config: Any =
 
         return SimRobot(surface=surface if surface is not None else "desk", config=sim_config)
     if backend == "mycobot":
-        from ttnpb.robot.mycobot import MyCobotRobot
+        from ttnpb.robot.mycobot.robot import MyCobotRobot
 
         if hardware_config is None:
             raise UnknownBackendError("backend 'mycobot' needs a hardware config (--config hw.yaml)")

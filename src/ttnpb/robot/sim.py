@@ -35,10 +35,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from ttnpb.arm.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_rpy
+from ttnpb.arm.pose import PoseTarget, start_pose
 from ttnpb.config import WipeConfig
-from ttnpb.control.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_rpy
-from ttnpb.control.loop import start_pose
-from ttnpb.robot.base import Observation, PoseTarget, Robot
+from ttnpb.robot.base import Observation, Robot
 from ttnpb.sensor.layout import N_TAXELS
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec, get_surface

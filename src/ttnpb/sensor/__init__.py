@@ -1,1 +1,1 @@
-"""The uSkin tactile sensor: taxel layout, moments, offset removal, and the XELA client (hardware)."""
+"""The uSkin tactile sensor's layout: taxel positions, moments and summaries of a force frame."""

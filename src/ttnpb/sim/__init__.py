@@ -11,7 +11,6 @@ from ttnpb.sim.materials import (
     UnknownSurfaceError,
     get_surface,
     load_surface,
-    measure_surface_proxies,
 )
 
 __all__ = [
@@ -24,5 +23,4 @@ __all__ = [
     "UnknownSurfaceError",
     "get_surface",
     "load_surface",
-    "measure_surface_proxies",
 ]

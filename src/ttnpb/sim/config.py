@@ -28,8 +28,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ttnpb.arm.kinematics import DEFAULT_TOOL_OFFSET_MM
 from ttnpb.config import ConfigError, from_dict, load_yaml
-from ttnpb.control.kinematics import DEFAULT_TOOL_OFFSET_MM
 
 Six = tuple[float, float, float, float, float, float]
 

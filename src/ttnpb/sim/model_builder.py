@@ -1,6 +1,6 @@
 """MJCF of the simulated system: the low-rigidity myCobot 280, the uSkin pad and one surface.
 
-The arm's frames are the nominal DH frames of :mod:`ttnpb.control.kinematics` (one definition), with
+The arm's frames are the nominal DH frames of :mod:`ttnpb.arm.kinematics` (one definition), with
 compliance added around them:
 
 * the actuated hinge ``joint{i}`` (what the encoder measures) is driven by a ``position`` actuator with a
@@ -16,7 +16,7 @@ compliance added around them:
 Backlash, flex, mount and holder are invisible to the encoder, so FK of the measured angles misses them.
 
 The pad is a rigid 51.5 x 31 mm plate on the flange (``tool_offset_mm`` to the skin surface, rotated by
-:data:`ttnpb.control.kinematics.PAD_IN_FLANGE`), carrying 24 taxel spheres (radius 3.5 mm) at
+:data:`ttnpb.arm.kinematics.PAD_IN_FLANGE`), carrying 24 taxel spheres (radius 3.5 mm) at
 :data:`ttnpb.sensor.layout.TAXEL_XY_MM`, their tips on the pad frame's z = 0 plane. Each taxel has a
 ``contact`` sensor (``data="force"``, ``reduce="netforce"``). Only taxels collide, and only with the
 surface (contype 2 / conaffinity 2): the arm links carry inertia and visuals only.
@@ -27,8 +27,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from ttnpb.control.kinematics import DH_TABLE, PAD_IN_FLANGE, dh_child_frame, fmt, mat_to_quat
-from ttnpb.control.safety import JOINT_LIMITS_DEG
+from ttnpb.arm.kinematics import DH_TABLE, JOINT_LIMITS_DEG, PAD_IN_FLANGE, dh_child_frame, fmt, mat_to_quat
 from ttnpb.sensor.layout import N_TAXELS, PAD_SIZE_MM, TAXEL_XY_MM
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec

@@ -43,7 +43,7 @@ class MyCobotConfig:
     read_rate: float = 20.0  # [Hz] background get_angles() rate (the firmware manages about 50)
     max_read_age: float = 0.3  # [s] newest good joint reading older than this: a failed robot read
     tool_offset: float | None = None  # [mm] flange to the skin's surface along the flange z; None: the
-    #   kinematic model's default (ttnpb.control.kinematics.DEFAULT_TOOL_OFFSET_MM, 35 mm)
+    #   kinematic model's default (ttnpb.arm.kinematics.DEFAULT_TOOL_OFFSET_MM, 35 mm)
     start_tolerance: float = 2.0  # [deg] every joint this close to its target ends the start move
     start_timeout: float = 15.0  # [s] longest wait for the start move
     settle_time: float = 0.5  # [s] pause after the start move before taring (the resin arm rattles,

@@ -12,7 +12,7 @@ flange (:data:`PAD_IN_FLANGE`) is chosen so that, with the pad level and yaw 0 (
 6 sits near 0 rather than at its ±180 deg limit.
 
 Angles. ``q_deg`` are the vendor's joint angles [deg] (the DH offsets are inside the model, so q = 0 is
-the vendor's zero pose). Orientations use the convention of :func:`ttnpb.robot.base.pad_rotation`:
+the vendor's zero pose). Orientations use the convention of :func:`ttnpb.arm.pose.pad_rotation`:
 R = R_nominal · Rx(roll) · Ry(pitch) · Rz(yaw), with R_nominal the pad facing straight down.
 """
 
@@ -24,10 +24,11 @@ import mink
 import mujoco
 import numpy as np
 
-from ttnpb.control.safety import JOINT_LIMITS_DEG
-from ttnpb.robot.base import PoseTarget, pad_rotation
+from ttnpb.arm.pose import PoseTarget, pad_rotation
 
 N_JOINTS = 6
+# vendor joint limits of the myCobot 280 [deg] (tighter set of the vendor docs, REFERENCE.md)
+JOINT_LIMITS_DEG = np.array([168.0, 135.0, 150.0, 145.0, 165.0, 180.0])
 DEFAULT_TOOL_OFFSET_MM = 35.0  # [mm] flange to the outer surface of the skin (holder + uSkin module)
 
 
@@ -94,7 +95,7 @@ def fmt(values: np.ndarray) -> str:
 def rotation_to_rpy(rotation: np.ndarray) -> np.ndarray:
     """Pad rotation (3, 3) in the world -> (roll, pitch, yaw) [deg] with R = R_nominal Rx Ry Rz.
 
-    Inverse of :func:`ttnpb.robot.base.pad_rotation` (extended by a final yaw about the pad z axis).
+    Inverse of :func:`ttnpb.arm.pose.pad_rotation` (extended by a final yaw about the pad z axis).
     """
     m = pad_rotation(0.0, 0.0).T @ rotation  # Rx(r) Ry(p) Rz(y)
     pitch = np.arcsin(np.clip(m[0, 2], -1.0, 1.0))

@@ -1,6 +1,6 @@
 """The safety watchdog of hardware runs: it stops the arm pressing when the control loop cannot.
 
-The wiping loop's :class:`ttnpb.control.safety.SafetyMonitor` checks each control step. On hardware a lot
+The wiping loop's :class:`ttnpb.robot.safety.SafetyMonitor` checks each control step. On hardware a lot
 can go wrong between two steps, or stop the steps altogether, so a backend runs a :class:`Watchdog`: a
 background thread that, while a trial is armed, calls the backend's ``probe`` every ``check_interval``
 (stale or missing sensor frames, a failed or slow robot read, force limits on the newest frame) and
@@ -8,7 +8,7 @@ checks the heartbeat the backend gives at every control step (a missed control s
 than the control period plus ``SafetyConfig.max_step_overrun``). The first problem *trips* it: the
 violation is logged with its time, ``on_trip`` lifts the pad off along its normal and the backend
 refuses further motion (:meth:`Watchdog.raise_if_tripped` raises
-:class:`ttnpb.control.safety.SafetyStop`, which the loop turns into ``result.violation``) until the next
+:class:`ttnpb.robot.safety.SafetyStop`, which the loop turns into ``result.violation``) until the next
 trial re-arms it. Ctrl-C reaches the loop as ``KeyboardInterrupt``; the loop lifts off the same way.
 
 Violation names (``SafetyViolation.limit``): ``sensor_stale`` (value: frame age [s], inf if none has
@@ -23,7 +23,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from ttnpb.control.safety import SafetyStop, SafetyViolation
+from ttnpb.robot.safety import SafetyStop, SafetyViolation
 
 logger = logging.getLogger(__name__)
 

@@ -12,11 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ttnpb.arm.kinematics import JOINT_LIMITS_DEG
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import SafetyConfig
-from ttnpb.robot.base import Observation, PoseTarget, RobotError
-
-# vendor joint limits of the myCobot 280 [deg] (tighter set of the vendor docs, REFERENCE.md)
-JOINT_LIMITS_DEG = np.array([168.0, 135.0, 150.0, 145.0, 165.0, 180.0])
+from ttnpb.robot.base import Observation, RobotError
 
 
 @dataclass(frozen=True)

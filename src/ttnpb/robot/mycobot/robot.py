@@ -8,10 +8,10 @@ the simulator.
   gives up after about 1.5 s) is a failed read; the control step never waits for one, it uses the newest
   good reading and the watchdog stops the arm when that is older than ``max_read_age``.
 - Kinematics: IK on the host and FK of the measured angles with
-  :class:`ttnpb.control.kinematics.ArmKinematics`, the simulator's own model, with the pad's tool offset
+  :class:`ttnpb.arm.kinematics.ArmKinematics`, the simulator's own model, with the pad's tool offset
   from the config and the vendor's joint limits; ``x_t`` is the pad centre from FK of the measured angles.
-- Skin: :class:`ttnpb.sensor.xela.XelaClient`, tared at every :meth:`MyCobotRobot.start_trial`.
-- Safety: :class:`ttnpb.hardware.watchdog.Watchdog` (sensor age, robot reads, missed steps, force
+- Skin: :class:`ttnpb.robot.mycobot.xela.XelaClient`, tared at every :meth:`MyCobotRobot.start_trial`.
+- Safety: :class:`ttnpb.robot.mycobot.watchdog.Watchdog` (sensor age, robot reads, missed steps, force
   limits between steps); any trip lifts the pad off along its normal and refuses further motion.
 
 pymycobot (the ``hardware`` extra) is imported only when :meth:`MyCobotRobot.connect` runs.
@@ -31,13 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from ttnpb.arm.kinematics import DEFAULT_TOOL_OFFSET_MM, ArmKinematics
+from ttnpb.arm.pose import PoseTarget, pad_normal
 from ttnpb.config import SafetyConfig
-from ttnpb.control.kinematics import DEFAULT_TOOL_OFFSET_MM, ArmKinematics
-from ttnpb.control.safety import SafetyMonitor, SafetyViolation
-from ttnpb.hardware.config import HardwareConfig, MyCobotConfig
-from ttnpb.hardware.watchdog import Watchdog
-from ttnpb.robot.base import Observation, PoseTarget, Robot, RobotError, pad_normal
-from ttnpb.sensor.xela import XelaClient
+from ttnpb.robot.base import Observation, Robot, RobotError
+from ttnpb.robot.mycobot.config import HardwareConfig, MyCobotConfig
+from ttnpb.robot.mycobot.watchdog import Watchdog
+from ttnpb.robot.mycobot.xela import XelaClient
+from ttnpb.robot.safety import SafetyMonitor, SafetyViolation
 
 logger = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ Mapping onto the pad (``XelaConfig.rotation``, ``axis_signs``): the server strea
 the top left. With rotation r the streamed grid is ``numpy.rot90(pad_grid, r)`` (shape (4, 6) for even
 r, (6, 4) for odd r) and each taxel's in-plane force is turned by the same quarter turns; the client turns
 both back, then applies ``axis_signs``. Units: ``gain * (raw - baseline)``, see
-:mod:`ttnpb.hardware.config` and docs/hardware.md.
+:mod:`ttnpb.robot.mycobot.config` and docs/hardware.md.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.errors import TTNPBError
-from ttnpb.hardware.config import XelaConfig
+from ttnpb.robot.mycobot.config import XelaConfig
 from ttnpb.sensor.layout import N_AXES, N_COLS, N_ROWS, N_TAXELS
 
 logger = logging.getLogger(__name__)

@@ -41,10 +41,10 @@ from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model, read_torch_file
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
 from ttnpb.model.training import (
     Sequences,
-    TrainConfig,
     controlled_summary,
     no_pb_config,
     prepare_trials,

@@ -1,0 +1,2 @@
+"""The arm's model, below the simulator and the robots: DH kinematics, joint limits, the pad frame and
+pose targets."""

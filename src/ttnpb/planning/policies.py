@@ -1,0 +1,68 @@
+"""Input policies for the wiping loop from a trained model: Basic, or the gradient MPC with a fixed PB or
+the PB estimator running during control.
+
+A run's PB is given as a controller name or a PB specification (:func:`resolve_pb`): ``basic``/``none``
+(constant u), ``correct`` (the PB learned for the surface under the pad), ``wrong`` (the PB learned for
+another surface), ``adaptive``/``online`` (estimated during the run from p = 0), a trained surface's name,
+or a pair ``x,y``. :func:`make_policy` turns the resolved PB into the loop's input policy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ttnpb.config import WipeConfig
+from ttnpb.control.loop import ConstantInput, InputPolicy
+from ttnpb.errors import TTNPBError
+from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
+from ttnpb.planning.tasks import Task
+
+
+class ControllerError(TTNPBError, ValueError):
+    """An unknown controller or PB specification."""
+
+
+def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None) -> np.ndarray | str | None:
+    """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
+
+    ``basic``/``none``; ``correct`` (the PB of ``surface``), ``wrong`` (the PB of ``wrong_surface``);
+    ``adaptive``/``online``; a trained surface's name; or ``x,y``.
+    """
+    text = str(spec).strip().lower()
+    if text in ("basic", "none"):
+        return None
+    if text in ("adaptive", "online"):
+        return "online"
+    if text == "correct":
+        return model.pb_for_surface(surface)
+    if text == "wrong":
+        if wrong_surface is None:
+            raise ControllerError("controller 'wrong' needs a wrong surface (e.g. --wrong-surface desk)")
+        return model.pb_for_surface(wrong_surface)
+    if "," in text:
+        try:
+            values = np.array([float(v) for v in text.split(",")])
+        except ValueError:
+            raise ControllerError(f"--pb {spec!r}: expected two numbers 'x,y'") from None
+        if values.shape != (2,) or not np.all(np.isfinite(values)):
+            raise ControllerError(f"--pb {spec!r}: expected two finite numbers 'x,y'")
+        return values
+    if text in model.surfaces:
+        return model.pb_for_surface(text)
+    raise ControllerError(f"--pb {spec!r}: expected basic, online, x,y or a trained surface "
+                          f"({', '.join(model.surfaces)})")
+
+
+def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: PlannerConfig | None = None,
+                recognition: RecognitionConfig | None = None,
+                wipe_config: WipeConfig | None = None) -> InputPolicy:
+    """The input policy for a resolved PB (:func:`resolve_pb`)."""
+    wipe_config = wipe_config or WipeConfig()
+    if pb is None:
+        return ConstantInput()
+    if isinstance(pb, str):
+        estimator = PBEstimator(model.network, recognition)
+        return MPCPolicy(model.network, task, estimator=estimator, planner=planner,
+                         input_range=wipe_config.input_range)
+    return MPCPolicy(model.network, task, pb=pb, planner=planner, input_range=wipe_config.input_range)
