@@ -32,10 +32,13 @@ quick: setup
 	$(VENV)/bin/ttnpb reproduce --quick --out runs/quick
 
 test: setup system-deps
+	$(VENV)/bin/lint-imports
 	$(PYTHON) -m pytest -q
 
+# ruff, and the import layering of docs/architecture.md (contracts in pyproject.toml)
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 # speed figures (never asserted in tests); run on a quiet machine. Needs data/train.h5 for bench_train.
 bench: setup
