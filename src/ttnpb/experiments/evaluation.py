@@ -34,7 +34,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.linalg
+import scipy.stats
+import sklearn.metrics
 import torch
+from sklearn.decomposition import PCA
 from tqdm.auto import tqdm
 
 from ttnpb.config import to_dict
@@ -324,19 +328,27 @@ def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path
 
 def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """PCA of (K, D) points: (mean (D,), components (D, D) rows by decreasing variance, explained variance
-    ratio (D,)). Signs fixed so that each component's largest-magnitude entry is positive."""
+    ratio (D,)), by scikit-learn's exact (full SVD) PCA.
+
+    Sign rule, stated here rather than left to the library: each component's largest-magnitude entry is
+    positive. With fewer points than dimensions, the missing axes complete the basis with zero variance.
+    When all points are equal no direction is preferred: the components are the coordinate axes, last
+    first, and each explains the same share.
+    """
     points = np.asarray(points, dtype=np.float64)
+    n_dims = points.shape[1]
     mean = points.mean(axis=0)
-    centred = points - mean
-    covariance = centred.T @ centred / max(len(points) - 1, 1)  # (D, D)
-    variance, vectors = np.linalg.eigh(covariance)  # ascending
-    order = np.argsort(variance)[::-1]
-    variance, components = variance[order], vectors[:, order].T  # rows are the axes
-    signs = np.sign(components[np.arange(len(components)), np.abs(components).argmax(axis=1)])
+    if not np.any(points != mean):
+        return mean, np.eye(n_dims)[::-1].copy(), np.full(n_dims, 1.0 / n_dims)
+    fitted = PCA(n_components=min(len(points), n_dims), svd_solver="full").fit(points)
+    components = fitted.components_  # (n, D) rows by decreasing variance
+    variance = np.zeros(n_dims)
+    variance[: len(components)] = fitted.explained_variance_  # (D,) ddof = 1
+    if len(components) < n_dims:
+        components = np.vstack([components, scipy.linalg.null_space(components).T])  # (D, D)
+    signs = np.sign(components[np.arange(n_dims), np.abs(components).argmax(axis=1)])
     components = components * np.where(signs == 0, 1.0, signs)[:, None]
-    total = variance.sum()
-    ratio = variance / total if total > 0 else np.full_like(variance, 1.0 / len(variance))
-    return mean, components, np.clip(ratio, 0.0, 1.0)
+    return fitted.mean_, components, np.clip(variance / variance.sum(), 0.0, 1.0)
 
 
 def pb_pca(model: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
@@ -362,45 +374,29 @@ def nearest_same_label_fraction(points: np.ndarray, labels: Sequence[str]) -> fl
 
 
 def silhouette_score(points: np.ndarray, labels: Sequence[str]) -> float:
-    """Mean silhouette (b - a) / max(a, b) of the points grouped by label; a singleton scores 0.
+    """Mean silhouette (b - a) / max(a, b) of the points grouped by label (Euclidean), by scikit-learn; a
+    singleton scores 0.
 
     a: mean distance to the other points of the same label; b: the smallest mean distance to the points
-    of another label. Needs at least two labels.
+    of another label. Needs at least two labels; when every point has its own label, every point is a
+    singleton and the score is 0.
     """
     points = np.asarray(points, dtype=np.float64)
     labels = np.asarray(labels)
-    groups = sorted(set(labels.tolist()))
-    if len(groups) < 2:
+    n_groups = len(set(labels.tolist()))
+    if n_groups < 2:
         raise ValueError("the silhouette score needs at least two groups")
-    distance = np.linalg.norm(points[:, None] - points[None, :], axis=-1)  # (K, K)
-    scores = []
-    for i, label in enumerate(labels):
-        same = (labels == label) & (np.arange(len(labels)) != i)
-        if not same.any():
-            scores.append(0.0)
-            continue
-        a = distance[i, same].mean()
-        b = min(distance[i, labels == other].mean() for other in groups if other != label)
-        scores.append(0.0 if max(a, b) == 0 else (b - a) / max(a, b))
-    return float(np.mean(scores))
+    if n_groups == len(labels):
+        return 0.0
+    return float(sklearn.metrics.silhouette_score(points, labels, metric="euclidean"))
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    """Spearman rank correlation (average ranks for ties); NaN when either side is constant."""
-    def ranks(values: Sequence[float]) -> np.ndarray:
-        values = np.asarray(values, dtype=np.float64)
-        order = values.argsort()
-        result = np.empty(len(values))
-        result[order] = np.arange(len(values), dtype=np.float64)
-        for value in np.unique(values):  # ties share their mean rank
-            tied = values == value
-            result[tied] = result[tied].mean()
-        return result
-
-    rx, ry = ranks(x), ranks(y)
-    if rx.std() == 0 or ry.std() == 0:
+    """Spearman rank correlation (average ranks for ties), by scipy; NaN when either side is constant."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    if len(x) < 2 or np.all(x == x[0]) or np.all(y == y[0]):
         return math.nan
-    return float(np.corrcoef(rx, ry)[0, 1])
+    return float(scipy.stats.spearmanr(x, y).statistic)
 
 
 def surface_properties(surfaces: Sequence[str]) -> dict[str, dict[str, float]] | None:

@@ -323,17 +323,8 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-class _NoBar:
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
 def _progress_bar(total: int, description: str, enabled: bool):
-    if not enabled:
-        return _NoBar()
+    """A tqdm bar over ``total`` steps; a disabled one (that draws nothing) when not ``enabled``."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=description, unit="step", dynamic_ncols=True)
+    return tqdm(total=total, desc=description, unit="step", dynamic_ncols=True, disable=not enabled)
