@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 RUN ?= runs/demo
 
-.PHONY: setup system-deps demo quick test lint bench clean
+.PHONY: setup system-deps demo quick test lint bench bench-smoke clean
 
 setup: $(STAMP)
 
@@ -40,7 +40,8 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/lint-imports
 
-# speed figures (never asserted in tests); run on a quiet machine. Needs data/train.h5 for bench_train.
+# speed figures (never asserted in tests); run on a quiet machine. bench_train collects data/train.h5 first
+# if it is missing (the paper-scale set, a few minutes). benchmarks/README.md says what each one measures.
 bench: setup
 	taskset -c 0 $(PYTHON) benchmarks/bench_sim.py
 	$(PYTHON) benchmarks/bench_control_step.py --threads 1
@@ -49,6 +50,10 @@ bench: setup
 		--sigmas both --steps 1000 --workers 2 --out data/train.h5
 	$(PYTHON) benchmarks/bench_train.py data/train.h5 --threads 2
 	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
+
+# every benchmark for a few steps (what tests/test_benchmarks.py runs): checks that they still run
+bench-smoke: setup
+	for script in benchmarks/bench_*.py; do PYTHONPATH=tests $(PYTHON) $$script --smoke || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info src/*.egg-info

@@ -7,6 +7,7 @@ time of the workers (the simulation) and of this process (the HDF5 writer), whic
 more than the wall time: on N free cores the wall time is about max(worker CPU / N, writer CPU).
 
     .venv/bin/python benchmarks/bench_collect.py [--steps 1000] [--workers 2] [--repeats 1] [--wipe-config Y]
+        [--smoke]
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 from ttnpb.config import WipeConfig
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import summarize
+from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import TRAINING_SURFACES
 
 
@@ -32,9 +34,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--surfaces", default=",".join(TRAINING_SURFACES))
     parser.add_argument("--wipe-config", type=Path, default=None, help="YAML (default: the paper's config)")
+    parser.add_argument("--smoke", action="store_true",
+                        help="two short trials on one worker, to check the script runs (the tests run it)")
     args = parser.parse_args()
+    if args.smoke:
+        args.steps, args.workers, args.repeats, args.surfaces = 5, 1, 1, "desk"
     wipe_config = WipeConfig.from_yaml(args.wipe_config) if args.wipe_config else WipeConfig()
-    period = wipe_config.timing.control_period  # [s]
+    period = SimConfig().control_period  # [s] the simulator's control period
     times, stored, worker_cpu, writer_cpu = [], 0, [], []
     for repeat in range(args.repeats):
         with tempfile.TemporaryDirectory() as tmp:

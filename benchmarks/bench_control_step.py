@@ -3,7 +3,7 @@ buffer (N_max = 30, 3 epochs of MomentumSGD) plus the gradient MPC (N_step = 4, 
 other 4 as one batch; 3 iterations) and the LSTM state advance.
 
     taskset -c 0 .venv/bin/python benchmarks/bench_control_step.py --threads 1 [--steps 100]
-        [--model runs/demo/model/ttnpb.pt]
+        [--model runs/demo/model/ttnpb.pt] [--smoke]
 
 Runs two policies on the same observations, step by step in turn, so that both see the same machine state:
 the reference path (``MPCPolicy(..., folded=False)`` with ``PBEstimator(..., folded=False)``: the network's
@@ -168,7 +168,13 @@ def main() -> None:
     parser.add_argument("--model", default=None, help="a model file (default: random paper-size TTNPB)")
     parser.add_argument("--steps", type=int, default=200, help="timed control steps")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: one core)")
+    parser.add_argument("--smoke", action="store_true",
+                        help="3 timed steps and a short floor measurement, to check the script runs "
+                             "(the test suite runs this)")
     args = parser.parse_args()
+    if args.smoke:
+        args.steps = 3
+    repeats = 5 if args.smoke else 300
     torch.set_num_threads(args.threads)
     if args.model:
         from ttnpb.model.checkpoint import load_model
@@ -209,7 +215,7 @@ def main() -> None:
     folded = medians["folded"]
     for name, products, measured in (("PB update", pb, folded[1]), ("MPC", mpc, folded[2]),
                                      ("control step", pb + mpc, folded[0])):
-        gflop, floor_ms, rate, best = _gemm_floor(products)
+        gflop, floor_ms, rate, best = _gemm_floor(products, repeats)
         print(f"arithmetic floor, {name}: {gflop * 1e3:.0f} MFLOP of matrix products; at this core's sgemm "
               f"speed per shape ({rate:.1f} GFLOP/s over them, best shape {best:.1f}) {floor_ms:.2f} ms; "
               f"folded median / floor {measured / floor_ms:.1f}")

@@ -5,6 +5,7 @@ the median over several runs of the time per 0.2 s control step and the real-tim
 and process CPU time are shown (CPU time is the fairer figure on a shared machine). Pin it to one core:
 
     taskset -c 0 .venv/bin/python benchmarks/bench_sim.py [--steps 200] [--runs 5] [--surfaces desk cardboard]
+        [--smoke]
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import ConstantInput, run_wipe
 from ttnpb.robot.sim import SimRobot
+from ttnpb.sim.config import SimConfig
 
 
 def time_run(surface: str, steps: int, seed: int) -> tuple[float, float, int]:
@@ -34,7 +36,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="control steps per run (default 200)")
     parser.add_argument("--runs", type=int, default=5, help="runs per surface; the median is printed")
     parser.add_argument("--surfaces", nargs="+", default=["desk", "foam", "cardboard"])
+    parser.add_argument("--smoke", action="store_true",
+                        help="a few steps on one surface, to check the script runs (the tests run it)")
     args = parser.parse_args()
+    if args.smoke:
+        args.steps, args.runs, args.surfaces = 3, 1, ["desk"]
     try:
         import torch
 
@@ -42,7 +48,7 @@ def main() -> None:
     except ImportError:
         pass
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
-    period = WipeConfig().timing.control_period
+    period = SimConfig().control_period  # [s] the simulator's control period
     print(f"closed 5 Hz loop, {args.steps} steps x {args.runs} runs, cores {cores}")
     print(f"{'surface':<15}{'wall ms/step':>14}{'cpu ms/step':>13}{'RTF (wall)':>12}{'RTF (cpu)':>11}")
     for surface in args.surfaces:

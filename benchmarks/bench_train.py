@@ -4,6 +4,7 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     ttnpb collect --surfaces desk,foam,plastic,paper,cardboard --sigmas both --steps 1000 --workers 2 \\
         --out data/train.h5
     python benchmarks/bench_train.py data/train.h5 [--threads 2] [--epochs N]
+    python benchmarks/bench_train.py --smoke    # 2 epochs on a 2-trial set collected on the spot
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Nothing here is asserted.
@@ -24,19 +25,36 @@ from ttnpb.model.config import TrainConfig
 from ttnpb.model.training import prepare_trials, read_dataset, train_on_trials
 
 
+def _smoke_dataset(out: Path) -> Path:
+    """A 2-trial set of 40 steps on the Desk (both σ settings), enough for a couple of epochs."""
+    from ttnpb.data.collection import collect_dataset
+
+    collect_dataset(out, "desk", "both", 40, seed=0, workers=1, progress=False)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("dataset", type=Path, help="HDF5 file from ttnpb collect (the paper-scale set)")
+    parser.add_argument("dataset", type=Path, nargs="?", default=None,
+                        help="HDF5 file from ttnpb collect (the paper-scale set); optional with --smoke")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--epochs", type=int, default=None, help="epoch limit (default: TrainConfig's)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--smoke", action="store_true",
+                        help="2 epochs (on a tiny set collected here if no dataset is given), to check the "
+                             "script runs (the test suite runs this)")
     args = parser.parse_args()
-
-    trials = read_dataset(args.dataset)
+    if args.dataset is None and not args.smoke:
+        parser.error("a dataset is required (or --smoke)")
+    with tempfile.TemporaryDirectory() as scratch:
+        dataset = args.dataset or _smoke_dataset(Path(scratch) / "smoke.h5")
+        trials = read_dataset(dataset)
     config = replace(TrainConfig(), num_threads=args.threads, seed=args.seed)
     if args.epochs is not None:
         config = replace(config, epochs=args.epochs)
+    if args.smoke:
+        config = replace(config, epochs=2, window=8, segment=8, batch=4)
     sequences = prepare_trials(trials, config.validation_fraction)
     n_steps = sum(len(t) for t in trials)
     n_train = sum(s.n_train - 1 for s in sequences)
