@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCHMARKS = sorted((ROOT / "benchmarks").glob("bench_*.py"))
 # what each script prints once it has measured something (the last line of its output)
 EXPECTED = {
-    "bench_sim.py": "RTF",
+    "bench_sim.py": "Basic on the Desk settles",
     "bench_control_step.py": "arithmetic floor, control step",
     "bench_collect.py": "real time",
     "bench_train.py": "held-out one-step loss",

@@ -214,15 +214,9 @@ def _pose_row(label: str, target: np.ndarray, fk: np.ndarray, true: np.ndarray, 
             + " ".join(f"{v:7.2f}" for v in error[:5]) + f"  {np.linalg.norm(error[:3]):6.2f}")
 
 
-def run_compliance(args: argparse.Namespace) -> int:
-    from ttnpb.arm.kinematics import ArmKinematics
-
-    _check_steps(args.steps)
-    _, result, wipe = _wipe(args, args.steps, f"compliance {args.surface}")
-    records = result.records
-    if result.violation is not None:
-        print(f"safety stop: {result.violation}")
-    kinematics = ArmKinematics()
+def compliance_rows(records: list, wipe: WipeConfig) -> list[tuple[str, int]]:
+    """(label, step index) of the rows ``ttnpb compliance`` prints: at rest, and pressing near f_ref_z at the
+    path's centre and both ends (fewer when the pad did not press long enough)."""
     mean_fz = np.array([r.forces[:, 2].mean() for r in records])
     pressing = np.nonzero(mean_fz > 0.8 * BASIC_INPUT[2])[0]  # near f_ref_z
     rows = [("at rest (no contact)", 0)]
@@ -237,6 +231,19 @@ def run_compliance(args: argparse.Namespace) -> int:
                 break
             best = later[np.argmin(np.abs(path_y[later] - y))]
             rows.append((label, int(best)))
+    return rows
+
+
+def run_compliance(args: argparse.Namespace) -> int:
+    from ttnpb.arm.kinematics import ArmKinematics
+
+    _check_steps(args.steps)
+    _, result, wipe = _wipe(args, args.steps, f"compliance {args.surface}")
+    records = result.records
+    if result.violation is not None:
+        print(f"safety stop: {result.violation}")
+    kinematics = ArmKinematics()
+    rows = compliance_rows(records, wipe)
     print("pose target (x, y, z [mm], roll, pitch [deg]) and true pad pose minus FK(measured angles)")
     print(f"{'':<22}{'Fz_ave':>7}  {'x':>7} {'y':>7} {'z':>7} {'roll':>7} {'pitch':>7}  |"
           f"{'dx':>7} {'dy':>7} {'dz':>7} {'droll':>7} {'dpitch':>7}  {'|dxyz|':>6}")
@@ -244,7 +251,7 @@ def run_compliance(args: argparse.Namespace) -> int:
         record = records[i]
         fk = kinematics.pad_pose(record.joint_angles)
         print(_pose_row(f"{label} t={record.time:.1f}s", record.pose_target, fk, record.true_pad_pose,
-                        mean_fz[i]))
+                        record.forces[:, 2].mean()))
     if len(rows) < 3:
         print("the pad did not press at f_ref_z long enough: run more --steps")
         return 1
