@@ -7,7 +7,10 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     python benchmarks/bench_train.py --smoke    # 2 epochs on a 2-trial set collected on the spot
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
-gradient step, and the held-out loss against persistence. Nothing here is asserted.
+gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
+per-epoch validation (``heldout_losses``, trials of equal length as one batch) against the reference
+computation it replaced (one trial at a time, kept here), in turn, and prints both medians, their ratio
+and the difference of the losses. Nothing here is asserted.
 """
 
 from __future__ import annotations
@@ -22,7 +25,46 @@ from pathlib import Path
 import torch
 
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.training import prepare_trials, read_dataset, train_on_trials
+from ttnpb.model.training import (
+    TrainingLoss,
+    heldout_losses,
+    prepare_trials,
+    read_dataset,
+    torch_threads,
+    train_on_trials,
+)
+
+
+@torch.no_grad()
+def reference_heldout_losses(network, pbs, sequences, loss) -> dict[str, float]:  # noqa: ANN001
+    """The validation as it was computed before trials were batched: one trial at a time."""
+    total, count = {"model": 0.0, "persistence": 0.0}, 0
+    for k, seq in enumerate(sequences):
+        predicted, _ = network(seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1],
+                               pbs[k : k + 1])  # (1, T-1, 72)
+        first = seq.n_train - 1
+        target = seq.forces[None, seq.n_train :]
+        total["model"] += loss(network, predicted[:, first:], target).item() * target.shape[1]
+        total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * target.shape[1]
+        count += target.shape[1]
+    return {name: value / count for name, value in total.items()}
+
+
+def time_validation(model, sequences, config: TrainConfig, repeats: int) -> None:  # noqa: ANN001
+    """Median time of the batched validation and of the reference, in turn, and the losses' difference."""
+    loss = TrainingLoss.for_training(config, sequences)
+    times: dict[str, list[float]] = {"batched": [], "reference": []}
+    results = {}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for name, function in (("batched", heldout_losses), ("reference", reference_heldout_losses)):
+                started = time.perf_counter()
+                results[name] = function(model.network, model.pbs, sequences, loss)
+                times[name].append(time.perf_counter() - started)
+    batched, reference = (statistics.median(times[name]) for name in ("batched", "reference"))
+    difference = abs(results["batched"]["model"] - results["reference"]["model"])
+    print(f"validation per epoch: batched {batched * 1e3:.1f} ms, reference (one trial at a time) "
+          f"{reference * 1e3:.1f} ms, ratio {reference / batched:.2f}x; losses differ by {difference:.2g}")
 
 
 def _smoke_dataset(out: Path) -> Path:
@@ -74,6 +116,8 @@ def main() -> None:
           f"({epochs} epochs, best {meta['best_epoch']})")
     print(f"median per epoch: {per_epoch:.2f} s; about {steps_per_epoch:.0f} gradient "
           f"steps per epoch, {1000 * per_epoch / max(steps_per_epoch, 1):.1f} ms each")
+    with torch_threads(args.threads):
+        time_validation(model, sequences, config, 3 if args.smoke else 11)
     print(f"held-out one-step loss {meta['validation_loss']:.4f} (persistence "
           f"{meta['persistence_validation_loss']:.4f})")
 

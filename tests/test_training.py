@@ -339,3 +339,26 @@ def test_train_reads_the_dataset_store_and_the_command_line_runs(small_trials, t
     args = parser.parse_args(["train", str(dataset), "--out", str(tmp_path / "x.pt"), "--window", "0"])
     with pytest.raises(ConfigError, match="command line: training.window = 0"):
         args.func(args)
+
+
+def test_heldout_losses_batch_trials_of_equal_length_and_equal_one_trial_at_a_time() -> None:
+    """Trials of the same length run as one batch; the result is the per-trial computation's, with trials
+    of another length in the same call."""
+    sequences = prepare_trials(make_trials(60, seed=3)[:3] + make_trials(45, seed=4)[:2], 0.2)
+    network, _ = init_model(TINY, sequences)
+    pbs = torch.randn(len(sequences), TINY.network.n_pb)
+    objective = TrainingLoss(summary_weight=1.0, summary_axes="z")
+    total, count = {"model": 0.0, "persistence": 0.0}, 0
+    with torch.no_grad():
+        for k, seq in enumerate(sequences):  # one trial at a time, from the zero state
+            predicted, _ = network(seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1],
+                                   pbs[k : k + 1])
+            target = seq.forces[None, seq.n_train :]
+            first = seq.n_train - 1
+            total["model"] += objective(network, predicted[:, first:], target).item() * target.shape[1]
+            total["persistence"] += (objective(network, seq.forces[None, first:-1], target).item()
+                                     * target.shape[1])
+            count += target.shape[1]
+    batched = heldout_losses(network, pbs, sequences, objective)
+    assert batched["model"] == pytest.approx(total["model"] / count, rel=1e-5)
+    assert batched["persistence"] == pytest.approx(total["persistence"] / count, rel=1e-6)

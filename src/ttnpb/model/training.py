@@ -238,19 +238,31 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
                    loss: TrainingLoss | None = None) -> dict[str, float]:
     """One-step ``loss`` (default: the normalised MSE) over the held-out parts, teacher forced with the
     state warmed up from the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence:
-    F_{t+1} = F_t)."""
+    F_{t+1} = F_t), the mean over every held-out row of every trial.
+
+    Trials of the same length run through the network as one batch (a data set's trials usually all have
+    the same length: one LSTM call instead of one per trial, the same numbers to round-off); each trial's
+    loss is then taken on its own rows, as for a batch of one."""
     loss = loss or TrainingLoss()
     total = {"model": 0.0, "persistence": 0.0}
     count = 0
+    by_length: dict[int, list[int]] = {}
     for k, seq in enumerate(sequences):
-        predicted, _ = network(seq.forces[None, :-1], seq.position[None, :-1], seq.inputs[None, :-1],
-                               pbs[k : k + 1])  # (1, T-1, 72): prediction of rows 1..T-1
-        first = seq.n_train - 1  # transition t -> t+1 with t+1 the first held-out row
-        target = seq.forces[None, seq.n_train :]
-        n_rows = target.shape[1]
-        total["model"] += loss(network, predicted[:, first:], target).item() * n_rows
-        total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * n_rows
-        count += n_rows
+        by_length.setdefault(len(seq), []).append(k)
+    for indices in by_length.values():
+        group = [sequences[k] for k in indices]
+        forces = torch.stack([seq.forces for seq in group])  # (G, T, 72)
+        position = torch.stack([seq.position for seq in group])  # (G, T, 3)
+        inputs = torch.stack([seq.inputs for seq in group])  # (G, T, 3)
+        predicted, _ = network(forces[:, :-1], position[:, :-1], inputs[:, :-1],
+                               pbs[indices])  # (G, T-1, 72): prediction of rows 1..T-1
+        for row, seq in enumerate(group):
+            first = seq.n_train - 1  # transition t -> t+1 with t+1 the first held-out row
+            target = seq.forces[None, seq.n_train :]  # (1, n_rows, 72)
+            n_rows = target.shape[1]
+            total["model"] += loss(network, predicted[row : row + 1, first:], target).item() * n_rows
+            total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * n_rows
+            count += n_rows
     return {name: value / count for name, value in total.items()}
 
 
