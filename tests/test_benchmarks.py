@@ -23,6 +23,7 @@ EXPECTED = {
     "bench_collect.py": "real time",
     "bench_train.py": "held-out one-step loss",
     "bench_hardware.py": "get_angles",
+    "bench_lstm_backward.py": "written out",
 }
 
 

@@ -96,6 +96,26 @@ class TTNPB(nn.Module):
         zeros = torch.zeros(c.lstm_layers, batch, c.lstm_units, device=self.normalizer.force_mean.device)
         return zeros, zeros.clone()
 
+    def hidden(
+        self,
+        forces: torch.Tensor,
+        position: torch.Tensor,
+        inputs: torch.Tensor,
+        pb: torch.Tensor,
+        state: LSTMState | None = None,
+    ) -> tuple[torch.Tensor, LSTMState]:
+        """The LSTM's output for every t of the sequence and its state after it, without the decoder:
+        forces (B, T, 72), position (B, T, 3), inputs (B, T, 3), pb (B, 2) or (B, T, 2) ->
+        ((B, T, lstm_units), LSTM state). What :meth:`forward` decodes; alone it advances the state
+        over steps whose predictions are not needed (a warm-up)."""
+        n = self.normalizer
+        if pb.dim() == 2:
+            pb = pb[:, None, :].expand(-1, forces.shape[1], -1)  # (B, T, 2)
+        features = torch.cat(
+            [n.encode("force", forces), n.encode("position", position), n.encode("input", inputs), pb], dim=-1
+        )  # (B, T, n_in)
+        return self.lstm(self.encoder(features), state)
+
     def forward(
         self,
         forces: torch.Tensor,
@@ -106,12 +126,7 @@ class TTNPB(nn.Module):
     ) -> tuple[torch.Tensor, LSTMState]:
         """Predict F_{t+1} for every t of the sequence; returns ((B, T, 72) [sensor unit], LSTM state)."""
         n = self.normalizer
-        if pb.dim() == 2:
-            pb = pb[:, None, :].expand(-1, forces.shape[1], -1)  # (B, T, 2)
-        features = torch.cat(
-            [n.encode("force", forces), n.encode("position", position), n.encode("input", inputs), pb], dim=-1
-        )  # (B, T, n_in)
-        hidden, state = self.lstm(self.encoder(features), state)  # (B, T, lstm_units)
+        hidden, state = self.hidden(forces, position, inputs, pb, state)  # (B, T, lstm_units)
         output = self.decoder(hidden)  # (B, T, 72) normalised
         if self.config.predict_change:
             return forces + n.decode("change", output), state

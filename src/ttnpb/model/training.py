@@ -240,27 +240,30 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
     state warmed up from the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence:
     F_{t+1} = F_t), the mean over every held-out row of every trial.
 
-    Trials of the same length run through the network as one batch (a data set's trials usually all have
-    the same length: one LSTM call instead of one per trial, the same numbers to round-off); each trial's
-    loss is then taken on its own rows, as for a batch of one."""
+    Trials of the same length and split run through the network as one batch (a data set's trials usually
+    all have the same length: one LSTM call instead of one per trial), and over their training part, which
+    only warms the state up, the decoder is not run (:meth:`TTNPB.hidden`): the same numbers to round-off.
+    Each trial's loss is then taken on its own rows, as for a batch of one."""
     loss = loss or TrainingLoss()
     total = {"model": 0.0, "persistence": 0.0}
     count = 0
-    by_length: dict[int, list[int]] = {}
+    groups: dict[tuple[int, int], list[int]] = {}
     for k, seq in enumerate(sequences):
-        by_length.setdefault(len(seq), []).append(k)
-    for indices in by_length.values():
+        groups.setdefault((len(seq), seq.n_train), []).append(k)
+    for (_, n_train), indices in groups.items():
         group = [sequences[k] for k in indices]
         forces = torch.stack([seq.forces for seq in group])  # (G, T, 72)
         position = torch.stack([seq.position for seq in group])  # (G, T, 3)
         inputs = torch.stack([seq.inputs for seq in group])  # (G, T, 3)
-        predicted, _ = network(forces[:, :-1], position[:, :-1], inputs[:, :-1],
-                               pbs[indices])  # (G, T-1, 72): prediction of rows 1..T-1
+        pb = pbs[indices]  # (G, 2)
+        first = n_train - 1  # transition t -> t+1 with t+1 the first held-out row
+        # the state after rows 0..first-1, then the predictions of rows n_train..T-1
+        _, state = network.hidden(forces[:, :first], position[:, :first], inputs[:, :first], pb)
+        predicted, _ = network(forces[:, first:-1], position[:, first:-1], inputs[:, first:-1], pb, state)
         for row, seq in enumerate(group):
-            first = seq.n_train - 1  # transition t -> t+1 with t+1 the first held-out row
-            target = seq.forces[None, seq.n_train :]  # (1, n_rows, 72)
+            target = seq.forces[None, n_train:]  # (1, n_rows, 72)
             n_rows = target.shape[1]
-            total["model"] += loss(network, predicted[row : row + 1, first:], target).item() * n_rows
+            total["model"] += loss(network, predicted[row : row + 1], target).item() * n_rows
             total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * n_rows
             count += n_rows
     return {name: value / count for name, value in total.items()}
