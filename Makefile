@@ -50,6 +50,7 @@ bench: setup
 		--sigmas both --steps 1000 --workers 2 --out data/train.h5
 	$(PYTHON) benchmarks/bench_train.py data/train.h5 --threads 2
 	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
+	taskset -c 0 $(PYTHON) benchmarks/bench_lstm_backward.py
 
 # every benchmark for a few steps (what tests/test_benchmarks.py runs): checks that they still run
 bench-smoke: setup
