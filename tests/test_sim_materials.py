@@ -17,6 +17,7 @@ from ttnpb.sim.materials import (
     UnknownSurfaceError,
     get_surface,
     load_surface,
+    same_material,
 )
 
 
@@ -95,3 +96,17 @@ def test_too_short_a_run_is_a_clear_error() -> None:
 
     with pytest.raises(ProxyMeasurementError, match="desk"):
         measure_surface_proxies("desk", steps=8)
+
+
+def test_thin_cardboard_is_a_thinner_sheet_of_cardboards_material() -> None:
+    thin, thick = PRESETS["thin_cardboard"], PRESETS["cardboard"]
+    assert thin.friction == thick.friction and thin.dampratio == thick.dampratio
+    assert thin.thickness < thick.thickness and thin.texture_amplitude < thick.texture_amplitude
+    # the same give per mm of the layer: compliance (~ timeconst²) and working depth scale with thickness
+    assert thin.timeconst**2 / thin.thickness == pytest.approx(thick.timeconst**2 / thick.thickness)
+    assert thin.compliant_depth / thin.thickness == pytest.approx(thick.compliant_depth / thick.thickness)
+    # on foam: softer than the rigid sheets on foam, less soft than Cardboard
+    assert max(PRESETS[s].effective_timeconst for s in ("paper", "plastic")) < thin.effective_timeconst
+    assert thin.effective_timeconst < thick.effective_timeconst
+    with pytest.raises(ConfigError, match="thickness > 0"):
+        same_material(PRESETS["desk"], "desk2", thickness=1.0)

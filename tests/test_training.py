@@ -339,3 +339,58 @@ def test_train_reads_the_dataset_store_and_the_command_line_runs(small_trials, t
     args = parser.parse_args(["train", str(dataset), "--out", str(tmp_path / "x.pt"), "--window", "0"])
     with pytest.raises(ConfigError, match="command line: training.window = 0"):
         args.func(args)
+
+
+def test_row_shared_adam_steps_each_pb_along_its_gradient() -> None:
+    # one (K, 2) table of PBs with gradients of very different scales per coordinate: per-element Adam's
+    # first step is -lr·sign(g) (a diagonal of PB space), the row-shared step is parallel to -g
+    gradient = torch.tensor([[1.0, 0.01], [-0.2, 0.6]])
+    steps = {}
+    for name, make in (("element", lambda p: torch.optim.Adam([p], lr=0.1)),
+                       ("row", lambda p: training.RowSharedAdam([{"params": [p], "lr": 0.1,
+                                                                  "row_shared": True}]))):
+        p = torch.nn.Parameter(torch.zeros(2, 2))
+        optimizer = make(p)
+        p.grad = gradient.clone()
+        optimizer.step()
+        steps[name] = p.detach().clone()
+    assert torch.allclose(steps["element"], -0.1 * gradient.sign(), atol=1e-6)
+    direction = -gradient / gradient.norm(dim=1, keepdim=True)
+    row = steps["row"] / steps["row"].norm(dim=1, keepdim=True)
+    assert torch.allclose(row, direction, atol=1e-6)
+    # the step is the same however PB space is rotated
+    rotation = torch.tensor([[0.6, -0.8], [0.8, 0.6]])
+    p = torch.nn.Parameter(torch.zeros(2, 2))
+    optimizer = training.RowSharedAdam([{"params": [p], "lr": 0.1, "row_shared": True}])
+    p.grad = gradient @ rotation.T
+    optimizer.step()
+    assert torch.allclose(p.detach(), steps["row"] @ rotation.T, atol=1e-6)
+
+
+def test_row_shared_adam_equals_torch_adam_on_other_groups() -> None:
+    torch.manual_seed(0)
+    weights = [torch.nn.Parameter(torch.randn(3, 4)) for _ in range(2)]
+    reference = torch.optim.Adam([weights[0]], lr=0.01)
+    ours = training.RowSharedAdam([{"params": [weights[1]], "lr": 0.01}])
+    with torch.no_grad():
+        weights[1].copy_(weights[0])
+    for _ in range(5):
+        gradient = torch.randn(3, 4)
+        for w, optimizer in zip(weights, (reference, ours), strict=True):
+            w.grad = gradient.clone()
+            optimizer.step()
+    assert torch.allclose(weights[0], weights[1], atol=1e-6)
+
+
+def test_row_shared_pb_moments_train_and_resume(small_trials, tmp_path: Path) -> None:
+    config = replace(TINY, pb_second_moment="row")
+    straight = train_on_trials(small_trials, tmp_path / "straight.pt", config, progress=False)
+    assert torch.count_nonzero(straight.pbs) > 0
+    assert load_model(tmp_path / "straight.pt").config.pb_second_moment == "row"
+    train_on_trials(small_trials, tmp_path / "cut.pt", replace(config, epochs=2), progress=False)
+    resumed = train_on_trials(small_trials, tmp_path / "cut.pt", config, resume=True, progress=False)
+    assert torch.equal(resumed.pbs, straight.pbs)
+    with pytest.raises(ModelFileError, match="pb_second_moment: 'row' -> 'element'"):
+        train_on_trials(small_trials, tmp_path / "cut.pt", TINY, resume=True, progress=False)
+    with pytest.raises(ConfigError, match="training.pb_second_moment = 'column'"):
+        TrainConfig(pb_second_moment="column")

@@ -13,6 +13,8 @@ from ttnpb.config import _check, _positive, from_dict, load_yaml
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
+PB_SECOND_MOMENTS = ("element", "row")  # TrainConfig.pb_second_moment's values
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -25,6 +27,10 @@ class TrainConfig:
     epochs: int = 400  # maximum number of epochs (passes over every trial's training part)
     lr: float = 1e-3  # Adam learning rate of the weights
     pb_lr: float | None = 3e-3  # Adam learning rate of the PBs (None: the same as lr); see training
+    # Adam's second moment for the PBs: "element" (torch's Adam, one per coordinate) or "row" (one per
+    # trial's PB, the mean of its squared gradient: the step no longer depends on how PB space is
+    # rotated); see training.RowSharedAdam
+    pb_second_moment: str = "element"
     validation_fraction: float = 0.2  # the last 20% of each trial is held out
     patience: int = 25  # [epochs] early stop after this many epochs without improvement
     lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
@@ -54,6 +60,8 @@ class TrainConfig:
         _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
         _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
                "a factor in (0, 1]")
+        _check(self.pb_second_moment in PB_SECOND_MOMENTS, "training.pb_second_moment",
+               self.pb_second_moment, f"one of {PB_SECOND_MOMENTS}")
         _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
         _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
         _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,

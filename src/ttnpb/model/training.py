@@ -293,6 +293,51 @@ def _epoch_batches(config: TrainConfig, sequences: Sequence[Sequences], segment:
     return [shuffled[i : i + config.batch] for i in range(0, len(shuffled), config.batch)]
 
 
+class RowSharedAdam(torch.optim.Optimizer):
+    """Adam (Kingma & Ba, torch's defaults: betas (0.9, 0.999), eps 1e-8, bias-corrected) in which a
+    parameter group with ``row_shared=True`` keeps one second moment per row of each (K, D) parameter:
+    the mean over the row of the squared gradient, instead of one per element.
+
+    Why (the PBs, one row per trial): per-element Adam divides each PB coordinate's step by that
+    coordinate's own gradient scale, so early in training, when the steps are about ``lr`` in every
+    coordinate whatever the gradient's direction, each PB moves along a diagonal (±1, ±1) of PB space.
+    With the second moment shared over the row, a PB's step is its gradient direction scaled by one
+    number, so training does not depend on how PB space is rotated (its axes mean nothing: the map is
+    read in its PCA plane). Groups without the flag follow torch's Adam.
+    """
+
+    def __init__(self, params: Any, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps, "row_shared": False})
+
+    @torch.no_grad()
+    def step(self, closure: Any = None) -> Any:
+        loss = None if closure is None else closure()
+        for group in self.param_groups:
+            beta1, beta2 = group["betas"]
+            for param in group["params"]:
+                if param.grad is None:
+                    continue
+                grad = param.grad
+                state = self.state[param]
+                if not state:
+                    state["step"] = 0
+                    state["exp_avg"] = torch.zeros_like(param)
+                    shape = (*param.shape[:-1], 1) if group["row_shared"] and param.dim() > 1 else param.shape
+                    state["exp_avg_sq"] = torch.zeros(shape, dtype=param.dtype)
+                state["step"] += 1
+                squared = grad * grad
+                if group["row_shared"] and param.dim() > 1:
+                    squared = squared.mean(dim=-1, keepdim=True)  # (K, 1): one per row
+                state["exp_avg"].mul_(beta1).add_(grad, alpha=1 - beta1)
+                state["exp_avg_sq"].mul_(beta2).add_(squared, alpha=1 - beta2)
+                step = state["step"]
+                corrected_sq = state["exp_avg_sq"] / (1 - beta2**step)
+                denominator = corrected_sq.sqrt().add_(group["eps"])
+                param.addcdiv_(state["exp_avg"], denominator, value=-group["lr"] / (1 - beta1**step))
+        return loss
+
+
 def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optimizer, config: TrainConfig,
                  sequences: Sequence[Sequences], segment: int, generator: torch.Generator,
                  loss_fn: TrainingLoss) -> float:
@@ -346,11 +391,13 @@ def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequ
                      where: str) -> None:
     if state.get("format") != TRAIN_STATE_FORMAT or state.get("version") != TRAIN_STATE_VERSION:
         raise ModelFileError(f"{where}: not a ttnpb training checkpoint of version {TRAIN_STATE_VERSION}")
-    saved = dict(state["config"])
     current = to_dict(config)
-    differing = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k])
+    defaults = to_dict(TrainConfig())
+    # a field added after the checkpoint was written had its default then
+    saved = {k: state["config"].get(k, defaults[k]) for k in current}
+    differing = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved[k] != current[k])
     if differing:
-        details = "; ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in differing)
+        details = "; ".join(f"{k}: {saved[k]!r} -> {current[k]!r}" for k in differing)
         raise ModelFileError(f"{where}: cannot resume with a different training config ({details})")
     trials = [[s.info.name, len(s)] for s in sequences]
     if [list(t) for t in state["trials"]] != trials:
@@ -379,8 +426,11 @@ def train_on_trials(
         network, pbs = init_model(config, sequences)
         groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr}]
         if config.use_pb:
-            groups.append({"params": [pbs], "lr": config.pb_lr or config.lr})
-        optimizer = torch.optim.Adam(groups)
+            groups.append({"params": [pbs], "lr": config.pb_lr or config.lr,
+                           "row_shared": config.pb_second_moment == "row"})
+        optimizer = (RowSharedAdam(groups) if config.use_pb and config.pb_second_moment == "row"
+                     else torch.optim.Adam([{k: v for k, v in g.items() if k != "row_shared"}
+                                            for g in groups]))
         scheduler = None  # lr_decay_factor 1: constant rates (torch's scheduler refuses a factor of 1)
         if config.lr_decay_factor < 1.0:
             scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(

@@ -118,9 +118,29 @@ class SurfaceSpec:
         return [*below, self]
 
 
+def same_material(spec: SurfaceSpec, name: str, thickness: float, **changes: Any) -> SurfaceSpec:
+    """A sheet of ``spec``'s material at another ``thickness`` [mm]: the same friction and damping, and
+    the give of a layer of that material scaled to the new thickness.
+
+    The layer's compliance (1 / stiffness) grows with its thickness, like springs in series, and the
+    contact stiffness goes as 1 / timeconst^2 (module docstring), so ``timeconst`` scales with
+    sqrt(thickness / spec.thickness) and ``compliant_depth`` (the working depth of the layer) with
+    thickness / spec.thickness. ``changes`` sets the other fields (texture, base).
+    """
+    if spec.thickness <= 0:
+        raise ConfigError(f"surface {spec.name!r}: same_material needs a layer with a thickness > 0")
+    share = thickness / spec.thickness
+    return dataclasses.replace(spec, name=name, thickness=thickness,
+                               timeconst=spec.timeconst * math.sqrt(share),
+                               compliant_depth=spec.compliant_depth * share, **changes)
+
+
 # damped beyond critical: the soft, grippy foam otherwise rings (stick-slip) while sliding
 FOAM = SurfaceSpec("foam", friction=0.9, timeconst=0.09, compliant_depth=2.0, thickness=2.0,
                    dampratio=2.0)
+# 5 mm corrugated cardboard: low friction, softest, wavy
+CARDBOARD = SurfaceSpec("cardboard", friction=0.32, timeconst=0.15, compliant_depth=4.0, thickness=5.0,
+                        texture_amplitude=0.5, texture_wavelength=7.2)
 
 PRESETS: dict[str, SurfaceSpec] = {
     # rigid table, low friction against the tape, flat
@@ -133,13 +153,11 @@ PRESETS: dict[str, SurfaceSpec] = {
     # paper on foam: low friction, rigid-ish, flat
     "paper": SurfaceSpec("paper", friction=0.28, timeconst=0.007, compliant_depth=0.2, thickness=0.1,
                          base=FOAM, base_transmission=0.4),
-    # 5 mm corrugated cardboard: low friction, softest, wavy
-    "cardboard": SurfaceSpec("cardboard", friction=0.32, timeconst=0.15, compliant_depth=4.0, thickness=5.0,
-                             texture_amplitude=0.5, texture_wavelength=7.2),
-    # 2 mm cardboard on foam (not used in training): low friction, between in softness, slightly wavy
-    "thin_cardboard": SurfaceSpec("thin_cardboard", friction=0.32, timeconst=0.03, compliant_depth=1.0,
-                                  thickness=2.0, texture_amplitude=0.2, texture_wavelength=7.2, base=FOAM,
-                                  base_transmission=0.6),
+    "cardboard": CARDBOARD,
+    # 2 mm of Cardboard's material on foam (not used in training): its friction, the give of a 2 mm layer
+    # of it (timeconst 0.095 s, depth 1.6 mm), less wavy; softer than the rigid sheets, less than Cardboard
+    "thin_cardboard": same_material(CARDBOARD, "thin_cardboard", thickness=2.0, texture_amplitude=0.2,
+                                    base=FOAM, base_transmission=0.6),
 }
 TRAINING_SURFACES = ("desk", "foam", "plastic", "paper", "cardboard")
 
