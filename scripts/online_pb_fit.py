@@ -40,6 +40,33 @@ def one_step_error(model, log: dict[str, np.ndarray], pb: np.ndarray, start: int
     return float(squared[start:].mean())
 
 
+def window_errors(model, log: dict[str, np.ndarray], pbs: dict[str, np.ndarray], window: int,
+                  start: int) -> dict[str, np.ndarray]:
+    """The PB estimator's own loss at each step t >= start: the one-step MSE over the last ``window``
+    transitions from the zero LSTM state, with each fixed PB of ``pbs`` and with the online PB of step t.
+    -> {name: (S,)}."""
+    n = len(log["forces"])
+    forces = torch.tensor(log["forces"].reshape(n, 72), dtype=torch.float32)
+    positions = torch.tensor(log["positions"], dtype=torch.float32)
+    inputs = torch.tensor(log["inputs"], dtype=torch.float32)
+    std = model.network.normalizer.force_std
+    steps = range(max(start, window), n)
+    # windows of transitions t-window .. t-1 -> targets t-window+1 .. t, one batch row per step
+    rows = [slice(t - window, t) for t in steps]
+    f = torch.stack([forces[r] for r in rows])  # (S, W, 72)
+    x = torch.stack([positions[r] for r in rows])
+    u = torch.stack([inputs[r] for r in rows])
+    target = torch.stack([forces[t - window + 1 : t + 1] for t in steps])
+    candidates = {**pbs, "online (that step)": np.stack([log["pbs"][t] for t in steps])}
+    result = {}
+    for name, pb in candidates.items():
+        p = torch.as_tensor(np.broadcast_to(pb, (len(rows), pb.shape[-1])).copy(), dtype=torch.float32)
+        with torch.no_grad():
+            predicted, _ = model.network(f, x, u, p)
+        result[name] = ((predicted - target) / std).pow(2).mean(dim=(1, 2)).numpy()
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -83,6 +110,17 @@ def main() -> None:
               + f", nearest {results[path]['nearest']}; mean u after warm-up "
               f"{np.round(results[path]['mean_inputs_after_warmup'], 1).tolist()}")
         print("   one-step error with: " + ", ".join(f"{k} {v:.4f}" for k, v in errors.items()))
+        if surface in trained:
+            own = window_errors(model, log, {surface: trained[surface]}, window=30, start=start)
+            better = own["online (that step)"] < own[surface]
+            results[path]["window_fit"] = {"online_better_fraction": float(better.mean()),
+                                           "median_ratio": float(np.median(own["online (that step)"]
+                                                                           / own[surface]))}
+            print(f"   estimator's 30-step window: the online PB of that step fits it better than "
+                  f"{surface}'s trained PB at {better.mean():.0%} of the steps (median error ratio "
+                  f"{results[path]['window_fit']['median_ratio']:.2f}); PB path norm at steps 20/50/100/end: "
+                  + ", ".join(f"{np.linalg.norm(log['pbs'][min(t, len(log['pbs']) - 1)]):.3f}"
+                              for t in (20, 50, 100, len(log["pbs"]) - 1)))
     if args.json is not None:
         Path(args.json).write_text(json.dumps(results, indent=1))
 

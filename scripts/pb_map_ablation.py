@@ -11,7 +11,10 @@ so an interrupted run goes on where it stopped. Per model: PC1's share of the PB
 Spearman correlations of PC1 with friction and PC2 with softness (``pb_map_metrics``), whether the
 nearest other trial is of the same surface, the held-out loss against persistence's, and how close the
 PBs lie to the diagonals of PB space: the mean of |sin 2θ| over the trials' PBs (θ their angle about the
-origin, where every PB starts; 1 on the diagonals, 0 on the axes, 0.64 for directions drawn at random).
+origin, where every PB starts; 1 on the diagonals, 0 on the axes, 0.64 for directions drawn at random);
+and ``pc2_separation``, the spread of the surfaces' centres on PC2 over the spread of one surface's two
+σ settings on PC2 (between-surface std / within-surface RMS deviation): about 1 or less when PC2 holds
+no more about the surface than the noise between two trials of one surface, so its ordering is a draw.
 Writes ``ablation.json`` and prints a markdown table (means over seeds and each seed's figures).
 """
 
@@ -53,6 +56,16 @@ def diagonality(pbs: np.ndarray) -> float:
     return float(np.mean(np.abs(np.sin(2 * angles))))
 
 
+def pc2_separation(metrics: dict[str, Any]) -> float:
+    """Between-surface std of the PC2 centres / within-surface RMS deviation from them (module docstring)."""
+    by_surface: dict[str, list[float]] = {}
+    for point in metrics["points"]:
+        by_surface.setdefault(point["surface"], []).append(point["pc"][1])
+    centres = {s: float(np.mean(v)) for s, v in by_surface.items()}
+    within = [(v - centres[s]) ** 2 for s, values in by_surface.items() for v in values]
+    return float(np.std(list(centres.values())) / max(math.sqrt(np.mean(within)), 1e-12))
+
+
 def figures(path: Path) -> dict[str, Any]:
     model = load_model(path)
     pbs = model.pbs_numpy()
@@ -66,6 +79,7 @@ def figures(path: Path) -> dict[str, Any]:
         "nn_same_surface": metrics["nn_same_surface"],
         "silhouette": metrics["silhouette"],
         "diagonality": diagonality(pbs),
+        "pc2_separation": pc2_separation(metrics),
         "validation_vs_persistence": meta["validation_loss"] / meta["persistence_validation_loss"],
         "epochs_run": meta.get("epochs_run"),
     }
@@ -104,8 +118,8 @@ def main() -> None:
             results.setdefault(variant, {})[str(seed)] = figures(path)
             (out / "ablation.json").write_text(json.dumps(results, indent=1))
 
-    keys = ("pc1_share", "pc2_softness_spearman", "pc1_friction_spearman", "nn_same_surface", "diagonality",
-            "validation_vs_persistence")
+    keys = ("pc1_share", "pc2_softness_spearman", "pc2_separation", "pc1_friction_spearman",
+            "nn_same_surface", "diagonality", "validation_vs_persistence")
     print("| variant | " + " | ".join(keys) + " |")
     print("|---|" + "---|" * len(keys))
     for variant, per_seed in results.items():
