@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ttnpb.experiments.evaluation import pb_pca, project_pbs
 from ttnpb.model.checkpoint import load_model
-from ttnpb.model.evaluation import pb_pca, project_pbs
 
 
 def one_step_error(model, log: dict[str, np.ndarray], pb: np.ndarray, start: int) -> float:

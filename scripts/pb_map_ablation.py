@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
+from ttnpb.experiments.evaluation import pb_map_metrics
 from ttnpb.model.checkpoint import load_model
-from ttnpb.model.evaluation import pb_map_metrics
-from ttnpb.model.training import TrainConfig, train
+from ttnpb.model.config import TrainConfig
+from ttnpb.model.training import train
 
 VARIANTS: dict[str, dict[str, Any]] = {
     "main": {},  # the defaults: summary term of all three axes, weight 1, per-element Adam on the PBs

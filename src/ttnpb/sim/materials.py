@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -130,9 +130,9 @@ def same_material(spec: SurfaceSpec, name: str, thickness: float, **changes: Any
     if spec.thickness <= 0:
         raise ConfigError(f"surface {spec.name!r}: same_material needs a layer with a thickness > 0")
     share = thickness / spec.thickness
-    return dataclasses.replace(spec, name=name, thickness=thickness,
-                               timeconst=spec.timeconst * math.sqrt(share),
-                               compliant_depth=spec.compliant_depth * share, **changes)
+    return replace(spec, name=name, thickness=thickness,
+                   timeconst=spec.timeconst * math.sqrt(share),
+                   compliant_depth=spec.compliant_depth * share, **changes)
 
 
 # damped beyond critical: the soft, grippy foam otherwise rings (stick-slip) while sliding
