@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ttnpb.config import WipeConfig
+from ttnpb.errors import TTNPBError
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import BACKENDS, create_robot
 
@@ -21,6 +22,9 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
                        help="simulator parameters (arm compliance, sensor model); defaults if omitted")
     group.add_argument("--wipe-config", type=Path, default=None, metavar="YAML",
                        help="controller gains, input range, wiping path, safety limits")
+    group.add_argument("--shape", default=None, metavar="SHAPE",
+                       help="sim only: the surface's shape, a preset (cylinder, bowl, wave, tilted) or a "
+                            "shape YAML file; flat if omitted")
 
 
 def wipe_config_from_args(args: argparse.Namespace) -> WipeConfig:
@@ -35,4 +39,8 @@ def robot_from_args(args: argparse.Namespace, surface: object = None) -> Robot:
         from ttnpb.sim.config import SimConfig
 
         sim_config = SimConfig.from_yaml(args.sim_config)
-    return create_robot(args.backend, surface=surface, sim_config=sim_config, hardware_config=args.config)
+    shape = getattr(args, "shape", None)
+    if shape is not None and args.backend != "sim":
+        raise TTNPBError(f"--shape {shape}: shapes exist in the simulator only (--backend sim)")
+    return create_robot(args.backend, surface=surface, sim_config=sim_config, hardware_config=args.config,
+                        shape=shape)

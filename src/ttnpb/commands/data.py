@@ -10,6 +10,7 @@ from pathlib import Path
 from ttnpb.commands.common import add_backend_arguments, wipe_config_from_args
 from ttnpb.data.collection import DEFAULT_FLUSH_INTERVAL, CollectionInterrupted, collect_dataset
 from ttnpb.data.dataset import TrialHeader, read_root_attrs, summarize, validate
+from ttnpb.errors import TTNPBError
 from ttnpb.sim.materials import TRAINING_SURFACES
 
 
@@ -75,6 +76,9 @@ def _ask_for_surface(header: TrialHeader) -> None:
 
 
 def run_collect(args: argparse.Namespace) -> int:
+    if args.shape is not None:
+        raise TTNPBError(f"--shape {args.shape}: collection records flat surfaces only; curved surfaces "
+                         "are available in ttnpb sim, scan, control and recognize")
     sim_config = None
     if args.backend == "sim" and args.sim_config is not None:
         from ttnpb.sim.config import SimConfig

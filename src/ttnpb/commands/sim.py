@@ -32,6 +32,9 @@ def _add_sim_options(parser: argparse.ArgumentParser, surface_default: str | Non
                         help="simulator parameters (arm compliance, sensor model); defaults if omitted")
     parser.add_argument("--wipe-config", type=Path, default=None, metavar="YAML",
                         help="controller gains, input range, wiping path, safety limits")
+    parser.add_argument("--shape", default=None, metavar="SHAPE",
+                        help="the surface's shape: a preset (cylinder, bowl, wave, tilted) or a shape YAML "
+                             "file (a type with parameters, or a heightfield array); flat if omitted")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
 
 
@@ -87,7 +90,7 @@ def _wipe(args: argparse.Namespace, steps: int, desc: str):  # noqa: ANN202
     from ttnpb.robot.sim import SimRobot
 
     wipe = wipe_config_from_args(args)
-    with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe) as robot:
+    with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe, shape=args.shape) as robot:
         with tqdm(total=steps, desc=desc, unit="step", leave=False) as bar:
             result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update)
         return robot, result, wipe

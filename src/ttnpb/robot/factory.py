@@ -16,14 +16,15 @@ class UnknownBackendError(TTNPBError, ValueError):
 
 
 def create_robot(backend: str = "sim", *, surface: Any = None, sim_config: Any = None,
-                 hardware_config: str | Path | Any = None) -> Robot:
+                 hardware_config: str | Path | Any = None, shape: Any = None) -> Robot:
     """``backend`` "sim" (default): the MuJoCo myCobot 280 on ``surface`` (a preset name, a
     :class:`ttnpb.sim.materials.SurfaceSpec`, or None for Desk). "mycobot": the real arm and skin
-    described by ``hardware_config`` (a YAML path or a config object). pymycobot is imported only then."""
+    described by ``hardware_config`` (a YAML path or a config object). pymycobot is imported only then.
+    ``shape`` (sim only): the surface's shape (:func:`ttnpb.sim.shapes.get_shape`), None for flat."""
     if backend == "sim":
         from ttnpb.robot.sim import SimRobot
 
-        return SimRobot(surface=surface if surface is not None else "desk", config=sim_config)
+        return SimRobot(surface=surface if surface is not None else "desk", config=sim_config, shape=shape)
     if backend == "mycobot":
         from ttnpb.robot.mycobot.robot import MyCobotRobot
 

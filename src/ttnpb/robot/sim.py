@@ -42,7 +42,8 @@ from ttnpb.robot.base import Observation, Robot
 from ttnpb.sensor.layout import N_TAXELS
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec, get_surface
-from ttnpb.sim.model_builder import build_model, surface_top
+from ttnpb.sim.model_builder import build_model, place_shape, surface_top, tangent_plane_name
+from ttnpb.sim.shapes import PlacedShape, SurfaceShape, get_shape
 from ttnpb.sim.skin import BaselineRemoval, SimulatedSkin
 
 # a pose target that IK meets within these is returned as it is; otherwise the reachable pose is returned
@@ -51,16 +52,22 @@ _REACH_TOLERANCE_DEG = 0.2
 
 
 class SimRobot(Robot):
-    """The simulated arm and skin. ``surface``: a preset name, a YAML path or a :class:`SurfaceSpec`."""
+    """The simulated arm and skin. ``surface``: a preset name, a YAML path or a :class:`SurfaceSpec`;
+    ``shape``: None (the flat sheet), a shape preset name, a shape YAML path or a
+    :class:`ttnpb.sim.shapes.SurfaceShape` that the sheet takes (see :mod:`ttnpb.sim.shapes`)."""
 
     backend = "sim"
 
     def __init__(self, surface: str | Path | SurfaceSpec = "desk", config: SimConfig | None = None,
-                 wipe: WipeConfig | None = None) -> None:
+                 wipe: WipeConfig | None = None, shape: str | Path | SurfaceShape | None = None) -> None:
         super().__init__()
         self.config = config or SimConfig()
         self.wipe = wipe or WipeConfig()
         self.surface = get_surface(surface)
+        self.shape = get_shape(shape)
+        self.placed_shape: PlacedShape | None = None
+        if self.shape is not None:
+            self.placed_shape = place_shape(self.config, self.surface, self.shape)  # checks the patch
         self.kinematics = ArmKinematics(self.config.arm.tool_offset_mm)
         self.skin = SimulatedSkin.from_config(self.config.sensor)
         self.offset_removal = BaselineRemoval()
@@ -92,7 +99,9 @@ class SimRobot(Robot):
         self._connected = False
 
     def _load(self, surface: SurfaceSpec) -> None:
-        self.model = build_model(self.config, surface)
+        self.model = build_model(self.config, surface, self.shape)
+        if self.shape is not None:
+            self.placed_shape = place_shape(self.config, surface, self.shape)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self._joint_qpos = np.array([m.jnt_qposadr[m.joint(f"joint{i}").id] for i in range(1, 7)])  # (6,)
@@ -101,6 +110,29 @@ class SimRobot(Robot):
         self._joint_dof = np.array([m.jnt_dofadr[m.joint(f"joint{i}").id] for i in range(1, 7)])  # (6,)
         # (24, 3) indices of each taxel's world-frame force in sensordata
         self._force_index = self._taxel_sensor_adr[:, None] + np.arange(3)[None, :]
+        self._taxel_geoms = np.array([m.geom(f"taxel{k}").id for k in range(N_TAXELS)])  # (24,)
+        self._tangent_mocap = (np.array([m.body_mocapid[m.body(tangent_plane_name(k)).id]
+                                         for k in range(N_TAXELS)]) if self.shape is not None else None)
+
+    def _step_physics(self, nstep: int) -> None:
+        """``nstep`` physics steps; on a curved surface each taxel's tangent plane is first moved to the
+        point of the surface nearest to the taxel (see :mod:`ttnpb.sim.shapes`)."""
+        assert self.model is not None and self.data is not None
+        if self.placed_shape is not None:
+            self._place_tangent_planes()
+        mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+    def _place_tangent_planes(self) -> None:
+        assert self.data is not None and self.placed_shape is not None
+        centres = self.data.geom_xpos[self._taxel_geoms] * 1000.0  # (24, 3) [mm]
+        points, normals = self.placed_shape.nearest_points(centres)
+        self.data.mocap_pos[self._tangent_mocap] = points / 1000.0
+        # the plane's z axis along the normal: the shortest rotation from world z
+        axis = np.cross([0.0, 0.0, 1.0], normals)  # (24, 3), |axis| = sin(angle)
+        half = 0.5 * np.arctan2(np.linalg.norm(axis, axis=1), normals[:, 2])  # (24,)
+        unit = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+        quat = np.column_stack([np.cos(half), unit * np.sin(half)[:, None]])  # (24, 4) w, x, y, z
+        self.data.mocap_quat[self._tangent_mocap] = quat
 
     # -- surface -----------------------------------------------------------------------------------
     def set_surface(self, surface: str | Path | SurfaceSpec) -> None:
@@ -120,10 +152,14 @@ class SimRobot(Robot):
         new.qacc_warmstart[:] = old.qacc_warmstart
         new.qfrc_applied[:] = old.qfrc_applied
         mujoco.mj_forward(self.model, new)
+        if self.placed_shape is not None:
+            self._place_tangent_planes()
+            mujoco.mj_forward(self.model, new)
 
     @property
     def surface_top(self) -> float:
-        """[mm] height of the current surface's top in the base frame."""
+        """[mm] height of the current surface's flat top in the base frame (a curved surface's height
+        is ``placed_shape.height(x, y)``)."""
         return surface_top(self.config, self.surface)
 
     # -- per trial ---------------------------------------------------------------------------------
@@ -136,6 +172,9 @@ class SimRobot(Robot):
         self.data.qpos[self._joint_qpos] = np.deg2rad(q)
         self.data.ctrl[:] = np.deg2rad(q)
         mujoco.mj_forward(self.model, self.data)
+        if self.placed_shape is not None:
+            self._place_tangent_planes()
+            mujoco.mj_forward(self.model, self.data)
         self._ramp_start = np.deg2rad(q)  # (6,) [rad] servo set points at the start of the next step
         self._joint_targets = q
         self._pose_target = target
@@ -150,7 +189,7 @@ class SimRobot(Robot):
         samples = np.empty((settle + self.config.sensor.baseline_samples, N_TAXELS, 3))  # (n, 24, 3) [N]
         for i in range(len(samples)):
             self._hold_weight()
-            mujoco.mj_step(self.model, self.data, nstep=self._sample_steps)
+            self._step_physics(self._sample_steps)
             samples[i] = self._true_taxel_forces()
         readings = self.skin.process(samples)  # the skin runs while the arm settles
         self.offset_removal.calibrate(readings[settle:])
@@ -237,7 +276,7 @@ class SimRobot(Robot):
             done += n
             self.data.ctrl[:] = start + (goal - start) * (done / total)
             self._hold_weight()
-            mujoco.mj_step(self.model, self.data, nstep=n)
+            self._step_physics(n)
             samples[i] = self._true_taxel_forces()
         self.skin.process(samples)
         self._ramp_start = goal

@@ -31,6 +31,7 @@ from ttnpb.arm.kinematics import DH_TABLE, JOINT_LIMITS_DEG, PAD_IN_FLANGE, dh_c
 from ttnpb.sensor.layout import N_TAXELS, PAD_SIZE_MM, TAXEL_XY_MM
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec
+from ttnpb.sim.shapes import PlacedShape, SurfaceShape
 
 TAXEL_RADIUS_MM = 3.5  # [mm] one collider per taxel
 PAD_THICKNESS_MM = 6.0  # [mm] the rigid plate behind the taxels (visual)
@@ -44,6 +45,8 @@ BACKLASH_ARMATURE = 0.002
 # at the compliant depth, so a layer stiffens as it is compressed through its thickness (foam densifying)
 SOLIMP_D0 = 0.6
 SOLIMP_DMAX = 0.95  # the long links that bend
+SHAPE_GRID_MM = 1.0  # [mm] spacing of the heightfield that shows a curved surface (what a camera sees)
+SHAPE_BASE_MM = 5.0  # [mm] the heightfield's solid base below its lowest point
 
 
 def _link_inertial(index: int, mass: float) -> str:
@@ -210,21 +213,81 @@ def _surface_xml(config: SimConfig, surface: SurfaceSpec) -> str:
     return "".join(parts)
 
 
-def build_xml(config: SimConfig, surface: SurfaceSpec) -> str:
-    """The whole MJCF as a string."""
+def place_shape(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape) -> PlacedShape:
+    """The shape on the desk under ``surface``: its top follows the shape, with the material's texture."""
+    half = (config.surface_size[0] / 2.0, config.surface_size[1] / 2.0)
+    shape.check_patch(half, f"surface {surface.name!r}")
+    return PlacedShape(shape, config.surface_center, surface_top(config, surface),
+                       (surface.texture_amplitude, surface.texture_wavelength))
+
+
+def tangent_plane_name(taxel: int) -> str:
+    """The mocap body (and its plane geom) that carries taxel ``taxel``'s contact on a curved surface."""
+    return f"tangent{taxel}"
+
+
+def _shaped_surface_xml(config: SimConfig, surface: SurfaceSpec, placed: PlacedShape) -> tuple[str, str, str]:
+    """(asset, worldbody, contact) MJCF of a curved surface: a heightfield to see (visual only, what a
+    camera renders) and one tangent plane per taxel (mocap, moved by the backend every sensor sample) in
+    an explicit contact pair with its taxel, with the material's contact parameters."""
+    sx, sy = config.surface_size  # [mm]
+    cols = int(round(sx / SHAPE_GRID_MM)) + 1
+    rows = int(round(sy / SHAPE_GRID_MM)) + 1
+    x = config.surface_center[0] + np.linspace(-sx / 2.0, sx / 2.0, cols)  # (cols,) [mm]
+    y = config.surface_center[1] + np.linspace(-sy / 2.0, sy / 2.0, rows)  # (rows,) [mm]
+    heights = placed.height(x[None, :], y[:, None])  # (rows, cols) [mm] world z; row 0 at -y
+    low, high = float(heights.min()), float(heights.max())
+    span = max(high - low, 1e-3)  # [mm] MuJoCo needs a positive elevation range
+    elevation = (heights - low) / span
+    asset = (f'<hfield name="shape" nrow="{rows}" ncol="{cols}" '
+             f'size="{sx / 2000.0!r} {sy / 2000.0!r} {span / 1000.0!r} {SHAPE_BASE_MM / 1000.0!r}" '
+             f'elevation="{" ".join(f"{e:.6g}" for e in elevation.ravel())}"/>')
+    cx, cy = (v / 1000.0 for v in config.surface_center)
+    colours = ("0.3 0.6 0.9 1", "0.9 0.9 0.95 1", "0.75 0.6 0.4 1")
+    colour = colours[(len(surface.layers()) - 1) % 3]
+    body = (f'<body name="{SURFACE_BODY}" pos="{cx!r} {cy!r} {config.surface_height / 1000.0!r}">'
+            '<geom name="desk_top" type="box" size="0.3 0.3 0.01" pos="0 0 -0.01" rgba="0.55 0.45 0.35 1" '
+            'contype="0" conaffinity="0"/>'
+            f'<geom name="shape" type="hfield" hfield="shape" '
+            f'pos="0 0 {(low - config.surface_height) / 1000.0!r}" rgba="{colour}" '
+            'contype="0" conaffinity="0"/></body>')
+    timeconst, depth = contact_softness(config, surface)
+    f = surface.friction
+    pairs = []
+    for k in range(N_TAXELS):
+        name = tangent_plane_name(k)
+        body += (f'<body name="{name}" mocap="true" pos="{cx!r} {cy!r} {placed.top / 1000.0!r}">'
+                 f'<geom name="{name}" type="plane" size="0.01 0.01 0.01" group="3" rgba="0 0 0 0" '
+                 'contype="0" conaffinity="0"/></body>')
+        pairs.append(f'<pair geom1="taxel{k}" geom2="{name}" condim="3" '
+                     f'friction="{f!r} {f!r} 0.005 0.0001 0.0001" '
+                     f'solref="{timeconst!r} {surface.dampratio!r}" '
+                     f'solimp="{SOLIMP_D0!r} {SOLIMP_DMAX!r} {depth / 1000.0!r} 0.5 2"/>')
+    return asset, body, "".join(pairs)
+
+
+def build_xml(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None = None) -> str:
+    """The whole MJCF as a string; ``shape`` None: the flat sheet."""
     arm, actuators, sensors = _arm_xml(config)
+    asset = contact = ""
+    if shape is None:
+        surface_body = _surface_xml(config, surface)
+    else:
+        asset, surface_body, pairs = _shaped_surface_xml(config, surface, place_shape(config, surface, shape))
+        asset, contact = f"<asset>{asset}</asset>", f"<contact>{pairs}</contact>"
     return (
         '<mujoco model="mycobot280_uskin">'
         '<compiler angle="radian" autolimits="true"/>'
         f'<option timestep="{config.physics_timestep!r}" integrator="implicitfast" cone="elliptic"/>'
         '<visual><global offwidth="640" offheight="480"/></visual>'
+        f"{asset}"
         '<worldbody><light pos="0.2 0 1" dir="0 0 -1"/>'
-        f"{_surface_xml(config, surface)}{arm}"
+        f"{surface_body}{arm}"
         "</worldbody>"
-        f"<actuator>{actuators}</actuator><sensor>{sensors}</sensor>"
+        f"{contact}<actuator>{actuators}</actuator><sensor>{sensors}</sensor>"
         "</mujoco>"
     )
 
 
-def build_model(config: SimConfig, surface: SurfaceSpec) -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(build_xml(config, surface))
+def build_model(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None = None) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(build_xml(config, surface, shape))

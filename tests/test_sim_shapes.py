@@ -1,0 +1,144 @@
+"""Curved surfaces: shape presets, YAML and heightfield shapes, their validation, and contact behaviour."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ttnpb.control.loop import ConstantInput, run_wipe
+from ttnpb.robot.sim import SimRobot
+from ttnpb.sim.config import SimConfig
+from ttnpb.sim.materials import PRESETS
+from ttnpb.sim.model_builder import build_xml
+from ttnpb.sim.shapes import (
+    SHAPE_PRESETS,
+    Cylinder,
+    Heightfield,
+    PlacedShape,
+    ShapeError,
+    Tilted,
+    Wave,
+    get_shape,
+    load_shape,
+)
+
+
+def test_presets_have_the_stated_geometry() -> None:
+    assert set(SHAPE_PRESETS) == {"cylinder", "bowl", "wave", "tilted"}
+    cylinder, bowl, wave, tilted = (SHAPE_PRESETS[k] for k in ("cylinder", "bowl", "wave", "tilted"))
+    # convex across the path: falls along y, constant along x
+    assert cylinder.height(np.array(0.0), np.array(40.0)) == pytest.approx(np.sqrt(150**2 - 40**2) - 150)
+    assert cylinder.height(np.array(30.0), np.array(0.0)) == 0.0
+    assert bowl.height(np.array(30.0), np.array(40.0)) > 0.0  # concave: rises away from the centre
+    heights = wave.height(np.zeros(81), np.linspace(-40, 40, 81))
+    assert heights.max() - heights.min() == pytest.approx(10.0)  # peak to valley over one wavelength
+    normal = tilted.normal(np.array(0.0), np.array(0.0))
+    assert np.degrees(np.arccos(normal[2])) == pytest.approx(10.0)
+    assert normal[1] < 0  # rises towards +y
+
+
+def test_gradients_match_finite_differences() -> None:
+    u, v = np.meshgrid(np.linspace(-50, 50, 7), np.linspace(-80, 80, 9))
+    for shape in [*SHAPE_PRESETS.values(), Cylinder(axis="y"), Wave(direction="x")]:
+        gu, gv = shape.gradient(u, v)
+        h = 1e-4  # [mm]
+        assert np.allclose(gu, (shape.height(u + h, v) - shape.height(u - h, v)) / (2 * h), atol=1e-6)
+        assert np.allclose(gv, (shape.height(u, v + h) - shape.height(u, v - h)) / (2 * h), atol=1e-6)
+
+
+def test_unknown_shape_and_bad_parameters() -> None:
+    with pytest.raises(ShapeError, match="valid names are.*cylinder"):
+        get_shape("saddle")
+    assert get_shape(None) is None
+    with pytest.raises(Exception, match="radius"):
+        Cylinder(radius=-1.0)
+    with pytest.raises(Exception, match="axis"):
+        Cylinder(axis="z")
+    with pytest.raises(ShapeError, match="radius = 100.0 mm must exceed 120.0 mm"):
+        SimRobot("foam", shape=Cylinder(radius=100.0))
+
+
+def test_yaml_shapes_and_their_errors(tmp_path: Path) -> None:
+    good = tmp_path / "big_cylinder.yaml"
+    good.write_text("type: cylinder\nradius: 200\n")
+    shape = load_shape(good)
+    assert shape == Cylinder(radius=200.0, name="big_cylinder")
+    assert get_shape(str(good)) == shape
+    for text, message in [("type: saddle\n", "type = 'saddle'"),
+                          ("type: wave\nwavelenght: 60\n", "wavelenght"),
+                          ("type: wave\namplitude: -2\n", "amplitude"),
+                          ("[1, 2]\n", "expected a mapping"),
+                          ("type: heightfield\nspacing: 2\n", "needs 'file'"),
+                          ("type: heightfield\nfile: missing.npy\nspacing: 2\n", "cannot read"),
+                          ("type: heightfield\nfile: h.npy\nspacing: 0\n", "spacing")]:
+        np.save(tmp_path / "h.npy", np.zeros((5, 5)))
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text)
+        with pytest.raises(ShapeError, match=message) as err:
+            load_shape(bad)
+        assert str(bad) in str(err.value)
+    np.save(tmp_path / "small.npy", np.zeros((3, 8)))
+    (tmp_path / "small.yaml").write_text("type: heightfield\nfile: small.npy\nspacing: 2\n")
+    with pytest.raises(ShapeError, match=r"shape \(3, 8\)"):
+        load_shape(tmp_path / "small.yaml")
+
+
+def test_heightfield_from_an_array_file_reproduces_the_shape(tmp_path: Path) -> None:
+    cylinder = Cylinder()
+    u = np.arange(-80, 81, 2.0)
+    v = np.arange(-120, 121, 2.0)
+    np.save(tmp_path / "cyl.npy", cylinder.height(u[None, :], v[:, None]))  # rows along v
+    (tmp_path / "cyl.yaml").write_text("type: heightfield\nfile: cyl.npy\nspacing: 2.0\n")
+    shape = load_shape(tmp_path / "cyl.yaml")
+    assert isinstance(shape, Heightfield) and shape.name == "cyl"
+    uq, vq = np.array([0.0, 11.0, -33.0]), np.array([0.0, 37.0, -51.0])
+    assert np.allclose(shape.height(uq, vq), cylinder.height(uq, vq), atol=1e-3)
+    assert np.allclose(shape.normal(uq, vq), cylinder.normal(uq, vq), atol=1e-4)
+
+
+def test_nearest_points_lie_on_the_surface_along_the_normal() -> None:
+    placed = PlacedShape(Cylinder(), (190.0, -63.4), 2.0)
+    axis = np.array([190.0, -63.4, 2.0 - 150.0])  # [mm] a point on the cylinder's axis
+    centres = np.array([[190.0, -63.4 + 30.0, 4.0], [200.0, -63.4 - 45.0, -3.0]])  # [mm] a taxel radius off
+    points, normals = placed.nearest_points(centres)
+    for c, p, n in zip(centres, points, normals, strict=True):
+        assert p[2] == pytest.approx(float(placed.height(p[0], p[1])), abs=1e-9)
+        assert np.allclose(np.cross(c - p, n), 0.0, atol=1e-4)  # c - p along the normal [mm]
+        radial = np.hypot(c[1] - axis[1], c[2] - axis[2])
+        assert np.linalg.norm(c - p) == pytest.approx(abs(radial - 150.0), abs=1e-4)
+
+
+def test_flat_model_is_unchanged_without_a_shape() -> None:
+    config = SimConfig()
+    xml = build_xml(config, PRESETS["foam"])
+    assert xml == build_xml(config, PRESETS["foam"], None)
+    assert "hfield" not in xml and "<pair" not in xml
+
+
+def _mean_fz(shape: object, steps: int = 60, surface: str = "foam") -> tuple[np.ndarray, object]:
+    with SimRobot(surface, shape=shape) as robot:
+        result = run_wipe(robot, ConstantInput(), steps, seed=0)
+    return np.array([r.forces[:, 2].mean() for r in result.records]), result  # (T,)
+
+
+def test_zero_curvature_shape_gives_the_flat_sheets_forces() -> None:
+    flat, _ = _mean_fz(None)
+    level, _ = _mean_fz(Tilted(angle=0.0))
+    assert np.allclose(level, flat, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", ["cylinder", "wave"])
+def test_curved_contact_does_not_chatter(shape: str) -> None:
+    flat, _ = _mean_fz(None, steps=100)
+    curved, result = _mean_fz(shape, steps=100)
+    assert result.violation is None
+    # after first contact: the step-to-step change of F^ave_z stays within 1.5x the flat sheet's
+    assert np.std(np.diff(curved[40:])) < 1.5 * np.std(np.diff(flat[40:]))
+    assert np.mean(curved[40:]) == pytest.approx(200.0, abs=15.0)
+
+
+def test_textured_material_on_a_shape() -> None:
+    forces, result = _mean_fz("cylinder", steps=60, surface="cardboard")
+    assert result.violation is None and forces[-20:].mean() > 100.0
