@@ -31,7 +31,7 @@ from ttnpb.arm.kinematics import DH_TABLE, JOINT_LIMITS_DEG, PAD_IN_FLANGE, dh_c
 from ttnpb.sensor.layout import N_TAXELS, PAD_SIZE_MM, TAXEL_XY_MM
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec
-from ttnpb.sim.shapes import PlacedShape, SurfaceShape
+from ttnpb.sim.shapes import PlacedShape, SurfaceShape, Tilted
 
 TAXEL_RADIUS_MM = 3.5  # [mm] one collider per taxel
 PAD_THICKNESS_MM = 6.0  # [mm] the rigid plate behind the taxels (visual)
@@ -213,8 +213,10 @@ def _surface_xml(config: SimConfig, surface: SurfaceSpec) -> str:
     return "".join(parts)
 
 
-def place_shape(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape) -> PlacedShape:
-    """The shape on the desk under ``surface``: its top follows the shape, with the material's texture."""
+def place_shape(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None) -> PlacedShape:
+    """The shape on the desk under ``surface``: its top follows the shape, with the material's texture
+    (``shape`` None: the flat sheet, as a level plane)."""
+    shape = shape if shape is not None else Tilted(angle=0.0, name="flat")
     half = (config.surface_size[0] / 2.0, config.surface_size[1] / 2.0)
     shape.check_patch(half, f"surface {surface.name!r}")
     return PlacedShape(shape, config.surface_center, surface_top(config, surface),
@@ -238,7 +240,7 @@ def _shaped_surface_xml(config: SimConfig, surface: SurfaceSpec, placed: PlacedS
     heights = placed.height(x[None, :], y[:, None])  # (rows, cols) [mm] world z; row 0 at -y
     low, high = float(heights.min()), float(heights.max())
     span = max(high - low, 1e-3)  # [mm] MuJoCo needs a positive elevation range
-    elevation = (heights - low) / span
+    elevation = (heights[::-1] - low) / span  # MuJoCo's first elevation row lies at +y
     asset = (f'<hfield name="shape" nrow="{rows}" ncol="{cols}" '
              f'size="{sx / 2000.0!r} {sy / 2000.0!r} {span / 1000.0!r} {SHAPE_BASE_MM / 1000.0!r}" '
              f'elevation="{" ".join(f"{e:.6g}" for e in elevation.ravel())}"/>')
@@ -246,8 +248,10 @@ def _shaped_surface_xml(config: SimConfig, surface: SurfaceSpec, placed: PlacedS
     colours = ("0.3 0.6 0.9 1", "0.9 0.9 0.95 1", "0.75 0.6 0.4 1")
     colour = colours[(len(surface.layers()) - 1) % 3]
     body = (f'<body name="{SURFACE_BODY}" pos="{cx!r} {cy!r} {config.surface_height / 1000.0!r}">'
-            '<geom name="desk_top" type="box" size="0.3 0.3 0.01" pos="0 0 -0.01" rgba="0.55 0.45 0.35 1" '
-            'contype="0" conaffinity="0"/>'
+            # the desk (visual) below the heightfield's base, so that it hides no part of the shape
+            '<geom name="desk_top" type="box" size="0.3 0.3 0.01" '
+            f'pos="0 0 {(low - config.surface_height - SHAPE_BASE_MM) / 1000.0 - 0.01!r}" '
+            'rgba="0.55 0.45 0.35 1" contype="0" conaffinity="0"/>'
             f'<geom name="shape" type="hfield" hfield="shape" '
             f'pos="0 0 {(low - config.surface_height) / 1000.0!r}" rgba="{colour}" '
             'contype="0" conaffinity="0"/></body>')
@@ -266,15 +270,20 @@ def _shaped_surface_xml(config: SimConfig, surface: SurfaceSpec, placed: PlacedS
     return asset, body, "".join(pairs)
 
 
+def surface_parts(config: SimConfig, surface: SurfaceSpec,
+                  shape: SurfaceShape | None = None) -> tuple[str, str, str]:
+    """(asset, worldbody, contact) MJCF of the surface alone (the flat sheet where ``shape`` is None:
+    no asset, no contact pairs); the scene a depth camera renders is made of it too."""
+    if shape is None:
+        return "", _surface_xml(config, surface), ""
+    asset, body, pairs = _shaped_surface_xml(config, surface, place_shape(config, surface, shape))
+    return f"<asset>{asset}</asset>", body, f"<contact>{pairs}</contact>"
+
+
 def build_xml(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None = None) -> str:
     """The whole MJCF as a string; ``shape`` None: the flat sheet."""
     arm, actuators, sensors = _arm_xml(config)
-    asset = contact = ""
-    if shape is None:
-        surface_body = _surface_xml(config, surface)
-    else:
-        asset, surface_body, pairs = _shaped_surface_xml(config, surface, place_shape(config, surface, shape))
-        asset, contact = f"<asset>{asset}</asset>", f"<contact>{pairs}</contact>"
+    asset, surface_body, contact = surface_parts(config, surface, shape)
     return (
         '<mujoco model="mycobot280_uskin">'
         '<compiler angle="radian" autolimits="true"/>'

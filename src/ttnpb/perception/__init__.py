@@ -1,0 +1,26 @@
+"""Shape from a depth camera: the simulated camera, point-cloud files from real ones, the surface fit."""
+
+from ttnpb.perception.depth_camera import DepthCameraConfig, RenderError, scan_surface
+from ttnpb.perception.point_cloud import PointCloudError, load_point_cloud
+from ttnpb.perception.surface_fit import (
+    FitConfig,
+    FittedSurface,
+    SurfaceFitError,
+    fit_errors,
+    fit_surface,
+    path_region,
+)
+
+__all__ = [
+    "DepthCameraConfig",
+    "FitConfig",
+    "FittedSurface",
+    "PointCloudError",
+    "RenderError",
+    "SurfaceFitError",
+    "fit_errors",
+    "fit_surface",
+    "load_point_cloud",
+    "path_region",
+    "scan_surface",
+]

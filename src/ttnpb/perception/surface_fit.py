@@ -1,0 +1,184 @@
+"""The surface under the wiping path, fitted from a point cloud: height and normal on a grid.
+
+:func:`fit_surface` fits, at each node of a grid over the path's region (:func:`path_region`), a
+polynomial ``z = p(dx, dy)`` of degree 2 or 3 to the points within ``radius`` of the node in x, y (a
+k-d tree finds them, numpy's least squares fits them, residuals beyond ``outlier_sigma`` robust standard
+deviations are dropped and the fit repeated once). The node's height is ``p(0, 0)`` and its gradient
+``(p_x, p_y)(0, 0)``; :class:`FittedSurface` interpolates both between nodes (bilinear) and gives the
+unit normal ``(-p_x, -p_y, 1) / |...|``. Points are in the base frame [mm] (see
+:mod:`ttnpb.perception.point_cloud`); a fitted surface is saved as ``.npz``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ttnpb.config import ConfigError, PathConfig
+from ttnpb.errors import TTNPBError
+from ttnpb.sensor.layout import PAD_SIZE_MM
+
+
+class SurfaceFitError(TTNPBError, ValueError):
+    """The points do not cover the region to fit, or a fitted-surface file is wrong."""
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """How the surface is fitted from the points."""
+
+    radius: float = 12.0  # [mm] neighbourhood of each grid node, in x, y
+    degree: int = 2  # polynomial degree of the local fit (2: quadratic, 3: cubic)
+    spacing: tuple[float, float] = (4.0, 2.0)  # [mm] grid node spacing along x, y
+    margin: float = 10.0  # [mm] beyond the pad's footprint along the path
+    min_points: int = 40  # fewer in a neighbourhood: the region is not covered
+    outlier_sigma: float = 3.0  # residuals beyond this many robust stds are dropped (one refit)
+
+    def __post_init__(self) -> None:
+        if self.radius <= 0 or min(self.spacing) <= 0 or self.margin < 0:
+            raise ConfigError("fit.radius and fit.spacing must be > 0, fit.margin >= 0 [mm]")
+        if self.degree not in (2, 3):
+            raise ConfigError(f"fit.degree = {self.degree!r}: expected 2 or 3")
+        if self.min_points < 10:
+            raise ConfigError(f"fit.min_points = {self.min_points!r}: expected at least 10")
+
+
+def path_region(path: PathConfig, margin: float = 10.0) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) [mm] the pad sweeps on the wiping path, plus ``margin``."""
+    half_x = PAD_SIZE_MM[0] / 2.0 + margin
+    half_y = path.amplitude + PAD_SIZE_MM[1] / 2.0 + margin
+    return (path.center_x - half_x, path.center_x + half_x, path.center_y - half_y, path.center_y + half_y)
+
+
+def _design(dx: np.ndarray, dy: np.ndarray, degree: int) -> np.ndarray:
+    """(n, terms): 1, dx, dy, dx^2, dx dy, dy^2[, dx^3, dx^2 dy, dx dy^2, dy^3]."""
+    columns = [np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy]
+    if degree == 3:
+        columns += [dx**3, dx * dx * dy, dx * dy * dy, dy**3]
+    return np.column_stack(columns)
+
+
+@dataclass(frozen=True)
+class FittedSurface:
+    """Heights and gradients on a grid; rows along y, columns along x (base frame, millimetres)."""
+
+    x: np.ndarray  # (nx,) [mm]
+    y: np.ndarray  # (ny,) [mm]
+    heights: np.ndarray  # (ny, nx) [mm]
+    gradients: np.ndarray  # (ny, nx, 2) [-] dz/dx, dz/dy
+    points_used: np.ndarray  # (ny, nx) points in each node's fit
+
+    def _interpolate(self, values: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        from scipy.interpolate import RegularGridInterpolator
+
+        xq = np.clip(np.asarray(x, dtype=np.float64), self.x[0], self.x[-1])
+        yq = np.clip(np.asarray(y, dtype=np.float64), self.y[0], self.y[-1])
+        xq, yq = np.broadcast_arrays(xq, yq)
+        interpolate = RegularGridInterpolator((self.y, self.x), values)
+        result = interpolate(np.stack([yq.ravel(), xq.ravel()], axis=-1))  # (n, ...)
+        return result.reshape(xq.shape + values.shape[2:])
+
+    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """[mm] the fitted height at (x, y) [mm] (held at the grid's edge beyond it)."""
+        return self._interpolate(self.heights, x, y)
+
+    def normal(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """(..., 3) the fitted unit normal, pointing up."""
+        g = self._interpolate(self.gradients, x, y)  # (..., 2)
+        n = np.concatenate([-g, np.ones(g.shape[:-1] + (1,))], axis=-1)
+        return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        np.savez_compressed(path, x=self.x, y=self.y, heights=self.heights, gradients=self.gradients,
+                            points_used=self.points_used)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> FittedSurface:
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                fields = {name: np.asarray(data[name]) for name in ("x", "y", "heights", "gradients",
+                                                                    "points_used")}
+        except (OSError, ValueError) as err:
+            raise SurfaceFitError(f"{path}: cannot read a fitted surface ({err})") from None
+        except KeyError as err:
+            raise SurfaceFitError(f"{path}: not a fitted surface (no {err} array)") from None
+        ny, nx = len(fields["y"]), len(fields["x"])
+        if (fields["heights"].shape != (ny, nx) or fields["gradients"].shape != (ny, nx, 2)
+                or nx < 2 or ny < 2):
+            raise SurfaceFitError(f"{path}: inconsistent grid shapes")
+        return cls(**fields)
+
+
+def fit_surface(points: np.ndarray, region: tuple[float, float, float, float],
+                config: FitConfig | None = None) -> FittedSurface:
+    """Fit the surface over ``region`` (x_min, x_max, y_min, y_max) [mm] from points (N, 3) [mm]."""
+    from scipy.spatial import cKDTree
+
+    config = config or FitConfig()
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < config.min_points:
+        raise SurfaceFitError(f"points have shape {points.shape}, expected (N >= {config.min_points}, 3)")
+    x_min, x_max, y_min, y_max = region
+    xs = np.arange(x_min, x_max + 1e-9, config.spacing[0])  # (nx,)
+    ys = np.arange(y_min, y_max + 1e-9, config.spacing[1])  # (ny,)
+    if len(xs) < 2 or len(ys) < 2:
+        raise SurfaceFitError(f"region {region}: too small for the grid spacing {config.spacing}")
+    tree = cKDTree(points[:, :2])
+    heights = np.empty((len(ys), len(xs)))
+    gradients = np.empty((len(ys), len(xs), 2))
+    used = np.zeros((len(ys), len(xs)), dtype=np.int64)
+    for i, y in enumerate(ys):
+        neighbourhoods = tree.query_ball_point(np.column_stack([xs, np.full_like(xs, y)]), config.radius)
+        for j, index in enumerate(neighbourhoods):
+            if len(index) < config.min_points:
+                raise SurfaceFitError(f"only {len(index)} points within {config.radius} mm of "
+                                      f"(x={xs[j]:.1f}, y={y:.1f}) mm: the cloud does not cover the wiping "
+                                      "path (check its frame and units)")
+            near = points[index]
+            dx, dy = near[:, 0] - xs[j], near[:, 1] - y
+            design = _design(dx, dy, config.degree)
+            keep = np.ones(len(near), dtype=bool)
+            for _ in range(2):
+                coefficients = np.linalg.lstsq(design[keep], near[keep, 2], rcond=None)[0]
+                residual = near[:, 2] - design @ coefficients
+                spread = 1.4826 * np.median(np.abs(residual[keep] - np.median(residual[keep])))
+                keep = np.abs(residual) <= config.outlier_sigma * max(spread, 1e-9)
+                if keep.sum() < config.min_points:
+                    break
+            heights[i, j] = coefficients[0]
+            gradients[i, j] = coefficients[1:3]
+            used[i, j] = int(keep.sum())
+    return FittedSurface(xs, ys, heights, gradients, used)
+
+
+@dataclass(frozen=True)
+class FitErrors:
+    """The fit against the true surface along the wiping path."""
+
+    height_max: float  # [mm]
+    height_rms: float  # [mm]
+    normal_max: float  # [deg]
+    normal_rms: float  # [deg]
+    samples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"height_max_mm": self.height_max, "height_rms_mm": self.height_rms,
+                "normal_max_deg": self.normal_max, "normal_rms_deg": self.normal_rms, "samples": self.samples}
+
+
+def fit_errors(fitted: FittedSurface, truth: Any, path: PathConfig, samples: int = 201) -> FitErrors:
+    """Height and normal errors of ``fitted`` against ``truth`` (anything with ``height(x, y)`` and
+    ``normal(x, y)``, e.g. :class:`ttnpb.sim.shapes.PlacedShape`) at ``samples`` points of the path."""
+    y = np.linspace(path.center_y - path.amplitude, path.center_y + path.amplitude, samples)
+    x = np.full_like(y, path.center_x)
+    dh = fitted.height(x, y) - truth.height(x, y)
+    cos = np.clip(np.sum(fitted.normal(x, y) * truth.normal(x, y), axis=-1), -1.0, 1.0)
+    angle = np.degrees(np.arccos(cos))
+    return FitErrors(float(np.max(np.abs(dh))), float(np.sqrt(np.mean(dh**2))), float(np.max(angle)),
+                     float(np.sqrt(np.mean(angle**2))), samples)
