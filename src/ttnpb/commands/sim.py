@@ -47,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument("--steps", type=int, default=300, help="control steps of 0.2 s (default 300)")
     sim.add_argument("--out", type=Path, default=Path("runs/sim"), help="output folder (default runs/sim)")
     sim.add_argument("--no-plots", action="store_true", help="write the log only")
+    sim.add_argument("--follow", type=Path, default=None, metavar="SURFACE_NPZ",
+                     help="wipe along this fitted surface (from ttnpb scan): the path, the pad's tilt and "
+                          "the press direction follow it; the flat-plane path if omitted")
     sim.set_defaults(func=run_sim)
 
     compliance = subparsers.add_parser(
@@ -90,9 +93,16 @@ def _wipe(args: argparse.Namespace, steps: int, desc: str):  # noqa: ANN202
     from ttnpb.robot.sim import SimRobot
 
     wipe = wipe_config_from_args(args)
+    follow = getattr(args, "follow", None)
+    surface_path = None
+    if follow is not None:
+        from ttnpb.control.surface_path import SurfacePath
+
+        surface_path = SurfacePath.from_file(follow)
     with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe, shape=args.shape) as robot:
         with tqdm(total=steps, desc=desc, unit="step", leave=False) as bar:
-            result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update)
+            result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update,
+                              surface_path=surface_path)
         return robot, result, wipe
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from ttnpb.config import BASIC_INPUT, WipeConfig
 from ttnpb.control.proportional import ProportionalController
 from ttnpb.robot.base import Observation, Robot
 from ttnpb.robot.safety import SafetyMonitor, SafetyStop, SafetyViolation
+
+if TYPE_CHECKING:
+    from ttnpb.control.surface_path import SurfacePath
 
 logger = logging.getLogger(__name__)
 
@@ -88,11 +91,14 @@ class WipeSession:
     which) the caller lifts off with :meth:`lift_off`.
     """
 
-    def __init__(self, robot: Robot, config: WipeConfig | None = None) -> None:
+    def __init__(self, robot: Robot, config: WipeConfig | None = None,
+                 surface_path: SurfacePath | None = None) -> None:
         self.robot = robot
         self.config = config or WipeConfig()
-        self.controller = ProportionalController(self.config.controller)
-        self.safety = SafetyMonitor(self.config.safety)
+        # None: the flat-plane path; otherwise the path, tilt and press direction follow a fitted surface
+        self.surface_path = surface_path
+        self.controller = self._new_controller()
+        self.safety = self._new_safety()
         self.low = np.asarray(self.config.input_range.low, dtype=np.float64)  # (3,)
         self.high = np.asarray(self.config.input_range.high, dtype=np.float64)  # (3,)
         self.observation: Observation | None = None
@@ -101,14 +107,26 @@ class WipeSession:
 
     def start(self, seed: int | None = None) -> Observation:
         """Begin a trial: move to :func:`start_pose`, tare, reset controller and safety state."""
-        self.controller = ProportionalController(self.config.controller)
-        self.safety = SafetyMonitor(self.config.safety)
+        self.controller = self._new_controller()
+        self.safety = self._new_safety()
         self.violation = None
         self.step_index = 0
         self.robot.configure_safety(self.config.safety)  # a hardware watchdog needs the same limits
-        self.observation = self.robot.start_trial(start_pose(self.config), seed=seed)
+        start = (start_pose(self.config) if self.surface_path is None
+                 else self.surface_path.start_pose(self.config))
+        self.observation = self.robot.start_trial(start, seed=seed)
         self.controller.reset(self.observation.pose_target)
         return self.observation
+
+    def _new_controller(self) -> ProportionalController:
+        if self.surface_path is None:
+            return ProportionalController(self.config.controller)
+        return self.surface_path.controller(self.config.controller)
+
+    def _new_safety(self) -> SafetyMonitor:
+        if self.surface_path is None:
+            return SafetyMonitor(self.config.safety)
+        return self.surface_path.safety(self.config.safety)
 
     def _current(self) -> Observation:
         if self.observation is None:
@@ -180,15 +198,18 @@ def run_wipe(
     on_step: Callable[[StepRecord], None] | None = None,
     keep_records: bool = True,
     progress: Callable[[int], None] | None = None,
+    surface_path: SurfacePath | None = None,
 ) -> WipeResult:
     """Run one trial of ``steps`` control steps on a connected robot.
 
+    ``surface_path`` (None: the flat-plane path) makes the path, the tilt targets, the press direction
+    and the depth limit follow a fitted surface (:mod:`ttnpb.control.surface_path`).
     ``on_step`` receives each record as soon as it exists (the dataset writer flushes from there).
     The pad is lifted off along its normal at the end of every trial. A safety violation ends the trial
     early with ``result.violation`` set; Ctrl-C lifts
     off, sets ``result.interrupted`` and returns (the caller decides how to report it).
     """
-    session = WipeSession(robot, config)
+    session = WipeSession(robot, config, surface_path)
     obs = session.start(seed=seed)
     policy.reset(obs)
     result = WipeResult(steps=0)

@@ -31,15 +31,22 @@ class ProportionalController:
     def reset(self, start: PoseTarget) -> None:
         self.roll, self.pitch, self.z = start.roll, start.pitch, start.z
 
-    def step(self, forces: np.ndarray, u: np.ndarray, xy: tuple[float, float]) -> PoseTarget:
-        """One update. forces: (24, 3) [sensor unit]; u: (3,) (τ_ref_roll, τ_ref_pitch, f_ref_z);
-        xy: the path point [mm]. Returns the new pose target."""
+    def increments(self, forces: np.ndarray, u: np.ndarray) -> tuple[float, float, float]:
+        """The clipped steps (Δθ_roll [deg], Δθ_pitch [deg], Δx_z [mm]) for forces (24, 3) [sensor unit]
+        and u (3,); Δx_z > 0 means press harder."""
         c = self.config
         tau_roll, tau_pitch = moments(forces[:, 2])
         mean_fz = float(np.mean(forces[:, 2]))
         d_roll = float(np.clip(c.k_theta * (u[0] - tau_roll), -c.dtheta_max, c.dtheta_max))
         d_pitch = float(np.clip(c.k_theta * (u[1] - tau_pitch), -c.dtheta_max, c.dtheta_max))
         d_z = float(np.clip(c.k_z * (u[2] - mean_fz), -c.dz_max, c.dz_max))
+        return d_roll, d_pitch, d_z
+
+    def step(self, forces: np.ndarray, u: np.ndarray, xy: tuple[float, float]) -> PoseTarget:
+        """One update. forces: (24, 3) [sensor unit]; u: (3,) (τ_ref_roll, τ_ref_pitch, f_ref_z);
+        xy: the path point [mm]. Returns the new pose target."""
+        c = self.config
+        d_roll, d_pitch, d_z = self.increments(forces, u)
         self.roll = float(np.clip(self.roll + d_roll, -c.theta_max, c.theta_max))
         self.pitch = float(np.clip(self.pitch + d_pitch, -c.theta_max, c.theta_max))
         self.z = self.z + PRESS_DIRECTION * d_z

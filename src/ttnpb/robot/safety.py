@@ -54,6 +54,11 @@ class SafetyMonitor:
     def reset(self) -> None:
         self.contact_z = None
 
+    def depth_coordinate(self, pose: PoseTarget) -> float:
+        """[mm] the height that ``max_depth_below_contact`` is measured in: world z of the pose target
+        here; a curved surface's monitor measures along the surface normal instead."""
+        return pose.z
+
     def check(self, obs: Observation, target: PoseTarget | None = None) -> SafetyViolation | None:
         c = self.config
         fz = obs.forces[:, 2]
@@ -70,7 +75,7 @@ class SafetyMonitor:
             return SafetyViolation("joint_limit", float(obs.joint_angles[j]), float(self.joint_limits_deg[j]),
                                    obs.time, f"joint {j + 1}")
         if self.contact_z is None and float(fz.mean()) > c.contact_threshold:
-            self.contact_z = obs.pose_target.z
+            self.contact_z = self.depth_coordinate(obs.pose_target)
         if target is not None:
             position = (target.x, target.y, target.z)
             for axis, name in enumerate("xyz"):
@@ -80,7 +85,7 @@ class SafetyMonitor:
                     return SafetyViolation("workspace", float(position[axis]), float(bound), obs.time,
                                            f"pose target {name}")
             if self.contact_z is not None:
-                depth = self.contact_z - target.z
+                depth = self.contact_z - self.depth_coordinate(target)
                 if depth > c.max_depth_below_contact:
                     return SafetyViolation("max_depth_below_contact", depth, c.max_depth_below_contact,
                                            obs.time, "pose target z below first contact [mm]")
