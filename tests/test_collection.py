@@ -321,3 +321,24 @@ def test_every_command_has_help(command, capsys):
         main([*command, "--help"])
     assert exit_info.value.code == 0
     assert "usage: ttnpb" in capsys.readouterr().out
+
+
+def test_flat_and_curved_trials_in_one_collection(tmp_path):
+    from ttnpb.perception import RenderError
+
+    out = tmp_path / "curved.h5"
+    try:
+        collect_dataset(out, ["foam", "foam@cylinder"], "large", 30, seed=SEED, wipe_config=RELAXED,
+                        progress=False)
+    except RenderError as err:
+        pytest.skip(f"no offscreen OpenGL backend for the depth camera: {err}")
+    flat, curved = read_trials(out)
+    assert (flat.surface, curved.surface) == ("foam", "foam@cylinder")
+    assert curved.attrs["surface_params"]["shape"] == {"type": "cylinder", "radius": 150.0, "axis": "x",
+                                                       "name": "cylinder"}
+    assert curved.attrs["status"] == "complete" and curved.forces[-10:, :, 2].mean() > 20
+    # the curved trial wiped along the scanned cylinder: the roll target follows its slope (±15 deg at the
+    # stroke's ends), beyond the flat path's ±5 deg tilt range
+    assert np.ptp(curved.pose_targets[:, 3]) > 20.0 and np.max(np.abs(flat.pose_targets[:, 3])) <= 5.0
+    with pytest.raises(Exception, match="unknown shape"):
+        collect_dataset(tmp_path / "bad.h5", ["foam@saddle"], "large", 5, progress=False)

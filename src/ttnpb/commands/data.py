@@ -22,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "are recorded; a killed or interrupted run is continued with --resume.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     collect.add_argument("--surfaces", default=",".join(TRAINING_SURFACES),
-                         help="comma-separated surface presets or surface YAML files (sim); names (hardware)")
+                         help="comma-separated surface presets or surface YAML files, material@shape for a "
+                              "curved sheet wiped along its scanned surface (sim); names (hardware)")
     collect.add_argument("--sigmas", default="both", choices=("both", "large", "small"),
                          help="random-walk step sizes (σ_θ, σ_z): large (10, 30), small (3, 10), or both")
     collect.add_argument("--steps", type=int, default=1000, help="control steps per trial (5 Hz)")
@@ -77,8 +78,8 @@ def _ask_for_surface(header: TrialHeader) -> None:
 
 def run_collect(args: argparse.Namespace) -> int:
     if args.shape is not None:
-        raise TTNPBError(f"--shape {args.shape}: collection records flat surfaces only; curved surfaces "
-                         "are available in ttnpb sim, scan, control and recognize")
+        raise TTNPBError(f"--shape {args.shape}: name a curved surface in --surfaces as material@shape "
+                         "(e.g. foam@cylinder), so flat and curved trials can share one file")
     sim_config = None
     if args.backend == "sim" and args.sim_config is not None:
         from ttnpb.sim.config import SimConfig

@@ -81,6 +81,35 @@ class CollectionInterrupted(TTNPBError):
 
 
 @dataclass(frozen=True)
+class CurvedSurface:
+    """A material on a curved sheet, wiped along its fitted surface (picklable, for a worker)."""
+
+    spec: Any  # SurfaceSpec
+    shape: Any  # ttnpb.sim.shapes.SurfaceShape
+    fitted: Any  # ttnpb.perception.FittedSurface, from the simulated depth camera
+
+
+def _curved_surface(item: str, sim_config: SimConfig | None, wipe_config: WipeConfig,
+                    seed: int) -> tuple[str, Any, dict[str, Any]]:
+    """``material@shape``: the sheet scanned by the simulated depth camera and fitted over the path."""
+    import dataclasses as dc
+
+    from ttnpb.perception import fit_surface, path_region, scan_surface
+    from ttnpb.sim.materials import get_surface
+    from ttnpb.sim.shapes import get_shape
+
+    material, _, shape_name = item.partition("@")
+    spec, shape = get_surface(material), get_shape(shape_name)
+    assert shape is not None
+    _, points = scan_surface(spec, shape, sim_config=sim_config, seed=seed)
+    fitted = fit_surface(points, path_region(wipe_config.path))
+    shape_params = ({f.name: getattr(shape, f.name) for f in dc.fields(shape)} if dc.is_dataclass(shape)
+                    else {"heightfield": repr(shape)})
+    params = {**to_dict(spec), "shape": {"type": type(shape).kind, **shape_params}}
+    return f"{spec.name}@{shape.name}", CurvedSurface(spec, shape, fitted), params
+
+
+@dataclass(frozen=True)
 class TrialJob:
     """One trial to record (picklable: it travels to a worker process)."""
 
@@ -130,9 +159,13 @@ def resolve_sigmas(sigmas: str | Sequence[str] | Mapping[str, Sequence[float]],
     return resolved
 
 
-def _resolve_surfaces(surfaces: Sequence[Any] | str, backend: str) -> list[tuple[str, Any, dict[str, Any]]]:
+def _resolve_surfaces(surfaces: Sequence[Any] | str, backend: str, sim_config: SimConfig | None = None,
+                      wipe_config: WipeConfig | None = None, seed: int = 0,
+                      ) -> list[tuple[str, Any, dict[str, Any]]]:
     """(name, what the robot factory gets, parameters) per surface. On the simulator every surface must be
-    a preset, a YAML file or a SurfaceSpec; on hardware a surface is the name of what lies under the arm."""
+    a preset, a YAML file or a SurfaceSpec, or ``material@shape`` (a shape preset or YAML,
+    :mod:`ttnpb.sim.shapes`): that sheet is scanned by the simulated depth camera, and its trials wipe
+    along the fitted surface. On hardware a surface is the name of what lies under the arm."""
     items = surfaces.split(",") if isinstance(surfaces, str) else list(surfaces)
     resolved: list[tuple[str, Any, dict[str, Any]]] = []
     for item in items:
@@ -140,7 +173,9 @@ def _resolve_surfaces(surfaces: Sequence[Any] | str, backend: str) -> list[tuple
             item = item.strip()
             if not item:
                 continue
-        if backend == "sim":
+        if backend == "sim" and isinstance(item, str) and "@" in item:
+            resolved.append(_curved_surface(item, sim_config, wipe_config or WipeConfig(), seed))
+        elif backend == "sim":
             from ttnpb.sim.materials import get_surface
 
             spec = get_surface(item)  # UnknownSurfaceError lists the valid names
@@ -189,8 +224,16 @@ def _record_trial(job: TrialJob, settings: _Settings, emit: Emit, stop_requested
     header = job.header
     first_step = 0 if job.replay else job.committed
     steps = header.steps_requested - first_step  # run by the loop, from first_step on
-    robot = create_robot(settings.backend, surface=job.surface, sim_config=settings.sim_config,
-                         hardware_config=settings.hardware_config)
+    surface_path = None
+    if isinstance(job.surface, CurvedSurface):
+        from ttnpb.control.surface_path import SurfacePath
+
+        surface_path = SurfacePath(job.surface.fitted)
+        robot = create_robot(settings.backend, surface=job.surface.spec, sim_config=settings.sim_config,
+                             shape=job.surface.shape)
+    else:
+        robot = create_robot(settings.backend, surface=job.surface, sim_config=settings.sim_config,
+                             hardware_config=settings.hardware_config)
     policy = RandomWalkInput(job.exploration, settings.wipe_config.input_range, seed=header.seed,
                              first_step=first_step)
     buffer: list[StepRecord] = []
@@ -217,8 +260,8 @@ def _record_trial(job: TrialJob, settings: _Settings, emit: Emit, stop_requested
 
     with robot:
         try:
-            result = run_wipe(robot, policy, steps, settings.wipe_config,
-                              seed=header.seed, on_step=on_step, keep_records=False)
+            result = run_wipe(robot, policy, steps, settings.wipe_config, seed=header.seed, on_step=on_step,
+                              keep_records=False, surface_path=surface_path)
         except Exception:  # a backend or writer failure: take the pad off the surface, keep what we can
             try:
                 robot.lift_off(settings.wipe_config.safety.lift_off_distance)
@@ -372,6 +415,7 @@ def collect_dataset(
     """Collect one trial of ``steps`` control steps per (surface, σ setting) into ``out``; returns its path.
 
     ``surfaces``: preset names, surface YAML paths or :class:`~ttnpb.sim.materials.SurfaceSpec` objects
+    (``material@shape`` for a curved sheet, wiped along its fitted surface)
     (a comma-separated string also works). ``sigmas``: ``"both"``, ``"large"`` (10, 30), ``"small"``
     (3, 10), a list of them or a mapping name -> (σ_θ, σ_z). ``workers``: processes recording trials in
     parallel (the simulator only). ``resume``: continue ``out`` if it exists (see the module docstring);
@@ -400,7 +444,7 @@ def collect_dataset(
         from ttnpb.sim.config import SimConfig
 
         sim_config = SimConfig()
-    resolved_surfaces = _resolve_surfaces(surfaces, backend)
+    resolved_surfaces = _resolve_surfaces(surfaces, backend, sim_config, wipe_config, int(seed))
     resolved_sigmas = resolve_sigmas(sigmas)
     if not split or split in {name for name, _, _ in resolved_surfaces} or split.startswith("sigma_"):
         raise CollectionError(f"split = {split!r}: expected a name that is neither a surface nor 'sigma_...' "

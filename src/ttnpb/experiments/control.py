@@ -77,8 +77,11 @@ def run_control(model, surface: Any, task: Task | int | str, controller: str = "
                 seed: int = 0, *, wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
                 planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
                 wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
-                robot: Robot | None = None, progress: Any = None) -> ControlRun:
-    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``."""
+                robot: Robot | None = None, progress: Any = None, shape: Any = None,
+                surface_path: Any = None) -> ControlRun:
+    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``; ``shape``
+    curves the simulated sheet and ``surface_path`` (a :class:`ttnpb.control.surface_path.SurfacePath`)
+    wipes along a fitted surface (None: the flat-plane path)."""
     from ttnpb.robot.factory import create_robot
 
     task = load_task(task)
@@ -96,10 +99,11 @@ def run_control(model, surface: Any, task: Task | int | str, controller: str = "
 
     own_robot = robot is None
     if own_robot:
-        robot = create_robot(backend, surface=surface, sim_config=sim_config)
+        robot = create_robot(backend, surface=surface, sim_config=sim_config, shape=shape)
         robot.connect()
     try:
-        result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=on_step, progress=progress)
+        result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=on_step, progress=progress,
+                          surface_path=surface_path)
     finally:
         if own_robot:
             robot.disconnect()
