@@ -100,3 +100,9 @@ def test_sim_command_follows_a_scanned_surface(tmp_path: Path) -> None:
     log = np.load(tmp_path / "run" / "log.npz")
     assert np.ptp(log["pose_target"][:, 3]) > 10.0  # the roll target follows the cylinder (±15 deg)
     assert main(["sim", "--follow", str(tmp_path / "none.npz"), "--steps", "5", "--out", str(tmp_path)]) == 2
+
+
+def test_control_study_refuses_shapes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["control", "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--study",
+                 "--shape", "cylinder"])
+    assert code == 2 and "--study runs on flat surfaces" in capsys.readouterr().err

@@ -46,6 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="comma-separated controllers for --study")
     study.add_argument("--seeds", type=int, default=3, help="seeds per controller (default 3)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--follow", type=Path, default=None, metavar="SURFACE_NPZ",
+                        help="wipe along this fitted surface (from ttnpb scan) instead of the flat plane")
     add_backend_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -70,6 +72,9 @@ def run(args: argparse.Namespace) -> int:
         task = load_task(spec)  # fails early on a bad task
         return task if args.smoothing is None else task.with_smoothing(args.smoothing)
 
+    if args.study and (args.shape is not None or args.follow is not None):
+        raise ControllerError("--study runs on flat surfaces; drop --shape/--follow or run "
+                                         "single controllers")
     if args.study:
         tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
@@ -92,13 +97,18 @@ def run(args: argparse.Namespace) -> int:
     task = task_from(args.task)
     pb_spec = args.pb if args.pb is not None else args.surface
     resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
+    surface_path = None
+    if args.follow is not None:
+        from ttnpb.control.surface_path import SurfacePath
+
+        surface_path = SurfacePath.from_file(args.follow)
     robot = robot_from_args(args, surface=args.surface)
     args.out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)
     with robot:
         run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
                                       warmup=warmup, planner=planner, wipe_config=wipe_config,
-                                      robot=robot, progress=bar.update)
+                                      robot=robot, progress=bar.update, surface_path=surface_path)
     bar.close()
     run_.save(args.out / "log.npz")
     _write_csv(run_, args.out / "log.csv")

@@ -43,6 +43,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     scan.set_defaults(func=run_scan)
 
 
+def _plot_depth(depth: np.ndarray, path: Path, title: str) -> Path:
+    """The depth image [mm] as a picture (NaN: no return)."""
+    from ttnpb.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    figure, axes = plt.subplots(figsize=(5.0, 3.9), constrained_layout=True)
+    image = axes.imshow(depth, cmap="viridis")
+    figure.colorbar(image, ax=axes, label="depth [mm]")
+    axes.set_title(title, fontsize=9)
+    axes.axis("off")
+    return save_figure(figure, path, dpi=100)
+
+
 def run_scan(args: argparse.Namespace) -> int:
     from ttnpb.perception import (
         DepthCameraConfig,
@@ -76,6 +89,8 @@ def run_scan(args: argparse.Namespace) -> int:
         surface, shape = get_surface(args.surface), get_shape(args.shape)
         depth, points = scan_surface(surface, shape, sim_config=sim_config, camera=camera, seed=args.seed)
         np.save(args.out / "depth.npy", depth.astype(np.float32))
+        title = f"{surface.name} on {shape.name if shape else 'flat'}, seed {args.seed}"
+        _plot_depth(depth, args.out / "depth.png", title)
         truth = place_shape(sim_config, surface, shape)
         report.update(source="simulated depth camera", surface=surface.name,
                       shape=None if shape is None else shape.name, seed=args.seed)
@@ -89,6 +104,6 @@ def run_scan(args: argparse.Namespace) -> int:
         print(f"on the path: height error max {errors.height_max:.3f} mm (rms {errors.height_rms:.3f}), "
               f"normal error max {errors.normal_max:.2f} deg (rms {errors.normal_rms:.2f})")
     (args.out / "fit.json").write_text(json.dumps(report, indent=2) + "\n")
-    for name in ("surface.npz", "points.npy", "fit.json", *(("depth.npy",) if truth is not None else ())):
+    for name in ("surface.npz", "points.npy", "fit.json", *(("depth.npy", "depth.png") if truth else ())):
         print(f"wrote {args.out / name}")
     return 0

@@ -111,6 +111,7 @@ class SimRobot(Robot):
         # (24, 3) indices of each taxel's world-frame force in sensordata
         self._force_index = self._taxel_sensor_adr[:, None] + np.arange(3)[None, :]
         self._taxel_geoms = np.array([m.geom(f"taxel{k}").id for k in range(N_TAXELS)])  # (24,)
+        self._contact_xy: np.ndarray | None = None  # (24, 2) [mm] the tangent points of the last sample
         self._tangent_mocap = (np.array([m.body_mocapid[m.body(tangent_plane_name(k)).id]
                                          for k in range(N_TAXELS)]) if self.shape is not None else None)
 
@@ -125,7 +126,10 @@ class SimRobot(Robot):
     def _place_tangent_planes(self) -> None:
         assert self.data is not None and self.placed_shape is not None
         centres = self.data.geom_xpos[self._taxel_geoms] * 1000.0  # (24, 3) [mm]
-        points, normals = self.placed_shape.nearest_points(centres)
+        # warm start from the last contact points: a taxel moves well under a millimetre per sample
+        iterations = 4 if self._contact_xy is None else 2
+        points, normals = self.placed_shape.nearest_points(centres, iterations, start_xy=self._contact_xy)
+        self._contact_xy = points[:, :2]
         self.data.mocap_pos[self._tangent_mocap] = points / 1000.0
         # the plane's z axis along the normal: the shortest rotation from world z
         axis = np.cross([0.0, 0.0, 1.0], normals)  # (24, 3), |axis| = sin(angle)
@@ -153,6 +157,7 @@ class SimRobot(Robot):
         new.qfrc_applied[:] = old.qfrc_applied
         mujoco.mj_forward(self.model, new)
         if self.placed_shape is not None:
+            self._contact_xy = None  # the arm jumped: start the tangent points afresh
             self._place_tangent_planes()
             mujoco.mj_forward(self.model, new)
 
@@ -173,6 +178,7 @@ class SimRobot(Robot):
         self.data.ctrl[:] = np.deg2rad(q)
         mujoco.mj_forward(self.model, self.data)
         if self.placed_shape is not None:
+            self._contact_xy = None  # the arm jumped: start the tangent points afresh
             self._place_tangent_planes()
             mujoco.mj_forward(self.model, self.data)
         self._ramp_start = np.deg2rad(q)  # (6,) [rad] servo set points at the start of the next step

@@ -75,7 +75,10 @@ class SurfaceShape(abc.ABC):
 
 def _uv(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Patch coordinates as float arrays of one broadcast shape."""
-    uu, vv = np.broadcast_arrays(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
+    uu, vv = np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    if uu.shape == vv.shape:  # the common case, and the cheap one (called per taxel every 10 ms)
+        return uu, vv
+    uu, vv = np.broadcast_arrays(uu, vv)
     return uu, vv
 
 
@@ -382,17 +385,30 @@ class PlacedShape:
         n = np.stack(np.broadcast_arrays(-gu, -gv, np.ones_like(gu)), axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
-    def nearest_points(self, centres: np.ndarray, iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    def _height_and_normal(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) heights [mm] and (n, 3) normals at 1-D world coordinates (n,) [mm]."""
+        u, v = x - self.center[0], y - self.center[1]
+        h = self.top + self.shape.height(u, v)
+        gu, gv = self.shape.gradient(u, v)
+        if self.texture[0] > 0:
+            h = h + texture_height(v, *self.texture)
+            gv = gv + texture_slope(v, *self.texture)
+        n = np.empty((len(u), 3))
+        n[:, 0], n[:, 1], n[:, 2] = -gu, -gv, 1.0
+        return h, n / np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+
+    def nearest_points(self, centres: np.ndarray, iterations: int = 4,
+                       start_xy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """For sphere centres (n, 3) [mm]: the points of the top nearest to them (n, 3) [mm] and the
-        normals there (n, 3): from the point straight below, project c onto the tangent plane at the
-        current point and lift the projection back onto the surface, a few times."""
+        normals there (n, 3): from ``start_xy`` (n, 2) (default: straight below the centres), project
+        each centre onto the tangent plane at the current point and lift the projection back onto the
+        surface, ``iterations`` times."""
         c = np.asarray(centres, dtype=np.float64)
-        xy = c[:, :2].copy()
+        xy = c[:, :2].copy() if start_xy is None else np.array(start_xy, dtype=np.float64)
+        h, n = self._height_and_normal(xy[:, 0], xy[:, 1])
         for _ in range(iterations):
-            n = self.normal(xy[:, 0], xy[:, 1])  # (n, 3)
-            p = np.column_stack([xy, self.height(xy[:, 0], xy[:, 1])])  # (n, 3) [mm]
-            distance = np.sum((c - p) * n, axis=1)  # (n,) [mm] to the tangent plane at p
+            distance = (np.einsum("ij,ij->i", c[:, :2] - xy, n[:, :2])
+                        + (c[:, 2] - h) * n[:, 2])  # (n,) [mm] to the tangent plane at the current point
             xy = c[:, :2] - distance[:, None] * n[:, :2]
-        n = self.normal(xy[:, 0], xy[:, 1])
-        points = np.column_stack([xy, self.height(xy[:, 0], xy[:, 1])])
-        return points, n
+            h, n = self._height_and_normal(xy[:, 0], xy[:, 1])
+        return np.column_stack([xy, h]), n
