@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ttnpb.arm.pose import PoseTarget, pad_rotation
 from ttnpb.cli import main
 from ttnpb.config import ControllerConfig, PathConfig, SafetyConfig, WipeConfig
 from ttnpb.control.loop import ConstantInput, run_wipe
@@ -18,7 +19,7 @@ from ttnpb.control.surface_path import (
     normal_tilt,
 )
 from ttnpb.perception import fit_surface, path_region
-from ttnpb.robot.base import Observation, PoseTarget, pad_rotation
+from ttnpb.robot.base import Observation
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import get_surface

@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import ConfigError, ControllerConfig, SafetyConfig, WipeConfig
 from ttnpb.control.proportional import PRESS_DIRECTION, ProportionalController
-from ttnpb.control.safety import SafetyMonitor, SafetyViolation
 from ttnpb.perception.surface_fit import FittedSurface
-from ttnpb.robot.base import Observation, PoseTarget
+from ttnpb.robot.base import Observation
+from ttnpb.robot.safety import SafetyMonitor, SafetyViolation
 
 NOMINAL_PAD = np.diag([1.0, -1.0, -1.0])  # pad frame -> world with roll = pitch = 0 (pad facing down)
 
