@@ -10,14 +10,23 @@ the moment it exists, so an interrupted run keeps every finished unit.
 to debug). ``LocalExecutor(workers=N)`` runs them in N ``spawn``-ed processes: a clean interpreter per
 worker, with no inherited MuJoCo state or thread pools. Every worker pins torch to one thread, so N
 workers use N cores and a result does not depend on how many workers computed it.
+
+``RayExecutor(address=None, workers=N)`` runs the same units as Ray tasks (the optional extra ``cluster``):
+without an address on a local Ray instance of N CPUs, with one on a running cluster (``ray start --head``
+on one machine, ``ray start --address HEAD:6379`` on the others). Each task asks for one CPU and pins
+torch to one thread, so a unit computes the same numbers on Ray as in a local worker. A task whose worker
+process dies (killed, out of memory, its node lost) is retried by Ray (``max_retries``); units are pure
+functions of their inputs, so a retry gives the same result. A cluster that stops answering raises
+:class:`ClusterLost`, which callers turn into the command that resumes.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import multiprocessing
 from collections.abc import Callable, Iterator, Sequence
-from typing import Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from ttnpb.errors import TTNPBError
 
@@ -27,6 +36,10 @@ Result = TypeVar("Result")
 
 class ExecutionError(TTNPBError):
     """Bad executor settings, or a unit of work that could not run (a worker process died)."""
+
+
+class ClusterLost(ExecutionError):
+    """The Ray cluster stopped answering (its head node went away, or this driver lost it)."""
 
 
 def pin_torch_to_one_thread() -> None:
@@ -101,6 +114,113 @@ class LocalExecutor:
         return _ordered(self, fn, items)
 
 
-def make_executor(workers: int = 1) -> Executor:
-    """The executor for ``--workers N``: local processes."""
-    return LocalExecutor(workers)
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ExecutionError("Ray is not installed: install the extra with "
+                             "pip install 'ttnpb[cluster]' to use --ray") from None
+    return ray
+
+
+def _run_unit(fn: Callable[[Item], Result], item: Item) -> Result:
+    """The body of every Ray task: one torch thread, then the unit."""
+    pin_torch_to_one_thread()
+    return fn(item)
+
+
+class RayExecutor:
+    """Units of work as Ray tasks of one CPU each, on a local Ray instance or a running cluster.
+
+    ``address=None`` starts a local instance with ``workers`` CPUs (``ray.init(address="local",
+    num_cpus=workers)``: never a cluster that happens to run on this machine); an address (``"auto"``,
+    ``"HEAD:6379"``, ``"ray://HEAD:10001"``) connects to that cluster, and ``workers`` defaults to its CPU
+    count. When Ray already runs in this process it is used as it is. :meth:`shutdown` stops only an
+    instance this executor started. ``max_retries``: how often Ray reruns a unit whose worker died.
+    """
+
+    def __init__(self, address: str | None = None, workers: int | None = None, max_retries: int = 3):
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+            raise ExecutionError(f"workers = {workers!r}: expected a positive integer")
+        if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+            raise ExecutionError(f"max_retries = {max_retries!r}: expected an integer >= 0")
+        ray = _import_ray()
+        self.address = address
+        self.max_retries = max_retries
+        self._owned = False
+        if not ray.is_initialized():
+            try:
+                if address is None:
+                    ray.init(address="local", num_cpus=workers or 1, include_dashboard=False,
+                             log_to_driver=False, configure_logging=False)
+                    self._owned = True
+                else:
+                    ray.init(address=address, log_to_driver=False, configure_logging=False)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                where = "a local Ray instance" if address is None else f"the Ray cluster at {address!r}"
+                raise ExecutionError(f"could not start or reach {where}: {err}") from None
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+        if cpus < 1:
+            raise ExecutionError(f"the Ray cluster at {address or 'local'} has no CPUs")
+        self.workers = workers if workers is not None else cpus
+        self._task = ray.remote(num_cpus=1, max_retries=max_retries)(_run_unit)
+
+    def __repr__(self) -> str:
+        return f"RayExecutor(address={self.address!r}, workers={self.workers})"
+
+    def as_completed(self, fn: Callable[[Item], Result],
+                     items: Sequence[Item]) -> Iterator[tuple[int, Result]]:
+        ray = _import_ray()
+        from ray import exceptions
+
+        try:
+            refs = {self._task.remote(fn, item): index for index, item in enumerate(items)}
+        except exceptions.RayError as err:
+            raise ClusterLost(f"the Ray cluster at {self.address or 'local'} is gone: {err}") from None
+        pending = list(refs)
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                try:
+                    result = ray.get(done[0])
+                except exceptions.RayTaskError as err:  # the unit raised: re-raise its own exception
+                    raise err.as_instanceof_cause() from None
+                except (exceptions.WorkerCrashedError, exceptions.NodeDiedError,
+                        exceptions.ObjectLostError, exceptions.OutOfMemoryError) as err:
+                    raise ExecutionError(f"{fn.__name__} (unit {refs[done[0]]} of {len(refs)}) failed "
+                                         f"{self.max_retries + 1} times on Ray: {err}") from None
+                except exceptions.RayError as err:
+                    raise ClusterLost(f"the Ray cluster at {self.address or 'local'} stopped answering: "
+                                      f"{err}") from None
+                yield refs[done[0]], result
+        finally:
+            for ref in pending:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+
+    def map(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> list[Result]:
+        return _ordered(self, fn, items)
+
+    def shutdown(self) -> None:
+        """Stop the local Ray instance this executor started (a cluster it joined keeps running)."""
+        if self._owned:
+            _import_ray().shutdown()
+            self._owned = False
+
+
+def make_executor(workers: int = 1, ray: str | bool | None = None) -> Executor:
+    """The executor for ``--workers N`` (local processes) or ``--ray [ADDRESS]``: ``ray=True`` (or ``""``)
+    starts a local Ray instance with ``workers`` CPUs, a string connects to the cluster at that address."""
+    if ray is None or ray is False:
+        return LocalExecutor(workers)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ExecutionError(f"workers = {workers!r}: expected a positive integer")
+    address = None if ray is True or ray == "" else str(ray)
+    return RayExecutor(address, workers=workers if address is None else None)
+
+
+def shutdown_executor(executor: Executor) -> None:
+    """Release what an executor holds (a local Ray instance it started); a no-op for local processes."""
+    shutdown = getattr(executor, "shutdown", None)
+    if callable(shutdown):
+        shutdown()

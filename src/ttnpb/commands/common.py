@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 from ttnpb.config import WipeConfig
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import Executor, make_executor, shutdown_executor
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import BACKENDS, create_robot
 
@@ -44,3 +47,35 @@ def robot_from_args(args: argparse.Namespace, surface: object = None) -> Robot:
         raise TTNPBError(f"--shape {shape}: shapes exist in the simulator only (--backend sim)")
     return create_robot(args.backend, surface=surface, sim_config=sim_config, hardware_config=args.config,
                         shape=shape)
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser, workers_default: int = 1,
+                           workers_help: str = "local processes running units of work in parallel") -> None:
+    """--workers N (local processes) and --ray [ADDRESS] (a Ray cluster, or a local Ray instance)."""
+    group = parser.add_argument_group("parallel work")
+    group.add_argument("--workers", type=int, default=workers_default, metavar="N", help=workers_help)
+    group.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
+                       help="run the units of work on Ray: on the cluster at ADDRESS (e.g. HEAD:6379 or "
+                       "auto; see docs/cluster.md), or without ADDRESS on a local Ray instance of "
+                       "--workers CPUs")
+
+
+def ray_arguments(args: argparse.Namespace) -> list[str]:
+    """The --workers/--ray part of a command line that repeats ``args`` (e.g. the one that resumes)."""
+    parts = ["--workers", str(args.workers)] if args.workers != 1 else []
+    ray = getattr(args, "ray", None)
+    if ray is True:
+        parts.append("--ray")
+    elif ray:
+        parts += ["--ray", str(ray)]
+    return parts
+
+
+@contextlib.contextmanager
+def executor_from_args(args: argparse.Namespace) -> Iterator[Executor]:
+    """The executor ``--workers``/``--ray`` name, released (a local Ray instance stopped) at the end."""
+    executor = make_executor(args.workers, ray=getattr(args, "ray", None))
+    try:
+        yield executor
+    finally:
+        shutdown_executor(executor)

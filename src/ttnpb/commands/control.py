@@ -10,7 +10,13 @@ import argparse
 import json
 from pathlib import Path
 
-from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
+from ttnpb.commands.common import (
+    add_backend_arguments,
+    add_executor_arguments,
+    executor_from_args,
+    robot_from_args,
+    wipe_config_from_args,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,6 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--follow", type=Path, default=None, metavar="SURFACE_NPZ",
                         help="wipe along this fitted surface (from ttnpb scan) instead of the flat plane")
     add_backend_arguments(parser)
+    add_executor_arguments(parser, workers_help="--study: processes running the study's runs in parallel")
     parser.set_defaults(func=run)
 
 
@@ -83,10 +90,12 @@ def run(args: argparse.Namespace) -> int:
             from ttnpb.sim.config import SimConfig
 
             sim_config = SimConfig.from_yaml(args.sim_config)
-        results = experiment.run_control_study(
-            args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
-            controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup, planner=planner,
-            wipe_config=wipe_config, sim_config=sim_config, progress=not args.no_progress)
+        with executor_from_args(args) as executor:
+            results = experiment.run_control_study(
+                args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
+                controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
+                planner=planner, wipe_config=wipe_config, sim_config=sim_config,
+                progress=not args.no_progress, executor=executor)
         print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
               f"Wrong = PB of {args.wrong_surface})")
         print(experiment.format_control_table(results))

@@ -7,8 +7,19 @@ import shlex
 import sys
 from pathlib import Path
 
-from ttnpb.commands.common import add_backend_arguments, wipe_config_from_args
-from ttnpb.data.collection import DEFAULT_FLUSH_INTERVAL, CollectionInterrupted, collect_dataset
+from ttnpb.commands.common import (
+    add_backend_arguments,
+    add_executor_arguments,
+    executor_from_args,
+    ray_arguments,
+    wipe_config_from_args,
+)
+from ttnpb.data.collection import (
+    DEFAULT_FLUSH_INTERVAL,
+    CollectionInterrupted,
+    CollectionLost,
+    collect_dataset,
+)
 from ttnpb.data.dataset import TrialHeader, read_root_attrs, summarize, validate
 from ttnpb.errors import TTNPBError
 from ttnpb.sim.materials import TRAINING_SURFACES
@@ -29,8 +40,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--steps", type=int, default=1000, help="control steps per trial (5 Hz)")
     collect.add_argument("--out", type=Path, required=True, help="the HDF5 file to write")
     collect.add_argument("--seed", type=int, default=0, help="collection seed (each trial's derives from it)")
-    collect.add_argument("--workers", type=int, default=1,
-                         help="processes recording trials in parallel (sim)")
     collect.add_argument("--resume", action="store_true",
                          help="continue --out to the requested length (after a kill or Ctrl-C)")
     collect.add_argument("--split", default="train", help="name of the mask listing this collection's trials")
@@ -40,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--yes", action="store_true",
                          help="hardware: do not wait for Enter before each trial")
     add_backend_arguments(collect)
+    add_executor_arguments(collect, workers_help="processes recording trials in parallel (sim)")
     collect.set_defaults(func=run_collect)
 
     data = subparsers.add_parser("data", help="inspect or check a dataset file",
@@ -57,8 +67,7 @@ def resume_command(args: argparse.Namespace) -> str:
     """The ``ttnpb collect`` command line that continues the collection ``args`` describe."""
     parts = ["ttnpb", "collect", "--surfaces", args.surfaces, "--sigmas", args.sigmas,
              "--steps", str(args.steps), "--seed", str(args.seed), "--out", str(args.out)]
-    if args.workers != 1:
-        parts += ["--workers", str(args.workers)]
+    parts += ray_arguments(args)
     if args.split != "train":
         parts += ["--split", args.split]
     if args.backend != "sim":
@@ -85,16 +94,21 @@ def run_collect(args: argparse.Namespace) -> int:
         from ttnpb.sim.config import SimConfig
 
         sim_config = SimConfig.from_yaml(args.sim_config)
+    wipe_config = wipe_config_from_args(args)
     try:
-        out = collect_dataset(
-            args.out, args.surfaces, args.sigmas, args.steps, seed=args.seed, workers=args.workers,
-            resume=args.resume, wipe_config=wipe_config_from_args(args), sim_config=sim_config,
-            progress=not args.no_progress, backend=args.backend, hardware_config=args.config,
-            split=args.split, flush_interval=args.flush_interval,
-            before_trial=_ask_for_surface if args.backend != "sim" and not args.yes else None)
+        with executor_from_args(args) as executor:
+            out = collect_dataset(
+                args.out, args.surfaces, args.sigmas, args.steps, seed=args.seed, executor=executor,
+                resume=args.resume, wipe_config=wipe_config, sim_config=sim_config,
+                progress=not args.no_progress, backend=args.backend, hardware_config=args.config,
+                split=args.split, flush_interval=args.flush_interval,
+                before_trial=_ask_for_surface if args.backend != "sim" and not args.yes else None)
     except CollectionInterrupted as stopped:
         print(f"ttnpb: {stopped}\nto continue, run:\n  {resume_command(args)}", file=sys.stderr)
         return 130
+    except CollectionLost as lost:
+        print(f"ttnpb: error: {lost}\nto continue, run:\n  {resume_command(args)}", file=sys.stderr)
+        return 2
     rows = summarize(out)
     print(f"{out}: {len(rows)} trials, {sum(r.steps for r in rows)} steps")
     return 0

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ttnpb.commands.common import add_executor_arguments, executor_from_args
+
 # TrainConfig fields that have a command-line flag: flag name -> (field, type, help)
 _TRAIN_FLAGS: dict[str, tuple[str, type, str]] = {
     "--epochs": ("epochs", int, "maximum number of epochs (default 400)"),
@@ -72,8 +74,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           help="also compare TTNPB and the no-PB network over N training seeds (the "
                           "model's and the next N-1; both networks are trained for each other seed, "
                           "cached in --out/seeds); default 1: the model's own seed only")
-    evaluate.add_argument("--workers", type=int, default=2,
-                          help="trainings run at once for --seeds (processes of one thread each)")
+    add_executor_arguments(evaluate, workers_default=2,
+                           workers_help="trainings run at once for --seeds (processes of one thread each)")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bars")
     evaluate.set_defaults(func=run_evaluate)
 
@@ -141,9 +143,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from ttnpb.experiments.evaluation import evaluate, format_prediction_table, format_seed_table
     from ttnpb.sensor.layout import SUMMARY_NAMES
 
-    result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
-                      horizon=args.horizon, progress=not args.no_progress,
-                      short_history=args.short_history or None, seeds=args.seeds, workers=args.workers)
+    with executor_from_args(args) as executor:
+        result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
+                          horizon=args.horizon, progress=not args.no_progress,
+                          short_history=args.short_history or None, seeds=args.seeds, executor=executor)
     h = result["horizon"]
     tables = [("prediction", "the LSTM state warmed up over the whole preceding trial")]
     if "prediction_short_history" in result:

@@ -10,7 +10,13 @@ import argparse
 import json
 from pathlib import Path
 
-from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
+from ttnpb.commands.common import (
+    add_backend_arguments,
+    add_executor_arguments,
+    executor_from_args,
+    robot_from_args,
+    wipe_config_from_args,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="change of surface for --study ('none' to skip), default desk:foam")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(parser)
+    add_executor_arguments(parser, workers_help="--study: processes running the study's runs in parallel")
     parser.set_defaults(func=run)
 
 
@@ -75,10 +82,11 @@ def run(args: argparse.Namespace) -> int:
             change = (source, target)
         surfaces = tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
         sim_config = _sim_config(args)
-        results = experiment.run_recognition_study(
-            args.model, args.out, surfaces=surfaces, seeds=args.seeds, steps=args.steps, change=change,
-            change_steps=args.steps, recognition=config, sigma=args.sigma, wipe_config=wipe_config,
-            sim_config=sim_config, progress=not args.no_progress)
+        with executor_from_args(args) as executor:
+            results = experiment.run_recognition_study(
+                args.model, args.out, surfaces=surfaces, seeds=args.seeds, steps=args.steps, change=change,
+                change_steps=args.steps, recognition=config, sigma=args.sigma, wipe_config=wipe_config,
+                sim_config=sim_config, progress=not args.no_progress, executor=executor)
         print(experiment.format_recognition_table(results))
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0

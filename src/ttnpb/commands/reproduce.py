@@ -30,6 +30,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="YAML",
                         help="override fields of the preset (collect, train, recognition, control, render)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="local processes for the trials, trainings and study runs (default: the "
+                        "preset's collect.workers for the collection and trainings, the studies serial)")
+    parser.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
+                        help="run every stage's units of work on Ray: the cluster at ADDRESS, or without "
+                        "ADDRESS a local Ray instance of --workers CPUs (see docs/cluster.md)")
     parser.set_defaults(func=run)
 
 
@@ -45,11 +51,20 @@ def run(args: argparse.Namespace) -> int:
         command += ["--preset", args.preset]
     if args.config:
         command += ["--config", str(args.config)]
+    if args.workers is not None:
+        command += ["--workers", str(args.workers)]
+    if args.ray is not None:
+        command += ["--ray"] if args.ray is True else ["--ray", str(args.ray)]
     print(f"ttnpb reproduce: preset {name}, run folder {args.out}", file=sys.stderr)
     from ttnpb.data.collection import CollectionInterrupted
+    from ttnpb.execution import make_executor, shutdown_executor
 
+    executor = None
+    if args.workers is not None or args.ray is not None:
+        executor = make_executor(args.workers if args.workers is not None else config.collect.workers,
+                                 ray=args.ray)
     try:
-        result = reproduce(args.out, config, progress=not args.no_progress)
+        result = reproduce(args.out, config, progress=not args.no_progress, executor=executor)
     except (KeyboardInterrupt, CollectionInterrupted):
         print(f"ttnpb reproduce: interrupted; finished stages are kept. Resume with: {shlex.join(command)}",
               file=sys.stderr)
@@ -58,6 +73,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"ttnpb reproduce: stopped; finished stages are kept, the failed one resumes with: "
               f"{shlex.join(command)}", file=sys.stderr)
         raise
+    finally:
+        if executor is not None:
+            shutdown_executor(executor)
     report = result.results["report"]
     from ttnpb.experiments.report import load_metrics
 

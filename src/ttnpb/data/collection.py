@@ -7,8 +7,12 @@ on a fresh robot with the :class:`~ttnpb.data.exploration.RandomWalkInput`, seed
 :func:`~ttnpb.data.exploration.trial_seed` of the collection seed and the trial index.
 
 Processes: with ``workers=1`` the trials run in this process; with ``workers=N`` they run in N worker
-processes which send their steps to this process, the file's only writer. A trial's arrays depend only on
-its seed and settings, so both give the same file contents.
+processes which send their steps to this process, the file's only writer, every ``flush_interval``. With
+any other :class:`~ttnpb.execution.Executor` (a Ray cluster: ``executor=RayExecutor(...)``) each trial is
+one unit of work whose steps come back, through Ray's object store, when the trial ends, and this process
+writes the trial the moment it arrives; a worker killed in the middle of a trial makes Ray rerun that
+trial from its start (the simulator is deterministic, so the rerun gives the same steps). A trial's arrays
+depend only on its seed and settings, so every way gives the same file contents.
 
 Nothing lost (see :mod:`ttnpb.data.dataset`): steps reach the file at least every ``flush_interval``
 seconds. Ctrl-C stops every running trial after its current step (the pad lifts off) and raises
@@ -57,6 +61,7 @@ from ttnpb.data.dataset import (
 )
 from ttnpb.data.exploration import RandomWalkInput, trial_seed
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import Executor, LocalExecutor
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import create_robot
 
@@ -68,6 +73,11 @@ DEFAULT_FLUSH_INTERVAL = 0.5  # [s] wall time between writes of a running trial'
 
 class CollectionError(TTNPBError, RuntimeError):
     """A collection could not run: bad settings, a plan that does not match the file, a failed worker."""
+
+
+class CollectionLost(CollectionError):
+    """The workers of an executor went away (a Ray cluster lost, a unit failing on every retry); every
+    trial written so far is kept and ``resume=True`` records the rest."""
 
 
 class CollectionInterrupted(TTNPBError):
@@ -279,6 +289,14 @@ def _record_trial(job: TrialJob, settings: _Settings, emit: Emit, stop_requested
     emit(("end", worker, header.name, status))
 
 
+def _trial_unit(unit: tuple[TrialJob, _Settings]) -> list[tuple]:
+    """One trial as a unit of work for an :class:`~ttnpb.execution.Executor`: its messages, in order."""
+    job, settings = unit
+    messages: list[tuple] = []
+    _record_trial(job, settings, messages.append, lambda: False, worker=0)
+    return messages
+
+
 def _sensor_offset(robot: Robot) -> np.ndarray | None:
     """(24, 3) the no-contact reading the backend removed at start_trial, where it reports one."""
     offset = robot.sensor_offset
@@ -411,6 +429,7 @@ def collect_dataset(
     flush_interval: float = DEFAULT_FLUSH_INTERVAL,
     before_trial: Callable[[TrialHeader], None] | None = None,
     replay: bool | None = None,
+    executor: Executor | None = None,
 ) -> Path:
     """Collect one trial of ``steps`` control steps per (surface, σ setting) into ``out``; returns its path.
 
@@ -423,13 +442,17 @@ def collect_dataset(
     trial starts (hardware: ask the person to put the surface in place). ``split`` names the mask that
     lists every trial of this collection. ``replay`` chooses how ``resume`` continues an unfinished trial:
     replay it from its start and check the stored steps (default on the simulator), or go on from its last
-    stored step as a new segment (default on hardware, where a replay is impossible).
+    stored step as a new segment (default on hardware, where a replay is impossible). ``executor``: where
+    the trials run instead of ``workers`` local processes (a :class:`~ttnpb.execution.RayExecutor`); a
+    :class:`~ttnpb.execution.LocalExecutor` means its number of workers.
 
     Raises :class:`CollectionInterrupted` after Ctrl-C (every recorded step kept), :class:`CollectionError`
     or :class:`~ttnpb.data.dataset.DatasetError` for bad settings or files.
     """
     out = Path(out)
     wipe_config = wipe_config or WipeConfig()
+    if isinstance(executor, LocalExecutor):
+        workers, executor = executor.workers, None
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise CollectionError(f"steps = {steps!r}: expected a positive integer")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
@@ -438,7 +461,7 @@ def collect_dataset(
         raise CollectionError(f"seed = {seed!r}: expected an integer >= 0")
     if not flush_interval > 0:
         raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive number of seconds")
-    if backend != "sim" and workers > 1:
+    if backend != "sim" and (workers > 1 or executor is not None):
         raise CollectionError(f"workers = {workers}: backend {backend!r} is one real arm; use workers=1")
     if backend == "sim" and sim_config is None:
         from ttnpb.sim.config import SimConfig
@@ -486,7 +509,9 @@ def collect_dataset(
                              hardware_config=hardware_config, flush_interval=float(flush_interval))
         recorder = _Recorder(writer, jobs, progress)
         try:
-            if workers == 1 or len(jobs) <= 1:
+            if executor is not None:
+                interrupted = _run_on_executor(jobs, settings, recorder, executor)
+            elif workers == 1 or len(jobs) <= 1:
                 interrupted = _run_here(jobs, settings, recorder, before_trial)
             else:
                 interrupted = _run_in_workers(jobs, settings, recorder, min(int(workers), len(jobs)))
@@ -565,6 +590,23 @@ def _run_here(jobs: list[TrialJob], settings: _Settings, recorder: _Recorder,
         except KeyboardInterrupt:  # the second Ctrl-C, or one while waiting for before_trial
             flag.pressed = True
     return flag.pressed
+
+
+def _run_on_executor(jobs: list[TrialJob], settings: _Settings, recorder: _Recorder,
+                     executor: Executor) -> bool:
+    """Record each job as one unit of work on ``executor``; this process writes each trial as it arrives.
+    True when Ctrl-C stopped the collection (the trials not yet written are recorded again on resume)."""
+    from ttnpb.execution import ExecutionError
+
+    try:
+        for _, messages in executor.as_completed(_trial_unit, [(job, settings) for job in jobs]):
+            for message in messages:
+                recorder.handle(message)
+    except KeyboardInterrupt:
+        return True
+    except ExecutionError as err:
+        raise CollectionLost(f"collection stopped: {err}; every trial written so far is kept") from None
+    return False
 
 
 def _run_in_workers(jobs: list[TrialJob], settings: _Settings, recorder: _Recorder, workers: int) -> bool:

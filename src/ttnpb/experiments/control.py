@@ -24,6 +24,7 @@ import numpy as np
 
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
+from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.policies import ControllerError, make_policy, resolve_pb
@@ -197,14 +198,16 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
-                      sim_config: Any = None, progress: bool = True) -> dict[str, Any]:
+                      sim_config: Any = None, progress: bool = True,
+                      executor: Executor | None = None) -> dict[str, Any]:
     """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller.
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
-    log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``.
+    log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``. Each run is a unit of work on
+    ``executor`` (default: one after the other in this process); this process writes every file.
     """
-    from ttnpb.experiments.recognition import _json_default, _progress_bar
+    from ttnpb.experiments.recognition import StudyUnit, _json_default, _progress_bar, run_study_units
     from ttnpb.model.checkpoint import load_model
 
     model = load_model(model_path)
@@ -215,18 +218,22 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(len(tasks) * len(controllers) * seeds * steps, f"control on {surface}", progress)
     results: dict[str, Any] = {}
+    loaded = [load_task(task_spec) for task_spec in tasks]
+    common = {"wrong_surface": wrong_surface, "warmup": warmup, "planner": planner,
+              "recognition": recognition, "wipe_config": wipe_config, "sim_config": sim_config}
+    units = [StudyUnit(run_control, str(model_path),
+                       {"surface": surface, "task": task, "controller": controller, "steps": steps,
+                        "seed": seed, **common}, steps)
+             for task in loaded for controller in controllers for seed in range(seeds)]
     try:
-        for task_spec in tasks:
-            task = load_task(task_spec)
+        done_runs = iter(run_study_units(model, units, executor, bar))
+        for task in loaded:
             runs: list[ControlRun] = []
             table: dict[str, Any] = {}
             for controller in controllers:
                 group = []
                 for seed in range(seeds):
-                    run = run_control(model, surface, task, controller, steps, seed,
-                                      wrong_surface=wrong_surface, warmup=warmup, planner=planner,
-                                      recognition=recognition, wipe_config=wipe_config, sim_config=sim_config,
-                                      progress=bar.update)
+                    run = next(done_runs)
                     run.save(out / "runs" / f"{task.name}_{controller}_seed{seed}.npz")
                     group.append(run)
                 runs.extend(group)

@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import Executor
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model, read_torch_file
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
@@ -291,11 +292,12 @@ def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
 
 
 def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path, seeds: Sequence[int], *,
-               workers: int = 1, progress: bool = True) -> SeedPairs:
+               workers: int = 1, progress: bool = True, executor: Executor | None = None) -> SeedPairs:
     """For each seed, the TTNPB and the no-PB network trained with ``model``'s config and that seed on the
     dataset, in ``folder`` (``ttnpb_seed<s>.pt``, ``no_pb_seed<s>.pt``). A model file already there from
     the same config and trials is reused, an interrupted training resumes, anything else is trained
-    afresh; ``workers`` >= 2 trains that many at once (:func:`~ttnpb.model.training.train_models`)."""
+    afresh; ``workers`` >= 2 trains that many at once, or ``executor`` runs the trainings
+    (:func:`~ttnpb.model.training.train_models`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     trial_names = [t.name for t in model.trials]
@@ -316,7 +318,7 @@ def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path
                 checkpoint.unlink()
         jobs[name] = (path, config)
     if jobs:
-        train_models(dataset_path, jobs, workers=workers, resume=True, progress=progress)
+        train_models(dataset_path, jobs, workers=workers, resume=True, progress=progress, executor=executor)
     models = {name: load_model(folder / f"{name}.pt") for name in configs}
     return {int(seed): (models[f"ttnpb_seed{seed}"], models[f"no_pb_seed{seed}"]) for seed in seeds}
 
@@ -578,7 +580,8 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
 def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Path,
              no_pb_model_path: str | Path | None = None, horizon: int = HORIZON,
              progress: bool = True, short_history: int | None = SHORT_HISTORY, seeds: int = 1,
-             seed_folder: str | Path | None = None, workers: int = 1) -> dict[str, Any]:
+             seed_folder: str | Path | None = None, workers: int = 1,
+             executor: Executor | None = None) -> dict[str, Any]:
     """Measure a trained model on the held-out parts of its dataset and draw its PB map.
 
     Returns ``{"prediction": {surface: {"ttnpb_1step", "ttnpb_4step", "no_pb_1step", "no_pb_4step",
@@ -593,7 +596,8 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Pa
 
     ``seeds`` > 1 also compares the two networks over that many training seeds (the model's seed and the
     next ``seeds - 1``): the other seeds' pairs are trained with the model's config into ``seed_folder``
-    (default ``out_dir/seeds``; reused when already there), ``workers`` at once, and the result holds
+    (default ``out_dir/seeds``; reused when already there), ``workers`` at once (or on ``executor``), and
+    the result holds
     ``prediction_seeds`` (:func:`seed_comparison`).
     """
     if seeds < 1:
@@ -605,6 +609,7 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Pa
     if seeds > 1:
         first = int(model.config.seed)
         other = seed_pairs(model, dataset_path, seed_folder or Path(out_dir) / "seeds",
-                           range(first + 1, first + seeds), workers=workers, progress=progress)
+                           range(first + 1, first + seeds), workers=workers, progress=progress,
+                           executor=executor)
     return evaluate_trials(model, trials, out_dir, no_pb_model=no_pb_model, horizon=horizon,
                            progress=progress, short_history=short_history, other_seeds=other)

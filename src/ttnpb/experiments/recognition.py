@@ -9,9 +9,11 @@ its trials' PBs, as the PB map's nearest-neighbour metric counts), Euclidean in 
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ import numpy as np
 from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import Executor
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
@@ -225,12 +228,51 @@ def write_trajectory_csv(model, run: RecognitionRun, path: str | Path) -> Path:
 # --------------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=4)
+def _model_at(path: str, modified_ns: int) -> Any:
+    from ttnpb.model.checkpoint import load_model
+
+    return load_model(path)
+
+
+def cached_model(path: str | Path) -> Any:
+    """The model in ``path``, read once per process (a worker runs many study runs of one model)."""
+    return _model_at(str(path), os.stat(path).st_mtime_ns)
+
+
+@dataclass(frozen=True)
+class StudyUnit:
+    """One run of a study as a unit of work: ``runner(model, **arguments)`` with the model read from
+    ``model_path`` (a file on shared storage; the run itself, a few arrays, comes back as the result)."""
+
+    runner: Callable[..., Any]
+    model_path: str
+    arguments: dict[str, Any]
+    steps: int  # control steps the run takes (for the progress bar)
+
+
+def _run_study_unit(unit: StudyUnit) -> Any:
+    return unit.runner(cached_model(unit.model_path), **unit.arguments)
+
+
+def run_study_units(model: Any, units: Sequence[StudyUnit], executor: Executor | None, bar: Any) -> list[Any]:
+    """The runs of a study in the order of ``units``: in this process with ``model`` (progress every step)
+    when there is no executor or it has one worker, else as units of work on ``executor``."""
+    if executor is None or executor.workers == 1 or len(units) <= 1:
+        return [unit.runner(model, **unit.arguments, progress=bar.update) for unit in units]
+    runs: dict[int, Any] = {}
+    for index, run in executor.as_completed(_run_study_unit, list(units)):
+        runs[index] = run
+        bar.update(units[index].steps)
+    return [runs[i] for i in range(len(units))]
+
+
 def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                           surfaces: Sequence[str] = DEFAULT_SURFACES, seeds: int = 5, steps: int = 100,
                           change: tuple[str, str] | None = ("desk", "foam"), change_steps: int = 100,
                           recognition: RecognitionConfig | None = None, sigma: str = "large",
                           wipe_config: WipeConfig | None = None, sim_config: Any = None,
-                          progress: bool = True) -> dict[str, Any]:
+                          progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
     """The measured-recognition table (issue 5) and its figures.
 
     For each surface, ``seeds`` runs of ``steps`` steps of random motion; ``correct_fraction`` is the
@@ -239,6 +281,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     to each trained surface. ``surface_change``: a run on ``change[0]`` for ``change_steps`` steps, then on
     ``change[1]`` for as many, one per seed; ``steps_to_switch`` per seed and their median.
     Writes ``pb_trajectories.png``, ``surface_change.png`` and ``recognition.json`` into ``out_dir``.
+    Each run is a unit of work on ``executor`` (default: one after the other in this process).
     """
     from ttnpb.model.checkpoint import load_model
 
@@ -249,11 +292,21 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     bar = _progress_bar(total, "recognition", progress)
     results: dict[str, Any] = {}
     all_runs: list[RecognitionRun] = []
+    common = {"recognition": recognition, "sigma": sigma, "wipe_config": wipe_config,
+              "sim_config": sim_config}
+    units = [StudyUnit(run_recognition, str(model_path),
+                       {"surface": surface, "steps": steps, "seed": seed, **common}, steps)
+             for surface in surfaces for seed in range(seeds)]
+    if change:
+        source, target = change
+        units += [StudyUnit(run_recognition, str(model_path),
+                            {"surface": source, "steps": 2 * change_steps, "seed": seed, "change_to": target,
+                             "change_at": change_steps, **common}, 2 * change_steps)
+                  for seed in range(seeds)]
     try:
-        for surface in surfaces:
-            runs = [run_recognition(model, surface, steps, seed, recognition=recognition, sigma=sigma,
-                                    wipe_config=wipe_config, sim_config=sim_config, progress=bar.update)
-                    for seed in range(seeds)]
+        done_runs = run_study_units(model, units, executor, bar)
+        for position, surface in enumerate(surfaces):
+            runs = done_runs[position * seeds:(position + 1) * seeds]
             all_runs.extend(runs)
             finals = [r.final_nearest for r in runs]
             trained = surface in model.surfaces
@@ -268,12 +321,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                 "stopped": [r.stopped for r in runs if r.stopped],
             }
         if change:
-            source, target = change
-            change_runs = [run_recognition(model, source, 2 * change_steps, seed, change_to=target,
-                                           change_at=change_steps, recognition=recognition, sigma=sigma,
-                                           wipe_config=wipe_config, sim_config=sim_config,
-                                           progress=bar.update)
-                           for seed in range(seeds)]
+            change_runs = done_runs[len(surfaces) * seeds:]
             switches = [r.steps_to_switch() for r in change_runs]
             done = [s for s in switches if s is not None]
             results["surface_change"] = {

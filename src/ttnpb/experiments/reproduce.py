@@ -261,6 +261,13 @@ class StageContext:
     results: dict[str, dict[str, Any]]  # results of the stages before this one
     progress: bool = True  # stage functions may show their own tqdm bars
     records: dict[str, StageRecord] = field(default_factory=dict)  # records of the stages before this one
+    executor: Any = None  # where independent units of work run (an Executor); None: the config's workers
+
+    def workers_executor(self, workers: int) -> Any:
+        """``executor`` when one was given, else ``workers`` local processes."""
+        from ttnpb.execution import make_executor
+
+        return self.executor if self.executor is not None else make_executor(workers)
 
     def path(self, relative: str) -> Path:
         """A path in the run folder; its parent folder exists."""
@@ -522,8 +529,13 @@ def run_pipeline(
     progress: bool = True,
     estimates_s: dict[str, float] | None = None,
     log: Callable[[str], None] | None = None,
+    executor: Any = None,
 ) -> PipelineResult:
     """Run ``stages`` in order in ``run_dir``, skipping the ones whose key and outputs are unchanged.
+
+    ``executor`` (an :class:`~ttnpb.execution.Executor`) is handed to every stage, which runs its
+    independent units of work on it; it is not part of any stage's key (a run started on local processes
+    resumes on a Ray cluster, with the same results).
 
     ``log`` receives one line per stage (what runs, what is skipped, the time left); by default it
     prints to stderr. Returns every stage's record (fresh or cached).
@@ -580,7 +592,7 @@ def run_pipeline(
             record = StageRecord(name=stage.name, key=key, status="running", started=_now(), resumed=resume,
                                  key_parts=parts)
             _write_json_atomic(record_path, dataclasses.asdict(record))
-            ctx = StageContext(run_dir=run_dir, config=config, resume=resume,
+            ctx = StageContext(run_dir=run_dir, config=config, resume=resume, executor=executor,
                                results={name: records[name].result for name in records}, progress=progress,
                                records=dict(records))
             t0 = time.perf_counter()
@@ -629,7 +641,7 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
 
     c: CollectSettings = ctx.config.collect
     path = collect_dataset(ctx.path(DATASET), list(c.surfaces), list(c.sigmas), c.steps, seed=c.seed,
-                           workers=c.workers, resume=ctx.resume, progress=ctx.progress)
+                           executor=ctx.workers_executor(c.workers), resume=ctx.resume, progress=ctx.progress)
     return {"dataset": str(Path(path).relative_to(ctx.run_dir)), "trials": len(c.surfaces) * len(c.sigmas),
             "steps_per_trial": c.steps}
 
@@ -653,8 +665,8 @@ def _train(ctx: StageContext) -> dict[str, Any]:
 
     config = _train_config(ctx.config.train)
     jobs = {"ttnpb": (ctx.path(MODEL), config), "no_pb": (ctx.path(NO_PB_MODEL), no_pb_config(config))}
-    trained = train_models(ctx.run_dir / DATASET, jobs, workers=ctx.config.collect.workers,
-                           resume=ctx.resume, progress=ctx.progress)
+    trained = train_models(ctx.run_dir / DATASET, jobs, resume=ctx.resume, progress=ctx.progress,
+                           executor=ctx.workers_executor(ctx.config.collect.workers))
     return {"model": MODEL, "no_pb_model": NO_PB_MODEL, **_model_record(trained["ttnpb"]),
             "no_pb_metadata": _model_record(trained["no_pb"])["metadata"]}
 
@@ -677,7 +689,7 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
         return {"seeds": []}
     folder = ctx.path(f"{SEEDS_DIR}/x").parent
     pairs = seed_pairs(load_model(ctx.run_dir / MODEL), ctx.run_dir / DATASET, folder, seeds,
-                       workers=ctx.config.collect.workers, progress=ctx.progress)
+                       progress=ctx.progress, executor=ctx.workers_executor(ctx.config.collect.workers))
     return {"seeds": seeds, "validation_loss": {str(seed): [pair[0].metadata.get("validation_loss"),
                                                             pair[1].metadata.get("validation_loss")]
                                                 for seed, pair in pairs.items()}}
@@ -689,7 +701,7 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
                          no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress,
                          seeds=ctx.config.prediction_seeds, seed_folder=ctx.run_dir / SEEDS_DIR,
-                         workers=ctx.config.collect.workers))
+                         executor=ctx.workers_executor(ctx.config.collect.workers)))
 
 
 @contextlib.contextmanager
@@ -715,7 +727,7 @@ def _recognition(ctx: StageContext) -> dict[str, Any]:
         return dict(run_recognition_study(ctx.run_dir / MODEL, ctx.path(f"{RECOGNITION_DIR}/x").parent,
                                           surfaces=tuple(r.surfaces), seeds=r.seeds, steps=r.steps,
                                           change=(r.change_from, r.change_to), change_steps=r.change_steps,
-                                          progress=ctx.progress))
+                                          progress=ctx.progress, executor=ctx.executor))
 
 
 def _control(ctx: StageContext) -> dict[str, Any]:
@@ -726,7 +738,7 @@ def _control(ctx: StageContext) -> dict[str, Any]:
         return dict(run_control_study(ctx.run_dir / MODEL, ctx.path(f"{CONTROL_DIR}/x").parent,
                                       surface=c.surface, wrong_surface=c.wrong_surface, tasks=tuple(c.tasks),
                                       controllers=tuple(c.controllers), seeds=c.seeds, steps=c.steps,
-                                      warmup=c.warmup, progress=ctx.progress))
+                                      warmup=c.warmup, progress=ctx.progress, executor=ctx.executor))
 
 
 _RENDER_SCRIPT = """
@@ -850,9 +862,11 @@ def paper_stages() -> list[Stage]:
 
 
 def reproduce(out: str | Path, config: ReproduceConfig | None = None, *, progress: bool = True,
-              log: Callable[[str], None] | None = None) -> PipelineResult:
-    """Run the whole study into ``out`` (cached, resumable); returns the stages' records."""
+              log: Callable[[str], None] | None = None, executor: Any = None) -> PipelineResult:
+    """Run the whole study into ``out`` (cached, resumable); returns the stages' records. ``executor``:
+    where the units of work run (collection trials, trainings, study runs); default: ``collect.workers``
+    local processes for the collection and the trainings, the studies in this process."""
     config = config or PRESETS["full"]
     _train_config(config.train)  # a bad training field fails now, not after the collection
     return run_pipeline(paper_stages(), out, config, progress=progress, estimates_s=config.estimates_s,
-                        log=log)
+                        log=log, executor=executor)

@@ -87,6 +87,7 @@ from tqdm.auto import tqdm
 from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import Executor, make_executor
 from ttnpb.model.checkpoint import (
     ModelFileError,
     TrainedModel,
@@ -595,37 +596,36 @@ def seed_pair_configs(config: TrainConfig, seeds: Sequence[int]) -> dict[str, Tr
     return configs
 
 
-def _train_job(dataset_path: str, out_path: str, config: TrainConfig, resume: bool, progress: bool) -> str:
-    """One training of :func:`train_models` (in this process or a worker); returns the model file."""
+def _train_job(job: tuple[str, str, TrainConfig, bool, bool]) -> str:
+    """One training of :func:`train_models` as a unit of work (in this process, a worker process or a Ray
+    task): reads the dataset file, writes the model file, returns its path (files on shared storage)."""
+    dataset_path, out_path, config, resume, progress = job
     train(dataset_path, out_path, config, resume=resume, progress=progress)
     return out_path
 
 
 def train_models(dataset_path: str | Path, jobs: dict[str, tuple[str | Path, TrainConfig]], *,
-                 workers: int = 1, resume: bool = False, progress: bool = True) -> dict[str, TrainedModel]:
+                 workers: int = 1, resume: bool = False, progress: bool = True,
+                 executor: Executor | None = None) -> dict[str, TrainedModel]:
     """Train several models on one dataset: ``jobs`` maps a name to (model file, config).
 
-    With ``workers`` >= 2 the trainings run in that many processes of one torch thread each (**choice**:
-    measured on 2 cores, two one-thread trainings at once took 209 s where one alone took 202 s, so
-    processes, not threads, share the cores); otherwise one after the other in this process.
-    ``resume`` continues each training from its resume checkpoint where there is one (a finished one is
-    returned as it is). Returns the trained models by name, read back from their files.
+    The trainings are units of work on ``executor`` (default: ``workers`` local processes). With more than
+    one worker each training runs with one torch thread (**choice**: measured on 2 cores, two one-thread
+    trainings at once took 209 s where one alone took 202 s, so processes, not threads, share the cores);
+    a training's result depends on its seed and thread count only, so a model trained on Ray equals the
+    one trained locally with one thread. The dataset and the model files are paths: on a cluster they
+    must lie on storage every node sees. ``resume`` continues each training from its resume checkpoint
+    where there is one (a finished one is returned as it is). Returns the trained models by name, read
+    back from their files.
     """
-    import concurrent.futures
-    import multiprocessing
-
+    executor = executor if executor is not None else make_executor(workers)
     dataset = str(dataset_path)
-    if workers >= 2 and len(jobs) >= 2:
-        with concurrent.futures.ProcessPoolExecutor(
-                max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {name: pool.submit(_train_job, dataset, str(out), replace(cfg, num_threads=1), resume,
-                                         progress and i == 0)
-                       for i, (name, (out, cfg)) in enumerate(jobs.items())}
-            paths = {name: future.result() for name, future in futures.items()}
-    else:
-        paths = {name: _train_job(dataset, str(out), cfg, resume, progress)
-                 for name, (out, cfg) in jobs.items()}
-    return {name: load_model(path) for name, path in paths.items()}
+    parallel = executor.workers >= 2 and len(jobs) >= 2
+    units = [(dataset, str(out), replace(cfg, num_threads=1) if parallel else cfg, resume,
+              progress and (i == 0 or not parallel))
+             for i, (out, cfg) in enumerate(jobs.values())]
+    paths = executor.map(_train_job, units) if parallel else [_train_job(unit) for unit in units]
+    return {name: load_model(path) for name, path in zip(jobs, paths, strict=True)}
 
 
 __all__ = [
