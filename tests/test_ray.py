@@ -202,3 +202,33 @@ def test_without_ray_the_option_gives_a_one_line_error(tmp_path):
 def test_bad_worker_counts_are_refused_for_ray_too(bad):
     with pytest.raises(ExecutionError, match="workers"):
         make_executor(bad, ray=True)
+
+
+def test_a_sweep_writes_its_table_and_plot_and_resumes(ray_executor, serial_dataset, tmp_path):
+    import yaml
+
+    from ttnpb.experiments.sweep import load_sweep_config, run_sweep
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text(yaml.safe_dump({
+        "dataset": str(serial_dataset), "objective": "e_ave", "mode": "min",
+        "train": {"epochs": 2, "window": 8, "segment": 16, "batch": 4,
+                  "network": {"encoder_units": [16, 8], "lstm_units": 8, "decoder_units": [8]}},
+        "search": {"train.pb_lr": {"grid": [0.001, 0.01]}, "planner.gamma_max": {"choice": [0.05, 0.1]}},
+        "control": {"surface": "foam", "task": 1, "controller": "correct", "steps": 4, "seed": 0}},
+        sort_keys=False))
+    config = load_sweep_config(path)
+    table = run_sweep(config, tmp_path / "out")
+    rows = table.read_text().splitlines()
+    assert rows[0].split(",") == ["trial_id", "train.pb_lr", "planner.gamma_max", "nn_same_surface",
+                                  "silhouette", "ttnpb_1step", "ttnpb_4step", "e_ave"]
+    assert sorted(float(row.split(",")[1]) for row in rows[1:]) == [0.001, 0.01]
+    metrics = [float(value) for row in rows[1:] for value in row.split(",")[5:]]  # the errors and E_ave
+    assert all(np.isfinite(metrics)) and min(metrics) > 0
+    assert (tmp_path / "out" / "sweep.png").stat().st_size > 0
+    models = sorted(m for m in (tmp_path / "out" / "models").glob("*.pt")
+                    if not m.name.endswith(".resume.pt"))  # the trained models, not their checkpoints
+    assert len(models) == 2
+    stamps = [m.stat().st_mtime_ns for m in models]
+    assert run_sweep(config, tmp_path / "out").read_text().splitlines() == rows  # resumed: nothing reruns
+    assert [m.stat().st_mtime_ns for m in models] == stamps
