@@ -53,3 +53,25 @@ def test_a_failing_unit_raises_its_own_error(workers):
 def test_bad_worker_counts_are_refused(bad):
     with pytest.raises(ExecutionError, match="workers"):
         make_executor(bad)
+
+
+@pytest.mark.parametrize("command", [
+    ["collect", "--out", "x.h5"],
+    ["evaluate", "m.pt", "d.h5", "--out", "e", "--seeds", "3"],
+    ["recognize", "--model", "m.pt", "--surface", "foam", "--out", "r", "--study"],
+    ["control", "--model", "m.pt", "--surface", "foam", "--out", "c", "--study"],
+    ["reproduce", "--out", "runs/x"],
+    ["sweep", "sweep.yaml", "--out", "s"],
+])
+def test_every_command_with_units_of_work_takes_workers_and_ray(command):
+    from ttnpb.cli import build_parser
+
+    parser = build_parser()
+    on_cluster = parser.parse_args([*command, "--workers", "3", "--ray", "head:6379"])
+    assert on_cluster.workers == 3 and on_cluster.ray == "head:6379"
+    assert parser.parse_args([*command, "--ray"]).ray is True  # a local Ray instance
+
+
+def test_make_executor_gives_local_processes_without_ray():
+    executor = make_executor(3)
+    assert isinstance(executor, LocalExecutor) and executor.workers == 3

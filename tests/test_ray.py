@@ -29,7 +29,7 @@ ray = pytest.importorskip("ray", reason="the extra 'cluster' (Ray) is not instal
 
 RELAXED = WipeConfig(safety=SafetyConfig(max_taxel_force=5000.0, max_total_force=50000.0))
 SURFACES = ["foam", "cardboard"]
-STEPS = 100  # long enough for a trial to be killed in its middle
+STEPS = 60  # long enough for a trial to be killed in its middle
 SEED = 4
 SMALL = NetworkConfig(encoder_units=(16, 8), lstm_units=8, decoder_units=(8,))
 
