@@ -22,8 +22,9 @@ from ttnpb.config import SafetyConfig, WipeConfig
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import STEP_FIELDS, read_trials, validate
 from ttnpb.execution import ExecutionError, LocalExecutor, RayExecutor, make_executor
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
-from ttnpb.model.training import TrainConfig, no_pb_config, train_models
+from ttnpb.model.training import no_pb_config, train_models
 
 ray = pytest.importorskip("ray", reason="the extra 'cluster' (Ray) is not installed")
 

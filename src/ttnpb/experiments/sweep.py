@@ -105,7 +105,7 @@ def _dimension(where: str, spec: Any) -> Dimension:
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
     """Read and check a sweep YAML; every problem raises :class:`SweepConfigError` naming the field."""
-    from ttnpb.model.training import TrainConfig
+    from ttnpb.model.config import TrainConfig
     from ttnpb.planning.mpc import PlannerConfig
 
     path = Path(path)
@@ -177,9 +177,10 @@ def run_sweep_trial(config: SweepConfig, params: Mapping[str, Any], model_path: 
     import numpy as np
 
     from ttnpb.execution import pin_torch_to_one_thread
+    from ttnpb.experiments.evaluation import HORIZON, pb_map_metrics, prediction_table
     from ttnpb.model.checkpoint import load_model
-    from ttnpb.model.evaluation import HORIZON, pb_map_metrics, prediction_table
-    from ttnpb.model.training import TrainConfig, prepare_trials, read_dataset, train
+    from ttnpb.model.config import TrainConfig
+    from ttnpb.model.training import prepare_trials, read_dataset, train
     from ttnpb.planning.mpc import PlannerConfig
 
     pin_torch_to_one_thread()
