@@ -99,11 +99,19 @@ def test_a_dataset_collected_on_ray_equals_the_serial_one_bit_for_bit(ray_execut
     assert_same_file_contents(out, serial_dataset)
 
 
-def _running_trial_workers() -> list[psutil.Process]:
-    """Ray worker processes of this machine that are running a unit of work now."""
+def _parent_pid(_: int) -> int:
+    return os.getppid()
+
+
+def _running_trial_workers(raylet: int) -> list[psutil.Process]:
+    """The worker processes of this Ray instance (children of its raylet, not of another instance on the
+    machine) that are running a unit of work now."""
     found = []
-    for process in psutil.process_iter(["cmdline"]):
-        cmdline = process.info["cmdline"] or []
+    for process in psutil.Process(raylet).children():
+        try:
+            cmdline = process.cmdline()
+        except psutil.NoSuchProcess:
+            continue
         if cmdline and cmdline[0].startswith("ray::_run_unit"):
             found.append(process)
     return found
@@ -112,11 +120,12 @@ def _running_trial_workers() -> list[psutil.Process]:
 def test_a_worker_killed_in_the_middle_of_a_trial_is_retried_and_nothing_is_lost(
         ray_executor, serial_dataset, tmp_path):
     killed: list[int] = []
+    raylet = ray_executor.map(_parent_pid, [0])[0]
 
     def kill_one_worker_mid_trial() -> None:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not killed:
-            workers = _running_trial_workers()
+            workers = _running_trial_workers(raylet)
             if workers:
                 time.sleep(0.5)  # into the trial: past the robot's setup, some steps simulated
                 try:
