@@ -1,5 +1,6 @@
-"""``ttnpb reproduce --out runs/NAME [--quick]``: the whole study in simulation, cached and resumable,
-ending in report.html, report.md and metrics.json (see :mod:`ttnpb.experiments.reproduce`)."""
+"""``ttnpb reproduce --out runs/NAME [--quick] [--replicas K]``: the whole study in simulation, in K
+independent replicas, cached and resumable, ending in report.html, report.md and metrics.json (see
+:mod:`ttnpb.experiments.reproduce`)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="full (the paper's scale, default), quick, or tiny (the CI end-to-end test)")
     parser.add_argument("--config", type=Path, default=None, metavar="YAML",
                         help="override fields of the preset (collect, train, recognition, control, render)")
+    parser.add_argument("--replicas", type=int, default=None, metavar="K",
+                        help="independent replicas of everything random (collection, training and experiment "
+                        "seeds), each in runs/NAME/replica<r>; every claim is judged in each and over them "
+                        "(default: the preset's, 3 for full, 1 for quick, 2 for tiny)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="local cores to use: min(K, N) replicas side by side (default: the preset's "
+                        "collect.workers, 2)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
     parser.set_defaults(func=run)
 
@@ -40,12 +48,28 @@ def run(args: argparse.Namespace) -> int:
     config = preset(name)
     if args.config is not None:
         config = ReproduceConfig.from_yaml(args.config, base=config)
+    import dataclasses
+
+    from ttnpb.config import ConfigError
+
+    for option, value in (("--replicas", args.replicas), ("--workers", args.workers)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{option} {value}: expected a positive integer")
+    if args.replicas is not None:
+        config = dataclasses.replace(config, replicas=args.replicas)
+    if args.workers is not None:
+        collect = dataclasses.replace(config.collect, workers=args.workers)
+        config = dataclasses.replace(config, collect=collect)
     command = ["ttnpb", "reproduce", "--out", str(args.out)] + (["--quick"] if args.quick else [])
     if args.preset:
         command += ["--preset", args.preset]
     if args.config:
         command += ["--config", str(args.config)]
-    print(f"ttnpb reproduce: preset {name}, run folder {args.out}", file=sys.stderr)
+    for option, value in (("--replicas", args.replicas), ("--workers", args.workers)):
+        if value is not None:
+            command += [option, str(value)]
+    print(f"ttnpb reproduce: preset {name}, {config.replicas} replica(s), run folder {args.out}",
+          file=sys.stderr)
     from ttnpb.data.collection import CollectionInterrupted
 
     try:
@@ -67,7 +91,10 @@ def run(args: argparse.Namespace) -> int:
     for claim in claims:
         verdict = {True: "holds", False: "DOES NOT HOLD", None: "not checked"}[claim["holds"]]
         print(f"  [{verdict}] {claim['topic']}: {claim['paper']} -- {claim['measured']}")
-    print(f"{held} of {len(claims)} claims hold; stages took {metrics['timing']['total_s']:.0f} s, "
+        for replica in claim["per_replica"]:
+            print(f"      replica {replica['replica']}: {replica['measured']}")
+    print(f"{held} of {len(claims)} claims hold over {metrics['replicas']} replica(s); "
+          f"stages took {metrics['timing']['total_s']:.0f} s, "
           f"peak memory {metrics['resources']['peak_rss_mb']:.0f} MiB "
           f"({len(result.ran)} stages run, {len(result.skipped)} cached)")
     print(f"report: {args.out / report['html']}  (also {args.out / report['markdown']}, "

@@ -197,8 +197,9 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
-                      sim_config: Any = None, progress: bool = True) -> dict[str, Any]:
-    """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller.
+                      sim_config: Any = None, progress: bool = True, first_seed: int = 0) -> dict[str, Any]:
+    """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller
+    (run seeds ``first_seed`` .. ``first_seed + seeds - 1``).
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
@@ -222,7 +223,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
             table: dict[str, Any] = {}
             for controller in controllers:
                 group = []
-                for seed in range(seeds):
+                for seed in range(first_seed, first_seed + seeds):
                     run = run_control(model, surface, task, controller, steps, seed,
                                       wrong_surface=wrong_surface, warmup=warmup, planner=planner,
                                       recognition=recognition, wipe_config=wipe_config, sim_config=sim_config,
@@ -237,11 +238,13 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
             results[task.name] = table
             label = f"{task.name} on {surface} (wrong PB: {wrong_surface})"
             plot_errors(runs, out / f"{task.name}_errors.png", title=label)
-            plot_key_input([r for r in runs if r.seed == 0], out / f"{task.name}_input.png", title=label)
+            plot_key_input([r for r in runs if r.seed == first_seed], out / f"{task.name}_input.png",
+                           title=label)
     finally:
         bar.close()
     plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
-    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
+    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds,
+                           "first_seed": first_seed, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
                            "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
                            "recognition": vars(recognition or RecognitionConfig())}

@@ -230,8 +230,8 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                           change: tuple[str, str] | None = ("desk", "foam"), change_steps: int = 100,
                           recognition: RecognitionConfig | None = None, sigma: str = "large",
                           wipe_config: WipeConfig | None = None, sim_config: Any = None,
-                          progress: bool = True) -> dict[str, Any]:
-    """The measured-recognition table (issue 5) and its figures.
+                          progress: bool = True, first_seed: int = 0) -> dict[str, Any]:
+    """The measured-recognition table and its figures (run seeds ``first_seed`` onwards).
 
     For each surface, ``seeds`` runs of ``steps`` steps of random motion; ``correct_fraction`` is the
     fraction of seeds whose final PB is nearest to that surface (None for a surface the model was not
@@ -253,7 +253,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
         for surface in surfaces:
             runs = [run_recognition(model, surface, steps, seed, recognition=recognition, sigma=sigma,
                                     wipe_config=wipe_config, sim_config=sim_config, progress=bar.update)
-                    for seed in range(seeds)]
+                    for seed in range(first_seed, first_seed + seeds)]
             all_runs.extend(runs)
             finals = [r.final_nearest for r in runs]
             trained = surface in model.surfaces
@@ -273,7 +273,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                                            change_at=change_steps, recognition=recognition, sigma=sigma,
                                            wipe_config=wipe_config, sim_config=sim_config,
                                            progress=bar.update)
-                           for seed in range(seeds)]
+                           for seed in range(first_seed, first_seed + seeds)]
             switches = [r.steps_to_switch() for r in change_runs]
             done = [s for s in switches if s is not None]
             results["surface_change"] = {

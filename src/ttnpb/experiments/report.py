@@ -83,7 +83,8 @@ def metrics_schema_errors(metrics: Any) -> list[str]:
     ``recognition.<surface>.correct_fraction`` (number; null only for a surface marked ``trained: false``
     that has no expected neighbour) and ``.nearest`` (string) for every recognition surface;
     ``control.task<k>.<controller>.mean|std``; ``timing.<stage>_s`` for every stage and ``timing.total_s``;
-    ``resources.peak_rss_mb``; ``claims`` (a list).
+    ``resources.peak_rss_mb``; ``replicas`` (K) and ``per_replica`` (K entries); ``claims`` (a list, each
+    with ``topic``, ``paper``, ``holds``, ``holds_in``, ``rule`` and ``per_replica``: K verdicts).
     Numbers must be finite (a NaN in a figure is an error, not a value).
     """
     errors: list[str] = []
@@ -139,8 +140,25 @@ def metrics_schema_errors(metrics: Any) -> list[str]:
         number(f"timing.{stage}_s")
     number("timing.total_s")
     number("resources.peak_rss_mb")
-    if not isinstance(metrics.get("claims"), list):
+    replicas = metrics.get("replicas")
+    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
+        errors.append(f"replicas = {replicas!r}: expected a positive integer")
+    elif not isinstance(metrics.get("per_replica"), list) or len(metrics["per_replica"]) != replicas:
+        errors.append(f"per_replica: expected a list of {replicas} replicas' figures")
+    claims = metrics.get("claims")
+    if not isinstance(claims, list):
         errors.append("missing claims (a list)")
+    else:
+        for index, claim in enumerate(claims):
+            if not isinstance(claim, Mapping):
+                errors.append(f"claims[{index}]: expected a mapping")
+                continue
+            for name in ("topic", "paper", "holds", "holds_in", "per_replica", "rule"):
+                if name not in claim:
+                    errors.append(f"claims[{index}].{name}: missing")
+            if isinstance(replicas, int) and isinstance(claim.get("per_replica"), list) \
+                    and len(claim["per_replica"]) != replicas:
+                errors.append(f"claims[{index}].per_replica: expected {replicas} verdicts")
     return errors
 
 
@@ -173,15 +191,18 @@ def load_metrics(path: str | Path) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class Claim:
+    """One claim judged on one replica's figures."""
+
     topic: str
     paper: str  # what the paper found
-    measured: str  # this run's figures
+    measured: str  # this replica's figures
     holds: bool | None  # None: this run cannot check it (e.g. the surfaces it needs were not trained)
     rule: str  # what counts as "holds"
+    key: str = ""  # stable name of the claim across replicas, e.g. "control_task1"
 
     def as_dict(self) -> dict[str, Any]:
-        return {"topic": self.topic, "paper": self.paper, "measured": self.measured, "holds": self.holds,
-                "rule": self.rule}
+        return {"key": self.key, "topic": self.topic, "paper": self.paper, "measured": self.measured,
+                "holds": self.holds, "rule": self.rule}
 
 
 def _fmt(value: Any, digits: int = 3) -> str:
@@ -229,7 +250,8 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
             "PB map", "the PBs of the two σ settings of one material lie close together",
             f"nearest trained PB of the same surface: {nn:.0%}; silhouette by surface: {sil:.2f}",
             bool(nn >= NN_SAME_SURFACE_MIN and sil >= SILHOUETTE_MIN),
-            f"nn_same_surface ≥ {NN_SAME_SURFACE_MIN} and silhouette ≥ {SILHOUETTE_MIN}"))
+            f"nn_same_surface ≥ {NN_SAME_SURFACE_MIN} and silhouette ≥ {SILHOUETTE_MIN}",
+            "pb_map_sigma_pairs"))
     order = _surface_order(pb_map, "pc1")
     rule = "along PC1, the high-friction surfaces (Foam, Plastic) lie together at one end"
     if order is not None:
@@ -240,10 +262,12 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
             first, last = list(range(len(high))), list(range(len(order) - len(high), len(order)))
             at_end = ranks in (first, last)
             claims.append(Claim("PB map", "PC1 follows friction: Cardboard, Desk, Paper together; Plastic, "
-                                "Foam apart", "PC1 order: " + " < ".join(order), bool(at_end), rule))
+                                "Foam apart", "PC1 order: " + " < ".join(order), bool(at_end), rule,
+                                "pb_map_pc1_friction"))
         else:
             claims.append(Claim("PB map", "PC1 follows friction", "PC1 order: " + " < ".join(order), None,
-                                rule + " (needs a high- and a low-friction surface in training)"))
+                                rule + " (needs a high- and a low-friction surface in training)",
+                                "pb_map_pc1_friction"))
     rho = pb_map.get("pc2_softness_spearman")
     if isinstance(rho, (int, float)):
         order2 = _surface_order(pb_map, "pc2")
@@ -253,7 +277,7 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
             f"Spearman(PC2, softness) = {rho:.2f}" + (f"; PC2 order: {' < '.join(order2)}" if order2 else ""),
             bool(math.isfinite(rho) and abs(rho) >= SOFTNESS_SPEARMAN_MIN) if enough else None,
             f"|Spearman(PC2, softness)| ≥ {SOFTNESS_SPEARMAN_MIN} (needs ≥ {MIN_SURFACES_FOR_RANKS} "
-            "trained surfaces)"))
+            "trained surfaces)", "pb_map_pc2_softness"))
     recognition = metrics.get("recognition", {})
     checked = [s for s in PAPER_RECOGNISED if isinstance(recognition.get(s), Mapping)]
     if checked:
@@ -263,7 +287,8 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
                     and recognition[s]["correct_fraction"] > CORRECT_FRACTION_MIN for s in checked)
         claims.append(Claim("Recognition", "the online PB from random motion on Desk, Foam and Cardboard "
                             "moves towards their trained PBs", "; ".join(parts), holds,
-                            f"correct_fraction > {CORRECT_FRACTION_MIN} (most runs) on each"))
+                            f"correct_fraction > {CORRECT_FRACTION_MIN} (most runs) on each",
+                            "recognition_trained"))
     thin = recognition.get("thin_cardboard")
     if isinstance(thin, Mapping):
         trained = metrics.get("config", {}).get("collect", {}).get("surfaces", [])
@@ -271,7 +296,8 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
         claims.append(Claim("Recognition", "the unseen Thin Cardboard settles near Cardboard",
                             f"nearest trained surface: {nearest}",
                             (nearest == "cardboard") if "cardboard" in trained else None,
-                            "nearest == cardboard (needs Cardboard in training)"))
+                            "nearest == cardboard (needs Cardboard in training)",
+                            "recognition_thin_cardboard"))
     control = metrics.get("control", {})
     for task_key in sorted(k for k in control if k.startswith("task")):
         runs = control[task_key]
@@ -285,7 +311,7 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
         holds = all(best < (1.0 - CLEAR_MARGIN) * means[other] for other in ("basic", "wrong"))
         claims.append(Claim("Control", f"{task_key}: Correct has the smallest E_ave", measured, bool(holds),
                             f"E_ave(Correct) below E_ave(Basic) and E_ave(Wrong) by more than "
-                            f"{CLEAR_MARGIN:.0%}"))
+                            f"{CLEAR_MARGIN:.0%}", f"control_{task_key}"))
     adaptive = [(k, control[k]) for k in sorted(control) if k.startswith("task")
                 and all(isinstance(control[k].get(c), Mapping) for c in ("basic", "correct", "adaptive"))]
     if adaptive:
@@ -298,7 +324,7 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
             "E_ave(Adaptive) / E_ave(Correct): " + ", ".join(f"{k} {r:.2f}" for k, r in ratios.items()),
             bool(below_basic and all(r <= 1.0 + ADAPTIVE_MARGIN for r in ratios.values())),
             f"E_ave(Adaptive) ≤ (1 + {ADAPTIVE_MARGIN:.0%}) E_ave(Correct) and below Basic by more than "
-            f"{CLEAR_MARGIN:.0%}, for each task"))
+            f"{CLEAR_MARGIN:.0%}, for each task", "adaptive"))
     return claims
 
 
@@ -310,10 +336,9 @@ def _cpus_available() -> int:
         return os.cpu_count() or 1
 
 
-def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, Any]],
-                  timing_s: Mapping[str, float], peak_rss_mb: float, stages: Sequence[str],
-                  extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """metrics.json's content from the stage results (``evaluate``, ``recognition``, ``control``, ...)."""
+def figure_sections(results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """One replica's figures, in metrics.json's sections, from its stage results (``evaluate``,
+    ``recognition``, ``control``, ``pb_value``)."""
     evaluation = results.get("evaluate", {})
     recognition: dict[str, Any] = {}
     for surface, entry in results.get("recognition", {}).items():
@@ -324,9 +349,7 @@ def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, 
             entry["correct_fraction"] = counts.get(expected, 0) / sum(counts.values())
             entry["correct_means"] = f"the online PB ends nearest {expected}"
         recognition[surface] = entry
-    metrics: dict[str, Any] = {
-        "schema_version": METRICS_SCHEMA_VERSION,
-        "stages": list(stages),
+    sections = {
         "pb_map": dict(evaluation.get("pb_map", {})),
         "prediction": dict(evaluation.get("prediction", {})),
         "prediction_units": str(evaluation.get("units", "")),
@@ -334,15 +357,98 @@ def build_metrics(config: Mapping[str, Any], results: Mapping[str, Mapping[str, 
         "summary_change_r2": dict(evaluation.get("summary_change_r2", {})),
         "recognition": recognition,
         "control": dict(results.get("control", {})),
+    }
+    pb_value = results.get("pb_value")
+    if isinstance(pb_value, Mapping):
+        sections["pb_value"] = {k: v for k, v in pb_value.items() if k in ("cold_start", "unseen", "reason")}
+    return _nan_to_null(sections)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def combine_replicas(values: Sequence[Any]) -> Any:
+    """The figures over replicas, leaf by leaf: the mean of numbers (nulls left out), the most common of
+    names and flags (ties: the earliest replica), the first replica's lists. One replica: as it is."""
+    present = [v for v in values if v is not None]
+    if not present:
+        return None
+    if len(values) == 1 or all(v == present[0] for v in present):
+        return present[0]
+    if all(_is_number(v) for v in present):
+        return float(sum(present) / len(present))
+    if all(isinstance(v, Mapping) for v in present):
+        keys = _unique([k for v in present for k in v])
+        return {k: combine_replicas([v.get(k) for v in present]) for k in keys}
+    if all(isinstance(v, (str, bool)) for v in present):
+        return max(present, key=lambda v: (sum(1 for w in present if w == v), -present.index(v)))
+    return present[0]
+
+
+def pooled_control(controls: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """E_ave over replicas x seeds per task and controller: ``mean``, ``std`` (ddof 0) and ``per_seed`` of
+    all runs, ``per_replica_mean``; the other keys as :func:`combine_replicas`."""
+    combined = combine_replicas(list(controls)) or {}
+    if len(controls) <= 1:
+        return dict(combined)
+    for task in [k for k in combined if k.startswith("task")]:
+        for controller in list(combined[task]):
+            runs = [c.get(task, {}).get(controller) for c in controls]
+            if not all(isinstance(r, Mapping) and isinstance(r.get("per_seed"), list) for r in runs):
+                continue
+            values = [float(v) for r in runs for v in r["per_seed"] if _is_number(v)]
+            if values:
+                mean = sum(values) / len(values)
+                combined[task][controller] = {
+                    **combined[task][controller], "mean": mean,
+                    "std": math.sqrt(sum((v - mean) ** 2 for v in values) / len(values)), "per_seed": values,
+                    "per_replica_mean": [r.get("mean") for r in runs]}
+    return combined
+
+
+def _as_replicas(results: Any) -> list[dict[str, Any]]:
+    """Replica summaries (:func:`ttnpb.experiments.reproduce.run_replica`); a mapping of stage results is
+    one replica."""
+    if isinstance(results, Mapping):
+        return [{"replica": 0, "folder": ".", "seeds": {}, "results": results}]
+    return [dict(r) for r in results]
+
+
+def build_metrics(config: Mapping[str, Any], results: Any,
+                  timing_s: Mapping[str, float], peak_rss_mb: float, stages: Sequence[str],
+                  extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """metrics.json's content: ``results`` is the list of replica summaries (or one replica's mapping of
+    stage results). Each replica's figures and claims go to ``per_replica``; the top-level sections hold
+    the figures over replicas (:func:`combine_replicas`; control pooled over replicas x seeds) and
+    ``claims`` the verdicts over replicas (:mod:`ttnpb.experiments.verdicts`)."""
+    from ttnpb.experiments.verdicts import SPREAD_RULE, judge_over_replicas
+
+    replicas = _as_replicas(results)
+    sections = [figure_sections(r["results"]) for r in replicas]
+    per_replica_claims = [paper_claims({**section, "config": dict(config)}) for section in sections]
+    combined = {key: combine_replicas([section.get(key) for section in sections]) for key in sections[0]}
+    combined["control"] = pooled_control([section["control"] for section in sections])
+    judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections])
+    metrics: dict[str, Any] = {
+        "schema_version": METRICS_SCHEMA_VERSION,
+        "replicas": len(replicas),
+        "stages": list(stages),
+        **combined,
         "timing": {**{f"{name}_s": float(seconds) for name, seconds in timing_s.items()},
                    "total_s": float(sum(timing_s.values()))},
         "resources": {"peak_rss_mb": float(peak_rss_mb), "cpus_available": _cpus_available()},
         "config": dict(config),
+        "spread_rule": SPREAD_RULE,
+        "per_replica": [{"replica": int(r["replica"]), "folder": str(r.get("folder", "")),
+                         "seeds": dict(r.get("seeds", {})), **section,
+                         "claims": [c.as_dict() for c in claims]}
+                        for r, section, claims in zip(replicas, sections, per_replica_claims, strict=True)],
     }
     if extra:
         metrics.update(extra)
     metrics = _nan_to_null(metrics)
-    metrics["claims"] = [c.as_dict() for c in paper_claims(metrics)]
+    metrics["claims"] = _nan_to_null([c.as_dict() for c in judged])
     return metrics
 
 
@@ -383,13 +489,72 @@ def _holds_text(holds: bool | None) -> str:
     return {True: "holds", False: "does not hold", None: "not checked"}[holds]
 
 
+def _pb_value_tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
+    """The cold-start and unseen-surface tables (mean over replicas, each replica in brackets)."""
+    tables = []
+    per_replica = [r.get("pb_value") for r in metrics.get("per_replica", [])]
+    cold = [p.get("cold_start") for p in per_replica if isinstance(p, Mapping)]
+    cold = [c for c in cold if isinstance(c, Mapping)]
+    if cold:
+        warmups = cold[0]["warmups"]
+        rows = []
+        for surface in cold[0]["surfaces"]:
+            for name, label in (("ttnpb", "TTNPB, its trained PB"), ("no_pb", "no PB")):
+                cells = []
+                for i in range(len(warmups)):
+                    values = [c["surfaces"][surface][name][i] for c in cold if surface in c["surfaces"]]
+                    cells.append(_fmt(combine_replicas(values), 3)
+                                 + (f" [{', '.join(_fmt(v, 3) for v in values)}]" if len(values) > 1 else ""))
+                rows.append([surface, label, *cells])
+        tables.append((f"Cold start: {cold[0]['horizon']}-step error on held-out starts against the steps of "
+                       "history before them (mean over replicas [each replica])",
+                       ["surface", "predictor", *(f"W = {w}" for w in warmups)], rows))
+    unseen = [p.get("unseen") for p in per_replica if isinstance(p, Mapping)]
+    unseen = [u for u in unseen if isinstance(u, Mapping)]
+    if unseen:
+        from ttnpb.experiments.pb_value import UNSEEN_LABELS, UNSEEN_PREDICTORS
+
+        rows = []
+        for surface in unseen[0]["surfaces"]:
+            entries = [u["surfaces"][surface] for u in unseen if surface in u["surfaces"]]
+            cells = []
+            for name in UNSEEN_PREDICTORS:
+                values = [e[name] for e in entries]
+                cells.append(_fmt(combine_replicas(values), 3)
+                             + (f" [{', '.join(_fmt(v, 3) for v in values)}]" if len(values) > 1 else ""))
+            rows.append([surface, *cells, ", ".join(str(e["nearest"]) for e in entries)])
+        tables.append((f"A surface never trained on: {unseen[0]['horizon']}-step error on the last "
+                       f"{1 - unseen[0]['fit_fraction']:.0%} of its trial (the first part fits the PB "
+                       "online)",
+                       ["surface", *(UNSEEN_LABELS[n] for n in UNSEEN_PREDICTORS), "nearest trained surface"],
+                       rows))
+    return tables
+
+
 def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of every table in the report."""
     tables = []
     claims = metrics.get("claims", [])
-    tables.append(("The paper's claims and this run", ["topic", "paper", "this run", "verdict", "rule"],
-                   [[c["topic"], c["paper"], c["measured"], _holds_text(c["holds"]), c["rule"]]
-                    for c in claims]))
+    replicas = metrics.get("replicas", 1)
+
+    def each_replica(claim: Mapping[str, Any]) -> str:
+        return "; ".join(f"replica {v['replica']} ({_holds_text(v['holds'])}): {v['measured']}"
+                         for v in claim.get("per_replica", []))
+
+    tables.append((f"The paper's claims over {replicas} replica{'s' if replicas != 1 else ''} "
+                   "(rule over replicas: see below the summary)",
+                   ["topic", "paper", "holds in", "over replicas", "each replica", "verdict", "rule"],
+                   [[c["topic"], c["paper"], f"{c.get('holds_in')} of {replicas}", c["measured"],
+                     each_replica(c), _holds_text(c["holds"]), c["rule"]] for c in claims]))
+    per_replica = metrics.get("per_replica", [])
+    if per_replica:
+        tables.append(("Replicas: the seeds each one used (replica 0: the preset's own)",
+                       ["replica", "folder", "collection seed", "training seeds", "recognition seeds",
+                        "control seeds"],
+                       [[str(r.get("replica")), str(r.get("folder")), str(r.get("seeds", {}).get("collect")),
+                         *(", ".join(map(str, r.get("seeds", {}).get(k, []))) for k in
+                           ("train", "recognition", "control"))] for r in per_replica]))
+    tables += _pb_value_tables(metrics)
     config = metrics.get("config", {})
     prediction = metrics.get("prediction", {})
     if prediction:
@@ -457,7 +622,10 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
     timing = metrics.get("timing", {})
     resources = metrics.get("resources", {})
     tables.append(("Time and memory", ["figure", "value"],
-                   [[k, f"{v:.1f} s"] for k, v in timing.items()]
+                   [[k, f"{v:.1f} s"] for k, v in timing.items() if _is_number(v)]
+                   + [[f"replica {r} {k}", f"{v:.1f} s"]
+                      for r, stages in timing.get("per_replica_s", {}).items()
+                      for k, v in stages.items() if _is_number(v)]
                    + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)] for k, v in resources.items()
                       if isinstance(v, (int, float))]))
     return tables
@@ -466,6 +634,8 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
 def write_markdown(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure], title: str) -> Path:
     """report.md with figures linked relative to it (the PNGs lie beside it)."""
     lines = [f"# {title}", "", _summary_line(metrics), ""]
+    if metrics.get("spread_rule"):
+        lines += [f"**Rule over replicas.** {metrics['spread_rule']}", ""]
     for table_title, header, rows in _tables(metrics):
         lines += [f"## {table_title}", "", "| " + " | ".join(header) + " |",
                   "|" + "---|" * len(header)]
@@ -493,7 +663,10 @@ def _summary_line(metrics: Mapping[str, Any]) -> str:
     unchecked = len(claims) - held - failed
     version = metrics.get("ttnpb_version")
     made = f" (ttnpb {version}, {metrics.get('created', '')})" if version else ""
-    return (f"Preset **{preset}**{made}: {held} of {len(claims)} claims hold in this run, {failed} do not"
+    replicas = metrics.get("replicas", 1)
+    scope = (f"over {replicas} independent replicas" if replicas > 1 else
+             "in one replica (K = 1: the verdicts show no spread over replicas; run --replicas 3 for that)")
+    return (f"Preset **{preset}**{made}: {held} of {len(claims)} claims hold {scope}, {failed} do not"
             + (f", {unchecked} could not be checked" if unchecked else "")
             + f"; the stages took {total:.0f} s in all.")
 
@@ -519,6 +692,8 @@ def write_html(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure]
     parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
              f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>",
              f"<h1>{esc(title)}</h1>", f"<p>{esc(summary)}</p>"]
+    if metrics.get("spread_rule"):
+        parts.append(f"<p><strong>Rule over replicas.</strong> {esc(str(metrics['spread_rule']))}</p>")
     for table_title, header, rows in _tables(metrics):
         parts.append(f"<h2>{esc(table_title)}</h2><table><tr>"
                      + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
@@ -570,12 +745,11 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], figures: Seque
 FIGURES_DIR = "figures"
 
 
-def _copied(run_dir: Path, source: str, name: str) -> Path | None:
-    path = run_dir / source
-    if not path.is_file():
+def _copied(run_dir: Path, source: Path, name: str) -> Path | None:
+    if not source.is_file():
         return None
     target = run_dir / FIGURES_DIR / name
-    shutil.copyfile(path, target)
+    shutil.copyfile(source, target)
     return target
 
 
@@ -584,41 +758,128 @@ def _found(key: str, title: str, caption: str, path: Path | None, why_absent: st
                                                                             absent=why_absent)
 
 
-def collect_figures(run_dir: str | Path, results: Mapping[str, Mapping[str, Any]]) -> list[Figure]:
-    """The report's figures in order, as PNGs under ``run_dir/figures`` (copied from the stages' folders or
-    drawn here from their results); a figure a stage did not make is listed with the reason."""
+def collect_figures(run_dir: str | Path, replicas: Any,
+                    render: Mapping[str, Any] | None = None) -> list[Figure]:
+    """The report's figures in order, as PNGs under ``run_dir/figures``: drawn here over every replica (the
+    replicas' figures beside their mean, where the PB matters), or copied from the first replica's
+    folders; a figure a stage did not make is listed with the reason. ``replicas``: the replica summaries
+    (or one replica's mapping of stage results, with its stage folders in ``run_dir``)."""
     run_dir = Path(run_dir)
+    replicas = _as_replicas(replicas)
+    source = run_dir / str(replicas[0].get("folder", "."))
+    results = replicas[0]["results"]
     figures_dir = run_dir / FIGURES_DIR
     if figures_dir.exists():
         shutil.rmtree(figures_dir)
     figures_dir.mkdir(parents=True)
-    figures = [
-        _found("pb_map", "PB map", "The trained PB of every trial in the plane of its two principal "
-               "components, coloured by surface and marked by σ setting (the paper's PB map).",
-               _copied(run_dir, "evaluate/pb_map.png", "pb_map.png"),
+    first = "replica 0" if len(replicas) > 1 else "this run"
+    sections = [figure_sections(r["results"]) for r in replicas]
+    figures = [_found("replicas", "Every replica beside the mean",
+                      "E_ave of each controller per task and the 4-step prediction error of TTNPB and the "
+                      "no-PB network per surface: each replica's value (points; E_ave: its mean over seeds) "
+                      "and the mean over replicas (bar).",
+                      plot_replicas(sections, figures_dir / "replicas.png"),
+                      "no replica has control or prediction figures")]
+    figures += [
+        _found("pb_map", "PB map", f"The trained PB of every trial in the plane of its two principal "
+               f"components, coloured by surface and marked by σ setting (the paper's PB map; {first}).",
+               _copied(run_dir, source / "evaluate/pb_map.png", "pb_map.png"),
                "the evaluate stage drew no pb_map.png"),
         _found("pb_trajectories", "PB trajectories of online recognition",
-               "The PB estimated online from random motion on each surface, over the trained PB map.",
-               _copied(run_dir, "recognition/pb_trajectories.png", "pb_trajectories.png"),
+               "The PB estimated online from random motion on each surface, over the trained PB map "
+               f"({first}).",
+               _copied(run_dir, source / "recognition/pb_trajectories.png", "pb_trajectories.png"),
                "the recognition stage drew no pb_trajectories.png"),
         _found("surface_change", "Change of surface during a run",
-               "The online PB when the surface changes in the middle of a run.",
-               _copied(run_dir, "recognition/surface_change.png", "surface_change.png"),
+               f"The online PB when the surface changes in the middle of a run ({first}).",
+               _copied(run_dir, source / "recognition/surface_change.png", "surface_change.png"),
                "the recognition stage ran no change of surface"),
     ]
     figures.append(_found("e_ave", "E_ave per task and controller",
                           "Mean of E over the run after the approach (bars) and its spread over seeds "
-                          "(± std); smaller is better.",
-                          _copied(run_dir, "control/e_ave.png", "e_ave.png"),
+                          f"(± std); smaller is better ({first}).",
+                          _copied(run_dir, source / "control/e_ave.png", "e_ave.png"),
                           "the control stage drew no e_ave.png"))
-    figures += control_figures(run_dir, results)
-    render = results.get("render", {})
+    figures += control_figures(run_dir, results, source)
+    figures += pb_value_figures(run_dir, sections)
     picture = render.get("picture") if isinstance(render, Mapping) else None
+    if render is None:  # one run's results: the render stage's result is among them
+        render = results.get("render", {})
+        picture = render.get("picture") if isinstance(render, Mapping) else None
     figures.append(_found("arm", "The arm wiping (simulation)",
                           "The simulated myCobot 280 wiping Foam with the Basic input, MuJoCo offscreen.",
-                          _copied(run_dir, picture, "arm_wiping.png") if picture else None,
+                          _copied(run_dir, run_dir / picture, "arm_wiping.png") if picture else None,
                           str(render.get("reason") if isinstance(render, Mapping) else "") or "not rendered"))
     return figures
+
+
+def pb_value_figures(run_dir: Path, sections: Sequence[Mapping[str, Any]]) -> list[Figure]:
+    """Cold start and the unseen surface, every replica drawn (:mod:`ttnpb.experiments.pb_value`)."""
+    from ttnpb.experiments.pb_value import plot_cold_start, plot_unseen
+
+    values = [s.get("pb_value") for s in sections]
+    values = [v for v in values if isinstance(v, Mapping)]
+    cold = [v["cold_start"] for v in values if isinstance(v.get("cold_start"), Mapping)]
+    unseen = [v["unseen"] for v in values if isinstance(v.get("unseen"), Mapping)]
+    why = next((str(v.get("reason")) for v in values if v.get("reason")),
+               "the pb_value stage did not run")
+    return [
+        _found("cold_start", "Where the PB matters: cold start",
+               "The 4-step prediction error on held-out starts against the steps of history the LSTM is "
+               "warmed up with (from a zero state), per trained surface: TTNPB with the surface's trained PB "
+               "against the no-PB network. Thin lines: each replica; thick: their mean.",
+               plot_cold_start(cold, run_dir / FIGURES_DIR / "cold_start.png") if cold else None, why),
+        _found("unseen_surface", "Where the PB matters: a surface never trained on",
+               "The 4-step prediction error on the second half of a trial on a surface outside the training "
+               "set: TTNPB with the PB fitted online on the first half, with p = 0, with the trained PB of "
+               "the nearest surface, and persistence. Bars: mean over replicas; points: each replica.",
+               plot_unseen(unseen, run_dir / FIGURES_DIR / "unseen_surface.png") if unseen else None, why),
+    ]
+
+
+def plot_replicas(sections: Sequence[Mapping[str, Any]], path: Path) -> Path | None:
+    """Each replica's E_ave per task and controller and 4-step errors per surface, as points beside the
+    mean over replicas (bars)."""
+    from ttnpb.plotting import pyplot, save_figure
+
+    controls = [s.get("control", {}) for s in sections]
+    tasks = sorted(k for k in controls[0] if k.startswith("task")) if controls else []
+    predictions = [s.get("prediction", {}) for s in sections]
+    surfaces = list(predictions[0]) if predictions else []
+    panels = len(tasks) + (1 if surfaces else 0)
+    if panels == 0:
+        return None
+    plt = pyplot()
+    import numpy as np
+
+    fig, axes = plt.subplots(1, panels, figsize=(3.0 * panels, 2.8), squeeze=False)
+    offsets = np.linspace(-0.15, 0.15, len(sections)) if len(sections) > 1 else np.zeros(1)
+
+    def draw(ax: Any, labels: list[str], per_replica: list[list[float | None]], ylabel: str) -> None:
+        x = np.arange(len(labels))
+        values = np.array([[np.nan if v is None else v for v in row] for row in per_replica], dtype=float)
+        ax.bar(x, np.nanmean(values, axis=0), 0.6, color="#c9d8ea", label="mean over replicas")
+        for r, row in enumerate(values):
+            ax.plot(x + offsets[r], row, "o", markersize=4, label=f"replica {r}")
+        ax.set_xticks(x, labels, fontsize=7, rotation=30)
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.tick_params(labelsize=7)
+
+    for ax, task in zip(axes[0], tasks, strict=False):
+        controllers = [c for c in CONTROLLER_LABELS if c in controls[0][task]]
+        draw(ax, [CONTROLLER_LABELS[c] for c in controllers],
+             [[control.get(task, {}).get(c, {}).get("mean") for c in controllers] for control in controls],
+             "E_ave")
+        ax.set_title(task, fontsize=9)
+    if surfaces:
+        ax = axes[0][-1]
+        labels = [f"{s}\n{net}" for s in surfaces for net in ("TTNPB", "no PB")]
+        draw(ax, labels, [[p.get(s, {}).get(key) for s in surfaces for key in ("ttnpb_4step", "no_pb_4step")]
+                          for p in predictions], "4-step RMSE [sensor unit]")
+        ax.set_title("prediction", fontsize=9)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=110)
 
 
 def _task_keys(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -626,23 +887,29 @@ def _task_keys(results: Mapping[str, Mapping[str, Any]]) -> list[str]:
     return [k for k in control if k.startswith("task")] if isinstance(control, Mapping) else []
 
 
-def control_figures(run_dir: Path, results: Mapping[str, Mapping[str, Any]]) -> list[Figure]:
-    """The control input over time per task and the taxel heat maps of a Basic and a Correct run."""
+def control_figures(run_dir: Path, results: Mapping[str, Mapping[str, Any]],
+                    source: Path | None = None) -> list[Figure]:
+    """The control input over time per task and the taxel heat maps of a Basic and a Correct run (the
+    first seed of the replica whose stage folders are under ``source``, default ``run_dir``)."""
+    source = source or run_dir
     figures = []
     for task in _task_keys(results):
         figures.append(_found(f"{task}_input", f"{task}: the most important input over time",
-                              "f_ref_z for task 1, τ_ref_roll for tasks 2 and 3 (seed 0 of each controller), "
-                              "as the paper plots them.",
-                              _copied(run_dir, f"control/{task}_input.png", f"{task}_input.png"),
+                              "f_ref_z for task 1, τ_ref_roll for tasks 2 and 3 (the first seed of each "
+                              "controller), as the paper plots them.",
+                              _copied(run_dir, source / f"control/{task}_input.png", f"{task}_input.png"),
                               f"the control stage drew no {task}_input.png"))
-    runs = run_dir / "control" / "runs"
-    pairs = [(t, runs / f"{t}_basic_seed0.npz", runs / f"{t}_correct_seed0.npz") for t in _task_keys(results)]
+    runs = source / "control" / "runs"
+    settings = results.get("control", {}).get("settings", {})
+    seed = int(settings.get("first_seed", 0)) if isinstance(settings, Mapping) else 0
+    pairs = [(t, runs / f"{t}_basic_seed{seed}.npz", runs / f"{t}_correct_seed{seed}.npz")
+             for t in _task_keys(results)]
     pairs = [p for p in pairs if p[1].is_file() and p[2].is_file()]
     heat = plot_taxel_heatmaps(pairs, run_dir / FIGURES_DIR / "taxel_heatmaps.png") if pairs else None
     figures.append(_found("taxel_heatmaps", "Taxel forces: Basic and Correct",
                           "Mean force per taxel after the approach, on the 4 x 6 pad (line 0 is the left "
-                          "line, column 0 the front), of seed 0 of Basic and of Correct: F_z for tasks 1 "
-                          "and 3, F_y for task 2. One colour scale per task.",
+                          "line, column 0 the front), of the first seed of Basic and of Correct: F_z for "
+                          "tasks 1 and 3, F_y for task 2. One colour scale per task.",
                           heat, "the control stage kept no Basic and Correct run logs"))
     return figures
 
