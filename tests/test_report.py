@@ -44,8 +44,12 @@ def _results(correct_best=True):
     control = {}
     for k in (1, 2, 3):
         correct = 1.0 if correct_best else 5.0
-        control[f"task{k}"] = {"basic": {"mean": 3.0, "std": 0.2}, "correct": {"mean": correct, "std": 0.1},
-                               "wrong": {"mean": 2.0, "std": 0.3}, "adaptive": {"mean": 1.05, "std": 0.2}}
+        # per seed: the paired runs that the verdict over replicas x seeds compares
+        control[f"task{k}"] = {
+            "basic": {"mean": 3.0, "std": 0.2, "per_seed": [2.8, 3.0, 3.2]},
+            "correct": {"mean": correct, "std": 0.1, "per_seed": [correct - 0.1, correct, correct + 0.1]},
+            "wrong": {"mean": 2.0, "std": 0.3, "per_seed": [1.7, 2.0, 2.3]},
+            "adaptive": {"mean": 1.05, "std": 0.2, "per_seed": [0.95, 1.05, 1.15]}}
     return {
         "evaluate": {
             "prediction": {s: {"ttnpb_1step": 1.0, "ttnpb_4step": 2.0, "no_pb_1step": 1.5, "no_pb_4step": 3.0,
@@ -76,7 +80,8 @@ def test_built_metrics_hold_every_required_key():
     validate_metrics(metrics)
     assert metrics["prediction"]["foam"]["ttnpb_4step"] == 2.0
     assert metrics["recognition"]["thin_cardboard"]["nearest"] == "cardboard"
-    assert metrics["control"]["task2"]["adaptive"] == {"mean": 1.05, "std": 0.2}
+    assert metrics["control"]["task2"]["adaptive"] == {"mean": 1.05, "std": 0.2,
+                                                       "per_seed": [0.95, 1.05, 1.15]}
     assert metrics["timing"]["train_s"] == 1.5 and metrics["timing"]["total_s"] == 6.0
     assert metrics["resources"]["peak_rss_mb"] == 812.0
     assert metrics["config"]["collect"]["surfaces"] == SURFACES

@@ -1,5 +1,7 @@
-"""The reproduction pipeline: stage caching, invalidation, resume after a real kill, the run lock, presets,
-and an end-to-end run of the tiny preset whose report and metrics.json are checked against the schema."""
+"""The reproduction pipeline: stage caching, invalidation (code keys from the import closure: editing
+plotting.py reruns the figure stages), resume after a real kill, the run lock, presets and replicas, and
+end-to-end runs of the tiny preset (two replicas) whose report and metrics.json are checked against the
+schema and repeat exactly on a second run."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import fcntl
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,15 +24,24 @@ import pytest
 from ttnpb.config import ConfigError
 from ttnpb.experiments.reproduce import (
     PRESETS,
-    STAGE_DIR,
     ControlSettings,
-    PipelineError,
     ReproduceConfig,
+    preset,
+    replica_config,
+    replica_seeds,
+    replica_stages,
+    replica_workers,
+    run_stages,
+)
+from ttnpb.pipeline import (
+    PACKAGE_DIR,
+    STAGE_DIR,
+    PipelineError,
     Stage,
     StageContext,
     hash_code,
     hash_output,
-    preset,
+    hash_stage_code,
     run_pipeline,
 )
 
@@ -166,6 +178,61 @@ def test_an_edited_stage_function_reruns_its_stage(tmp_path):
     assert result.results["s"] == {"v": 2} and "[1/1] s: inputs changed since the last run (code)" in lines
 
 
+def _package_copy(tmp_path: Path) -> Path:
+    copy = tmp_path / "src" / "ttnpb"
+    shutil.copytree(PACKAGE_DIR, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    return copy
+
+
+def _draws(ctx: StageContext) -> dict:
+    from ttnpb.plotting import save_figure
+
+    return {"drawer": save_figure.__name__}
+
+
+def _counts(ctx: StageContext) -> dict:
+    from ttnpb.data.exploration import trial_seed
+
+    return {"seed": trial_seed(0, 1)}
+
+
+def test_code_keys_follow_what_a_stage_imports(tmp_path):
+    package = _package_copy(tmp_path)
+    stages = [Stage("counts", _counts), Stage("draws", _draws)]
+    run_dir = tmp_path / "run"
+    run_pipeline(stages, run_dir, {}, log=_quiet, package_dir=package)
+    with (package / "plotting.py").open("a") as handle:
+        handle.write("\n# an edit of the figure code\n")
+    lines: list[str] = []
+    result = run_pipeline(stages, run_dir, {}, log=lines.append, package_dir=package)
+    assert result.ran == ["draws"] and result.skipped == ["counts"]
+    assert "[2/2] draws: inputs changed since the last run (code)" in lines
+    # a module reached only through another one counts too: exploration imports numpy only, but the
+    # package's __init__ is part of every import
+    (package / "__init__.py").write_text((package / "__init__.py").read_text() + "\n# edited\n")
+    assert run_pipeline(stages, run_dir, {}, log=_quiet, package_dir=package).ran == ["counts", "draws"]
+
+
+FIGURE_STAGES = {"evaluate", "recognition", "control", "pb_value", "replicas", "render", "report"}
+
+
+def test_editing_plotting_reruns_the_figure_stages_of_the_paper(tmp_path):
+    package = _package_copy(tmp_path)
+    stages = replica_stages() + run_stages()
+    before = {s.name: hash_stage_code(s.run, s.code, package) for s in stages}
+    with (package / "plotting.py").open("a") as handle:
+        handle.write("\nDEFAULT_DPI_NOTE = 'edited'\n")
+    after = {s.name: hash_stage_code(s.run, s.code, package) for s in stages}
+    changed = {name for name in before if before[name] != after[name]}
+    assert FIGURE_STAGES <= changed
+    assert {"collect", "train"}.isdisjoint(changed)  # they draw nothing: their caches stay
+    # the modules a stage imports inside its function count (the control stage's recognition module)
+    (package / "experiments" / "recognition.py").write_text(
+        (package / "experiments" / "recognition.py").read_text() + "\n# edited\n")
+    control = next(s for s in stages if s.name == "control")
+    assert hash_stage_code(control.run, control.code, package) != after["control"]
+
+
 def test_a_failing_stage_leaves_a_running_record_and_the_next_run_resumes_it(tmp_path):
     attempts = []
 
@@ -214,7 +281,7 @@ def test_a_stage_reading_a_later_stage_is_refused(tmp_path):
 _KILLABLE_RUN = textwrap.dedent('''
     import sys, time
     from pathlib import Path
-    from ttnpb.experiments.reproduce import Stage, run_pipeline
+    from ttnpb.pipeline import Stage, run_pipeline
 
     def first(ctx):
         with (ctx.run_dir / "calls.log").open("a") as f:
@@ -280,6 +347,36 @@ def test_presets_scale_as_documented():
     assert quick.collect.steps < full.collect.steps and tiny.collect.steps < quick.collect.steps
     for config in (quick, tiny):  # the same report: every task and controller
         assert config.control.tasks == (1, 2, 3) and config.control.controllers == full.control.controllers
+    assert (full.replicas, quick.replicas, tiny.replicas) == (3, 1, 2)
+
+
+def test_replicas_derive_every_seed_from_their_index():
+    full = PRESETS["full"]
+    first = replica_config(full, 0)
+    assert (first.collect.seed, first.control.first_seed, first.recognition.first_seed) == (0, 0, 0)
+    assert first.train["seed"] == 0 and first.collect.surfaces == full.collect.surfaces
+    seeds = [replica_seeds(replica_config(full, r)) for r in range(full.replicas)]
+    for kind in ("train", "recognition", "control"):
+        used = [seed for s in seeds for seed in s[kind]]
+        assert len(used) == len(set(used)), kind  # no two replicas share a seed
+    assert len({s["collect"] for s in seeds}) == full.replicas
+    assert seeds[0]["train"] == list(range(full.prediction_seeds))
+    assert replica_config(full, 2) == replica_config(full, 2)  # deterministic
+    with pytest.raises(ConfigError, match="replica 3"):
+        replica_config(full, 3)
+    with pytest.raises(ConfigError, match="replicas = 0"):
+        dataclasses.replace(full, replicas=0)
+
+
+def test_replicas_share_the_cores_without_oversubscribing():
+    def split(replicas, workers):
+        config = dataclasses.replace(PRESETS["full"], replicas=replicas,
+                                     collect=dataclasses.replace(PRESETS["full"].collect, workers=workers))
+        return replica_workers(config)
+
+    assert split(3, 2) == (2, 1)  # two replicas side by side, one core each
+    assert split(1, 2) == (1, 2)  # one replica: its collection and trainings use both
+    assert split(2, 4) == (2, 2) and split(3, 1) == (1, 1)
 
 
 def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
@@ -310,16 +407,21 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
 # End to end: the tiny preset through every real stage
 # --------------------------------------------------------------------------------------------------
 
-ALL_STAGES = ["collect", "train", "seeds", "evaluate", "recognition", "control", "render", "report"]
+ALL_STAGES = ["replicas", "render", "report"]
+REPLICA_STAGES = ["collect", "train", "seeds", "evaluate", "recognition", "control", "pb_value"]
+
+
+def _tiny(out: Path, log=_quiet):
+    from ttnpb.experiments.reproduce import reproduce
+
+    return reproduce(out, PRESETS["tiny"], progress=False, log=log)
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from ttnpb.experiments.reproduce import reproduce
-
     out = tmp_path_factory.mktemp("reproduce") / "tiny"
     lines: list[str] = []
-    result = reproduce(out, PRESETS["tiny"], progress=False, log=lines.append)
+    result = _tiny(out, lines.append)
     return out, result, lines
 
 
@@ -329,31 +431,51 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     out, result, lines = tiny_run
     assert result.ran == ALL_STAGES
     assert any("left in the run" in line for line in lines)  # progress with the time left
+    replicas = result.results["replicas"]["replicas"]
+    assert [r["folder"] for r in replicas] == ["replica0", "replica1"]
+    assert all(list(r["stages"]) == REPLICA_STAGES and all(s["ran"] for s in r["stages"].values())
+               for r in replicas)
     metrics = load_metrics(out / "metrics.json")  # raises on any schema problem
     tiny = PRESETS["tiny"]
-    assert metrics["config"]["preset"] == "tiny"
+    assert metrics["config"]["preset"] == "tiny" and metrics["replicas"] == 2
+    assert [r["seeds"]["collect"] for r in metrics["per_replica"]] == [0, 1]
+    assert [r["seeds"]["train"] for r in metrics["per_replica"]] == [[0, 1], [2, 3]]
     assert sorted(metrics["prediction"]) == sorted(tiny.collect.surfaces)
-    over_seeds = metrics["prediction_seeds"]  # the model's seed and one more, each training both networks
+    over_seeds = metrics["per_replica"][0]["prediction_seeds"]  # the model's seed and one more
     assert over_seeds["seeds"] == [0, 1] and sorted(over_seeds["mean"]) == sorted(tiny.collect.surfaces)
-    assert sorted(p.name for p in (out / "seeds").glob("*_seed1.pt")) == ["no_pb_seed1.pt", "ttnpb_seed1.pt"]
+    assert metrics["per_replica"][1]["prediction_seeds"]["seeds"] == [2, 3]
+    assert sorted(p.name for p in (out / "replica1" / "seeds").glob("*_seed3.pt")) == ["no_pb_seed3.pt",
+                                                                                      "ttnpb_seed3.pt"]
     for task in tiny.control.tasks:
-        assert set(metrics["control"][f"task{task}"]) >= set(tiny.control.controllers)
+        pooled = metrics["control"][f"task{task}"]
+        assert set(pooled) >= set(tiny.control.controllers)
+        assert len(pooled["basic"]["per_seed"]) == tiny.replicas * tiny.control.seeds
     assert all(metrics["timing"][f"{stage}_s"] > 0 for stage in ALL_STAGES)
+    assert set(metrics["timing"]["per_replica_s"]["1"]) == set(REPLICA_STAGES)
     assert 0 < metrics["resources"]["peak_rss_mb"] < 4096
     assert {c["topic"] for c in metrics["claims"]} == {"PB map", "Recognition", "Control", "Beyond the paper"}
+    for claim in metrics["claims"]:
+        assert len(claim["per_replica"]) == 2 and claim["holds_in"] == sum(
+            v["holds"] is True for v in claim["per_replica"])
+    cold = metrics["per_replica"][0]["pb_value"]["cold_start"]
+    assert cold["warmups"] == [0, 1, 2, 5, 10, 30]
+    assert sorted(cold["surfaces"]) == sorted(tiny.collect.surfaces)
+    unseen = metrics["per_replica"][1]["pb_value"]["unseen"]["surfaces"]
+    assert sorted(unseen) == ["rubber_mat", "thin_cardboard"]
 
     html = (out / "report.html").read_text()
     embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
     pngs = sorted((out / "figures").glob("*.png"))
-    assert len(embedded) == len(pngs) >= 8  # PB map, trajectories, E_ave, inputs, heat maps, ...
+    assert len(embedded) == len(pngs) >= 11  # replicas, PB map, trajectories, E_ave, inputs, PB value, ...
     assert sorted(base64.b64decode(data) for data in embedded) == sorted(p.read_bytes() for p in pngs)
-    for key in ("pb_map", "pb_trajectories", "e_ave", "task1_input", "task2_input", "task3_input",
-                "taxel_heatmaps"):
+    for key in ("replicas", "pb_map", "pb_trajectories", "e_ave", "task1_input", "task2_input", "task3_input",
+                "taxel_heatmaps", "cold_start", "unseen_surface"):
         assert f'<figure id="{key}"><h3>' in html and (out / "figures" / f"{key}.png").is_file()
     arm = re.search(r'<figure id="arm">.*?</figure>', html, re.S).group(0)
     assert "data:image/png" in arm or "Absent: " in arm  # a picture, or why there is none
     markdown = (out / "report.md").read_text()
-    assert "Prediction error over training seeds 0, 1" in markdown
+    assert "over 2 independent replicas" in markdown and "Rule over replicas" in markdown
+    assert "Cold start" in markdown and "A surface never trained on" in markdown
     assert "How well the model predicts the one-step change of what u moves" in markdown
     assert set(metrics["summary_change_r2"]) == {"ttnpb", "no_pb"}
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
@@ -361,13 +483,24 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
 
 
 def test_a_second_tiny_run_skips_every_stage_and_keeps_the_report(tiny_run):
-    from ttnpb.experiments.reproduce import reproduce
-
     out, _, _ = tiny_run
     before = (out / "metrics.json").read_bytes()
-    again = reproduce(out, PRESETS["tiny"], progress=False, log=_quiet)
+    again = _tiny(out)
     assert again.ran == [] and again.skipped == ALL_STAGES
     assert (out / "metrics.json").read_bytes() == before
+
+
+def _without_run_facts(metrics: dict) -> dict:
+    """metrics.json less what differs between two runs by nature: times, dates, memory."""
+    return {k: v for k, v in metrics.items() if k not in ("timing", "created", "resources")}
+
+
+def test_the_tiny_preset_gives_the_same_metrics_twice(tiny_run, tmp_path):
+    out, _, _ = tiny_run
+    _tiny(tmp_path / "again")
+    first = json.loads((out / "metrics.json").read_text())
+    second = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    assert _without_run_facts(second) == _without_run_facts(first)
 
 
 def test_the_command_line_has_help():

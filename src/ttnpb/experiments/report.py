@@ -25,6 +25,7 @@ are stated with each claim, so a reader sees what "holds" means:
 from __future__ import annotations
 
 import base64
+import copy
 import html
 import json
 import math
@@ -375,7 +376,7 @@ def combine_replicas(values: Sequence[Any]) -> Any:
     if not present:
         return None
     if len(values) == 1 or all(v == present[0] for v in present):
-        return present[0]
+        return copy.deepcopy(present[0])  # a copy: the replicas' own figures stay as they are
     if all(_is_number(v) for v in present):
         return float(sum(present) / len(present))
     if all(isinstance(v, Mapping) for v in present):
@@ -383,7 +384,7 @@ def combine_replicas(values: Sequence[Any]) -> Any:
         return {k: combine_replicas([v.get(k) for v in present]) for k in keys}
     if all(isinstance(v, (str, bool)) for v in present):
         return max(present, key=lambda v: (sum(1 for w in present if w == v), -present.index(v)))
-    return present[0]
+    return copy.deepcopy(present[0])
 
 
 def pooled_control(controls: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
