@@ -2,7 +2,7 @@
 """Does a model know what an input does? Its predicted task loss for a few held inputs against the
 simulator's, from the same state.
 
-    .venv/bin/python scripts/check_input_effect.py --model runs/demo/model/ttnpb.pt --surface foam
+    .venv/bin/python scripts/check_input_effect.py --model runs/demo/replica0/model/ttnpb.pt --surface foam
 
 How: the simulator runs a start input (default the constant (0, 0, 50)) for ``--before`` steps; from the
 state it reached, each candidate input is held for ``--horizon`` steps (the MPC's N_step), once in the

@@ -3,7 +3,7 @@
 moments over the pad, :func:`ttnpb.sensor.layout.force_modes`: what the training loss's summary term
 weighs).
 
-    .venv/bin/python scripts/spatial_modes_share.py runs/demo/control/runs/task2_*_seed0.npz
+    .venv/bin/python scripts/spatial_modes_share.py runs/demo/replica0/control/runs/task2_*_seed0.npz
 
 For every run log (``log.npz`` of ``ttnpb control``, or the study's ``runs/*.npz``: ``forces`` (T, 24, 3))
 and axis: the mean over steps of the variance of the forces among the 24 taxels, the mean variance left

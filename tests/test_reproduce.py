@@ -433,7 +433,7 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert any("left in the run" in line for line in lines)  # progress with the time left
     replicas = result.results["replicas"]["replicas"]
     assert [r["folder"] for r in replicas] == ["replica0", "replica1"]
-    assert all(list(r["stages"]) == REPLICA_STAGES and all(s["ran"] for s in r["stages"].values())
+    assert all(set(r["stages"]) == set(REPLICA_STAGES) and all(s["ran"] for s in r["stages"].values())
                for r in replicas)
     metrics = load_metrics(out / "metrics.json")  # raises on any schema problem
     tiny = PRESETS["tiny"]

@@ -66,6 +66,7 @@ class StageContext:
     results: dict[str, dict[str, Any]]  # results of the stages before this one
     progress: bool = True  # stage functions may show their own tqdm bars
     records: dict[str, StageRecord] = field(default_factory=dict)  # records of the stages before this one
+    log: Callable[[str], None] | None = None  # the run's line log (for a stage that runs a pipeline itself)
 
     def path(self, relative: str) -> Path:
         """A path in the run folder; its parent folder exists."""
@@ -506,7 +507,7 @@ def run_pipeline(
             _write_json_atomic(record_path, dataclasses.asdict(record))
             ctx = StageContext(run_dir=run_dir, config=config, resume=resume,
                                results={name: records[name].result for name in records}, progress=progress,
-                               records=dict(records))
+                               records=dict(records), log=log)
             t0 = time.perf_counter()
             with MemorySampler() as memory:
                 result = stage.run(ctx)

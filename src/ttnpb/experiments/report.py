@@ -1,8 +1,11 @@
 """The reproduction's report: ``metrics.json`` (schema-checked), ``report.md`` beside its PNG figures, and
 ``report.html`` (one self-contained file, figures embedded as data URIs, no external resources).
 
-The paper's claims (METHOD.md) are checked against this run's figures in :func:`paper_claims`; the rules
-are stated with each claim, so a reader sees what "holds" means:
+A run has K independent replicas. Each replica's figures are judged by the paper's claims in
+:func:`paper_claims`, and the claims over the replicas in :mod:`ttnpb.experiments.verdicts` (a majority of
+replicas, and for a comparison of controllers a paired bootstrap interval over replicas x seeds that
+excludes 0). The rules of :func:`paper_claims` are stated with each claim, so a reader sees what "holds"
+means in one replica:
 
 - *PB map, σ pairs*: the nearest trained PB of each trial's PB belongs to the same surface for at least
   :data:`NN_SAME_SURFACE_MIN` of the trials (``pb_map.nn_same_surface``), and the surfaces form clusters

@@ -567,11 +567,9 @@ def _replicas(ctx: StageContext) -> dict[str, Any]:
             "workers_per_replica": inner}
 
 
-_LOG: dict[str, Callable[[str], None]] = {}  # the run's log, for replicas run in this process
-
-
 def _ctx_log(ctx: StageContext, replica: int) -> Callable[[str], None]:
-    outer = _LOG.get(str(ctx.run_dir)) or _stderr_line("")
+    """The run's log with the replica's name in front (for a replica run in this process)."""
+    outer = ctx.log or _stderr_line("")
     return lambda line: outer(f"replica {replica}: {line}")
 
 
@@ -660,10 +658,4 @@ def reproduce(out: str | Path, config: ReproduceConfig | None = None, *, progres
     per_replica = sum(float(config.estimates_s.get(s.name, 1.0)) for s in replica_stages())
     estimates = {**config.estimates_s,
                  "replicas": per_replica * -(-config.replicas // side_by_side)}  # rounds of side-by-side
-    key = str(Path(out))
-    if log is not None:
-        _LOG[key] = log
-    try:
-        return run_pipeline(stages, out, config, progress=progress, estimates_s=estimates, log=log)
-    finally:
-        _LOG.pop(key, None)
+    return run_pipeline(stages, out, config, progress=progress, estimates_s=estimates, log=log)

@@ -29,7 +29,7 @@ made it worse (G = 1 in the terms above: Correct 0.523 against 0.271). Over the 
 (METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
 
 **choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 1.
-Measured on Foam with the model of ``ttnpb train runs/demo/data/train.h5 --out M --threads 1`` (the
+Measured on Foam with the model of ``ttnpb train runs/demo/replica0/data/train.h5 --out M --threads 1`` (the
 all-axes summary term) and ``ttnpb control --study --model M --surface foam --tasks 2 --controllers correct
 --seeds 2 --steps 150 --smoothing W``: task 2 Correct E_ave 0.055 / 0.046 (seeds 0 / 1) with W = 0.1,
 0.038 / 0.040 with 1, 0.040 / 0.039 with 10, against Basic's 0.054 (seed 0). With 0.1 the planner swung
