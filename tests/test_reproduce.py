@@ -503,6 +503,14 @@ def test_the_tiny_preset_gives_the_same_metrics_twice(tiny_run, tmp_path):
     assert _without_run_facts(second) == _without_run_facts(first)
 
 
+def test_the_command_line_refuses_a_bad_replica_count(tmp_path, capsys):
+    from ttnpb.cli import main
+
+    assert main(["reproduce", "--out", str(tmp_path / "run"), "--preset", "tiny", "--replicas", "0"]) == 2
+    assert "--replicas 0: expected a positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
 def test_the_command_line_has_help():
     from ttnpb.cli import main
 
