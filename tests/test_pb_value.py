@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from model_data import make_trials, write_dataset
+from ttnpb.experiments.evaluation import rmse_over_horizon, rollout_squared_errors
 from ttnpb.experiments.pb_value import (
     UNSEEN_PREDICTORS,
     PBValueError,
@@ -18,10 +19,9 @@ from ttnpb.experiments.pb_value import (
     run_pb_value,
     unseen_surface,
 )
-from ttnpb.experiments.evaluation import rmse_over_horizon, rollout_squared_errors
-from ttnpb.model.network import NetworkConfig
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.training import no_pb_config, prepare_trials, train_on_trials
+from ttnpb.model.network import NetworkConfig
+from ttnpb.model.training import no_pb_config, prepare_trials, torch_threads, train_on_trials
 
 SMALL = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
                     window=8, segment=16, batch=8, epochs=2, checkpoint_interval=0.0, num_threads=1)
@@ -35,7 +35,7 @@ def setup(tmp_path_factory):
     trials = make_trials(steps=80, surfaces=TRAINED)
     model = train_on_trials(trials, folder / "ttnpb.pt", SMALL, progress=False)
     no_pb = train_on_trials(trials, folder / "no_pb.pt", no_pb_config(SMALL), progress=False)
-    unseen = make_trials(steps=80, seed=7, surfaces=UNSEEN)
+    unseen = make_trials(steps=40, seed=7, surfaces=UNSEEN)  # 20 steps fit the PB online (slow)
     return folder, trials, unseen, model, no_pb
 
 
@@ -70,21 +70,21 @@ def test_cold_start_refuses_bad_models_and_settings(setup):
 
 def test_unseen_surface_compares_the_four_predictors(setup):
     _, _, unseen, model, _ = setup
-    result = unseen_surface(model, unseen[:1], fit_fraction=0.5)
+    result = unseen_surface(model, unseen, fit_fraction=0.5)  # two trials of one surface: pooled
     entry = result["surfaces"]["stiff_grippy"]
     assert set(UNSEEN_PREDICTORS) <= set(entry) and entry["nearest"] in TRAINED
     assert all(math.isfinite(entry[name]) and entry[name] > 0 for name in UNSEEN_PREDICTORS)
+    assert len(entry["fitted_pbs"]) == len(unseen) == 2
     # the PB fitted online moved away from p0 = 0, and each predictor is its plain rollout
-    trial = unseen[0]
-    seq = prepare_trials([trial], 0.5)[0]
-    fitted = fit_pb_online(model, trial, seq.n_train)
+    sequences = prepare_trials(unseen, 0.5)
+    with torch_threads(1):
+        fitted = fit_pb_online(model, unseen[0], sequences[0].n_train)
     assert np.allclose(entry["fitted_pbs"][0], fitted) and np.linalg.norm(fitted) > 0
-    zero = rmse_over_horizon([rollout_squared_errors(model.network, torch.zeros(2), seq, 4)], 4)
-    persistence = rmse_over_horizon([rollout_squared_errors(None, torch.zeros(2), seq, 4)], 4)
+    p0 = torch.zeros(2)
+    zero = rmse_over_horizon([rollout_squared_errors(model.network, p0, s, 4) for s in sequences], 4)
+    persistence = rmse_over_horizon([rollout_squared_errors(None, p0, s, 4) for s in sequences], 4)
     assert entry["zero_pb"] == pytest.approx(zero) and entry["persistence"] == pytest.approx(persistence)
     assert entry["online_pb"] != entry["zero_pb"]
-    both = unseen_surface(model, unseen)["surfaces"]["stiff_grippy"]  # two trials of one surface: pooled
-    assert len(both["fitted_pbs"]) == 2 and both["fitted_pbs"][0] == entry["fitted_pbs"][0]
 
 
 def test_unseen_surface_refuses_trained_surfaces_and_bad_fractions(setup):

@@ -42,9 +42,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb.version import __version__
 from ttnpb.config import to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.version import __version__
 
 PACKAGE = "ttnpb"
 PACKAGE_DIR = Path(__file__).resolve().parent  # src/ttnpb

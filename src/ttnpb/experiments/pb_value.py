@@ -25,8 +25,8 @@ import torch
 
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
-from ttnpb.model.checkpoint import TrainedModel
 from ttnpb.experiments.evaluation import HORIZON, rmse_over_horizon, rollout_squared_errors
+from ttnpb.model.checkpoint import TrainedModel
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.model.training import prepare_trials, torch_threads
 

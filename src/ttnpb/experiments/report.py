@@ -433,7 +433,8 @@ def build_metrics(config: Mapping[str, Any], results: Any,
     per_replica_claims = [paper_claims({**section, "config": dict(config)}) for section in sections]
     combined = {key: combine_replicas([section.get(key) for section in sections]) for key in sections[0]}
     combined["control"] = pooled_control([section["control"] for section in sections])
-    judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections])
+    judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections],
+                                 CLEAR_MARGIN, ADAPTIVE_MARGIN)
     metrics: dict[str, Any] = {
         "schema_version": METRICS_SCHEMA_VERSION,
         "replicas": len(replicas),

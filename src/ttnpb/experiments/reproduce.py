@@ -38,10 +38,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb.version import __version__
 from ttnpb.config import ConfigError, from_dict, load_yaml, to_dict
 from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
+from ttnpb.version import __version__
 
 __all__ = ["PRESETS", "CollectSettings", "ControlSettings", "PBValueSettings", "PipelineError",
            "RecognitionSettings", "RenderSettings", "ReproduceConfig", "preset", "replica_config",
@@ -433,8 +433,8 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
     """TTNPB and no-PB networks of the other training seeds (``prediction_seeds`` - 1 pairs), for the
     evaluation's comparison over seeds; in their own folder, so the train stage's outputs stay as they
     are."""
-    from ttnpb.model.checkpoint import load_model
     from ttnpb.experiments.evaluation import seed_pairs
+    from ttnpb.model.checkpoint import load_model
 
     seeds = _other_seeds(ctx.config)
     if not seeds:

@@ -178,23 +178,24 @@ def _pooled(controls: Sequence[Mapping[str, Any]], task: str, better: str, worse
     return out
 
 
-def comparisons_for(key: str, controls: Sequence[Mapping[str, Any]]) -> tuple[PairedComparison, ...] | None:
-    """The paired comparisons of a controller claim (None: ``key`` is not one)."""
-    from ttnpb.experiments.report import ADAPTIVE_MARGIN, CLEAR_MARGIN, CONTROLLER_LABELS
-
+def comparisons_for(key: str, controls: Sequence[Mapping[str, Any]], clear_margin: float,
+                    adaptive_margin: float) -> tuple[PairedComparison, ...] | None:
+    """The paired comparisons of a controller claim (None: ``key`` is not one), with the claim's margins:
+    ``clear_margin`` (relative difference below which two controllers count as equal) and
+    ``adaptive_margin`` (how far above Correct's E_ave Adaptive's may lie)."""
     specs: list[tuple[str, str, str, str, float]] = []  # (label, task, better, worse, scale)
     if key.startswith("control_task"):
         task = key.removeprefix("control_")
         for other in ("basic", "wrong"):
-            specs.append((f"{task}: {1 - CLEAR_MARGIN:g} {CONTROLLER_LABELS[other]} - Correct", task,
-                          "correct", other, 1.0 - CLEAR_MARGIN))
+            specs.append((f"{task}: {1 - clear_margin:g} {other.capitalize()} - Correct", task,
+                          "correct", other, 1.0 - clear_margin))
     elif key == "adaptive":
         tasks = sorted({t for c in controls for t in c if t.startswith("task")})
         for task in tasks:
-            specs.append((f"{task}: {1 + ADAPTIVE_MARGIN:g} Correct - Adaptive", task, "adaptive", "correct",
-                          1.0 + ADAPTIVE_MARGIN))
-            specs.append((f"{task}: {1 - CLEAR_MARGIN:g} Basic - Adaptive", task, "adaptive", "basic",
-                          1.0 - CLEAR_MARGIN))
+            specs.append((f"{task}: {1 + adaptive_margin:g} Correct - Adaptive", task, "adaptive", "correct",
+                          1.0 + adaptive_margin))
+            specs.append((f"{task}: {1 - clear_margin:g} Basic - Adaptive", task, "adaptive", "basic",
+                          1.0 - clear_margin))
     else:
         return None
     out = []
@@ -206,12 +207,13 @@ def comparisons_for(key: str, controls: Sequence[Mapping[str, Any]]) -> tuple[Pa
     return tuple(out)
 
 
-def judge_over_replicas(per_replica_claims: Sequence[Sequence[Any]],
-                        controls: Sequence[Mapping[str, Any]]) -> list[ReplicatedClaim]:
+def judge_over_replicas(per_replica_claims: Sequence[Sequence[Any]], controls: Sequence[Mapping[str, Any]],
+                        clear_margin: float, adaptive_margin: float) -> list[ReplicatedClaim]:
     """Every claim that some replica judged, in the first replica's order, over all replicas.
 
     ``per_replica_claims``: each replica's :class:`ttnpb.experiments.report.Claim` list;
-    ``controls``: each replica's control results (``task<k>.<controller>.per_seed``).
+    ``controls``: each replica's control results (``task<k>.<controller>.per_seed``); the margins are the
+    claims' own (:func:`comparisons_for`).
     A replica that could not judge a claim counts as "not checked" for it."""
     order: list[str] = []
     by_key: list[dict[str, Any]] = []
@@ -224,7 +226,7 @@ def judge_over_replicas(per_replica_claims: Sequence[Sequence[Any]],
         verdicts = tuple(ReplicaVerdict(r, claims[key].measured, claims[key].holds) if key in claims
                          else ReplicaVerdict(r, "not judged in this replica", None)
                          for r, claims in enumerate(by_key))
-        comparisons = comparisons_for(key, controls)
+        comparisons = comparisons_for(key, controls, clear_margin, adaptive_margin)
         judged.append(ReplicatedClaim(key, first.topic, first.paper, first.rule, verdicts,
                                       comparisons or (), is_comparison=comparisons is not None))
     return judged
