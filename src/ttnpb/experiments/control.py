@@ -198,9 +198,10 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
-                      sim_config: Any = None, progress: bool = True,
+                      sim_config: Any = None, progress: bool = True, first_seed: int = 0,
                       executor: Executor | None = None) -> dict[str, Any]:
-    """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller.
+    """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller
+    (run seeds ``first_seed`` .. ``first_seed + seeds - 1``).
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
@@ -224,7 +225,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     units = [StudyUnit(run_control, str(model_path),
                        {"surface": surface, "task": task, "controller": controller, "steps": steps,
                         "seed": seed, **common}, steps)
-             for task in loaded for controller in controllers for seed in range(seeds)]
+             for task in loaded for controller in controllers
+             for seed in range(first_seed, first_seed + seeds)]
     try:
         done_runs = iter(run_study_units(model, units, executor, bar))
         for task in loaded:
@@ -232,7 +234,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
             table: dict[str, Any] = {}
             for controller in controllers:
                 group = []
-                for seed in range(seeds):
+                for seed in range(first_seed, first_seed + seeds):
                     run = next(done_runs)
                     run.save(out / "runs" / f"{task.name}_{controller}_seed{seed}.npz")
                     group.append(run)
@@ -244,11 +246,13 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
             results[task.name] = table
             label = f"{task.name} on {surface} (wrong PB: {wrong_surface})"
             plot_errors(runs, out / f"{task.name}_errors.png", title=label)
-            plot_key_input([r for r in runs if r.seed == 0], out / f"{task.name}_input.png", title=label)
+            plot_key_input([r for r in runs if r.seed == first_seed], out / f"{task.name}_input.png",
+                           title=label)
     finally:
         bar.close()
     plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
-    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
+    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds,
+                           "first_seed": first_seed, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
                            "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
                            "recognition": vars(recognition or RecognitionConfig())}

@@ -272,8 +272,9 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                           change: tuple[str, str] | None = ("desk", "foam"), change_steps: int = 100,
                           recognition: RecognitionConfig | None = None, sigma: str = "large",
                           wipe_config: WipeConfig | None = None, sim_config: Any = None,
-                          progress: bool = True, executor: Executor | None = None) -> dict[str, Any]:
-    """The measured-recognition table (issue 5) and its figures.
+                          progress: bool = True, first_seed: int = 0,
+                          executor: Executor | None = None) -> dict[str, Any]:
+    """The measured-recognition table and its figures (run seeds ``first_seed`` onwards).
 
     For each surface, ``seeds`` runs of ``steps`` steps of random motion; ``correct_fraction`` is the
     fraction of seeds whose final PB is nearest to that surface (None for a surface the model was not
@@ -296,13 +297,13 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
               "sim_config": sim_config}
     units = [StudyUnit(run_recognition, str(model_path),
                        {"surface": surface, "steps": steps, "seed": seed, **common}, steps)
-             for surface in surfaces for seed in range(seeds)]
+             for surface in surfaces for seed in range(first_seed, first_seed + seeds)]
     if change:
         source, target = change
         units += [StudyUnit(run_recognition, str(model_path),
                             {"surface": source, "steps": 2 * change_steps, "seed": seed, "change_to": target,
                              "change_at": change_steps, **common}, 2 * change_steps)
-                  for seed in range(seeds)]
+                  for seed in range(first_seed, first_seed + seeds)]
     try:
         done_runs = run_study_units(model, units, executor, bar)
         for position, surface in enumerate(surfaces):
