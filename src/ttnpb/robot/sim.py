@@ -208,6 +208,30 @@ class SimRobot(Robot):
             return None
         return self.offset_removal.baseline.copy()
 
+    # -- real-time driving (the digital twin, ttnpb.twin) --------------------------------------------
+    @property
+    def sample_period(self) -> float:
+        """[s] one skin sample: the physics advanced by one :meth:`step_servos`."""
+        return self._sample_steps * self.config.physics_timestep
+
+    def rest_at(self, target: PoseTarget, seed: int | None = None) -> np.ndarray:
+        """Reset the physics with the arm at rest at ``target`` and the skin reseeded; returns the joint
+        angles (6,) [deg]. The twin starts (and restarts) from here; it never tares: its client does."""
+        self._require_connected()
+        self._rng = np.random.default_rng(seed)
+        self.skin.reset(self._rng)
+        self._place_arm(target)
+        return self._joint_targets.copy()
+
+    def step_servos(self, set_points: np.ndarray) -> np.ndarray:
+        """Advance one skin sample period with the servos holding ``set_points`` (6,) [deg]; returns the
+        skin's new raw reading (24, 3) [sensor unit], offset included (what the device would stream)."""
+        assert self.model is not None and self.data is not None
+        self.data.ctrl[:] = np.deg2rad(set_points)
+        self._hold_weight()
+        mujoco.mj_step(self.model, self.data, nstep=self._sample_steps)
+        return self.skin.process(self._true_taxel_forces()[None])[0]
+
     # -- per control step --------------------------------------------------------------------------
     def _true_taxel_forces(self) -> np.ndarray:
         """(24, 3) [N] load each taxel applies to the surface, in the pad frame."""
