@@ -49,6 +49,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="wiping path (start pose) and safety limits; defaults if omitted")
     check.set_defaults(func=run_check)
 
+    twin = actions.add_parser(
+        "twin", help="serve the simulated arm and skin over the real wire protocols (a dry run)",
+        description="Start the digital twin: the MuJoCo arm and uSkin on --surface, stepped in real time, "
+        "behind a XELA-compatible WebSocket server on 127.0.0.1 and a pseudo-terminal that answers "
+        "pymycobot. Prints a hw.yaml pointing at both (and writes it with --out), so that hw check, "
+        "collect, recognize and control --backend mycobot --config HW_YAML run unchanged against it. "
+        "Runs until Ctrl-C or --duration. Faults can be injected to see the watchdog act.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    twin.add_argument("--surface", default="desk", help="preset name or surface YAML")
+    twin.add_argument("--out", type=Path, default=None, metavar="HW_YAML", help="also write the hw.yaml here")
+    twin.add_argument("--encoding", choices=("hex", "list"), default="hex",
+                      help="XELA data encoding: hex (server 1.7.6) or list (1.7.7)")
+    twin.add_argument("--port", type=int, default=0, help="skin server's TCP port; 0 picks a free one")
+    twin.add_argument("--seed", type=int, default=0, help="seed of the simulated skin's offsets and noise")
+    twin.add_argument("--duration", type=float, default=0.0, metavar="S",
+                      help="[s] run time; 0: until Ctrl-C")
+    twin.add_argument("--sim-config", type=Path, default=None, metavar="YAML", help="simulator parameters")
+    twin.add_argument("--wipe-config", type=Path, default=None, metavar="YAML",
+                      help="wiping path: the arm starts at rest at its start pose")
+    faults = twin.add_argument_group("fault injection")
+    faults.add_argument("--latency", type=float, default=0.0, metavar="S",
+                        help="[s] added to every serial reply and every skin frame")
+    faults.add_argument("--drop-rate", type=float, default=0.0, metavar="P",
+                        help="share of skin frames (0..1) never sent")
+    faults.add_argument("--stall-serial-after", type=int, default=None, metavar="N",
+                        help="stop answering joint-angle reads after N joint commands")
+    faults.add_argument("--unplug-sensor-after", type=int, default=None, metavar="N",
+                        help="close the skin stream for good after N joint commands")
+    twin.set_defaults(func=run_twin)
+
 
 def force_table(values: np.ndarray, axis: str, units_per_newton: float) -> str:
     """(24,) values of one axis [sensor unit] as the 4 x 6 pad grid, with the largest also in newtons."""
@@ -141,3 +171,53 @@ def _snapshot(robot: MyCobotRobot, axis: str) -> tuple[str, str]:
              f"frame age {obs.sensor_age * 1e3:.0f} ms, "
              f"joint reading age {robot.link.read_age() * 1e3:.0f} ms"]
     return "\n".join(lines), ""
+
+
+def run_twin(args: argparse.Namespace) -> int:
+    from ttnpb.twin.faults import Faults, ScheduledFault
+    from ttnpb.twin.rig import DigitalTwin
+
+    if args.duration < 0:
+        raise TTNPBError(f"--duration = {args.duration}: expected seconds >= 0")
+    if not 0 <= args.port < 65536:
+        raise TTNPBError(f"--port = {args.port}: expected a TCP port in 0..65535")
+    faults = Faults(latency=args.latency, drop_rate=args.drop_rate, seed=args.seed)
+    schedule = [ScheduledFault(name, after) for name, after in
+                (("stall_serial", args.stall_serial_after), ("unplug_sensor", args.unplug_sensor_after))
+                if after is not None]
+    sim_config = None
+    if args.sim_config:
+        from ttnpb.sim.config import SimConfig
+
+        sim_config = SimConfig.from_yaml(args.sim_config)
+    wipe = WipeConfig.from_yaml(args.wipe_config) if args.wipe_config else WipeConfig()
+    twin = DigitalTwin(args.surface, sim_config=sim_config, wipe_config=wipe, encoding=args.encoding,
+                       seed=args.seed, faults=faults, schedule=schedule, skin_port=args.port)
+    try:
+        twin.start()
+    except OSError as err:
+        raise TTNPBError(f"hw twin: cannot open the skin server on 127.0.0.1:{args.port} ({err})") from None
+    try:
+        text = twin.hw_yaml()
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = args.out.with_name(args.out.name + ".tmp")
+            tmp.write_text(text)
+            tmp.replace(args.out)  # whole file or none: a waiting script may read it at once
+        print(text, flush=True)
+        where = f" (written to {args.out})" if args.out is not None else ""
+        print(f"# twin running on {twin.physics.robot.surface.name}{where}; Ctrl-C stops it", file=sys.stderr,
+              flush=True)
+        started = time.monotonic()
+        try:
+            while args.duration <= 0 or time.monotonic() - started < args.duration:
+                time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass
+    finally:
+        twin.stop()
+    physics, skin, serial = twin.physics, twin.skin, twin.serial
+    print(f"# twin: {serial.commands_received} joint commands, {serial.angle_reads} angle reads, "
+          f"{skin.frames_sent} skin frames sent, {skin.frames_dropped} dropped, "
+          f"{physics.lag_events} times behind real time", file=sys.stderr)
+    return 0

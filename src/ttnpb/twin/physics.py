@@ -22,7 +22,7 @@ import numpy as np
 
 from ttnpb.robot.base import PoseTarget
 from ttnpb.robot.sim import SimRobot
-from ttnpb.sensor.xela import RAW_ZERO
+from ttnpb.robot.mycobot.xela import RAW_ZERO
 
 logger = logging.getLogger(__name__)
 

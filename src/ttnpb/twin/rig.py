@@ -17,8 +17,8 @@ import numpy as np
 import yaml
 
 from ttnpb.config import WipeConfig, from_dict, to_dict
-from ttnpb.control.loop import start_pose
-from ttnpb.hardware.config import HardwareConfig
+from ttnpb.arm.pose import start_pose
+from ttnpb.robot.mycobot.config import HardwareConfig
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec

@@ -26,7 +26,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
-from ttnpb.sensor.xela import from_pad_order
+from ttnpb.robot.mycobot.xela import from_pad_order
 from ttnpb.twin.faults import Faults
 
 Source = Callable[[int], np.ndarray]  # sensor id -> (24, 3) raw counts in pad order

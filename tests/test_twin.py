@@ -1,0 +1,163 @@
+"""The digital twin under the real drivers (pymycobot over the pseudo-terminal, the XELA client over the
+WebSocket): a collection that validates, a control run whose inputs match the simulator backend's, the
+watchdog lifting off under each injected fault, and ``ttnpb hw twin`` driving ``ttnpb hw check`` from
+another process."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from model_data import make_trials
+from ttnpb.config import WipeConfig, from_dict
+from ttnpb.control.loop import ConstantInput, run_wipe
+from ttnpb.data.collection import collect_dataset
+from ttnpb.data.dataset import read_trials, validate
+from ttnpb.experiments.control import run_control
+from ttnpb.model.network import NetworkConfig
+from ttnpb.model.training import TrainConfig, train_on_trials
+from ttnpb.robot.factory import create_robot
+from ttnpb.twin.faults import FaultError, Faults, ScheduledFault
+from ttnpb.twin.rig import DigitalTwin
+
+# sensor age and step overrun a little looser than the defaults: 2 cores shared by many test runs
+WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
+# the MPC's planning shares the 2 cores with the twin's physics and other test runs: allow a late step
+SLOW_HOST = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.4, "max_step_overrun": 0.6}})
+FAST = {"skin": {"tare_duration": 0.5}, "robot": {"settle_time": 0.2}}  # a shorter wait at the start pose
+# control run on the twin against the simulator backend (same surface, same model, same PB): the wire
+# delays each command by its transit and read ages, and the two skins draw different noise
+WARMUP = 6  # steps of the approach to the surface, left out of the comparison of positions
+U_TOLERANCE = 2.0  # [sensor unit] on each input (f_ref_z ranges over 50..300)
+POSITION_TOLERANCE = 1.0  # [mm] on x_t (FK of the measured joint angles) across the path and in depth
+# [mm] along the path (y), where the pad slides at 20 mm/s: the simulator's clock stops while the MPC
+# plans, the twin's does not, so each command leaves one planning time after the tick; and the joint
+# reading a step uses is up to 1 / robot.read_rate (50 ms) old. 4 mm is 200 ms of lag.
+PATH_LAG_TOLERANCE = 4.0
+FZ_TOLERANCE = 15.0  # [sensor unit] on the mean normal force, whose target is 200
+
+
+@pytest.fixture(scope="module")
+def twin():
+    with DigitalTwin("desk", wipe_config=WIPE, encoding="list") as twin:
+        yield twin
+
+
+@pytest.fixture
+def healthy(twin):
+    """The twin with every fault cleared (as left by the previous test)."""
+    twin.faults.latency, twin.faults.drop_rate = 0.0, 0.0
+    twin.stall_serial(False)
+    twin.replug_sensor()
+    twin.schedule.clear()
+    return twin
+
+
+def test_collection_through_the_real_drivers_validates(healthy, tmp_path):
+    out = collect_dataset(tmp_path / "twin.h5", "desk", "large", steps=12, seed=1, wipe_config=WIPE,
+                          progress=False, backend="mycobot",
+                          hardware_config=healthy.hardware_config(**FAST))
+    assert validate(out) == []
+    (trial,) = read_trials(out)
+    assert len(trial) == 12 and trial.attrs["status"] == "complete"
+    assert np.std(trial.inputs[1:, 2]) > 5.0  # the random walk reached the arm
+    assert trial.forces[-4:, :, 2].mean() > 50.0  # the simulated pad pressed on the simulated desk
+
+
+def test_a_control_run_matches_the_simulator_backend(healthy, tmp_path, one_torch_thread):
+    tiny = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
+                       window=8, segment=16, batch=8, epochs=1, checkpoint_interval=0.0, num_threads=1)
+    model = train_on_trials(make_trials(steps=40), tmp_path / "m.pt", tiny, progress=False)
+    steps = 25
+    robot = create_robot("mycobot", hardware_config=healthy.hardware_config(**FAST))
+    with robot:
+        wire = run_control(model, "desk", 1, "0,0", steps, seed=0, warmup=WARMUP, wipe_config=SLOW_HOST,
+                           robot=robot)
+    sim = run_control(model, "desk", 1, "0,0", steps, seed=0, warmup=WARMUP, wipe_config=SLOW_HOST)
+    assert wire.stopped is None and sim.stopped is None
+    assert wire.inputs.shape == sim.inputs.shape == (steps, 3)
+    assert np.abs(wire.inputs - sim.inputs).max() < U_TOLERANCE
+    # (3,) [mm] after the approach (the pad descends 25 mm/s before contact: the lag shows in z there)
+    position_error = np.abs(wire.positions[WARMUP:] - sim.positions[WARMUP:]).max(axis=0)
+    assert position_error[[0, 2]].max() < POSITION_TOLERANCE
+    assert position_error[1] < PATH_LAG_TOLERANCE
+    mean_fz = lambda run: run.forces[:, :, 2].mean(axis=1)  # noqa: E731 - (T,) F^ave_z
+    assert np.abs(mean_fz(wire)[-10:] - mean_fz(sim)[-10:]).max() < FZ_TOLERANCE
+
+
+def _inject_after(step, action):
+    def on_step(record):
+        if record.step == step:
+            action()
+    return on_step
+
+
+@pytest.mark.parametrize("fault", ["latency", "dropped_frames", "stalled_serial", "unplugged_sensor"])
+def test_each_injected_fault_makes_the_watchdog_lift_off(healthy, fault):
+    twin = healthy
+    config = twin.hardware_config(**FAST)
+    injections = {
+        "latency": lambda: setattr(twin.faults, "latency", 0.6),  # over robot.max_read_age 0.3 s
+        "dropped_frames": lambda: setattr(twin.faults, "drop_rate", 1.0),
+        "stalled_serial": None,  # scheduled on the twin: after the start move and 4 control steps
+        "unplugged_sensor": twin.unplug_sensor,
+    }
+    if fault == "stalled_serial":
+        twin.schedule.append(ScheduledFault("stall_serial", twin.arm.count + 5))
+    robot = create_robot("mycobot", hardware_config=config)
+    with robot:
+        action = injections[fault]
+        result = run_wipe(robot, ConstantInput((0.0, 0.0, 200.0)), 30, WIPE,
+                          on_step=_inject_after(4, action) if action else None)
+        assert result.violation is not None, f"{fault}: the run finished without a trip"
+        expected = {"latency": {"robot_read", "sensor_stale"}, "dropped_frames": {"sensor_stale"},
+                    "stalled_serial": {"robot_read"}, "unplugged_sensor": {"sensor_stale"}}[fault]
+        assert result.violation.limit in expected
+        assert 4 <= result.steps < 30
+        assert robot.lifted
+        # the lift-off is the last joint command; under a stalled reply it leaves only once pymycobot
+        # gives up on the read that blocks the port (about 1.5 s)
+        deadline = time.monotonic() + 3.0
+        while twin.serial.sent[-1][2] != config.robot.lift_speed and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert twin.serial.sent[-1][2] == config.robot.lift_speed
+
+
+def test_fault_settings_are_checked():
+    with pytest.raises(FaultError, match="drop rate = 1.5"):
+        Faults(drop_rate=1.5)
+    with pytest.raises(FaultError, match="latency = -0.1"):
+        Faults(latency=-0.1)
+    with pytest.raises(FaultError, match="fault 'melt'"):
+        ScheduledFault("melt", 3)
+
+
+def test_the_twin_command_serves_hw_check_in_another_process(tmp_path):
+    hw_yaml = tmp_path / "hw.yaml"
+    twin = subprocess.Popen([sys.executable, "-m", "ttnpb.cli", "hw", "twin", "--out", str(hw_yaml),
+                             "--encoding", "hex", "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not hw_yaml.exists():
+            assert twin.poll() is None, twin.stderr.read()
+            assert time.monotonic() < deadline, "the twin wrote no hw.yaml"
+            time.sleep(0.1)
+        config = yaml.safe_load(hw_yaml.read_text())
+        assert config["robot"]["port"].startswith("/dev/") and config["skin"]["host"] == "127.0.0.1"
+        check = subprocess.run([sys.executable, "-m", "ttnpb.cli", "hw", "check", "--config", str(hw_yaml),
+                                "--duration", "1", "--refresh", "5"], capture_output=True, text=True,
+                               timeout=120)
+        assert check.returncode == 0, check.stderr
+        assert "frames/s" in check.stdout and "joint readings/s" in check.stdout
+        assert "row 3 right" in check.stdout
+    finally:
+        twin.send_signal(signal.SIGINT)  # as Ctrl-C: it stops and reports what it served
+        _, err = twin.communicate(timeout=20)
+    assert twin.returncode == 0 and "angle reads" in err
