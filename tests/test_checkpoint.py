@@ -130,8 +130,9 @@ def test_not_a_checkpoint(tmp_path: Path) -> None:
 def test_a_pickle_with_code_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "evil.pt"
     torch.save({"format": "ttnpb-model", "hook": Path("/tmp")}, path)  # an arbitrary class in the pickle
-    with pytest.raises(ModelFileError, match="damaged or not a ttnpb model file"):
+    with pytest.raises(ModelFileError, match="not a ttnpb model file: it holds Python objects") as refused:
         load_model(path)
+    assert "weights_only" not in str(refused.value)  # never the hint to load it unsafely
 
 
 def test_incompatible_version(tmp_path: Path) -> None:

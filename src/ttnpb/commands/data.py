@@ -55,7 +55,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     data = subparsers.add_parser("data", help="inspect or check a dataset file",
                                  description="Inspect (info) or check (validate) a ttnpb HDF5 dataset.")
     actions = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
-    info = actions.add_parser("info", help="print a table of the trials in FILE")
+    info = actions.add_parser("info",
+                              help="print a table of the trials in FILE; exit 1 if it fails validation")
     info.add_argument("file", type=Path, metavar="FILE")
     info.set_defaults(func=run_info)
     check = actions.add_parser("validate", help="check FILE; exit 1 with the reasons if anything is wrong")
@@ -132,6 +133,11 @@ def run_info(args: argparse.Namespace) -> int:
         table.append([r.name, r.surface, f"{r.sigma[0]:g}", f"{r.sigma[1]:g}", str(r.seed),
                       f"{r.steps}/{r.steps_requested}", f"{r.duration:.1f}", r.status])
     print(format_table(table))
+    problems = validate(args.file)  # the table alone would not show a NaN value or a corrupt chunk
+    if problems:
+        print(f"{args.file}: fails validation with {len(problems)} problem(s), the first: {problems[0]} "
+              f"(all of them: ttnpb data validate {args.file})", file=sys.stderr)
+        return 1
     return 0
 
 

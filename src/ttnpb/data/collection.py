@@ -467,6 +467,9 @@ def collect_dataset(
         from ttnpb.sim.config import SimConfig
 
         sim_config = SimConfig()
+    if backend != "sim":
+        # a missing or bad hardware config fails here, before the output file exists
+        create_robot(backend, hardware_config=hardware_config)
     resolved_surfaces = _resolve_surfaces(surfaces, backend, sim_config, wipe_config, int(seed))
     resolved_sigmas = resolve_sigmas(sigmas)
     if not split or split in {name for name, _, _ in resolved_surfaces} or split.startswith("sigma_"):

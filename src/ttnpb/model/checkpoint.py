@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import io
 import os
+import pickle
+import re
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,7 +146,19 @@ def read_torch_file(path: str | Path, what: str = "model file") -> dict[str, Any
         raise ModelFileError(f"{path}: cannot read {what} ({err.strerror})") from None
     try:
         payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, random bytes, a pickle with code in it, ...
+    except pickle.UnpicklingError as err:
+        # torch's refusal suggests loading the file unsafely: never repeat that, say what is in it
+        text = str(err)
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if found:
+            raise ModelFileError(f"{path}: not a ttnpb {what}: it holds Python objects other than tensors "
+                                 f"and plain data (it names {found.group(1)}); ttnpb loads weights only, "
+                                 "never code") from None
+        detail = text.partition("WeightsUnpickler error:")[2].strip().split("\n")[0].strip() or \
+            text.strip().split("\n")[0][:100]
+        raise ModelFileError(f"{path}: damaged or not a ttnpb {what} (unreadable as weights: {detail})") \
+            from None
+    except Exception as err:  # truncated zip, random bytes, ...
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise ModelFileError(
             f"{path}: damaged or not a ttnpb {what} (torch.load failed: {reason[:200]})"

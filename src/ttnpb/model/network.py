@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ttnpb.config import _check
+
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
 
 
@@ -41,6 +43,15 @@ class NetworkConfig:
     # reason: at 5 Hz F_{t+1} is close to F_t, and a tanh network learns the identity slowly, so the
     # direct form stays worse than persistence (F_{t+1} = F_t) for many epochs (see the README).
     predict_change: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("n_force", "n_position", "n_input", "n_pb", "lstm_units", "lstm_layers"):
+            value = getattr(self, name)
+            _check(isinstance(value, int) and value >= 1, name, value, "an integer >= 1")
+        for name in ("encoder_units", "decoder_units"):
+            for i, units in enumerate(getattr(self, name)):
+                _check(isinstance(units, int) and units >= 1, f"{name}[{i}]", units,
+                       "an integer >= 1")
 
 
 class Normalizer(nn.Module):

@@ -42,8 +42,11 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -219,14 +222,48 @@ def load_task(spec: int | str | Task) -> Task:
         module_name, _, attr = text.rpartition(".")
     if not module_name or not attr:
         raise TaskError(f"task {spec!r}: expected 1, 2, 3 or a dotted path like 'mypkg.tasks:even_force'")
-    try:
-        module = importlib.import_module(module_name)
-    except ImportError as err:
-        raise TaskError(f"task {spec!r}: cannot import module {module_name!r} ({err})") from None
+    module = _import_task_module(spec, module_name)
     try:
         obj = getattr(module, attr)
     except AttributeError:
         raise TaskError(f"task {spec!r}: module {module_name!r} has no attribute {attr!r}") from None
+    return check_task(_task_from_object(spec, attr, obj), spec)
+
+
+def _import_task_module(spec: object, module_name: str) -> Any:
+    """Import the user's task module; any failure (not found, a syntax error, an exception raised at
+    import) becomes a TaskError naming the module and the user's own file and line."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name is not None and module_name.startswith(err.name):
+            raise TaskError(f"task {spec!r}: cannot import module {module_name!r} ({err})") from None
+        where = _user_frame(err)
+        raise TaskError(f"task {spec!r}: importing module {module_name!r} failed{where}: {err}") from None
+    except SyntaxError as err:
+        where = f" at {err.filename}:{err.lineno}" if err.filename else ""
+        raise TaskError(f"task {spec!r}: module {module_name!r} has a syntax error{where}: "
+                        f"{err.msg}") from None
+    except Exception as err:  # noqa: BLE001 - the user's code raised at import: report it, no traceback
+        raise TaskError(f"task {spec!r}: importing module {module_name!r} failed{_user_frame(err)}: "
+                        f"{type(err).__name__}: {err}") from None
+
+
+_IMPORTLIB_DIR = str(Path(importlib.__file__).parent)
+
+
+def _user_frame(err: BaseException) -> str:
+    """' at FILE:LINE (CODE)' of the innermost frame outside Python's import machinery, or ''."""
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if not f.filename.startswith("<frozen")
+              and f.filename != __file__ and not f.filename.startswith(_IMPORTLIB_DIR)]
+    if not frames:
+        return ""
+    frame = frames[-1]
+    code = f" ({frame.line.strip()})" if frame.line else ""
+    return f" at {frame.filename}:{frame.lineno}{code}"
+
+
+def _task_from_object(spec: object, attr: str, obj: Any) -> Task:
     if isinstance(obj, Task):
         return obj
     if isinstance(obj, type) or not callable(obj):
@@ -238,8 +275,37 @@ def load_task(spec: int | str | Task) -> Task:
     except (TypeError, ValueError):
         n_required = 2
     if n_required == 0:
-        task = obj()
+        try:
+            task = obj()
+        except Exception as err:  # noqa: BLE001 - the user's factory failed: say so in one line
+            raise TaskError(f"task {spec!r}: {attr}() failed{_user_frame(err)}: "
+                            f"{type(err).__name__}: {err}") from None
         if not isinstance(task, Task):
             raise TaskError(f"task {spec!r}: {attr}() returned {type(task).__name__}, expected a Task")
         return task
     return Task(name=attr, loss=obj, description=(obj.__doc__ or "").strip().split("\n")[0])
+
+
+def check_task(task: Task, spec: object = None) -> Task:
+    """One trial call of the task on zero forces and inputs, before any run starts: its objective must
+    give one finite value per batch element and its evaluation a finite number. Returns ``task``."""
+    label = task.name if spec is None else spec
+    forces, u = torch.zeros(2, 3, N_TAXELS, N_AXES), torch.zeros(2, 3, 3)  # (B, H, 24, 3), (B, H, 3)
+    try:
+        value = task.loss(forces, u)
+    except Exception as err:  # noqa: BLE001 - the user's loss failed on a well-formed call
+        raise TaskError(f"task {label!r}: a trial call loss(forces (2, 3, 24, 3), u (2, 3, 3)) failed"
+                        f"{_user_frame(err)}: {type(err).__name__}: {err}") from None
+    if not isinstance(value, torch.Tensor):
+        raise TaskError(f"task {label!r}: its loss returned {type(value).__name__}, expected a tensor of "
+                        "shape (B,)")
+    task.objective(forces, u)  # checks the shape (B,)
+    try:
+        evaluation = task.evaluate(np.zeros((N_TAXELS, N_AXES)))
+    except Exception as err:  # noqa: BLE001
+        raise TaskError(f"task {label!r}: a trial evaluation on a zero frame (24, 3) failed"
+                        f"{_user_frame(err)}: {type(err).__name__}: {err}") from None
+    if not np.isfinite(evaluation):
+        raise TaskError(f"task {label!r}: its evaluation of a zero frame is {evaluation}, expected a finite "
+                        "number")
+    return task

@@ -35,10 +35,13 @@ Six = tuple[float, float, float, float, float, float]
 
 
 def _check_all(where: str, values: tuple[float, ...], minimum: float, strict: bool) -> None:
+    """Every value of ``values`` at least (``strict``: above) ``minimum``; a scalar field passes a 1-tuple
+    and is named without an index."""
     for i, value in enumerate(values):
         if value < minimum or (strict and value == minimum):
             relation = ">" if strict else ">="
-            raise ConfigError(f"{where}[{i}] = {value!r}: expected a number {relation} {minimum}")
+            name = where if len(values) == 1 else f"{where}[{i}]"
+            raise ConfigError(f"{name} = {value!r}: expected a number {relation} {minimum}")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,170 @@
+"""Bad inputs that used to end in a traceback, a misleading success or a stray file: each now gives one
+clear line through the command line (exit 2, or exit 1 where a check failed) and leaves nothing behind."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+import textwrap
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from model_data import make_trials, write_dataset
+from ttnpb import cli
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
+from ttnpb.model.network import TTNPB
+from ttnpb.model.training import TrainConfig
+from ttnpb.planning.tasks import TaskError, load_task
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str]:
+    """(exit status, stderr) of ``ttnpb ARGV``; stderr must be one line."""
+    code = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return code, err
+
+
+@pytest.fixture
+def partial_surface(tmp_path):
+    path = tmp_path / "half.yaml"
+    path.write_text("friction: 0.5\n")  # a surface needs its softness too
+    return path
+
+
+def test_a_surface_missing_required_fields_in_sim(capsys, tmp_path, partial_surface):
+    code, err = run_cli(capsys, "sim", "--surface", partial_surface, "--steps", "2", "--out", tmp_path / "r")
+    assert code == 2 and f"{partial_surface}: missing required key(s) ['compliant_depth', 'timeconst']" in err
+
+
+def test_a_surface_missing_required_fields_in_surfaces_extra(capsys, partial_surface):
+    code, err = run_cli(capsys, "surfaces", "--extra", partial_surface, "--steps", "2")
+    assert code == 2 and "missing required key(s) ['compliant_depth', 'timeconst']" in err
+
+
+def test_a_surface_missing_required_fields_in_collect(capsys, tmp_path, partial_surface):
+    out = tmp_path / "c.h5"
+    code, err = run_cli(capsys, "collect", "--surfaces", partial_surface, "--steps", "2", "--out", out,
+                        "--no-progress")
+    assert code == 2 and "missing required key(s)" in err and not out.exists()
+
+
+def test_a_network_config_with_a_negative_size(capsys, tmp_path):
+    data = write_dataset(tmp_path / "train.h5", make_trials(steps=20))
+    config = tmp_path / "train.yaml"
+    config.write_text("network:\n  n_pb: -2\n")
+    code, err = run_cli(capsys, "train", data, "--out", tmp_path / "m.pt", "--config", config)
+    assert code == 2 and "network: n_pb = -2: expected an integer >= 1" in err
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_collect_on_hardware_without_a_config_leaves_no_file(capsys, tmp_path):
+    out = tmp_path / "hw.h5"
+    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+                        "--out", out, "--yes", "--no-progress")
+    assert code == 2 and "needs a hardware config (--config hw.yaml)" in err
+    assert not out.exists()  # so the corrected command does not meet "already exists"
+    bad = tmp_path / "hw.yaml"
+    bad.write_text("robot: {speed: 500}\n")
+    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+                        "--out", out, "--yes", "--config", bad)
+    assert code == 2 and "robot.speed = 500" in err and not out.exists()
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    torch.manual_seed(0)
+    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
+    model = TrainedModel(network=TTNPB(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]), trials=trials,
+                         config=TrainConfig())
+    return save_model(model, tmp_path / "ttnpb.pt")
+
+
+def test_a_task_that_is_not_a_loss_fails_before_the_run(capsys, tmp_path, model_file):
+    out = tmp_path / "run"
+    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "json:dumps", "--surface", "desk",
+                        "--steps", "3", "--out", out, "--no-progress")
+    assert code == 2 and "task 'json:dumps': a trial call loss(" in err and "dumps() takes" in err
+    assert not out.exists()  # nothing ran
+
+
+@pytest.fixture
+def task_modules(tmp_path, monkeypatch):
+    (tmp_path / "broken_syntax.py").write_text("def loss(f, u):\n    return f.sum(\n")
+    (tmp_path / "raises_at_import.py").write_text(textwrap.dedent("""\
+        import math
+        SCALE = math.sqrt(-1)
+
+        def loss(f, u):
+            return f.sum()
+        """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    for name in ("broken_syntax", "raises_at_import"):
+        sys.modules.pop(name, None)
+
+
+def test_a_task_module_that_fails_to_import_names_the_module_and_the_users_line(task_modules):
+    with pytest.raises(TaskError, match=r"module 'broken_syntax' has a syntax error at .*broken_syntax.py:2"):
+        load_task("broken_syntax:loss")
+    with pytest.raises(TaskError) as raised:
+        load_task("raises_at_import:loss")
+    message = str(raised.value)
+    assert "importing module 'raises_at_import' failed at" in message
+    assert "raises_at_import.py:2 (SCALE = math.sqrt(-1)): ValueError: math domain error" in message
+
+
+def test_a_task_module_that_fails_to_import_from_the_command_line(capsys, tmp_path, model_file, task_modules):
+    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "raises_at_import:loss",
+                        "--surface", "desk", "--steps", "3", "--out", tmp_path / "run", "--no-progress")
+    assert code == 2 and "raises_at_import.py:2" in err
+
+
+@pytest.fixture
+def small_dataset(tmp_path):
+    return write_dataset(tmp_path / "ok.h5", make_trials(steps=20)[:2])
+
+
+def test_data_info_reports_a_file_that_fails_validation(capsys, tmp_path, small_dataset):
+    with_nan = tmp_path / "nan.h5"
+    shutil.copy(small_dataset, with_nan)
+    with h5py.File(with_nan, "r+") as f:
+        f["data/trial_000/obs/forces"][3, 5, 2] = np.nan
+    flipped = tmp_path / "flipped.h5"
+    shutil.copy(small_dataset, flipped)
+    with h5py.File(flipped, "r") as f:
+        chunk = f["data/trial_001/obs/forces"].id.get_chunk_info(0)
+    data = bytearray(flipped.read_bytes())
+    data[chunk.byte_offset + 100] ^= 0x01  # one bit of a stored force chunk
+    flipped.write_bytes(bytes(data))
+
+    assert cli.main(["data", "info", str(small_dataset)]) == 0
+    capsys.readouterr()
+    for path, problem in ((with_nan, "NaN or inf at step 3"), (flipped, "the file is corrupt")):
+        code = cli.main(["data", "info", str(path)])
+        captured = capsys.readouterr()
+        assert code == 1 and "trial_000" in captured.out  # the table, then the verdict
+        assert "fails validation" in captured.err and problem in captured.err
+        assert f"ttnpb data validate {path}" in captured.err
+
+
+def test_a_refused_model_file_never_suggests_unsafe_loading(capsys, tmp_path):
+    class Payload:
+        def __reduce__(self):
+            return (print, ("this would run",))
+
+    evil = tmp_path / "evil.pt"
+    torch.save({"state_dict": Payload()}, evil)
+    code, err = run_cli(capsys, "control", "--model", evil, "--out", tmp_path / "run", "--steps", "1")
+    assert code == 2 and "holds Python objects other than tensors" in err and "names print" in err
+    assert "weights_only" not in err and "trust" not in err
+
+
+def test_a_scalar_config_error_has_no_index(capsys, tmp_path):
+    config = tmp_path / "sim.yaml"
+    config.write_text("control_period: -0.2\n")
+    code, err = run_cli(capsys, "sim", "--sim-config", config, "--steps", "2", "--out", tmp_path / "r")
+    assert code == 2 and "control_period = -0.2: expected a number > 0.0" in err and "[0]" not in err
