@@ -52,8 +52,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_executor_arguments(collect, workers_help="processes recording trials in parallel (sim)")
     collect.set_defaults(func=run_collect)
 
-    data = subparsers.add_parser("data", help="inspect or check a dataset file",
-                                 description="Inspect (info) or check (validate) a ttnpb HDF5 dataset.")
+    data = subparsers.add_parser("data", help="inspect, check, export or import a dataset file",
+                                 description="Inspect (info), check (validate), export or import a ttnpb "
+                                 "HDF5 dataset (docs/dataset.md).")
     actions = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
     info = actions.add_parser("info",
                               help="print a table of the trials in FILE; exit 1 if it fails validation")
@@ -62,6 +63,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     check = actions.add_parser("validate", help="check FILE; exit 1 with the reasons if anything is wrong")
     check.add_argument("file", type=Path, metavar="FILE")
     check.set_defaults(func=run_validate)
+    export = actions.add_parser("export", help="write FILE as a LeRobotDataset v3.0 folder",
+                                description="Write the trials of FILE as a LeRobotDataset v3.0 folder "
+                                "(meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/, "
+                                "data/chunk-000/*.parquet): observation.tactile (24, 3), observation.state, "
+                                "action = u, plus every field at full precision for `ttnpb data import`.")
+    export.add_argument("file", type=Path, metavar="FILE")
+    export.add_argument("--format", choices=("lerobot",), default="lerobot", help="output format")
+    export.add_argument("--out", type=Path, required=True, metavar="DIR", help="new (or empty) folder")
+    export.set_defaults(func=run_export)
+    imp = actions.add_parser("import", help="read a folder written by `ttnpb data export` into a file",
+                             description="Write a LeRobotDataset v3.0 folder written by `ttnpb data export` "
+                             "back into the HDF5 store (bit for bit the exported file's arrays and "
+                             "attributes), for training.")
+    imp.add_argument("folder", type=Path, metavar="DIR")
+    imp.add_argument("--format", choices=("lerobot",), default="lerobot", help="input format")
+    imp.add_argument("--out", type=Path, required=True, metavar="FILE", help="new dataset file")
+    imp.set_defaults(func=run_import)
 
 
 def resume_command(args: argparse.Namespace) -> str:
@@ -152,4 +170,22 @@ def run_validate(args: argparse.Namespace) -> int:
     unfinished = [r.name for r in rows if r.steps < r.steps_requested]
     note = f"; unfinished: {', '.join(unfinished)}" if unfinished else ""
     print(f"{args.file}: ok ({len(rows)} trials, {sum(r.steps for r in rows)} steps{note})")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from ttnpb.data.lerobot import export_lerobot
+
+    info = export_lerobot(args.file, args.out)
+    print(f"{args.out}: LeRobotDataset {info['codebase_version']}, {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames at {info['fps']} fps")
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from ttnpb.data.lerobot import import_lerobot
+
+    out = import_lerobot(args.folder, args.out)
+    rows = summarize(out)
+    print(f"{out}: {len(rows)} trials, {sum(r.steps for r in rows)} steps (from {args.folder})")
     return 0

@@ -1,0 +1,198 @@
+"""``ttnpb data export --format lerobot`` and ``ttnpb data import``: the LeRobotDataset v3.0 layout read
+back with pyarrow and checked against the format's documented schema, and export -> import bit for bit."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from ttnpb import cli
+from ttnpb.data.dataset import DatasetWriter, TrialHeader, read_trials, validate
+from ttnpb.data.lerobot import LeRobotFormatError, export_lerobot, import_lerobot
+from ttnpb.sensor.layout import N_TAXELS
+
+STEPS = (30, 20)  # steps of the two recorded trials; a third is left empty (never recorded)
+
+
+def _batch(rng, first: int, n: int, hardware: bool) -> dict[str, np.ndarray]:
+    return {
+        "obs/forces": rng.normal(100.0, 30.0, (n, N_TAXELS, 3)),
+        "obs/hand_position": rng.normal(0.0, 50.0, (n, 3)),
+        "obs/joint_angles": rng.uniform(-90, 90, (n, 6)),
+        "obs/joint_targets": rng.uniform(-90, 90, (n, 6)),
+        "obs/true_pad_pose": np.full((n, 6), np.nan) if hardware else rng.normal(0.0, 10.0, (n, 6)),
+        "actions": rng.uniform(-50, 300, (n, 3)),
+        "pose_targets": rng.normal(0.0, 10.0, (n, 5)),
+        "time": 0.2 * np.arange(first, first + n) + 3.0,
+        "step": np.arange(first, first + n),
+    }
+
+
+@pytest.fixture
+def store(tmp_path) -> Path:
+    """A sim trial, a hardware trial resumed once (two segments, NaN true pose), an empty trial."""
+    rng = np.random.default_rng(4)
+    specs = [("desk", "large", (10.0, 30.0), "sim"), ("foam", "small", (3.0, 10.0), "mycobot"),
+             ("foam", "large", (10.0, 30.0), "mycobot")]
+    headers = [TrialHeader(f"trial_{i:03d}", i, surface, {"friction": 0.4 + 0.1 * i}, sigma_name, sigma,
+                           1000 + i, 30, backend)
+               for i, (surface, sigma_name, sigma, backend) in enumerate(specs)]
+    root = {"backend": "mycobot", "split": "train", "collection_seed": 7, "steps_requested": 30,
+            "wipe_config": "controller: {}\n", "sim_config": "", "hardware_config": "hw.yaml", "plan": "{}"}
+    masks = {"train": [h.name for h in headers], "desk": ["trial_000"], "foam": ["trial_001", "trial_002"]}
+    path = tmp_path / "store.h5"
+    with DatasetWriter.create(path, headers, root, masks) as writer:
+        writer.start_recording()
+        writer.begin_segment("trial_000", 0, rng.normal(0, 5, (N_TAXELS, 3)))
+        writer.append("trial_000", _batch(rng, 0, STEPS[0], hardware=False))
+        writer.set_status("trial_000", "complete")
+        writer.begin_segment("trial_001", 0, rng.normal(0, 5, (N_TAXELS, 3)))
+        writer.append("trial_001", _batch(rng, 0, 12, hardware=True))
+        writer.begin_segment("trial_001", 12, rng.normal(0, 5, (N_TAXELS, 3)))  # a hardware resume
+        writer.append("trial_001", _batch(rng, 12, STEPS[1] - 12, hardware=True))
+        writer.set_status("trial_001", "stopped: safety limit max_taxel_force")
+    assert validate(path) == []
+    return path
+
+
+def _contents(path: Path) -> dict[str, tuple]:
+    """Every dataset (dtype, shape, raw bytes) and attribute of an HDF5 file, keyed by its path."""
+    found: dict[str, tuple] = {"/": ("attrs", sorted((k, repr(v)) for k, v in h5py.File(path).attrs.items()))}
+
+    def visit(name: str, obj) -> None:
+        attrs = sorted((k, repr(v)) for k, v in obj.attrs.items())
+        if isinstance(obj, h5py.Dataset):
+            value = obj[()]
+            if isinstance(value, np.ndarray) and value.dtype != object:
+                raw = value.tobytes()
+            else:  # variable-length strings: their values (tobytes would give pointers)
+                raw = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+            found[name] = (str(obj.dtype), obj.shape, raw, attrs)
+        else:
+            found[name] = ("group", attrs)
+
+    with h5py.File(path, "r") as file:
+        file.visititems(visit)
+    return found
+
+
+def test_export_then_import_round_trips_bit_for_bit(store, tmp_path, capsys):
+    out = tmp_path / "lerobot"
+    assert cli.main(["data", "export", str(store), "--format", "lerobot", "--out", str(out)]) == 0
+    assert "2 episodes, 50 frames at 5 fps" in capsys.readouterr().out
+    back = tmp_path / "back.h5"
+    assert cli.main(["data", "import", str(out), "--out", str(back)]) == 0
+    assert validate(back) == []
+    original, restored = _contents(store), _contents(back)
+    assert sorted(original) == sorted(restored)
+    for key in original:
+        assert original[key] == restored[key], key  # dtype, shape, bytes (NaN payloads too), attributes
+    assert [len(t) for t in read_trials(back)] == list(STEPS)
+
+
+def _check_feature_column(column: pa.ChunkedArray, spec: dict, key: str) -> None:
+    """The Arrow type LeRobot (Hugging Face datasets) uses for a feature of this dtype and shape."""
+    dtype = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64()}[spec["dtype"]]
+    shape = spec["shape"]
+    if shape == [1]:
+        assert column.type == dtype, key
+    elif len(shape) == 1:
+        assert column.type == pa.list_(dtype, shape[0]), key  # Sequence(length=n): a fixed-size list
+    else:
+        assert column.type == pa.list_(pa.list_(dtype)), key  # Array2D storage: nested lists
+        rows = column.combine_chunks()
+        assert set(pa.compute.list_value_length(rows).to_pylist()) == {shape[0]}, key
+        assert set(pa.compute.list_value_length(rows.flatten()).to_pylist()) == {shape[1]}, key
+
+
+def test_the_layout_follows_lerobot_v3(store, tmp_path):
+    out = tmp_path / "lerobot"
+    export_lerobot(store, out)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    # meta/info.json: the fields LeRobot v3.0 reads
+    assert info["codebase_version"] == "v3.0"
+    for key, kind in (("robot_type", str), ("total_episodes", int), ("total_frames", int),
+                      ("total_tasks", int), ("chunks_size", int), ("data_files_size_in_mb", int),
+                      ("video_files_size_in_mb", int), ("fps", int), ("splits", dict), ("data_path", str),
+                      ("features", dict)):
+        assert isinstance(info[key], kind), key
+    assert "video_path" in info
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert (info["total_episodes"], info["total_frames"], info["fps"]) == (2, sum(STEPS), 5)
+    assert info["splits"] == {"train": "0:2"}
+    features = info["features"]
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert features[key]["shape"] == [1]
+    tactile = features["observation.tactile"]
+    assert tactile["dtype"] == "float32" and tactile["shape"] == [24, 3]
+    assert tactile["names"]["taxels"][:2] == ["r0c0", "r0c1"] and len(tactile["names"]["taxels"]) == 24
+    assert tactile["names"]["axes"] == ["x", "y", "z"]
+    assert features["action"]["shape"] == [3] and features["observation.state"]["shape"] == [9]
+    for spec in features.values():
+        assert set(spec) >= {"dtype", "shape", "names"}
+
+    # data/chunk-000/file-000.parquet: one row per frame, one column per feature, typed as declared
+    data = pq.read_table(out / info["data_path"].format(chunk_index=0, file_index=0))
+    assert set(data.column_names) == set(features) and data.num_rows == sum(STEPS)
+    for key, spec in features.items():
+        _check_feature_column(data[key], spec, key)
+    assert json.loads(data.schema.metadata[b"huggingface"])["info"]["features"]["observation.tactile"] == \
+        {"shape": [24, 3], "dtype": "float32", "_type": "Array2D"}
+    assert data["index"].to_pylist() == list(range(sum(STEPS)))
+    tactile_values = np.array(data["observation.tactile"].to_pylist(), dtype=np.float32)  # (50, 24, 3)
+    source = read_trials(store)
+    expected = np.concatenate([t.forces for t in source]).astype(np.float32)
+    assert np.array_equal(tactile_values, expected)
+    actions = np.array(data["action"].to_pylist(), dtype=np.float32)
+    assert np.array_equal(actions, np.concatenate([t.inputs for t in source]).astype(np.float32))
+    state = np.array(data["observation.state"].to_pylist())
+    assert np.array_equal(state[:, :3], np.concatenate([t.position for t in source]).astype(np.float32))
+    assert np.allclose(data["timestamp"].to_numpy()[:3], [0.0, 0.2, 0.4])
+
+    # meta/episodes: where each episode's frames are
+    episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [e["episode_index"] for e in episodes] == [0, 1]
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 30), (30, 50)]
+    assert [e["length"] for e in episodes] == list(STEPS)
+    assert all(e["data/chunk_index"] == 0 and e["data/file_index"] == 0 for e in episodes)
+    assert episodes[1]["tasks"] == ["wipe the foam surface"]
+    # meta/tasks.parquet: the task text is the index (LeRobot reads it with pandas)
+    tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
+    assert tasks.index.name == "task" and tasks.loc["wipe the desk surface", "task_index"] == 0
+    # meta/stats.json: min, max, mean, std, count of every feature, in the feature's shape
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    assert set(stats) == set(features)
+    assert np.array(stats["observation.tactile"]["mean"]).shape == (24, 3)
+    assert stats["action"]["count"] == [sum(STEPS)]
+    assert np.allclose(stats["action"]["max"], np.concatenate([t.inputs for t in source]).max(axis=0))
+    assert stats["ttnpb.obs.true_pad_pose"]["min"][0] is not None  # NaN-aware: the sim trial counts
+
+
+def test_bad_folders_give_one_line_errors(store, tmp_path, capsys):
+    out = tmp_path / "lerobot"
+    export_lerobot(store, out)
+    with pytest.raises(LeRobotFormatError, match="already exists and is not an empty folder"):
+        export_lerobot(store, out)
+    with pytest.raises(LeRobotFormatError, match="no meta/info.json; not a LeRobot dataset folder"):
+        import_lerobot(tmp_path, tmp_path / "x.h5")
+    foreign = tmp_path / "foreign"
+    shutil.copytree(out, foreign)
+    info = json.loads((foreign / "meta" / "info.json").read_text())
+    del info["ttnpb"]
+    (foreign / "meta" / "info.json").write_text(json.dumps(info))
+    code = cli.main(["data", "import", str(foreign), "--out", str(tmp_path / "y.h5")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "not written by ttnpb data export" in err
+    assert not (tmp_path / "y.h5").exists()
+    info["ttnpb"], info["codebase_version"] = {}, "v2.1"
+    (foreign / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(LeRobotFormatError, match="codebase_version 'v2.1'; only v3.x is read"):
+        import_lerobot(foreign, tmp_path / "z.h5")
