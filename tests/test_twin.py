@@ -121,9 +121,9 @@ def test_each_injected_fault_makes_the_watchdog_lift_off(healthy, fault):
         assert result.violation.limit in expected
         assert 4 <= result.steps < 30
         assert robot.lifted
-        # the lift-off is the last joint command; under a stalled reply it leaves only once pymycobot
-        # gives up on the read that blocks the port (about 1.5 s)
-        deadline = time.monotonic() + 3.0
+        # the lift-off is the last joint command, on the wire at once: not held behind a read that waits
+        # for a stalled reply (pymycobot gives up only after about 1.5 s)
+        deadline = time.monotonic() + 0.3 + twin.faults.latency
         while twin.serial.sent[-1][2] != config.robot.lift_speed and time.monotonic() < deadline:
             time.sleep(0.05)
         assert twin.serial.sent[-1][2] == config.robot.lift_speed

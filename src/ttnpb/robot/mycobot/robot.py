@@ -4,7 +4,8 @@ the simulator.
 - Arm: pymycobot's ``MyCobot280`` on the serial port of the configured variant (M5: USB serial at
   115200 baud; Pi: ``/dev/ttyAMA0`` at 1000000), in fresh mode (the newest command wins). One background
   thread owns the port: it writes the newest joint command as soon as there is one and otherwise reads
-  the joint angles at ``read_rate``. A read that returns −1, garbage or nothing (pymycobot retries and
+  the joint angles at ``read_rate``; a lift-off is written at once by the thread that orders it, even
+  while a read waits for its reply. A read that returns −1, garbage or nothing (pymycobot retries and
   gives up after about 1.5 s) is a failed read; the control step never waits for one, it uses the newest
   good reading and the watchdog stops the arm when that is older than ``max_read_age``.
 - Kinematics: IK on the host and FK of the measured angles with
@@ -105,6 +106,9 @@ class ArmLink:
         self._received: float | None = None  # its monotonic time [s]
         self._stop = False
         self._thread: threading.Thread | None = None
+        # serialises writes of the serial thread and of an urgent command from another thread; pymycobot's
+        # own lock is off, as it would hold an urgent lift-off behind a read waiting ~1.5 s for a reply
+        self._write_lock = threading.Lock()
 
     def open(self) -> None:
         port, baud = self.config.serial_port, self.config.serial_baudrate
@@ -114,7 +118,7 @@ class ArmLink:
             raise RobotError("the mycobot backend needs pymycobot: pip install 'ttnpb[hardware]' "
                              f"({err})") from None
         try:
-            self._driver = MyCobot280(port, str(baud), timeout=self.config.serial_timeout)
+            self._driver = MyCobot280(port, str(baud), timeout=self.config.serial_timeout, thread_lock=False)
         except Exception as err:  # pyserial raises SerialException (an OSError subclass) and ValueError
             raise RobotError(f"myCobot: cannot open serial port {port} at {baud} baud ({err})") from None
         self._driver.set_fresh_mode(1)
@@ -149,13 +153,19 @@ class ArmLink:
             self._driver = None
 
     # -- used by the control thread (never blocks on the port) ---------------------------------------
-    def command(self, angles: np.ndarray, speed: int) -> threading.Event:
+    def command(self, angles: np.ndarray, speed: int, urgent: bool = False) -> threading.Event:
         """Queue joint targets (6,) [deg]; a newer command replaces one not yet written. Returns an event
-        set once it is on the wire."""
+        set once it is on the wire. ``urgent`` (a lift-off) writes it from the calling thread at once,
+        even while the serial thread waits for a reply (the link is full duplex)."""
         command = _Command([float(a) for a in angles], int(speed))
         with self._cond:
-            self._pending = command
-            self._cond.notify_all()
+            if urgent:
+                self._pending = None  # nothing older may follow it
+            else:
+                self._pending = command
+                self._cond.notify_all()
+        if urgent:
+            self._write(command)
         return command.written
 
     def latest(self) -> tuple[np.ndarray | None, float]:
@@ -191,12 +201,7 @@ class ArmLink:
                     return
                 command, self._pending = self._pending, None
             if command is not None:
-                try:
-                    self._driver.send_angles(command.angles, command.speed, _async=True)
-                    self.stats.commands += 1
-                except Exception as err:  # noqa: BLE001 - a failed write is reported, the watchdog acts
-                    self._note(f"send_angles failed ({type(err).__name__}: {err})")
-                command.written.set()
+                self._write(command)
                 continue
             next_read = max(next_read + read_interval, time.monotonic())
             started = time.monotonic()
@@ -210,6 +215,15 @@ class ArmLink:
                 self._note(f"get_angles() failed (reply {reply!r} after {time.monotonic() - started:.2f} s)")
             else:
                 self._store(angles, time.monotonic() - started)
+
+    def _write(self, command: _Command) -> None:
+        with self._write_lock:
+            try:
+                self._driver.send_angles(command.angles, command.speed, _async=True)
+                self.stats.commands += 1
+            except Exception as err:  # noqa: BLE001 - a failed write is reported, the watchdog acts
+                self._note(f"send_angles failed ({type(err).__name__}: {err})")
+        command.written.set()
 
     def _note(self, problem: str) -> None:
         if problem != self.stats.last_error:
@@ -448,7 +462,7 @@ class MyCobotRobot(Robot):
                 return
             lifted = lifted_target(self._target, distance)
             q = self.kinematics.ik(lifted, self._joint_targets)
-            written = self.link.command(q, self.config.robot.lift_speed)
+            written = self.link.command(q, self.config.robot.lift_speed, urgent=True)
             self._lifted = True
             self._joint_targets, self._target = q, lifted
         reason = self.watchdog.violation
