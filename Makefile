@@ -51,6 +51,7 @@ bench: setup
 	$(PYTHON) benchmarks/bench_train.py data/train.h5 --threads 2
 	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
 	taskset -c 0 $(PYTHON) benchmarks/bench_lstm_backward.py
+	$(PYTHON) benchmarks/bench_twin.py --steps 100
 
 # every benchmark for a few steps (what tests/test_benchmarks.py runs): checks that they still run
 bench-smoke: setup
