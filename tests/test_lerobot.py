@@ -17,6 +17,8 @@ import pytest
 from ttnpb import cli
 from ttnpb.data.dataset import DatasetWriter, TrialHeader, read_trials, validate
 from ttnpb.data.lerobot import LeRobotFormatError, export_lerobot, import_lerobot
+from ttnpb.model.network import NetworkConfig
+from ttnpb.model.training import TrainConfig, train_on_trials
 from ttnpb.sensor.layout import N_TAXELS
 
 STEPS = (30, 20)  # steps of the two recorded trials; a third is left empty (never recorded)
@@ -176,6 +178,41 @@ def test_the_layout_follows_lerobot_v3(store, tmp_path):
     assert stats["ttnpb.obs.true_pad_pose"]["min"][0] is not None  # NaN-aware: the sim trial counts
 
 
+def _as_foreign(exported: Path, folder: Path, state_names: list[str] | None = None) -> Path:
+    """An export stripped of everything ttnpb adds: what another tool's LeRobot dataset would hold."""
+    shutil.copytree(exported, folder)
+    info = json.loads((folder / "meta" / "info.json").read_text())
+    del info["ttnpb"]
+    info["features"] = {k: v for k, v in info["features"].items() if not k.startswith("ttnpb.")}
+    if state_names is not None:
+        info["features"]["observation.state"]["names"] = state_names
+    (folder / "meta" / "info.json").write_text(json.dumps(info))
+    for path in [*folder.glob("data/*/*.parquet"), *folder.glob("meta/episodes/*/*.parquet")]:
+        table = pq.read_table(path)
+        pq.write_table(table.select([c for c in table.column_names if not c.startswith("ttnpb")]), path)
+    return folder
+
+
+def test_a_foreign_lerobot_dataset_imports_for_training(store, tmp_path):
+    export_lerobot(store, tmp_path / "lerobot")
+    foreign = _as_foreign(tmp_path / "lerobot", tmp_path / "foreign")
+    back = import_lerobot(foreign, tmp_path / "foreign.h5")
+    assert validate(back) == []
+    source, imported = read_trials(store), read_trials(back)
+    assert [t.surface for t in imported] == ["desk", "foam"]  # from the tasks
+    for a, b in zip(source, imported, strict=True):
+        assert np.array_equal(b.forces, a.forces.astype(np.float32))  # float32 in LeRobot
+        assert np.array_equal(b.position, a.position.astype(np.float32))
+        assert np.array_equal(b.inputs, a.inputs.astype(np.float32))
+        assert np.array_equal(b.joint_angles, a.joint_angles.astype(np.float32))  # named joint1_deg...
+        assert np.all(np.isnan(b.pose_targets)) and np.all(np.isnan(b.joint_targets))  # not in LeRobot
+        assert json.loads(b.attrs["unrecorded"]) == ["obs/joint_targets", "obs/true_pad_pose", "pose_targets"]
+    tiny = TrainConfig(network=NetworkConfig(encoder_units=(16,), lstm_units=8, decoder_units=(16,)),
+                       window=4, segment=8, batch=4, epochs=1, checkpoint_interval=0.0, num_threads=1)
+    model = train_on_trials(imported, tmp_path / "m.pt", tiny, progress=False)
+    assert model.pbs.shape == (2, 2) and np.all(np.isfinite(model.pbs.detach().numpy()))
+
+
 def test_bad_folders_give_one_line_errors(store, tmp_path, capsys):
     out = tmp_path / "lerobot"
     export_lerobot(store, out)
@@ -183,16 +220,16 @@ def test_bad_folders_give_one_line_errors(store, tmp_path, capsys):
         export_lerobot(store, out)
     with pytest.raises(LeRobotFormatError, match="no meta/info.json; not a LeRobot dataset folder"):
         import_lerobot(tmp_path, tmp_path / "x.h5")
-    foreign = tmp_path / "foreign"
-    shutil.copytree(out, foreign)
-    info = json.loads((foreign / "meta" / "info.json").read_text())
-    del info["ttnpb"]
-    (foreign / "meta" / "info.json").write_text(json.dumps(info))
-    code = cli.main(["data", "import", str(foreign), "--out", str(tmp_path / "y.h5")])
+    unnamed = _as_foreign(out, tmp_path / "unnamed", state_names=list("abcdefghi"))
+    code = cli.main(["data", "import", str(unnamed), "--out", str(tmp_path / "y.h5")])
     err = capsys.readouterr().err.strip()
-    assert code == 2 and len(err.splitlines()) == 1 and "not written by ttnpb data export" in err
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "observation.state names ['a', 'b'," in err and "named x_mm, y_mm, z_mm (or x, y, z)" in err
     assert not (tmp_path / "y.h5").exists()
-    info["ttnpb"], info["codebase_version"] = {}, "v2.1"
-    (foreign / "meta" / "info.json").write_text(json.dumps(info))
+    info = json.loads((unnamed / "meta" / "info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (unnamed / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(LeRobotFormatError, match="codebase_version 'v2.1'; only v3.x is read"):
-        import_lerobot(foreign, tmp_path / "z.h5")
+        import_lerobot(unnamed, tmp_path / "z.h5")
+    with pytest.raises(LeRobotFormatError, match="already exists; choose another --out"):
+        import_lerobot(out, store)

@@ -97,6 +97,9 @@ TRIAL_ATTRS: dict[str, type] = {
     "index": int, "surface": str, "surface_params": str, "sigma_name": str, "sigma_theta": float,
     "sigma_z": float, "seed": int, "steps_requested": int, "backend": str,
 }
+#: per-step fields a trial recorded elsewhere may lack (``ttnpb data import`` of a foreign LeRobot dataset):
+#: listed in the trial's optional ``unrecorded`` attribute (JSON), they hold NaN, which validation accepts
+UNRECORDABLE = ("obs/joint_angles", "obs/joint_targets", "obs/true_pad_pose", "pose_targets")
 ROOT_ATTRS = ("format", "format_version", "ttnpb_version", "backend", "split", "collection_seed",
               "steps_requested", "wipe_config")
 
@@ -231,6 +234,11 @@ def _committed_length(group: h5py.Group, where: str, problems: list[str]) -> int
     return step.shape[0]
 
 
+def _unrecorded(group: h5py.Group) -> set[str]:
+    """The fields a trial recorded elsewhere lacks (its ``unrecorded`` attribute; empty if none)."""
+    return set(json.loads(_text(group.attrs["unrecorded"]))) if "unrecorded" in group.attrs else set()
+
+
 def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int, list[str]]:
     """(committed length, problems) of one trial group; ``load`` also reads the arrays (NaN, checksums)."""
     problems: list[str] = []
@@ -249,6 +257,16 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
             json.loads(_text(group.attrs["surface_params"]))
         except json.JSONDecodeError:
             problems.append(f"{where}: attribute 'surface_params' is not valid JSON")
+    unrecorded: set[str] = set()
+    if "unrecorded" in group.attrs:
+        try:
+            unrecorded = _unrecorded(group)
+        except (json.JSONDecodeError, TypeError):
+            problems.append(f"{where}: attribute 'unrecorded' is not a JSON list of field names")
+        if not unrecorded <= set(UNRECORDABLE):
+            extra = sorted(unrecorded - set(UNRECORDABLE))
+            problems.append(f"{where}: attribute 'unrecorded' names {extra}; "
+                            f"only {list(UNRECORDABLE)} may be missing")
     length = _committed_length(group, where, problems)
     for field in _ALL_STEP_FIELDS:
         ds = group.get(field.path)
@@ -279,10 +297,11 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
                 first = int(np.flatnonzero(values != np.arange(length))[0])
                 problems.append(f"{where}/step: not 0..T-1 (step[{first}] = {values[first]})")
             continue
-        bad = ~np.isfinite(values) if not field.nan_allowed else np.isinf(values)
+        nan_allowed = field.nan_allowed or field.path in unrecorded
+        bad = ~np.isfinite(values) if not nan_allowed else np.isinf(values)
         if bad.any():
             row = int(np.flatnonzero(bad.reshape(length, -1).any(axis=1))[0])
-            what = "NaN or inf" if not field.nan_allowed else "inf"
+            what = "NaN or inf" if not nan_allowed else "inf"
             problems.append(f"{where}/{field.path}: {what} at step {row} ({int(bad.sum())} values in all)")
     for name, shape in (("sensor_offsets", (N_TAXELS, N_AXES)), ("segment_starts", ())):
         ds = group.get(name)
@@ -669,12 +688,14 @@ class DatasetWriter:
             return self.committed_steps(name)
         if not np.array_equal(steps, np.arange(steps[0], steps[0] + n)):
             raise DatasetError(f"{self.path}: {name}: batch steps are not consecutive: {steps.tolist()}")
+        unrecorded = _unrecorded(group)
         for field in STEP_FIELDS:
             values = batch[field.path]
             if values.shape != (n, *field.shape):
                 raise DatasetError(f"{self.path}: {name}/{field.path}: batch shape {values.shape}, "
                                    f"expected {(n, *field.shape)}")
-            bad = np.isinf(values) if field.nan_allowed else ~np.isfinite(values)
+            nan_allowed = field.nan_allowed or field.path in unrecorded
+            bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
             if bad.any():
                 row = int(np.flatnonzero(bad.reshape(n, -1).any(axis=1))[0])
                 raise DatasetError(f"{self.path}: {name}/{field.path}: the backend returned NaN or inf at "

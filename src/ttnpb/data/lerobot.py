@@ -43,6 +43,7 @@ import pyarrow.parquet as pq
 
 from ttnpb.data.dataset import (
     STEP_FIELDS,
+    UNRECORDABLE,
     DatasetError,
     DatasetWriter,
     TrialHeader,
@@ -345,78 +346,198 @@ def read_info(folder: str | Path) -> dict[str, Any]:
 
 
 def import_lerobot(folder: str | Path, out: str | Path) -> Path:
-    """Write the LeRobot v3.0 folder ``folder`` (exported by :func:`export_lerobot`) into the store file
-    ``out``; returns its path. Needs the ``ttnpb.*`` full-precision features and ``ttnpb/*`` episode
-    columns that the export writes."""
+    """Write the LeRobot v3.0 folder ``folder`` into the new store file ``out``; returns its path.
+
+    A folder written by :func:`export_lerobot` comes back exactly (its full-precision ``ttnpb.*``
+    features and ``ttnpb/*`` episode columns). Any other v3.0 dataset needs ``observation.tactile``
+    (24, 3), ``action`` (3,) = u and ``observation.state`` naming x, y, z [mm] of the pad (``x_mm``... or
+    ``x``...); its joint angles are taken where the state names ``joint1_deg``..``joint6_deg``. The store's
+    fields it does not carry (joint targets, pose targets, the true pad pose) are stored as NaN and listed
+    in the trial's ``unrecorded`` attribute; each episode's surface is its task's ("wipe the foam
+    surface" -> foam). Enough to train on: training reads F, x and u only.
+    """
     folder, out = Path(folder), Path(out)
+    if out.exists():
+        raise LeRobotFormatError(f"{out}: already exists; choose another --out")
     info = read_info(folder)
+    episodes = _read_episodes(folder, info)
+    frames = _FrameReader(folder, info)
     extra = info.get("ttnpb")
     lossless = [LOSSLESS_PREFIX + f.path.replace("/", ".") for f in STEP_FIELDS]
-    missing = [key for key in lossless if key not in info["features"]]
-    if not isinstance(extra, dict) or missing:
-        what = f"feature {missing[0]!r}" if missing else "'ttnpb' section in meta/info.json"
-        raise LeRobotFormatError(f"{folder}: not written by ttnpb data export (no {what}); only ttnpb "
-                                 "exports are imported")
-    episode_files = sorted((folder / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-    if not episode_files:
-        raise LeRobotFormatError(f"{folder}: no meta/episodes/chunk-*/file-*.parquet")
-    episodes = pa.concat_tables([pq.read_table(p) for p in episode_files]).to_pylist()
-    episodes.sort(key=lambda row: row["episode_index"])
-    if len(episodes) != info["total_episodes"]:
-        raise LeRobotFormatError(f"{folder}: {len(episodes)} episodes in meta/episodes, info.json says "
-                                 f"{info['total_episodes']}")
-    data_cache: dict[tuple[int, int], pa.Table] = {}
-
-    def frames(row: dict[str, Any]) -> pa.Table:
-        key = (int(row["data/chunk_index"]), int(row["data/file_index"]))
-        if key not in data_cache:
-            path = folder / info["data_path"].format(chunk_index=key[0], file_index=key[1])
-            try:
-                data_cache[key] = pq.read_table(path)
-            except (OSError, pa.ArrowInvalid) as err:
-                raise LeRobotFormatError(f"{path}: cannot read ({err})") from None
-        table = data_cache[key]
-        mask = pc.equal(table["episode_index"], row["episode_index"])
-        return table.filter(mask)
-
-    headers, contents = [], []
-    for row in episodes:
-        attrs = json.loads(row["ttnpb/attrs"])
-        header = _header(row["ttnpb/trial"], attrs, f"{folder}: episode {row['episode_index']}")
-        table = frames(row)
-        where = f"{folder}: episode {row['episode_index']}"
-        if table.num_rows != row["length"]:
-            raise LeRobotFormatError(f"{where}: {table.num_rows} frames in the data file, but length "
-                                     f"{row['length']} in meta/episodes")
-        order = np.argsort(table["frame_index"].to_numpy())
-        table = table.take(pa.array(order))
-        batch = {f.path: _values(table[LOSSLESS_PREFIX + f.path.replace("/", ".")], f.shape, "float64",
-                                 f"{where}: {LOSSLESS_PREFIX}{f.path}") for f in STEP_FIELDS}
-        batch["step"] = np.arange(table.num_rows, dtype=np.int64)
-        offsets = np.asarray(row["ttnpb/sensor_offsets"], dtype=np.float64).reshape(-1, N_TAXELS, N_AXES)
-        starts = [int(s) for s in row["ttnpb/segment_starts"]]
-        headers.append(header)
-        contents.append((header.name, batch, starts, offsets, row["ttnpb/status"], attrs))
-    for name, empty in extra.get("empty_trials", {}).items():
-        attrs = empty["attrs"]
-        headers.append(_header(name, attrs, f"{folder}: empty trial {name}"))
-        contents.append((name, None, [], None, empty["status"], attrs))
-    with DatasetWriter.create(out, headers, {}, extra.get("masks", {})) as writer:
-        # the source's attributes exactly (its creation time and version included)
-        writer.update_attrs(dict(extra.get("root_attrs", {})),
-                            {name: attrs for name, _, _, _, _, attrs in contents})
+    if isinstance(extra, dict) and all(key in info["features"] for key in lossless):
+        trials, root, masks = _exported_trials(folder, extra, episodes, frames)
+    else:
+        trials, root, masks = _foreign_trials(folder, info, episodes, frames)
+    with DatasetWriter.create(out, [t["header"] for t in trials], {}, masks) as writer:
+        writer.update_attrs(root, {t["header"].name: t["attrs"] for t in trials})
         writer.start_recording()
-        for name, batch, starts, offsets, status, _ in contents:
+        for trial in trials:
+            name, batch = trial["header"].name, trial["batch"]
             if batch is not None:
+                starts = trial["starts"]
                 bounds = [*starts, len(batch["step"])]
                 for segment, first in enumerate(starts):
-                    writer.begin_segment(name, first, offsets[segment])
+                    writer.begin_segment(name, first, trial["offsets"][segment])
                     part = {k: v[first:bounds[segment + 1]] for k, v in batch.items()}
                     if len(part["step"]):
                         writer.append(name, part)
-            writer.set_status(name, status)
+            writer.set_status(name, trial["status"])
     return out
 
+
+# (trials, root attributes, masks) to write
+_Imported = tuple[list[dict[str, Any]], dict[str, Any], dict[str, list[str]]]
+
+
+def _read_episodes(folder: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
+    episode_files = sorted((folder / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not episode_files:
+        raise LeRobotFormatError(f"{folder}: no meta/episodes/chunk-*/file-*.parquet")
+    try:
+        episodes = pa.concat_tables([pq.read_table(p) for p in episode_files], promote_options="default")
+    except (OSError, pa.ArrowInvalid) as err:
+        raise LeRobotFormatError(f"{folder}: cannot read meta/episodes ({err})") from None
+    rows = sorted(episodes.to_pylist(), key=lambda row: row["episode_index"])
+    if len(rows) != info["total_episodes"]:
+        raise LeRobotFormatError(f"{folder}: {len(rows)} episodes in meta/episodes, info.json says "
+                                 f"{info['total_episodes']}")
+    for row in rows:
+        for key in ("episode_index", "length", "data/chunk_index", "data/file_index"):
+            if row.get(key) is None:
+                raise LeRobotFormatError(f"{folder}: meta/episodes: episode {row.get('episode_index')} has "
+                                         f"no {key!r}")
+    return rows
+
+
+class _FrameReader:
+    """The frames of one episode, read from its data file (each file read once), in frame order."""
+
+    def __init__(self, folder: Path, info: dict[str, Any]) -> None:
+        self.folder, self.info = folder, info
+        self._tables: dict[tuple[int, int], pa.Table] = {}
+
+    def __call__(self, row: dict[str, Any]) -> pa.Table:
+        key = (int(row["data/chunk_index"]), int(row["data/file_index"]))
+        if key not in self._tables:
+            path = self.folder / self.info["data_path"].format(chunk_index=key[0], file_index=key[1])
+            try:
+                self._tables[key] = pq.read_table(path)
+            except (OSError, pa.ArrowInvalid) as err:
+                raise LeRobotFormatError(f"{path}: cannot read ({err})") from None
+        table = self._tables[key]
+        table = table.filter(pc.equal(table["episode_index"], row["episode_index"]))
+        if table.num_rows != row["length"]:
+            episode = row["episode_index"]
+            raise LeRobotFormatError(f"{self.folder}: episode {episode}: {table.num_rows} frames "
+                                     f"in its data file, but length {row['length']} in meta/episodes")
+        return table.take(pa.array(np.argsort(table["frame_index"].to_numpy(), kind="stable")))
+
+
+def _exported_trials(folder: Path, extra: dict[str, Any], episodes: list[dict[str, Any]],
+                     frames: _FrameReader) -> _Imported:
+    """The trials of a ttnpb export, exactly as they were stored."""
+    trials = []
+    for row in episodes:
+        where = f"{folder}: episode {row['episode_index']}"
+        if row.get("ttnpb/attrs") is None:
+            raise LeRobotFormatError(f"{where}: no ttnpb/attrs column in meta/episodes")
+        attrs = json.loads(row["ttnpb/attrs"])
+        table = frames(row)
+        batch = {f.path: _values(table[LOSSLESS_PREFIX + f.path.replace("/", ".")], f.shape, "float64",
+                                 f"{where}: {LOSSLESS_PREFIX}{f.path}") for f in STEP_FIELDS}
+        batch["step"] = np.arange(table.num_rows, dtype=np.int64)
+        trials.append({"header": _header(row["ttnpb/trial"], attrs, where), "attrs": attrs, "batch": batch,
+                       "starts": [int(s) for s in row["ttnpb/segment_starts"]],
+                       "offsets": np.reshape(row["ttnpb/sensor_offsets"], (-1, N_TAXELS, N_AXES)),
+                       "status": row["ttnpb/status"]})
+    for name, empty in extra.get("empty_trials", {}).items():
+        trials.append({"header": _header(name, empty["attrs"], f"{folder}: empty trial {name}"),
+                       "attrs": empty["attrs"], "batch": None, "status": empty["status"]})
+    return trials, dict(extra.get("root_attrs", {})), dict(extra.get("masks", {}))
+
+
+def _feature_shape(info: dict[str, Any], key: str, folder: Path) -> list[int]:
+    spec = info["features"].get(key)
+    if not isinstance(spec, dict) or "shape" not in spec:
+        raise LeRobotFormatError(f"{folder}: meta/info.json has no feature {key!r}, which the store needs")
+    return [int(v) for v in spec["shape"]]
+
+
+def _state_indices(info: dict[str, Any], folder: Path) -> tuple[list[int], list[int] | None]:
+    """(indices of x, y, z [mm], indices of the 6 joint angles [deg] or None) in observation.state."""
+    names = info["features"]["observation.state"].get("names")
+    if isinstance(names, dict) and len(names) == 1:  # {"axes": [...]}, an older style
+        names = next(iter(names.values()))
+    names = [str(n) for n in names] if isinstance(names, list) else []
+    for triple in (["x_mm", "y_mm", "z_mm"], ["x", "y", "z"]):
+        if all(n in names for n in triple):
+            joints = [f"joint{i}_deg" for i in range(1, 7)]
+            return [names.index(n) for n in triple], \
+                ([names.index(n) for n in joints] if all(n in names for n in joints) else None)
+    raise LeRobotFormatError(f"{folder}: observation.state names {names or 'nothing'}; the store needs the "
+                             "pad position x_t [mm] named x_mm, y_mm, z_mm (or x, y, z)")
+
+
+def _surface_of(row: dict[str, Any]) -> str:
+    tasks = row.get("tasks") or []
+    text = str(tasks[0]) if tasks else "unknown"
+    if text.startswith("wipe the ") and text.endswith(" surface"):
+        return text[len("wipe the "):-len(" surface")]
+    return text
+
+
+def _foreign_trials(folder: Path, info: dict[str, Any], episodes: list[dict[str, Any]],
+                    frames: _FrameReader) -> _Imported:
+    """Trials from another tool's LeRobot v3.0 dataset: F, x, u (and joint angles where named)."""
+    if _feature_shape(info, "observation.tactile", folder) != [N_TAXELS, N_AXES]:
+        raise LeRobotFormatError(f"{folder}: observation.tactile has shape "
+                                 f"{info['features']['observation.tactile']['shape']}, expected [24, 3] "
+                                 "(a 4 x 6 uSkin, 3 axes)")
+    if _feature_shape(info, "action", folder) != [3]:
+        shape = info["features"]["action"]["shape"]
+        raise LeRobotFormatError(f"{folder}: action has shape {shape}, expected [3]: "
+                                 "u = (tau_ref_roll, tau_ref_pitch, f_ref_z)")
+    (n_state,) = _feature_shape(info, "observation.state", folder)[:1]
+    xyz, joints = _state_indices(info, folder)
+    unrecorded = [p for p in UNRECORDABLE if not (joints is not None and p == "obs/joint_angles")]
+    trials = []
+    for row in episodes:
+        where = f"{folder}: episode {row['episode_index']}"
+        table = frames(row)
+        n = table.num_rows
+        forces = _values(table["observation.tactile"], (N_TAXELS, N_AXES), "float64",
+                         f"{where}: observation.tactile")
+        state = _values(table["observation.state"], (n_state,), "float64", f"{where}: observation.state")
+        action = _values(table["action"], (3,), "float64", f"{where}: action")
+        if "timestamp" in table.column_names:
+            time = _values(table["timestamp"], (), "float64", f"{where}: timestamp")
+        else:
+            time = np.arange(n) / float(info["fps"])
+        for name, values in (("observation.tactile", forces), ("observation.state", state[:, xyz]),
+                             ("action", action), ("timestamp", time)):
+            if not np.all(np.isfinite(values)):
+                raise LeRobotFormatError(f"{where}: {name} has NaN or inf values")
+        unknown6 = np.full((n, 6), np.nan)
+        batch = {"obs/forces": forces, "obs/hand_position": state[:, xyz],
+                 "obs/joint_angles": state[:, joints] if joints is not None else unknown6,
+                 "obs/joint_targets": unknown6, "obs/true_pad_pose": unknown6, "actions": action,
+                 "pose_targets": np.full((n, 5), np.nan), "time": time, "step": np.arange(n, dtype=np.int64)}
+        index = int(row["episode_index"])
+        header = TrialHeader(name=f"trial_{index:03d}", index=index, surface=_surface_of(row),
+                             surface_params={}, sigma_name="unknown", sigma=(math.nan, math.nan),
+                             seed=index, steps_requested=n, backend="lerobot")
+        attrs = {**header.attrs(), "unrecorded": json.dumps(unrecorded)}
+        trials.append({"header": header, "attrs": attrs, "batch": batch, "starts": [0],
+                       "offsets": [None], "status": "complete"})
+    masks: dict[str, list[str]] = {"train": [t["header"].name for t in trials]}
+    for trial in trials:
+        masks.setdefault(trial["header"].surface, []).append(trial["header"].name)
+    root = {"backend": "lerobot", "split": "train", "collection_seed": 0,
+            "steps_requested": max((t["header"].steps_requested for t in trials), default=0),
+            "wipe_config": "", "sim_config": "", "hardware_config": "",
+            "imported_from": f"LeRobot {info['codebase_version']} dataset {folder.name} "
+                             f"(robot_type {info.get('robot_type')}, {info['fps']} fps)"}
+    return trials, root, masks
 
 
 def _header(name: str, attrs: dict[str, Any], where: str) -> TrialHeader:
