@@ -109,10 +109,11 @@ class DigitalTwin:
     # -- the hardware config -----------------------------------------------------------------------
     def hardware_config_dict(self, **sections: Any) -> dict[str, Any]:
         """hw.yaml as data: the serial port and the skin's URL of this twin, the simulator's control
-        period and sensor gain; ``sections`` (e.g. ``skin={"tare_duration": 0.5}``) override."""
+        period, tool offset and sensor gain; ``sections`` (e.g. ``skin={"tare_duration": 0.5}``) override."""
         data: dict[str, Any] = to_dict(HardwareConfig())
         data["control_period"] = self.sim_config.control_period
-        data["robot"].update(port=self.serial.port, baudrate=TWIN_BAUDRATE)
+        data["robot"].update(port=self.serial.port, baudrate=TWIN_BAUDRATE,
+                             tool_offset=self.sim_config.arm.tool_offset_mm)  # the simulated pad's
         data["skin"].update(host="127.0.0.1", port=self.skin.port, sensor_id=1, rotation=0, gain=1.0,
                             units_per_newton=self.sim_config.sensor.gain)
         for name, values in sections.items():
