@@ -15,8 +15,8 @@ import torch
 from model_data import make_trials, write_dataset
 from ttnpb import cli
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
-from ttnpb.model.training import TrainConfig
 from ttnpb.planning.tasks import TaskError, load_task
 
 

@@ -17,8 +17,9 @@ import pytest
 from ttnpb import cli
 from ttnpb.data.dataset import DatasetWriter, TrialHeader, read_trials, validate
 from ttnpb.data.lerobot import LeRobotFormatError, export_lerobot, import_lerobot
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
-from ttnpb.model.training import TrainConfig, train_on_trials
+from ttnpb.model.training import train_on_trials
 from ttnpb.sensor.layout import N_TAXELS
 
 STEPS = (30, 20)  # steps of the two recorded trials; a third is left empty (never recorded)

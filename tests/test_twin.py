@@ -20,8 +20,9 @@ from ttnpb.control.loop import ConstantInput, run_wipe
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import read_trials, validate
 from ttnpb.experiments.control import run_control
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
-from ttnpb.model.training import TrainConfig, train_on_trials
+from ttnpb.model.training import train_on_trials
 from ttnpb.robot.factory import create_robot
 from ttnpb.twin.faults import FaultError, Faults, ScheduledFault
 from ttnpb.twin.rig import DigitalTwin

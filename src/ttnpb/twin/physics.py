@@ -21,8 +21,8 @@ import time
 import numpy as np
 
 from ttnpb.robot.base import PoseTarget
-from ttnpb.robot.sim import SimRobot
 from ttnpb.robot.mycobot.xela import RAW_ZERO
+from ttnpb.robot.sim import SimRobot
 
 logger = logging.getLogger(__name__)
 

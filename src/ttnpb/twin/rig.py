@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ttnpb.config import WipeConfig, from_dict, to_dict
 from ttnpb.arm.pose import start_pose
+from ttnpb.config import WipeConfig, from_dict, to_dict
 from ttnpb.robot.mycobot.config import HardwareConfig
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
