@@ -7,7 +7,9 @@ reading the step acts on, and how long after ``send_action`` returned the joint 
 (simulated) servos over the pseudo-terminal. Prints medians and p95; quote the ratio of the two host
 times, which is robust to a busy machine, together with the ages.
 
-    .venv/bin/python benchmarks/bench_twin.py [--steps 50] [--surface desk]
+    .venv/bin/python benchmarks/bench_twin.py [--steps 50] [--surface desk] [--smoke]
+
+``--smoke`` runs 5 steps only, to check the script runs (the test suite runs this).
 """
 
 from __future__ import annotations
@@ -60,7 +62,10 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--surface", default="desk")
+    parser.add_argument("--smoke", action="store_true", help="5 steps only")
     args = parser.parse_args()
+    if args.smoke:
+        args.steps = 5
     wipe = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
     with create_robot("sim", surface=args.surface) as sim:
         sim_times = run_steps(sim, args.steps, wipe)
