@@ -11,7 +11,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.version import __version__
 
 # module names under ttnpb.commands, in the order --help lists them (explicit: no import side effects)
-COMMAND_MODULES = ("sim", "data", "model", "recognize", "control", "reproduce", "hardware")
+COMMAND_MODULES = ("sim", "data", "model", "encoder", "recognize", "control", "reproduce", "hardware")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
+from ttnpb.commands.recognize import add_estimator_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,6 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--smoothing", type=float, default=None,
                         help="weight of the smoothing term on u added to the task's loss (default: the "
                              "task's own, 1 for the paper's tasks)")
+    add_estimator_arguments(parser)
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
     study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
@@ -81,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
         results = experiment.run_control_study(
             args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
             controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup, planner=planner,
-            wipe_config=wipe_config, sim_config=sim_config, progress=not args.no_progress)
+            wipe_config=wipe_config, sim_config=sim_config, progress=not args.no_progress,
+            estimator=args.estimator, encoder_path=args.encoder)
+        print(f"Adaptive's estimator: {results['settings']['estimator']}")
         print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
               f"Wrong = PB of {args.wrong_surface})")
         print(experiment.format_control_table(results))
@@ -91,14 +95,17 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     task = task_from(args.task)
     pb_spec = args.pb if args.pb is not None else args.surface
-    resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
+    online = isinstance(resolve_pb(model, pb_spec, args.surface), str)  # fail before moving
+    estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
+                          if online else ("paper", None))
     robot = robot_from_args(args, surface=args.surface)
     args.out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)
     with robot:
         run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
                                       warmup=warmup, planner=planner, wipe_config=wipe_config,
-                                      robot=robot, progress=bar.update)
+                                      robot=robot, progress=bar.update, estimator=estimator,
+                                      encoder=encoder)
     bar.close()
     run_.save(args.out / "log.npz")
     _write_csv(run_, args.out / "log.csv")
@@ -106,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
     experiment.plot_errors([run_], args.out / "errors.png", title=title)
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
     summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
+               "estimator": estimator if online else None,
                "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
                "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))

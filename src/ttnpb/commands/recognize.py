@@ -13,6 +13,16 @@ from pathlib import Path
 from ttnpb.commands.common import add_backend_arguments, robot_from_args, wipe_config_from_args
 
 
+def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
+    """--estimator and --encoder (shared by recognize and control)."""
+    parser.add_argument("--estimator", choices=("paper", "encoder", "hybrid"), default=None,
+                        help="online PB estimator: the paper's gradient update from p = 0, the encoder "
+                        "alone, or the encoder refined by the update (both with the change detector); "
+                        "default: hybrid when the model has an encoder beside it, else paper")
+    parser.add_argument("--encoder", type=Path, default=None,
+                        help="encoder file from ttnpb train-encoder (default: beside --model)")
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "recognize", help="recognise the surface online from the PB (random motion as in collection)",
@@ -35,6 +45,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="step of the change of surface (default: half of --steps)")
     parser.add_argument("--lr", type=float, default=None, help="PB learning rate (default 0.003)")
     parser.add_argument("--momentum", type=float, default=None, help="PB momentum (default 0.9)")
+    add_estimator_arguments(parser)
+    compare = parser.add_argument_group("the comparison of estimators (--compare)")
+    compare.add_argument("--compare", action="store_true",
+                         help="paper vs encoder vs hybrid over --seeds: steps to switch for --change, false "
+                         "alarms and final distance over --constant-steps on each trained surface, and "
+                         "the same runs on --unseen")
+    compare.add_argument("--constant-steps", type=int, default=300,
+                         help="steps of each constant-surface run for --compare (default 300)")
+    compare.add_argument("--unseen", default="thin_cardboard",
+                         help="comma-separated surfaces without a trained PB for --compare (names or YAML "
+                         "files; 'none' for none), default thin_cardboard")
+    compare.add_argument("--estimators", default="paper,encoder,hybrid",
+                         help="comma-separated estimators for --compare")
+    compare.add_argument("--workers", type=int, default=1, help="runs at once for --compare (processes)")
     study = parser.add_argument_group("the measured-recognition table (--study)")
     study.add_argument("--study", action="store_true",
                        help="run the table: each of --surfaces over --seeds seeds, plus --change")
@@ -65,25 +89,44 @@ def run(args: argparse.Namespace) -> int:
         raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
     config = _recognition_config(args)
     wipe_config = wipe_config_from_args(args)
+    change = None
+    if args.change.lower() != "none":
+        source, sep, target = args.change.partition(":")
+        if not sep or not source or not target:
+            raise experiment.RecognitionError(f"--change {args.change!r}: expected FROM:TO, e.g. desk:foam")
+        change = (source, target)
+    if args.compare:
+        if args.study:
+            raise experiment.RecognitionError("--compare and --study: choose one")
+        if args.seeds < 1 or args.workers < 1:
+            raise experiment.RecognitionError(
+                f"--seeds {args.seeds}, --workers {args.workers}: expected >= 1")
+        unseen = () if args.unseen.lower() == "none" else tuple(
+            s.strip() for s in args.unseen.split(",") if s.strip())
+        estimators = tuple(s.strip() for s in args.estimators.split(",") if s.strip())
+        metrics = experiment.compare_estimators(
+            args.model, args.out, encoder_path=args.encoder, estimators=estimators, seeds=args.seeds,
+            change=change, change_at=args.steps, change_steps=args.steps, constant_steps=args.constant_steps,
+            unseen_surfaces=unseen, workers=args.workers, progress=not args.no_progress)
+        print(experiment.format_comparison_table(metrics))
+        print(f"wrote {args.out / 'comparison.json'}, {args.out / 'comparison.png'}")
+        return 0
     if args.study:
-        change = None
-        if args.change.lower() != "none":
-            source, sep, target = args.change.partition(":")
-            if not sep or not source or not target:
-                raise experiment.RecognitionError(
-                    f"--change {args.change!r}: expected FROM:TO, e.g. desk:foam")
-            change = (source, target)
         surfaces = tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
         sim_config = _sim_config(args)
         results = experiment.run_recognition_study(
             args.model, args.out, surfaces=surfaces, seeds=args.seeds, steps=args.steps, change=change,
             change_steps=args.steps, recognition=config, sigma=args.sigma, wipe_config=wipe_config,
-            sim_config=sim_config, progress=not args.no_progress)
+            sim_config=sim_config, progress=not args.no_progress, estimator=args.estimator or "paper",
+            encoder_path=args.encoder)
         print(experiment.format_recognition_table(results))
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0
 
     model = load_model(args.model)
+    from ttnpb.experiments.control import resolve_estimator
+
+    estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
     change_at = args.change_at if args.change_at is not None else args.steps // 2
     robot = robot_from_args(args, surface=args.surface)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -92,19 +135,22 @@ def run(args: argparse.Namespace) -> int:
         run_ = experiment.run_recognition(
             model, args.surface, args.steps, args.seed, change_to=args.change_to,
             change_at=change_at if args.change_to else None, recognition=config, sigma=args.sigma,
-            wipe_config=wipe_config, robot=robot, progress=bar.update)
+            wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder)
     bar.close()
     experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",
                                     title=f"Online PB on {run_.surface} ({len(run_.nearest)} steps)")
     experiment.write_trajectory_csv(model, run_, args.out / "pb_trajectory.csv")
     summary = {"surface": run_.surface, "seed": args.seed, "steps": len(run_.nearest),
                "final_pb": run_.final_pb.tolist(), "nearest": run_.final_nearest,
-               "distances": run_.distances, "stopped": run_.stopped}
+               "distances": run_.distances, "stopped": run_.stopped, "estimator": estimator,
+               "alarms": run_.alarms}
     if run_.change is not None:
         experiment.plot_surface_change(model, run_, args.out / "surface_change.png")
         summary["change"] = {**run_.change, "steps_to_switch": run_.steps_to_switch()}
     (args.out / "recognition.json").write_text(json.dumps(summary, indent=2))
     distances = ", ".join(f"{k} {v:.3f}" for k, v in sorted(run_.distances.items(), key=lambda kv: kv[1]))
+    fired = f"; change detector fired at steps {run_.alarms}" if run_.alarms else ""
+    print(f"estimator {estimator}{fired}")
     print(f"{run_.surface}: final PB ({run_.final_pb[0]:.3f}, {run_.final_pb[1]:.3f}), nearest "
           f"{run_.final_nearest}; distances {distances}")
     if run_.change is not None:

@@ -73,19 +73,36 @@ class ControlRun:
         return path
 
 
+def resolve_estimator(model_path: str | Path, model, estimator: str | None,
+                      encoder_path: str | Path | None = None) -> tuple[str, Any]:
+    """(estimator name, FittedEncoder or None) for Adaptive: ``None`` picks ``hybrid`` when the model
+    has an encoder (``encoder_path``, or the file beside the model), else ``paper``; an estimator that
+    needs the encoder fails here, before the robot moves, when there is none."""
+    from ttnpb.model.encoder import encoder_path_for, load_encoder_for
+
+    if estimator is None:
+        has_encoder = Path(encoder_path or encoder_path_for(model_path)).is_file()
+        estimator = "hybrid" if has_encoder else "paper"
+    if estimator == "paper":
+        return estimator, None
+    return estimator, load_encoder_for(model_path, model, encoder_path)
+
+
 def run_control(model, surface: Any, task: Task | int | str, controller: str = "correct", steps: int = 100,
                 seed: int = 0, *, wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
                 planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
                 wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
-                robot: Robot | None = None, progress: Any = None) -> ControlRun:
-    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``."""
+                robot: Robot | None = None, progress: Any = None, estimator: str = "paper",
+                encoder: Any = None) -> ControlRun:
+    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``; ``estimator`` and
+    ``encoder``: the online PB estimator of Adaptive (see :func:`make_policy`)."""
     from ttnpb.robot.factory import create_robot
 
     task = load_task(task)
     wipe_config = wipe_config or WipeConfig()
     surface_name = str(getattr(surface, "name", surface))
     pb = resolve_pb(model, controller, surface_name, wrong_surface)
-    policy = make_policy(model, task, pb, planner, recognition, wipe_config)
+    policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
     errors: list[float] = []
     pbs: list[np.ndarray] = []
 
@@ -193,8 +210,12 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
-                      sim_config: Any = None, progress: bool = True) -> dict[str, Any]:
+                      sim_config: Any = None, progress: bool = True, estimator: str | None = None,
+                      encoder_path: str | Path | None = None) -> dict[str, Any]:
     """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller.
+
+    ``estimator``: Adaptive's online PB estimator (paper | encoder | hybrid); default (None): ``hybrid``
+    when the model has an encoder (``encoder_path`` or the file beside the model), else ``paper``.
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
@@ -204,6 +225,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     from ttnpb.model.checkpoint import load_model
 
     model = load_model(model_path)
+    estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
     if "correct" in controllers and surface not in model.surfaces:
         raise ControllerError(f"surface {surface!r} has no trained PB, so 'correct' is undefined; "
                                   f"trained: {', '.join(model.surfaces)}")
@@ -222,7 +244,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                     run = run_control(model, surface, task, controller, steps, seed,
                                       wrong_surface=wrong_surface, warmup=warmup, planner=planner,
                                       recognition=recognition, wipe_config=wipe_config, sim_config=sim_config,
-                                      progress=bar.update)
+                                      progress=bar.update, estimator=estimator, encoder=encoder)
                     run.save(out / "runs" / f"{task.name}_{controller}_seed{seed}.npz")
                     group.append(run)
                 runs.extend(group)
@@ -240,7 +262,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
                            "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
-                           "recognition": vars(recognition or RecognitionConfig())}
+                           "recognition": vars(recognition or RecognitionConfig()), "estimator": estimator}
     (out / "control.json").write_text(json.dumps(results, indent=2, default=_json_default))
     return results
 

@@ -21,7 +21,7 @@ import numpy as np
 from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
-from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.model.recognition import RecognitionConfig, make_estimator
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 
@@ -45,6 +45,9 @@ class RecognitionRun:
     forces: np.ndarray = field(default_factory=lambda: np.zeros((0, 24, 3)))  # (T, 24, 3)
     inputs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (T, 3)
     stopped: str | None = None  # why the run stopped early (safety), if it did
+    estimator: str = "paper"  # paper | encoder | hybrid
+    alarms: list[int] = field(default_factory=list)  # steps at which the change detector fired
+    evidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T - 1,) the detector's z_t
 
     @property
     def final_pb(self) -> np.ndarray:
@@ -85,9 +88,12 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
                     change_to: Any = None, change_at: int | None = None,
                     recognition: RecognitionConfig | None = None, sigma: str | tuple[float, float] = "large",
                     wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
-                    robot: Robot | None = None, progress: Any = None) -> RecognitionRun:
+                    robot: Robot | None = None, progress: Any = None, estimator: str = "paper",
+                    encoder: Any = None, detector: Any = None) -> RecognitionRun:
     """Random motion for ``steps`` on ``surface`` with the PB estimator fed every step.
 
+    ``estimator``: ``paper``, ``encoder`` or ``hybrid`` (:func:`ttnpb.model.recognition.make_estimator`;
+    the last two need ``encoder``, a FittedEncoder, and take ``detector``, a ChangeDetectorConfig).
     ``change_to``/``change_at``: swap the simulated surface after step ``change_at`` (``set_surface``).
     ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
     ``sigma``: the random walk's (σ_θ, σ_z), a name of ``PAPER_SIGMAS`` or a pair.
@@ -99,7 +105,9 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
     wipe_config = wipe_config or WipeConfig()
     walk = RandomWalkInput(ExplorationConfig(sigma_theta=sigmas[0], sigma_z=sigmas[1]),
                            wipe_config.input_range, seed=seed)
-    estimator = PBEstimator(model.network, recognition)
+    kind = estimator
+    estimator = make_estimator(kind, model.network, encoder, recognition, detector)
+    alarms: list[int] = []
     history: list[np.ndarray] = []
     nearest: list[str] = []
     forces: list[np.ndarray] = []
@@ -110,7 +118,10 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
         robot.connect()
 
     def on_step(record: StepRecord) -> None:
+        fired = len(getattr(estimator, "alarms", ()))
         estimator.observe(record.forces, record.hand_position, record.u)
+        if len(getattr(estimator, "alarms", ())) > fired:
+            alarms.append(int(record.step))
         pb = estimator.pb
         history.append(pb)
         nearest.append(nearest_surface(model, pb))
@@ -133,7 +144,8 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
         distances=surface_distances(model, final),
         change=None if change_to is None else {"to": _name(change_to), "at": int(change_at or 0)},
         forces=np.stack(forces), inputs=np.stack(inputs),
-        stopped=_stop_reason(result),
+        stopped=_stop_reason(result), estimator=kind, alarms=alarms,
+        evidence=np.asarray(getattr(estimator, "evidence", ()), dtype=np.float64),
     )
 
 
@@ -230,8 +242,10 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
                           change: tuple[str, str] | None = ("desk", "foam"), change_steps: int = 100,
                           recognition: RecognitionConfig | None = None, sigma: str = "large",
                           wipe_config: WipeConfig | None = None, sim_config: Any = None,
-                          progress: bool = True) -> dict[str, Any]:
-    """The measured-recognition table (issue 5) and its figures.
+                          progress: bool = True, estimator: str = "paper",
+                          encoder_path: str | Path | None = None) -> dict[str, Any]:
+    """The measured-recognition table (issue 5) and its figures, with the online ``estimator`` (paper,
+    encoder or hybrid; the last two read the encoder beside the model or at ``encoder_path``).
 
     For each surface, ``seeds`` runs of ``steps`` steps of random motion; ``correct_fraction`` is the
     fraction of seeds whose final PB is nearest to that surface (None for a surface the model was not
@@ -241,8 +255,10 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     Writes ``pb_trajectories.png``, ``surface_change.png`` and ``recognition.json`` into ``out_dir``.
     """
     from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.encoder import load_encoder_for
 
     model = load_model(model_path)
+    encoder = None if estimator == "paper" else load_encoder_for(model_path, model, encoder_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     total = len(surfaces) * seeds * steps + (seeds * 2 * change_steps if change else 0)
@@ -252,7 +268,8 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     try:
         for surface in surfaces:
             runs = [run_recognition(model, surface, steps, seed, recognition=recognition, sigma=sigma,
-                                    wipe_config=wipe_config, sim_config=sim_config, progress=bar.update)
+                                    wipe_config=wipe_config, sim_config=sim_config, progress=bar.update,
+                                    estimator=estimator, encoder=encoder)
                     for seed in range(seeds)]
             all_runs.extend(runs)
             finals = [r.final_nearest for r in runs]
@@ -272,7 +289,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
             change_runs = [run_recognition(model, source, 2 * change_steps, seed, change_to=target,
                                            change_at=change_steps, recognition=recognition, sigma=sigma,
                                            wipe_config=wipe_config, sim_config=sim_config,
-                                           progress=bar.update)
+                                           progress=bar.update, estimator=estimator, encoder=encoder)
                            for seed in range(seeds)]
             switches = [r.steps_to_switch() for r in change_runs]
             done = [s for s in switches if s is not None]
@@ -288,7 +305,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
         bar.close()
     plot_pb_trajectories(model, all_runs, out / "pb_trajectories.png",
                          title=f"Online PB after random motion ({steps} steps, {seeds} seeds per surface)")
-    results["settings"] = {"seeds": seeds, "steps": steps, "sigma": sigma,
+    results["settings"] = {"seeds": seeds, "steps": steps, "sigma": sigma, "estimator": estimator,
                            "recognition": vars(recognition or RecognitionConfig())}
     (out / "recognition.json").write_text(json.dumps(results, indent=2, default=_json_default))
     return results
@@ -328,3 +345,201 @@ def _progress_bar(total: int, description: str, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=description, unit="step", dynamic_ncols=True, disable=not enabled)
+
+
+# --------------------------------------------------------------------------------------------------
+# The comparison of estimators: the paper's update, the encoder, the encoder refined by the update
+# --------------------------------------------------------------------------------------------------
+
+COMPARISON_UNSEEN = ("thin_cardboard",)  # surfaces without a trained PB compared by default (add YAMLs)
+
+
+@dataclass(frozen=True)
+class _ComparisonUnit:
+    """One run of the comparison (picklable, for the executor)."""
+
+    model_path: str
+    encoder_path: str | None
+    estimator: str
+    kind: str  # change | constant
+    surface: Any  # a preset name or a YAML path
+    seed: int
+    steps: int
+    change_to: str | None = None
+    change_at: int | None = None
+
+
+def _run_comparison_unit(unit: _ComparisonUnit) -> dict[str, Any]:
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.encoder import load_encoder_for
+
+    model = load_model(unit.model_path)
+    encoder = (None if unit.estimator == "paper"
+               else load_encoder_for(unit.model_path, model, unit.encoder_path))
+    run = run_recognition(model, unit.surface, unit.steps, unit.seed, change_to=unit.change_to,
+                          change_at=unit.change_at, estimator=unit.estimator, encoder=encoder)
+    tail = run.pb_history[-min(100, len(run.pb_history)):]  # (<=100, 2) the last 100 steps
+    return {"estimator": unit.estimator, "kind": unit.kind, "surface": run.surface, "seed": unit.seed,
+            "steps_to_switch": run.steps_to_switch(), "alarms": run.alarms,
+            "final_nearest": run.final_nearest, "distances": run.distances,
+            "final_pb": run.final_pb.tolist(), "wander": float(np.linalg.norm(tail.std(0))),
+            "nearest_changes_last_100": int(sum(a != b for a, b in zip(run.nearest[-100:-1],
+                                                                       run.nearest[-99:], strict=True))),
+            "stopped": run.stopped, "pb_history": run.pb_history.tolist(), "nearest": run.nearest}
+
+
+def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_path: str | Path | None = None,
+                       estimators: Sequence[str] = ("paper", "encoder", "hybrid"), seeds: int = 5,
+                       change: tuple[str, str] | None = ("desk", "foam"), change_at: int = 100,
+                       change_steps: int = 100, constant_steps: int = 300,
+                       trained_surfaces: Sequence[str] | None = None,
+                       unseen_surfaces: Sequence[Any] = COMPARISON_UNSEEN, workers: int = 1,
+                       progress: bool = True) -> dict[str, Any]:
+    """The three online estimators side by side, ``seeds`` runs each of random motion:
+
+    - ``switch``: ``change[0]`` for ``change_at`` steps, then ``change[1]`` for ``change_steps``: steps
+      until the PB is nearest ``change[1]`` for good (per seed, median, how many seeds switched);
+    - ``false_alarms``: ``constant_steps`` on each trained surface (default: all of the model's), the
+      change detector's alarms after the first 20 steps (the approach to the surface and the first
+      contact are a real change), per surface and seed; None for ``paper``, which has no detector;
+    - ``final_distance``: on each trained surface, the final distance to its own trained PB, and the
+      fraction of seeds that end nearest it;
+    - ``unseen``: the same runs on surfaces without a trained PB (Thin Cardboard, user YAML surfaces):
+      the final nearest surface per seed, the distance to it and the PB's wander (the norm of its std
+      over the last 100 steps) with how often the nearest surface changes in them.
+
+    Writes ``comparison.json`` and ``comparison.png`` (the switch, per estimator and seed) into
+    ``out_dir`` and returns the metrics dict (without the per-step trajectories, which the JSON keeps).
+    """
+    from ttnpb.execution import make_executor
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.encoder import load_encoder_for
+    from ttnpb.model.recognition import ESTIMATORS
+
+    model = load_model(model_path)
+    for name in estimators:
+        if name not in ESTIMATORS:
+            raise RecognitionError(f"estimator {name!r}: expected one of {', '.join(ESTIMATORS)}")
+    if any(e != "paper" for e in estimators):
+        load_encoder_for(model_path, model, encoder_path)  # fail before any run
+    if seeds < 1 or change_at < 1 or change_steps < 1 or constant_steps <= _APPROACH_STEPS:
+        raise RecognitionError(f"seeds {seeds}, change_at {change_at}, change_steps {change_steps}, "
+                               f"constant_steps {constant_steps}: expected >= 1 each and constant_steps > "
+                               f"{_APPROACH_STEPS}")
+    trained = list(trained_surfaces) if trained_surfaces is not None else list(model.surfaces)
+    units = []
+    for estimator in estimators:
+        for seed in range(seeds):
+            if change is not None:
+                units.append(_ComparisonUnit(str(model_path),
+                                             None if encoder_path is None else str(encoder_path),
+                                             estimator, "change", change[0], seed, change_at + change_steps,
+                                             change[1], change_at))
+            for surface in [*trained, *unseen_surfaces]:
+                units.append(_ComparisonUnit(str(model_path),
+                                             None if encoder_path is None else str(encoder_path),
+                                             estimator, "constant", str(surface), seed, constant_steps))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = _progress_bar(len(units), "estimator comparison (runs)", progress)
+    records: list[dict[str, Any]] = [{} for _ in units]
+    try:
+        for index, record in make_executor(workers).as_completed(_run_comparison_unit, units):
+            records[index] = record
+            bar.update(1)
+    finally:
+        bar.close()
+    metrics = summarize_comparison(model, records, trained, change, change_at)
+    metrics["settings"] = {"seeds": seeds, "change": list(change), "change_at": change_at,
+                           "change_steps": change_steps, "constant_steps": constant_steps,
+                           "approach_steps": _APPROACH_STEPS, "estimators": list(estimators)}
+    (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
+    if change is not None:
+        plot_comparison(model, records, out / "comparison.png", change)
+    return metrics
+
+
+_APPROACH_STEPS = 20  # [steps] alarms before this are the first contact, not false (as WARMUP_STEPS)
+
+
+def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequence[str],
+                         change: tuple[str, str] | None, change_at: int) -> dict[str, Any]:
+    """The comparison's metrics dict from its run records (see :func:`compare_estimators`)."""
+    metrics: dict[str, Any] = {}
+    for estimator in dict.fromkeys(r["estimator"] for r in records):
+        mine = [r for r in records if r["estimator"] == estimator]
+        switches = [r["steps_to_switch"] for r in mine if r["kind"] == "change"]
+        done = [s for s in switches if s is not None]
+        has_detector = estimator != "paper"
+        false_alarms: dict[str, list[int]] = {}
+        final: dict[str, Any] = {}
+        unseen: dict[str, Any] = {}
+        for surface in dict.fromkeys(r["surface"] for r in mine if r["kind"] == "constant"):
+            runs = [r for r in mine if r["kind"] == "constant" and r["surface"] == surface]
+            if has_detector:
+                false_alarms[surface] = [sum(a >= _APPROACH_STEPS for a in r["alarms"]) for r in runs]
+            if surface in trained:
+                final[surface] = {"distance": float(np.mean([r["distances"][surface] for r in runs])),
+                                  "nearest_own": sum(r["final_nearest"] == surface for r in runs) / len(runs)}
+            else:
+                unseen[surface] = {
+                    "nearest_counts": dict(Counter(r["final_nearest"] for r in runs)),
+                    "distance_to_nearest": float(np.mean([r["distances"][r["final_nearest"]] for r in runs])),
+                    "wander": float(np.mean([r["wander"] for r in runs])),
+                    "nearest_changes_last_100": [r["nearest_changes_last_100"] for r in runs]}
+        change_alarms = [[a - change_at for a in r["alarms"] if a >= change_at]
+                         for r in mine if r["kind"] == "change"]
+        metrics[estimator] = {
+            "switch": None if change is None else {
+                       "from": change[0], "to": change[1], "per_seed": switches,
+                       "median": float(np.median(done)) if done else None, "switched": len(done),
+                       "seeds": len(switches), "within_10": sum(s <= 10 for s in done),
+                       "alarm_delays": change_alarms if has_detector else None},
+            "false_alarms": false_alarms if has_detector else None,
+            "false_alarms_total": sum(map(sum, false_alarms.values())) if has_detector else None,
+            "final_distance": final, "unseen": unseen,
+            "stopped": [f"{r['surface']} seed {r['seed']}: {r['stopped']}" for r in mine if r["stopped"]],
+        }
+    return metrics
+
+
+def plot_comparison(model, records: Sequence[dict[str, Any]], path: str | Path,
+                    change: tuple[str, str]) -> Path:
+    """Distance of the online PB to ``change[1]``'s trained PB over the change run, one panel per
+    estimator, one line per seed."""
+    plt = pyplot()
+    estimators = list(dict.fromkeys(r["estimator"] for r in records))
+    figure, axes_list = plt.subplots(1, len(estimators), figsize=(3.6 * len(estimators), 3.4), sharey=True,
+                                     constrained_layout=True, squeeze=False)
+    for axes, estimator in zip(axes_list[0], estimators, strict=True):
+        for r in (r for r in records if r["estimator"] == estimator and r["kind"] == "change"):
+            distance = [surface_distances(model, np.asarray(pb))[change[1]] for pb in r["pb_history"]]
+            axes.plot(distance, linewidth=1.0, label=f"seed {r['seed']}: {r['steps_to_switch']}")
+        axes.set_title(f"{estimator}: {change[0]} -> {change[1]}", fontsize=9)
+        axes.set_xlabel("step (5 Hz)")
+        axes.legend(fontsize=7, title="steps to switch", title_fontsize=7)
+        axes.grid(alpha=0.3)
+    axes_list[0][0].set_ylabel(f"distance to {change[1]}'s trained PB")
+    return save_figure(figure, path)
+
+
+def format_comparison_table(metrics: dict[str, Any]) -> str:
+    """The comparison as text: one row per estimator."""
+    lines = [f"{'estimator':<10}{'switch median':>14}{'within 10':>11}{'per seed':>28}{'false alarms':>14}"
+             f"  final distance to own PB (nearest own)"]
+    for estimator, row in metrics.items():
+        if estimator == "settings":
+            continue
+        switch = row["switch"] or {"median": None, "per_seed": [], "within_10": 0, "seeds": 0}
+        median = "never" if switch["median"] is None else f"{switch['median']:.1f}"
+        per_seed = ",".join("-" if s is None else str(s) for s in switch["per_seed"])
+        alarms = "n/a" if row["false_alarms_total"] is None else str(row["false_alarms_total"])
+        final = ", ".join(f"{s} {v['distance']:.3f} ({v['nearest_own']:.0%})"
+                          for s, v in row["final_distance"].items())
+        lines.append(f"{estimator:<10}{median:>14}{switch['within_10']:>7}/{switch['seeds']:<3}{per_seed:>28}"
+                     f"{alarms:>14}  {final}")
+        for surface, u in row["unseen"].items():
+            lines.append(f"{'':<10}unseen {surface}: nearest {u['nearest_counts']}, distance "
+                         f"{u['distance_to_nearest']:.3f}, wander {u['wander']:.3f}, nearest changes in the "
+                         f"last 100 steps {u['nearest_changes_last_100']}")
+    return "\n".join(lines)

@@ -122,14 +122,14 @@ class PBEstimator:
         return updated
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
-                       next_forces: np.ndarray) -> bool:
+                       next_forces: np.ndarray, *, update: bool = True) -> bool:
         """Feed one transition (F_t, x_t, u_t → F_{t+1}); updates the PB once the buffer holds more than
-        ``threshold`` transitions. Returns whether it did."""
+        ``threshold`` transitions (never with ``update=False``: the buffer only). Returns whether it did."""
         self._forces.append(torch.as_tensor(np.asarray(forces, np.float32).reshape(N_FORCE)))
         self._positions.append(torch.as_tensor(np.asarray(position, np.float32).reshape(3)))
         self._inputs.append(torch.as_tensor(np.asarray(u, np.float32).reshape(3)))
         self._targets.append(torch.as_tensor(np.asarray(next_forces, np.float32).reshape(N_FORCE)))
-        updated = len(self._forces) > self.config.threshold
+        updated = update and len(self._forces) > self.config.threshold
         if updated:
             self.update()
         self._history.append(self.pb)
@@ -208,6 +208,45 @@ class PBEstimator:
                 self._optimizer.step()
         self.updates += 1
 
+    @torch.no_grad()
+    def newest_errors_for(self, pbs: torch.Tensor, rows: int) -> torch.Tensor:
+        """The newest transition's prediction error for each PB of ``pbs`` (K, 2) -> (K,): the MSE
+        (normalised units) of F_{t+1} predicted at the last of the newest ``rows`` transitions, run from
+        the zero LSTM state at the first of them (as the update runs its buffer); one batched forward."""
+        if not self._forces:
+            raise ValueError("newest_errors_for needs at least one transition in the buffer")
+        take = slice(max(0, len(self._forces) - rows), None)
+        forces, positions, inputs = (torch.stack(tuple(b)[take]) for b in (self._forces, self._positions,
+                                                                            self._inputs))  # (N, 72), ...
+        pbs = torch.as_tensor(pbs, dtype=forces.dtype).reshape(-1, 1, 2)  # (K, 1, 2)
+        k, n = len(pbs), len(forces)
+        if self.folded is None:
+            predicted, _ = self.network(forces.expand(k, n, -1), positions.expand(k, n, -1),
+                                        inputs.expand(k, n, -1), pbs[:, 0])
+            newest = predicted[:, -1]  # (K, 72)
+        else:
+            folded = self.folded
+            folded.refresh()
+            fixed = folded.first_layer(forces, positions, inputs)  # (N, E) without p
+            pre_activation = fixed[None] + folded.pb_term(pbs.reshape(k, 2))[:, None]  # (K, N, E)
+            encoded = folded.encode(pre_activation.reshape(k * n, -1))  # (K N, 100)
+            hidden, _ = self.network.lstm(encoded.reshape(k, n, -1))  # (K, N, U)
+            newest = folded.decode(hidden[:, -1], forces[-1:].expand(k, -1))  # (K, 72)
+        std = self.network.normalizer.force_std  # (72,)
+        return ((newest - self._targets[-1]) / std).pow(2).mean(-1)
+
+    def set_pb(self, pb: np.ndarray) -> None:
+        """Move the estimate to ``pb`` (2,), keeping the buffer; the momentum starts again from 0 (a new
+        starting point of the update, not a step of it)."""
+        self._pb = torch.nn.Parameter(torch.tensor(np.asarray(pb, dtype=np.float32).reshape(1, 2)))
+        self._optimizer = torch.optim.SGD([self._pb], lr=self.config.lr, momentum=self.config.momentum)
+
+    def keep_newest(self, count: int) -> None:
+        """Drop all but the newest ``count`` transitions from the buffer (the stale part after a change)."""
+        for buffer in (self._forces, self._positions, self._inputs, self._targets):
+            while len(buffer) > count:
+                buffer.popleft()
+
     # -- results -------------------------------------------------------------------------------------
     @property
     def pb(self) -> np.ndarray:
@@ -231,3 +270,122 @@ class PBEstimator:
     def n_transitions(self) -> int:
         """Transitions held in the buffer (at most ``buffer_size``)."""
         return len(self._forces)
+
+
+# --------------------------------------------------------------------------------------------------
+# The amortised estimate and the change detector
+# --------------------------------------------------------------------------------------------------
+
+ESTIMATORS = ("paper", "encoder", "hybrid")  # the --estimator choices
+_BUFFER_KEYS = ("forces", "position", "u", "next_forces")  # PBEstimator.buffer's arrays, in call order
+
+
+class SwitchingEstimator:
+    """The encoder's PB, optionally refined by the paper's update, re-initialised on a change of surface.
+
+    Each new transition: (1) the CUSUM detector (:class:`~ttnpb.model.change.CusumDetector`) weighs the
+    model's prediction error of it with the current PB against that with the encoder's PB of the newest
+    few transitions (:meth:`PBEstimator.newest_errors_for`, one batched forward); on an alarm the buffer
+    keeps only the transitions after the estimated change point. (2) The estimate: with ``refine=False``
+    (``encoder``) it is the encoder's PB from the newest ``encoder.window`` transitions of the buffer,
+    every step; with ``refine=True``
+    (``hybrid``) it is the encoder's PB while the buffer holds at most N_thre transitions since the last
+    reset, and from then on the paper's update (N_max 30, N_thre 10, 3 epochs) refines it from there.
+
+    The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
+    ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
+    """
+
+    def __init__(self, network: TTNPB, encoder, config: RecognitionConfig | None = None,
+                 detector_config=None, *, refine: bool = True, folded: bool = True) -> None:
+        from ttnpb.model.change import ChangeDetectorConfig
+
+        self.paper = PBEstimator(network, config, folded=folded)
+        self.network = self.paper.network
+        self.folded = self.paper.folded
+        self.config = self.paper.config
+        self.encoder = encoder  # a ttnpb.model.encoder.FittedEncoder on the same network
+        self.detector_config = detector_config or ChangeDetectorConfig()
+        self.refine = refine
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.reset()
+
+    def reset(self, initial_pb: np.ndarray | None = None) -> None:
+        """Start over: empty buffer, a fresh detector, the PB at ``initial_pb`` (default p0) until the
+        first transition gives the encoder something to read."""
+        from ttnpb.model.change import CusumDetector
+
+        self.paper.reset(initial_pb)
+        self.detector = CusumDetector(self.detector_config)
+        self._pending = None
+        self._history: list[np.ndarray] = [self.pb]
+        self.evidence: list[float] = []  # the detector's z_t, each step
+        self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
+        self.transitions = 0
+
+    def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
+        """As :meth:`PBEstimator.observe`: one control step; the transition from the previous one completes
+        here. Returns whether the estimate changed."""
+        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
+                np.asarray(u, np.float32))
+        updated = False
+        if self._pending is not None:
+            updated = self.add_transition(*self._pending, step[0])
+        self._pending = step
+        return updated
+
+    def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
+                       next_forces: np.ndarray) -> bool:
+        """Feed one transition (F_t, x_t, u_t → F_{t+1}): detector, then the estimate. Returns True."""
+        paper = self.paper
+        refining = self.refine and paper.n_transitions >= paper.config.threshold  # the update runs now
+        paper.add_transition(forces, position, u, next_forces, update=False)
+        buffer = paper.buffer()  # oldest first, the newest transition last
+        recent = self.detector_config.recent
+        alternative = self.encoder.estimate(*(buffer[k][-recent:] for k in _BUFFER_KEYS))  # (2,)
+        errors = paper.newest_errors_for(torch.tensor(np.stack([self.pb, alternative])),
+                                         self.detector_config.rows)  # (2,) current PB, recent PB
+        evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(current) - log e(recent)
+        self.evidence.append(evidence)
+        # the first transition only replaces p0 by the encoder's PB: no estimate from data to test yet
+        after_change = self.detector.update(evidence) if self.transitions else None
+        if after_change is not None:
+            self.alarms.append(self.transitions)
+            paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
+            refining = False
+        if refining and paper.n_transitions > paper.config.threshold:
+            paper.update()
+        else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
+            buffer = paper.buffer()
+            paper.set_pb(self.encoder.estimate(*(buffer[k] for k in _BUFFER_KEYS)))
+        self.transitions += 1
+        self._history.append(self.pb)
+        return True
+
+    @property
+    def pb(self) -> np.ndarray:
+        """(2,) the current PB estimate."""
+        return self.paper.pb
+
+    @property
+    def history(self) -> np.ndarray:
+        """(n + 1, 2): the start value, then the PB after each transition fed."""
+        return np.stack(self._history)
+
+    @property
+    def n_transitions(self) -> int:
+        return self.paper.n_transitions
+
+
+def make_estimator(kind: str, network: TTNPB, encoder=None, config: RecognitionConfig | None = None,
+                   detector_config=None) -> PBEstimator | SwitchingEstimator:
+    """The online PB estimator named ``kind``: ``paper`` (the gradient update from p0), ``encoder`` (the
+    encoder alone, with the change detector) or ``hybrid`` (the encoder's start refined by the update,
+    with the change detector). ``encoder``: a FittedEncoder, required for the last two."""
+    if kind not in ESTIMATORS:
+        raise ConfigError(f"estimator {kind!r}: expected one of {', '.join(ESTIMATORS)}")
+    if kind == "paper":
+        return PBEstimator(network, config)
+    if encoder is None:
+        raise ConfigError(f"estimator {kind!r} needs a PB encoder (ttnpb train-encoder MODEL DATASET)")
+    return SwitchingEstimator(network, encoder, config, detector_config, refine=kind == "hybrid")

@@ -9,12 +9,14 @@ or a pair ``x,y``. :func:`make_policy` turns the resolved PB into the loop's inp
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import ConstantInput, InputPolicy
 from ttnpb.errors import TTNPBError
-from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.model.recognition import RecognitionConfig, make_estimator
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.tasks import Task
 
@@ -56,13 +58,16 @@ def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None)
 
 def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: PlannerConfig | None = None,
                 recognition: RecognitionConfig | None = None,
-                wipe_config: WipeConfig | None = None) -> InputPolicy:
-    """The input policy for a resolved PB (:func:`resolve_pb`)."""
+                wipe_config: WipeConfig | None = None, estimator: str = "paper",
+                encoder: Any = None) -> InputPolicy:
+    """The input policy for a resolved PB (:func:`resolve_pb`). For ``"online"``, ``estimator`` names the
+    online PB estimator (paper | encoder | hybrid, :func:`~ttnpb.model.recognition.make_estimator`;
+    the last two need ``encoder``, a :class:`~ttnpb.model.encoder.FittedEncoder`)."""
     wipe_config = wipe_config or WipeConfig()
     if pb is None:
         return ConstantInput()
     if isinstance(pb, str):
-        estimator = PBEstimator(model.network, recognition)
+        estimator = make_estimator(estimator, model.network, encoder, recognition)
         return MPCPolicy(model.network, task, estimator=estimator, planner=planner,
                          input_range=wipe_config.input_range)
     return MPCPolicy(model.network, task, pb=pb, planner=planner, input_range=wipe_config.input_range)

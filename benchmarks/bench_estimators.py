@@ -1,0 +1,70 @@
+"""The time of one Adaptive control step with each online PB estimator, on one core.
+
+    python benchmarks/bench_estimators.py --model runs/demo/model/ttnpb.pt [--encoder FILE] [--steps 100]
+
+Three MPC policies (task 1, the paper's planner settings) run on the same random observations, step by step
+in turn so that all see the same machine state: Adaptive with the paper's update (``paper``), with the
+encoder refined by the update (``hybrid``) and with the encoder alone (``encoder``). Each step is timed as a
+whole (the estimator's work on the new transition, the LSTM state advance and the MPC). Prints the median
+and p90 [ms] of each and the ratio of each median to ``paper``'s. The first ``--warmup`` steps (the
+estimators' buffers filling; the paper's update starts after N_thre = 10) are not timed, so the figures are
+those of the steady state, where the buffer is full. Measured figures: docs/recognition.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from ttnpb.model.checkpoint import load_model
+from ttnpb.model.encoder import load_encoder_for
+from ttnpb.model.recognition import make_estimator
+from ttnpb.planning.mpc import MPCPolicy
+from ttnpb.planning.tasks import load_task
+from ttnpb.robot.base import Observation, PoseTarget
+
+
+def _observation(rng: np.random.Generator) -> Observation:
+    return Observation(forces=rng.normal(150.0, 40.0, size=(24, 3)), joint_angles=np.zeros(6),
+                       hand_position=np.array([190.0, rng.uniform(-40, 40), -8.0]), joint_targets=np.zeros(6),
+                       pose_target=PoseTarget(190.0, 0.0, -8.0), time=0.0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True, help="model file with its encoder beside it")
+    parser.add_argument("--encoder", default=None, help="encoder file (default: beside the model)")
+    parser.add_argument("--steps", type=int, default=100, help="timed steps per estimator")
+    parser.add_argument("--warmup", type=int, default=35, help="untimed first steps (buffer filling)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    model = load_model(args.model)
+    encoder = load_encoder_for(args.model, model, args.encoder)
+    task = load_task(1)
+    names = ("paper", "hybrid", "encoder")
+    policies = {name: MPCPolicy(model.network, task, estimator=make_estimator(name, model.network, encoder))
+                for name in names}
+    rng = np.random.default_rng(0)
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for step in range(args.warmup + args.steps):
+        obs = _observation(rng)
+        for name, policy in policies.items():
+            if hasattr(policy.estimator, "detector"):  # a change every step would keep the buffer short
+                policy.estimator.detector.reset()
+            started = time.perf_counter()
+            policy(step, obs)
+            if step >= args.warmup:
+                times[name].append(1e3 * (time.perf_counter() - started))
+    reference = float(np.median(times["paper"]))
+    for name in names:
+        ms = np.asarray(times[name])
+        print(f"{name:<8} median {np.median(ms):6.2f} ms  p90 {np.percentile(ms, 90):6.2f} ms  "
+              f"ratio to paper {np.median(ms) / reference:.3f}")
+
+
+if __name__ == "__main__":
+    main()

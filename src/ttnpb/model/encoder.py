@@ -1,0 +1,295 @@
+"""An amortised PB estimate: a small encoder from the last few transitions to a PB.
+
+The paper's online recognition (:class:`~ttnpb.model.recognition.PBEstimator`) moves p by gradient steps
+and needs tens of steps to follow a change of surface. The encoder gives a PB from one forward pass over
+the newest ``window`` transitions, in the manner of RMA's adaptation module and CaDM's context encoder
+(both map a short history of state-action pairs to a latent in one pass). The hybrid estimator uses it
+as the starting point that the paper's update then refines.
+
+Architecture (a set encoder, so any number of transitions from 1 to ``window`` is accepted): each
+transition (F_t, x_t, u_t, F_{t+1} - F_t), normalised with the TTNPB's own normaliser, goes through a
+per-transition MLP; the mean over the window goes through a second MLP to p (2,). The mean makes the
+estimate defined from the first transition on, which the change detector needs right after a reset.
+
+Training (**choice**, measured in docs/recognition.md): regression on each training trial's learned PB
+(MSE in the PB plane), over windows of random length 1..``window`` cut from the training part of every
+trial (the held-out last part of each trial, the same split as the TTNPB's training, is the validation
+set). The alternative, end to end through the frozen TTNPB's prediction loss, was not taken: the learned
+PBs are the targets the nearest-surface rule measures against, and regression on them is one small
+network trained in seconds.
+
+The file sits beside the model file (``ttnpb.pt`` -> ``ttnpb.encoder.pt``, :func:`encoder_path_for`) and
+records the trained PBs of the model it was fitted to, so an encoder is never used with another model.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ttnpb import __version__
+from ttnpb.config import ConfigError, from_dict, to_dict
+from ttnpb.model.checkpoint import ModelFileError, TrainedModel, atomic_torch_save, read_torch_file
+from ttnpb.model.network import TTNPB
+from ttnpb.sensor.layout import N_FORCE
+
+ENCODER_FORMAT = "ttnpb-pb-encoder"
+ENCODER_FORMAT_VERSION = 1
+N_FEATURES = 2 * N_FORCE + 6  # F_t (72), x_t (3), u_t (3), F_{t+1} - F_t (72)
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Size of the encoder and how it is trained."""
+
+    window: int = 10  # [transitions] the longest history the encoder reads
+    units: int = 128  # width of both MLPs
+    iterations: int = 3000  # Adam steps
+    batch: int = 256  # windows per step
+    lr: float = 1e-3  # Adam learning rate
+    seed: int = 0  # seed of the init and the window sampling
+
+    def __post_init__(self) -> None:
+        for name in ("window", "units", "iterations", "batch"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"encoder.{name} = {value!r}: expected an integer >= 1")
+        if not self.lr > 0:
+            raise ConfigError(f"encoder.lr = {self.lr!r}: expected a positive number")
+
+
+class PBEncoder(nn.Module):
+    """(B, L, 150) normalised transitions, (B, L) mask -> (B, 2) PB. L may be anything from 1."""
+
+    def __init__(self, config: EncoderConfig | None = None, n_pb: int = 2) -> None:
+        super().__init__()
+        self.config = config or EncoderConfig()
+        u = self.config.units
+        self.per_step = nn.Sequential(nn.Linear(N_FEATURES, u), nn.Tanh(), nn.Linear(u, u), nn.Tanh())
+        self.head = nn.Sequential(nn.Linear(u, u // 2), nn.Tanh(), nn.Linear(u // 2, n_pb))
+
+    def forward(self, features: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        embedded = self.per_step(features)  # (B, L, U)
+        if mask is None:
+            pooled = embedded.mean(1)  # (B, U)
+        else:
+            weights = mask.to(embedded.dtype)[..., None]  # (B, L, 1)
+            pooled = (embedded * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+        return self.head(pooled)  # (B, 2)
+
+
+def transition_features(network: TTNPB, forces: torch.Tensor, positions: torch.Tensor, inputs: torch.Tensor,
+                        next_forces: torch.Tensor) -> torch.Tensor:
+    """(..., 72) F_t, (..., 3) x_t [mm], (..., 3) u_t, (..., 72) F_{t+1} -> (..., 150), each part in the
+    TTNPB normaliser's units (the change in its ``change`` statistics)."""
+    n = network.normalizer
+    return torch.cat([n.encode("force", forces), n.encode("position", positions), n.encode("input", inputs),
+                      n.encode("change", next_forces - forces)], dim=-1)
+
+
+@dataclass
+class FittedEncoder:
+    """A trained encoder with the TTNPB normaliser it reads through and the PBs it was fitted to."""
+
+    encoder: PBEncoder
+    network: TTNPB  # the frozen TTNPB (its normaliser scales the features)
+    trained_pbs: torch.Tensor  # (K, 2) the model's PBs at fitting time (a check against another model)
+    metadata: dict[str, Any]
+
+    @property
+    def window(self) -> int:
+        return self.encoder.config.window
+
+    @torch.no_grad()
+    def estimate(self, forces: np.ndarray | torch.Tensor, positions: np.ndarray | torch.Tensor,
+                 inputs: np.ndarray | torch.Tensor, next_forces: np.ndarray | torch.Tensor) -> np.ndarray:
+        """PB (2,) from the newest ``window`` of the transitions given, oldest first: forces (L, 72),
+        positions (L, 3) [mm], inputs (L, 3), next_forces (L, 72); L >= 1 (older rows beyond the window
+        are ignored)."""
+        parts = [torch.as_tensor(np.asarray(a, np.float32)) for a in (forces, positions, inputs, next_forces)]
+        if parts[0].ndim != 2 or len(parts[0]) == 0:
+            raise ValueError("estimate needs at least one transition, forces of shape (L, 72)")
+        parts = [p[-self.window:] for p in parts]
+        features = transition_features(self.network, *parts)[None]  # (1, L, 150)
+        return self.encoder(features)[0].double().numpy()
+
+    def matches(self, model: TrainedModel) -> bool:
+        """Whether this encoder was fitted to ``model`` (same trained PBs)."""
+        pbs = model.pbs.detach().cpu().float()
+        return pbs.shape == self.trained_pbs.shape and bool(torch.allclose(pbs, self.trained_pbs, atol=1e-6))
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+class _Windows:
+    """All transitions of a set of trials as one feature table, with each row's trial and PB, for cutting
+    windows that never cross a trial's end or its train/held-out boundary."""
+
+    def __init__(self, network: TTNPB, model: TrainedModel, trials: Sequence[Any], part: str,
+                 validation_fraction: float) -> None:
+        from ttnpb.model.training import split_index
+
+        by_name = {t.name: i for i, t in enumerate(model.trials)}
+        features, targets, starts, ends = [], [], [], []
+        offset = 0
+        for trial in trials:
+            if trial.name not in by_name:
+                raise ModelFileError(f"dataset trial {trial.name!r} has no trained PB in the model "
+                                     f"(model trials: {', '.join(by_name)})")
+            forces = torch.as_tensor(np.asarray(trial.flat_forces, np.float32))  # (T, 72)
+            positions = torch.as_tensor(np.asarray(trial.position, np.float32))  # (T, 3)
+            inputs = torch.as_tensor(np.asarray(trial.inputs, np.float32))  # (T, 3)
+            n_train = split_index(len(trial), validation_fraction)
+            lo, hi = (0, n_train) if part == "train" else (n_train, len(trial))
+            # transitions t -> t+1 with both rows inside [lo, hi); never across a segment start (a reset)
+            segment_starts = sorted({int(s) for s in np.atleast_1d(trial.attrs.get("segment_starts", [0]))})
+            bounds = [s for s in segment_starts if lo < s < hi]
+            for a, b in zip([lo, *bounds], [*bounds, hi], strict=True):
+                if b - a < 2:
+                    continue
+                with torch.no_grad():
+                    rows = transition_features(network, forces[a:b - 1], positions[a:b - 1], inputs[a:b - 1],
+                                               forces[a + 1:b])  # (b - a - 1, 150)
+                features.append(rows)
+                targets.append(model.pbs[by_name[trial.name]].detach().float().expand(len(rows), -1))
+                starts.append(offset)
+                ends.append(offset + len(rows))
+                offset += len(rows)
+        if not features:
+            raise ModelFileError(f"no {part} transitions to train the encoder on")
+        self.features = torch.cat(features)  # (M, 150)
+        self.targets = torch.cat(targets)  # (M, 2)
+        self.run_start = np.concatenate([np.full(e - s, s) for s, e in zip(starts, ends, strict=True)])
+        self.run_end = np.concatenate([np.full(e - s, e) for s, e in zip(starts, ends, strict=True)])
+
+    def sample(self, rng: np.random.Generator, batch: int, window: int) -> tuple[torch.Tensor, ...]:
+        """``batch`` windows of random length 1..window ending at random rows: features (B, W, 150),
+        mask (B, W), targets (B, 2)."""
+        last = rng.integers(0, len(self.features), size=batch)  # the newest transition of each window
+        lengths = rng.integers(1, window + 1, size=batch)
+        lengths = np.minimum(lengths, last - self.run_start[last] + 1)
+        return self.windows(last, lengths, window)
+
+    def windows(self, last: np.ndarray, lengths: np.ndarray, window: int) -> tuple[torch.Tensor, ...]:
+        offsets = np.arange(-window + 1, 1)  # (W,)
+        index = last[:, None] + offsets[None]  # (B, W)
+        mask = offsets[None] > -lengths[:, None]  # (B, W) the newest `length` rows
+        index = np.where(mask, index, last[:, None])
+        rows = torch.as_tensor(index)
+        return self.features[rows], torch.as_tensor(mask), self.targets[torch.as_tensor(last)]
+
+    def all_full(self, window: int) -> tuple[torch.Tensor, ...]:
+        """Every window of ``window`` transitions (shorter at the start of a run), for validation."""
+        last = np.arange(len(self.features))
+        lengths = np.minimum(window, last - self.run_start + 1)
+        return self.windows(last, lengths, window)
+
+
+def fit_encoder(model: TrainedModel, trials: Sequence[Any], config: EncoderConfig | None = None, *,
+                progress: Any = None) -> tuple[FittedEncoder, dict[str, Any]]:
+    """Train an encoder on the trials the model was trained on (their training parts), each window's
+    target the trial's learned PB. Returns the encoder and a report: the validation RMSE in the PB plane
+    on the held-out parts, windows of full length, against the chance level (the RMSE of predicting the
+    mean trained PB), and the fraction of held-out windows whose estimate is nearest their own surface."""
+    config = config or EncoderConfig()
+    fraction = model.config.validation_fraction
+    network = model.network.eval()
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    train = _Windows(network, model, trials, "train", fraction)
+    held_out = _Windows(network, model, trials, "held_out", fraction)
+    encoder = PBEncoder(config, network.config.n_pb)
+    optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.iterations)
+    started = time.perf_counter()
+    for _ in range(config.iterations):
+        features, mask, targets = train.sample(rng, config.batch, config.window)
+        loss = (encoder(features, mask) - targets).pow(2).sum(-1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        if progress is not None:
+            progress(1)
+    encoder.eval()
+    with torch.no_grad():
+        features, mask, targets = held_out.all_full(config.window)
+        estimates = encoder(features, mask)  # (M, 2)
+        rmse = float((estimates - targets).pow(2).sum(-1).mean().sqrt())
+        chance = float((model.pbs.float().mean(0) - targets).pow(2).sum(-1).mean().sqrt())
+    # the surface of the trained PB nearest each estimate against that of the window's own trial
+    surfaces = np.array([t.surface for t in model.trials])  # (K,)
+    pbs = model.pbs.detach().float()  # (K, 2)
+    own = surfaces[torch.cdist(targets, pbs).argmin(1).numpy()]  # (M,) the target is its trial's PB
+    nearest = surfaces[torch.cdist(estimates, pbs).argmin(1).numpy()]  # (M,)
+    report = {"validation_rmse": rmse, "chance_rmse": chance,
+              "validation_nearest_own": float(np.mean(own == nearest)),
+              "train_windows": len(train.features), "validation_windows": len(held_out.features),
+              "seconds": time.perf_counter() - started, "config": to_dict(config)}
+    fitted = FittedEncoder(encoder, network, model.pbs.detach().cpu().float().clone(), report)
+    return fitted, report
+
+
+# --------------------------------------------------------------------------------------------------
+# The file
+# --------------------------------------------------------------------------------------------------
+
+
+def encoder_path_for(model_path: str | Path) -> Path:
+    """Where the encoder of a model file lives: beside it, ``ttnpb.pt`` -> ``ttnpb.encoder.pt``."""
+    path = Path(model_path)
+    return path.with_name(f"{path.stem}.encoder.pt")
+
+
+def save_encoder(fitted: FittedEncoder, path: str | Path) -> Path:
+    """Write the encoder atomically (plain tensors and dicts, read back with weights_only)."""
+    return atomic_torch_save({
+        "format": ENCODER_FORMAT, "version": ENCODER_FORMAT_VERSION, "ttnpb_version": __version__,
+        "config": to_dict(fitted.encoder.config),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in fitted.encoder.state_dict().items()},
+        "trained_pbs": fitted.trained_pbs.clone(), "metadata": dict(fitted.metadata),
+    }, path)
+
+
+def load_encoder(path: str | Path, model: TrainedModel) -> FittedEncoder:
+    """Read an encoder file for ``model``; a missing, damaged or foreign file raises ModelFileError."""
+    payload = read_torch_file(path, what="encoder file")
+    where = str(path)
+    if payload.get("format") != ENCODER_FORMAT:
+        raise ModelFileError(f"{where}: not a ttnpb encoder file (format {payload.get('format')!r})")
+    if payload.get("version") != ENCODER_FORMAT_VERSION:
+        raise ModelFileError(f"{where}: encoder format version {payload.get('version')!r} is not supported "
+                             f"(this ttnpb reads version {ENCODER_FORMAT_VERSION}); run ttnpb train-encoder")
+    try:
+        config = from_dict(EncoderConfig, payload["config"], where="encoder.config")
+        encoder = PBEncoder(config, model.network.config.n_pb)
+        encoder.load_state_dict(payload["state_dict"], strict=True)
+        trained_pbs = torch.as_tensor(payload["trained_pbs"]).float()
+    except (ConfigError, KeyError, TypeError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+        raise ModelFileError(f"{where}: damaged encoder file ({first})") from None
+    fitted = FittedEncoder(encoder.eval(), model.network, trained_pbs, dict(payload.get("metadata") or {}))
+    if not fitted.matches(model):
+        raise ModelFileError(f"{where}: this encoder was fitted to another model (its trained PBs differ); "
+                             "run ttnpb train-encoder MODEL DATASET again")
+    return fitted
+
+
+def load_encoder_for(model_path: str | Path, model: TrainedModel, encoder_path: str | Path | None = None
+                     ) -> FittedEncoder:
+    """The encoder of the model file at ``model_path`` (beside it unless ``encoder_path`` is given)."""
+    path = Path(encoder_path) if encoder_path is not None else encoder_path_for(model_path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: no encoder for {model_path}; train one with "
+                             f"'ttnpb train-encoder {model_path} DATASET'")
+    return load_encoder(path, model)

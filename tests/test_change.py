@@ -1,0 +1,155 @@
+"""The change detector and the switching estimator: CUSUM fires on a change, not on a constant stream;
+after an alarm the stale transitions are dropped and the encoder re-initialises the estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ttnpb.cli import main
+from ttnpb.config import ConfigError
+from ttnpb.model.change import ChangeDetectorConfig, CusumDetector
+from ttnpb.model.encoder import EncoderConfig, FittedEncoder, PBEncoder
+from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.recognition import (
+    ESTIMATORS,
+    PBEstimator,
+    RecognitionConfig,
+    SwitchingEstimator,
+    make_estimator,
+)
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_no_alarm_on_a_constant_stream_of_evidence() -> None:
+    detector = CusumDetector()
+    rng = np.random.default_rng(0)
+    # evidence of a constant surface: the two fits agree on average, with a spread and rare spikes
+    evidence = rng.normal(0.0, 0.3, 5000) + (rng.random(5000) < 0.01) * 1.5
+    assert [detector.update(z) for z in evidence].count(None) == 5000
+    assert detector.alarms == []
+    assert max(detector.statistic) < detector.config.threshold
+
+
+def test_alarm_within_a_few_steps_of_a_change_with_the_change_point_estimate() -> None:
+    detector = CusumDetector()
+    rng = np.random.default_rng(1)
+    results = [detector.update(z) for z in rng.normal(0.0, 0.3, 300)]
+    assert all(r is None for r in results)
+    after, steps = None, 0
+    while after is None and steps < 10:  # the newest transitions fit another PB far better: z of about 2
+        after = detector.update(2.0 + rng.normal(0.0, 0.3))
+        steps += 1
+    assert detector.alarms == [300 + steps - 1]
+    assert steps <= 3 and after is not None and 1 <= after <= steps + 1
+    assert detector.sum == 0.0  # the sum restarts after the alarm
+
+
+def test_bad_detector_settings_are_rejected() -> None:
+    for field, value in (("drift", -1.0), ("threshold", 0.0), ("recent", 0), ("rows", 0)):
+        with pytest.raises(ConfigError, match=f"change_detector.{field}"):
+            ChangeDetectorConfig(**{field: value})
+
+
+SMALL = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))
+
+
+def _network() -> TTNPB:
+    torch.manual_seed(0)
+    network = TTNPB(SMALL)
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.fill_(40.0)
+    return network.eval()
+
+
+def _encoder(network: TTNPB) -> FittedEncoder:
+    torch.manual_seed(1)
+    return FittedEncoder(PBEncoder(EncoderConfig(window=10, units=16)).eval(), network, torch.zeros(1, 2), {})
+
+
+def _stream(n: int, level: float, seed: int) -> list[tuple[np.ndarray, ...]]:
+    rng = np.random.default_rng(seed)
+    return [(rng.normal(level, 5, 72), rng.normal(0, 20, 3), rng.normal(0, 30, 3), rng.normal(level, 5, 72))
+            for _ in range(n)]
+
+
+def test_the_encoder_estimate_follows_the_encoder_and_an_alarm_drops_the_stale_buffer() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    estimator = SwitchingEstimator(network, encoder, refine=False)
+    for transition in _stream(40, 80.0, 0):
+        estimator.add_transition(*transition)
+    buffer = estimator.paper.buffer()
+    expected = encoder.estimate(*(buffer[k] for k in ("forces", "position", "u", "next_forces")))
+    np.testing.assert_allclose(estimator.pb, expected, rtol=1e-5)
+    assert estimator.n_transitions == 30  # N_max
+    # evidence built up far past the threshold over the last 3 steps: the next step fires, and the
+    # change-point estimate keeps the 4 newest transitions (the 3 and this one)
+    estimator.detector.sum = estimator.detector.config.threshold + 100.0
+    estimator.detector._since_zero = 3
+    estimator.add_transition(*_stream(1, 80.0, 1)[0])
+    assert estimator.alarms == [40]
+    assert estimator.n_transitions == 4
+    buffer = estimator.paper.buffer()
+    expected = encoder.estimate(*(buffer[k] for k in ("forces", "position", "u", "next_forces")))
+    np.testing.assert_allclose(estimator.pb, expected, rtol=1e-5)
+    assert len(estimator.history) == 42 and len(estimator.evidence) == 41
+
+
+def test_hybrid_refines_with_the_papers_update_after_n_thre_transitions() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=0.5),
+                                   ChangeDetectorConfig(threshold=1e9), refine=True)  # never fires here
+    stream = _stream(15, 80.0, 2)
+    for transition in stream[:10]:
+        estimator.add_transition(*transition)
+    assert estimator.paper.updates == 0
+    start = estimator.pb  # the encoder's PB of the first 10 transitions
+    for transition in stream[10:]:
+        estimator.add_transition(*transition)
+    assert estimator.paper.updates == 5  # one update per transition beyond N_thre = 10
+    assert np.linalg.norm(estimator.pb - start) > 0  # the update moved it from the encoder's start
+
+
+def test_make_estimator_names_and_errors() -> None:
+    network = _network()
+    assert ESTIMATORS == ("paper", "encoder", "hybrid")
+    assert isinstance(make_estimator("paper", network), PBEstimator)
+    assert make_estimator("hybrid", network, _encoder(network)).refine
+    with pytest.raises(ConfigError, match="needs a PB encoder"):
+        make_estimator("encoder", network)
+    with pytest.raises(ConfigError, match="estimator 'kalman'"):
+        make_estimator("kalman", network)
+
+
+def test_newest_errors_for_matches_the_reference_network() -> None:
+    network = _network()
+    folded_estimator, reference = PBEstimator(network), PBEstimator(network, folded=False)
+    for transition in _stream(12, 80.0, 3):
+        folded_estimator.add_transition(*transition, update=False)
+        reference.add_transition(*transition, update=False)
+    pbs = torch.tensor([[0.0, 0.0], [0.3, -0.2]])
+    np.testing.assert_allclose(folded_estimator.newest_errors_for(pbs, 10).numpy(),
+                               reference.newest_errors_for(pbs, 10).numpy(), rtol=1e-4)
+
+
+def test_cli_estimator_options_fail_with_one_line(tmp_path, capsys) -> None:
+    from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
+    from ttnpb.model.training import TrainConfig
+
+    model = TrainedModel(network=_network(), pbs=torch.zeros(1, 2), trials=[TrialInfo("trial_000", "desk",
+                         (10.0, 30.0))], config=TrainConfig(network=SMALL))
+    path = save_model(model, tmp_path / "m.pt")
+    out = str(tmp_path / "out")
+    assert main(["control", "--model", str(path), "--out", out, "--pb", "online", "--estimator", "hybrid",
+                 "--surface", "desk"]) == 2
+    assert "no encoder for" in capsys.readouterr().err
+    assert main(["recognize", "--model", str(path), "--out", out, "--compare", "--study"]) == 2
+    assert "--compare and --study" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["recognize", "--model", str(path), "--out", out, "--estimator", "kalman"])
+    assert "invalid choice: 'kalman'" in capsys.readouterr().err

@@ -1,0 +1,117 @@
+"""The PB encoder: trained on the trials' windows it estimates a trial's PB better than chance; its file
+sits beside the model, round-trips, and refuses another model or a damaged file with one clear error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_data import make_trials, write_dataset
+from ttnpb.cli import main
+from ttnpb.config import ConfigError
+from ttnpb.model.checkpoint import ModelFileError
+from ttnpb.model.encoder import (
+    EncoderConfig,
+    encoder_path_for,
+    fit_encoder,
+    load_encoder,
+    load_encoder_for,
+    save_encoder,
+)
+from ttnpb.model.network import NetworkConfig
+from ttnpb.model.training import TrainConfig, train_on_trials
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SMALL = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=16, decoder_units=(16,)),
+                    window=8, segment=16, batch=8, epochs=25, patience=50, checkpoint_interval=0.0,
+                    num_threads=1, pb_lr=0.03)
+QUICK = EncoderConfig(window=6, units=32, iterations=400, batch=64)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    trials = make_trials(steps=150)
+    folder = tmp_path_factory.mktemp("encoder")
+    model = train_on_trials(trials, folder / "ttnpb.pt", SMALL, progress=False, log_dir=folder / "tb")
+    return model, trials, folder
+
+
+@pytest.fixture(scope="module")
+def fitted(trained):
+    model, trials, _ = trained
+    return fit_encoder(model, trials, QUICK)
+
+
+def test_held_out_windows_give_pbs_nearer_their_trials_own_than_chance(trained, fitted) -> None:
+    model, trials, _ = trained
+    encoder, report = fitted
+    assert report["chance_rmse"] > 0
+    assert report["validation_rmse"] < 0.7 * report["chance_rmse"], report
+    # one held-out window of each trial: the estimate is nearer its own trial's PB than the mean PB is
+    pbs = model.pbs_numpy()
+    nearer = 0
+    for index, trial in enumerate(trials):
+        f = trial.flat_forces
+        estimate = encoder.estimate(f[-7:-1], trial.position[-7:-1], trial.inputs[-7:-1], f[-6:])
+        nearer += np.linalg.norm(estimate - pbs[index]) < np.linalg.norm(pbs.mean(0) - pbs[index])
+    assert nearer >= len(trials) - 1, nearer
+
+
+def test_estimate_reads_only_the_newest_window_and_accepts_one_transition(fitted) -> None:
+    encoder, _ = fitted
+    rng = np.random.default_rng(0)
+    f, x, u = rng.normal(80, 30, (20, 72)), rng.normal(0, 10, (20, 3)), rng.normal(0, 30, (20, 3))
+    nf = f + rng.normal(0, 5, (20, 72))
+    full = encoder.estimate(f, x, u, nf)
+    newest = encoder.estimate(f[-QUICK.window:], x[-QUICK.window:], u[-QUICK.window:], nf[-QUICK.window:])
+    np.testing.assert_allclose(full, newest, rtol=1e-6)
+    assert encoder.estimate(f[-1:], x[-1:], u[-1:], nf[-1:]).shape == (2,)
+    with pytest.raises(ValueError, match="at least one transition"):
+        encoder.estimate(f[:0], x[:0], u[:0], nf[:0])
+
+
+def test_the_file_round_trips_beside_the_model_and_refuses_another_model(trained, fitted, tmp_path) -> None:
+    model, _, folder = trained
+    encoder, _ = fitted
+    path = save_encoder(encoder, encoder_path_for(folder / "ttnpb.pt"))
+    assert path == folder / "ttnpb.encoder.pt"
+    loaded = load_encoder_for(folder / "ttnpb.pt", model)
+    rng = np.random.default_rng(1)
+    f = rng.normal(80, 30, (5, 72))
+    args = (f, rng.normal(0, 10, (5, 3)), rng.normal(0, 30, (5, 3)), f + 1.0)
+    np.testing.assert_array_equal(loaded.estimate(*args), encoder.estimate(*args))
+    other = type(model)(network=model.network, pbs=model.pbs + 0.5, trials=model.trials, config=model.config)
+    with pytest.raises(ModelFileError, match="fitted to another model"):
+        load_encoder(path, other)
+    damaged = tmp_path / "bad.encoder.pt"
+    damaged.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ModelFileError, match="damaged or not a ttnpb encoder file"):
+        load_encoder(damaged, model)
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(ModelFileError, match="not a ttnpb encoder file"):
+        load_encoder(tmp_path / "other.pt", model)
+    with pytest.raises(ModelFileError, match="train-encoder"):
+        load_encoder_for(tmp_path / "ttnpb.pt", model)
+
+
+def test_bad_encoder_settings_are_rejected() -> None:
+    for field, value in (("window", 0), ("units", -1), ("iterations", 0), ("lr", 0.0)):
+        with pytest.raises(ConfigError, match=f"encoder.{field}"):
+            EncoderConfig(**{field: value})
+
+
+def test_cli_trains_the_encoder_beside_the_model_and_rejects_bad_options(trained, tmp_path, capsys) -> None:
+    model, trials, folder = trained
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    model_path = tmp_path / "ttnpb.pt"
+    model_path.write_bytes((folder / "ttnpb.pt").read_bytes())
+    assert main(["train-encoder", str(model_path), str(dataset), "--iterations", "20", "--window", "4",
+                 "--no-progress"]) == 0
+    assert (tmp_path / "ttnpb.encoder.pt").is_file()
+    assert "validation_rmse" in capsys.readouterr().out
+    assert main(["train-encoder", str(model_path), str(dataset), "--window", "0"]) == 2
+    assert "encoder.window = 0" in capsys.readouterr().err
+    assert main(["train-encoder", str(tmp_path / "missing.pt"), str(dataset)]) == 2
+    assert "no such model file" in capsys.readouterr().err
