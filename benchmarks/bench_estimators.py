@@ -1,6 +1,7 @@
 """The time of one Adaptive control step with each online PB estimator, on one core.
 
     python benchmarks/bench_estimators.py --model runs/demo/model/ttnpb.pt [--encoder FILE] [--steps 100]
+        [--smoke]
 
 Three MPC policies (task 1, the paper's planner settings) run on the same random observations, step by step
 in turn so that all see the same machine state: Adaptive with the paper's update (``paper``), with the
@@ -8,7 +9,8 @@ encoder refined by the update (``hybrid``) and with the encoder alone (``encoder
 whole (the estimator's work on the new transition, the LSTM state advance and the MPC). Prints the median
 and p90 [ms] of each and the ratio of each median to ``paper``'s. The first ``--warmup`` steps (the
 estimators' buffers filling; the paper's update starts after N_thre = 10) are not timed, so the figures are
-those of the steady state, where the buffer is full. Measured figures: docs/recognition.md.
+those of the steady state, where the buffer is full. Without --model the paper-size TTNPB and the encoder
+have random weights (the cost does not depend on the weights). Measured figures: docs/recognition.md.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import numpy as np
 import torch
 
 from ttnpb.model.checkpoint import load_model
-from ttnpb.model.encoder import load_encoder_for
+from ttnpb.model.encoder import EncoderConfig, FittedEncoder, PBEncoder, load_encoder_for
+from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.model.recognition import make_estimator
 from ttnpb.planning.mpc import MPCPolicy
 from ttnpb.planning.tasks import load_task
@@ -35,18 +38,28 @@ def _observation(rng: np.random.Generator) -> Observation:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True, help="model file with its encoder beside it")
+    parser.add_argument("--model", default=None, help="model file with its encoder beside it (default: "
+                        "random paper-size TTNPB and encoder)")
     parser.add_argument("--encoder", default=None, help="encoder file (default: beside the model)")
     parser.add_argument("--steps", type=int, default=100, help="timed steps per estimator")
     parser.add_argument("--warmup", type=int, default=35, help="untimed first steps (buffer filling)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--smoke", action="store_true", help="a few steps only (checks that it runs)")
     args = parser.parse_args()
+    if args.smoke:
+        args.steps, args.warmup = 3, 12
     torch.set_num_threads(args.threads)
-    model = load_model(args.model)
-    encoder = load_encoder_for(args.model, model, args.encoder)
+    if args.model is None:
+        torch.manual_seed(0)
+        network = TTNPB(NetworkConfig()).eval()
+        encoder = FittedEncoder(PBEncoder(EncoderConfig()).eval(), network, torch.zeros(1, 2), {})
+    else:
+        model = load_model(args.model)
+        network = model.network
+        encoder = load_encoder_for(args.model, model, args.encoder)
     task = load_task(1)
     names = ("paper", "hybrid", "encoder")
-    policies = {name: MPCPolicy(model.network, task, estimator=make_estimator(name, model.network, encoder))
+    policies = {name: MPCPolicy(network, task, estimator=make_estimator(name, network, encoder))
                 for name in names}
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {name: [] for name in names}

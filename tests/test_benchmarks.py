@@ -24,6 +24,7 @@ EXPECTED = {
     "bench_train.py": "held-out one-step loss",
     "bench_hardware.py": "get_angles",
     "bench_lstm_backward.py": "written out",
+    "bench_estimators.py": "ratio to paper",
 }
 
 

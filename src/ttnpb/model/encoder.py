@@ -113,7 +113,8 @@ class FittedEncoder:
         """PB (2,) from the newest ``window`` of the transitions given, oldest first: forces (L, 72),
         positions (L, 3) [mm], inputs (L, 3), next_forces (L, 72); L >= 1 (older rows beyond the window
         are ignored)."""
-        parts = [torch.as_tensor(np.asarray(a, np.float32)) for a in (forces, positions, inputs, next_forces)]
+        parts = [a.float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
+                 for a in (forces, positions, inputs, next_forces)]
         if parts[0].ndim != 2 or len(parts[0]) == 0:
             raise ValueError("estimate needs at least one transition, forces of shape (L, 72)")
         parts = [p[-self.window:] for p in parts]

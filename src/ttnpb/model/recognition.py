@@ -241,6 +241,13 @@ class PBEstimator:
         self._pb = torch.nn.Parameter(torch.tensor(np.asarray(pb, dtype=np.float32).reshape(1, 2)))
         self._optimizer = torch.optim.SGD([self._pb], lr=self.config.lr, momentum=self.config.momentum)
 
+    def newest(self, count: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The newest ``count`` transitions, oldest first, as tensors (no copy to numpy): forces (n, 72),
+        position (n, 3), u (n, 3), next_forces (n, 72), n = min(count, transitions held)."""
+        buffers = (self._forces, self._positions, self._inputs, self._targets)
+        n = min(count, len(self._forces))
+        return tuple(torch.stack([b[i] for i in range(len(b) - n, len(b))]) for b in buffers)
+
     def keep_newest(self, count: int) -> None:
         """Drop all but the newest ``count`` transitions from the buffer (the stale part after a change)."""
         for buffer in (self._forces, self._positions, self._inputs, self._targets):
@@ -277,7 +284,6 @@ class PBEstimator:
 # --------------------------------------------------------------------------------------------------
 
 ESTIMATORS = ("paper", "encoder", "hybrid")  # the --estimator choices
-_BUFFER_KEYS = ("forces", "position", "u", "next_forces")  # PBEstimator.buffer's arrays, in call order
 
 
 class SwitchingEstimator:
@@ -340,9 +346,7 @@ class SwitchingEstimator:
         paper = self.paper
         refining = self.refine and paper.n_transitions >= paper.config.threshold  # the update runs now
         paper.add_transition(forces, position, u, next_forces, update=False)
-        buffer = paper.buffer()  # oldest first, the newest transition last
-        recent = self.detector_config.recent
-        alternative = self.encoder.estimate(*(buffer[k][-recent:] for k in _BUFFER_KEYS))  # (2,)
+        alternative = self.encoder.estimate(*paper.newest(self.detector_config.recent))  # (2,)
         errors = paper.newest_errors_for(torch.tensor(np.stack([self.pb, alternative])),
                                          self.detector_config.rows)  # (2,) current PB, recent PB
         evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(current) - log e(recent)
@@ -356,8 +360,7 @@ class SwitchingEstimator:
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
         else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
-            buffer = paper.buffer()
-            paper.set_pb(self.encoder.estimate(*(buffer[k] for k in _BUFFER_KEYS)))
+            paper.set_pb(self.encoder.estimate(*paper.newest(self.encoder.window)))
         self.transitions += 1
         self._history.append(self.pb)
         return True
