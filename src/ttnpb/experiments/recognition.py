@@ -409,7 +409,9 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
       over the last 100 steps) with how often the nearest surface changes in them.
 
     Writes ``comparison.json`` and ``comparison.png`` (the switch, per estimator and seed) into
-    ``out_dir`` and returns the metrics dict (without the per-step trajectories, which the JSON keeps).
+    ``out_dir``, and each run's record to ``runs.jsonl`` the moment it finishes (an interrupted comparison
+    keeps them, and a rerun into the same folder runs only the missing ones). Returns the metrics dict
+    (without the per-step trajectories, which the JSON keeps).
     """
     from ttnpb.execution import make_executor
     from ttnpb.model.checkpoint import load_model
@@ -441,16 +443,33 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                                              estimator, "constant", str(surface), seed, constant_steps))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    bar = _progress_bar(len(units), "estimator comparison (runs)", progress)
-    records: list[dict[str, Any]] = [{} for _ in units]
+    # each finished run is appended to runs.jsonl at once; a rerun into the same folder skips those runs
+    log = out / "runs.jsonl"
+    done: dict[str, dict[str, Any]] = {}
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by an interruption
+                continue
+            done[entry["unit"]] = entry["record"]
+    keys = [repr(unit) for unit in units]
+    todo = [i for i, key in enumerate(keys) if key not in done]
+    bar = _progress_bar(len(todo), "estimator comparison (runs)", progress)
     try:
-        for index, record in make_executor(workers).as_completed(_run_comparison_unit, units):
-            records[index] = record
-            bar.update(1)
+        with log.open("a") as handle:
+            for index, record in make_executor(workers).as_completed(_run_comparison_unit,
+                                                                     [units[i] for i in todo]):
+                done[keys[todo[index]]] = record
+                handle.write(json.dumps({"unit": keys[todo[index]], "record": record},
+                                        default=_json_default) + "\n")
+                handle.flush()
+                bar.update(1)
     finally:
         bar.close()
+    records = [done[key] for key in keys]
     metrics = summarize_comparison(model, records, trained, change, change_at)
-    metrics["settings"] = {"seeds": seeds, "change": list(change), "change_at": change_at,
+    metrics["settings"] = {"seeds": seeds, "change": list(change) if change else None, "change_at": change_at,
                            "change_steps": change_steps, "constant_steps": constant_steps,
                            "approach_steps": _APPROACH_STEPS, "estimators": list(estimators)}
     (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
