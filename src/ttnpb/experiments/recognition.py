@@ -550,7 +550,8 @@ def format_comparison_table(metrics: dict[str, Any]) -> str:
         if estimator == "settings":
             continue
         switch = row["switch"] or {"median": None, "per_seed": [], "within_10": 0, "seeds": 0}
-        median = "never" if switch["median"] is None else f"{switch['median']:.1f}"
+        median = ("n/a" if row["switch"] is None else "never" if switch["median"] is None
+                  else f"{switch['median']:.1f}")
         per_seed = ",".join("-" if s is None else str(s) for s in switch["per_seed"])
         alarms = "n/a" if row["false_alarms_total"] is None else str(row["false_alarms_total"])
         final = ", ".join(f"{s} {v['distance']:.3f} ({v['nearest_own']:.0%})"
