@@ -25,6 +25,7 @@ EXPECTED = {
     "bench_hardware.py": "get_angles",
     "bench_lstm_backward.py": "written out",
     "bench_twin.py": "behind real time",
+    "bench_estimators.py": "ratio to paper",
 }
 
 

@@ -17,6 +17,7 @@ from ttnpb.commands.common import (
     robot_from_args,
     wipe_config_from_args,
 )
+from ttnpb.commands.recognize import add_estimator_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,6 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--smoothing", type=float, default=None,
                         help="weight of the smoothing term on u added to the task's loss (default: the "
                              "task's own, 1 for the paper's tasks)")
+    add_estimator_arguments(parser)
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
     study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
@@ -95,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
                 args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
                 controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
                 planner=planner, wipe_config=wipe_config, sim_config=sim_config,
-                progress=not args.no_progress, executor=executor)
+                progress=not args.no_progress, executor=executor, estimator=args.estimator,
+                encoder_path=args.encoder)
+        print(f"Adaptive's estimator: {results['settings']['estimator']}")
         print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
               f"Wrong = PB of {args.wrong_surface})")
         print(experiment.format_control_table(results))
@@ -105,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     task = task_from(args.task)
     pb_spec = args.pb if args.pb is not None else args.surface
-    resolve_pb(model, pb_spec, args.surface)  # fail before the robot moves
+    online = isinstance(resolve_pb(model, pb_spec, args.surface), str)  # fail before the robot moves
+    estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
+                          if online else ("paper", None))
     surface_path = None
     if args.follow is not None:
         from ttnpb.control.surface_path import SurfacePath
@@ -117,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
     with robot:
         run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
                                       warmup=warmup, planner=planner, wipe_config=wipe_config,
-                                      robot=robot, progress=bar.update, surface_path=surface_path)
+                                      robot=robot, progress=bar.update, surface_path=surface_path,
+                                      estimator=estimator, encoder=encoder)
     bar.close()
     run_.save(args.out / "log.npz")
     _write_csv(run_, args.out / "log.csv")
@@ -125,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     experiment.plot_errors([run_], args.out / "errors.png", title=title)
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
     summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
+               "estimator": estimator if online else None,
                "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
                "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))

@@ -74,22 +74,38 @@ class ControlRun:
         return path
 
 
+def resolve_estimator(model_path: str | Path, model, estimator: str | None,
+                      encoder_path: str | Path | None = None) -> tuple[str, Any]:
+    """(estimator name, FittedEncoder or None) for Adaptive: ``None`` picks ``hybrid`` when the model
+    has an encoder (``encoder_path``, or the file beside the model), else ``paper``; an estimator that
+    needs the encoder fails here, before the robot moves, when there is none."""
+    from ttnpb.model.encoder import encoder_path_for, load_encoder_for
+
+    if estimator is None:
+        has_encoder = Path(encoder_path or encoder_path_for(model_path)).is_file()
+        estimator = "hybrid" if has_encoder else "paper"
+    if estimator == "paper":
+        return estimator, None
+    return estimator, load_encoder_for(model_path, model, encoder_path)
+
+
 def run_control(model, surface: Any, task: Task | int | str, controller: str = "correct", steps: int = 100,
                 seed: int = 0, *, wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
                 planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
                 wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
                 robot: Robot | None = None, progress: Any = None, shape: Any = None,
-                surface_path: Any = None) -> ControlRun:
+                surface_path: Any = None, estimator: str = "paper", encoder: Any = None) -> ControlRun:
     """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``; ``shape``
     curves the simulated sheet and ``surface_path`` (a :class:`ttnpb.control.surface_path.SurfacePath`)
-    wipes along a fitted surface (None: the flat-plane path)."""
+    wipes along a fitted surface (None: the flat-plane path); ``estimator`` and ``encoder``: the online
+    PB estimator of Adaptive (see :func:`make_policy`)."""
     from ttnpb.robot.factory import create_robot
 
     task = load_task(task)
     wipe_config = wipe_config or WipeConfig()
     surface_name = str(getattr(surface, "name", surface))
     pb = resolve_pb(model, controller, surface_name, wrong_surface)
-    policy = make_policy(model, task, pb, planner, recognition, wipe_config)
+    policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
     errors: list[float] = []
     pbs: list[np.ndarray] = []
 
@@ -199,9 +215,13 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
                       sim_config: Any = None, progress: bool = True, first_seed: int = 0,
-                      executor: Executor | None = None) -> dict[str, Any]:
+                      executor: Executor | None = None, estimator: str | None = None,
+                      encoder_path: str | Path | None = None) -> dict[str, Any]:
     """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller
     (run seeds ``first_seed`` .. ``first_seed + seeds - 1``).
+
+    ``estimator``: Adaptive's online PB estimator (paper | encoder | hybrid); default (None): ``hybrid``
+    when the model has an encoder (``encoder_path`` or the file beside the model), else ``paper``.
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
@@ -212,6 +232,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     from ttnpb.model.checkpoint import load_model
 
     model = load_model(model_path)
+    estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
     if "correct" in controllers and surface not in model.surfaces:
         raise ControllerError(f"surface {surface!r} has no trained PB, so 'correct' is undefined; "
                                   f"trained: {', '.join(model.surfaces)}")
@@ -221,7 +242,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     results: dict[str, Any] = {}
     loaded = [load_task(task_spec) for task_spec in tasks]
     common = {"wrong_surface": wrong_surface, "warmup": warmup, "planner": planner,
-              "recognition": recognition, "wipe_config": wipe_config, "sim_config": sim_config}
+              "recognition": recognition, "wipe_config": wipe_config, "sim_config": sim_config,
+              "estimator": estimator, "encoder": encoder}
     units = [StudyUnit(run_control, str(model_path),
                        {"surface": surface, "task": task, "controller": controller, "steps": steps,
                         "seed": seed, **common}, steps)
@@ -255,7 +277,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                            "first_seed": first_seed, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
                            "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
-                           "recognition": vars(recognition or RecognitionConfig())}
+                           "recognition": vars(recognition or RecognitionConfig()), "estimator": estimator}
     (out / "control.json").write_text(json.dumps(results, indent=2, default=_json_default))
     return results
 
