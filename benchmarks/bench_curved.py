@@ -8,6 +8,8 @@ any), the spread of F^ave_z and the largest taxel Fz; for the MPC also E_ave, wi
 Foam as its reference. Writes ``curved.json`` and prints a Markdown table.
 
     PYTHONPATH=src python benchmarks/bench_curved.py --out runs/bench_curved [--model model/ttnpb.pt]
+
+``--smoke``: one shape, one seed, 15 steps, no MPC: does it run.
 """
 
 from __future__ import annotations
@@ -50,7 +52,10 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="a trained TTNPB model: also run the MPC")
     parser.add_argument("--mpc-steps", type=int, default=150)
     parser.add_argument("--out", type=Path, default=Path("runs/bench_curved"))
+    parser.add_argument("--smoke", action="store_true", help="cylinder, 1 seed, 15 steps, no MPC")
     args = parser.parse_args()
+    if args.smoke:
+        args.shapes, args.seeds, args.steps, args.model = "cylinder", 1, 15, None
     args.out.mkdir(parents=True, exist_ok=True)
     wipe = WipeConfig()
     threshold = wipe.safety.contact_threshold

@@ -26,6 +26,8 @@ EXPECTED = {
     "bench_lstm_backward.py": "written out",
     "bench_twin.py": "behind real time",
     "bench_estimators.py": "ratio to paper",
+    "bench_curved.py": "| max taxel Fz |",
+    "bench_ray.py": "overhead per unit",
 }
 
 
