@@ -41,6 +41,7 @@ def test_benchmark_smoke_mode_runs(script: Path, tmp_path: Path) -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
     env["TMPDIR"] = str(tmp_path)
+    env["RAY_TMPDIR"] = "/tmp"  # Ray's socket paths under a pytest folder pass the 107-byte AF_UNIX limit
     done = subprocess.run([sys.executable, str(script), "--smoke"], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, f"{script.name} --smoke failed:\n{done.stdout}\n{done.stderr}"
