@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import base64
 import copy
-import html
 import json
 import math
 import os
@@ -39,10 +38,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ttnpb.errors import TTNPBError
+from ttnpb.experiments.results import (
+    METRICS_SCHEMA_VERSION,
+    PREDICTION_KEYS,
+    ClaimOverReplicas,
+    Metrics,
+    ReportError,
+    metrics_schema,
+    parse_metrics,
+    schema_errors,
+)
 from ttnpb.sensor.layout import SUMMARY_NAMES
 
-METRICS_SCHEMA_VERSION = 1
+__all__ = ["METRICS_SCHEMA_VERSION", "PREDICTION_KEYS", "Claim", "Figure", "Metrics", "ReportError",
+           "build_metrics", "load_metrics", "metrics_schema", "metrics_schema_errors", "paper_claims",
+           "read_metrics", "validate_metrics", "write_report"]
+
 NN_SAME_SURFACE_MIN = 0.8
 SILHOUETTE_MIN = 0.5
 CORRECT_FRACTION_MIN = 0.5
@@ -53,15 +64,10 @@ ADAPTIVE_MARGIN = 0.10  # "close to Correct": Adaptive's E_ave at most this much
 PAPER_RECOGNISED = ("desk", "foam", "cardboard")  # surfaces whose online PB the paper shows converging
 HIGH_FRICTION = ("foam", "plastic")  # METHOD.md's surface table
 LOW_FRICTION = ("desk", "paper", "cardboard", "thin_cardboard")
-PREDICTION_KEYS = ("ttnpb_4step", "no_pb_4step", "persistence_4step")
 # an untrained surface counts as recognised when its online PB ends nearest this trained one (METHOD.md:
 # the unseen Thin Cardboard settles near Cardboard)
 EXPECTED_NEAREST = {"thin_cardboard": "cardboard"}
 CONTROLLER_LABELS = {"basic": "Basic", "correct": "Correct", "wrong": "Wrong", "adaptive": "Adaptive"}
-
-
-class ReportError(TTNPBError, ValueError):
-    """metrics.json does not match the schema; the message lists every missing or bad key."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -69,16 +75,9 @@ class ReportError(TTNPBError, ValueError):
 # --------------------------------------------------------------------------------------------------
 
 
-def _get(data: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        if not isinstance(data, Mapping) or part not in data:
-            raise KeyError(dotted)
-        data = data[part]
-    return data
-
-
 def metrics_schema_errors(metrics: Any) -> list[str]:
-    """Every way ``metrics`` breaks the schema (empty when it is valid).
+    """Every way ``metrics`` breaks the schema of :class:`ttnpb.experiments.results.Metrics` (empty when
+    it is valid), one line each naming the field path.
 
     Required: ``schema_version``, ``config`` (with ``collect.surfaces``, ``recognition.surfaces``,
     ``control.tasks``, ``control.controllers``, which say which of the keys below must be there);
@@ -91,92 +90,17 @@ def metrics_schema_errors(metrics: Any) -> list[str]:
     with ``topic``, ``paper``, ``holds``, ``holds_in``, ``rule`` and ``per_replica``: K verdicts).
     Numbers must be finite (a NaN in a figure is an error, not a value).
     """
-    errors: list[str] = []
-
-    def number(dotted: str) -> None:
-        try:
-            value = _get(metrics, dotted)
-        except KeyError:
-            errors.append(f"missing {dotted}")
-            return
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            errors.append(f"{dotted} = {value!r}: expected a finite number")
-
-    def string(dotted: str) -> None:
-        try:
-            value = _get(metrics, dotted)
-        except KeyError:
-            errors.append(f"missing {dotted}")
-            return
-        if not isinstance(value, str) or not value:
-            errors.append(f"{dotted} = {value!r}: expected a non-empty string")
-
-    if not isinstance(metrics, Mapping):
-        return [f"metrics is {type(metrics).__name__}, expected a mapping"]
-    if metrics.get("schema_version") != METRICS_SCHEMA_VERSION:
-        errors.append(f"schema_version = {metrics.get('schema_version')!r}: "
-                      f"expected {METRICS_SCHEMA_VERSION}")
-    try:
-        surfaces = list(_get(metrics, "config.collect.surfaces"))
-        recognised = list(_get(metrics, "config.recognition.surfaces"))
-        tasks = list(_get(metrics, "config.control.tasks"))
-        controllers = list(_get(metrics, "config.control.controllers"))
-    except (KeyError, TypeError):
-        errors.append("missing config.collect.surfaces, config.recognition.surfaces, config.control.tasks "
-                      "or config.control.controllers")
-        return errors
-    number("pb_map.nn_same_surface")
-    number("pb_map.silhouette")
-    for surface in surfaces:
-        for key in PREDICTION_KEYS:
-            number(f"prediction.{surface}.{key}")
-    for surface in recognised:
-        entry = metrics.get("recognition", {}).get(surface)
-        untrained = isinstance(entry, Mapping) and entry.get("trained") is False
-        if not (untrained and entry.get("correct_fraction", 0) is None):
-            number(f"recognition.{surface}.correct_fraction")
-        string(f"recognition.{surface}.nearest")
-    for task in tasks:
-        for controller in controllers:
-            number(f"control.task{task}.{controller}.mean")
-            number(f"control.task{task}.{controller}.std")
-    for stage in metrics.get("stages", []):
-        number(f"timing.{stage}_s")
-    number("timing.total_s")
-    number("resources.peak_rss_mb")
-    replicas = metrics.get("replicas")
-    if isinstance(replicas, bool) or not isinstance(replicas, int) or replicas < 1:
-        errors.append(f"replicas = {replicas!r}: expected a positive integer")
-    elif not isinstance(metrics.get("per_replica"), list) or len(metrics["per_replica"]) != replicas:
-        errors.append(f"per_replica: expected a list of {replicas} replicas' figures")
-    claims = metrics.get("claims")
-    if not isinstance(claims, list):
-        errors.append("missing claims (a list)")
-    else:
-        for index, claim in enumerate(claims):
-            if not isinstance(claim, Mapping):
-                errors.append(f"claims[{index}]: expected a mapping")
-                continue
-            for name in ("topic", "paper", "holds", "holds_in", "per_replica", "rule"):
-                if name not in claim:
-                    errors.append(f"claims[{index}].{name}: missing")
-            if isinstance(replicas, int) and isinstance(claim.get("per_replica"), list) \
-                    and len(claim["per_replica"]) != replicas:
-                errors.append(f"claims[{index}].per_replica: expected {replicas} verdicts")
-    return errors
+    return schema_errors(metrics)
 
 
-def validate_metrics(metrics: Any, where: str = "metrics.json") -> None:
-    """Raise :class:`ReportError` listing every schema problem of ``metrics`` (see
-    :func:`metrics_schema_errors`)."""
-    errors = metrics_schema_errors(metrics)
-    if errors:
-        shown = "; ".join(errors[:12]) + (f"; and {len(errors) - 12} more" if len(errors) > 12 else "")
-        raise ReportError(f"{where} does not match the schema: {shown}")
+def validate_metrics(metrics: Any, where: str = "metrics.json") -> Metrics:
+    """``metrics`` as :class:`~ttnpb.experiments.results.Metrics`; :class:`ReportError` lists every schema
+    problem (see :func:`metrics_schema_errors`)."""
+    return parse_metrics(metrics, where)
 
 
-def load_metrics(path: str | Path) -> dict[str, Any]:
-    """Read and validate a metrics.json."""
+def read_metrics(path: str | Path) -> Metrics:
+    """Read a metrics.json into :class:`~ttnpb.experiments.results.Metrics` (validated)."""
     path = Path(path)
     try:
         metrics = json.loads(path.read_text())
@@ -184,8 +108,12 @@ def load_metrics(path: str | Path) -> dict[str, Any]:
         raise ReportError(f"{path}: cannot read ({err.strerror})") from None
     except json.JSONDecodeError as err:
         raise ReportError(f"{path}: not valid JSON at line {err.lineno}: {err.msg}") from None
-    validate_metrics(metrics, str(path))
-    return metrics
+    return validate_metrics(metrics, str(path))
+
+
+def load_metrics(path: str | Path) -> dict[str, Any]:
+    """Read and validate a metrics.json; its content as plain JSON values."""
+    return read_metrics(path).as_json()
 
 
 # --------------------------------------------------------------------------------------------------
@@ -536,29 +464,36 @@ def _pb_value_tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], l
     return tables
 
 
-def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[str]]]]:
-    """(title, header, rows) of every table in the report."""
-    tables = []
-    claims = metrics.get("claims", [])
-    replicas = metrics.get("replicas", 1)
+Table = tuple[str, list[str], list[list[str]]]  # (title, header, rows)
 
-    def each_replica(claim: Mapping[str, Any]) -> str:
-        return "; ".join(f"replica {v['replica']} ({_holds_text(v['holds'])}): {v['measured']}"
-                         for v in claim.get("per_replica", []))
+
+def _as_typed(metrics: Metrics | Mapping[str, Any]) -> Metrics:
+    return metrics if isinstance(metrics, Metrics) else validate_metrics(metrics)
+
+
+def _tables(typed: Metrics) -> list[Table]:
+    """(title, header, rows) of every table in the report."""
+    metrics = typed.as_json()  # the sections not read through the models below
+    tables: list[Table] = []
+    replicas = typed.replicas
+
+    def each_replica(claim: ClaimOverReplicas) -> str:
+        return "; ".join(f"replica {v.replica} ({_holds_text(v.holds)}): {v.measured}"
+                         for v in claim.per_replica)
 
     tables.append((f"The paper's claims over {replicas} replica{'s' if replicas != 1 else ''} "
                    "(rule over replicas: see below the summary)",
                    ["topic", "paper", "holds in", "over replicas", "each replica", "verdict", "rule"],
-                   [[c["topic"], c["paper"], f"{c.get('holds_in')} of {replicas}", c["measured"],
-                     each_replica(c), _holds_text(c["holds"]), c["rule"]] for c in claims]))
-    per_replica = metrics.get("per_replica", [])
-    if per_replica:
+                   [[c.topic, c.paper, f"{c.holds_in} of {replicas}", c.measured, each_replica(c),
+                     _holds_text(c.holds), c.rule] for c in typed.claims]))
+    if typed.per_replica:
         tables.append(("Replicas: the seeds each one used (replica 0: the preset's own)",
                        ["replica", "folder", "collection seed", "training seeds", "recognition seeds",
                         "control seeds"],
-                       [[str(r.get("replica")), str(r.get("folder")), str(r.get("seeds", {}).get("collect")),
-                         *(", ".join(map(str, r.get("seeds", {}).get(k, []))) for k in
-                           ("train", "recognition", "control"))] for r in per_replica]))
+                       [[str(r.replica), r.folder, str(r.seeds.collect),
+                         *(", ".join(map(str, seeds)) for seeds in
+                           (r.seeds.train, r.seeds.recognition, r.seeds.control))]
+                        for r in typed.per_replica]))
     tables += _pb_value_tables(metrics)
     config = metrics.get("config", {})
     prediction = metrics.get("prediction", {})
@@ -614,34 +549,32 @@ def _tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], list[list[
         keys = _ordered(change, ("from", "to", "change_at", "steps_to_switch", "switched_fraction"))
         tables.append(("Change of surface during a run (steps until the online PB is nearest the new "
                        "surface for good)", keys, [[_fmt(change[k]) for k in keys]]))
-    control = metrics.get("control", {})
-    tasks = sorted(k for k in control if k.startswith("task"))
-    if tasks:
-        controllers = _ordered(_unique([c for t in tasks for c in control[t]
-                                        if isinstance(control[t][c], Mapping)]),
-                               config.get("control", {}).get("controllers", tuple(CONTROLLER_LABELS)))
+    control = typed.control.tasks()
+    if control:
+        controllers = _ordered(_unique([c for runs in control.values() for c in runs]),
+                               typed.config.control.controllers)
         tables.append(("E_ave per task and controller (mean ± std over seeds; smaller is better)",
                        ["task", *(CONTROLLER_LABELS.get(c, c) for c in controllers)],
-                       [[t, *(f"{_fmt(control[t][c]['mean'])} ± {_fmt(control[t][c]['std'], 2)}"
-                              if c in control[t] else "" for c in controllers)] for t in tasks]))
-    timing = metrics.get("timing", {})
-    resources = metrics.get("resources", {})
+                       [[t, *(f"{_fmt(runs[c].mean)} ± {_fmt(runs[c].std, 2)}" if c in runs else ""
+                              for c in controllers)] for t, runs in control.items()]))
+    seconds = {**typed.timing.stages(), "total_s": typed.timing.total_s}  # stages in the order they ran
     tables.append(("Time and memory", ["figure", "value"],
-                   [[k, f"{v:.1f} s"] for k, v in timing.items() if _is_number(v)]
+                   [[k, f"{v:.1f} s"] for k, v in seconds.items()]
                    + [[f"replica {r} {k}", f"{v:.1f} s"]
-                      for r, stages in timing.get("per_replica_s", {}).items()
-                      for k, v in stages.items() if _is_number(v)]
-                   + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)] for k, v in resources.items()
-                      if isinstance(v, (int, float))]))
+                      for r, stages in (typed.timing.per_replica_s or {}).items() for k, v in stages.items()]
+                   + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)]
+                      for k, v in metrics["resources"].items() if _is_number(v)]))
     return tables
 
 
-def write_markdown(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure], title: str) -> Path:
+def write_markdown(path: Path, metrics: Metrics | Mapping[str, Any], figures: Sequence[Figure],
+                   title: str) -> Path:
     """report.md with figures linked relative to it (the PNGs lie beside it)."""
-    lines = [f"# {title}", "", _summary_line(metrics), ""]
-    if metrics.get("spread_rule"):
-        lines += [f"**Rule over replicas.** {metrics['spread_rule']}", ""]
-    for table_title, header, rows in _tables(metrics):
+    typed = _as_typed(metrics)
+    lines = [f"# {title}", "", _summary_line(typed), ""]
+    if typed.spread_rule:
+        lines += [f"**Rule over replicas.** {typed.spread_rule}", ""]
+    for table_title, header, rows in _tables(typed):
         lines += [f"## {table_title}", "", "| " + " | ".join(header) + " |",
                   "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
@@ -654,74 +587,54 @@ def write_markdown(path: Path, metrics: Mapping[str, Any], figures: Sequence[Fig
             lines += [f"![{figure.title}]({relative})", "", figure.caption, ""]
         else:
             lines += [f"*Absent: {figure.absent}*", ""]
-    lines += ["## Config", "", "```json", json.dumps(metrics.get("config", {}), indent=2), "```", ""]
+    lines += ["## Config", "", "```json", _config_json(typed), "```", ""]
     path.write_text("\n".join(lines))
     return path
 
 
-def _summary_line(metrics: Mapping[str, Any]) -> str:
-    claims = metrics.get("claims", [])
-    held = sum(1 for c in claims if c["holds"] is True)
-    failed = sum(1 for c in claims if c["holds"] is False)
-    preset = metrics.get("config", {}).get("preset", "?")
-    total = metrics.get("timing", {}).get("total_s", float("nan"))
+def _config_json(typed: Metrics) -> str:
+    return json.dumps(typed.config.model_dump(mode="json", by_alias=True, exclude_unset=True), indent=2)
+
+
+def _summary_line(typed: Metrics) -> str:
+    claims = typed.claims
+    held = sum(1 for c in claims if c.holds is True)
+    failed = sum(1 for c in claims if c.holds is False)
+    preset = typed.config.preset or "?"
     unchecked = len(claims) - held - failed
-    version = metrics.get("ttnpb_version")
-    made = f" (ttnpb {version}, {metrics.get('created', '')})" if version else ""
-    replicas = metrics.get("replicas", 1)
+    extra = typed.model_extra or {}
+    version = extra.get("ttnpb_version")
+    made = f" (ttnpb {version}, {extra.get('created', '')})" if version else ""
+    replicas = typed.replicas
     scope = (f"over {replicas} independent replicas" if replicas > 1 else
              "in one replica (K = 1: the verdicts show no spread over replicas; run --replicas 3 for that)")
     return (f"Preset **{preset}**{made}: {held} of {len(claims)} claims hold {scope}, {failed} do not"
             + (f", {unchecked} could not be checked" if unchecked else "")
-            + f"; the stages took {total:.0f} s in all.")
+            + f"; the stages took {typed.timing.total_s:.0f} s in all.")
 
 
-_CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; max-width: 1100px; margin: 2em auto;
-       padding: 0 1em; color: #222; line-height: 1.45; }
-h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 1.8em; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
-th, td { border: 1px solid #ccc; padding: 0.3em 0.6em; text-align: left; vertical-align: top; }
-th { background: #f3f3f3; }
-td.holds { color: #176317; font-weight: 600; } td.fails { color: #a11; font-weight: 600; }
-figure { margin: 1.2em 0; } figure img { max-width: 100%; border: 1px solid #eee; }
-figcaption { font-size: 0.9em; color: #555; } .absent { color: #a15c00; font-style: italic; }
-pre { background: #f7f7f7; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
-"""
+_VERDICT_CLASSES = {"holds": "holds", "does not hold": "fails"}  # table cells coloured in report.html
 
 
-def write_html(path: Path, metrics: Mapping[str, Any], figures: Sequence[Figure], title: str) -> Path:
-    """report.html: one file, figures embedded as base64 PNG data URIs, no scripts or external links."""
-    esc = html.escape
-    summary = _summary_line(metrics).replace("**", "")
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-             f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>",
-             f"<h1>{esc(title)}</h1>", f"<p>{esc(summary)}</p>"]
-    if metrics.get("spread_rule"):
-        parts.append(f"<p><strong>Rule over replicas.</strong> {esc(str(metrics['spread_rule']))}</p>")
-    for table_title, header, rows in _tables(metrics):
-        parts.append(f"<h2>{esc(table_title)}</h2><table><tr>"
-                     + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
-        for row in rows:
-            cells = []
-            for cell in row:
-                cls = {"holds": ' class="holds"', "does not hold": ' class="fails"'}.get(cell, "")
-                cells.append(f"<td{cls}>{esc(cell)}</td>")
-            parts.append("<tr>" + "".join(cells) + "</tr>")
-        parts.append("</table>")
-    parts.append("<h2>Figures</h2>")
-    for figure in figures:
-        if figure.path is not None:
-            data = base64.b64encode(figure.path.read_bytes()).decode("ascii")
-            parts.append(f'<figure id="{esc(figure.key)}"><h3>{esc(figure.title)}</h3>'
-                         f'<img alt="{esc(figure.title)}" src="data:image/png;base64,{data}">'
-                         f"<figcaption>{esc(figure.caption)}</figcaption></figure>")
-        else:
-            parts.append(f'<figure id="{esc(figure.key)}"><h3>{esc(figure.title)}</h3>'
-                         f'<p class="absent">Absent: {esc(figure.absent or "")}</p></figure>')
-    parts.append("<h2>Config</h2><pre>" + esc(json.dumps(metrics.get("config", {}), indent=2)) + "</pre>")
-    parts.append("</body></html>")
-    path.write_text("\n".join(parts))
+def write_html(path: Path, metrics: Metrics | Mapping[str, Any], figures: Sequence[Figure],
+               title: str) -> Path:
+    """report.html from the ``templates/report.html.j2`` template (autoescaped): one file, figures
+    embedded as base64 PNG data URIs, no scripts or external links."""
+    import jinja2
+
+    typed = _as_typed(metrics)
+    environment = jinja2.Environment(loader=jinja2.PackageLoader("ttnpb.experiments", "templates"),
+                                     autoescape=True, undefined=jinja2.StrictUndefined,
+                                     trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
+    embedded = [{"key": f.key, "title": f.title, "caption": f.caption, "absent": f.absent or "",
+                 "png_base64": base64.b64encode(f.path.read_bytes()).decode("ascii") if f.path else None}
+                for f in figures]
+    tables = [{"title": t, "header": header,
+               "rows": [[(cell, _VERDICT_CLASSES.get(cell)) for cell in row] for row in rows]}
+              for t, header, rows in _tables(typed)]
+    path.write_text(environment.get_template("report.html.j2").render(
+        title=title, summary=_summary_line(typed).replace("**", ""), spread_rule=typed.spread_rule,
+        tables=tables, figures=embedded, config_json=_config_json(typed)))
     return path
 
 
@@ -730,17 +643,26 @@ def write_report(out_dir: str | Path, metrics: Mapping[str, Any], figures: Seque
     """Validate ``metrics`` and write metrics.json, report.md and report.html into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    validate_metrics(metrics)
+    typed = validate_metrics(metrics)
     for figure in figures:
         if figure.path is not None and not figure.path.is_file():
             raise ReportError(f"figure {figure.key!r}: {figure.path} does not exist")
-    metrics_path = out_dir / "metrics.json"
-    tmp = metrics_path.with_name("metrics.json.tmp")
-    tmp.write_text(json.dumps(metrics, indent=2, sort_keys=False, allow_nan=False) + "\n")
-    os.replace(tmp, metrics_path)
-    return {"metrics": metrics_path,
-            "markdown": write_markdown(out_dir / "report.md", metrics, figures, title),
-            "html": write_html(out_dir / "report.html", metrics, figures, title)}
+    schema_path = _write_json(out_dir / METRICS_SCHEMA_FILE, metrics_schema())
+    metrics_path = _write_json(out_dir / "metrics.json", typed.as_json())
+    return {"metrics": metrics_path, "schema": schema_path,
+            "markdown": write_markdown(out_dir / "report.md", typed, figures, title),
+            "html": write_html(out_dir / "report.html", typed, figures, title)}
+
+
+METRICS_SCHEMA_FILE = "metrics.schema.json"  # the JSON schema of metrics.json, written beside it
+
+
+def _write_json(path: Path, content: Any) -> Path:
+    """Write ``content`` as strict JSON (no NaN), replacing ``path`` in one step."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(content, indent=2, sort_keys=False, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path
 
 
 # --------------------------------------------------------------------------------------------------

@@ -641,7 +641,7 @@ def run_stages() -> list[Stage]:
               outputs=(), keep_outputs=True),
         Stage("render", _render, params=lambda c: to_dict(c.render), outputs=(RENDER_DIR,)),
         Stage("report", _report, params=_without_estimates, after=("replicas", "render"),
-              outputs=("figures", "report.md", "report.html", "metrics.json")),
+              outputs=("figures", "report.md", "report.html", "metrics.json", "metrics.schema.json")),
     ]
 
 

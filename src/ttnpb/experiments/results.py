@@ -1,0 +1,455 @@
+"""The reproduction's results as typed models: one definition of each figure that ``metrics.json`` holds.
+
+``metrics.json`` is written from :class:`Metrics` (``model_dump(mode="json")``), read back through it
+(:func:`parse_metrics`), and its JSON schema (``metrics.schema.json``, :func:`metrics_schema`) is generated
+from it. The models pin what the report relies on and let every other key through unchanged (``extra =
+"allow"``), so a run's metrics.json keeps exactly the keys and values its stages produced.
+
+What the models check:
+
+- each figure the report reads is a finite number (a NaN is written as null and then fails by name), each
+  name a non-empty string, each verdict ``true``, ``false`` or ``null`` (not checked);
+- the sections are complete for the run's config (:meth:`Metrics.complete_for_config`): every trained
+  surface has its 4-step prediction errors, every recognition surface its ``correct_fraction`` (null only
+  for an untrained surface without an expected neighbour) and ``nearest``, every task every controller's
+  E_ave, every stage its time; K replicas give K ``per_replica`` entries and K verdicts per claim.
+
+A problem is reported as one line naming its field path, e.g. ``missing control.task1.basic.mean`` or
+``pb_map.silhouette = None: expected a finite number`` (:func:`schema_errors`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ModelWrapValidatorHandler,
+    PlainValidator,
+    PrivateAttr,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    WithJsonSchema,
+    model_serializer,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from ttnpb.errors import TTNPBError
+
+METRICS_SCHEMA_VERSION = 1
+PREDICTION_KEYS = ("ttnpb_4step", "no_pb_4step", "persistence_4step")  # required per trained surface
+
+
+class ReportError(TTNPBError, ValueError):
+    """metrics.json does not match the schema; the message lists every missing or bad key."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Value types (each validator returns its input unchanged: an int stays an int, so a round trip through
+# the models gives the same JSON values)
+# --------------------------------------------------------------------------------------------------
+
+
+def _finite_number(value: Any) -> int | float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise PydanticCustomError("finite_number", "expected a finite number")
+    return value
+
+
+def _non_empty_string(value: Any) -> str:
+    if not isinstance(value, str) or not value:
+        raise PydanticCustomError("non_empty_string", "expected a non-empty string")
+    return value
+
+
+def _verdict(value: Any) -> bool | None:
+    if value is not None and not isinstance(value, bool):
+        raise PydanticCustomError("verdict", "expected true, false or null (not checked)")
+    return value
+
+
+def _count(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise PydanticCustomError("count", "expected a non-negative integer")
+    return value
+
+
+def _positive_count(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise PydanticCustomError("positive_count", "expected a positive integer")
+    return value
+
+
+Number = Annotated[int | float, PlainValidator(_finite_number), WithJsonSchema({"type": "number"})]
+"""A finite number (not a bool, not NaN or ±inf)."""
+Name = Annotated[str, PlainValidator(_non_empty_string), WithJsonSchema({"type": "string", "minLength": 1})]
+Verdict = Annotated[bool | None, PlainValidator(_verdict),
+                    WithJsonSchema({"type": ["boolean", "null"],
+                                    "description": "true: holds, false: does not, null: not checked"})]
+Count = Annotated[int, PlainValidator(_count), WithJsonSchema({"type": "integer", "minimum": 0})]
+PositiveCount = Annotated[int, PlainValidator(_positive_count), WithJsonSchema({"type": "integer",
+                                                                                "minimum": 1})]
+
+
+class _Section(BaseModel):
+    """A section of metrics.json: the keys named here are checked, any other key is kept as it is, and
+    the keys are written back in the order they were read (so a round trip gives the same file)."""
+
+    model_config = ConfigDict(extra="allow")
+    _key_order: tuple[str, ...] = PrivateAttr(default=())
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _remember_key_order(cls, data: Any, handler: ModelWrapValidatorHandler[Any]) -> Any:
+        model = handler(data)
+        if isinstance(data, Mapping):
+            model._key_order = tuple(data)
+        return model
+
+    @model_serializer(mode="wrap")
+    def _in_key_order(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        out = handler(self)
+        first = [k for k in self._key_order if k in out]
+        return {**{k: out[k] for k in first}, **{k: v for k, v in out.items() if k not in self._key_order}}
+
+
+# --------------------------------------------------------------------------------------------------
+# The run's config (only what decides which figures must be there)
+# --------------------------------------------------------------------------------------------------
+
+
+class SurfacesConfig(_Section):
+    surfaces: list[str]
+
+
+class ControlConfig(_Section):
+    tasks: list[int]
+    controllers: list[str]
+
+
+class RunConfig(_Section):
+    """The preset as run (``to_dict`` of the reproduction's config); its other keys are kept as they are."""
+
+    preset: str | None = None
+    collect: SurfacesConfig
+    recognition: SurfacesConfig
+    control: ControlConfig
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------------
+
+
+class PBMap(_Section):
+    """The trained PBs in the plane of their first two principal components."""
+
+    nn_same_surface: Number  # fraction of trials whose nearest trained PB is of the same surface
+    silhouette: Number  # silhouette of the PBs grouped by surface
+    pc1_order: list[str] | None = None  # surfaces (or trials) in order along PC1
+    pc2_order: list[str] | None = None
+    pc1_friction_spearman: Number | None = None
+    pc2_softness_spearman: Number | None = None  # rank correlation of PC2 with the surfaces' softness
+
+
+class PredictionErrors(_Section):
+    """One surface's prediction error on held-out steps [``prediction_units``]: TTNPB, the same network
+    without PB and persistence (F_{t+k} = F_t), 1 and 4 steps ahead."""
+
+    ttnpb_1step: Number | None = None
+    no_pb_1step: Number | None = None
+    persistence_1step: Number | None = None
+    ttnpb_4step: Number | None = None
+    no_pb_4step: Number | None = None
+    persistence_4step: Number | None = None
+
+
+class PredictionOverSeeds(_Section):
+    """The prediction errors over training seeds (each seed trains both networks)."""
+
+    seeds: list[int] = []
+    horizon: int | None = None
+    mean: dict[str, PredictionErrors] = {}
+    std: dict[str, PredictionErrors] = {}
+    ttnpb_wins: dict[str, Count] = {}  # seeds where TTNPB beat the no-PB network, per surface
+
+
+class RecognitionResult(_Section):
+    """Where the online PB ends after random motion on one surface."""
+
+    correct_fraction: Number | None = None  # runs that end nearest the expected trained PB
+    nearest: Name | None = None  # the trained surface most often nearest at the end
+    nearest_counts: dict[str, Count] | None = None  # runs ending nearest each trained surface
+    trained: bool | None = None
+    correct_means: str | None = None  # what counts as correct when it is not the surface's own PB
+
+
+class SurfaceChange(_Section):
+    """A change of surface in the middle of a run."""
+
+    from_: str | None = Field(None, alias="from")
+    to: str | None = None
+    change_at: int | None = None
+    steps_to_switch: Number | None = None  # until the online PB is nearest the new surface for good
+    switched_fraction: Number | None = None
+
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+
+class Recognition(_Section):
+    """Online recognition: one :class:`RecognitionResult` per surface (the extra keys), the change of
+    surface and the stage's settings."""
+
+    __pydantic_extra__: dict[str, RecognitionResult] = Field(init=False)
+    surface_change: SurfaceChange | None = None
+    settings: dict[str, Any] | None = None
+
+    def surfaces(self) -> dict[str, RecognitionResult]:
+        return dict(self.__pydantic_extra__ or {})
+
+
+class ControllerRuns(_Section):
+    """E_ave of one controller on one task, over seeds (and replicas x seeds in the pooled table)."""
+
+    mean: Number
+    std: Number  # ddof 0
+    per_seed: list[Number | None] | None = None
+    per_replica_mean: list[Number | None] | None = None
+
+
+class ControlTable(_Section):
+    """The control table: ``task<k>`` (extra keys) -> controller -> :class:`ControllerRuns`."""
+
+    __pydantic_extra__: dict[str, dict[str, ControllerRuns]] = Field(init=False)
+    settings: dict[str, Any] | None = None
+
+    def tasks(self) -> dict[str, dict[str, ControllerRuns]]:
+        """The task tables, in task order."""
+        extra = self.__pydantic_extra__ or {}
+        return {k: extra[k] for k in sorted(extra) if k.startswith("task")}
+
+
+class PBValue(_Section):
+    """Where the PB matters: cold start and a surface never trained on (:mod:`ttnpb.experiments.pb_value`),
+    or the reason the stage did not run."""
+
+    cold_start: dict[str, Any] | None = None
+    unseen: dict[str, Any] | None = None
+    reason: str | None = None
+
+
+class Timing(_Section):
+    """Wall-clock time [s]: ``<stage>_s`` per stage (extra keys), their total, and each replica's."""
+
+    __pydantic_extra__: dict[str, Number] = Field(init=False)
+    total_s: Number
+    per_replica_s: dict[str, dict[str, Number]] | None = None
+
+    def stages(self) -> dict[str, int | float]:
+        return dict(self.__pydantic_extra__ or {})
+
+
+class Resources(_Section):
+    peak_rss_mb: Number  # the largest resident memory of the run's processes [MiB]
+    cpus_available: int | None = None
+    peak_total_rss_mb: Number | None = None  # all processes of the run together [MiB]
+
+
+# --------------------------------------------------------------------------------------------------
+# Claims
+# --------------------------------------------------------------------------------------------------
+
+
+class ReplicaClaim(_Section):
+    """One claim judged on one replica's figures (:class:`ttnpb.experiments.report.Claim`)."""
+
+    key: str = ""
+    topic: Name
+    paper: str  # what the paper found
+    measured: str  # this replica's figures
+    holds: Verdict
+    rule: str  # what counts as "holds"
+
+
+class ReplicaVerdict(_Section):
+    replica: Count
+    measured: str
+    holds: Verdict
+
+
+class Comparison(_Section):
+    """A paired comparison over replicas x seeds (:class:`ttnpb.experiments.verdicts.PairedComparison`)."""
+
+    label: str
+    mean_difference: Number | None = None
+    pairs: Count
+    interval: list[Number] | None = None  # the bootstrap interval of the mean difference
+    confidence: Number | None = None
+    beyond_spread: bool | None = None
+    differences: list[Number] = []
+
+
+class ClaimOverReplicas(_Section):
+    """A claim judged over K replicas (:class:`ttnpb.experiments.verdicts.ReplicatedClaim`)."""
+
+    key: str = ""
+    topic: Name
+    paper: str
+    measured: str
+    holds: Verdict
+    holds_in: Count  # replicas in which it holds
+    replicas: PositiveCount | None = None
+    rule: str
+    per_replica: list[ReplicaVerdict]
+    comparisons: list[Comparison] = []
+
+
+class ReplicaSeeds(_Section):
+    collect: int | None = None
+    train: list[int] = []
+    recognition: list[int] = []
+    control: list[int] = []
+
+
+class ReplicaFigures(_Section):
+    """One replica: its seeds, claims and figures (its figure sections are kept as they are: a replica's
+    figure may be null where the mean over replicas is not)."""
+
+    replica: Count
+    folder: str = ""
+    seeds: ReplicaSeeds = ReplicaSeeds()
+    claims: list[ReplicaClaim] = []
+
+
+# --------------------------------------------------------------------------------------------------
+# metrics.json
+# --------------------------------------------------------------------------------------------------
+
+
+class Metrics(_Section):
+    """metrics.json: the figures over replicas, each replica's, the claims, and the run's time and memory."""
+
+    schema_version: Literal[1]  # METRICS_SCHEMA_VERSION
+    replicas: PositiveCount
+    stages: list[str] = []
+    pb_map: PBMap
+    prediction: dict[str, PredictionErrors] = {}
+    prediction_units: str | None = None
+    prediction_seeds: PredictionOverSeeds | None = None
+    summary_change_r2: dict[str, Any] | None = None
+    recognition: Recognition = Recognition()
+    control: ControlTable = ControlTable()
+    pb_value: PBValue | None = None
+    timing: Timing
+    resources: Resources
+    config: RunConfig
+    spread_rule: str | None = None
+    per_replica: list[ReplicaFigures]
+    claims: list[ClaimOverReplicas]
+
+    @model_validator(mode="after")
+    def complete_for_config(self) -> Metrics:
+        """Every figure the run's config calls for is there (see the module docstring)."""
+        problems: list[str] = []
+
+        def number(path: str, value: Any, present: bool) -> None:
+            if not present:
+                problems.append(f"missing {path}")
+            elif value is None:
+                problems.append(f"{path} = None: expected a finite number")
+
+        for surface in self.config.collect.surfaces:
+            row = self.prediction.get(surface)
+            for key in PREDICTION_KEYS:
+                present = row is not None and key in row.model_fields_set
+                number(f"prediction.{surface}.{key}", getattr(row, key, None), present)
+        recognised = self.recognition.surfaces()
+        for surface in self.config.recognition.surfaces:
+            entry = recognised.get(surface)
+            present = entry is not None and "correct_fraction" in entry.model_fields_set
+            untrained = entry is not None and entry.trained is False
+            if not (untrained and present and entry.correct_fraction is None):
+                number(f"recognition.{surface}.correct_fraction",
+                       entry.correct_fraction if entry else None, present)
+            if entry is None or entry.nearest is None:
+                problems.append(f"missing recognition.{surface}.nearest")
+        tasks = self.control.tasks()
+        for task in self.config.control.tasks:
+            for controller in self.config.control.controllers:
+                if controller not in tasks.get(f"task{task}", {}):
+                    problems += [f"missing control.task{task}.{controller}.mean",
+                                 f"missing control.task{task}.{controller}.std"]
+        stage_times = self.timing.stages()
+        problems += [f"missing timing.{stage}_s" for stage in self.stages if f"{stage}_s" not in stage_times]
+        if len(self.per_replica) != self.replicas:
+            problems.append(f"per_replica: expected a list of {self.replicas} replicas' figures")
+        problems += [f"claims[{i}].per_replica: expected {self.replicas} verdicts"
+                     for i, claim in enumerate(self.claims) if len(claim.per_replica) != self.replicas]
+        if problems:
+            raise PydanticCustomError("incomplete", "{problems}", {"problems": problems})
+        return self
+
+    def as_json(self) -> dict[str, Any]:
+        """metrics.json's content: exactly the keys and values the models were given."""
+        return self.model_dump(mode="json", by_alias=True, exclude_unset=True)
+
+
+def metrics_schema() -> dict[str, Any]:
+    """The JSON schema of metrics.json, generated from :class:`Metrics` (the completeness rules that
+    depend on the run's config are checked by the model, not expressible in the schema)."""
+    schema = Metrics.model_json_schema(by_alias=True)
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "ttnpb reproduction metrics.json"
+    return schema
+
+
+def _path(loc: tuple[int | str, ...]) -> str:
+    text = ""
+    for part in loc:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
+    return text
+
+
+def _messages(error: ValidationError) -> list[str]:
+    messages: list[str] = []
+    for item in error.errors(include_url=False):
+        path, kind = _path(item["loc"]), item["type"]
+        if kind == "incomplete":
+            messages += item["ctx"]["problems"]
+        elif kind == "missing":
+            messages.append(f"missing {path}")
+        elif kind in ("finite_number", "non_empty_string", "verdict", "count", "positive_count",
+                      "literal_error"):
+            messages.append(f"{path} = {item['input']!r}: {item['msg'][0].lower()}{item['msg'][1:]}")
+        else:
+            messages.append(f"{path}: {item['msg'][0].lower()}{item['msg'][1:]}")
+    return messages
+
+
+def schema_errors(data: Any) -> list[str]:
+    """Every way ``data`` breaks the models, one line each naming the field path (empty when valid)."""
+    if not isinstance(data, Mapping):
+        return [f"metrics is {type(data).__name__}, expected a mapping"]
+    try:
+        Metrics.model_validate(data)
+    except ValidationError as err:
+        return _messages(err)
+    return []
+
+
+def parse_metrics(data: Any, where: str = "metrics.json") -> Metrics:
+    """``data`` as :class:`Metrics`; :class:`ReportError` names every problem (the first 12) in one line."""
+    if not isinstance(data, Mapping):
+        raise ReportError(f"{where} does not match the schema: metrics is {type(data).__name__}, "
+                          "expected a mapping")
+    try:
+        return Metrics.model_validate(data)
+    except ValidationError as err:
+        errors = _messages(err)
+    shown = "; ".join(errors[:12]) + (f"; and {len(errors) - 12} more" if len(errors) > 12 else "")
+    raise ReportError(f"{where} does not match the schema: {shown}")
