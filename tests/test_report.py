@@ -29,6 +29,7 @@ from ttnpb.experiments.report import (  # noqa: E402
     validate_metrics,
     write_report,
 )
+from ttnpb.experiments.results import Metrics, metrics_schema  # noqa: E402
 
 SURFACES = ["desk", "foam", "plastic", "paper", "cardboard"]
 CONTROLLERS = ["basic", "correct", "wrong", "adaptive"]
@@ -253,3 +254,73 @@ def test_a_real_browser_decodes_every_figure_and_flags_a_broken_one(tmp_path):
                           text=True, timeout=180)
     assert done.returncode == 1, done.stdout + done.stderr
     assert "FAILED" in done.stdout and "Figure B" in done.stdout and "1 of 2 images decoded" in done.stdout
+
+
+# --------------------------------------------------------------------------------------------------
+# The typed models of metrics.json
+# --------------------------------------------------------------------------------------------------
+
+
+def test_metrics_round_trip_through_the_models_unchanged():
+    metrics = json.loads(json.dumps(_metrics()))
+    typed = Metrics.model_validate(metrics)
+    assert typed.as_json() == metrics
+    assert json.dumps(typed.as_json()) == json.dumps(metrics)  # the same keys in the same order
+    assert typed.control.tasks()["task2"]["adaptive"].mean == 1.05
+    assert typed.recognition.surfaces()["thin_cardboard"].nearest == "cardboard"
+    assert typed.recognition.surface_change.from_ == "desk"
+    assert [c.holds for c in typed.claims if c.topic == "Control"] == [True, True, True]
+    assert all(len(c.per_replica) == typed.replicas for c in typed.claims)
+    assert typed.timing.stages() == {f"{s}_s": 1.5 for s in STAGES}
+
+
+def test_the_schema_beside_metrics_json_is_generated_from_the_models_and_accepts_it(tmp_path):
+    paths = write_report(tmp_path, _metrics(), [])
+    schema = json.loads(paths["schema"].read_text())
+    assert paths["schema"].name == "metrics.schema.json" and schema == metrics_schema()
+    assert {"claims", "pb_map", "timing", "resources", "config", "replicas"} <= set(schema["required"])
+    jsonschema = pytest.importorskip("jsonschema")
+    jsonschema.Draft202012Validator.check_schema(schema)
+    written = json.loads(paths["metrics"].read_text())
+    jsonschema.validate(written, schema)
+    written["control"]["task1"]["basic"]["mean"] = "fast"
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(written, schema)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda m: m.update(schema_version=2), "schema_version = 2: input should be 1"),
+    (lambda m: m.update(replicas=0), "replicas = 0: expected a positive integer"),
+    (lambda m: m["claims"][0].pop("topic"), "missing claims[0].topic"),
+    (lambda m: m["claims"][1].update(holds="yes"), "claims[1].holds = 'yes': expected true, false or null"),
+    (lambda m: m["claims"][2]["per_replica"].append(m["claims"][2]["per_replica"][0]),
+     "claims[2].per_replica: expected 1 verdicts"),
+    (lambda m: m["control"]["task2"]["basic"].update(mean=True), "control.task2.basic.mean = True: expected"),
+    (lambda m: m["timing"].update(train_s="slow"), "timing.train_s = 'slow': expected a finite number"),
+])
+def test_bad_metrics_name_the_field_path(change, message):
+    metrics = copy.deepcopy(_metrics())
+    change(metrics)
+    with pytest.raises(ReportError, match=r"^metrics.json does not match the schema: .*"
+                       + re.escape(message)):
+        validate_metrics(metrics)
+
+
+def test_report_html_is_rendered_from_the_packaged_template_with_autoescape(tmp_path):
+    import tomllib
+    from fnmatch import fnmatch
+    from importlib.resources import files
+
+    template = files("ttnpb.experiments") / "templates" / "report.html.j2"
+    assert template.is_file()
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert any(fnmatch("experiments/templates/report.html.j2", pattern)
+               for pattern in pyproject["tool"]["setuptools"]["package-data"]["ttnpb"])
+    paths = write_report(tmp_path, _metrics(), [Figure("x", "<script>alert(1)</script>", "a & b",
+                                                       absent="<b>none</b>")],
+                         title='Run "<i>" & co')
+    html = paths["html"].read_text()
+    assert "<script>" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+    assert "<title>Run &#34;&lt;i&gt;&#34; &amp; co</title>" in html
+    assert "Absent: &lt;b&gt;none&lt;/b&gt;" in html
+    assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</body></html>")

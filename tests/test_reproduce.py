@@ -427,6 +427,7 @@ def tiny_run(tmp_path_factory):
 
 def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     from ttnpb.experiments.report import load_metrics
+    from ttnpb.experiments.results import Metrics, metrics_schema
 
     out, result, lines = tiny_run
     assert result.ran == ALL_STAGES
@@ -436,6 +437,12 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert all(set(r["stages"]) == set(REPLICA_STAGES) and all(s["ran"] for s in r["stages"].values())
                for r in replicas)
     metrics = load_metrics(out / "metrics.json")  # raises on any schema problem
+    # the typed models read the run's metrics and give them back unchanged, key for key
+    text = (out / "metrics.json").read_text()
+    raw = json.loads(text)
+    assert Metrics.model_validate(raw).as_json() == raw == metrics
+    assert json.dumps(Metrics.model_validate(raw).as_json(), indent=2) + "\n" == text
+    assert json.loads((out / "metrics.schema.json").read_text()) == metrics_schema()
     tiny = PRESETS["tiny"]
     assert metrics["config"]["preset"] == "tiny" and metrics["replicas"] == 2
     assert [r["seeds"]["collect"] for r in metrics["per_replica"]] == [0, 1]
