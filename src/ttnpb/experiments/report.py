@@ -531,20 +531,19 @@ def _tables(typed: Metrics) -> list[Table]:
                        ["surface", *(f"{n} {name}" for n in nets for name in names)],
                        [[s, *(_fmt(r2[n].get(s, {}).get(name), 2) for n in nets for name in names)]
                         for s in _ordered(r2["ttnpb"], config.get("collect", {}).get("surfaces", ()))]))
-    recognition = metrics.get("recognition", {})
+    recognised = typed.recognition.surfaces()
     rows = []
-    for s in _ordered(recognition, config.get("recognition", {}).get("surfaces", ())):
-        v = recognition[s]
-        if isinstance(v, Mapping) and "nearest" in v:
-            counts = v.get("nearest_counts")
-            shares = ", ".join(f"{k} {n}" for k, n in counts.items()) if isinstance(counts, Mapping) else ""
-            rows.append([s, _fmt(v.get("correct_fraction"), 2), str(v.get("correct_means", "its own PB")),
-                         str(v.get("nearest")), shares])
+    for s in _ordered(recognised, typed.config.recognition.surfaces):
+        v = recognised[s]
+        if "nearest" in v.model_fields_set:
+            shares = ", ".join(f"{k} {n}" for k, n in (v.nearest_counts or {}).items())
+            means = str(v.correct_means) if "correct_means" in v.model_fields_set else "its own PB"
+            rows.append([s, _fmt(v.correct_fraction, 2), means, str(v.nearest), shares])
     if rows:
         tables.append(("Online recognition: where the online PB ends after random motion",
                        ["surface", "correct fraction", "counted as correct", "most often nearest",
                         "final nearest surface (runs)"], rows))
-    change = recognition.get("surface_change")
+    change = metrics.get("recognition", {}).get("surface_change")
     if isinstance(change, Mapping) and change:
         keys = _ordered(change, ("from", "to", "change_at", "steps_to_switch", "switched_fraction"))
         tables.append(("Change of surface during a run (steps until the online PB is nearest the new "
