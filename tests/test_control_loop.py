@@ -114,3 +114,24 @@ def test_the_step_size_option_reaches_the_planner(small_model: Path, tmp_path: P
                  "--gamma-max", "1e-10", "--out", str(out), "--no-progress"]) == 0
     inputs = np.load(out / "log.npz")["inputs"]
     np.testing.assert_allclose(inputs, np.tile([0.0, 0.0, 200.0], (15, 1)), atol=1e-3)
+
+
+def test_a_new_material_runs_with_the_trained_pb_named_apart(small_model: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """--surface is the simulated material only; --pb-surface picks the trained PB Correct uses."""
+    felt = tmp_path / "felt_sheet.yaml"
+    felt.write_text("name: felt\nfriction: 0.7\ntimeconst: 0.05\ncompliant_depth: 2\nthickness: 2\n")
+    # felt has no trained PB: Correct is undefined until a trained surface is named
+    assert main(["control", "--model", str(small_model), "--surface", str(felt), "--steps", "5",
+                 "--out", str(tmp_path / "none"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'felt'" in err[0] and "--pb-surface" in err[0] and "desk, foam" in err[0]
+    out = tmp_path / "felt"
+    assert main(["control", "--model", str(small_model), "--surface", str(felt), "--pb-surface", "foam",
+                 "--steps", "5", "--out", str(out), "--no-progress"]) == 0
+    summary = json.loads((out / "control.json").read_text())
+    assert summary["surface"] == "felt" and summary["pb"] == "foam"  # the declared name, not the file's
+    model = load_model(small_model)
+    run = run_control(model, str(felt), 1, "correct", steps=3, pb_surface="desk")
+    np.testing.assert_allclose(run.pbs[0], model.pb_for_surface("desk"))
+    assert run.surface == "felt"

@@ -12,6 +12,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, make_executor, shutdown_executor
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import BACKENDS, create_robot
+from ttnpb.robot.surface import SurfaceRef, surface_ref
 
 
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,7 +36,13 @@ def wipe_config_from_args(args: argparse.Namespace) -> WipeConfig:
     return WipeConfig.from_yaml(path) if path else WipeConfig()
 
 
-def robot_from_args(args: argparse.Namespace, surface: object = None) -> Robot:
+def surface_from_args(args: argparse.Namespace, value: str | None = None) -> SurfaceRef:
+    """``value`` (default ``--surface``) as a surface reference: on the simulator a preset or a surface
+    YAML file (an unknown name fails here, before anything moves); on the real arm a label."""
+    return surface_ref(value if value is not None else args.surface, simulated=args.backend == "sim")
+
+
+def robot_from_args(args: argparse.Namespace, surface: SurfaceRef | None = None) -> Robot:
     """The robot the arguments name; ``surface`` is used by the simulator only."""
     sim_config = None
     if args.backend == "sim" and getattr(args, "sim_config", None):

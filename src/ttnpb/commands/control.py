@@ -1,5 +1,5 @@
 """``ttnpb control``: contact control for a task by gradient MPC through the model, and
-``ttnpb control --study``: the paper's comparison of Basic, Correct, Wrong (and Adaptive) (issue 6).
+``ttnpb control --study``: the paper's comparison of Basic, Correct, Wrong (and Adaptive).
 
 torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
 """
@@ -15,6 +15,7 @@ from ttnpb.commands.common import (
     add_executor_arguments,
     executor_from_args,
     robot_from_args,
+    surface_from_args,
     wipe_config_from_args,
 )
 from ttnpb.commands.recognize import add_estimator_arguments
@@ -27,15 +28,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "The task is 1, 2, 3 (the paper's: even normal force 200; even shear; force on the right line) "
         "or a dotted import path to your own (package.module:name, see docs/tasks.md). --pb chooses the "
         "parametric bias: a trained surface's name, 'online' (estimated while controlling, from 0), "
-        "'x,y', or 'basic' (no MPC: the constant input τ_ref = 0, f_ref_z = 200). Writes the per-step "
+        "'x,y', or 'basic' (no MPC: the constant input τ_ref = 0, f_ref_z = 200); by default the PB "
+        "trained for --pb-surface, which is --surface's name unless given (a new material can so run "
+        "with any trained PB). Writes the per-step "
         "log (log.npz, log.csv), E over time, E_ave and the task's most important input over time. "
         "With --study: the paper's experiment (Basic, Correct, Wrong, Adaptive over seeds).")
     parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--surface", default="foam", help="preset name or surface YAML (default foam)")
+    parser.add_argument("--surface", default="foam",
+                        help="the simulated material: preset name or surface YAML (default foam); on "
+                             "--backend mycobot, the name of what lies under the pad")
+    parser.add_argument("--pb-surface", default=None, metavar="NAME",
+                        help="the trained surface whose PB is the Correct one (default: --surface's name)")
     parser.add_argument("--task", default="1", help="1, 2, 3 or package.module:name (default 1)")
     parser.add_argument("--pb", default=None,
-                        help="SURFACE | online | x,y | basic (default: the PB of --surface)")
+                        help="SURFACE | online | x,y | basic (default: the PB of --pb-surface)")
     parser.add_argument("--steps", type=int, default=100, help="control steps (5 Hz), default 100")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     parser.add_argument("--warmup", type=int, default=None,
@@ -62,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import control as experiment
     from ttnpb.experiments.recognition import _progress_bar
     from ttnpb.model.checkpoint import load_model
@@ -71,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.steps < 1:
         raise ControllerError(f"--steps = {args.steps}: expected at least 1")
+    pin_torch_to_one_thread()  # batches of 1 to 5 sequences: one thread is fastest, as in reproduce
+    surface = surface_from_args(args)  # an unknown surface fails before the model loads
     warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
     wipe_config = wipe_config_from_args(args)
     planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
@@ -94,22 +104,25 @@ def run(args: argparse.Namespace) -> int:
             sim_config = SimConfig.from_yaml(args.sim_config)
         with executor_from_args(args) as executor:
             results = experiment.run_control_study(
-                args.model, args.out, surface=args.surface, wrong_surface=args.wrong_surface, tasks=tasks,
+                args.model, args.out, surface=surface, pb_surface=args.pb_surface,
+                wrong_surface=args.wrong_surface, tasks=tasks,
                 controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
                 planner=planner, wipe_config=wipe_config, sim_config=sim_config,
                 progress=not args.no_progress, executor=executor, estimator=args.estimator,
                 encoder_path=args.encoder)
         print(f"Adaptive's estimator: {results['settings']['estimator']}")
-        print(f"E_ave on {args.surface} (mean ± std over {args.seeds} seeds; "
-              f"Wrong = PB of {args.wrong_surface})")
+        print(f"E_ave on {surface.name} (mean ± std over {args.seeds} seeds; "
+              f"Correct = PB of {results['settings']['pb_surface']}, Wrong = PB of {args.wrong_surface})")
         print(experiment.format_control_table(results))
         print(f"wrote {args.out / 'control.json'}, {args.out / 'e_ave.png'}")
         return 0
 
     model = load_model(args.model)
     task = task_from(args.task)
-    pb_spec = args.pb if args.pb is not None else args.surface
-    online = isinstance(resolve_pb(model, pb_spec, args.surface), str)  # fail before the robot moves
+    pb_surface = args.pb_surface or surface.name
+    pb_spec = args.pb if args.pb is not None else pb_surface
+    # fail before the robot moves (with --pb left out, Correct's error names --pb-surface)
+    online = isinstance(resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface), str)
     estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
                           if online else ("paper", None))
     surface_path = None
@@ -117,14 +130,14 @@ def run(args: argparse.Namespace) -> int:
         from ttnpb.control.surface_path import SurfacePath
 
         surface_path = SurfacePath.from_file(args.follow)
-    robot = robot_from_args(args, surface=args.surface)
+    robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
-    bar = _progress_bar(args.steps, f"{task.name} on {args.surface}", not args.no_progress)
+    bar = _progress_bar(args.steps, f"{task.name} on {surface.name}", not args.no_progress)
     with robot:
-        run_ = experiment.run_control(model, args.surface, task, pb_spec, args.steps, args.seed,
-                                      warmup=warmup, planner=planner, wipe_config=wipe_config,
-                                      robot=robot, progress=bar.update, surface_path=surface_path,
-                                      estimator=estimator, encoder=encoder)
+        run_ = experiment.run_control(model, surface, task, pb_spec, args.steps, args.seed,
+                                      pb_surface=pb_surface, warmup=warmup, planner=planner,
+                                      wipe_config=wipe_config, robot=robot, progress=bar.update,
+                                      surface_path=surface_path, estimator=estimator, encoder=encoder)
     bar.close()
     run_.save(args.out / "log.npz")
     _write_csv(run_, args.out / "log.csv")

@@ -1,5 +1,5 @@
 """``ttnpb recognize``: online surface recognition while the arm moves at random on a surface, and
-``ttnpb recognize --study``: the measured-recognition table (issue 5).
+``ttnpb recognize --study``: the measured-recognition table.
 
 torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
 """
@@ -15,6 +15,7 @@ from ttnpb.commands.common import (
     add_executor_arguments,
     executor_from_args,
     robot_from_args,
+    surface_from_args,
     wipe_config_from_args,
 )
 
@@ -89,11 +90,13 @@ def _recognition_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import recognition as experiment
     from ttnpb.model.checkpoint import load_model
 
     if args.steps < 1:
         raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
+    pin_torch_to_one_thread()  # the estimator's batches are small: one thread is fastest, as in reproduce
     config = _recognition_config(args)
     wipe_config = wipe_config_from_args(args)
     change = None
@@ -119,7 +122,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'comparison.json'}, {args.out / 'comparison.png'}")
         return 0
     if args.study:
-        surfaces = tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
+        if change is not None:  # the surfaces as references: a YAML surface keeps its declared name
+            change = (surface_from_args(args, change[0]), surface_from_args(args, change[1]))
+        surfaces = tuple(surface_from_args(args, s.strip()) for s in args.surfaces.split(",") if s.strip())
         sim_config = _sim_config(args)
         with executor_from_args(args) as executor:
             results = experiment.run_recognition_study(
@@ -131,18 +136,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0
 
+    surface = surface_from_args(args)
+    change_to = None if args.change_to is None else surface_from_args(args, args.change_to)
     model = load_model(args.model)
     from ttnpb.experiments.control import resolve_estimator
 
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
     change_at = args.change_at if args.change_at is not None else args.steps // 2
-    robot = robot_from_args(args, surface=args.surface)
+    robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
-    bar = experiment._progress_bar(args.steps, f"recognize on {args.surface}", not args.no_progress)
+    bar = experiment._progress_bar(args.steps, f"recognize on {surface.name}", not args.no_progress)
     with robot:
         run_ = experiment.run_recognition(
-            model, args.surface, args.steps, args.seed, change_to=args.change_to,
-            change_at=change_at if args.change_to else None, recognition=config, sigma=args.sigma,
+            model, surface, args.steps, args.seed, change_to=change_to,
+            change_at=change_at if change_to else None, recognition=config, sigma=args.sigma,
             wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder)
     bar.close()
     experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",

@@ -64,6 +64,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, LocalExecutor
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import create_robot
+from ttnpb.robot.surface import SurfaceLike, SurfaceRef, surface_ref
 
 if TYPE_CHECKING:
     from ttnpb.sim.config import SimConfig
@@ -124,7 +125,7 @@ class TrialJob:
     """One trial to record (picklable: it travels to a worker process)."""
 
     header: TrialHeader
-    surface: Any  # what create_robot gets: a SurfaceSpec on the simulator, the name on hardware
+    surface: SurfaceRef | CurvedSurface  # the material (maybe on a curved sheet); a label on hardware
     exploration: ExplorationConfig
     committed: int  # steps already stored
     replay: bool  # re-run from step 0 and check the stored steps (deterministic backend)
@@ -169,15 +170,20 @@ def resolve_sigmas(sigmas: str | Sequence[str] | Mapping[str, Sequence[float]],
     return resolved
 
 
-def _resolve_surfaces(surfaces: Sequence[Any] | str, backend: str, sim_config: SimConfig | None = None,
-                      wipe_config: WipeConfig | None = None, seed: int = 0,
-                      ) -> list[tuple[str, Any, dict[str, Any]]]:
+# (name, what the robot factory gets: a reference or a curved sheet, the spec's parameters)
+ResolvedSurface = tuple[str, SurfaceRef | CurvedSurface, dict[str, Any]]
+PlannedTrial = tuple[TrialHeader, SurfaceRef | CurvedSurface, ExplorationConfig]  # header, surface, walk
+
+
+def _resolve_surfaces(surfaces: Sequence[SurfaceLike] | str, backend: str,
+                      sim_config: SimConfig | None = None, wipe_config: WipeConfig | None = None,
+                      seed: int = 0) -> list[ResolvedSurface]:
     """(name, what the robot factory gets, parameters) per surface. On the simulator every surface must be
     a preset, a YAML file or a SurfaceSpec, or ``material@shape`` (a shape preset or YAML,
     :mod:`ttnpb.sim.shapes`): that sheet is scanned by the simulated depth camera, and its trials wipe
     along the fitted surface. On hardware a surface is the name of what lies under the arm."""
     items = surfaces.split(",") if isinstance(surfaces, str) else list(surfaces)
-    resolved: list[tuple[str, Any, dict[str, Any]]] = []
+    resolved: list[ResolvedSurface] = []
     for item in items:
         if isinstance(item, str):
             item = item.strip()
@@ -185,15 +191,11 @@ def _resolve_surfaces(surfaces: Sequence[Any] | str, backend: str, sim_config: S
                 continue
         if backend == "sim" and isinstance(item, str) and "@" in item:
             resolved.append(_curved_surface(item, sim_config, wipe_config or WipeConfig(), seed))
-        elif backend == "sim":
-            from ttnpb.sim.materials import get_surface
-
-            spec = get_surface(item)  # UnknownSurfaceError lists the valid names
-            resolved.append((spec.name, spec, to_dict(spec)))
-        else:
-            if not isinstance(item, str):
-                raise CollectionError(f"surface {item!r}: on hardware a surface is a name")
-            resolved.append((item, item, {}))
+            continue
+        if backend != "sim" and not isinstance(item, (str, SurfaceRef)):
+            raise CollectionError(f"surface {item!r}: on hardware a surface is a name")
+        ref = surface_ref(item, simulated=backend == "sim")  # UnknownSurfaceError lists the valid names
+        resolved.append((ref.name, ref, to_dict(ref.spec) if ref.spec is not None else {}))
     if not resolved:
         raise CollectionError("no surface given")
     names = [name for name, _, _ in resolved]
@@ -213,7 +215,7 @@ def _hardware_config_text(config: Any) -> str:
     return _config_text(config) if dataclasses.is_dataclass(config) else str(config)
 
 
-def _plan(surfaces: list[tuple[str, Any, dict[str, Any]]], sigmas: dict[str, tuple[float, float]], seed: int,
+def _plan(surfaces: list[ResolvedSurface], sigmas: dict[str, tuple[float, float]], seed: int,
           backend: str, split: str) -> dict[str, Any]:
     return {"surfaces": [name for name, _, _ in surfaces],
             "surface_params": {name: params for name, _, params in surfaces},
@@ -413,7 +415,7 @@ class _StopFlag:
 
 def collect_dataset(
     out: str | Path,
-    surfaces: Sequence[Any] | str,
+    surfaces: Sequence[SurfaceLike] | str,
     sigmas: str | Sequence[str] | Mapping[str, Sequence[float]],
     steps: int,
     seed: int = 0,
@@ -531,10 +533,10 @@ def collect_dataset(
     return out
 
 
-def _plan_trials(surfaces: list[tuple[str, Any, dict[str, Any]]], sigmas: dict[str, tuple[float, float]],
-                 seed: int, steps: int, backend: str) -> list[tuple[TrialHeader, Any, ExplorationConfig]]:
+def _plan_trials(surfaces: list[ResolvedSurface], sigmas: dict[str, tuple[float, float]], seed: int,
+                 steps: int, backend: str) -> list[PlannedTrial]:
     """(header, what the robot factory gets as the surface, the walk's config) per trial, surfaces outer."""
-    trials: list[tuple[TrialHeader, Any, ExplorationConfig]] = []
+    trials: list[PlannedTrial] = []
     for surface_name, robot_surface, params in surfaces:
         for sigma_name, sigma in sigmas.items():
             index = len(trials)

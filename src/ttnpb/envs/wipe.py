@@ -47,6 +47,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
 from ttnpb.planning.tasks import LossFn, Task, load_task
 from ttnpb.robot.base import Observation, Robot
+from ttnpb.robot.surface import SurfaceLike, surface_ref
 from ttnpb.sensor.layout import N_AXES, N_FORCE, N_TAXELS
 
 OBSERVATION_KEYS = ("forces", "position", "previous_action")
@@ -58,15 +59,17 @@ class EnvError(TTNPBError, ValueError):
     """The environment was given a bad argument or used out of order."""
 
 
-def _surface_name(surface: Any) -> str:
-    return surface if isinstance(surface, str) else str(getattr(surface, "name", surface))
+def _surface_name(surface: SurfaceLike) -> str:
+    """The name of a surface (a YAML file's declared name, a real surface's label)."""
+    return surface_ref(surface, simulated=False).name
 
 
 class WipeEnv(gym.Env[Any, np.ndarray]):
     """The wiping task (see the module docstring).
 
     Args:
-        surface: the simulator's surface at the first reset (a preset name or a ``SurfaceSpec``).
+        surface: the simulator's surface at the first reset (a preset name, a surface YAML path, a
+            ``SurfaceSpec`` or a :class:`~ttnpb.robot.surface.SurfaceRef`).
         task: 1, 2, 3, a dotted path ``package.module:name``, a ``Task`` or a bare loss callable.
         max_steps: control steps per episode (0.2 s each).
         flat_observation: a flat (78,) Box instead of the Dict.
@@ -81,8 +84,8 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
-    def __init__(self, surface: Any = "foam", task: int | str | Task | LossFn = 1, max_steps: int = 150,
-                 flat_observation: bool = False, wipe_config: WipeConfig | None = None,
+    def __init__(self, surface: SurfaceLike = "foam", task: int | str | Task | LossFn = 1,
+                 max_steps: int = 150, flat_observation: bool = False, wipe_config: WipeConfig | None = None,
                  sim_config: Any = None, robot: Robot | None = None, violation_penalty: float = 100.0,
                  render_mode: str | None = None, render_size: tuple[int, int] = (480, 360)) -> None:
         if max_steps < 1:
@@ -163,7 +166,7 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         """The robot the environment runs on (made at the first ``reset()`` unless one was given)."""
         return self._robot
 
-    def _ensure_robot(self, surface: Any) -> Robot:
+    def _ensure_robot(self, surface: SurfaceLike) -> Robot:
         if self._robot is None:
             from ttnpb.robot.factory import create_robot
 
@@ -343,14 +346,15 @@ def basic_agent(env: gym.Env) -> PolicyAgent:
     return PolicyAgent(env, ConstantInput())
 
 
-def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, wrong_surface: str | None = None,
-              planner: Any = None, recognition: Any = None) -> PolicyAgent:
+def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, pb_surface: str | None = None,
+              wrong_surface: str | None = None, planner: Any = None, recognition: Any = None) -> PolicyAgent:
     """The paper's controllers on the environment's task as an agent, built as ``ttnpb control`` builds
     them (:func:`ttnpb.planning.policies.resolve_pb` and ``make_policy``): the gradient MPC
     (:class:`ttnpb.planning.mpc.MPCPolicy`) or, for ``"basic"``, the constant Basic input.
 
     ``model``: a :class:`~ttnpb.model.checkpoint.TrainedModel` or a model file path. ``pb``: ``"correct"``
-    (the PB learned for the environment's current surface), ``"wrong"`` (that of ``wrong_surface``),
+    (the PB learned for ``pb_surface``; by default, for the environment's surface's name), ``"wrong"``
+    (that of ``wrong_surface``),
     ``"adaptive"``/``"online"`` (estimated during the run from 0, with ``recognition`` settings), a trained
     surface's name, ``"x,y"``, a (2,) PB, or ``"basic"``.
     """
@@ -362,7 +366,7 @@ def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, wro
         raise EnvError(f"mpc_agent needs a ttnpb WipeEnv, got {type(base).__name__}")
     trained = load_model(model) if isinstance(model, (str, Path)) else model
     if isinstance(pb, str):
-        resolved = resolve_pb(trained, pb, _surface_name(base.surface), wrong_surface)
+        resolved = resolve_pb(trained, pb, pb_surface or _surface_name(base.surface), wrong_surface)
     else:
         resolved = np.asarray(pb, dtype=np.float64).reshape(2)
     policy = make_policy(trained, base.task, resolved, planner=planner, recognition=recognition,

@@ -31,6 +31,7 @@ from ttnpb.planning.policies import ControllerError, make_policy, resolve_pb
 from ttnpb.planning.tasks import INPUT_NAMES, Task, load_task
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
+from ttnpb.robot.surface import SurfaceLike, surface_ref
 
 CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
 WARMUP_STEPS = 20  # [steps] excluded from E_ave (the approach to the surface)
@@ -89,22 +90,30 @@ def resolve_estimator(model_path: str | Path, model, estimator: str | None,
     return estimator, load_encoder_for(model_path, model, encoder_path)
 
 
-def run_control(model, surface: Any, task: Task | int | str, controller: str = "correct", steps: int = 100,
-                seed: int = 0, *, wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
+def run_control(model, surface: SurfaceLike, task: Task | int | str, controller: str = "correct",
+                steps: int = 100, seed: int = 0, *, pb_surface: str | None = None,
+                wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
                 planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
                 wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
                 robot: Robot | None = None, progress: Any = None, shape: Any = None,
                 surface_path: Any = None, estimator: str = "paper", encoder: Any = None) -> ControlRun:
-    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``; ``shape``
-    curves the simulated sheet and ``surface_path`` (a :class:`ttnpb.control.surface_path.SurfacePath`)
-    wipes along a fitted surface (None: the flat-plane path); ``estimator`` and ``encoder``: the online
-    PB estimator of Adaptive (see :func:`make_policy`)."""
+    """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``.
+
+    ``controller`` is a controller or PB spec (:func:`~ttnpb.planning.policies.resolve_pb`); ``correct``
+    uses the trained PB of ``pb_surface`` (default: the trained surface of ``surface``'s name).
+    ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
+    ``shape`` curves the simulated sheet and ``surface_path`` (a
+    :class:`ttnpb.control.surface_path.SurfacePath`) wipes along a fitted surface (None: the flat-plane
+    path); ``estimator`` and ``encoder``: the online PB estimator of Adaptive (see :func:`make_policy`).
+    """
     from ttnpb.robot.factory import create_robot
 
     task = load_task(task)
     wipe_config = wipe_config or WipeConfig()
-    surface_name = str(getattr(surface, "name", surface))
-    pb = resolve_pb(model, controller, surface_name, wrong_surface)
+    on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
+    ref = surface_ref(surface, simulated=on_simulator)
+    surface_name = ref.name
+    pb = resolve_pb(model, controller, pb_surface or surface_name, wrong_surface)
     policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
     errors: list[float] = []
     pbs: list[np.ndarray] = []
@@ -116,7 +125,7 @@ def run_control(model, surface: Any, task: Task | int | str, controller: str = "
 
     own_robot = robot is None
     if own_robot:
-        robot = create_robot(backend, surface=surface, sim_config=sim_config, shape=shape)
+        robot = create_robot(backend, surface=ref, sim_config=sim_config, shape=shape)
         robot.connect()
     try:
         result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=on_step, progress=progress,
@@ -209,8 +218,9 @@ def plot_e_ave_bars(results: dict[str, Any], path: str | Path, title: str = "") 
 # --------------------------------------------------------------------------------------------------
 
 
-def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str = "foam",
-                      wrong_surface: str = "desk", tasks: Sequence[int | str | Task] = (1, 2, 3),
+def run_control_study(model_path: str | Path, out_dir: str | Path, surface: SurfaceLike = "foam",
+                      wrong_surface: str = "desk", pb_surface: str | None = None,
+                      tasks: Sequence[int | str | Task] = (1, 2, 3),
                       controllers: Sequence[str] = CONTROLLERS, seeds: int = 3, steps: int = 100,
                       warmup: int = WARMUP_STEPS, planner: PlannerConfig | None = None,
                       recognition: RecognitionConfig | None = None, wipe_config: WipeConfig | None = None,
@@ -218,7 +228,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
                       executor: Executor | None = None, estimator: str | None = None,
                       encoder_path: str | Path | None = None) -> dict[str, Any]:
     """The paper's experiment on ``surface``: E_ave mean and std over ``seeds`` for each task and controller
-    (run seeds ``first_seed`` .. ``first_seed + seeds - 1``).
+    (run seeds ``first_seed`` .. ``first_seed + seeds - 1``). Correct is the trained PB of ``pb_surface``
+    (default: the trained surface of ``surface``'s name), Wrong that of ``wrong_surface``.
 
     ``estimator``: Adaptive's online PB estimator (paper | encoder | hybrid); default (None): ``hybrid``
     when the model has an encoder (``encoder_path`` or the file beside the model), else ``paper``.
@@ -233,19 +244,21 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
 
     model = load_model(model_path)
     estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
-    if "correct" in controllers and surface not in model.surfaces:
-        raise ControllerError(f"surface {surface!r} has no trained PB, so 'correct' is undefined; "
-                                  f"trained: {', '.join(model.surfaces)}")
+    ref = surface_ref(surface)
+    surface, correct = ref.name, pb_surface or ref.name
+    if "correct" in controllers and correct not in model.surfaces:
+        raise ControllerError(f"surface {correct!r} has no trained PB, so 'correct' is undefined; "
+                              f"trained: {', '.join(model.surfaces)} (choose one with --pb-surface)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(len(tasks) * len(controllers) * seeds * steps, f"control on {surface}", progress)
     results: dict[str, Any] = {}
     loaded = [load_task(task_spec) for task_spec in tasks]
-    common = {"wrong_surface": wrong_surface, "warmup": warmup, "planner": planner,
+    common = {"pb_surface": correct, "wrong_surface": wrong_surface, "warmup": warmup, "planner": planner,
               "recognition": recognition, "wipe_config": wipe_config, "sim_config": sim_config,
               "estimator": estimator, "encoder": encoder}
     units = [StudyUnit(run_control, str(model_path),
-                       {"surface": surface, "task": task, "controller": controller, "steps": steps,
+                       {"surface": ref, "task": task, "controller": controller, "steps": steps,
                         "seed": seed, **common}, steps)
              for task in loaded for controller in controllers
              for seed in range(first_seed, first_seed + seeds)]
@@ -273,8 +286,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: str 
     finally:
         bar.close()
     plot_e_ave_bars(results, out / "e_ave.png", title=f"E_ave on {surface}, mean ± std over {seeds} seeds")
-    results["settings"] = {"surface": surface, "wrong_surface": wrong_surface, "seeds": seeds,
-                           "first_seed": first_seed, "steps": steps,
+    results["settings"] = {"surface": surface, "pb_surface": correct, "wrong_surface": wrong_surface,
+                           "seeds": seeds, "first_seed": first_seed, "steps": steps,
                            "warmup": warmup, "planner": vars(planner or PlannerConfig()),
                            "smoothing": {task.name: task.smoothing_weight for task in map(load_task, tasks)},
                            "recognition": vars(recognition or RecognitionConfig()), "estimator": estimator}

@@ -27,6 +27,7 @@ from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig, make_estimator
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
+from ttnpb.robot.surface import SurfaceLike, surface_ref
 
 DEFAULT_SURFACES = ("desk", "foam", "cardboard", "thin_cardboard")
 
@@ -87,8 +88,8 @@ def nearest_surface(model, pb: np.ndarray) -> str:
     return min(distances, key=distances.get)
 
 
-def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
-                    change_to: Any = None, change_at: int | None = None,
+def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0, *,
+                    change_to: SurfaceLike | None = None, change_at: int | None = None,
                     recognition: RecognitionConfig | None = None, sigma: str | tuple[float, float] = "large",
                     wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
                     robot: Robot | None = None, progress: Any = None, estimator: str = "paper",
@@ -104,6 +105,9 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
     from ttnpb.data.exploration import RandomWalkInput
     from ttnpb.robot.factory import create_robot
 
+    on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
+    surface = surface_ref(surface, simulated=on_simulator)
+    change_to = None if change_to is None else surface_ref(change_to, simulated=on_simulator)
     sigmas = PAPER_SIGMAS[sigma] if isinstance(sigma, str) else tuple(sigma)
     wipe_config = wipe_config or WipeConfig()
     walk = RandomWalkInput(ExplorationConfig(sigma_theta=sigmas[0], sigma_z=sigmas[1]),
@@ -140,12 +144,12 @@ def run_recognition(model, surface: Any, steps: int = 100, seed: int = 0, *,
         if own_robot:
             robot.disconnect()
     if not history:
-        raise RecognitionError(f"recognition on {surface!r} recorded no step ({result.violation})")
+        raise RecognitionError(f"recognition on {surface.name!r} recorded no step ({result.violation})")
     final = history[-1]
     return RecognitionRun(
-        surface=_name(surface), seed=seed, pb_history=np.stack(history), nearest=nearest,
+        surface=surface.name, seed=seed, pb_history=np.stack(history), nearest=nearest,
         distances=surface_distances(model, final),
-        change=None if change_to is None else {"to": _name(change_to), "at": int(change_at or 0)},
+        change=None if change_to is None else {"to": change_to.name, "at": int(change_at or 0)},
         forces=np.stack(forces), inputs=np.stack(inputs),
         stopped=_stop_reason(result), estimator=kind, alarms=alarms,
         evidence=np.asarray(getattr(estimator, "evidence", ()), dtype=np.float64),
@@ -156,10 +160,6 @@ def _stop_reason(result) -> str | None:
     if result.violation is not None:
         return str(result.violation)
     return "interrupted" if result.interrupted else None
-
-
-def _name(surface: Any) -> str:
-    return str(getattr(surface, "name", surface))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -280,8 +280,9 @@ def run_study_units(model: Any, units: Sequence[StudyUnit], executor: Executor |
 
 
 def run_recognition_study(model_path: str | Path, out_dir: str | Path,
-                          surfaces: Sequence[str] = DEFAULT_SURFACES, seeds: int = 5, steps: int = 100,
-                          change: tuple[str, str] | None = ("desk", "foam"), change_steps: int = 100,
+                          surfaces: Sequence[SurfaceLike] = DEFAULT_SURFACES, seeds: int = 5,
+                          steps: int = 100, change: tuple[SurfaceLike, SurfaceLike] | None = ("desk", "foam"),
+                          change_steps: int = 100,
                           recognition: RecognitionConfig | None = None, sigma: str = "large",
                           wipe_config: WipeConfig | None = None, sim_config: Any = None,
                           progress: bool = True, first_seed: int = 0,
@@ -312,18 +313,19 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     all_runs: list[RecognitionRun] = []
     common = {"recognition": recognition, "sigma": sigma, "wipe_config": wipe_config,
               "sim_config": sim_config, "estimator": estimator, "encoder": encoder}
+    refs = [surface_ref(s) for s in surfaces]  # results are keyed by each surface's own name, not a path
     units = [StudyUnit(run_recognition, str(model_path),
-                       {"surface": surface, "steps": steps, "seed": seed, **common}, steps)
-             for surface in surfaces for seed in range(first_seed, first_seed + seeds)]
+                       {"surface": ref, "steps": steps, "seed": seed, **common}, steps)
+             for ref in refs for seed in range(first_seed, first_seed + seeds)]
     if change:
-        source, target = change
+        source, target = (surface_ref(s) for s in change)
         units += [StudyUnit(run_recognition, str(model_path),
                             {"surface": source, "steps": 2 * change_steps, "seed": seed, "change_to": target,
                              "change_at": change_steps, **common}, 2 * change_steps)
                   for seed in range(first_seed, first_seed + seeds)]
     try:
         done_runs = run_study_units(model, units, executor, bar)
-        for position, surface in enumerate(surfaces):
+        for position, surface in enumerate(ref.name for ref in refs):
             runs = done_runs[position * seeds:(position + 1) * seeds]
             all_runs.extend(runs)
             finals = [r.final_nearest for r in runs]
@@ -343,7 +345,7 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
             switches = [r.steps_to_switch() for r in change_runs]
             done = [s for s in switches if s is not None]
             results["surface_change"] = {
-                "from": source, "to": target, "change_at": change_steps,
+                "from": source.name, "to": target.name, "change_at": change_steps,
                 "steps_to_switch": float(np.median(done)) if done else None,
                 "steps_to_switch_per_seed": switches,
                 "switched_fraction": len(done) / len(switches),

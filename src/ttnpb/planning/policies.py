@@ -2,9 +2,11 @@
 the PB estimator running during control.
 
 A run's PB is given as a controller name or a PB specification (:func:`resolve_pb`): ``basic``/``none``
-(constant u), ``correct`` (the PB learned for the surface under the pad), ``wrong`` (the PB learned for
+(constant u), ``correct`` (the PB learned for the trained surface the run names as correct: by default
+the one with the simulated surface's name, ``--pb-surface`` otherwise), ``wrong`` (the PB learned for
 another surface), ``adaptive``/``online`` (estimated during the run from p = 0), a trained surface's name,
-or a pair ``x,y``. :func:`make_policy` turns the resolved PB into the loop's input policy.
+or a pair ``x,y``. The PB is chosen apart from the simulated material, so a new material can run with any
+trained PB. :func:`make_policy` turns the resolved PB into the loop's input policy.
 """
 
 from __future__ import annotations
@@ -25,11 +27,12 @@ class ControllerError(TTNPBError, ValueError):
     """An unknown controller or PB specification."""
 
 
-def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None) -> np.ndarray | str | None:
+def resolve_pb(model, spec: str, correct_surface: str | None,
+               wrong_surface: str | None = None) -> np.ndarray | str | None:
     """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
 
-    ``basic``/``none``; ``correct`` (the PB of ``surface``), ``wrong`` (the PB of ``wrong_surface``);
-    ``adaptive``/``online``; a trained surface's name; or ``x,y``.
+    ``basic``/``none``; ``correct`` (the PB of the trained surface ``correct_surface``), ``wrong`` (the PB
+    of ``wrong_surface``); ``adaptive``/``online``; a trained surface's name; or ``x,y``.
     """
     text = str(spec).strip().lower()
     if text in ("basic", "none"):
@@ -37,7 +40,12 @@ def resolve_pb(model, spec: str, surface: str, wrong_surface: str | None = None)
     if text in ("adaptive", "online"):
         return "online"
     if text == "correct":
-        return model.pb_for_surface(surface)
+        name = None if correct_surface is None else str(correct_surface)
+        if name not in model.surfaces:
+            raise ControllerError(f"controller 'correct' needs a trained PB for surface {name!r}, which the "
+                                  f"model has not learned; choose one with --pb-surface "
+                                  f"({', '.join(model.surfaces)})")
+        return model.pb_for_surface(name)
     if text == "wrong":
         if wrong_surface is None:
             raise ControllerError("controller 'wrong' needs a wrong surface (e.g. --wrong-surface desk)")

@@ -7,6 +7,7 @@ from typing import Any
 
 from ttnpb.errors import TTNPBError
 from ttnpb.robot.base import Robot
+from ttnpb.robot.surface import SurfaceLike, surface_ref
 
 BACKENDS = ("sim", "mycobot")
 
@@ -15,16 +16,19 @@ class UnknownBackendError(TTNPBError, ValueError):
     pass
 
 
-def create_robot(backend: str = "sim", *, surface: Any = None, sim_config: Any = None,
+def create_robot(backend: str = "sim", *, surface: SurfaceLike | None = None, sim_config: Any = None,
                  hardware_config: str | Path | Any = None, shape: Any = None) -> Robot:
-    """``backend`` "sim" (default): the MuJoCo myCobot 280 on ``surface`` (a preset name, a
+    """``backend`` "sim" (default): the MuJoCo myCobot 280 on ``surface`` (a
+    :class:`~ttnpb.robot.surface.SurfaceRef`, a preset name, a YAML path, a
     :class:`ttnpb.sim.materials.SurfaceSpec`, or None for Desk). "mycobot": the real arm and skin
-    described by ``hardware_config`` (a YAML path or a config object). pymycobot is imported only then.
-    ``shape`` (sim only): the surface's shape (:func:`ttnpb.sim.shapes.get_shape`), None for flat."""
+    described by ``hardware_config`` (a YAML path or a config object), whatever the surface names;
+    pymycobot is imported only then. ``shape`` (sim only): the surface's shape
+    (:func:`ttnpb.sim.shapes.get_shape`), None for flat."""
     if backend == "sim":
         from ttnpb.robot.sim import SimRobot
 
-        return SimRobot(surface=surface if surface is not None else "desk", config=sim_config, shape=shape)
+        return SimRobot(surface=surface_ref(surface if surface is not None else "desk"), config=sim_config,
+                        shape=shape)
     if backend == "mycobot":
         from ttnpb.robot.mycobot.robot import MyCobotRobot
 

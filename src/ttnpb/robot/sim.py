@@ -39,9 +39,10 @@ from ttnpb.arm.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_r
 from ttnpb.arm.pose import PoseTarget, start_pose
 from ttnpb.config import WipeConfig
 from ttnpb.robot.base import Observation, Robot
+from ttnpb.robot.surface import SurfaceLike, simulated_spec
 from ttnpb.sensor.layout import N_TAXELS
 from ttnpb.sim.config import SimConfig
-from ttnpb.sim.materials import SurfaceSpec, get_surface
+from ttnpb.sim.materials import SurfaceSpec
 from ttnpb.sim.model_builder import build_model, place_shape, surface_top, tangent_plane_name
 from ttnpb.sim.shapes import PlacedShape, SurfaceShape, get_shape
 from ttnpb.sim.skin import BaselineRemoval, SimulatedSkin
@@ -52,18 +53,19 @@ _REACH_TOLERANCE_DEG = 0.2
 
 
 class SimRobot(Robot):
-    """The simulated arm and skin. ``surface``: a preset name, a YAML path or a :class:`SurfaceSpec`;
-    ``shape``: None (the flat sheet), a shape preset name, a shape YAML path or a
-    :class:`ttnpb.sim.shapes.SurfaceShape` that the sheet takes (see :mod:`ttnpb.sim.shapes`)."""
+    """The simulated arm and skin. ``surface``: a preset name, a YAML path, a :class:`SurfaceSpec` or a
+    :class:`~ttnpb.robot.surface.SurfaceRef` (:attr:`surface` holds its spec); ``shape``: None (the flat
+    sheet), a shape preset name, a shape YAML path or a :class:`ttnpb.sim.shapes.SurfaceShape` that the
+    sheet takes (see :mod:`ttnpb.sim.shapes`)."""
 
     backend = "sim"
 
-    def __init__(self, surface: str | Path | SurfaceSpec = "desk", config: SimConfig | None = None,
+    def __init__(self, surface: SurfaceLike = "desk", config: SimConfig | None = None,
                  wipe: WipeConfig | None = None, shape: str | Path | SurfaceShape | None = None) -> None:
         super().__init__()
         self.config = config or SimConfig()
         self.wipe = wipe or WipeConfig()
-        self.surface = get_surface(surface)
+        self.surface = simulated_spec(surface)
         self.shape = get_shape(shape)
         self.placed_shape: PlacedShape | None = None
         if self.shape is not None:
@@ -139,9 +141,9 @@ class SimRobot(Robot):
         self.data.mocap_quat[self._tangent_mocap] = quat
 
     # -- surface -----------------------------------------------------------------------------------
-    def set_surface(self, surface: str | Path | SurfaceSpec) -> None:
+    def set_surface(self, surface: SurfaceLike) -> None:
         """Swap the surface under the pad, keeping the arm's state (see the module docstring)."""
-        spec = get_surface(surface)
+        spec = simulated_spec(surface)
         self.surface = spec
         if not self._connected:
             return
