@@ -274,6 +274,22 @@ def test_resume_refuses_a_different_plan_or_config(reference, tmp_path):
         collect_dataset(out, SURFACES[:1], "large", 3, seed=SEED, wipe_config=RELAXED, progress=False)
 
 
+def test_overwrite_records_an_existing_file_afresh(tmp_path):
+    out = tmp_path / "again.h5"
+    collect_dataset(out, SURFACES[:1], "large", 3, seed=SEED, wipe_config=RELAXED, progress=False)
+    with pytest.raises(CollectionError, match="resume and overwrite exclude each other"):
+        collect_dataset(out, ["desk"], "small", 4, seed=SEED, resume=True, overwrite=True,
+                        wipe_config=RELAXED, progress=False)
+    # another plan (surface, sigma, steps) than the file's: overwrite replaces it, resume could not
+    collect_dataset(out, ["desk"], "small", 4, seed=SEED, overwrite=True, wipe_config=RELAXED,
+                    progress=False)
+    trials = read_trials(out)
+    assert [(t.surface, t.sigma, len(t)) for t in trials] == [("desk", (3.0, 10.0), 4)]
+    assert main(["collect", "--surfaces", "foam", "--sigmas", "large", "--steps", "2", "--out", str(out),
+                 "--overwrite", "--no-progress"]) == 0
+    assert [(t.surface, len(t)) for t in read_trials(out)] == [("foam", 2)]
+
+
 def test_bad_settings_fail_before_anything_is_written(tmp_path, capsys):
     out = tmp_path / "bad.h5"
     with pytest.raises(UnknownSurfaceError, match=r"unknown surface 'marble'; valid names are \['cardboard'"):

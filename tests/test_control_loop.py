@@ -12,10 +12,12 @@ import torch
 
 from ttnpb.cli import main
 from ttnpb.data.collection import collect_dataset
+from ttnpb.data.dataset import read_trials
 from ttnpb.experiments.control import run_control
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
+from ttnpb.model.recognition import fit_pb, pb_bounds
 from ttnpb.model.training import train
 from ttnpb.planning.tasks import Task
 
@@ -135,3 +137,36 @@ def test_a_new_material_runs_with_the_trained_pb_named_apart(small_model: Path, 
     run = run_control(model, str(felt), 1, "correct", steps=3, pb_surface="desk")
     np.testing.assert_allclose(run.pbs[0], model.pb_for_surface("desk"))
     assert run.surface == "felt"
+
+
+def test_fit_pb_names_the_surface_a_recording_was_made_on(small_model: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    dataset = small_model.parent / "train.h5"
+    out = tmp_path / "fit.json"
+    assert main(["fit-pb", str(dataset), "--model", str(small_model), "--trial", "trial_000",
+                 "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    (fit,) = result["fits"]
+    assert fit["recording"] == "trial_000" and fit["recorded_surface"] == "foam"
+    assert fit["nearest"] in ("desk", "foam") and fit["loss"] <= fit["loss_at_zero"]
+    # the fit is at least as good as the PB training gave the trial, and inside the trained map's box
+    model = load_model(small_model)
+    trial = read_trials(dataset)[0]
+    own = fit_pb(model, trial, starts=[model.pbs_numpy()[0]])
+    assert fit["loss"] <= own.loss + 1e-6
+    box = pb_bounds(model)
+    assert np.all(box[:, 0] <= fit["pb"]) and np.all(np.array(fit["pb"]) <= box[:, 1])
+    assert set(result["surface_positions"]) == {"desk", "foam"}
+    # PC1 points from low to high friction: foam (0.9) lies on the positive side of desk (0.22)
+    assert result["surface_positions"]["foam"][0] > result["surface_positions"]["desk"][0]
+    # a simulated run's log.npz is a recording too
+    assert main(["sim", "--surface", "desk", "--steps", "30", "--out", str(tmp_path / "sim"),
+                 "--no-plots"]) == 0
+    capsys.readouterr()
+    assert main(["fit-pb", str(tmp_path / "sim" / "log.npz"), "--model", str(small_model)]) == 0
+    assert "log (recorded on desk): PB (" in capsys.readouterr().out
+    assert main(["fit-pb", str(dataset), "--model", str(small_model), "--trial", "trial_009"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no trial trial_009" in err[0] and "trial_000" in err[0]
+    assert main(["fit-pb", str(tmp_path / "missing.h5"), "--model", str(small_model)]) == 2
+    assert "missing.h5: no such file" in capsys.readouterr().err

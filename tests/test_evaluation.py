@@ -25,6 +25,7 @@ from ttnpb.experiments.evaluation import (
     pb_map_metrics,
     pb_pca,
     pca,
+    prediction_table,
     project_pbs,
     rmse_over_horizon,
     rollout_squared_errors,
@@ -33,7 +34,9 @@ from ttnpb.experiments.evaluation import (
     silhouette_score,
     spearman,
     summary_change_r2,
+    surface_positions,
 )
+from ttnpb.model.baselines import PERSISTENCE
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB, NetworkConfig
@@ -161,9 +164,44 @@ def test_pb_map_metrics_and_pca_plane() -> None:
     assert mean.shape == (2,) and components.shape == (2, 2)
     coordinates = np.array([p["pc"] for p in metrics["points"]])
     np.testing.assert_allclose(coordinates, project_pbs(model.pbs_numpy(), mean, components))
-    # PC1 is the long axis (x; its sign fixed so that its largest entry is positive)
+    # PC1 is the long axis (x), pointing from low (desk) to high friction (foam)
     assert metrics["pc1_order"] == ["desk", "paper", "foam"]
     assert metrics["explained_variance"][0] > 0.95
+
+
+def test_the_pb_map_axes_point_to_higher_friction_and_to_softer_surfaces() -> None:
+    """Foam (friction 0.9) at small x and desk (0.22) at large x: pca's own rule (largest entry positive)
+    puts desk at the high end of PC1; the map's rule turns PC1 so that it points to higher friction. PC2
+    points from rigid (desk) to soft (cardboard, the softest preset)."""
+    pbs = [[0, 0.3], [0.1, 0.35], [1.5, -0.3], [1.6, -0.25], [3, 0], [3.1, 0.05]]
+    model = _model_with_pbs(pbs, ["foam", "foam", "cardboard", "cardboard", "desk", "desk"])
+    _, raw, _ = pca(model.pbs_numpy())
+    mean, components = pb_pca(model)
+    np.testing.assert_allclose(np.abs(components), np.abs(raw))  # only signs change
+    assert raw[0, 0] > 0 and components[0, 0] < 0
+    positions = surface_positions(model)
+    assert positions["desk"][0] < positions["cardboard"][0] < positions["foam"][0]
+    assert positions["desk"][1] < positions["cardboard"][1]
+    metrics = pb_map_metrics(model)
+    assert metrics["pc1_order"] == ["desk", "cardboard", "foam"]
+    assert metrics["pc1_friction_spearman"] == pytest.approx(1.0)
+    assert metrics["pc2_softness_spearman"] > 0
+    # surfaces that are not presets keep pca's rule
+    unknown = _model_with_pbs(pbs, ["a", "a", "b", "b", "c", "c"])
+    np.testing.assert_allclose(pb_pca(unknown)[1], raw)
+
+
+def test_persistence_is_a_predictor_like_the_networks(trials) -> None:
+    sequences = prepare_trials(trials, 0.2)
+    seq = sequences[0]
+    np.testing.assert_array_equal(rollout_squared_errors(PERSISTENCE, torch.zeros(2), seq, horizon=4),
+                                  rollout_squared_errors(None, torch.zeros(2), seq, horizon=4))
+    predicted, _ = PERSISTENCE.rollout(seq.forces[:3], seq.position[None, :4].expand(3, -1, -1),
+                                       seq.inputs[None, :4].expand(3, -1, -1), torch.zeros(3, 2))
+    assert predicted.shape == (3, 4, 72)
+    np.testing.assert_array_equal(predicted[:, 3], seq.forces[:3])
+    table = prediction_table({"persistence": PERSISTENCE}, sequences, horizon=4)
+    assert table == prediction_table({"persistence": None}, sequences, horizon=4)
 
 
 # --- the whole evaluation ------------------------------------------------------------------------

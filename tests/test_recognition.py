@@ -7,8 +7,11 @@ import pytest
 import torch
 
 from ttnpb.config import ConfigError
+from ttnpb.data.trial import Trial
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo
+from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.recognition import PBEstimator, RecognitionConfig
+from ttnpb.model.recognition import PBEstimator, PBFitError, RecognitionConfig, fit_pb
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -193,3 +196,53 @@ def test_the_folded_loss_and_its_written_out_gradient_equal_autograd_through_buf
     torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-5 * float(grad_ref.abs().max()))
     assert all(p.requires_grad for p in network.parameters())  # the network is left as it was
     assert all(p.grad is None for p in network.parameters())
+
+
+def _trained_model(network: TTNPB, surface_pbs: dict[str, list[float]]) -> TrainedModel:
+    trials = [TrialInfo(f"trial_{k:03d}", surface, (10.0, 30.0)) for k, surface in enumerate(surface_pbs)]
+    return TrainedModel(network, torch.tensor(list(surface_pbs.values())), trials,
+                        TrainConfig(network=network.config))
+
+
+def test_fit_pb_recovers_the_pb_of_a_recording_and_names_the_nearest_surface() -> None:
+    network = _pb_sensitive_network()
+    model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5], "paper": [0.0, 0.9]})
+    true_pb = torch.tensor([[0.4, -0.3]])
+    rng = np.random.default_rng(3)
+    steps = 41
+    forces = torch.as_tensor(rng.normal(80, 40, (1, steps, 72)), dtype=torch.float32)
+    position = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
+    inputs = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
+    state = None
+    with torch.no_grad():  # a recording the model generates with the true PB, step by step from F_0
+        for t in range(steps - 1):
+            predicted, state = network(forces[:, t : t + 1], position[:, t : t + 1], inputs[:, t : t + 1],
+                                       true_pb, state)  # (1, 1, 72)
+            forces[:, t + 1] = predicted[:, 0]
+    # forces as the loop records them: (24, 3) per step
+    trial = Trial("new", "unknown", (10.0, 30.0), forces[0].numpy().reshape(steps, 24, 3),
+                  position[0].numpy(), inputs[0].numpy())
+    fit = fit_pb(model, trial)
+    assert np.linalg.norm(fit.pb - true_pb.numpy()[0]) < 0.05, fit.pb
+    assert fit.loss < 0.01 * fit.loss_at_zero and fit.transitions == steps - 1
+    assert fit.nearest == "foam" and min(fit.distances, key=fit.distances.get) == "foam"
+    # the same recording as arrays (a run's log.npz) gives the same fit
+    log = {"forces": trial.forces, "positions": trial.position, "inputs": trial.inputs}
+    np.testing.assert_allclose(fit_pb(model, log).pb, fit.pb, atol=1e-6)
+
+
+def test_fit_pb_rejects_what_it_cannot_fit() -> None:
+    network = _pb_sensitive_network()
+    model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5]})
+    good = {"forces": np.full((5, 72), 80.0), "positions": np.zeros((5, 3)), "inputs": np.zeros((5, 3))}
+    with pytest.raises(PBFitError, match="no inputs / u array"):
+        fit_pb(model, {k: v for k, v in good.items() if k != "inputs"})
+    with pytest.raises(PBFitError, match=r"position has shape \(5, 2\)"):
+        fit_pb(model, {**good, "positions": np.zeros((5, 2))})
+    with pytest.raises(PBFitError, match="forces is not finite at step 3"):
+        fit_pb(model, {**good, "forces": np.where(np.arange(5)[:, None] == 3, np.nan, good["forces"])})
+    with pytest.raises(PBFitError, match="at least one transition"):
+        fit_pb(model, {k: v[:1] for k, v in good.items()})
+    no_pb = TrainedModel(network, model.pbs, model.trials, TrainConfig(network=network.config, use_pb=False))
+    with pytest.raises(PBFitError, match="without PB"):
+        fit_pb(no_pb, good)

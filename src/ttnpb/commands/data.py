@@ -42,6 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--seed", type=int, default=0, help="collection seed (each trial's derives from it)")
     collect.add_argument("--resume", action="store_true",
                          help="continue --out to the requested length (after a kill or Ctrl-C)")
+    collect.add_argument("--overwrite", action="store_true",
+                         help="record --out afresh if it exists (its old trials are deleted)")
     collect.add_argument("--split", default="train", help="name of the mask listing this collection's trials")
     collect.add_argument("--flush-interval", type=float, default=DEFAULT_FLUSH_INTERVAL, metavar="S",
                          help="[s] most wall time between writes of a running trial's steps")
@@ -118,7 +120,7 @@ def run_collect(args: argparse.Namespace) -> int:
         with executor_from_args(args) as executor:
             out = collect_dataset(
                 args.out, args.surfaces, args.sigmas, args.steps, seed=args.seed, executor=executor,
-                resume=args.resume, wipe_config=wipe_config, sim_config=sim_config,
+                resume=args.resume, overwrite=args.overwrite, wipe_config=wipe_config, sim_config=sim_config,
                 progress=not args.no_progress, backend=args.backend, hardware_config=args.config,
                 split=args.split, flush_interval=args.flush_interval,
                 before_trial=_ask_for_surface if args.backend != "sim" and not args.yes else None)

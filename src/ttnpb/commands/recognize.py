@@ -1,5 +1,6 @@
 """``ttnpb recognize``: online surface recognition while the arm moves at random on a surface, and
-``ttnpb recognize --study``: the measured-recognition table.
+``ttnpb recognize --study``: the measured-recognition table, and ``ttnpb fit-pb``: the PB of a new
+recording, fitted offline (:func:`ttnpb.model.recognition.fit_pb`).
 
 torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
 """
@@ -78,6 +79,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_executor_arguments(parser, workers_help="--study, --compare: processes running the runs in "
                            "parallel")
     parser.set_defaults(func=run)
+
+    fit = subparsers.add_parser(
+        "fit-pb", help="fit a PB to a new recording and name its nearest trained surface",
+        description="Fit one parametric bias to each recording in DATA with the model's weights frozen "
+        "(L-BFGS on the one-step force MSE over the whole recording, from p = 0 and from each trained "
+        "surface's PB), and print it with its nearest trained surface, the distances to all of them and "
+        "its coordinates on the PB map (PC1 from low to high friction, PC2 from rigid to soft), beside "
+        "the trained surfaces' positions. DATA: a dataset file from ttnpb collect (every trial, or "
+        "--trial) or a log.npz written by ttnpb control or ttnpb sim.")
+    fit.add_argument("data", type=Path, metavar="DATA", help="HDF5 dataset (.h5) or a run's log.npz")
+    fit.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
+    fit.add_argument("--trial", action="append", default=None, metavar="NAME",
+                     help="fit only this trial of a dataset (repeatable)")
+    fit.add_argument("--out", type=Path, default=None, metavar="JSON", help="also write the fits here")
+    fit.set_defaults(func=run_fit_pb)
 
 
 def _recognition_config(args: argparse.Namespace):
@@ -183,3 +199,71 @@ def _sim_config(args: argparse.Namespace):
     from ttnpb.sim.config import SimConfig
 
     return SimConfig.from_yaml(args.sim_config)
+
+
+def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | None, object]]:
+    """(name, recorded surface or None, recording) of each recording in ``path``."""
+    import numpy as np
+
+    from ttnpb.model.recognition import PBFitError
+
+    if not path.is_file():
+        raise PBFitError(f"{path}: no such file")
+    if path.suffix == ".npz":
+        if trials:
+            raise PBFitError(f"--trial selects trials of a dataset; {path} is one run's log")
+        try:
+            log = dict(np.load(path, allow_pickle=False))
+        except (OSError, ValueError) as err:
+            raise PBFitError(f"{path}: cannot read the log ({err})") from None
+        surface = None
+        if "attrs" in log:  # control's log: its attributes as JSON
+            surface = json.loads(str(log["attrs"])).get("surface")
+        elif "surface" in log:  # sim's log
+            surface = str(log["surface"])
+        return [(path.stem, surface, log)]
+    from ttnpb.data.dataset import read_trials
+
+    found = read_trials(path)
+    if trials:
+        missing = sorted(set(trials) - {t.name for t in found})
+        if missing:
+            have = ", ".join(t.name for t in found)
+            raise PBFitError(f"{path}: no trial {', '.join(missing)}; it has {have}")
+        found = [t for t in found if t.name in trials]
+    return [(t.name, t.surface, t) for t in found]
+
+
+def run_fit_pb(args: argparse.Namespace) -> int:
+    from ttnpb.execution import pin_torch_to_one_thread
+    from ttnpb.experiments.evaluation import pb_pca, project_pbs, surface_positions
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.recognition import fit_pb
+
+    pin_torch_to_one_thread()
+    recordings = _recordings(args.data, args.trial)  # a bad file fails before the model loads
+    model = load_model(args.model)
+    mean, components = pb_pca(model)
+    positions = surface_positions(model, mean, components)
+    print("trained surfaces on the PB map (PC1: low -> high friction, PC2: rigid -> soft): "
+          + ", ".join(f"{s} ({p[0]:+.3f}, {p[1]:+.3f})" for s, p in positions.items()))
+    fits = []
+    for name, surface, recording in recordings:
+        fit = fit_pb(model, recording)
+        pc = project_pbs(fit.pb, mean, components)
+        fits.append({"recording": name, "recorded_surface": surface, "pb": fit.pb.tolist(),
+                     "pc": pc.tolist(), "nearest": fit.nearest, "distances": fit.distances,
+                     "loss": fit.loss, "loss_at_zero": fit.loss_at_zero, "transitions": fit.transitions,
+                     "at_bound": fit.at_bound})
+        recorded = f" (recorded on {surface})" if surface else ""
+        print(f"{name}{recorded}: PB ({fit.pb[0]:.4f}, {fit.pb[1]:.4f}), PC ({pc[0]:+.3f}, {pc[1]:+.3f}), "
+              f"nearest {fit.nearest}; loss {fit.loss:.4g} (p = 0: {fit.loss_at_zero:.4g}) over "
+              f"{fit.transitions} transitions"
+              + ("; at the edge of the box around the trained PBs" if fit.at_bound else ""))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"model": str(args.model), "data": str(args.data),
+                   "surface_positions": {s: p.tolist() for s, p in positions.items()}, "fits": fits}
+        args.out.write_text(json.dumps(payload, indent=2))
+        print(f"wrote {args.out}")
+    return 0

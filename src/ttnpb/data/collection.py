@@ -432,6 +432,7 @@ def collect_dataset(
     before_trial: Callable[[TrialHeader], None] | None = None,
     replay: bool | None = None,
     executor: Executor | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Collect one trial of ``steps`` control steps per (surface, σ setting) into ``out``; returns its path.
 
@@ -440,13 +441,15 @@ def collect_dataset(
     (a comma-separated string also works). ``sigmas``: ``"both"``, ``"large"`` (10, 30), ``"small"``
     (3, 10), a list of them or a mapping name -> (σ_θ, σ_z). ``workers``: processes recording trials in
     parallel (the simulator only). ``resume``: continue ``out`` if it exists (see the module docstring);
-    without it an existing ``out`` is an error. ``before_trial`` is called in this process before each
-    trial starts (hardware: ask the person to put the surface in place). ``split`` names the mask that
-    lists every trial of this collection. ``replay`` chooses how ``resume`` continues an unfinished trial:
-    replay it from its start and check the stored steps (default on the simulator), or go on from its last
-    stored step as a new segment (default on hardware, where a replay is impossible). ``executor``: where
-    the trials run instead of ``workers`` local processes (a :class:`~ttnpb.execution.RayExecutor`); a
-    :class:`~ttnpb.execution.LocalExecutor` means its number of workers.
+    without it an existing ``out`` is an error, unless ``overwrite``, which records it afresh (the old file
+    is deleted once the new writer holds the file's lock). ``before_trial`` is called in this process
+    before each trial starts (hardware: ask the person to put the surface in place). ``split`` names the
+    mask that lists every trial of this collection. ``replay`` chooses how ``resume`` continues an
+    unfinished trial: replay it from its start and check the stored steps (default on the simulator), or go
+    on from its last stored step as a new segment (default on hardware, where a replay is impossible).
+    ``executor``: where the trials run instead of ``workers`` local processes (a
+    :class:`~ttnpb.execution.RayExecutor`); a :class:`~ttnpb.execution.LocalExecutor` means its number of
+    workers.
 
     Raises :class:`CollectionInterrupted` after Ctrl-C (every recorded step kept), :class:`CollectionError`
     or :class:`~ttnpb.data.dataset.DatasetError` for bad settings or files.
@@ -463,6 +466,8 @@ def collect_dataset(
         raise CollectionError(f"seed = {seed!r}: expected an integer >= 0")
     if not flush_interval > 0:
         raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive number of seconds")
+    if resume and overwrite:
+        raise CollectionError("resume and overwrite exclude each other: continue the file or record afresh")
     if backend != "sim" and (workers > 1 or executor is not None):
         raise CollectionError(f"workers = {workers}: backend {backend!r} is one real arm; use workers=1")
     if backend == "sim" and sim_config is None:
@@ -496,7 +501,7 @@ def collect_dataset(
             writer.close()
             raise
     else:
-        writer = DatasetWriter.create(out, headers, root_attrs, _masks(headers, split))
+        writer = DatasetWriter.create(out, headers, root_attrs, _masks(headers, split), overwrite=overwrite)
 
     with writer:
         jobs = []

@@ -533,14 +533,18 @@ class DatasetWriter:
     # -- opening -----------------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, trials: Sequence[TrialHeader], root_attrs: dict[str, Any],
-               masks: Mapping[str, Sequence[str]]) -> DatasetWriter:
-        """A new file with every trial group and mask in place (overwrites nothing: fails if it exists)."""
+               masks: Mapping[str, Sequence[str]], *, overwrite: bool = False) -> DatasetWriter:
+        """A new file with every trial group and mask in place. An existing file is an error unless
+        ``overwrite``: then it is deleted, once this writer holds the lock (never under another writer)."""
         path = Path(path)
-        if path.exists():
-            raise DatasetError(f"{path}: already exists; use --resume to continue it or choose another --out")
+        if path.exists() and not overwrite:
+            raise DatasetError(f"{path}: already exists; use --resume to continue it, --overwrite to record "
+                               "it afresh, or choose another --out")
         path.parent.mkdir(parents=True, exist_ok=True)
         lock = _WriterLock(path)
         try:
+            if overwrite:
+                path.unlink(missing_ok=True)
             file = h5py.File(path, "w-", libver="latest")
         except BaseException:
             lock.release()

@@ -21,8 +21,9 @@ the PCA plane) is of the same surface (with one trial per (surface, σ), that is
 ``silhouette`` is the silhouette score of the PBs grouped by surface (the usual definition; a surface with
 one trial scores 0). ``pc1_order``/``pc2_order`` list the surfaces by their mean coordinate on each axis.
 When the surfaces are the simulator's presets, the Spearman rank correlation of PC1 with friction and of
-PC2 with softness says whether the axes follow them as in METHOD.md (a PCA axis has no sign, so look at
-the magnitude).
+PC2 with softness says whether the axes follow them. The axes' signs follow a stated rule
+(:func:`orient_pb_axes`): PC1 points from low to high friction, PC2 from rigid to soft, so both
+correlations are reported as non-negative and only their magnitude carries information.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor
+from ttnpb.model.baselines import PERSISTENCE, Persistence
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model, read_torch_file
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB
@@ -76,12 +78,16 @@ class EvaluationError(TTNPBError, ValueError):
 # --------------------------------------------------------------------------------------------------
 
 
+Predictor = TrainedModel | Persistence  # what a prediction table compares: a trained model or a baseline
+
+
 @torch.no_grad()
-def rollout_squared_errors(network: TTNPB | None, pb: torch.Tensor, seq: Sequences,
+def rollout_squared_errors(network: TTNPB | Persistence | None, pb: torch.Tensor, seq: Sequences,
                            horizon: int = HORIZON, warmup: int | None = None) -> np.ndarray:
     """Squared errors of h-step rollouts from every held-out start of one trial.
 
-    ``network`` None gives persistence. ``warmup`` None warms the LSTM state up over every preceding step
+    ``network``: a TTNPB or a baseline with its interface (:class:`~ttnpb.model.baselines.Persistence`;
+    None stands for it). ``warmup`` None warms the LSTM state up over every preceding step
     of the trial; an int uses only the last ``warmup`` steps before each start, from a zero state (a
     short history, as right after a change of surface). Returns (N_starts, horizon, 72) [sensor unit²],
     NaN where the step t+k lies beyond the trial (starts near the end are kept for shorter horizons).
@@ -91,8 +97,9 @@ def rollout_squared_errors(network: TTNPB | None, pb: torch.Tensor, seq: Sequenc
     steps = starts[:, None] + torch.arange(horizon)[None, :]  # (N, H) rows t..t+H-1 (inputs)
     valid = steps + 1 < length  # (N, H) whether F_{t+k+1} exists
     rows = steps.clamp(max=length - 2)  # (N, H) padded with the last row where it does not
-    if network is None:
-        predicted = seq.forces[starts][:, None, :].expand(-1, horizon, -1)  # (N, H, 72)
+    network = PERSISTENCE if network is None else network
+    if isinstance(network, Persistence):  # no state to warm up
+        predicted, _ = network.rollout(seq.forces[starts], seq.position[rows], seq.inputs[rows], pb)
     else:
         pb_rows = pb.reshape(1, -1).expand(len(starts), -1)  # (N, 2)
         if warmup is None:
@@ -142,17 +149,18 @@ def rmse_over_horizon(squared: Sequence[np.ndarray], h: int) -> float:
     return float(math.sqrt(values.mean())) if values.size else math.nan
 
 
-def prediction_table(models: dict[str, TrainedModel | None], sequences: Sequence[Sequences],
+def prediction_table(models: dict[str, Predictor | None], sequences: Sequence[Sequences],
                      horizon: int = HORIZON, progress: bool = False,
                      warmup: int | None = None) -> dict[str, dict[str, float]]:
     """``{surface: {"<predictor>_1step", "<predictor>_<horizon>step", ...}}`` [sensor unit RMSE] for each
-    named model (None: persistence); a model's PB for a trial is its trained PB of that trial."""
+    named predictor: a trained model (its PB for a trial is its trained PB of that trial) or a baseline
+    such as :data:`~ttnpb.model.baselines.PERSISTENCE` (None stands for it)."""
     per_surface: dict[str, dict[str, list[np.ndarray]]] = {}
     work = [(name, k) for name in models for k in range(len(sequences))]
     for name, k in tqdm(work, desc="evaluate", unit="trial", disable=not progress, dynamic_ncols=True):
         model, seq = models[name], sequences[k]
-        if model is None:
-            errors = rollout_squared_errors(None, torch.zeros(2), seq, horizon)
+        if model is None or isinstance(model, Persistence):
+            errors = rollout_squared_errors(model, torch.zeros(2), seq, horizon)
         else:
             errors = rollout_squared_errors(model.network, model.pbs[k], seq, horizon, warmup)
         per_surface.setdefault(seq.info.surface, {}).setdefault(name, []).append(errors)
@@ -232,7 +240,7 @@ def seed_comparison(pairs: SeedPairs, sequences: Sequence[Sequences], horizon: i
     if not pairs:
         raise EvaluationError("a comparison over seeds needs at least one seed's pair of models")
     seeds = sorted(pairs)
-    persistence = prediction_table({"persistence": None}, sequences, horizon)
+    persistence = prediction_table({PERSISTENCE.name: PERSISTENCE}, sequences, horizon)
     per_seed = {}
     for seed in seeds:
         ttnpb, no_pb = pairs[seed]
@@ -355,10 +363,45 @@ def pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def pb_pca(model: TrainedModel) -> tuple[np.ndarray, np.ndarray]:
     """The PCA plane of the trained PBs: (mean (2,), components (2, 2)); a PB p maps to
-    ``(p - mean) @ components.T`` (see :func:`project_pbs`), so online PB trajectories can be drawn over
-    the trained PB map."""
+    ``(p - mean) @ components.T`` (see :func:`project_pbs`), so online PB trajectories and fitted PBs can
+    be drawn over the trained PB map. The axes' signs follow :func:`orient_pb_axes`."""
     mean, components, _ = pca(model.pbs_numpy())
-    return mean, components
+    return mean, orient_pb_axes(model, mean, components)
+
+
+def orient_pb_axes(model: TrainedModel, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
+    """The PB map's sign rule: PC1 points from low to high friction and PC2 from rigid to soft.
+
+    An axis is flipped when the Spearman correlation between the trained surfaces' mean coordinates on it
+    and the surfaces' friction (PC1) or softness (PC2, the effective contact time constant) is negative.
+    Where the properties are unknown (a surface that is not a simulator preset) or the correlation is 0 or
+    undefined, the axis keeps :func:`pca`'s rule (its largest-magnitude entry positive). Flipping a sign
+    changes no distance and no magnitude of a correlation, only which way the figures read.
+    """
+    components = np.array(components, dtype=np.float64)  # (2, 2), a copy
+    properties = surface_properties(model.surfaces)
+    if properties is None or len(model.surfaces) < 2:
+        return components
+    centres = surface_positions(model, mean, components)
+    names = model.surfaces
+    for axis, name in ((0, "friction"), (1, "softness")):
+        if axis >= len(components):
+            break
+        rho = spearman([centres[s][axis] for s in names], [properties[s][name] for s in names])
+        if math.isfinite(rho) and rho < 0:
+            components[axis] = -components[axis]
+    return components
+
+
+def surface_positions(model: TrainedModel, mean: np.ndarray | None = None,
+                      components: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Each trained surface's position on the PB map: the mean PC coordinates (2,) of its trials' PBs, in
+    the plane of :func:`pb_pca` unless ``mean`` and ``components`` are given."""
+    if mean is None or components is None:
+        mean, components = pb_pca(model)
+    projected = project_pbs(model.pbs_numpy(), mean, components)  # (K, 2)
+    surfaces = [t.surface for t in model.trials]
+    return {s: projected[[i for i, t in enumerate(surfaces) if t == s]].mean(0) for s in model.surfaces}
 
 
 def project_pbs(points: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
@@ -420,8 +463,9 @@ def pb_map_metrics(model: TrainedModel) -> dict[str, Any]:
     pbs = model.pbs_numpy()  # (K, 2)
     surfaces = [t.surface for t in model.trials]
     mean, components, explained = pca(pbs)
+    components = orient_pb_axes(model, mean, components)
     projected = project_pbs(pbs, mean, components)  # (K, 2)
-    centres = {s: projected[[i for i, t in enumerate(surfaces) if t == s]].mean(0) for s in model.surfaces}
+    centres = surface_positions(model, mean, components)
     result: dict[str, Any] = {
         "nn_same_surface": nearest_same_label_fraction(pbs, surfaces),
         "silhouette": silhouette_score(pbs, surfaces) if len(model.surfaces) > 1 else math.nan,
@@ -535,7 +579,7 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
         if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
             raise EvaluationError("the no-PB baseline was trained on other trials than the model")
     sequences = prepare_trials(matched, model.config.validation_fraction)
-    predictors = {"ttnpb": model, "no_pb": no_pb_model, "persistence": None}
+    predictors = {"ttnpb": model, "no_pb": no_pb_model, PERSISTENCE.name: PERSISTENCE}
     with torch_threads(model.config.num_threads):
         table = prediction_table(predictors, sequences, horizon, progress=progress)
         short = (prediction_table(predictors, sequences, horizon, progress=progress, warmup=short_history)

@@ -24,7 +24,7 @@ from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor
-from ttnpb.model.recognition import RecognitionConfig, make_estimator
+from ttnpb.model.recognition import RecognitionConfig, make_estimator, nearest_surface, surface_distances
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 from ttnpb.robot.surface import SurfaceLike, surface_ref
@@ -71,21 +71,6 @@ class RecognitionRun:
             if all(name == to for name in after[k:]):
                 return k
         return None
-
-
-def surface_distances(model, pb: np.ndarray) -> dict[str, float]:
-    """Distance from ``pb`` (2,) to each trained surface: to the nearest of that surface's trained PBs."""
-    pbs = model.pbs_numpy()  # (K, 2)
-    distance = np.linalg.norm(pbs - np.asarray(pb, dtype=np.float64)[None], axis=1)  # (K,)
-    result: dict[str, float] = {}
-    for trial, d in zip(model.trials, distance, strict=True):
-        result[trial.surface] = min(result.get(trial.surface, np.inf), float(d))
-    return result
-
-
-def nearest_surface(model, pb: np.ndarray) -> str:
-    distances = surface_distances(model, pb)
-    return min(distances, key=distances.get)
 
 
 def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0, *,

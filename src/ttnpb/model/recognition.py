@@ -43,14 +43,18 @@ at N = 30 run near the core's sgemm peak (~37 GFLOP/s); the arithmetic floor of 
 
 from __future__ import annotations
 
+import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from ttnpb.config import ConfigError
+from ttnpb.data.trial import Trial
+from ttnpb.errors import TTNPBError
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
@@ -392,3 +396,147 @@ def make_estimator(kind: str, network: TTNPB, encoder=None, config: RecognitionC
     if encoder is None:
         raise ConfigError(f"estimator {kind!r} needs a PB encoder (ttnpb train-encoder MODEL DATASET)")
     return SwitchingEstimator(network, encoder, config, detector_config, refine=kind == "hybrid")
+
+
+# --------------------------------------------------------------------------------------------------
+# Distances on the PB map, and fitting a PB to a whole recording
+# --------------------------------------------------------------------------------------------------
+
+
+def surface_distances(model, pb: np.ndarray) -> dict[str, float]:
+    """Distance from ``pb`` (2,) to each trained surface: to the nearest of that surface's trained PBs
+    (Euclidean in the PB plane, as the PB map's nearest-neighbour figure counts)."""
+    pbs = model.pbs_numpy()  # (K, 2)
+    distance = np.linalg.norm(pbs - np.asarray(pb, dtype=np.float64)[None], axis=1)  # (K,)
+    result: dict[str, float] = {}
+    for trial, d in zip(model.trials, distance, strict=True):
+        result[trial.surface] = min(result.get(trial.surface, np.inf), float(d))
+    return result
+
+
+def nearest_surface(model, pb: np.ndarray) -> str:
+    """The trained surface nearest ``pb`` (2,) (:func:`surface_distances`)."""
+    distances = surface_distances(model, pb)
+    return min(distances, key=distances.get)
+
+
+class PBFitError(TTNPBError, ValueError):
+    """A PB cannot be fitted: the recording lacks an array, has wrong shapes, is too short or not finite,
+    or the model was trained without PB."""
+
+
+@dataclass(frozen=True)
+class PBFit:
+    """The PB that best explains a recording with the weights frozen (:func:`fit_pb`)."""
+
+    pb: np.ndarray  # (2,) the fitted PB
+    loss: float  # normalised one-step MSE of F_{t+1} over the recording with ``pb``
+    loss_at_zero: float  # the same with p = 0 (the PB every trial starts from in training)
+    transitions: int  # F_t -> F_{t+1} pairs the loss is taken over
+    nearest: str  # the trained surface nearest ``pb``
+    distances: dict[str, float]  # distance from ``pb`` to each trained surface
+    at_bound: bool = False  # the fit stopped at the edge of the box it is kept in (see :func:`fit_pb`)
+
+
+def recording_arrays(recording: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F (T, 72), x (T, 3) [mm], u (T, 3)) of a :class:`~ttnpb.data.trial.Trial`, of a mapping with
+    ``forces`` and ``position``/``positions``/``hand_position`` and ``inputs``/``u`` (a control or sim
+    ``log.npz``), or of step records with ``forces``, ``hand_position`` and ``u`` (the loop's records)."""
+    if isinstance(recording, Trial):
+        forces, position, inputs = recording.flat_forces, recording.position, recording.inputs
+    elif isinstance(recording, Mapping) or hasattr(recording, "files"):  # dict or np.load(...) of an .npz
+        keys = set(getattr(recording, "files", None) or recording.keys())
+
+        def pick(*names: str) -> np.ndarray:
+            for name in names:
+                if name in keys:
+                    return np.asarray(recording[name])
+            raise PBFitError(f"recording: no {' / '.join(names)} array (it has {', '.join(sorted(keys))})")
+
+        forces = pick("forces")
+        position, inputs = pick("position", "positions", "hand_position"), pick("inputs", "u")
+    else:
+        records = list(recording)
+        fields = ("forces", "hand_position", "u")
+        if not records or not all(hasattr(r, name) for r in records for name in fields):
+            raise PBFitError("recording: expected a Trial, a mapping of arrays or step records with "
+                             "forces, hand_position and u")
+        forces = np.stack([np.asarray(r.forces) for r in records])
+        position = np.stack([np.asarray(r.hand_position) for r in records])
+        inputs = np.stack([np.asarray(r.u) for r in records])
+    forces = np.asarray(forces, dtype=np.float32)
+    steps = len(forces)
+    forces = forces.reshape(steps, -1)
+    position, inputs = np.asarray(position, np.float32), np.asarray(inputs, np.float32)
+    for name, array, width in (("forces", forces, N_FORCE), ("position", position, 3), ("inputs", inputs, 3)):
+        if array.shape != (steps, width):
+            raise PBFitError(f"recording: {name} has shape {array.shape}, expected ({steps}, {width})")
+        if not np.all(np.isfinite(array)):
+            row = int(np.argwhere(~np.isfinite(array))[0][0])
+            raise PBFitError(f"recording: {name} is not finite at step {row}")
+    return forces, position, inputs
+
+
+def pb_bounds(model, widening: float = 1.0) -> np.ndarray:
+    """(n_pb, 2) the box a fitted PB is kept in: the trained PBs' box, widened on every side by
+    ``widening`` times its width (a box of zero width, as with a single trial, by 1)."""
+    pbs = model.pbs_numpy()  # (K, n_pb)
+    low, high = pbs.min(0), pbs.max(0)
+    width = np.where(high > low, high - low, 1.0)
+    return np.stack([low - widening * width, high + widening * width], axis=1)
+
+
+def fit_pb(model, recording: Any, *, starts: Sequence[np.ndarray] | None = None,
+           bounds: np.ndarray | None = None, max_iter: int = 100) -> PBFit:
+    """Fit one PB to a whole new recording, the weights frozen: the PB that minimises the normalised
+    one-step MSE of F_{t+1} (the estimator's and training's loss on F) with the network run teacher forced
+    over the recording from the zero LSTM state, as validation runs a trial.
+
+    This is the offline counterpart of :class:`PBEstimator`, which follows the PB over the newest 30 steps
+    while the arm moves. The PB is kept within ``bounds`` ((n_pb, 2) low/high; default :func:`pb_bounds`):
+    the network has only seen PBs of the trained map, and on a model whose PB matters little the
+    unbounded minimum can lie far outside it, where the network's response to p is an extrapolation. The
+    loss is not convex in p, so scipy's L-BFGS-B (``max_iter`` iterations, the gradient by autograd)
+    starts from every point of ``starts`` (default: p = 0 and each trained surface's mean PB) and the
+    lowest loss wins. ``recording``: see :func:`recording_arrays`; at least 2 steps.
+    """
+    import scipy.optimize
+
+    if not model.uses_pb:
+        raise PBFitError("the model was trained without PB (--no-pb); it has no PB to fit")
+    forces, position, inputs = (torch.from_numpy(a) for a in recording_arrays(recording))
+    if len(forces) < 2:
+        raise PBFitError(f"recording: {len(forces)} step(s); a PB needs at least one transition")
+    network = model.network.eval()
+    std = network.normalizer.force_std  # (72,)
+    n_pb = network.config.n_pb
+    box = pb_bounds(model) if bounds is None else np.asarray(bounds, dtype=np.float64).reshape(n_pb, 2)
+    if starts is None:
+        starts = [np.zeros(n_pb), *(model.pb_for_surface(s) for s in model.surfaces)]
+
+    def loss_of(pb: torch.Tensor) -> torch.Tensor:  # (1, n_pb) -> ()
+        predicted, _ = network(forces[None, :-1], position[None, :-1], inputs[None, :-1], pb)  # (1, T-1, 72)
+        return ((predicted - forces[None, 1:]) / std).pow(2).mean()
+
+    def loss_and_grad(p: np.ndarray) -> tuple[float, np.ndarray]:  # (n_pb,) -> (), (n_pb,)
+        pb = torch.tensor(p, dtype=torch.float32).reshape(1, n_pb).requires_grad_(True)
+        with torch.enable_grad():
+            loss = loss_of(pb)
+            (grad,) = torch.autograd.grad(loss, pb)  # the weights get no gradient
+        return float(loss.detach()), grad.numpy().astype(np.float64).reshape(n_pb)
+
+    best: scipy.optimize.OptimizeResult | None = None
+    for start in starts:
+        start = np.clip(np.asarray(start, dtype=np.float64).reshape(n_pb), box[:, 0], box[:, 1])
+        result = scipy.optimize.minimize(loss_and_grad, start, jac=True, method="L-BFGS-B",
+                                         bounds=[tuple(b) for b in box], options={"maxiter": max_iter})
+        if math.isfinite(result.fun) and (best is None or result.fun < best.fun):
+            best = result
+    if best is None:
+        raise PBFitError("recording: the loss is not finite from any start")
+    fitted = np.asarray(best.x, dtype=np.float64)
+    with torch.no_grad():
+        at_zero = float(loss_of(torch.zeros(1, n_pb)))
+    return PBFit(pb=fitted, loss=float(best.fun), loss_at_zero=at_zero, transitions=len(forces) - 1,
+                 nearest=nearest_surface(model, fitted), distances=surface_distances(model, fitted),
+                 at_bound=bool(np.any(np.isclose(fitted, box[:, 0]) | np.isclose(fitted, box[:, 1]))))

@@ -88,6 +88,7 @@ from ttnpb.config import to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, make_executor
+from ttnpb.model.baselines import PERSISTENCE
 from ttnpb.model.checkpoint import (
     ModelFileError,
     TrainedModel,
@@ -265,7 +266,9 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
             target = seq.forces[None, n_train:]  # (1, n_rows, 72)
             n_rows = target.shape[1]
             total["model"] += loss(network, predicted[row : row + 1], target).item() * n_rows
-            total["persistence"] += loss(network, seq.forces[None, first:-1], target).item() * n_rows
+            persisted, _ = PERSISTENCE(seq.forces[None, first:-1], seq.position[None, first:-1],
+                                       seq.inputs[None, first:-1], pb[row : row + 1])  # (1, n_rows, 72): F_t
+            total["persistence"] += loss(network, persisted, target).item() * n_rows
             count += n_rows
     return {name: value / count for name, value in total.items()}
 
