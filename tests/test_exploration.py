@@ -1,4 +1,4 @@
-"""The random walk of u (METHOD.md, Data collection): bounds, step statistics, seeds."""
+"""The random walk of u (data collection): bounds, step statistics, seeds."""
 
 import numpy as np
 import pytest

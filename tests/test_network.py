@@ -1,4 +1,4 @@
-"""The TTNPB network: METHOD.md's layers, shapes, step-by-step vs whole-sequence, rollout, PB gradients."""
+"""The TTNPB network: the paper's layers, shapes, step-by-step vs whole-sequence, rollout, PB gradients."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The clipped P-controller of METHOD.md: signs, gains, clips and bounds, hand-computed."""
+"""The clipped P-controller: signs, gains, clips and bounds, hand-computed."""
 
 import numpy as np
 import pytest

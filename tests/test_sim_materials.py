@@ -1,4 +1,4 @@
-"""Surface specs: presets, validation, YAML, layering, and the proxies' orderings (METHOD.md's table)."""
+"""Surface specs: presets, validation, YAML, layering, and the proxies' orderings (the paper's table)."""
 
 from __future__ import annotations
 

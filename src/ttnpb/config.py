@@ -1,9 +1,10 @@
 """Typed configuration with the paper's defaults, loaded from YAML and validated.
 
 Each part of the system has one dataclass. Numbers carry their unit in the field comment. A config file
-is YAML whose top-level keys are the field names of :class:`TTNPBConfig` (or a subset); an unknown key, a
-value of the wrong type or out of range raises :class:`ConfigError`, which names the field path and the
-bad value. ``eval`` is never used.
+is YAML whose top-level keys are the field names of the dataclass it configures (a subset is enough; e.g.
+:class:`WipeConfig` for ``--wipe-config``, nested by part); an unknown key, a value of the wrong type or
+out of range raises :class:`ConfigError`, which names the field path and the bad value. ``eval`` is never
+used. ``docs/method.md`` gives the reason for each default.
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ def _positive(where: str, value: float) -> None:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """The clipped proportional controller of METHOD.md (runs every control step)."""
+    """The paper's clipped proportional controller (runs every control step)."""
 
     k_theta: float = 0.01  # [deg / (sensor unit * cm)] tilt gain on the moment error
     k_z: float = 0.03  # [mm / sensor unit] press gain on the mean normal force error
@@ -180,7 +181,7 @@ BASIC_INPUT = (0.0, 0.0, 200.0)  # u of the Basic controller: τ_ref = 0, f_ref_
 
 @dataclass(frozen=True)
 class PathConfig:
-    """The back-and-forth wiping path along the world y axis (x_ref_x, x_ref_y of METHOD.md).
+    """The back-and-forth wiping path along the world y axis (the paper's x_ref_x, x_ref_y).
 
     The pad centre moves as a triangle wave in y around (center_x, center_y), starting at the centre
     and heading towards +y. Each trial starts with the pad at height ``start_z``, a few millimetres above
@@ -215,7 +216,7 @@ class PathConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Limits that make the arm lift off and stop (METHOD.md, Safety)."""
+    """Limits that make the arm lift off and stop."""
 
     max_taxel_force: float = 2400.0  # [sensor unit] any taxel's |Fz| (2.5 N at the simulator's 960 units/N;
     # the vendor's limit is about 3 N per taxel)
@@ -239,7 +240,7 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class ExplorationConfig:
-    """The clipped Gaussian random walk of u used for data collection (METHOD.md, Data collection)."""
+    """The clipped Gaussian random walk of u used for data collection (``docs/method.md``)."""
 
     sigma_theta: float = 10.0  # [sensor unit * cm] step std of τ_ref_roll and τ_ref_pitch
     sigma_z: float = 30.0  # [sensor unit] step std of f_ref_z

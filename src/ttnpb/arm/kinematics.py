@@ -1,6 +1,6 @@
 """Nominal (rigid) kinematics of the myCobot 280 with the uSkin pad: FK and mink-based IK.
 
-The arm is the vendor's standard DH table (REFERENCE.md), written as an MJCF chain of 6 hinges with a
+The arm is the vendor's standard DH table, written as an MJCF chain of 6 hinges with a
 site at the pad centre, so that the same model serves mink (IK), the simulator (which adds compliance
 around the same frames, see :mod:`ttnpb.sim.model_builder`) and the real-arm backend.
 
@@ -27,7 +27,7 @@ import numpy as np
 from ttnpb.arm.pose import PoseTarget, pad_rotation
 
 N_JOINTS = 6
-# vendor joint limits of the myCobot 280 [deg] (tighter set of the vendor docs, REFERENCE.md)
+# vendor joint limits of the myCobot 280 [deg] (the tighter set of the vendor docs)
 JOINT_LIMITS_DEG = np.array([168.0, 135.0, 150.0, 145.0, 165.0, 180.0])
 DEFAULT_TOOL_OFFSET_MM = 35.0  # [mm] flange to the outer surface of the skin (holder + uSkin module)
 
@@ -40,7 +40,7 @@ class DHRow:
     offset: float  # [rad] added to the joint angle
 
 
-# standard DH of the myCobot 280 (vendor "myCobot 280 algorithm" page, REFERENCE.md)
+# standard DH of the myCobot 280 (the vendor's "myCobot 280 algorithm" page)
 DH_TABLE: tuple[DHRow, ...] = (
     DHRow(131.22, 0.0, np.pi / 2, 0.0),
     DHRow(0.0, -110.4, 0.0, -np.pi / 2),

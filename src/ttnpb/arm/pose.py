@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class PoseTarget:
-    """A pad pose target in the robot base frame; yaw is fixed at 0 (METHOD.md).
+    """A pad pose target in the robot base frame; yaw is fixed at 0, as in the paper.
 
     roll and pitch rotate the pad about its own x and y axes, away from the nominal pressing pose (pad
     facing straight down, pad x along world x).

@@ -34,7 +34,7 @@ _TRAIN_FLAGS: dict[str, tuple[str, type, str]] = {
 def register(subparsers: argparse._SubParsersAction) -> None:
     train = subparsers.add_parser(
         "train", help="train the TTNPB (one PB per trial) on a dataset file",
-        description="Train the TTNPB of METHOD.md on every trial of DATASET: one 2-D PB per trial, all "
+        description="Train the TTNPB on every trial of DATASET: one 2-D PB per trial, all "
         "starting at 0, learned with the weights by Adam on the next-step force MSE plus the MSE of its low "
         "spatial modes (summary_weight, summary_axes in --config; truncated BPTT), "
         "the last part of each trial held out for validation and early stopping. The model file is "

@@ -4,7 +4,7 @@
 * ``compliance``: true pad pose against FK of the measured joint angles, at rest and while pressing at
   f_ref_z = 200 at three points of the path (the low rigidity of the simulated arm, in numbers).
 * ``surfaces``: the friction, softness and texture proxies of every preset under the same wipe, and
-  whether their orderings match METHOD.md's table.
+  whether their orderings match the paper's surface table (docs/simulator.md).
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Run the same constant-u wipe on every preset and print the friction proxy "
                     "(mean |F^ave_y| / mean F^ave_z while sliding), the softness proxy (how far the pad "
                     "sinks from first contact to f_ref_z) and the texture proxy (std of the step-to-step "
-                    "change of F^ave_z), and whether their orderings match METHOD.md.")
+                    "change of F^ave_z), and whether their orderings match the paper's surface table.")
     _add_sim_options(surfaces, surface_default=None)
     surfaces.add_argument("--steps", type=int, default=150, help="control steps per surface (default 150)")
     surfaces.add_argument("--extra", nargs="*", default=[], metavar="SURFACE",
@@ -297,7 +297,7 @@ def run_surfaces(args: argparse.Namespace) -> int:
         print(f"{name:<16}{p.friction:>9.3f}{p.softness:>10.2f}{p.texture:>9.2f}{p.commanded_travel:>12.2f}"
               f"{p.mean_fz:>9.1f}")
     checks = check_orderings(proxies)
-    print("orderings of METHOD.md's table:")
+    print("orderings of the paper's surface table:")
     for statement, holds in checks:
         print(f"  [{'ok' if holds else 'NO'}] {statement}")
     matches = all(holds for _, holds in checks)

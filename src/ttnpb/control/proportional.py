@@ -1,4 +1,4 @@
-"""The clipped proportional controller of METHOD.md: u -> pad pose targets, every control step.
+"""The paper's clipped proportional controller: u -> pad pose targets, every control step.
 
 All sign conventions live here:
 - a positive roll step raises τ_roll and a positive pitch step raises τ_pitch (see

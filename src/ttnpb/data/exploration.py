@@ -1,6 +1,6 @@
 """The paper's exploration for data collection: a clipped Gaussian random walk of u.
 
-METHOD.md ("Data collection"): at every control step
+At every control step
 
     τ_ref_roll  ← clip(τ_ref_roll  + N(0, σ_θ), −τ_max, τ_max)
     τ_ref_pitch ← clip(τ_ref_pitch + N(0, σ_θ), −τ_max, τ_max)

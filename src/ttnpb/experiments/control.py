@@ -1,4 +1,4 @@
-"""Contact-control experiments (issue 6): the closed loop with the MPC for a task, and the paper's
+"""Contact-control experiments: the closed loop with the MPC for a task, and the paper's
 comparison of controllers.
 
 Controllers: **basic** (constant u: τ_ref = 0, f_ref_z = 200), **correct** (MPC with the PB learned for the

@@ -1,6 +1,6 @@
 """Proof that the TTNPB learned: prediction error with baselines, and the map of the trained PBs.
 
-Prediction error (issue 4). On the held-out part of every trial (the last ``validation_fraction`` of it,
+Prediction error. On the held-out part of every trial (the last ``validation_fraction`` of it,
 never trained on), from every start t the model is rolled out ``horizon`` steps on its own predictions
 with the true x and u (``TTNPB.rollout``, as the MPC uses it), the LSTM state warmed up by running the
 model teacher forced over all the preceding steps of the trial, and the trial's trained PB. The error is
@@ -8,12 +8,11 @@ the RMSE [sensor unit] over the 72 force features and the ``h`` predicted steps 
 (``h = 1``: one-step, ``h = horizon``: the multi-step error). Baselines measured on the same starts:
 persistence (F_{t+k} = F_t) and the same network trained the same way without PB (p fixed to 0).
 
-Over seeds (:func:`seed_comparison`). One training of each network is one draw: on the simulator's
-paper-scale set the 4-step error of one network on one surface moved by up to 15% between training seeds
-(weight init and data order), more than the gap between the two networks. So the comparison is also made
-over several seeds, each seed training both networks; the table gives each predictor's mean and spread
-over the seeds and in how many seeds TTNPB beat the no-PB network, and "TTNPB beats both baselines" is
-judged on the means.
+Over seeds (:func:`seed_comparison`). One training of each network is one draw (weight init and data
+order), and the spread between seeds can exceed the gap between the two networks (``docs/method.md``).
+So the comparison is also made over several seeds, each seed training both networks; the table gives
+each predictor's mean and spread over the seeds and in how many seeds TTNPB beat the no-PB network, and
+"TTNPB beats both baselines" is judged on the means.
 
 PB map. PCA of the K trained PBs (:func:`pb_pca`); ``nn_same_surface`` is the fraction of trials whose
 nearest other trial (Euclidean, in PB space: PCA of 2-D points is a rotation, so distances are the same in
@@ -64,7 +63,7 @@ from ttnpb.model.training import (
 )
 from ttnpb.sensor.layout import SUMMARY_NAMES
 
-HORIZON = 4  # N_step of the MPC (METHOD.md)
+HORIZON = 4  # N_step of the MPC
 SHORT_HISTORY = 30  # [steps] of history in the short-history table: N_max of online recognition
 PREDICTORS = ("ttnpb", "no_pb", "persistence")
 

@@ -1,4 +1,4 @@
-"""Online surface recognition experiments (issue 5): random motion on a surface with the PB estimator
+"""Online surface recognition experiments: random motion on a surface with the PB estimator
 running, the PB trajectory over the trained PB map, and the measured-recognition table.
 
 The motion is the data-collection random walk (:class:`ttnpb.data.exploration.RandomWalkInput`) through

@@ -13,13 +13,13 @@ means in one replica:
 - *PB map, PC1 follows friction*: along PC1 the high-friction surfaces (Foam, Plastic) lie at one end,
   apart from the low-friction ones (Desk, Paper, Cardboard).
 - *PB map, PC2 follows softness*: the rank correlation between the surfaces' PC2 coordinates and their
-  softness in the simulator (``pb_map.pc2_softness_spearman``, sign-free since a PC's sign is arbitrary)
+  softness in the simulator (``pb_map.pc2_softness_spearman``, judged on its magnitude)
   is at least :data:`SOFTNESS_SPEARMAN_MIN` in magnitude.
 - *Recognition*: on Desk, Foam and Cardboard the online PB ends nearest the surface's own trained PB in
   most runs (``correct_fraction`` > 0.5); on the unseen Thin Cardboard it ends nearest Cardboard.
 - *Control*: for every task, Correct has a smaller E_ave than Basic and than Wrong, each by more than
   :data:`CLEAR_MARGIN` (relative); a smaller difference is not counted as a result.
-- *Beyond the paper* (issue 6): Adaptive, which estimates the PB during control from 0, has an E_ave
+- *Beyond the paper*: Adaptive, which estimates the PB during control from 0, has an E_ave
   within :data:`ADAPTIVE_MARGIN` of Correct's and below Basic's for every task.
 - A claim this run cannot check (a surface it needs was not trained, too few surfaces for a rank
   correlation: fewer than :data:`MIN_SURFACES_FOR_RANKS`) is listed as "not checked".
@@ -51,10 +51,10 @@ MIN_SURFACES_FOR_RANKS = 4  # with 3, a perfect rank correlation happens by chan
 CLEAR_MARGIN = 0.01  # relative difference of E_ave below which two controllers count as equal
 ADAPTIVE_MARGIN = 0.10  # "close to Correct": Adaptive's E_ave at most this much (relative) above Correct's
 PAPER_RECOGNISED = ("desk", "foam", "cardboard")  # surfaces whose online PB the paper shows converging
-HIGH_FRICTION = ("foam", "plastic")  # METHOD.md's surface table
+HIGH_FRICTION = ("foam", "plastic")  # the paper's surface table
 LOW_FRICTION = ("desk", "paper", "cardboard", "thin_cardboard")
 PREDICTION_KEYS = ("ttnpb_4step", "no_pb_4step", "persistence_4step")
-# an untrained surface counts as recognised when its online PB ends nearest this trained one (METHOD.md:
+# an untrained surface counts as recognised when its online PB ends nearest this trained one (the paper:
 # the unseen Thin Cardboard settles near Cardboard)
 EXPECTED_NEAREST = {"thin_cardboard": "cardboard"}
 CONTROLLER_LABELS = {"basic": "Basic", "correct": "Correct", "wrong": "Wrong", "adaptive": "Adaptive"}

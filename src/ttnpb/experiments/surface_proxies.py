@@ -31,7 +31,7 @@ class ProxyMeasurementError(TTNPBError, ValueError):
 
 @dataclass(frozen=True)
 class SurfaceProxies:
-    """What one surface looks like in the forces (METHOD.md's table, measured)."""
+    """What one surface looks like in the forces (the paper's surface table, measured)."""
 
     surface: str
     friction: float  # [-] mean |F^ave_y| / mean F^ave_z while sliding
@@ -124,7 +124,7 @@ def measure_surface_proxies(surface: str | Path | SurfaceSpec, steps: int = 150,
 
 
 def check_orderings(proxies: Mapping[str, SurfaceProxies]) -> list[tuple[str, bool]]:
-    """METHOD.md's table as checks on the presets' proxies: (statement, holds) for each."""
+    """The paper's surface table as checks on the presets' proxies: (statement, holds) for each."""
     f = {k: v.friction for k, v in proxies.items()}
     s = {k: v.softness for k, v in proxies.items()}
     t = {k: v.texture for k, v in proxies.items()}

@@ -1,60 +1,35 @@
 """The TTNPB with its normaliser folded into its weights: the same function as
 :class:`~ttnpb.model.network.TTNPB`, in fewer and cheaper tensor operations, for the control loop.
 
-Why: in a control step the batch is at most 5 and the layers are 100-300 wide, so the cost of the reference
-:meth:`TTNPB.rollout <ttnpb.model.network.TTNPB.rollout>` is PyTorch's fixed cost per operation (and per
-autograd node) rather than arithmetic: per step it normalises three inputs, concatenates them, calls
-``nn.Linear`` seven times and ``nn.LSTM`` once for a sequence of length 1 (a oneDNN RNN primitive, about
-0.4 ms forward and 1 ms backward at B = 5 on one core), then de-normalises. :class:`FoldedTTNPB` computes the
-same function with:
+In a control step the batch is at most 5 and the layers 100-300 wide, so the reference
+:meth:`TTNPB.rollout <ttnpb.model.network.TTNPB.rollout>` costs PyTorch's fixed cost per operation rather
+than arithmetic. :class:`FoldedTTNPB` computes the same function with:
 
-- **the input normaliser folded into the first Linear**, split into its F, x, u and p column blocks:
-  ``W1 [(F - m_F)/s_F; (x - m_x)/s_x; (u - m_u)/s_u; p] + b1 = W_F F + W_x x + W_u u + W_p p + b`` with
-  ``W_F = W1_F / s_F`` (per column; the same for x and u) and
-  ``b = b1 - W1_F (m_F/s_F) - W1_x (m_x/s_x) - W1_u (m_u/s_u)``. The blocks let a caller compute once the
-  terms that do not change: within a plan x is held and p fixed (:meth:`FoldedTTNPB.start`), within a PB
-  update F, x, u of the buffer are fixed and only the p term changes (:meth:`FoldedTTNPB.first_layer`);
-- **the output de-normaliser folded into the last Linear**: ``s ⊙ (W_L h + b_L) + m`` (plus F_t with
-  ``predict_change``) ``= (s ⊙ W_L) h + (s ⊙ b_L + m)``, s and m the change (or force) statistics;
-- **the LSTM of the rollout as explicit cell math**, one ``addmm`` per layer and step for the input term
-  and one for the recurrent term (the recurrent term ``h W_hh + b_ih + b_hh`` is computed as soon as h is
-  known; the one of step 0 comes from the current state, once per plan), gate order i, f, g, o as in
-  ``nn.LSTM``. All four gates go through one ``sigmoid``: the cell-input gate's rows of W_ih, W_hh and b
-  are scaled by 2 (exact in binary floating point) and ``tanh(z) = 2 sigmoid(2z) - 1``, so
-  ``c' = f c + i tanh(z_g) = f c - i + 2 i s_g``;
-- weights stored transposed and contiguous, (in, out), so each layer is one ``torch.addmm`` (no ``t()``
-  view, no ``cat``, no broadcasting of the normaliser).
+- **the input normaliser folded into the first Linear**, split into its F, x, u and p column blocks
+  (``W_F = W1_F / s_F`` per column, the bias absorbing ``-W1 m/s``), so a caller computes once the terms
+  that do not change: within a plan x is held and p fixed (:meth:`FoldedTTNPB.start`), within a PB update
+  F, x, u of the buffer are fixed and only the p term changes (:meth:`FoldedTTNPB.first_layer`);
+- **the output de-normaliser folded into the last Linear**: ``s ⊙ (W_L h + b_L) + m = (s ⊙ W_L) h +
+  (s ⊙ b_L + m)`` (plus F_t with ``predict_change``);
+- **the rollout's LSTM as explicit cell math**, one ``addmm`` per layer and step for the input term and
+  one for the recurrent term, gate order i, f, g, o as in ``nn.LSTM``; all four gates go through one
+  ``sigmoid`` (the g rows scaled by 2, exact, and ``tanh(z) = 2 sigmoid(2z) - 1``);
+- weights stored transposed and contiguous, (in, out), so each layer is one ``torch.addmm``.
 
-For a whole sequence (the PB update's 30-step buffer) the LSTM stays the network's own ``nn.LSTM`` (one
-oneDNN call per layer, much cheaper there than 30 explicit steps).
+For a whole sequence (the PB update's buffer) the LSTM stays the network's own ``nn.LSTM``.
 
-**The planner's gradient is written out.** When only the inputs u need a gradient (the planner: the plan's
-F_t, x, p and state are constants), :meth:`FoldedTTNPB.rollout_from` is one autograd node (``_Rollout``):
-its forward records nothing and keeps, per step, the tanh outputs of every layer and per LSTM layer the
-gates' factors ``s (1 - s) ⊙ (tanh z_g, c, i, tanh c')`` (one ``cat`` and one ``sigmoid_backward``), dh/dc'
-= o (1 - tanh² c') and f; its backward (:meth:`FoldedTTNPB._backward`) runs the steps in reverse with one
-product per layer, (B, out) @ W (out, in) on (out, in)-contiguous copies of the weights, the LSTM's
-``[W_ih | W_hh]`` in one product (its g rows scaled by 4, exact, so no factor 2 is applied per step).
-Both run in inference mode inside (cheaper per op), the results are stacked outside it (ordinary
-tensors). With a gradient to a tensor of the start (p, F_t, the state) or with ``return_state`` the
-same operations are recorded by autograd as before. tests/test_folded.py proves the written-out gradient
-equal to autograd's through :meth:`TTNPB.rollout` and through the folded operations.
+**The planner's gradient is written out.** When only the inputs u need a gradient,
+:meth:`FoldedTTNPB.rollout_from` is one autograd node (``_Rollout``): its forward keeps, per step, the
+tanh outputs of every layer and the LSTM gates' factors; its backward (:meth:`FoldedTTNPB._backward`)
+runs the steps in reverse with one product per layer. With a gradient to a tensor of the start (p, F_t,
+the state) or with ``return_state`` the same operations are recorded by autograd instead.
+tests/test_folded.py proves predictions and gradients equal to the reference's to round-off.
 
-Measured (benchmarks/bench_control_step.py, one core of a 2-core AMD EPYC VM, torch 2.13, ``--threads 1``,
-the demo model): the planner's part of a control step (with :mod:`ttnpb.planning.mpc`'s 4-candidate
-batches and kept-row backward) took 15.3 ms against the reference's 39.5 ms (18.8 ms with 5 candidates
-and autograd through the rollout). What remains is about 40 operations per step forward
-and 35 backward (3-5 µs each on this core, whatever their size) and layer-sized matrix products at
-B <= 4, where MKL reaches only 11-22 GFLOP/s: their arithmetic alone takes 3.1 ms of the 15.3 at those
-speeds (the benchmark prints this floor). Tried and dropped: one product ``[x | h] [W_ih; W_hh]`` per
-LSTM layer (saves a product but needs a copy of h: no gain at B <= 4).
-
-The folded weights are detached float64-folded copies in the network's dtype, so results equal the
-reference to round-off of that dtype (tests/test_folded.py proves it for predictions and gradients);
-gradients flow through autograd to the inputs (u, p, F), never to the weights. The network is frozen during
-control; :meth:`FoldedTTNPB.refresh` (called once per control step by its users) rebuilds the copies if any
-parameter or buffer of the network was written to since, detected by the tensors' version counters and data
-pointers (an optimiser step, ``load_state_dict``, an in-place edit), at a cost of microseconds.
+The folded weights are detached copies in the network's dtype (folded in float64); gradients flow to the
+inputs (u, p, F), never to the weights. :meth:`FoldedTTNPB.refresh` (called once per control step by its
+users) rebuilds the copies if any parameter or buffer of the network was written to since, detected by
+the tensors' version counters and data pointers. Timings: ``docs/method.md`` (The gradient MPC) and
+``benchmarks/bench_control_step.py``.
 
 Shapes: B batch (Bc: the batch of a start, 1 or B, broadcast over B), H horizon, U LSTM units (100),
 E the first layer's width (300). Forces [sensor unit], positions [mm], inputs u in raw units.

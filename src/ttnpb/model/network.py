@@ -1,4 +1,4 @@
-"""The TTNPB network of METHOD.md: F_{t+1} = h(F_t, x_t, u_t, p).
+"""The TTNPB network: F_{t+1} = h(F_t, x_t, u_t, p).
 
 Layers (unit counts of each layer's output, the first being the input):
 {N_F+N_x+N_u+N_p, 300, 200, 100, 100 (LSTM), 100 (LSTM), 100, 200, 300, N_F}, i.e. FC in→300→200→100,
@@ -6,11 +6,9 @@ two LSTM layers of 100, FC 100→100→200→300→N_F; tanh after every FC but 
 normalised with statistics of the training data; the normaliser is part of the module (buffers), so it is
 saved in every checkpoint and the network takes and returns raw sensor units.
 
-**choice** (``NetworkConfig.predict_change``, default on): the N_F outputs of the last layer are the
-normalised change F_{t+1} - F_t, added to F_t; the layers are unchanged. Reason, measured on the tests'
-generated system: the direct form (the output is F_{t+1}) started at a held-out loss of 1.22 against
-persistence's 0.14 and was still at 0.25 after 30 epochs; the change form started at persistence's level
-and went below it.
+``NetworkConfig.predict_change`` (default on, a choice): the N_F outputs of the last layer are the
+normalised change F_{t+1} - F_t, added to F_t, because at 5 Hz F_{t+1} is close to F_t and a tanh network
+learns the identity slowly (``docs/method.md``, The network).
 
 Shapes: B batch, T time. forces (B, T, 72) [sensor unit], position (B, T, 3) [mm], inputs (B, T, 3) u,
 pb (B, 2) (one PB per sequence) or (B, T, 2).
@@ -39,9 +37,7 @@ class NetworkConfig:
     lstm_layers: int = 2
     decoder_units: tuple[int, ...] = (100, 200, 300)
     # **choice**: the last layer's N_F outputs are the change F_{t+1} - F_t (normalised by its own
-    # statistics) added to F_t, rather than F_{t+1} itself. Same layers and units as METHOD.md; measured
-    # reason: at 5 Hz F_{t+1} is close to F_t, and a tanh network learns the identity slowly, so the
-    # direct form stays worse than persistence (F_{t+1} = F_t) for many epochs (see the README).
+    # statistics) added to F_t, rather than F_{t+1} itself; the layers are the paper's (docs/method.md)
     predict_change: bool = True
 
     def __post_init__(self) -> None:
@@ -151,7 +147,7 @@ class TTNPB(nn.Module):
         pb: torch.Tensor,
         state: LSTMState | None = None,
     ) -> tuple[torch.Tensor, LSTMState]:
-        """Roll the model out H steps on its own predictions (h_expand of METHOD.md).
+        """Roll the model out H steps on its own predictions (the paper's h_expand).
 
         forces: (B, 72) F_t, the last measured forces; position: (B, H, 3) x for each step (held or
         planned); inputs: (B, H, 3) u_t..u_{t+H-1}; pb: (B, 2). Returns (B, H, 72) F_{t+1}..F_{t+H} and

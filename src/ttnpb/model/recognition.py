@@ -1,44 +1,19 @@
-"""Online recognition of the surface: the parametric bias re-estimated from the last steps
-(METHOD.md "Online recognition").
+"""Recognition of the surface from its parametric bias, with the weights frozen.
 
-Only p is updated; the weights W are frozen (never touched: the gradient is taken with respect to p
-alone). The estimator keeps the newest ``buffer_size`` = N_max = 30 transitions (F_t, x_t, u_t → F_{t+1});
-once it holds more than ``threshold`` = N_thre = 10 it runs ``epochs`` = 3 epochs of MomentumSGD on every
-new transition, each epoch one batch = the whole buffer. The buffer is one contiguous sequence, run
-through the network from the zero LSTM state (as training runs its windows), and the loss is the MSE of
-the predicted F_{t+1} in the model's normalised units (the training loss).
+:class:`PBEstimator` (online): keeps the newest ``buffer_size`` = N_max = 30 transitions
+(F_t, x_t, u_t → F_{t+1}); once it holds more than ``threshold`` = N_thre = 10 it runs ``epochs`` = 3
+steps of MomentumSGD on p for every new transition, each on the whole buffer as one sequence from the zero
+LSTM state, on the normalised MSE of the predicted F_{t+1} (the training loss on F). Only p gets a
+gradient. Any loop feeds it step by step (:meth:`PBEstimator.observe` or
+:meth:`PBEstimator.add_transition`). By default the update computes the same loss and gradient with
+:class:`~ttnpb.model.folded.FoldedTTNPB`: the buffer's F, x, u part of the first layer once per
+transition, the encoder, decoder and loss differentiated by hand, autograd only through the ``nn.LSTM``
+(:meth:`PBEstimator.buffer_loss` is the definition; tests/test_recognition.py proves both equal).
 
-**choices** (reported in the README): start value p0 = 0 (the PBs' start in training); learning rate
-0.003 and momentum 0.9 (PyTorch's SGD; the momentum is kept across steps, as one optimiser would). The
-learning rate was chosen on the simulated paper-scale model, whose trained PBs lie within about ±0.1:
-with 0.01 and more the online PB ran several times past the trained PBs within 100 steps (the 30-step
-buffer's minimum lies outside the trained map), with 0.003 it moves in the right direction at a pace of
-tens of steps. It scales with the trained PBs' spread: retune it for another model (``--lr``).
+:func:`fit_pb` (offline): the one PB that best explains a whole recording.
 
-A plain object: any loop (simulation, hardware, the MPC controller) feeds it step by step with
-:meth:`PBEstimator.observe` (one step's F_t, x_t, u_t) or :meth:`PBEstimator.add_transition`.
-
-Speed (``folded``, default on): :meth:`PBEstimator.buffer_loss` is the definition of the loss; the update
-computes the same loss with :class:`~ttnpb.model.folded.FoldedTTNPB`, whose first layer is split by
-input: its F, x, u part over the buffer does not depend on p, so it is computed once per new transition
-and only the p term is recomputed in each of the 3 epochs; the normalisers are folded into the first and
-last Linear. The LSTM is the network's own ``nn.LSTM`` over the whole buffer, as in the reference, and
-is the only part that autograd differentiates: the encoder, the decoder and the loss are differentiated
-by hand, batched over the buffer (dL/dp = (Σ_t dL/dz1_t) W_p^T, z1 the first layer's pre-activation); the
-MomentumSGD step is torch.optim.SGD's, as in the reference. tests/test_recognition.py
-checks the loss and gradient against autograd through ``buffer_loss`` and that both paths give the same PB
-trajectory. ``torch.autograd.grad`` asks the LSTM for dL/d(input) only; switching its weights'
-requires_grad off does not make the oneDNN backward cheaper (measured: 2.47 vs 2.44 ms per 30-step forward
-+ backward; its backward primitive appears to compute the weight gradients either way), so they are left
-as they are.
-
-Measured on one core (benchmarks/bench_control_step.py, ``--threads 1``, the demo model, quiet machine):
-15.9 -> 13.4 ms per update (reference -> folded; before the encoder/decoder gradient was written out,
-13.8 ms). About 7.3 ms of it is the nn.LSTM's forward and backward
-over the 30 steps (oneDNN: ~0.42 ms forward and ~0.8 ms backward per layer and epoch, 180 sequential cell
-steps each way per update; explicit cells in Python would cost more per step); the other layers' products
-at N = 30 run near the core's sgemm peak (~37 GFLOP/s); the arithmetic floor of the update is 128 MFLOP,
-5.5 ms at this core's speed per shape.
+The learning rate (0.003), momentum (0.9) and start (p = 0) are choices; their reasons and the update's
+timings are in ``docs/method.md`` (Online recognition).
 """
 
 from __future__ import annotations

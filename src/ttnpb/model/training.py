@@ -1,71 +1,21 @@
-"""Training of the TTNPB (METHOD.md, Training): one PB per trial, all starting at 0, learned together with
-the weights by Adam on the MSE of the predicted next-step forces. No labels are used.
+"""Training of the TTNPB: one PB per trial, all starting at 0, learned together with the weights by Adam
+on the predicted next-step forces. No labels are used.
 
-Data use (**choice**, see the README):
+- Each trial is split in time: the first ``1 - validation_fraction`` trains (weights and the trial's PB),
+  the rest is held out, so the validation loss measures prediction on unseen steps of a known surface.
+- Truncated BPTT: every epoch each trial's training part is cut at a random offset into segments of
+  ``segment`` steps, batched across trials; the network runs a segment ``window`` steps at a time from a
+  zero LSTM state, one Adam step per window, the (detached) state carried to the next window.
+- Loss (:class:`TrainingLoss`): the normalised MSE of F_{t+1} plus ``summary_weight`` times the MSE of
+  the predicted forces' lowest spatial modes (``summary_axes``), scaled so that persistence errs as much
+  in them as in the MSE of F. Without it the network does not learn how τ_ref moves the roll moment.
+- Validation runs each whole trial teacher forced from the start and scores the held-out steps; training
+  stops after ``patience`` epochs without improvement, halves the learning rates after
+  ``lr_decay_patience``, and keeps the best epoch's weights and PBs. The PBs have their own, larger,
+  learning rate (``pb_lr``).
 
-- Each trial is split in time: its first ``1 - validation_fraction`` is for training, the rest (the last
-  20% by default) is held out. The trial's PB is learned on its training part and used on its held-out
-  part, so the validation loss measures prediction on unseen steps of a known surface.
-- Truncated BPTT on windows: every epoch each trial's training part is cut, at a random offset, into
-  consecutive *segments* of ``segment`` steps; a batch holds ``batch`` segments (from all trials,
-  shuffled, each carrying its trial's PB). The network runs over a segment ``window`` steps at a time
-  from a zero LSTM state, one Adam step per window, the state passed on (detached) to the next window of
-  the same segment. The default ``segment == window`` gives independent windows of 32 steps, 32 per
-  batch. Measured on the generated system of the tests (6 trials x 200 steps): 32 windows of 16 steps
-  per batch reached a held-out loss of 0.007 (persistence 0.038) in 100 epochs, where batches of 4
-  segments of 64 steps carried through windows of 16 were still at 0.029 after 60; and the validation
-  below (state warmed up over the whole trial, as in control) showed no harm from the short training
-  context. ``segment > window`` carries the state over longer stretches.
-- Loss: MSE of F_{t+1} in normalised units (per-feature mean and std of the training parts, stored in the
-  network's normaliser), plus (**choice**, ``summary_weight`` 1) the MSE of the three quantities the
-  P-controller acts on, computed from the same predicted F_{t+1}: (τ_roll, τ_pitch, F^ave_z)
-  (:func:`controlled_summary`). Each is scaled so that persistence (F_{t+1} = F_t) errs as much in this
-  term as in the MSE of F; the term is 0 exactly when the prediction of F is, so the minimiser is the
-  same for a perfect model. Measured reason (``ttnpb evaluate``'s R² of the predicted one-step change,
-  held-out parts of the paper-scale set, seed 0): with the MSE of F alone, R² of τ_roll was −0.06 to 0.08
-  on every surface (τ_pitch 0.18–0.55, F^ave_z 0.87–0.91): the roll moment is a small part of the
-  72-feature MSE, and the network stopped before learning how τ_ref moves it. The MPC then had no
-  gradient to use τ_ref: ``scripts/check_input_effect.py`` (4 steps of τ_ref_roll = 0 / −50 / 50 from
-  one state on Foam) gave a predicted task-3 loss of 0.764 / 0.765 / 0.763 where the simulator gives
-  0.749 / 0.618 / 0.869. With weight 1 (``make demo``): R² of τ_roll 0.64–0.84 (τ_pitch 0.69–0.94,
-  F^ave_z 0.90–0.95), the same predicted losses 0.714 / 0.623 / 0.881, and the 4-step RMSE per surface
-  5–16% below the MSE-only network's (seed 0; persistence's errors, hence the data, are the same). In a
-  trial run weight 0.5 gave R² of τ_roll 0.54–0.77 and 0.776 / 0.665 / 0.938; on the tests' generated
-  system weight 2 lost most of the F prediction (held-out MSE 0.76 of persistence's, 0.24 at weight 0 and
-  0.5). The term needs data: on a
-  small set (2 surfaces x 150 steps) it overfitted from epoch 6 on and the held-out loss stayed at 0.94
-  of persistence's (0.72 with weight 0), so train sets of a few hundred steps with ``summary_weight: 0``;
-  on the quick preset's 2000 steps weight 1 was still the better (task 3 E_ave of Correct 536 against
-  606 with ``train: {summary_weight: 0}``).
-- The summary term's quantities (**choice**, ``summary_axes`` "xyz"): the same three spatial modes
-  (mean(f·y), −mean(f·x), mean(f)) of each axis of F, 9 in all (:func:`~ttnpb.sensor.layout.force_modes`);
-  "z" alone is the controlled summary above. Reason: those modes hold 85-96% of each axis's spread among
-  the taxels in the task-2 runs of ``make demo`` (71-81% in task 3's, where one line is pressed;
-  ``scripts/spatial_modes_share.py runs/demo/control/runs/task2_*_seed0.npz``), and task 2 (the spread of
-  F_y) depends on F_y's. Measured with
-  ``scripts/check_input_effect.py --task 2 --start 0,0,200 --candidates
-  "0,0,200;-30,0,200;30,0,200;0,-30,200;0,30,200;0,0,120;0,0,280"`` on Foam (simulator: 0.473, 3.430,
-  0.686, 3.089, 1.567, 2.888, 0.777): the "z" model of ``make demo`` predicted 0.308, 0.377, 0.225, 0.240,
-  0.430, 1.190, 0.220 (nearly flat: the MPC tilted the pad and E2 rose to 5x Basic's), a model trained on
-  the same data with "xyz" (``ttnpb train ... --threads 1``) 0.512, 2.390, 0.381, 3.062, 1.500, 2.602,
-  0.941. With "xyz" each of F_z's modes weighs a third of what it did with "z"; weight 3 instead of 1
-  (``--config`` with ``summary_weight: 3``, both networks, seed 0, ``ttnpb evaluate``) raised the R² of
-  τ_roll from 0.46–0.71 to 0.63–0.81 but left TTNPB's 4-step error above the no-PB network's on 4 of 5
-  surfaces (foam 16.2 against 14.1), so the weight stays 1.
-- Validation: the network runs over each whole trial (teacher forced, state from the start) and the
-  training loss is taken over the held-out steps. Training stops when it has not improved by
-  ``min_improvement`` (relative) for ``patience`` epochs; the model file holds the weights and PBs of
-  the best epoch. The learning rates are halved after ``lr_decay_patience`` epochs without improvement
-  (the validation loss of the sim data jumps by ±30% between epochs at a constant rate).
-
-- The PBs learn with a 3x larger Adam rate than the weights (``pb_lr`` 3e-3, **choice**). Measured on
-  the simulator's paper-scale set (10 trials x 1000 steps, seed 0), ``ttnpb evaluate``:
-  pb_lr 1e-3 (= lr): |p| ~ 0.15, surfaces not separated (nearest other trial same surface 0.6,
-  silhouette 0.21, first five trials); 3e-3: nearest 0.9, silhouette 0.57, TTNPB's 4-step error below
-  the no-PB network's on 4 of 5 surfaces; 1e-2: nearest 1.0, silhouette 0.86, but the 4-step error
-  1-12% above the no-PB network's on every surface.
-
-The no-PB baseline is the same network and training with ``use_pb=False``: p is fixed to 0, not learned.
+The no-PB baseline is the same network and training with ``use_pb=False`` (p fixed to 0). The reasons
+for each default, with the measurements behind them, are in ``docs/method.md`` (Training).
 """
 
 from __future__ import annotations
@@ -274,7 +224,7 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
 
 
 def init_model(config: TrainConfig, sequences: Sequence[Sequences]) -> tuple[TTNPB, nn.Parameter]:
-    """The untrained network (seeded init, normaliser fitted) and the K PBs, all 0 (METHOD.md); the PBs
+    """The untrained network (seeded init, normaliser fitted) and the K PBs, all 0 (as in the paper); the PBs
     are learnable unless ``config.use_pb`` is false (the no-PB baseline)."""
     torch.manual_seed(config.seed)
     network = TTNPB(config.network)
@@ -613,13 +563,12 @@ def train_models(dataset_path: str | Path, jobs: dict[str, tuple[str | Path, Tra
     """Train several models on one dataset: ``jobs`` maps a name to (model file, config).
 
     The trainings are units of work on ``executor`` (default: ``workers`` local processes). With more than
-    one worker each training runs with one torch thread (**choice**: measured on 2 cores, two one-thread
-    trainings at once took 209 s where one alone took 202 s, so processes, not threads, share the cores);
-    a training's result depends on its seed and thread count only, so a model trained on Ray equals the
-    one trained locally with one thread. The dataset and the model files are paths: on a cluster they
-    must lie on storage every node sees. ``resume`` continues each training from its resume checkpoint
-    where there is one (a finished one is returned as it is). Returns the trained models by name, read
-    back from their files.
+    one worker each training runs with one torch thread (**choice**: processes, not threads, share the
+    cores; see ``docs/method.md``); a training's result depends on its seed and thread count only, so a
+    model trained on Ray equals the one trained locally with one thread. The dataset and the model files
+    are paths: on a cluster they must lie on storage every node sees. ``resume`` continues each training
+    from its resume checkpoint where there is one (a finished one is returned as it is). Returns the
+    trained models by name, read back from their files.
     """
     executor = executor if executor is not None else make_executor(workers)
     dataset = str(dataset_path)

@@ -1,4 +1,4 @@
-"""Contact control by gradient MPC through the learned model (METHOD.md "Contact control").
+"""Contact control by gradient MPC through the learned model (``docs/method.md``, The gradient MPC).
 
 ``mpc``: the model-agnostic optimiser (:class:`~ttnpb.planning.mpc.GradientOptimizer`), the warm start and
 input scaling, and :class:`~ttnpb.planning.mpc.MPCPolicy` (the controller as an input policy of the loop).

@@ -1,44 +1,25 @@
-"""Gradient MPC through the learned model (METHOD.md "Contact control").
+"""Gradient MPC through the learned model, in three layers as in mbrl-lib's ``trajectory_opt.py``:
 
-Three layers, as in mbrl-lib's ``trajectory_opt.py``:
-
-1. :class:`GradientOptimizer` — model-agnostic: ``optimize(loss_fn, u_init) -> u_opt`` where ``loss_fn``
-   maps a batch of sequences (B, H, D) to (B,) losses. Each iteration takes the gradient at the current
-   sequence, tries the N step sizes γ (γ = 0 included, so the loss never rises) and keeps the best. The
-   γ = 0 candidate is the current sequence, whose loss and gradient are already known, so only the N − 1
-   non-zero step sizes are evaluated, **as one batch** of N − 1 sequences, and the current sequence is
-   kept (γ = 0) unless one of them has a lower loss: the same choice as an argmin over all N with γ = 0
-   first. The batch that evaluates the candidates also gives the kept candidate's gradient: the losses
-   are independent per batch element, so backpropagating the kept candidate's loss alone through the
-   batch's graph gives its gradient (no backward at all when γ = 0 is kept), and the next iteration needs
-   no extra pass: one forward/backward at B = 1 and ``iterations`` forward passes at B = N − 1 in all
-   (the last one without backward). The folded rollout's backward skips the rows whose gradient is zero.
+1. :class:`GradientOptimizer`, model-agnostic: ``optimize(loss_fn, u_init) -> u_opt``, ``loss_fn`` mapping
+   a batch of sequences (B, H, D) to (B,) losses. Each iteration takes the gradient at the current
+   sequence and keeps the best of N step sizes γ, γ = 0 included so the loss never rises. The γ = 0
+   candidate is the current sequence (loss and gradient known), so only the N − 1 others are evaluated,
+   as one batch, whose graph also gives the kept candidate's gradient (the losses are independent per
+   row): one forward/backward at B = 1 and ``iterations`` forward passes at B = N − 1 in all.
 2. The trajectory layer: :class:`InputScaler` (u <-> [-1, 1] by the collection range) and
    :func:`shift_warm_start` (the previous plan shifted by one step, its last element duplicated).
-3. :class:`MPCPolicy` — an :class:`~ttnpb.control.loop.InputPolicy` that wraps the TTNPB model and a
-   :class:`~ttnpb.planning.tasks.Task`: it feeds every real transition (F_t, x_t, u_t → F_{t+1}) to the
-   LSTM state and, in adaptive mode, to the :class:`~ttnpb.model.recognition.PBEstimator`, plans
-   u_t..u_{t+H-1} from the current (F_t, x_t, LSTM state) and applies the first input, clipped.
-   By default it rolls the model out with :class:`~ttnpb.model.folded.FoldedTTNPB` (the same function
-   as ``TTNPB.rollout``: normalisers and the [-1, 1] scaling of u folded into the weights, the F_t, x
-   and p terms and the state's recurrent terms computed once per plan, explicit LSTM cells, the rollout's
-   gradient to u written out as one autograd node): the planner's part of a control step took 15.3 ms
-   against the reference rollout's 39.5 ms on one core (benchmarks/bench_control_step.py); the optimiser
-   still only sees a loss callable and gets its gradients from autograd (through the task's loss, then the
-   rollout's node).
+3. :class:`MPCPolicy`, an :class:`~ttnpb.control.loop.InputPolicy` around the TTNPB and a
+   :class:`~ttnpb.planning.tasks.Task`: it feeds every real transition to the LSTM state and, in adaptive
+   mode, to the :class:`~ttnpb.model.recognition.PBEstimator`, plans u_t..u_{t+H-1} from the current
+   (F_t, x_t, state) and applies the first input, clipped. By default it rolls the model out with
+   :class:`~ttnpb.model.folded.FoldedTTNPB` (the same function as ``TTNPB.rollout``, cheaper per step);
    ``folded=False`` runs the reference rollout (tests and benchmarks compare).
 
-**choices**
-
-- Step sizes: γ_max = 0.1 on u scaled to [-1, 1]; the 5 values are 0 and γ_max · 10^-k for k = 3, 2, 1, 0,
-  i.e. {0, 1e-4, 1e-3, 1e-2, 1e-1} (exponentially spaced over three decades, 0 added so the loss never
-  rises). After each step the sequence is clipped to [-1, 1].
-- x beyond t is held at x_t: the model does not predict x, and the planner does not know the caller's
-  wiping path (a path-aware variant would only change ``MPCPolicy._positions``).
-- The warm start of the first step is the Basic input (τ_ref = 0, f_ref_z = 200) repeated H times.
-- Beyond the paper, off by default (``offset_gain = 0``): offset-free MPC in the manner of dynamic matrix
-  control. ``offset_gain`` in (0, 1] low-pass filters the model's last one-step error F_t − F̂_t and adds
-  it to every predicted step, so that a constant model bias does not become a constant control error.
+The future x is held at x_t (the model does not predict x, and the planner does not know the caller's
+path); the first plan starts from the Basic input repeated H times. ``offset_gain`` in (0, 1] (off by
+default, beyond the paper) adds the low-pass filtered last one-step error F_t − F̂_t to every predicted
+step, as offset-free MPC does, so a constant model bias does not become a constant control error. The
+defaults and their reasons: ``docs/method.md`` (The gradient MPC).
 """
 
 from __future__ import annotations
@@ -61,7 +42,7 @@ SequenceLoss = Callable[[torch.Tensor], torch.Tensor]  # (B, H, D) -> (B,)
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """The gradient MPC's settings (METHOD.md "Contact control"; the defaults are the paper's)."""
+    """The gradient MPC's settings (the defaults are the paper's)."""
 
     horizon: int = 4  # N_step: steps the model is rolled out
     n_step_sizes: int = 5  # N_batch^control: values of γ tried per iteration (0 included)

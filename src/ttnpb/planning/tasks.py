@@ -1,5 +1,5 @@
 """Task definitions for contact control: a loss on predicted forces (what the planner minimises) and an
-evaluation value on measured forces (what the experiments report), METHOD.md "Contact control".
+evaluation value on measured forces (what the experiments report).
 
 A task's loss is a plain callable ``loss(forces, u) -> (B,)`` with
 
@@ -10,32 +10,10 @@ A task's loss is a plain callable ``loss(forces, u) -> (B,)`` with
   (:class:`~ttnpb.config.InputRange`), the space the planner works in.
 
 The paper's three losses and the smoothing term are here; a user task is any :class:`Task` (or a bare loss
-function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md``.
-
-**choice** (loss scale): the paper's losses are squared norms in sensor units. Here each is divided by a
-constant (the number of taxels summed over and ``force_scale²``: 20² for tasks 1 and 3, 10² for task 2);
-the minimiser is unchanged, but with the paper's step sizes (γ_max = 0.1 on the [-1, 1]-scaled u) the
-scale sets how far u can move in one control step (scaling the loss by c moves u as scaling every γ by c
-would, with the smoothing term c times lighter). Measured on Foam with 100² (smoothing 0.1, the model
-trained with the summary of F_z alone, ``make demo``, 3 seeds,
-E_ave of Correct / Wrong): task 1 53.8 / 58.8 (Basic 59.0), task 3 502 / 418 (Basic 873; Correct stopped
-at τ_ref_roll ≈ −14, short of the −50 that the model and the simulator prefer). Raising γ_max instead
-(``ttnpb control --study --tasks 1,3 --controllers correct,wrong --seeds 1 --steps 150 --gamma-max G``
-with 100², seed 0): G = 1: task 1 40.3 / 56.8, task 3 358 / 360; G = 3 (the scale 100/√30 ≈ 18):
-32.5 / 47.5, 342 / 358; G = 10: 39.8 / 53.1, 345 / 359. Hence 20 (G = 2.5); ``make demo`` with it:
-task 1 33.7 / 50.6, task 3 344 / 358. Task 2 keeps 10²: F_y differs among the taxels by a few units only;
-with 100² its loss was ~1e-3 and the MPC gave exactly the Basic E2 (0.052 on Foam), and larger steps
-made it worse (G = 1 in the terms above: Correct 0.523 against 0.271). Over the horizon the loss is averaged
-(METHOD.md: "averaged over the horizon" for task 2; the same for 1 and 3).
-
-**choice** (smoothing): ``smoothing_weight · mean_k ||u_{k+1} − u_k||²`` on the scaled sequence, weight 1.
-Measured on Foam with the model of ``ttnpb train runs/demo/replica0/data/train.h5 --out M --threads 1`` (the
-all-axes summary term) and ``ttnpb control --study --model M --surface foam --tasks 2 --controllers correct
---seeds 2 --steps 150 --smoothing W``: task 2 Correct E_ave 0.055 / 0.046 (seeds 0 / 1) with W = 0.1,
-0.038 / 0.040 with 1, 0.040 / 0.039 with 10, against Basic's 0.054 (seed 0). With 0.1 the planner swung
-f_ref_z from step to step, and E2 peaked at each reversal of the wiping direction, where mean |F_y| passes
-through 0, higher than Basic's peaks there (the study's ``task2_errors.png``). With 1, tasks 1 and 3 were
-unchanged (``--tasks 1,3 --seeds 1``: Correct 35.2 and 364, as with 0.1).
+function) importable by a dotted path, see :func:`load_task` and ``docs/tasks.md``. Each loss is averaged
+over the horizon and divided by a force scale (:data:`FORCE_SCALE`, :data:`SHEAR_SCALE`): the minimiser is
+the paper's, but with the paper's step sizes the scale sets how far u moves in one control step. The
+scales and the smoothing weight are choices; their measurements are in ``docs/method.md`` (Tasks).
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ class Observation:
 
     forces: np.ndarray  # (24, 3) taxel forces [sensor unit], offset removed, pad frame
     joint_angles: np.ndarray  # (6,) measured joint angles [deg]
-    hand_position: np.ndarray  # (3,) pad centre from FK of the *measured* angles [mm] (x_t of METHOD.md)
+    hand_position: np.ndarray  # (3,) pad centre from FK of the *measured* angles [mm] (x_t of the method)
     joint_targets: np.ndarray  # (6,) last joint targets sent [deg]
     pose_target: PoseTarget  # last pose target sent
     time: float  # [s] since connect (simulated time in the simulator)

@@ -1,4 +1,4 @@
-"""Geometry of the 4 x 6 uSkin pad and the maps METHOD.md defines on it.
+"""Geometry of the 4 x 6 uSkin pad and the maps the method defines on it (moments, spatial modes).
 
 Pad frame: x forward (along the 51.5 mm side, the lines of 6 taxels), y left, z out of the skin (towards
 the surface when pressing). Taxel k = row * 6 + column, as the XELA server orders them (row by row from
@@ -14,7 +14,7 @@ N_ROWS = 4  # lines across y
 N_COLS = 6  # taxels along x in each line
 N_TAXELS = N_ROWS * N_COLS  # 24
 N_AXES = 3  # Fx, Fy, Fz
-N_FORCE = N_TAXELS * N_AXES  # 72: the flattened F of METHOD.md
+N_FORCE = N_TAXELS * N_AXES  # 72: the flattened F
 PAD_SIZE_MM = (51.5, 31.0)  # [mm] along x, along y
 PITCH_X_MM = 7.24  # [mm] between taxels along x (XELA's URDF)
 PITCH_Y_MM = 7.17  # [mm] between lines along y
@@ -71,7 +71,7 @@ FORCE_SUMMARY.setflags(write=False)
 def moments(fz: np.ndarray) -> np.ndarray:
     """Moments (τ_roll, τ_pitch) of the normal forces about the pad's centre axes.
 
-    τ_roll = mean_i(Fz_i · y_i), τ_pitch = −mean_i(Fz_i · x_i), positions in cm (METHOD.md, Sensor).
+    τ_roll = mean_i(Fz_i · y_i), τ_pitch = −mean_i(Fz_i · x_i), positions in cm.
     A positive roll of the pad (about its x axis) presses the left side harder and raises τ_roll; a
     positive pitch (about its y axis) presses the back harder and raises τ_pitch.
 

@@ -4,23 +4,9 @@ Every number has its unit beside it. ``SimConfig.from_yaml`` reads a YAML file w
 names (nested for ``arm`` and ``sensor``); an unknown key or a bad value raises
 :class:`ttnpb.config.ConfigError` naming the field.
 
-Why these values (see also :mod:`ttnpb.sim.model_builder`):
-
-* The P-controller of METHOD.md integrates ``k_z = 0.03 mm`` per sensor unit of force error each 0.2 s.
-  It settles without ringing only if the mean normal force rises by less than about 1 / k_z = 33 sensor
-  units per mm of commanded z (it diverges above 66). With the sensor gain below (5 N total -> mean
-  Fz 200, i.e. 40 units per newton of total force) that is a total stiffness from pose target to pad
-  of under 0.8 N/mm. The resin arm provides it: the servos' proportional stiffness ``servo_kp``, the
-  flex of the two long links and the soft skin mount (``skin_mount_stiffness``) give about 0.5 N/mm at
-  the pad in the wiping posture (about 10 mm of commanded travel from first contact to 5 N on the
-  Desk), so even on the rigid Desk F^ave_z rises by about 20 units per mm.
-* The tilt loop (k_θ = 0.01 deg per unit of τ) likewise needs τ to rise by well under 100 units per
-  degree of commanded tilt; the skin holder's tilt compliance (``skin_tilt_stiffness``) keeps it at
-  about 40-60 on the Desk.
-* The servos hold the arm's own weight (``servo_gravity_hold``); gravity and the pressing force still
-  bend the unmeasured flex hinges, take up the backlash and compress the skin mount, so the true pad
-  pose differs from FK of the measured (actuated) joint angles by a few millimetres and about a degree,
-  in a way that depends on posture and load (``ttnpb compliance`` prints it).
+The arm is compliant on purpose: the P-controller settles only if the force rises slowly enough with the
+commanded depth and tilt (a total stiffness from pose target to pad below about 0.8 N/mm), and the real
+resin arm is that soft. ``docs/simulator.md`` gives every parameter with its reason.
 """
 
 from __future__ import annotations

@@ -1,30 +1,23 @@
-"""Surface materials of the simulator: the paper's six presets, user-defined ones, and their proxies.
+"""Surface materials of the simulator: the paper's six presets and user-defined ones.
 
 A :class:`SurfaceSpec` describes what the pad touches. Softness is given as MuJoCo soft-contact
-parameters with physical units (choice, see METHOD.md):
+parameters with physical units:
 
-* ``timeconst`` [s]: the contact's ``solref`` time constant; larger is softer (the contact gives more
-  under the same load). Must be at least two physics steps (4 ms at 2 ms).
+* ``timeconst`` [s]: the contact's ``solref`` time constant; larger is softer. At least two physics steps
+  (4 ms at 2 ms).
 * ``dampratio`` [-]: ``solref`` damping ratio (1 = critical).
-* ``compliant_depth`` [mm]: ``solimp`` width, the depth over which the contact stiffens from zero to
-  full impedance, i.e. the working depth of the compliant layer (about its thickness for foam). The
-  impedance ramps from 0, which keeps a sliding pad from chattering (REFERENCE.md).
+* ``compliant_depth`` [mm]: ``solimp`` width, the depth over which the contact stiffens to full impedance
+  (about the thickness of a foam layer).
 
-``friction`` [-] is the sliding friction against the tape-wrapped skin. The surface's geoms get MuJoCo
-``priority`` 1, so their friction and contact parameters are the ones that act (the skin's own
-friction, :attr:`ttnpb.sim.config.SimConfig.skin_friction`, is the slippery tape and never wins).
+``friction`` [-] is the sliding friction against the tape-wrapped skin; the surface's geoms get MuJoCo
+``priority`` 1, so their friction and contact parameters are the ones that act. ``texture_amplitude`` and
+``texture_wavelength`` [mm] make ridges across the wiping direction, built from overlapping capsules.
 
-Texture: ``texture_amplitude`` [mm] and ``texture_wavelength`` [mm] make ridges across the wiping
-direction (lines along x, repeating along y), built from overlapping capsules (a heightfield made ~550
-contacts and ran 20x slower, REFERENCE.md).
-
-Layers: ``base`` puts this sheet on top of another spec (Plastic on Foam). The contact then acts at the
-top of the stack (``thickness`` of every layer adds height), with the top layer's friction and texture,
-and with the base's give showing through in part: springs in series, the base's scaled by
-``base_transmission`` (0: a stiff plate that spreads the load so the base does not show, 1: a membrane
-that follows the base). With the contact stiffness ~ 1 / timeconst^2, that is
-``timeconst^2 = timeconst_top^2 + (transmission * timeconst_base)^2`` and
-``depth = depth_top + transmission * depth_base``.
+Layers: ``base`` puts this sheet on another spec (Plastic on Foam). The contact acts at the top of the
+stack with the top layer's friction and texture, and the base's give shows through in part: springs in
+series, the base's scaled by ``base_transmission`` (0: a stiff plate, 1: a membrane). With the contact
+stiffness ~ 1 / timeconst^2, that is ``timeconst^2 = timeconst_top^2 + (transmission * timeconst_base)^2``
+and ``depth = depth_top + transmission * depth_base``. ``docs/simulator.md`` describes the presets and why.
 """
 
 from __future__ import annotations

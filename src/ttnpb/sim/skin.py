@@ -1,6 +1,6 @@
 """The simulated uSkin: true taxel forces [N] -> a reading in sensor units, as the real device gives it.
 
-Built like robosuite's observables (ARCHITECTURE.md, practice 6): a chain of small stages, each with a
+Built like robosuite's observables: a chain of small stages, each with a
 ``reset(rng)`` and a ``__call__(samples, dt)``, applied to every sample at the sensor's own rate (a batch
 of consecutive samples at a time, oldest first, shape (n, 24, 3)):
 
@@ -9,8 +9,8 @@ of consecutive samples at a time, oldest first, shape (n, 24, 3)):
 
 The reading therefore sits on a per-taxel offset that wanders slowly, as the real skin does with
 temperature and nearby motors. :class:`BaselineRemoval` is what the driver does at the start of a trial:
-average a few no-contact readings and subtract them from then on (METHOD.md: offsets removed, no force
-calibration).
+average a few no-contact readings and subtract them from then on (offsets removed, no force
+calibration, as the method works in sensor units).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from ttnpb.config import ConfigError, _check, _positive, from_dict, load_yaml
 
-#: (port, baud rate) of each myCobot 280 variant (REFERENCE.md): the M5 over its USB serial adapter
+#: (port, baud rate) of each myCobot 280 variant (the vendor's defaults): the M5 over its USB serial adapter
 #: (base set to "Transponder -> USB UART"), the Pi on its own UART.
 VARIANT_SERIAL: dict[str, tuple[str, int]] = {
     "m5": ("/dev/ttyUSB0", 115200),
