@@ -163,6 +163,20 @@ def test_surface_comes_from_reset_options(env):
     assert info["surface"] == "desk"
     with pytest.raises(EnvError, match="unknown key"):
         env.reset(options={"surfce": "desk"})
+
+
+def test_a_yaml_surface_is_reported_by_the_name_it_declares(tmp_path):
+    path = tmp_path / "sheet_v3.yaml"
+    path.write_text("name: felt\nfriction: 0.6\ntimeconst: 0.05\ncompliant_depth: 2\n")
+    env = WipeEnv(surface=str(path), max_steps=2)
+    try:
+        _, info = env.reset(seed=0)
+        assert info["surface"] == "felt" and env.surface_name == "felt" and env.surface == str(path)
+        assert env.robot.surface.friction == 0.6
+        _, _, _, _, info = env.step(np.zeros(3, dtype=np.float32))
+        assert info["surface"] == "felt"
+    finally:
+        env.close()
     with pytest.raises(Exception, match="valid"):
         env.reset(options={"surface": "marble"})
 

@@ -160,7 +160,22 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
             return np.concatenate([parts[k] for k in OBSERVATION_KEYS])  # (78,)
         return parts
 
-    # -- the robot --------------------------------------------------------------------------------
+    # -- the surface and the robot ------------------------------------------------------------------
+    @property
+    def surface(self) -> SurfaceLike:
+        """The surface as it was given (a name, a YAML path, a spec or a reference)."""
+        return self._surface
+
+    @surface.setter
+    def surface(self, value: SurfaceLike) -> None:
+        self._surface = value
+        self._surface_label = _surface_name(value)  # once: a YAML path is read here, not every step
+
+    @property
+    def surface_name(self) -> str:
+        """The surface's name (a YAML surface's declared name), as ``info["surface"]`` reports it."""
+        return self._surface_label
+
     @property
     def robot(self) -> Robot | None:
         """The robot the environment runs on (made at the first ``reset()`` unless one was given)."""
@@ -201,7 +216,7 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         self.elapsed_steps = 0
         self._episode_over = False
         self._previous_action = self._basic_action.copy()
-        return self._observation(obs), {"surface": _surface_name(self.surface), "trial_seed": trial_seed,
+        return self._observation(obs), {"surface": self._surface_label, "trial_seed": trial_seed,
                                         "task": self.task.name}
 
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
@@ -241,7 +256,7 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
             "E": self.task.evaluate(np.asarray(obs.forces).reshape(N_TAXELS, N_AXES)),
             "loss": loss,
             "step": self.elapsed_steps,
-            "surface": _surface_name(self.surface),
+            "surface": self._surface_label,
             "violation": None if session.violation is None else str(session.violation),
         }
         return self._observation(obs), float(reward), bool(terminated), bool(truncated), info
@@ -366,7 +381,7 @@ def mpc_agent(env: gym.Env, model: Any, pb: str | np.ndarray = "correct", *, pb_
         raise EnvError(f"mpc_agent needs a ttnpb WipeEnv, got {type(base).__name__}")
     trained = load_model(model) if isinstance(model, (str, Path)) else model
     if isinstance(pb, str):
-        resolved = resolve_pb(trained, pb, pb_surface or _surface_name(base.surface), wrong_surface)
+        resolved = resolve_pb(trained, pb, pb_surface or base.surface_name, wrong_surface)
     else:
         resolved = np.asarray(pb, dtype=np.float64).reshape(2)
     policy = make_policy(trained, base.task, resolved, planner=planner, recognition=recognition,
