@@ -53,7 +53,7 @@ def normal_offset(surface: FittedSurface, pose: PoseTarget) -> float:
 
 
 class SurfaceFollowingController(ProportionalController):
-    """The clipped P-controller of METHOD.md with the path, tilt and press direction on a fitted surface.
+    """The paper's clipped P-controller with the path, tilt and press direction on a fitted surface.
 
     ``roll`` and ``pitch`` hold the tilt loop's θ_ref relative to the surface normal; ``offset`` [mm] is
     the pad centre's distance above the surface along the normal; ``z`` the world z of the last target.

@@ -398,10 +398,10 @@ class _ComparisonUnit:
     encoder_path: str | None
     estimator: str
     kind: str  # change | constant
-    surface: Any  # a preset name or a YAML path
+    surface: SurfaceLike  # a preset name, a YAML path or a reference
     seed: int
     steps: int
-    change_to: str | None = None
+    change_to: SurfaceLike | None = None
     change_at: int | None = None
 
 
@@ -429,7 +429,7 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                        change: tuple[str, str] | None = ("desk", "foam"), change_at: int = 100,
                        change_steps: int = 100, constant_steps: int = 300,
                        trained_surfaces: Sequence[str] | None = None,
-                       unseen_surfaces: Sequence[Any] = COMPARISON_UNSEEN, workers: int = 1,
+                       unseen_surfaces: Sequence[SurfaceLike] = COMPARISON_UNSEEN, workers: int = 1,
                        progress: bool = True) -> dict[str, Any]:
     """The three online estimators side by side, ``seeds`` runs each of random motion:
 
