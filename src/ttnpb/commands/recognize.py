@@ -1,5 +1,6 @@
 """``ttnpb recognize``: online surface recognition while the arm moves at random on a surface, and
-``ttnpb recognize --study``: the measured-recognition table (issue 5).
+``ttnpb recognize --study``: the measured-recognition table, and ``ttnpb fit-pb``: the PB of a new
+recording, fitted offline (:func:`ttnpb.model.recognition.fit_pb`).
 
 torch is imported only when the command runs, so ``ttnpb --help`` stays quick.
 """
@@ -15,6 +16,7 @@ from ttnpb.commands.common import (
     add_executor_arguments,
     executor_from_args,
     robot_from_args,
+    surface_from_args,
     wipe_config_from_args,
 )
 
@@ -78,6 +80,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                            "parallel")
     parser.set_defaults(func=run)
 
+    fit = subparsers.add_parser(
+        "fit-pb", help="fit a PB to a new recording and name its nearest trained surface",
+        description="Fit one parametric bias to each recording in DATA with the model's weights frozen "
+        "(L-BFGS on the one-step force MSE over the whole recording, from p = 0 and from each trained "
+        "surface's PB), and print it with its nearest trained surface, the distances to all of them and "
+        "its coordinates on the PB map (PC1 from low to high friction, PC2 from rigid to soft), beside "
+        "the trained surfaces' positions. DATA: a dataset file from ttnpb collect (every trial, or "
+        "--trial) or a log.npz written by ttnpb control or ttnpb sim.")
+    fit.add_argument("data", type=Path, metavar="DATA", help="HDF5 dataset (.h5) or a run's log.npz")
+    fit.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
+    fit.add_argument("--trial", action="append", default=None, metavar="NAME",
+                     help="fit only this trial of a dataset (repeatable)")
+    fit.add_argument("--out", type=Path, default=None, metavar="JSON", help="also write the fits here")
+    fit.set_defaults(func=run_fit_pb)
+
 
 def _recognition_config(args: argparse.Namespace):
     import dataclasses
@@ -89,11 +106,13 @@ def _recognition_config(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import recognition as experiment
     from ttnpb.model.checkpoint import load_model
 
     if args.steps < 1:
         raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
+    pin_torch_to_one_thread()  # the estimator's batches are small: one thread is fastest, as in reproduce
     config = _recognition_config(args)
     wipe_config = wipe_config_from_args(args)
     change = None
@@ -119,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'comparison.json'}, {args.out / 'comparison.png'}")
         return 0
     if args.study:
-        surfaces = tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
+        if change is not None:  # the surfaces as references: a YAML surface keeps its declared name
+            change = (surface_from_args(args, change[0]), surface_from_args(args, change[1]))
+        surfaces = tuple(surface_from_args(args, s.strip()) for s in args.surfaces.split(",") if s.strip())
         sim_config = _sim_config(args)
         with executor_from_args(args) as executor:
             results = experiment.run_recognition_study(
@@ -131,18 +152,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0
 
+    surface = surface_from_args(args)
+    change_to = None if args.change_to is None else surface_from_args(args, args.change_to)
     model = load_model(args.model)
     from ttnpb.experiments.control import resolve_estimator
 
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
     change_at = args.change_at if args.change_at is not None else args.steps // 2
-    robot = robot_from_args(args, surface=args.surface)
+    robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
-    bar = experiment._progress_bar(args.steps, f"recognize on {args.surface}", not args.no_progress)
+    bar = experiment._progress_bar(args.steps, f"recognize on {surface.name}", not args.no_progress)
     with robot:
         run_ = experiment.run_recognition(
-            model, args.surface, args.steps, args.seed, change_to=args.change_to,
-            change_at=change_at if args.change_to else None, recognition=config, sigma=args.sigma,
+            model, surface, args.steps, args.seed, change_to=change_to,
+            change_at=change_at if change_to else None, recognition=config, sigma=args.sigma,
             wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder)
     bar.close()
     experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",
@@ -176,3 +199,71 @@ def _sim_config(args: argparse.Namespace):
     from ttnpb.sim.config import SimConfig
 
     return SimConfig.from_yaml(args.sim_config)
+
+
+def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | None, object]]:
+    """(name, recorded surface or None, recording) of each recording in ``path``."""
+    import numpy as np
+
+    from ttnpb.model.recognition import PBFitError
+
+    if not path.is_file():
+        raise PBFitError(f"{path}: no such file")
+    if path.suffix == ".npz":
+        if trials:
+            raise PBFitError(f"--trial selects trials of a dataset; {path} is one run's log")
+        try:
+            log = dict(np.load(path, allow_pickle=False))
+        except (OSError, ValueError) as err:
+            raise PBFitError(f"{path}: cannot read the log ({err})") from None
+        surface = None
+        if "attrs" in log:  # control's log: its attributes as JSON
+            surface = json.loads(str(log["attrs"])).get("surface")
+        elif "surface" in log:  # sim's log
+            surface = str(log["surface"])
+        return [(path.stem, surface, log)]
+    from ttnpb.data.dataset import read_trials
+
+    found = read_trials(path)
+    if trials:
+        missing = sorted(set(trials) - {t.name for t in found})
+        if missing:
+            have = ", ".join(t.name for t in found)
+            raise PBFitError(f"{path}: no trial {', '.join(missing)}; it has {have}")
+        found = [t for t in found if t.name in trials]
+    return [(t.name, t.surface, t) for t in found]
+
+
+def run_fit_pb(args: argparse.Namespace) -> int:
+    from ttnpb.execution import pin_torch_to_one_thread
+    from ttnpb.experiments.evaluation import pb_pca, project_pbs, surface_positions
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.recognition import fit_pb
+
+    pin_torch_to_one_thread()
+    recordings = _recordings(args.data, args.trial)  # a bad file fails before the model loads
+    model = load_model(args.model)
+    mean, components = pb_pca(model)
+    positions = surface_positions(model, mean, components)
+    print("trained surfaces on the PB map (PC1: low -> high friction, PC2: rigid -> soft): "
+          + ", ".join(f"{s} ({p[0]:+.3f}, {p[1]:+.3f})" for s, p in positions.items()))
+    fits = []
+    for name, surface, recording in recordings:
+        fit = fit_pb(model, recording)
+        pc = project_pbs(fit.pb, mean, components)
+        fits.append({"recording": name, "recorded_surface": surface, "pb": fit.pb.tolist(),
+                     "pc": pc.tolist(), "nearest": fit.nearest, "distances": fit.distances,
+                     "loss": fit.loss, "loss_at_zero": fit.loss_at_zero, "transitions": fit.transitions,
+                     "at_bound": fit.at_bound})
+        recorded = f" (recorded on {surface})" if surface else ""
+        print(f"{name}{recorded}: PB ({fit.pb[0]:.4f}, {fit.pb[1]:.4f}), PC ({pc[0]:+.3f}, {pc[1]:+.3f}), "
+              f"nearest {fit.nearest}; loss {fit.loss:.4g} (p = 0: {fit.loss_at_zero:.4g}) over "
+              f"{fit.transitions} transitions"
+              + ("; at the edge of the box around the trained PBs" if fit.at_bound else ""))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"model": str(args.model), "data": str(args.data),
+                   "surface_positions": {s: p.tolist() for s, p in positions.items()}, "fits": fits}
+        args.out.write_text(json.dumps(payload, indent=2))
+        print(f"wrote {args.out}")
+    return 0

@@ -1,56 +1,35 @@
-"""Online recognition of the surface: the parametric bias re-estimated from the last steps
-(METHOD.md "Online recognition").
+"""Recognition of the surface from its parametric bias, with the weights frozen.
 
-Only p is updated; the weights W are frozen (never touched: the gradient is taken with respect to p
-alone). The estimator keeps the newest ``buffer_size`` = N_max = 30 transitions (F_t, x_t, u_t → F_{t+1});
-once it holds more than ``threshold`` = N_thre = 10 it runs ``epochs`` = 3 epochs of MomentumSGD on every
-new transition, each epoch one batch = the whole buffer. The buffer is one contiguous sequence, run
-through the network from the zero LSTM state (as training runs its windows), and the loss is the MSE of
-the predicted F_{t+1} in the model's normalised units (the training loss).
+:class:`PBEstimator` (online): keeps the newest ``buffer_size`` = N_max = 30 transitions
+(F_t, x_t, u_t → F_{t+1}); once it holds more than ``threshold`` = N_thre = 10 it runs ``epochs`` = 3
+steps of MomentumSGD on p for every new transition, each on the whole buffer as one sequence from the zero
+LSTM state, on the normalised MSE of the predicted F_{t+1} (the training loss on F). Only p gets a
+gradient. Any loop feeds it step by step (:meth:`PBEstimator.observe` or
+:meth:`PBEstimator.add_transition`). By default the update computes the same loss and gradient with
+:class:`~ttnpb.model.folded.FoldedTTNPB`: the buffer's F, x, u part of the first layer once per
+transition, the encoder, decoder and loss differentiated by hand, autograd only through the ``nn.LSTM``
+(:meth:`PBEstimator.buffer_loss` is the definition; tests/test_recognition.py proves both equal).
 
-**choices** (reported in the README): start value p0 = 0 (the PBs' start in training); learning rate
-0.003 and momentum 0.9 (PyTorch's SGD; the momentum is kept across steps, as one optimiser would). The
-learning rate was chosen on the simulated paper-scale model, whose trained PBs lie within about ±0.1:
-with 0.01 and more the online PB ran several times past the trained PBs within 100 steps (the 30-step
-buffer's minimum lies outside the trained map), with 0.003 it moves in the right direction at a pace of
-tens of steps. It scales with the trained PBs' spread: retune it for another model (``--lr``).
+:func:`fit_pb` (offline): the one PB that best explains a whole recording.
 
-A plain object: any loop (simulation, hardware, the MPC controller) feeds it step by step with
-:meth:`PBEstimator.observe` (one step's F_t, x_t, u_t) or :meth:`PBEstimator.add_transition`.
-
-Speed (``folded``, default on): :meth:`PBEstimator.buffer_loss` is the definition of the loss; the update
-computes the same loss with :class:`~ttnpb.model.folded.FoldedTTNPB`, whose first layer is split by
-input: its F, x, u part over the buffer does not depend on p, so it is computed once per new transition
-and only the p term is recomputed in each of the 3 epochs; the normalisers are folded into the first and
-last Linear. The LSTM is the network's own ``nn.LSTM`` over the whole buffer, as in the reference, and
-is the only part that autograd differentiates: the encoder, the decoder and the loss are differentiated
-by hand, batched over the buffer (dL/dp = (Σ_t dL/dz1_t) W_p^T, z1 the first layer's pre-activation); the
-MomentumSGD step is torch.optim.SGD's, as in the reference. tests/test_recognition.py
-checks the loss and gradient against autograd through ``buffer_loss`` and that both paths give the same PB
-trajectory. ``torch.autograd.grad`` asks the LSTM for dL/d(input) only; switching its weights'
-requires_grad off does not make the oneDNN backward cheaper (measured: 2.47 vs 2.44 ms per 30-step forward
-+ backward; its backward primitive appears to compute the weight gradients either way), so they are left
-as they are.
-
-Measured on one core (benchmarks/bench_control_step.py, ``--threads 1``, the demo model, quiet machine):
-15.9 -> 13.4 ms per update (reference -> folded; before the encoder/decoder gradient was written out,
-13.8 ms). About 7.3 ms of it is the nn.LSTM's forward and backward
-over the 30 steps (oneDNN: ~0.42 ms forward and ~0.8 ms backward per layer and epoch, 180 sequential cell
-steps each way per update; explicit cells in Python would cost more per step); the other layers' products
-at N = 30 run near the core's sgemm peak (~37 GFLOP/s); the arithmetic floor of the update is 128 MFLOP,
-5.5 ms at this core's speed per shape.
+The learning rate (0.003), momentum (0.9) and start (p = 0) are choices; their reasons and the update's
+timings are in ``docs/method.md`` (Online recognition).
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from ttnpb.config import ConfigError
+from ttnpb.data.trial import Trial
+from ttnpb.errors import TTNPBError
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
@@ -392,3 +371,147 @@ def make_estimator(kind: str, network: TTNPB, encoder=None, config: RecognitionC
     if encoder is None:
         raise ConfigError(f"estimator {kind!r} needs a PB encoder (ttnpb train-encoder MODEL DATASET)")
     return SwitchingEstimator(network, encoder, config, detector_config, refine=kind == "hybrid")
+
+
+# --------------------------------------------------------------------------------------------------
+# Distances on the PB map, and fitting a PB to a whole recording
+# --------------------------------------------------------------------------------------------------
+
+
+def surface_distances(model, pb: np.ndarray) -> dict[str, float]:
+    """Distance from ``pb`` (2,) to each trained surface: to the nearest of that surface's trained PBs
+    (Euclidean in the PB plane, as the PB map's nearest-neighbour figure counts)."""
+    pbs = model.pbs_numpy()  # (K, 2)
+    distance = np.linalg.norm(pbs - np.asarray(pb, dtype=np.float64)[None], axis=1)  # (K,)
+    result: dict[str, float] = {}
+    for trial, d in zip(model.trials, distance, strict=True):
+        result[trial.surface] = min(result.get(trial.surface, np.inf), float(d))
+    return result
+
+
+def nearest_surface(model, pb: np.ndarray) -> str:
+    """The trained surface nearest ``pb`` (2,) (:func:`surface_distances`)."""
+    distances = surface_distances(model, pb)
+    return min(distances, key=distances.get)
+
+
+class PBFitError(TTNPBError, ValueError):
+    """A PB cannot be fitted: the recording lacks an array, has wrong shapes, is too short or not finite,
+    or the model was trained without PB."""
+
+
+@dataclass(frozen=True)
+class PBFit:
+    """The PB that best explains a recording with the weights frozen (:func:`fit_pb`)."""
+
+    pb: np.ndarray  # (2,) the fitted PB
+    loss: float  # normalised one-step MSE of F_{t+1} over the recording with ``pb``
+    loss_at_zero: float  # the same with p = 0 (the PB every trial starts from in training)
+    transitions: int  # F_t -> F_{t+1} pairs the loss is taken over
+    nearest: str  # the trained surface nearest ``pb``
+    distances: dict[str, float]  # distance from ``pb`` to each trained surface
+    at_bound: bool = False  # the fit stopped at the edge of the box it is kept in (see :func:`fit_pb`)
+
+
+def recording_arrays(recording: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F (T, 72), x (T, 3) [mm], u (T, 3)) of a :class:`~ttnpb.data.trial.Trial`, of a mapping with
+    ``forces`` and ``position``/``positions``/``hand_position`` and ``inputs``/``u`` (a control or sim
+    ``log.npz``), or of step records with ``forces``, ``hand_position`` and ``u`` (the loop's records)."""
+    if isinstance(recording, Trial):
+        forces, position, inputs = recording.flat_forces, recording.position, recording.inputs
+    elif isinstance(recording, Mapping) or hasattr(recording, "files"):  # dict or np.load(...) of an .npz
+        keys = set(getattr(recording, "files", None) or recording.keys())
+
+        def pick(*names: str) -> np.ndarray:
+            for name in names:
+                if name in keys:
+                    return np.asarray(recording[name])
+            raise PBFitError(f"recording: no {' / '.join(names)} array (it has {', '.join(sorted(keys))})")
+
+        forces = pick("forces")
+        position, inputs = pick("position", "positions", "hand_position"), pick("inputs", "u")
+    else:
+        records = list(recording)
+        fields = ("forces", "hand_position", "u")
+        if not records or not all(hasattr(r, name) for r in records for name in fields):
+            raise PBFitError("recording: expected a Trial, a mapping of arrays or step records with "
+                             "forces, hand_position and u")
+        forces = np.stack([np.asarray(r.forces) for r in records])
+        position = np.stack([np.asarray(r.hand_position) for r in records])
+        inputs = np.stack([np.asarray(r.u) for r in records])
+    forces = np.asarray(forces, dtype=np.float32)
+    steps = len(forces)
+    forces = forces.reshape(steps, -1)
+    position, inputs = np.asarray(position, np.float32), np.asarray(inputs, np.float32)
+    for name, array, width in (("forces", forces, N_FORCE), ("position", position, 3), ("inputs", inputs, 3)):
+        if array.shape != (steps, width):
+            raise PBFitError(f"recording: {name} has shape {array.shape}, expected ({steps}, {width})")
+        if not np.all(np.isfinite(array)):
+            row = int(np.argwhere(~np.isfinite(array))[0][0])
+            raise PBFitError(f"recording: {name} is not finite at step {row}")
+    return forces, position, inputs
+
+
+def pb_bounds(model, widening: float = 1.0) -> np.ndarray:
+    """(n_pb, 2) the box a fitted PB is kept in: the trained PBs' box, widened on every side by
+    ``widening`` times its width (a box of zero width, as with a single trial, by 1)."""
+    pbs = model.pbs_numpy()  # (K, n_pb)
+    low, high = pbs.min(0), pbs.max(0)
+    width = np.where(high > low, high - low, 1.0)
+    return np.stack([low - widening * width, high + widening * width], axis=1)
+
+
+def fit_pb(model, recording: Any, *, starts: Sequence[np.ndarray] | None = None,
+           bounds: np.ndarray | None = None, max_iter: int = 100) -> PBFit:
+    """Fit one PB to a whole new recording, the weights frozen: the PB that minimises the normalised
+    one-step MSE of F_{t+1} (the estimator's and training's loss on F) with the network run teacher forced
+    over the recording from the zero LSTM state, as validation runs a trial.
+
+    This is the offline counterpart of :class:`PBEstimator`, which follows the PB over the newest 30 steps
+    while the arm moves. The PB is kept within ``bounds`` ((n_pb, 2) low/high; default :func:`pb_bounds`):
+    the network has only seen PBs of the trained map, and on a model whose PB matters little the
+    unbounded minimum can lie far outside it, where the network's response to p is an extrapolation. The
+    loss is not convex in p, so scipy's L-BFGS-B (``max_iter`` iterations, the gradient by autograd)
+    starts from every point of ``starts`` (default: p = 0 and each trained surface's mean PB) and the
+    lowest loss wins. ``recording``: see :func:`recording_arrays`; at least 2 steps.
+    """
+    import scipy.optimize
+
+    if not model.uses_pb:
+        raise PBFitError("the model was trained without PB (--no-pb); it has no PB to fit")
+    forces, position, inputs = (torch.from_numpy(a) for a in recording_arrays(recording))
+    if len(forces) < 2:
+        raise PBFitError(f"recording: {len(forces)} step(s); a PB needs at least one transition")
+    network = model.network.eval()
+    std = network.normalizer.force_std  # (72,)
+    n_pb = network.config.n_pb
+    box = pb_bounds(model) if bounds is None else np.asarray(bounds, dtype=np.float64).reshape(n_pb, 2)
+    if starts is None:
+        starts = [np.zeros(n_pb), *(model.pb_for_surface(s) for s in model.surfaces)]
+
+    def loss_of(pb: torch.Tensor) -> torch.Tensor:  # (1, n_pb) -> ()
+        predicted, _ = network(forces[None, :-1], position[None, :-1], inputs[None, :-1], pb)  # (1, T-1, 72)
+        return ((predicted - forces[None, 1:]) / std).pow(2).mean()
+
+    def loss_and_grad(p: np.ndarray) -> tuple[float, np.ndarray]:  # (n_pb,) -> (), (n_pb,)
+        pb = torch.tensor(p, dtype=torch.float32).reshape(1, n_pb).requires_grad_(True)
+        with torch.enable_grad():
+            loss = loss_of(pb)
+            (grad,) = torch.autograd.grad(loss, pb)  # the weights get no gradient
+        return float(loss.detach()), grad.numpy().astype(np.float64).reshape(n_pb)
+
+    best: scipy.optimize.OptimizeResult | None = None
+    for start in starts:
+        start = np.clip(np.asarray(start, dtype=np.float64).reshape(n_pb), box[:, 0], box[:, 1])
+        result = scipy.optimize.minimize(loss_and_grad, start, jac=True, method="L-BFGS-B",
+                                         bounds=[tuple(b) for b in box], options={"maxiter": max_iter})
+        if math.isfinite(result.fun) and (best is None or result.fun < best.fun):
+            best = result
+    if best is None:
+        raise PBFitError("recording: the loss is not finite from any start")
+    fitted = np.asarray(best.x, dtype=np.float64)
+    with torch.no_grad():
+        at_zero = float(loss_of(torch.zeros(1, n_pb)))
+    return PBFit(pb=fitted, loss=float(best.fun), loss_at_zero=at_zero, transitions=len(forces) - 1,
+                 nearest=nearest_surface(model, fitted), distances=surface_distances(model, fitted),
+                 at_bound=bool(np.any(np.isclose(fitted, box[:, 0]) | np.isclose(fitted, box[:, 1]))))
