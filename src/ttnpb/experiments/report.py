@@ -67,6 +67,19 @@ LOW_FRICTION = ("desk", "paper", "cardboard", "thin_cardboard")
 # an untrained surface counts as recognised when its online PB ends nearest this trained one (the paper:
 # the unseen Thin Cardboard settles near Cardboard)
 EXPECTED_NEAREST = {"thin_cardboard": "cardboard"}
+# What was measured about a claim where it fails (docs/findings.md has the ablations and their commands).
+# Shown beside a claim that does not hold over the replicas; the verdict itself never reads this.
+MEASURED_CAUSES = {
+    "pb_map_pc2_softness": "seed-dependent: where it fails, the surfaces' centres spread on PC2 only about "
+    "1.4 times as far as one surface's two σ trials (2.8-3.1 where it holds), so PC2's order is noise; the "
+    "summary term of the loss is what flattens the map onto PC1",
+    "control_task3": "the loss's ideal force lies outside u's range (τ_roll -53.8, mean F_z 50), so the best "
+    "reachable input is the corner (-50, 0, 50) for every PB, in the simulator and in the model; the PB "
+    "only changes τ_ref_pitch, and Correct and Wrong end within about 1% of each other",
+    "adaptive": "the paper's update fits the last 30 closed-loop steps rather than the surface: on its own "
+    "window the online PB fits better than Foam's trained PB, over the whole run about twice as badly, and "
+    "it wanders while the planner acts on it",
+}
 CONTROLLER_LABELS = {"basic": "Basic", "correct": "Correct", "wrong": "Wrong", "adaptive": "Adaptive"}
 
 
@@ -483,9 +496,11 @@ def _tables(typed: Metrics) -> list[Table]:
 
     tables.append((f"The paper's claims over {replicas} replica{'s' if replicas != 1 else ''} "
                    "(rule over replicas: see below the summary)",
-                   ["topic", "paper", "holds in", "over replicas", "each replica", "verdict", "rule"],
+                   ["topic", "paper", "holds in", "over replicas", "each replica", "verdict", "rule",
+                    "measured cause where it fails"],
                    [[c.topic, c.paper, f"{c.holds_in} of {replicas}", c.measured, each_replica(c),
-                     _holds_text(c.holds), c.rule] for c in typed.claims]))
+                     _holds_text(c.holds), c.rule,
+                     MEASURED_CAUSES.get(c.key, "") if c.holds is False else ""] for c in typed.claims]))
     if typed.per_replica:
         tables.append(("Replicas: the seeds each one used (replica 0: the preset's own)",
                        ["replica", "folder", "collection seed", "training seeds", "recognition seeds",
