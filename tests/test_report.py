@@ -324,3 +324,16 @@ def test_report_html_is_rendered_from_the_packaged_template_with_autoescape(tmp_
     assert "<title>Run &#34;&lt;i&gt;&#34; &amp; co</title>" in html
     assert "Absent: &lt;b&gt;none&lt;/b&gt;" in html
     assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</body></html>")
+
+
+def test_a_claim_that_fails_shows_its_measured_cause_and_one_that_holds_does_not(tmp_path):
+    from ttnpb.experiments.report import MEASURED_CAUSES
+
+    failing = _metrics(correct_best=False)
+    task3_claim = next(c for c in failing["claims"] if c["key"] == "control_task3")
+    assert task3_claim["holds"] is False
+    cause = MEASURED_CAUSES["control_task3"]
+    assert cause[:40] in write_report(tmp_path / "fails", failing, [])["markdown"].read_text()
+    holding = _metrics()
+    assert next(c for c in holding["claims"] if c["key"] == "control_task3")["holds"] is True
+    assert cause[:40] not in write_report(tmp_path / "holds", holding, [])["markdown"].read_text()
