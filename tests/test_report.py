@@ -337,3 +337,17 @@ def test_a_claim_that_fails_shows_its_measured_cause_and_one_that_holds_does_not
     holding = _metrics()
     assert next(c for c in holding["claims"] if c["key"] == "control_task3")["holds"] is True
     assert cause[:40] not in write_report(tmp_path / "holds", holding, [])["markdown"].read_text()
+
+
+def test_the_results_page_is_generated_from_metrics_json_alone(tmp_path):
+    from ttnpb.experiments.report import write_results_doc
+
+    paths = write_report(tmp_path / "run", _metrics(), [])
+    page = write_results_doc(paths["metrics"], tmp_path / "docs" / "results.md")
+    text = page.read_text()
+    assert text.startswith("# Results") and "over 1 replica" in text
+    assert "Correct has the smallest E_ave" in text and "![" not in text  # tables, no figures
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ReportError, match="missing"):
+        write_results_doc(tmp_path / "bad.json", tmp_path / "x.md")
+    assert not (tmp_path / "x.md").exists()

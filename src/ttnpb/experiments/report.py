@@ -585,15 +585,7 @@ def write_markdown(path: Path, metrics: Metrics | Mapping[str, Any], figures: Se
                    title: str) -> Path:
     """report.md with figures linked relative to it (the PNGs lie beside it)."""
     typed = _as_typed(metrics)
-    lines = [f"# {title}", "", _summary_line(typed), ""]
-    if typed.spread_rule:
-        lines += [f"**Rule over replicas.** {typed.spread_rule}", ""]
-    for table_title, header, rows in _tables(typed):
-        lines += [f"## {table_title}", "", "| " + " | ".join(header) + " |",
-                  "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
-        lines.append("")
-    lines += ["## Figures", ""]
+    lines = [f"# {title}", "", *_markdown_tables(typed), "## Figures", ""]
     for figure in figures:
         lines += [f"### {figure.title}", ""]
         if figure.path is not None:
@@ -604,6 +596,34 @@ def write_markdown(path: Path, metrics: Metrics | Mapping[str, Any], figures: Se
     lines += ["## Config", "", "```json", _config_json(typed), "```", ""]
     path.write_text("\n".join(lines))
     return path
+
+
+def _markdown_tables(typed: Metrics) -> list[str]:
+    """The summary line, the rule over replicas and every table, as Markdown lines."""
+    lines = [_summary_line(typed), ""]
+    if typed.spread_rule:
+        lines += [f"**Rule over replicas.** {typed.spread_rule}", ""]
+    for table_title, header, rows in _tables(typed):
+        lines += [f"## {table_title}", "", "| " + " | ".join(header) + " |",
+                  "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows]
+        lines.append("")
+    return lines
+
+
+def write_results_doc(metrics_path: str | Path, out: str | Path, command: str = "make demo") -> Path:
+    """A figures-free Markdown page of a run's results (docs/results.md): the summary, the rule over
+    replicas and every table of the report, generated from the run's metrics.json alone."""
+    metrics_path, out = Path(metrics_path), Path(out)
+    typed = read_metrics(metrics_path)
+    lines = ["# Results", "",
+             f"Generated from the `metrics.json` of `{command}` by "
+             f"`python -m ttnpb.experiments.report {metrics_path} --out {out}`; the figures are in that "
+             "run's `report.html`. Every figure below is a range or mean over the run's replicas unless a "
+             "column says otherwise.", "", *_markdown_tables(typed)]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines))
+    return out
 
 
 def _config_json(typed: Metrics) -> str:
@@ -896,3 +916,17 @@ def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> 
             ax.tick_params(labelsize=7)
         fig.colorbar(image, ax=list(axes[row]), shrink=0.85, label="sensor unit")
     return save_figure(fig, path, dpi=110)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Write a run's results as a Markdown page (docs/results.md)")
+    parser.add_argument("metrics", type=Path, help="the run's metrics.json")
+    parser.add_argument("--out", type=Path, required=True, help="the Markdown file to write")
+    parser.add_argument("--command", default="make demo", help="the command that made the run")
+    arguments = parser.parse_args()
+    try:
+        print(write_results_doc(arguments.metrics, arguments.out, arguments.command))
+    except ReportError as err:
+        raise SystemExit(f"error: {err}") from None
