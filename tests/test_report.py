@@ -351,3 +351,24 @@ def test_the_results_page_is_generated_from_metrics_json_alone(tmp_path):
     with pytest.raises(ReportError, match="missing"):
         write_results_doc(tmp_path / "bad.json", tmp_path / "x.md")
     assert not (tmp_path / "x.md").exists()
+
+
+def test_counts_over_replicas_are_pooled_runs_not_means():
+    def replica(index, wins, counts):
+        results = _results()
+        results["evaluate"]["prediction_seeds"] = {
+            "seeds": [3 * index, 3 * index + 1, 3 * index + 2], "horizon": 4,
+            "mean": {s: {"ttnpb_4step": 2.0, "no_pb_4step": 2.1} for s in SURFACES},
+            "std": {s: {"ttnpb_4step": 0.1, "no_pb_4step": 0.1} for s in SURFACES},
+            "ttnpb_wins": {s: wins for s in SURFACES}}
+        results["recognition"]["thin_cardboard"]["nearest_counts"] = counts
+        return {"replica": index, "folder": f"replica{index}", "seeds": {}, "results": results}
+
+    replicas = [replica(0, 3, {"cardboard": 5}), replica(1, 1, {"cardboard": 4, "paper": 1}),
+                replica(2, 2, {"cardboard": 5})]
+    metrics = build_metrics(_config(), replicas, {s: 1.0 for s in STAGES}, 100.0, STAGES)
+    validate_metrics(metrics)  # counts stay whole numbers
+    over_seeds = metrics["prediction_seeds"]
+    assert over_seeds["ttnpb_wins"] == {s: 6 for s in SURFACES} and over_seeds["seeds"] == list(range(9))
+    assert metrics["recognition"]["thin_cardboard"]["nearest_counts"] == {"cardboard": 14, "paper": 1}
+    assert [r["prediction_seeds"]["ttnpb_wins"]["foam"] for r in metrics["per_replica"]] == [3, 1, 2]

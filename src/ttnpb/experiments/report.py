@@ -360,6 +360,30 @@ def _as_replicas(results: Any) -> list[dict[str, Any]]:
     return [dict(r) for r in results]
 
 
+def _summed_counts(counts: Sequence[Any]) -> dict[str, int]:
+    """Counts per name summed over replicas (a name a replica did not count counts 0 there)."""
+    total: dict[str, int] = {}
+    for entry in counts:
+        for name, count in (entry or {}).items():
+            total[name] = total.get(name, 0) + int(count)
+    return total
+
+
+def _pool_counts(combined: dict[str, Any], sections: Sequence[Mapping[str, Any]]) -> None:
+    """Counts over replicas are pooled, not averaged: the seeds where TTNPB beat the no-PB network (out of
+    every replica's training seeds) and the runs ending nearest each surface (out of every replica's
+    runs), so a count stays a count of runs."""
+    over_seeds = [s.get("prediction_seeds") for s in sections]
+    if isinstance(combined.get("prediction_seeds"), dict) and all(isinstance(o, Mapping) for o in over_seeds):
+        combined["prediction_seeds"]["ttnpb_wins"] = _summed_counts([o.get("ttnpb_wins") for o in over_seeds])
+        combined["prediction_seeds"]["seeds"] = [seed for o in over_seeds for seed in o.get("seeds", [])]
+    for surface, entry in (combined.get("recognition") or {}).items():
+        replica_entries = [s.get("recognition", {}).get(surface) for s in sections]
+        if isinstance(entry, dict) and entry.get("nearest_counts") is not None:
+            entry["nearest_counts"] = _summed_counts(
+                [e.get("nearest_counts") if isinstance(e, Mapping) else None for e in replica_entries])
+
+
 def build_metrics(config: Mapping[str, Any], results: Any,
                   timing_s: Mapping[str, float], peak_rss_mb: float, stages: Sequence[str],
                   extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -374,6 +398,7 @@ def build_metrics(config: Mapping[str, Any], results: Any,
     per_replica_claims = [paper_claims({**section, "config": dict(config)}) for section in sections]
     combined = {key: combine_replicas([section.get(key) for section in sections]) for key in sections[0]}
     combined["control"] = pooled_control([section["control"] for section in sections])
+    _pool_counts(combined, sections)
     judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections],
                                  CLEAR_MARGIN, ADAPTIVE_MARGIN)
     metrics: dict[str, Any] = {
@@ -533,7 +558,8 @@ def _tables(typed: Metrics) -> list[Table]:
             return f"{_fmt(mean[surface].get(column), 3)} ± {_fmt(std.get(surface, {}).get(column), 2)}"
 
         tables.append((f"Prediction error over training seeds {', '.join(map(str, seeds))} ({horizon}, "
-                       "mean ± std over seeds; each seed trains both networks)",
+                       "mean ± std over each replica's seeds, averaged over replicas; each seed trains both "
+                       "networks)",
                        ["surface", *columns, "seeds where TTNPB beat no-PB"],
                        [[s, *(cell(s, c) for c in columns), f"{wins.get(s)} of {len(seeds)}"]
                         for s in _ordered(mean, config.get("collect", {}).get("surfaces", ()))]))
