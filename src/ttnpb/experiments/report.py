@@ -645,8 +645,8 @@ def write_results_doc(metrics_path: str | Path, out: str | Path, command: str = 
     lines = ["# Results", "",
              f"Generated from the `metrics.json` of `{command}` by "
              f"`python -m ttnpb.experiments.report {metrics_path} --out {out}`; the figures are in that "
-             "run's `report.html`. Every figure below is a range or mean over the run's replicas unless a "
-             "column says otherwise.", "", *_markdown_tables(typed)]
+             "run's `report.html`. The claims table gives each replica's figures; the other tables give "
+             "the mean over the replicas.", "", *_markdown_tables(typed)]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines))
     return out
