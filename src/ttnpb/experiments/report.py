@@ -374,9 +374,12 @@ def _pool_counts(combined: dict[str, Any], sections: Sequence[Mapping[str, Any]]
     every replica's training seeds) and the runs ending nearest each surface (out of every replica's
     runs), so a count stays a count of runs."""
     over_seeds = [s.get("prediction_seeds") for s in sections]
-    if isinstance(combined.get("prediction_seeds"), dict) and all(isinstance(o, Mapping) for o in over_seeds):
-        combined["prediction_seeds"]["ttnpb_wins"] = _summed_counts([o.get("ttnpb_wins") for o in over_seeds])
-        combined["prediction_seeds"]["seeds"] = [seed for o in over_seeds for seed in o.get("seeds", [])]
+    pooled = combined.get("prediction_seeds")
+    if isinstance(pooled, dict) and all(isinstance(o, Mapping) for o in over_seeds):
+        if "ttnpb_wins" in pooled:
+            pooled["ttnpb_wins"] = _summed_counts([o.get("ttnpb_wins") for o in over_seeds])
+        if "seeds" in pooled:
+            pooled["seeds"] = [seed for o in over_seeds for seed in o.get("seeds", [])]
     for surface, entry in (combined.get("recognition") or {}).items():
         replica_entries = [s.get("recognition", {}).get(surface) for s in sections]
         if isinstance(entry, dict) and entry.get("nearest_counts") is not None:
