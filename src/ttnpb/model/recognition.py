@@ -60,7 +60,29 @@ class RecognitionConfig:
             raise ConfigError(f"recognition.momentum = {self.momentum!r}: expected 0 <= momentum < 1")
 
 
-class PBEstimator:
+class _StepFeeder:
+    """Turns control steps into transitions: :meth:`observe` keeps the last step and hands
+    (F_t, x_t, u_t, F_{t+1}) to the subclass's ``add_transition`` once the next step's F arrives."""
+
+    _pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last observed step
+
+    def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
+                       next_forces: np.ndarray) -> bool:
+        raise NotImplementedError
+
+    def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
+        """Feed one control step (F_t (24, 3) or (72,), x_t (3,) [mm], u_t (3,)). The transition from the
+        previous step completes here; returns whether the estimate changed."""
+        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
+                np.asarray(u, np.float32))
+        updated = False
+        if self._pending is not None:
+            updated = self.add_transition(*self._pending, step[0])
+        self._pending = step
+        return updated
+
+
+class PBEstimator(_StepFeeder):
     """Estimates the PB of the surface under the pad from the newest transitions, weights frozen."""
 
     def __init__(self, network: TTNPB, config: RecognitionConfig | None = None,
@@ -73,7 +95,6 @@ class PBEstimator:
         self._positions: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) x_t [mm]
         self._inputs: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) u_t
         self._targets: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_{t+1}
-        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last observed step
         self.reset(initial_pb)
 
     def reset(self, initial_pb: np.ndarray | None = None) -> None:
@@ -89,17 +110,6 @@ class PBEstimator:
         self.updates = 0  # number of transitions after which the PB was updated
 
     # -- feeding ------------------------------------------------------------------------------------
-    def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
-        """Feed one control step (F_t (24, 3) or (72,), x_t (3,) [mm], u_t (3,)). The transition from the
-        previous step completes here; returns whether the PB was updated."""
-        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
-                np.asarray(u, np.float32))
-        updated = False
-        if self._pending is not None:
-            updated = self.add_transition(*self._pending, step[0])
-        self._pending = step
-        return updated
-
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray, *, update: bool = True) -> bool:
         """Feed one transition (F_t, x_t, u_t → F_{t+1}); updates the PB once the buffer holds more than
@@ -265,7 +275,7 @@ class PBEstimator:
 ESTIMATORS = ("paper", "encoder", "hybrid")  # the --estimator choices
 
 
-class SwitchingEstimator:
+class SwitchingEstimator(_StepFeeder):
     """The encoder's PB, optionally refined by the paper's update, re-initialised on a change of surface.
 
     Each new transition: (1) the CUSUM detector (:class:`~ttnpb.model.change.CusumDetector`) weighs the
@@ -292,7 +302,6 @@ class SwitchingEstimator:
         self.encoder = encoder  # a ttnpb.model.encoder.FittedEncoder on the same network
         self.detector_config = detector_config or ChangeDetectorConfig()
         self.refine = refine
-        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.reset()
 
     def reset(self, initial_pb: np.ndarray | None = None) -> None:
@@ -307,17 +316,6 @@ class SwitchingEstimator:
         self.evidence: list[float] = []  # the detector's z_t, each step
         self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
         self.transitions = 0
-
-    def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
-        """As :meth:`PBEstimator.observe`: one control step; the transition from the previous one completes
-        here. Returns whether the estimate changed."""
-        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
-                np.asarray(u, np.float32))
-        updated = False
-        if self._pending is not None:
-            updated = self.add_transition(*self._pending, step[0])
-        self._pending = step
-        return updated
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray) -> bool:
