@@ -125,6 +125,15 @@ class SimRobot(Robot):
             self._place_tangent_planes()
         mujoco.mj_step(self.model, self.data, nstep=nstep)
 
+    def _forward_after_jump(self) -> None:
+        """mj_forward after the arm's state was set directly; on a curved surface the tangent points
+        start afresh from there (the arm jumped) and the forward pass is repeated with them in place."""
+        mujoco.mj_forward(self.model, self.data)
+        if self.placed_shape is not None:
+            self._contact_xy = None
+            self._place_tangent_planes()
+            mujoco.mj_forward(self.model, self.data)
+
     def _place_tangent_planes(self) -> None:
         assert self.data is not None and self.placed_shape is not None
         centres = self.data.geom_xpos[self._taxel_geoms] * 1000.0  # (24, 3) [mm]
@@ -157,11 +166,7 @@ class SimRobot(Robot):
         new.ctrl[:] = old.ctrl
         new.qacc_warmstart[:] = old.qacc_warmstart
         new.qfrc_applied[:] = old.qfrc_applied
-        mujoco.mj_forward(self.model, new)
-        if self.placed_shape is not None:
-            self._contact_xy = None  # the arm jumped: start the tangent points afresh
-            self._place_tangent_planes()
-            mujoco.mj_forward(self.model, new)
+        self._forward_after_jump()
 
     @property
     def surface_top(self) -> float:
@@ -178,11 +183,7 @@ class SimRobot(Robot):
         q = self.kinematics.ik(target, READY_POSTURE_DEG)
         self.data.qpos[self._joint_qpos] = np.deg2rad(q)
         self.data.ctrl[:] = np.deg2rad(q)
-        mujoco.mj_forward(self.model, self.data)
-        if self.placed_shape is not None:
-            self._contact_xy = None  # the arm jumped: start the tangent points afresh
-            self._place_tangent_planes()
-            mujoco.mj_forward(self.model, self.data)
+        self._forward_after_jump()
         self._ramp_start = np.deg2rad(q)  # (6,) [rad] servo set points at the start of the next step
         self._joint_targets = q
         self._pose_target = target
