@@ -75,3 +75,46 @@ def test_every_command_with_units_of_work_takes_workers_and_ray(command):
 def test_make_executor_gives_local_processes_without_ray():
     executor = make_executor(3)
     assert isinstance(executor, LocalExecutor) and executor.workers == 3
+
+
+def _slow_pid(seconds: float) -> int:
+    import time
+
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def test_a_pooled_executor_shares_one_pool_of_processes_between_calls_and_threads():
+    import concurrent.futures
+
+    with LocalExecutor(2) as pool:
+        assert pool.pooled
+        first = set(pool.map(_pid, range(4)))
+        # two callers at once, from two threads: every unit in the same two processes
+        with concurrent.futures.ThreadPoolExecutor(2) as threads:
+            calls = [threads.submit(pool.map, _slow_pid, [0.05] * 4) for _ in range(2)]
+            later = {pid for call in calls for pid in call.result()}
+        assert len(first | later) <= 2  # no call started processes of its own
+        assert os.getpid() not in first | later
+        # a single unit goes to the pool too (no process of the caller's own)
+        assert pool.map(_pid, [0]) != [os.getpid()]
+    assert not pool.pooled
+    with pytest.raises(ExecutionError, match="already open"), pool, pool:
+        pass
+
+
+def test_a_stopped_pool_cancels_the_queued_units_of_every_caller():
+    import concurrent.futures
+
+    with LocalExecutor(2) as pool:
+        pool.map(_square, [1])  # the processes are up
+        with concurrent.futures.ThreadPoolExecutor(1) as threads:
+            waiting = threads.submit(pool.map, _slow_pid, [0.3] * 20)
+            import time
+
+            time.sleep(0.2)
+            pool.stop()
+            with pytest.raises((concurrent.futures.CancelledError, RuntimeError)):
+                waiting.result(timeout=30)
+        with pytest.raises(RuntimeError):  # new units are refused
+            pool.map(_square, [1, 2])

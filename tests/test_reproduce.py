@@ -524,3 +524,28 @@ def test_the_command_line_has_help():
     with pytest.raises(SystemExit) as exit_info:
         main(["reproduce", "--help"])
     assert exit_info.value.code == 0
+
+
+def test_a_failing_replica_stops_the_run_with_its_own_error(tmp_path, monkeypatch):
+    from ttnpb.errors import TTNPBError
+    from ttnpb.experiments import reproduce as module
+    from ttnpb.pipeline import StageContext
+
+    started: list[int] = []
+
+    def fake_replica(unit, executor=None):
+        started.append(unit.index)
+        assert executor is not None and executor.pooled  # every replica shares the one open pool
+        if unit.index == 1:
+            raise TTNPBError("replica 1 broke")
+        return {"replica": unit.index}
+
+    monkeypatch.setattr(module, "run_replica", fake_replica)
+    config = dataclasses.replace(PRESETS["tiny"], replicas=3)
+    ctx = StageContext(run_dir=tmp_path, config=config, resume=False, results={}, progress=False,
+                       records={}, log=_quiet)
+    with pytest.raises(TTNPBError, match="replica 1 broke"):
+        module._replicas(ctx)
+    assert sorted(started) == [0, 1, 2]
+    monkeypatch.setattr(module, "run_replica", lambda unit, executor=None: {"replica": unit.index})
+    assert [r["replica"] for r in module._replicas(ctx)["replicas"]] == [0, 1, 2]

@@ -9,7 +9,10 @@ the moment it exists, so an interrupted run keeps every finished unit.
 ``LocalExecutor(workers=1)`` runs the units in this process, one after another (no pickling, the easiest
 to debug). ``LocalExecutor(workers=N)`` runs them in N ``spawn``-ed processes: a clean interpreter per
 worker, with no inherited MuJoCo state or thread pools. Every worker pins torch to one thread, so N
-workers use N cores and a result does not depend on how many workers computed it.
+workers use N cores and a result does not depend on how many workers computed it. Used as a context
+manager (``with LocalExecutor(N) as pool:``) it keeps one pool of N processes open until the block ends:
+every call, from any thread, then queues its units into that one pool, so several callers working at
+once (the replicas of a reproduction) share N cores without starting processes of their own.
 
 ``RayExecutor(address=None, workers=N)`` runs the same units as Ray tasks (the optional extra ``cluster``):
 without an address on a local Ray instance of N CPUs, with one on a running cluster (``ray start --head``
@@ -76,42 +79,80 @@ def _ordered(executor: Executor, fn: Callable[[Item], Result], items: Sequence[I
 
 class LocalExecutor:
     """Units of work on this machine: in this process (``workers=1``) or in ``workers`` spawned processes
-    of one torch thread each."""
+    of one torch thread each; inside ``with`` one pool of them, shared by every call (see the module
+    docstring)."""
 
     def __init__(self, workers: int = 1):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ExecutionError(f"workers = {workers!r}: expected a positive integer")
         self.workers = workers
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
 
     def __repr__(self) -> str:
-        return f"LocalExecutor(workers={self.workers})"
+        return f"LocalExecutor(workers={self.workers}{', pooled' if self.pooled else ''})"
+
+    @property
+    def pooled(self) -> bool:
+        """True inside ``with``: every unit goes to the one open pool of processes."""
+        return self._pool is not None
+
+    def __enter__(self) -> LocalExecutor:
+        if self._pool is not None:
+            raise ExecutionError("this LocalExecutor's pool is already open")
+        self._pool = _process_pool(self.workers)
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def stop(self) -> None:
+        """Inside ``with``: cancel every queued unit of every caller and refuse new ones (running units
+        finish), so that callers waiting on the pool fail soon after one of them failed."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
     def as_completed(self, fn: Callable[[Item], Result],
                      items: Sequence[Item]) -> Iterator[tuple[int, Result]]:
         items = list(items)
+        if self._pool is not None:
+            yield from _pool_as_completed(self._pool, fn, items)
+            return
         if self.workers == 1 or len(items) <= 1:
             for index, item in enumerate(items):
                 yield index, fn(item)
             return
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=min(self.workers, len(items)),
-                                                    mp_context=context,
-                                                    initializer=pin_torch_to_one_thread) as pool:
-            futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
-            try:
-                for future in concurrent.futures.as_completed(futures):
-                    try:
-                        result = future.result()
-                    except concurrent.futures.process.BrokenProcessPool as err:
-                        raise ExecutionError(f"a worker process died while running {fn.__name__} "
-                                             f"(unit {futures[future]} of {len(items)}): {err}") from None
-                    yield futures[future], result
-            finally:
-                for future in futures:
-                    future.cancel()
+        with _process_pool(min(self.workers, len(items))) as pool:
+            yield from _pool_as_completed(pool, fn, items)
 
     def map(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> list[Result]:
         return _ordered(self, fn, items)
+
+
+def _process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """``workers`` spawned processes (a clean interpreter each) of one torch thread each."""
+    return concurrent.futures.ProcessPoolExecutor(max_workers=workers,
+                                                  mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=pin_torch_to_one_thread)
+
+
+def _pool_as_completed(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable[[Item], Result],
+                       items: list[Item]) -> Iterator[tuple[int, Result]]:
+    """Submit every item to ``pool`` and yield (index, result) as each finishes; on an error or an early
+    exit the units of this call not yet started are cancelled (other callers' units stay queued)."""
+    futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
+    try:
+        for future in concurrent.futures.as_completed(futures):
+            try:
+                result = future.result()
+            except concurrent.futures.process.BrokenProcessPool as err:
+                raise ExecutionError(f"a worker process died while running {fn.__name__} "
+                                     f"(unit {futures[future]} of {len(items)}): {err}") from None
+            yield futures[future], result
+    finally:
+        for future in futures:
+            future.cancel()
 
 
 def _import_ray() -> Any:

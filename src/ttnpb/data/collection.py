@@ -448,15 +448,16 @@ def collect_dataset(
     unfinished trial: replay it from its start and check the stored steps (default on the simulator), or go
     on from its last stored step as a new segment (default on hardware, where a replay is impossible).
     ``executor``: where the trials run instead of ``workers`` local processes (a
-    :class:`~ttnpb.execution.RayExecutor`); a :class:`~ttnpb.execution.LocalExecutor` means its number of
-    workers.
+    :class:`~ttnpb.execution.RayExecutor`, or a pooled :class:`~ttnpb.execution.LocalExecutor` shared with
+    other callers: each trial a unit, written as it comes back); an unpooled ``LocalExecutor`` means its
+    number of workers (which stream their steps to the file as they go).
 
     Raises :class:`CollectionInterrupted` after Ctrl-C (every recorded step kept), :class:`CollectionError`
     or :class:`~ttnpb.data.dataset.DatasetError` for bad settings or files.
     """
     out = Path(out)
     wipe_config = wipe_config or WipeConfig()
-    if isinstance(executor, LocalExecutor):
+    if isinstance(executor, LocalExecutor) and not executor.pooled:
         workers, executor = executor.workers, None
     if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
         raise CollectionError(f"steps = {steps!r}: expected a positive integer")

@@ -15,10 +15,13 @@ of work through :mod:`ttnpb.execution`), ``render`` (a picture of the arm wiping
 exists; nothing random in it) and ``report`` (report.html, report.md, metrics.json: every claim judged in
 every replica and over them, :mod:`ttnpb.experiments.verdicts`).
 
-Cores: ``collect.workers`` is the number of local cores the run may use. min(K, workers) replicas run side
-by side, and each gets ``workers // that`` of them for its own parallel parts (collection, the two
-trainings), at least 1; every replica computes with one torch thread, so its figures do not depend on K
-or on the number of workers.
+Cores: ``collect.workers`` is the number of local cores the run may use. Locally, the K replica
+pipelines run at once, each in a thread of this process, and every unit of work of every replica (a
+collection trial, a training, a recognition or control run) queues into one shared pool of ``workers``
+processes (:class:`ttnpb.execution.LocalExecutor` as a context manager): a core idles only when no
+replica has a unit ready. With ``--ray`` each replica is one Ray task instead (min(K, workers) side by
+side, each with ``workers // that`` local processes). Every unit computes with one torch thread, so the
+figures depend neither on K nor on the number of workers or where a unit ran.
 
 The caching engine is :mod:`ttnpb.pipeline`: a stage's key covers its config, the code it can reach and
 its inputs' keys and output hashes.
@@ -26,11 +29,13 @@ its inputs' keys and output hashes.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import dataclasses
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -329,7 +334,8 @@ def replica_seeds(config: ReproduceConfig) -> dict[str, Any]:
 
 
 def replica_workers(config: ReproduceConfig) -> tuple[int, int]:
-    """(replicas side by side, workers inside each) for ``collect.workers`` local cores."""
+    """(replicas side by side, workers inside each) for ``collect.workers`` cores, where each replica is
+    a unit of work of its own (``--ray``)."""
     side_by_side = max(1, min(config.replicas, config.collect.workers))
     return side_by_side, max(1, config.collect.workers // side_by_side)
 
@@ -352,13 +358,14 @@ def _stderr_line(prefix: str) -> Callable[[str], None]:
     return log
 
 
-def run_replica(unit: ReplicaUnit) -> dict[str, Any]:
-    """Run one replica's stages in its folder (cached, resumable) with one torch thread; returns its
-    results, seeds and each stage's key, output hashes and time."""
+def run_replica(unit: ReplicaUnit, executor: Any = None) -> dict[str, Any]:
+    """Run one replica's stages in its folder (cached, resumable) with one torch thread, their units of
+    work on ``executor`` (default: as ``collect.workers`` says); returns its results, seeds and each
+    stage's key, output hashes and time."""
     log = unit.log or _stderr_line(f"replica {unit.index}: ")
     with _one_torch_thread():
         result = run_pipeline(replica_stages(), unit.run_dir, unit.config, progress=unit.progress,
-                              estimates_s=unit.config.estimates_s, log=log)
+                              estimates_s=unit.config.estimates_s, log=log, executor=executor)
     stages = {o.name: {"key": o.record.key, "outputs": o.record.outputs, "ran": o.ran,
                        "seconds": float(o.record.seconds or 0.0), "peak_rss_mb": o.record.peak_rss_mb,
                        "peak_total_rss_mb": o.record.peak_total_rss_mb} for o in result.outcomes}
@@ -389,7 +396,8 @@ def _collect(ctx: StageContext) -> dict[str, Any]:
 
     c: CollectSettings = ctx.config.collect
     path = collect_dataset(ctx.path(DATASET), list(c.surfaces), list(c.sigmas), c.steps, seed=c.seed,
-                           workers=c.workers, resume=ctx.resume, progress=ctx.progress)
+                           workers=c.workers, resume=ctx.resume, progress=ctx.progress,
+                           executor=ctx.executor)
     return {"dataset": str(Path(path).relative_to(ctx.run_dir)), "trials": len(c.surfaces) * len(c.sigmas),
             "steps_per_trial": c.steps}
 
@@ -418,7 +426,7 @@ def _train(ctx: StageContext) -> dict[str, Any]:
     config = _train_config(ctx.config.train)
     jobs = {"ttnpb": (ctx.path(MODEL), config), "no_pb": (ctx.path(NO_PB_MODEL), no_pb_config(config))}
     trained = train_models(ctx.run_dir / DATASET, jobs, workers=ctx.config.collect.workers,
-                           resume=ctx.resume, progress=ctx.progress)
+                           resume=ctx.resume, progress=ctx.progress, executor=ctx.executor)
     return {"model": MODEL, "no_pb_model": NO_PB_MODEL, **_model_record(trained["ttnpb"]),
             "no_pb_metadata": _model_record(trained["no_pb"])["metadata"]}
 
@@ -441,7 +449,7 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
         return {"seeds": []}
     folder = ctx.path(f"{SEEDS_DIR}/x").parent
     pairs = seed_pairs(load_model(ctx.run_dir / MODEL), ctx.run_dir / DATASET, folder, seeds,
-                       workers=ctx.config.collect.workers, progress=ctx.progress)
+                       workers=ctx.config.collect.workers, progress=ctx.progress, executor=ctx.executor)
     return {"seeds": seeds, "validation_loss": {str(seed): [pair[0].metadata.get("validation_loss"),
                                                             pair[1].metadata.get("validation_loss")]
                                                 for seed, pair in pairs.items()}}
@@ -453,7 +461,11 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
     return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
                          no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress,
                          seeds=ctx.config.prediction_seeds, seed_folder=ctx.run_dir / SEEDS_DIR,
-                         workers=ctx.config.collect.workers))
+                         workers=ctx.config.collect.workers, executor=ctx.executor))
+
+
+_TORCH_THREADS_LOCK = threading.Lock()
+_torch_threads_users = [0, 0]  # [blocks inside _one_torch_thread now, torch's thread count before the first]
 
 
 @contextlib.contextmanager
@@ -461,15 +473,23 @@ def _one_torch_thread() -> Iterator[None]:
     """Recognition and control run the network on batches of 1 to 5 sequences, where one thread is
     fastest; several threads also spin against each other on a busy machine (an MPC step measured 220 ms
     with one thread and 1.7 s with two on a loaded 2-core machine). A whole replica runs like this, so its
-    figures do not depend on where it runs."""
+    figures do not depend on where it runs. Torch's thread count belongs to the process, and replicas run
+    in threads of one process: the first block to enter sets it to 1 and the last to leave restores it,
+    so no replica's computation ever sees another count."""
     import torch
 
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
+    with _TORCH_THREADS_LOCK:
+        if _torch_threads_users[0] == 0:
+            _torch_threads_users[1] = torch.get_num_threads()
+            torch.set_num_threads(1)
+        _torch_threads_users[0] += 1
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        with _TORCH_THREADS_LOCK:
+            _torch_threads_users[0] -= 1
+            if _torch_threads_users[0] == 0:
+                torch.set_num_threads(_torch_threads_users[1])
 
 
 def _recognition(ctx: StageContext) -> dict[str, Any]:
@@ -480,7 +500,8 @@ def _recognition(ctx: StageContext) -> dict[str, Any]:
         return dict(run_recognition_study(ctx.run_dir / MODEL, ctx.path(f"{RECOGNITION_DIR}/x").parent,
                                           surfaces=tuple(r.surfaces), seeds=r.seeds, steps=r.steps,
                                           change=(r.change_from, r.change_to), change_steps=r.change_steps,
-                                          progress=ctx.progress, first_seed=r.first_seed))
+                                          progress=ctx.progress, first_seed=r.first_seed,
+                                          executor=ctx.executor))
 
 
 def _control(ctx: StageContext) -> dict[str, Any]:
@@ -491,7 +512,8 @@ def _control(ctx: StageContext) -> dict[str, Any]:
         return dict(run_control_study(ctx.run_dir / MODEL, ctx.path(f"{CONTROL_DIR}/x").parent,
                                       surface=c.surface, wrong_surface=c.wrong_surface, tasks=tuple(c.tasks),
                                       controllers=tuple(c.controllers), seeds=c.seeds, steps=c.steps,
-                                      warmup=c.warmup, progress=ctx.progress, first_seed=c.first_seed))
+                                      warmup=c.warmup, progress=ctx.progress, first_seed=c.first_seed,
+                                      executor=ctx.executor))
 
 
 def _pb_value(ctx: StageContext) -> dict[str, Any]:
@@ -513,7 +535,7 @@ def _pb_value(ctx: StageContext) -> dict[str, Any]:
         unseen = collect_dataset(ctx.path(UNSEEN_DATASET), surfaces, ["large"], settings.steps,
                                  seed=trial_seed(ctx.config.collect.seed, UNSEEN_TRIAL_INDEX),
                                  workers=ctx.config.collect.workers, resume=ctx.resume, progress=ctx.progress,
-                                 split="unseen")
+                                 split="unseen", executor=ctx.executor)
     with _one_torch_thread():
         return dict(run_pb_value(ctx.run_dir / MODEL, ctx.run_dir / NO_PB_MODEL, ctx.run_dir / DATASET,
                                  unseen, ctx.path(f"{PB_VALUE_DIR}/x").parent,
@@ -549,12 +571,13 @@ def replica_stages() -> list[Stage]:
 
 
 def _replicas(ctx: StageContext) -> dict[str, Any]:
-    """The K replica pipelines as independent units of work on the run's executor (a Ray cluster with
-    ``--ray``), by default min(K, workers) local processes side by side; each replica's own stages are
+    """The K replica pipelines. Locally: all at once, each in a thread of this process, their units of
+    work in one shared pool of ``collect.workers`` processes. On the run's executor (a Ray cluster with
+    ``--ray``): as independent units of work, min(K, workers) side by side. Each replica's own stages are
     cached and resumed in its folder."""
-    from ttnpb.execution import make_executor
-
     config: ReproduceConfig = ctx.config
+    if ctx.executor is None:
+        return _replicas_sharing_a_pool(ctx)
     side_by_side, inner = replica_workers(config)
     units = [ReplicaUnit(index=r, run_dir=str(ctx.run_dir / replica_folder(r)),
                          config=replica_config(config, r, workers=inner),
@@ -562,11 +585,42 @@ def _replicas(ctx: StageContext) -> dict[str, Any]:
                          log=_ctx_log(ctx, r) if side_by_side == 1 else None)
              for r in range(config.replicas)]
     done: dict[int, dict[str, Any]] = {}
-    executor = ctx.executor if ctx.executor is not None else make_executor(side_by_side)
-    for index, summary in executor.as_completed(run_replica, units):
+    for index, summary in ctx.executor.as_completed(run_replica, units):
         done[index] = summary
     return {"replicas": [done[r] for r in range(config.replicas)], "side_by_side": side_by_side,
             "workers_per_replica": inner}
+
+
+def _replicas_sharing_a_pool(ctx: StageContext) -> dict[str, Any]:
+    """Every replica in its own thread, every unit of work in one pool of ``collect.workers`` processes
+    (one replica alone: with progress bars, as a single run; one worker: one replica after another). The first replica that fails stops the
+    run: its error is raised once the others have stopped too (their finished stages stay cached)."""
+    from ttnpb.execution import LocalExecutor
+
+    config: ReproduceConfig = ctx.config
+    workers, alone = config.collect.workers, config.replicas == 1
+    units = [ReplicaUnit(index=r, run_dir=str(ctx.run_dir / replica_folder(r)),
+                         config=replica_config(config, r, workers=workers),
+                         progress=ctx.progress and alone, log=_ctx_log(ctx, r))
+             for r in range(config.replicas)]
+    if workers == 1:  # one core: the replicas one after another, every unit in this process
+        return {"replicas": [run_replica(unit) for unit in units], "side_by_side": 1,
+                "workers_per_replica": 1}
+    with LocalExecutor(workers) as pool, \
+            concurrent.futures.ThreadPoolExecutor(max_workers=config.replicas,
+                                                  thread_name_prefix="ttnpb-replica") as threads:
+        futures = [threads.submit(run_replica, unit, pool) for unit in units]
+        try:
+            concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+        except BaseException:  # Ctrl-C: the other replicas stop too, each leaving its stages resumable
+            pool.stop()
+            raise
+        failed = [f for f in futures if f.done() and f.exception() is not None]
+        if failed:
+            pool.stop()
+            raise failed[0].exception()  # type: ignore[misc]
+        summaries = [future.result() for future in futures]
+    return {"replicas": summaries, "side_by_side": config.replicas, "workers_per_replica": workers}
 
 
 def _ctx_log(ctx: StageContext, replica: int) -> Callable[[str], None]:
