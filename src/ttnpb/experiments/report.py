@@ -743,6 +743,36 @@ def _copied(run_dir: Path, source: Path, name: str) -> Path | None:
     return target
 
 
+def _side_by_side(run_dir: Path, sources: Sequence[Path], relative: str, name: str) -> Path | None:
+    """The figure ``relative`` of every replica folder in ``sources``, one panel per replica in a row
+    (each replica has its own PB space, so their maps can be shown side by side but not overlaid); one
+    replica's figure is copied as it is. None when no replica drew it."""
+    found = [(r, source / relative) for r, source in enumerate(sources) if (source / relative).is_file()]
+    if not found:
+        return None
+    if len(sources) == 1:
+        return _copied(run_dir, found[0][1], name)
+    from ttnpb.plotting import pyplot
+
+    plt = pyplot()
+    images = [(r, plt.imread(path)) for r, path in found]
+    height = max(image.shape[0] for _, image in images)  # [px]
+    width = sum(image.shape[1] for _, image in images)
+    dpi = 100
+    figure, axes = plt.subplots(1, len(images), figsize=(width / dpi / 1.6, height / dpi / 1.6 + 0.6),
+                                dpi=dpi, squeeze=False,
+                                gridspec_kw={"width_ratios": [image.shape[1] for _, image in images]})
+    for axis, (replica, image) in zip(axes[0], images, strict=True):
+        axis.imshow(image)
+        axis.set_axis_off()
+        axis.set_title(f"replica {replica}", fontsize=10)
+    figure.tight_layout(pad=0.5)
+    target = run_dir / FIGURES_DIR / name
+    figure.savefig(target)
+    plt.close(figure)
+    return target
+
+
 def _found(key: str, title: str, caption: str, path: Path | None, why_absent: str) -> Figure:
     return Figure(key, title, caption, path) if path is not None else Figure(key, title, caption,
                                                                             absent=why_absent)
@@ -762,7 +792,8 @@ def collect_figures(run_dir: str | Path, replicas: Any,
     if figures_dir.exists():
         shutil.rmtree(figures_dir)
     figures_dir.mkdir(parents=True)
-    first = "replica 0" if len(replicas) > 1 else "this run"
+    every = "one panel per replica" if len(replicas) > 1 else "this run"
+    folders = [run_dir / str(r.get("folder", ".")) for r in replicas]
     sections = [figure_sections(r["results"]) for r in replicas]
     figures = [_found("replicas", "Every replica beside the mean",
                       "E_ave of each controller per task and the 4-step prediction error of TTNPB and the "
@@ -772,23 +803,23 @@ def collect_figures(run_dir: str | Path, replicas: Any,
                       "no replica has control or prediction figures")]
     figures += [
         _found("pb_map", "PB map", f"The trained PB of every trial in the plane of its two principal "
-               f"components, coloured by surface and marked by σ setting (the paper's PB map; {first}).",
-               _copied(run_dir, source / "evaluate/pb_map.png", "pb_map.png"),
+               f"components, coloured by surface and marked by σ setting (the paper's PB map; {every}).",
+               _side_by_side(run_dir, folders, "evaluate/pb_map.png", "pb_map.png"),
                "the evaluate stage drew no pb_map.png"),
         _found("pb_trajectories", "PB trajectories of online recognition",
                "The PB estimated online from random motion on each surface, over the trained PB map "
-               f"({first}).",
-               _copied(run_dir, source / "recognition/pb_trajectories.png", "pb_trajectories.png"),
+               f"({every}).",
+               _side_by_side(run_dir, folders, "recognition/pb_trajectories.png", "pb_trajectories.png"),
                "the recognition stage drew no pb_trajectories.png"),
         _found("surface_change", "Change of surface during a run",
-               f"The online PB when the surface changes in the middle of a run ({first}).",
-               _copied(run_dir, source / "recognition/surface_change.png", "surface_change.png"),
+               f"The online PB when the surface changes in the middle of a run ({every}).",
+               _side_by_side(run_dir, folders, "recognition/surface_change.png", "surface_change.png"),
                "the recognition stage ran no change of surface"),
     ]
     figures.append(_found("e_ave", "E_ave per task and controller",
                           "Mean of E over the run after the approach (bars) and its spread over seeds "
-                          f"(± std); smaller is better ({first}).",
-                          _copied(run_dir, source / "control/e_ave.png", "e_ave.png"),
+                          f"(± std); smaller is better ({every}).",
+                          _side_by_side(run_dir, folders, "control/e_ave.png", "e_ave.png"),
                           "the control stage drew no e_ave.png"))
     figures += control_figures(run_dir, results, source)
     figures += pb_value_figures(run_dir, sections)
