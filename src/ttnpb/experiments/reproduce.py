@@ -593,8 +593,9 @@ def _replicas(ctx: StageContext) -> dict[str, Any]:
 
 def _replicas_sharing_a_pool(ctx: StageContext) -> dict[str, Any]:
     """Every replica in its own thread, every unit of work in one pool of ``collect.workers`` processes
-    (one replica alone: with progress bars, as a single run; one worker: one replica after another). The first replica that fails stops the
-    run: its error is raised once the others have stopped too (their finished stages stay cached)."""
+    (one replica alone: with progress bars, as a single run; one worker: one replica after another).
+    The first replica that fails stops the run: its error is raised once the others have stopped too
+    (their finished stages stay cached)."""
     from ttnpb.execution import LocalExecutor
 
     config: ReproduceConfig = ctx.config
