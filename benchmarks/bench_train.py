@@ -6,11 +6,21 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     python benchmarks/bench_train.py data/train.h5 [--threads 2] [--epochs N]
     python benchmarks/bench_train.py --smoke    # 2 epochs on a 2-trial set collected on the spot
 
+    python benchmarks/bench_train.py --compare-reference DATA.h5 [DATA.h5 ...] [--config train.yaml] [--no-pb]
+
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
 per-epoch validation (``heldout_losses``, trials of equal length as one batch) against the reference
 computation it replaced (one trial at a time, kept here), in turn, and prints both medians, their ratio
 and the difference of the losses. Nothing here is asserted.
+
+``--compare-reference`` instead trains, on each data set, the reference training (``REFERENCE``, kept
+here: the TrainConfig defaults of the measurements in benchmarks/README.md) and the candidate (the
+TrainConfig of ``--config``, a YAML file as ``ttnpb train --config`` reads, else today's defaults) side by
+side, in two one-thread processes at once, and prints for each the epochs to the early stop, the wall
+time, the best held-out loss and how well the learned PBs separate the surfaces (the fraction of trials
+whose nearest other PB is of the same surface, and the silhouette), then the ratio of the wall times;
+with ``--no-pb`` the same for the no-PB network.
 """
 
 from __future__ import annotations
@@ -21,9 +31,12 @@ import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
+from ttnpb.config import to_dict
+from ttnpb.execution import LocalExecutor
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.training import (
     TrainingLoss,
@@ -33,6 +46,66 @@ from ttnpb.model.training import (
     torch_threads,
     train_on_trials,
 )
+
+# the reference training: TrainConfig's defaults of the measurements in benchmarks/README.md (Training),
+# the fields a faster training would change; the others are the candidate's
+REFERENCE = {"window": 32, "segment": 32, "batch": 32, "lr": 1e-3, "pb_lr": 3e-3, "lr_decay_patience": 8,
+             "lr_decay_factor": 0.5, "lr_schedule": "plateau", "weight_average": 0.0, "patience": 25,
+             "epochs": 400}
+
+
+def _train_one(unit: tuple[str, str, TrainConfig]) -> dict[str, float]:
+    """One training of the comparison (a unit of work in its own process): its figures."""
+    from ttnpb.experiments.evaluation import pb_map_metrics
+
+    dataset, _, config = unit
+    trials = read_dataset(dataset)
+    with tempfile.TemporaryDirectory() as folder:
+        started = time.perf_counter()
+        model = train_on_trials(trials, Path(folder) / "model.pt", config, progress=False)
+        wall = time.perf_counter() - started
+    meta = model.metadata
+    result = {"epochs": meta["epochs_run"], "best_epoch": meta["best_epoch"], "wall": wall,
+              "loss": meta["validation_loss"], "persistence": meta["persistence_validation_loss"]}
+    if config.use_pb and len(model.surfaces) > 1:
+        metrics = pb_map_metrics(model)
+        result.update(nn_same_surface=metrics["nn_same_surface"], silhouette=metrics["silhouette"])
+    return result
+
+
+def compare_reference(datasets: list[Path], candidate: TrainConfig, shared: dict[str, Any],
+                      no_pb: bool) -> None:
+    """Train the reference and ``candidate`` on each data set, two at once (one thread each), both with the
+    fields of ``shared`` (seed, epoch limit, ...), and print both and the ratio of their wall times to the
+    early stop."""
+    reference = replace(candidate, **{**REFERENCE, **shared})
+    base = replace(candidate, **shared)
+    units = []
+    for dataset in datasets:
+        for use_pb in (True, False) if no_pb else (True,):
+            for name, config in (("reference", reference), ("new", base)):
+                units.append((str(dataset), name, replace(config, use_pb=use_pb, num_threads=1)))
+    changed = {k: v for k, v in to_dict(base).items() if k != "num_threads" and to_dict(reference)[k] != v}
+    print(f"reference: {REFERENCE}; new: the reference with {changed or 'no change'}")
+    results = LocalExecutor(workers=2).map(_train_one, units)
+    ratios: dict[bool, list[float]] = {True: [], False: []}
+    for i, ((dataset, name, config), result) in enumerate(zip(units, results, strict=True)):
+        network = "TTNPB" if config.use_pb else "no-PB"
+        pbs = (f", PB nearest same surface {result['nn_same_surface']:.2f}, silhouette "
+               f"{result['silhouette']:.2f}" if "silhouette" in result else "")
+        print(f"{dataset} {network} {name:9s}: {result['epochs']} epochs (best {result['best_epoch']}), "
+              f"{result['wall']:.1f} s, best held-out loss {result['loss']:.4f} (persistence "
+              f"{result['persistence']:.4f}){pbs}")
+        if name == "new":
+            before = results[i - 1]  # the reference on the same data set, network and seed
+            ratio = before["wall"] / result["wall"]
+            ratios[config.use_pb].append(ratio)
+            print(f"{dataset} {network} time to early stop reference / new: {ratio:.2f}x, "
+                  f"held-out loss new / reference {result['loss'] / before['loss']:.3f}")
+    for use_pb, values in ratios.items():
+        if values:
+            print(f"{'TTNPB' if use_pb else 'no-PB'}: median time ratio over {len(values)} data sets "
+                  f"{statistics.median(values):.2f}x")
 
 
 @torch.no_grad()
@@ -78,8 +151,17 @@ def _smoke_dataset(out: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("dataset", type=Path, nargs="?", default=None,
-                        help="HDF5 file from ttnpb collect (the paper-scale set); optional with --smoke")
+    parser.add_argument("dataset", type=Path, nargs="*", default=None,
+                        help="HDF5 file from ttnpb collect (the paper-scale set); optional with --smoke; "
+                             "several with --compare-reference")
+    parser.add_argument("--compare-reference", action="store_true",
+                        help="train the reference (the former defaults) and the current defaults side by "
+                             "side on each data set and print both and the ratio of their times")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="with --compare-reference: the candidate training (TrainConfig YAML; default: "
+                             "today's defaults)")
+    parser.add_argument("--no-pb", action="store_true",
+                        help="with --compare-reference: also compare the no-PB network")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--epochs", type=int, default=None, help="epoch limit (default: TrainConfig's)")
     parser.add_argument("--seed", type=int, default=0)
@@ -87,16 +169,24 @@ def main() -> None:
                         help="2 epochs (on a tiny set collected here if no dataset is given), to check the "
                              "script runs (the test suite runs this)")
     args = parser.parse_args()
-    if args.dataset is None and not args.smoke:
+    if not args.dataset and not args.smoke:
         parser.error("a dataset is required (or --smoke)")
-    with tempfile.TemporaryDirectory() as scratch:
-        dataset = args.dataset or _smoke_dataset(Path(scratch) / "smoke.h5")
-        trials = read_dataset(dataset)
-    config = replace(TrainConfig(), num_threads=args.threads, seed=args.seed)
+    if len(args.dataset) > 1 and not args.compare_reference:
+        parser.error("several datasets only with --compare-reference")
+    candidate = TrainConfig.from_yaml(args.config) if args.config else TrainConfig()
+    shared: dict[str, Any] = {"seed": args.seed}  # what both sides of a comparison train with
     if args.epochs is not None:
-        config = replace(config, epochs=args.epochs)
+        shared["epochs"] = args.epochs
     if args.smoke:
-        config = replace(config, epochs=2, window=8, segment=8, batch=4)
+        shared.update(epochs=2, window=8, segment=8, batch=4)
+    config = replace(candidate, num_threads=args.threads, **shared)
+    with tempfile.TemporaryDirectory() as scratch:
+        dataset = args.dataset[0] if args.dataset else _smoke_dataset(Path(scratch) / "smoke.h5")
+        trials = read_dataset(dataset)
+        if args.compare_reference or args.smoke:  # the smoke run checks the comparison too
+            compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
+            if not args.smoke:
+                return
     sequences = prepare_trials(trials, config.validation_fraction)
     n_steps = sum(len(t) for t in trials)
     n_train = sum(s.n_train - 1 for s in sequences)

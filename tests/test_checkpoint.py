@@ -181,3 +181,15 @@ def test_a_file_from_before_the_summary_fields_loads_with_the_plain_loss(tmp_pat
     torch.save(payload, path)
     config = load_model(path).config
     assert config.summary_weight == 0.0 and config.summary_axes == "z"
+
+
+def test_a_file_from_before_the_schedule_fields_loads_as_trained(tmp_path: Path) -> None:
+    # files written before lr_schedule / weight_average existed: the plateau decay, the weights as trained
+    payload = model_payload(_model())
+    added = ("lr_schedule", "lr_warmup_epochs", "lr_cosine_epochs", "lr_final_fraction", "weight_average")
+    for name in added:
+        del payload["config"]["training"][name]
+    path = tmp_path / "old.pt"
+    torch.save(payload, path)
+    config = load_model(path).config
+    assert config.lr_schedule == "plateau" and config.weight_average == 0.0

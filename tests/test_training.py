@@ -417,3 +417,70 @@ def test_row_shared_pb_moments_train_and_resume(small_trials, tmp_path: Path) ->
         train_on_trials(small_trials, tmp_path / "cut.pt", TINY, resume=True, progress=False)
     with pytest.raises(ConfigError, match="training.pb_second_moment = 'column'"):
         TrainConfig(pb_second_moment="column")
+
+
+def test_cosine_schedule_warms_up_then_decays_to_its_floor() -> None:
+    config = TrainConfig(lr_schedule="cosine", lr_warmup_epochs=2, lr_cosine_epochs=6, lr_final_fraction=0.1)
+    factors = [training.cosine_lr_factor(config, epoch) for epoch in range(10)]
+    assert factors[:3] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert all(a > b for a, b in zip(factors[2:6], factors[3:7], strict=True))  # decreasing over 2..6
+    assert factors[4] == pytest.approx(0.1 + 0.9 * 0.5)  # half way down the cosine
+    assert factors[6:] == pytest.approx([0.1] * 4)  # the floor, kept
+    with pytest.raises(ConfigError, match="training.lr_schedule = 'linear'"):
+        TrainConfig(lr_schedule="linear")
+    with pytest.raises(ConfigError, match="training.lr_cosine_epochs = 5"):
+        TrainConfig(lr_warmup_epochs=5, lr_cosine_epochs=5)
+    with pytest.raises(ConfigError, match="training.lr_final_fraction = 0"):
+        TrainConfig(lr_final_fraction=0)
+
+
+def test_cosine_schedule_sets_the_rates_and_resumes_exactly(small_trials, tmp_path: Path) -> None:
+    config = replace(TINY, lr_schedule="cosine", lr_warmup_epochs=1, lr_cosine_epochs=3,
+                     lr_final_fraction=0.2)
+    straight = train_on_trials(small_trials, tmp_path / "straight.pt", config, progress=False)
+    state = torch.load(resume_path(tmp_path / "straight.pt"), weights_only=True)
+    # after 4 epochs the rates are at the floor: lr_final_fraction of lr and pb_lr
+    assert [group["lr"] for group in state["optimizer"]["param_groups"]] == pytest.approx(
+        [0.2 * config.lr, 0.2 * config.pb_lr])
+    train_on_trials(small_trials, tmp_path / "cut.pt", replace(config, epochs=2), progress=False)
+    resumed = train_on_trials(small_trials, tmp_path / "cut.pt", config, resume=True, progress=False)
+    assert resumed.metadata["history"]["validation"] == straight.metadata["history"]["validation"]
+    assert torch.equal(resumed.pbs, straight.pbs)
+
+
+def test_weight_average_follows_the_weights_with_a_warm_up() -> None:
+    network = training.TTNPB(TINY.network)
+    pbs = torch.zeros(3, 2)
+    with torch.no_grad():
+        for parameter in network.parameters():
+            parameter.zero_()
+    average = training.WeightAverage(network, pbs, decay=0.9)
+    with torch.no_grad():
+        for parameter in network.parameters():
+            parameter.fill_(1.0)
+    expected = 0.0
+    for n in range(1, 41):
+        average.update(network, pbs + 1.0)
+        expected += (1.0 - min(0.9, (1 + n) / (10 + n))) * (1.0 - expected)
+        assert all(torch.allclose(p, torch.full_like(p, expected)) for p in average.network.parameters())
+        assert torch.allclose(average.pbs, torch.full_like(pbs, expected))
+    assert 0.98 < expected < 1.0  # it approaches the weights, from below
+
+
+def test_averaged_training_keeps_the_average_and_resumes_exactly(small_trials, tmp_path: Path) -> None:
+    config = replace(TINY, weight_average=0.9)
+    straight = train_on_trials(small_trials, tmp_path / "straight.pt", config, progress=False)
+    # the model file holds what validation scored: its held-out loss is the recorded best
+    loss = TrainingLoss.for_training(config, prepare_trials(small_trials, config.validation_fraction))
+    sequences = prepare_trials(small_trials, config.validation_fraction)
+    saved = load_model(tmp_path / "straight.pt")
+    assert heldout_losses(saved.network, saved.pbs, sequences, loss)["model"] == pytest.approx(
+        saved.metadata["validation_loss"], rel=1e-5)
+    state = torch.load(resume_path(tmp_path / "straight.pt"), weights_only=True)
+    assert not torch.equal(state["average"]["pbs"], state["pbs"])  # the average lags the trained PBs
+    train_on_trials(small_trials, tmp_path / "cut.pt", replace(config, epochs=2), progress=False)
+    resumed = train_on_trials(small_trials, tmp_path / "cut.pt", config, resume=True, progress=False)
+    assert resumed.metadata["history"]["validation"] == straight.metadata["history"]["validation"]
+    assert torch.equal(resumed.pbs, straight.pbs)
+    with pytest.raises(ConfigError, match="training.weight_average = 1"):
+        TrainConfig(weight_average=1.0)

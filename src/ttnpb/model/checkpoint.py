@@ -33,7 +33,7 @@ import torch
 
 from ttnpb.config import ConfigError, from_dict, to_dict
 from ttnpb.errors import TTNPBError
-from ttnpb.model.config import TrainConfig
+from ttnpb.model.config import FIELDS_BEFORE_ADDED, TrainConfig
 from ttnpb.model.network import TTNPB
 from ttnpb.version import __version__
 
@@ -184,8 +184,8 @@ def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
     try:
         config_data = dict(payload["config"]["training"])
         config_data["network"] = payload["config"]["network"]
-        config_data.setdefault("summary_weight", 0.0)  # files from before the field: the plain MSE
-        config_data.setdefault("summary_axes", "z")  # files from before the field: the normal forces only
+        for name, value in FIELDS_BEFORE_ADDED.items():  # files from before the field: how they trained
+            config_data.setdefault(name, value)
         config = from_dict(TrainConfig, config_data, where="config.training")
         trials = [
             TrialInfo(str(t["name"]), str(t["surface"]), (float(t["sigma"][0]), float(t["sigma"][1])))

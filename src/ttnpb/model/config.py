@@ -14,6 +14,11 @@ from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
 PB_SECOND_MOMENTS = ("element", "row")  # TrainConfig.pb_second_moment's values
+LR_SCHEDULES = ("plateau", "cosine")  # TrainConfig.lr_schedule's values
+# the values that describe how a model file or training checkpoint written before a field existed was
+# trained (where that differs from today's default): read in place of the default for a missing field
+FIELDS_BEFORE_ADDED = {"summary_weight": 0.0, "summary_axes": "z", "lr_schedule": "plateau",
+                       "weight_average": 0.0}
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,16 @@ class TrainConfig:
     patience: int = 25  # [epochs] early stop after this many epochs without improvement
     lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
     lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
+    # how the learning rates change over the epochs: "plateau" (the two fields above) or "cosine": a linear
+    # warm-up over lr_warmup_epochs, then a cosine from lr (and pb_lr) down to lr_final_fraction of them
+    # at epoch lr_cosine_epochs, constant after; the early stop is the same either way
+    lr_schedule: str = "plateau"
+    lr_warmup_epochs: int = 5  # [epochs] "cosine" only
+    lr_cosine_epochs: int = 100  # [epochs] "cosine" only: where the rates reach their final value
+    lr_final_fraction: float = 0.01  # "cosine" only: the final rates as a fraction of lr and pb_lr
+    # decay per Adam step of an exponential moving average of the weights and PBs, which is what validation
+    # scores and the model file keeps (0: off, the weights as trained); see training.WeightAverage
+    weight_average: float = 0.0
     min_improvement: float = 1e-3  # relative decrease of the validation loss that counts as improvement
     grad_clip: float = 10.0  # max global gradient norm (weights and PBs)
     # weight of the summary term of the loss (the spatial modes of the predicted F, see summary_axes;
@@ -60,8 +75,17 @@ class TrainConfig:
         _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
         _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
                "a factor in (0, 1]")
+        _check(self.lr_schedule in LR_SCHEDULES, "training.lr_schedule", self.lr_schedule,
+               f"one of {LR_SCHEDULES}")
+        _check(self.lr_warmup_epochs >= 0, "training.lr_warmup_epochs", self.lr_warmup_epochs, ">= 0")
+        _check(self.lr_cosine_epochs > self.lr_warmup_epochs, "training.lr_cosine_epochs",
+               self.lr_cosine_epochs, f"> lr_warmup_epochs ({self.lr_warmup_epochs})")
+        _check(0.0 < self.lr_final_fraction <= 1.0, "training.lr_final_fraction", self.lr_final_fraction,
+               "a fraction in (0, 1]")
         _check(self.pb_second_moment in PB_SECOND_MOMENTS, "training.pb_second_moment",
                self.pb_second_moment, f"one of {PB_SECOND_MOMENTS}")
+        _check(0.0 <= self.weight_average < 1.0, "training.weight_average", self.weight_average,
+               "a decay in [0, 1)")
         _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
         _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
         _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,

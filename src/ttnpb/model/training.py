@@ -50,7 +50,7 @@ from ttnpb.model.checkpoint import (
     read_torch_file,
     save_model,
 )
-from ttnpb.model.config import TrainConfig
+from ttnpb.model.config import FIELDS_BEFORE_ADDED, TrainConfig
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.sensor.layout import FORCE_SUMMARY, force_modes
 
@@ -307,9 +307,59 @@ class RowSharedAdam(torch.optim.Optimizer):
         return loss
 
 
+def cosine_lr_factor(config: TrainConfig, epoch: int) -> float:
+    """The ``"cosine"`` schedule's factor on lr and pb_lr in epoch ``epoch`` (0-based): rising linearly
+    to 1 over ``lr_warmup_epochs`` (Adam's first steps, from moments of a few batches, are the least
+    reliable), then a half cosine down to ``lr_final_fraction`` at ``lr_cosine_epochs``, constant after."""
+    final = config.lr_final_fraction
+    if epoch < config.lr_warmup_epochs:
+        return (epoch + 1) / (config.lr_warmup_epochs + 1)
+    decay_epochs = config.lr_cosine_epochs - config.lr_warmup_epochs
+    progress = min(1.0, (epoch - config.lr_warmup_epochs) / decay_epochs)
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+class WeightAverage:
+    """An exponential moving average of the network's weights and the PBs over the Adam steps (Polyak
+    averaging): after each step ``average += (1 - d) (current - average)``, with ``d`` the configured decay,
+    lowered over the first steps (``(1 + n) / (10 + n)`` after n steps) so the average does not hold on
+    to the initial weights.
+
+    Why: at a learning rate that makes fast progress the weights jitter around the path the loss descends
+    along, and the held-out loss of the weights of any one epoch jumps with them; their average follows
+    the path without the jitter. Validation scores the average, and the model file keeps it (the early
+    stop's best epoch is the average's best)."""
+
+    def __init__(self, network: TTNPB, pbs: torch.Tensor, decay: float) -> None:
+        self.decay = decay
+        self.network = copy.deepcopy(network).eval()
+        for parameter in self.network.parameters():
+            parameter.requires_grad_(False)
+        self.pbs = pbs.detach().clone()  # (K, n_pb)
+        self.steps = 0
+
+    @torch.no_grad()
+    def update(self, network: TTNPB, pbs: torch.Tensor) -> None:
+        """Move the average towards the current weights and PBs (after an Adam step)."""
+        self.steps += 1
+        weight = 1.0 - min(self.decay, (1 + self.steps) / (10 + self.steps))
+        for average, current in zip(self.network.parameters(), network.parameters(), strict=True):
+            average.lerp_(current, weight)
+        self.pbs.lerp_(pbs.detach(), weight)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"network": {k: v.detach().clone() for k, v in self.network.state_dict().items()},
+                "pbs": self.pbs.clone(), "steps": self.steps}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.network.load_state_dict(state["network"])
+        self.pbs.copy_(state["pbs"])
+        self.steps = int(state["steps"])
+
+
 def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optimizer, config: TrainConfig,
                  sequences: Sequence[Sequences], segment: int, generator: torch.Generator,
-                 loss_fn: TrainingLoss) -> float:
+                 loss_fn: TrainingLoss, average: WeightAverage | None = None) -> float:
     """One pass over every trial's training part; returns the mean training loss (normalised MSE)."""
     network.train()
     losses = []
@@ -331,6 +381,8 @@ def _train_epoch(network: TTNPB, pbs: nn.Parameter, optimizer: torch.optim.Optim
             loss.backward()
             nn.utils.clip_grad_norm_(parameters, config.grad_clip)
             optimizer.step()
+            if average is not None:
+                average.update(network, pbs)
             state = (state[0].detach(), state[1].detach())
             pb = pbs[[k for k, _ in batch]]  # re-index: the PBs changed in the step
             losses.append(loss.item())
@@ -361,8 +413,8 @@ def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequ
     if state.get("format") != TRAIN_STATE_FORMAT or state.get("version") != TRAIN_STATE_VERSION:
         raise ModelFileError(f"{where}: not a ttnpb training checkpoint of version {TRAIN_STATE_VERSION}")
     current = to_dict(config)
-    defaults = to_dict(TrainConfig())
-    # a field added after the checkpoint was written had its default then
+    # a field added after the checkpoint was written: the value that describes how it trained
+    defaults = {**to_dict(TrainConfig()), **FIELDS_BEFORE_ADDED}
     saved = {k: state["config"].get(k, defaults[k]) for k in current}
     differing = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved[k] != current[k])
     if differing:
@@ -401,11 +453,16 @@ def train_on_trials(
                      else torch.optim.Adam([{k: v for k, v in g.items() if k != "row_shared"}
                                             for g in groups]))
         scheduler = None  # lr_decay_factor 1: constant rates (torch's scheduler refuses a factor of 1)
-        if config.lr_decay_factor < 1.0:
+        if config.lr_schedule == "cosine":
+            scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: cosine_lr_factor(config, e))
+        elif config.lr_decay_factor < 1.0:
             scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
                 optimizer, mode="min", factor=config.lr_decay_factor, patience=config.lr_decay_patience,
                 threshold=config.min_improvement, threshold_mode="rel")
         generator = torch.Generator().manual_seed(config.seed)
+        average = WeightAverage(network, pbs, config.weight_average) if config.weight_average else None
+        # what validation scores and the model file keeps: the averaged weights and PBs, or the current ones
+        scored, scored_pbs = (average.network, average.pbs) if average else (network, pbs)
 
         history: dict[str, list[float]] = {"train": [], "validation": [], "seconds": []}
         epoch, best_loss, best_epoch, best_payload = 0, math.inf, 0, None
@@ -419,6 +476,8 @@ def train_on_trials(
             optimizer.load_state_dict(state["optimizer"])
             if scheduler is not None:
                 scheduler.load_state_dict(state["scheduler"])
+            if average is not None:
+                average.load_state_dict(state["average"])
             generator.set_state(state["data_rng"])
             torch.set_rng_state(state["torch_rng"])
             epoch, best_loss, best_epoch = state["epoch"], state["best_loss"], state["best_epoch"]
@@ -441,7 +500,7 @@ def train_on_trials(
                 "summary_scale": list(loss_fn.summary_scale),
                 "history": {k: list(v) for k, v in history.items()},
             }
-            return TrainedModel(network=network, pbs=pbs.detach().clone(), trials=infos, config=config,
+            return TrainedModel(network=scored, pbs=scored_pbs.detach().clone(), trials=infos, config=config,
                                 metadata=metadata)
 
         def train_state() -> dict[str, Any]:
@@ -452,6 +511,7 @@ def train_on_trials(
                 "network": {k: v.detach().clone() for k, v in network.state_dict().items()},
                 "pbs": pbs.detach().clone(), "optimizer": copy.deepcopy(optimizer.state_dict()),
                 "scheduler": None if scheduler is None else copy.deepcopy(scheduler.state_dict()),
+                "average": None if average is None else average.state_dict(),
                 "data_rng": generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "best_loss": best_loss, "best_epoch": best_epoch, "best_model": best_payload,
                 "history": copy.deepcopy(history), "elapsed_s": elapsed,
@@ -470,15 +530,17 @@ def train_on_trials(
             while epoch < config.epochs and epoch - best_epoch < config.patience:
                 started = time.perf_counter()
                 train_loss = _train_epoch(network, pbs, optimizer, config, sequences, segment, generator,
-                                          loss_fn)
-                val_loss = heldout_losses(network, pbs.detach(), sequences, loss_fn)["model"]
+                                          loss_fn, average)
+                val_loss = heldout_losses(scored, scored_pbs.detach(), sequences, loss_fn)["model"]
                 epoch += 1
                 elapsed += time.perf_counter() - started
                 history["train"].append(train_loss)
                 history["validation"].append(val_loss)
                 history["seconds"].append(time.perf_counter() - started)
-                if scheduler is not None:
+                if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
                     scheduler.step(val_loss)
+                elif scheduler is not None:
+                    scheduler.step()
                 if val_loss < best_loss * (1.0 - config.min_improvement):
                     best_loss, best_epoch = val_loss, epoch
                     best_payload = model_payload(snapshot(val_loss, stopped_early=False))
