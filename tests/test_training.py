@@ -17,7 +17,7 @@ from ttnpb.config import ConfigError
 from ttnpb.model import training
 from ttnpb.model.checkpoint import ModelFileError, load_model
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.network import NetworkConfig
+from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.model.training import (
     TrainingDataError,
     TrainingLoss,
@@ -449,7 +449,7 @@ def test_cosine_schedule_sets_the_rates_and_resumes_exactly(small_trials, tmp_pa
 
 
 def test_weight_average_follows_the_weights_with_a_warm_up() -> None:
-    network = training.TTNPB(TINY.network)
+    network = TTNPB(TINY.network)
     pbs = torch.zeros(3, 2)
     with torch.no_grad():
         for parameter in network.parameters():

@@ -12,7 +12,9 @@ on the predicted next-step forces. No labels are used.
 - Validation runs each whole trial teacher forced from the start and scores the held-out steps; training
   stops after ``patience`` epochs without improvement, halves the learning rates after
   ``lr_decay_patience``, and keeps the best epoch's weights and PBs. The PBs have their own, larger,
-  learning rate (``pb_lr``).
+  learning rate (``pb_lr``). Optionally (``lr_schedule="cosine"``) the rates follow a warm-up and a
+  cosine decay instead (:func:`cosine_lr_factor`), and (``weight_average``) validation scores and the
+  model file keeps a moving average of the weights and PBs (:class:`WeightAverage`).
 
 The no-PB baseline is the same network and training with ``use_pb=False`` (p fixed to 0). The reasons
 for each default, with the measurements behind them, are in ``docs/method.md`` (Training).
@@ -646,7 +648,9 @@ __all__ = [
     "TrainConfig",
     "TrainingDataError",
     "TrainingLoss",
+    "WeightAverage",
     "controlled_summary",
+    "cosine_lr_factor",
     "heldout_losses",
     "init_model",
     "no_pb_config",
