@@ -110,6 +110,23 @@ def test_one_step_equals_the_network_forward_and_the_zero_state_is_the_default()
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
+def test_advance_gives_the_state_of_one_step(predict_change: bool) -> None:
+    network = _network(predict_change)
+    folded = FoldedTTNPB(network)
+    case = _case(3)
+    u = case["inputs"][:, 0]  # (3, 3)
+    with torch.no_grad():
+        _, reference_state = network(case["forces"][:, None], case["position"][:, None], u[:, None],
+                                     case["pb"], case["state"])
+        _, step_state = folded.step(case["forces"], case["position"], u, case["pb"], case["state"])
+        state = folded.advance(case["forces"], case["position"], u, case["pb"], case["state"])
+    for a, b, c in zip(state, reference_state, step_state, strict=True):  # each (layers, 3, U)
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(a, c, rtol=0.0, atol=0.0)  # the same operations in the same order
+
+
 def test_gradient_with_respect_to_the_pb_over_a_sequence_equals_the_reference() -> None:
     """The PB update's use: first layer without p once, then the p term; nn.LSTM over the sequence."""
     network = _network(True)

@@ -126,6 +126,25 @@ def test_candidates_are_evaluated_as_one_batch_per_iteration() -> None:
     assert batches == [1, 4, 4, 4]
 
 
+def test_the_search_stops_once_no_step_size_lowers_the_loss() -> None:
+    """After a γ = 0 iteration u and its gradient are unchanged, so every later iteration would evaluate
+    the same candidates: none is evaluated, and the remaining iterations are recorded as γ = 0."""
+    batches: list[int] = []
+    target = torch.tensor([[0.2, -0.1, 0.4]]).expand(4, 3)
+
+    def steep(u: torch.Tensor) -> torch.Tensor:  # (B, 4, 3) -> (B,): every γ > 0 overshoots
+        batches.append(u.shape[0])
+        return 1e6 * (u - target).pow(2).sum(dim=(1, 2))
+
+    optimizer = GradientOptimizer(PlannerConfig(iterations=3))
+    start = torch.full((4, 3), 0.5)
+    solution = optimizer.optimize(steep, start)
+    assert batches == [1, 4]  # the start's gradient, then one batch of candidates only
+    assert optimizer.chosen_gammas == [0.0, 0.0, 0.0]
+    assert len(optimizer.losses) == 4 and len(set(optimizer.losses)) == 1
+    assert torch.equal(solution, start)
+
+
 def _optimize_over_all_step_sizes(config: PlannerConfig, loss_fn, u_init: torch.Tensor):
     """The line search as it was defined: all N step sizes, γ = 0 included, as one batch; argmin."""
     gammas = config.step_sizes().to(u_init.dtype)[:, None, None]  # (N, 1, 1)

@@ -194,6 +194,9 @@ def test_the_folded_loss_and_its_written_out_gradient_equal_autograd_through_buf
     torch.testing.assert_close(loss, loss_ref.detach(), rtol=1e-5, atol=0.0)
     assert grad_ref.abs().max() > 1e-6  # the loss does depend on p
     torch.testing.assert_close(grad, grad_ref, rtol=1e-4, atol=1e-5 * float(grad_ref.abs().max()))
+    no_loss, same_grad = estimator._folded_buffer_loss()(pb.detach(), with_loss=False)  # epochs 1, 2
+    assert no_loss is None
+    torch.testing.assert_close(same_grad, grad, rtol=0.0, atol=0.0)
     assert all(p.requires_grad for p in network.parameters())  # the network is left as it was
     assert all(p.grad is None for p in network.parameters())
 

@@ -284,7 +284,7 @@ class FoldedTTNPB:
         With ``keep``, per step also what :meth:`_backward` needs (see there)."""
         # the first layer without F: W_u u_k + W_x x_k + W_p p + b, H x (B, E)
         first = (inputs @ start.input_weight + start.held_term).unbind(1)
-        horizon, units = len(first), self.lstm[0][1].shape[0]
+        horizon = len(first)
         forces, recurrent, cells = start.forces, list(start.recurrent), list(start.cells)
         hidden: list[torch.Tensor] = []
         predictions, cache = [], []
@@ -295,23 +295,9 @@ class FoldedTTNPB:
             out = self.encode(pre, encoder_out if keep else None)  # (B, 100)
             hidden, lstm_cache = [], []
             for layer, (w_ih, w_hh, b) in enumerate(self.lstm):
-                gates = torch.sigmoid(torch.addmm(recurrent[layer], out, w_ih))  # (B, 4U)
-                i, f, g, o = gates.view(-1, 4, units).unbind(1)  # each (B, U); g = sigmoid(2 z_g)
-                previous = cells[layer]
-                if keep:  # c' = f c + i tanh(z_g), tanh(z_g) = 2 g - 1
-                    tanh_g = torch.add(self._minus_one, g, alpha=2.0)  # (no Python-scalar tensor)
-                    cells[layer] = torch.addcmul(f * previous, i, tanh_g)  # (B, U)
-                else:  # the same in one op fewer: c' = f c - i + 2 i g
-                    cells[layer] = torch.addcmul(f * previous - i, i, g, value=2.0)  # (B, U)
-                tanh_c = torch.tanh(cells[layer])
-                out = o * tanh_c  # (B, U) h
+                out, cells[layer] = self._cell(torch.addmm(recurrent[layer], out, w_ih), cells[layer],
+                                               lstm_cache if keep else None)  # (B, U) h, c
                 hidden.append(out)
-                if keep:
-                    # the gates' pre-activation gradient is (dc' dc' dc' dh) * factors: with
-                    # c' = f c + i tanh_g and h = o tanh(c'), d(i f g o)/dz = s (1 - s) (g's 2 2 in W)
-                    factors = _sigmoid_backward(torch.cat((tanh_g, previous.expand_as(i), i, tanh_c), 1),
-                                                gates)  # (B, 4U)
-                    lstm_cache.append((factors, _tanh_backward(o, tanh_c), f))  # dc'/dh = o (1 - tanh²)
                 if k < horizon - 1 or return_state:  # the next step's recurrent term
                     recurrent[layer] = torch.addmm(b, out, w_hh)  # (B, 4U)
             decoder_out: list[torch.Tensor] = []
@@ -320,6 +306,44 @@ class FoldedTTNPB:
             if keep:
                 cache.append((encoder_out, lstm_cache, decoder_out))
         return predictions, hidden, cells, cache
+
+    def _cell(self, pre_activation: torch.Tensor, cell: torch.Tensor, cache: list | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One LSTM cell: the gates' pre-activation (B, 4U) (the g rows doubled, see the module docstring)
+        and c (B, U) -> h, c' (B, U). With ``cache``, appends what :meth:`_backward` needs of it: the gates'
+        factors (B, 4U), dh/dc' (B, U) and f (B, U)."""
+        units = cell.shape[-1]
+        gates = torch.sigmoid(pre_activation)  # (B, 4U)
+        i, f, g, o = gates.view(-1, 4, units).unbind(1)  # each (B, U); g = sigmoid(2 z_g)
+        if cache is None:  # c' = f c + i tanh(z_g) = f c - i + 2 i g (tanh(z_g) = 2 g - 1)
+            cell_next = torch.addcmul(f * cell - i, i, g, value=2.0)  # (B, U)
+            return o * torch.tanh(cell_next), cell_next
+        tanh_g = torch.add(self._minus_one, g, alpha=2.0)  # (no Python-scalar tensor)
+        cell_next = torch.addcmul(f * cell, i, tanh_g)  # (B, U)
+        tanh_c = torch.tanh(cell_next)
+        # the gates' pre-activation gradient is (dc' dc' dc' dh) * factors: with c' = f c + i tanh_g and
+        # h = o tanh(c'), d(i f g o)/dz = s (1 - s) (g's 2 2 in W)
+        factors = _sigmoid_backward(torch.cat((tanh_g, cell.expand_as(i), i, tanh_c), 1), gates)  # (B, 4U)
+        cache.append((factors, _tanh_backward(o, tanh_c), f))  # dc'/dh = o (1 - tanh² c')
+        return o * tanh_c, cell_next
+
+    def advance(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, pb: torch.Tensor,
+                state: LSTMState) -> LSTMState:
+        """The LSTM state after one step, without the prediction (what the planner's state needs of a real
+        transition): forces (B, 72) F_t, position (B, 3), inputs (B, 3), pb (B, 2), state each
+        (layers, B, U) -> each (layers, B, U). :meth:`step`'s state, without running the decoder."""
+        h, c = state  # each (layers, B, U)
+        # the first layer's terms summed in the order of :meth:`start` + :meth:`rollout_from`, so that the
+        # state is that of :meth:`step` to the last bit
+        held = torch.addmm(self.pb_term(pb) + self.b_first, position, self.w_position)  # (B, E)
+        pre = (inputs @ self.w_input + held) + forces @ self.w_force  # (B, E)
+        out = self.encode(pre)  # (B, 100)
+        hidden, cells = [], []
+        for layer, (w_ih, w_hh, b) in enumerate(self.lstm):
+            out, cell = self._cell(torch.addmm(torch.addmm(b, h[layer], w_hh), out, w_ih), c[layer])
+            hidden.append(out)
+            cells.append(cell)
+        return torch.stack(hidden), torch.stack(cells)
 
     def _backward(self, start: RolloutStart, cache: list, grad: torch.Tensor) -> list[torch.Tensor]:
         """dL/du_k, H x (B, 3), from dL/dF (B, H, 72) of the predictions: the reverse of :meth:`_forward`

@@ -136,10 +136,11 @@ class PBEstimator(_StepFeeder):
         std = self.network.normalizer.force_std  # (72,)
         return ((predicted - targets) / std).pow(2).mean()
 
-    def _folded_buffer_loss(self) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    def _folded_buffer_loss(self) -> Callable[..., tuple[torch.Tensor | None, torch.Tensor]]:
         """:meth:`buffer_loss` and its gradient with respect to p, computed with the folded network for the
         current buffer: the first layer's F, x, u part is computed here, once; the returned function of
-        p (1, 2) gives (loss (), dL/dp (1, 2)). Autograd runs only through the network's ``nn.LSTM`` (one
+        p (1, 2) gives (loss (), dL/dp (1, 2)), with ``with_loss=False`` (None, dL/dp) (the update records
+        the loss of its first epoch only). Autograd runs only through the network's ``nn.LSTM`` (one
         oneDNN call per layer); the encoder, decoder and loss are differentiated by hand (batched over the
         buffer; tests/test_recognition.py proves the result equal to autograd's through buffer_loss)."""
         folded = self.folded
@@ -156,7 +157,8 @@ class PBEstimator(_StepFeeder):
             w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
         lstm = self.network.lstm
 
-        def loss_and_grad(pb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # (1, 2) -> (), (1, 2)
+        def loss_and_grad(pb: torch.Tensor, with_loss: bool = True
+                          ) -> tuple[torch.Tensor | None, torch.Tensor]:  # (1, 2) -> (), (1, 2)
             encoder_out: list[torch.Tensor] = []  # (N, E), (N, 200), (N, 100)
             with torch.no_grad():
                 encoded = folded.encode(fixed + folded.pb_term(pb), encoder_out)  # (N, 100) the LSTM input
@@ -167,7 +169,7 @@ class PBEstimator(_StepFeeder):
                 decoder_out: list[torch.Tensor] = []  # (N, 100), (N, 200), (N, 300)
                 predicted = folded.decode(hidden.detach()[0], forces, decoder_out)  # (N, 72) F_{t+1}
                 error = predicted - targets  # (N, 72)
-                loss = (error / std).pow(2).mean()
+                loss = (error / std).pow(2).mean() if with_loss else None  # () only where it is recorded
                 g = folded.decode_backward(error * coefficient, decoder_out)  # (N, U) dL/d(LSTM output)
             (g,) = torch.autograd.grad(hidden, encoded, g[None])  # (N, 100) through the nn.LSTM
             with torch.no_grad():
@@ -190,8 +192,8 @@ class PBEstimator(_StepFeeder):
         else:
             loss_and_grad = self._folded_buffer_loss()
             for epoch in range(self.config.epochs):
-                loss, grad = loss_and_grad(self._pb.detach())
-                if epoch == 0:
+                loss, grad = loss_and_grad(self._pb.detach(), epoch == 0)  # (), (1, 2); the loss of epoch 0
+                if loss is not None:
                     self.losses.append(float(loss))
                 self._pb.grad = grad
                 self._optimizer.step()

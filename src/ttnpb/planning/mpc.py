@@ -117,8 +117,12 @@ class GradientOptimizer:
                     (grads,) = torch.autograd.grad(losses[best], candidates)  # (N - 1, H, D), one row used
                     grad = grads[best : best + 1]
                 self.chosen_gammas.append(float(self.gammas[best + 1]))
-            else:
-                self.chosen_gammas.append(float(self.gammas[0]))
+            else:  # γ = 0: u and its gradient stay, so every later iteration would try the same candidates
+                # and keep u again; it is recorded as such without evaluating them
+                remaining = self.config.iterations - iteration
+                self.chosen_gammas += [float(self.gammas[0])] * remaining
+                self.losses += [current] * remaining
+                break
             self.losses.append(current)
         return u[0]
 
@@ -252,7 +256,9 @@ class MPCPolicy:
                             next_forces: torch.Tensor) -> None:
         """Advance the LSTM state on the real (F_{t-1}, x_{t-1}, u_{t-1}); update the PB estimate."""
         with torch.no_grad():
-            if self.folded is not None:
+            if self.folded is not None and not self.offset_gain:  # the state alone: no prediction needed
+                self.state = self.folded.advance(forces, position, u, self._pb(), self.state)
+            elif self.folded is not None:
                 predicted, self.state = self.folded.step(forces, position, u, self._pb(), self.state)
             else:
                 predicted, self.state = self.network(forces[:, None], position[:, None], u[:, None],
