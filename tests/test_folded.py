@@ -127,6 +127,23 @@ def test_advance_gives_the_state_of_one_step(predict_change: bool) -> None:
         torch.testing.assert_close(a, c, rtol=0.0, atol=0.0)  # the same operations in the same order
 
 
+def test_sequence_hidden_is_the_network_lstm_with_a_gradient_to_its_input_only() -> None:
+    network = _network(True)
+    folded = FoldedTTNPB(network)
+    encoded = torch.randn(2, 30, 100, generator=torch.Generator().manual_seed(4))  # (B, N, 100)
+    output_grad = torch.randn(2, 30, 100, generator=torch.Generator().manual_seed(5))  # (B, N, U)
+    leaf, reference_leaf = encoded.clone().requires_grad_(True), encoded.clone().requires_grad_(True)
+    hidden = folded.sequence_hidden(leaf)
+    reference, _ = network.lstm(reference_leaf)
+    assert torch.equal(hidden, reference)  # the same oneDNN call
+    (grad,) = torch.autograd.grad(hidden, leaf, output_grad)
+    (reference_grad,) = torch.autograd.grad(reference, reference_leaf, output_grad)
+    assert torch.equal(grad, reference_grad)
+    hidden = folded.sequence_hidden(leaf)
+    hidden.backward(output_grad)  # a full backward reaches no parameter of the network
+    assert all(p.grad is None for p in network.parameters())
+
+
 def test_gradient_with_respect_to_the_pb_over_a_sequence_equals_the_reference() -> None:
     """The PB update's use: first layer without p once, then the p term; nn.LSTM over the sequence."""
     network = _network(True)

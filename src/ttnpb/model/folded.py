@@ -16,7 +16,8 @@ than arithmetic. :class:`FoldedTTNPB` computes the same function with:
   ``sigmoid`` (the g rows scaled by 2, exact, and ``tanh(z) = 2 sigmoid(2z) - 1``);
 - weights stored transposed and contiguous, (in, out), so each layer is one ``torch.addmm``.
 
-For a whole sequence (the PB update's buffer) the LSTM stays the network's own ``nn.LSTM``.
+For a whole sequence (the PB update's buffer) the LSTM stays the network's own ``nn.LSTM`` call (oneDNN), its
+parameters detached (:meth:`FoldedTTNPB.sequence_hidden`).
 
 **The planner's gradient is written out.** When only the inputs u need a gradient,
 :meth:`FoldedTTNPB.rollout_from` is one autograd node (``_Rollout``): its forward keeps, per step, the
@@ -153,6 +154,10 @@ class FoldedTTNPB:
             for k in range(lstm.num_layers)
         ]
 
+        # the nn.LSTM's own parameters, detached (views, not copies), in its order, for sequence_hidden
+        self._lstm_parameters = [getattr(lstm, f"{name}_l{k}").detach() for k in range(lstm.num_layers)
+                                 for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
+
         # decoder: tanh after every Linear but the last; the last one de-normalises its output
         self.decoder = [(fold(f64(m.weight).T), fold(f64(m.bias))) for m in decoder[:-1]]
         name = "change" if c.predict_change else "force"
@@ -210,6 +215,17 @@ class FoldedTTNPB:
                 outputs.append(hidden)
         out = torch.addmm(self.b_out, hidden, self.w_out)  # (B, 72) change or force, de-normalised
         return out + forces if self.predict_change else out
+
+    def sequence_hidden(self, encoded: torch.Tensor) -> torch.Tensor:
+        """The network's ``nn.LSTM`` over whole sequences from the zero state: (B, N, 100) LSTM inputs ->
+        (B, N, U) outputs h. The same oneDNN call as the module's, with its parameters detached: autograd
+        records the gradient to ``encoded`` only (the PB update asks for no weight gradient), and the module's
+        Python-side checks are skipped (timings: benchmarks/README.md, Control step)."""
+        lstm = self.network.lstm
+        zeros = encoded.new_zeros(lstm.num_layers, encoded.shape[0], lstm.hidden_size)  # (layers, B, U)
+        hidden, _, _ = torch.ops.aten.lstm.input(encoded, [zeros, zeros], self._lstm_parameters, True,
+                                                 lstm.num_layers, 0.0, False, False, True)
+        return hidden
 
     def encode_backward(self, grad: torch.Tensor, outputs: list[torch.Tensor]) -> torch.Tensor:
         """dL/d(the first layer's pre-activation) (B, E) from dL/d(the LSTM input) (B, 100), ``outputs``

@@ -7,7 +7,7 @@ LSTM state, on the normalised MSE of the predicted F_{t+1} (the training loss on
 gradient. Any loop feeds it step by step (:meth:`PBEstimator.observe` or
 :meth:`PBEstimator.add_transition`). By default the update computes the same loss and gradient with
 :class:`~ttnpb.model.folded.FoldedTTNPB`: the buffer's F, x, u part of the first layer once per
-transition, the encoder, decoder and loss differentiated by hand, autograd only through the ``nn.LSTM``
+transition, the encoder, decoder and loss differentiated by hand, autograd only through the LSTM's oneDNN call
 (:meth:`PBEstimator.buffer_loss` is the definition; tests/test_recognition.py proves both equal).
 
 :func:`fit_pb` (offline): the one PB that best explains a whole recording.
@@ -140,9 +140,10 @@ class PBEstimator(_StepFeeder):
         """:meth:`buffer_loss` and its gradient with respect to p, computed with the folded network for the
         current buffer: the first layer's F, x, u part is computed here, once; the returned function of
         p (1, 2) gives (loss (), dL/dp (1, 2)), with ``with_loss=False`` (None, dL/dp) (the update records
-        the loss of its first epoch only). Autograd runs only through the network's ``nn.LSTM`` (one
-        oneDNN call per layer); the encoder, decoder and loss are differentiated by hand (batched over the
-        buffer; tests/test_recognition.py proves the result equal to autograd's through buffer_loss)."""
+        the loss of its first epoch only). Autograd runs only through the network's LSTM
+        (:meth:`FoldedTTNPB.sequence_hidden`: oneDNN, one call per layer, no weight gradient); the encoder,
+        decoder and loss are differentiated by hand (batched over the buffer; tests/test_recognition.py
+        proves the result equal to autograd's through buffer_loss)."""
         folded = self.folded
         assert folded is not None
         folded.refresh()  # a no-op unless the network's weights changed
@@ -155,7 +156,6 @@ class PBEstimator(_StepFeeder):
             # d mean(((F̂ - F) / s)²) / dF̂ = (F̂ - F) · 2 / (N · 72 · s²), per column (72,)
             coefficient = 2.0 / targets.numel() / std / std
             w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
-        lstm = self.network.lstm
 
         def loss_and_grad(pb: torch.Tensor, with_loss: bool = True
                           ) -> tuple[torch.Tensor | None, torch.Tensor]:  # (1, 2) -> (), (1, 2)
@@ -164,7 +164,7 @@ class PBEstimator(_StepFeeder):
                 encoded = folded.encode(fixed + folded.pb_term(pb), encoder_out)  # (N, 100) the LSTM input
             encoded.requires_grad_(True)
             with torch.enable_grad():
-                hidden, _ = lstm(encoded[None])  # (1, N, U), from the zero state
+                hidden = folded.sequence_hidden(encoded[None])  # (1, N, U), from the zero state
             with torch.no_grad():
                 decoder_out: list[torch.Tensor] = []  # (N, 100), (N, 200), (N, 300)
                 predicted = folded.decode(hidden.detach()[0], forces, decoder_out)  # (N, 72) F_{t+1}
@@ -221,7 +221,7 @@ class PBEstimator(_StepFeeder):
             fixed = folded.first_layer(forces, positions, inputs)  # (N, E) without p
             pre_activation = fixed[None] + folded.pb_term(pbs.reshape(k, 2))[:, None]  # (K, N, E)
             encoded = folded.encode(pre_activation.reshape(k * n, -1))  # (K N, 100)
-            hidden, _ = self.network.lstm(encoded.reshape(k, n, -1))  # (K, N, U)
+            hidden = folded.sequence_hidden(encoded.reshape(k, n, -1))  # (K, N, U)
             newest = folded.decode(hidden[:, -1], forces[-1:].expand(k, -1))  # (K, 72)
         std = self.network.normalizer.force_std  # (72,)
         return ((newest - self._targets[-1]) / std).pow(2).mean(-1)
