@@ -31,7 +31,8 @@ need nearly all of the rest to vanish: about 1500 tensor operations at 3-5 µs e
 the oneDNN LSTM's 360 sequential cell steps per PB update (~7.3 ms), autograd's nodes for the task's loss.
 With ``--threads 2``: 30.0 ms (reference 59.5 ms). Before this round (5 candidates per iteration, autograd
 through the rollout and through the PB update's encoder and decoder) the folded step took 32.6 ms (PB
-update 13.8, MPC 18.8).
+update 13.8, MPC 18.8). Later rounds, the levers tried with their figures and where the time goes:
+benchmarks/README.md (Control step).
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@
    sequence and keeps the best of N step sizes γ, γ = 0 included so the loss never rises. The γ = 0
    candidate is the current sequence (loss and gradient known), so only the N − 1 others are evaluated,
    as one batch, whose graph also gives the kept candidate's gradient (the losses are independent per
-   row): one forward/backward at B = 1 and ``iterations`` forward passes at B = N − 1 in all.
+   row): one forward/backward at B = 1 and ``iterations`` forward passes at B = N − 1 in all, fewer when
+   an iteration keeps γ = 0 (the later ones would try the same candidates; the search stops there).
 2. The trajectory layer: :class:`InputScaler` (u <-> [-1, 1] by the collection range) and
    :func:`shift_warm_start` (the previous plan shifted by one step, its last element duplicated).
 3. :class:`MPCPolicy`, an :class:`~ttnpb.control.loop.InputPolicy` around the TTNPB and a
