@@ -171,7 +171,7 @@ class PBEstimator(_StepFeeder):
                 error = predicted - targets  # (N, 72)
                 loss = (error / std).pow(2).mean() if with_loss else None  # () only where it is recorded
                 g = folded.decode_backward(error * coefficient, decoder_out)  # (N, U) dL/d(LSTM output)
-            (g,) = torch.autograd.grad(hidden, encoded, g[None])  # (N, 100) through the nn.LSTM
+            (g,) = torch.autograd.grad(hidden, encoded, g[None])  # (N, 100) through the LSTM
             with torch.no_grad():
                 g = folded.encode_backward(g, encoder_out)  # (N, E) dL/d(pre-activation)
                 return loss, g.sum(0, keepdim=True).mm(w_pb_t)  # (), (1, 2): p enters every row

@@ -73,7 +73,8 @@ class GradientOptimizer:
     """Model-agnostic gradient descent with a batched line search over fixed step sizes.
 
     ``loss_fn`` must treat the batch elements independently (the loss of one sequence does not depend on
-    the others), which holds for any model applied per sequence.
+    the others), which holds for any model applied per sequence, and be a function of its input (the same
+    sequences give the same losses: the search stops once an iteration keeps γ = 0).
     """
 
     def __init__(self, config: PlannerConfig | None = None, lower: float = -1.0, upper: float = 1.0) -> None:
