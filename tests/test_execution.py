@@ -105,16 +105,19 @@ def test_a_pooled_executor_shares_one_pool_of_processes_between_calls_and_thread
 
 def test_a_stopped_pool_cancels_the_queued_units_of_every_caller():
     import concurrent.futures
+    import time
 
     with LocalExecutor(2) as pool:
         pool.map(_square, [1])  # the processes are up
         with concurrent.futures.ThreadPoolExecutor(1) as threads:
             waiting = threads.submit(pool.map, _slow_pid, [0.3] * 20)
-            import time
-
             time.sleep(0.2)
+            started = time.perf_counter()
             pool.stop()
-            with pytest.raises((concurrent.futures.CancelledError, RuntimeError)):
+            with pytest.raises(ExecutionError, match="shared pool was stopped"):
                 waiting.result(timeout=30)
-        with pytest.raises(RuntimeError):  # new units are refused
+            assert time.perf_counter() - started < 5  # not the 3 s the 20 units would take, and no hang
+        with pytest.raises(ExecutionError, match="shared pool was stopped"):  # new units are refused
             pool.map(_square, [1, 2])
+    with LocalExecutor(2) as pool:  # reopened: works again
+        assert pool.map(_square, [2, 3]) == [4, 9]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import multiprocessing
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, TypeVar
 
@@ -87,6 +88,7 @@ class LocalExecutor:
             raise ExecutionError(f"workers = {workers!r}: expected a positive integer")
         self.workers = workers
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._stopped = threading.Event()  # set by stop(): every caller of the open pool gives up
 
     def __repr__(self) -> str:
         return f"LocalExecutor(workers={self.workers}{', pooled' if self.pooled else ''})"
@@ -99,6 +101,7 @@ class LocalExecutor:
     def __enter__(self) -> LocalExecutor:
         if self._pool is not None:
             raise ExecutionError("this LocalExecutor's pool is already open")
+        self._stopped.clear()
         self._pool = _process_pool(self.workers)
         return self
 
@@ -108,16 +111,16 @@ class LocalExecutor:
             pool.shutdown(wait=True, cancel_futures=True)
 
     def stop(self) -> None:
-        """Inside ``with``: cancel every queued unit of every caller and refuse new ones (running units
-        finish), so that callers waiting on the pool fail soon after one of them failed."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        """Inside ``with``: every caller waiting on the pool raises :class:`ExecutionError` within half a
+        second, cancelling its queued units, and new calls are refused (units already running finish), so
+        that the other callers stop soon after one of them failed."""
+        self._stopped.set()
 
     def as_completed(self, fn: Callable[[Item], Result],
                      items: Sequence[Item]) -> Iterator[tuple[int, Result]]:
         items = list(items)
         if self._pool is not None:
-            yield from _pool_as_completed(self._pool, fn, items)
+            yield from _pool_as_completed(self._pool, fn, items, self._stopped)
             return
         if self.workers == 1 or len(items) <= 1:
             for index, item in enumerate(items):
@@ -138,18 +141,32 @@ def _process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
 
 
 def _pool_as_completed(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable[[Item], Result],
-                       items: list[Item]) -> Iterator[tuple[int, Result]]:
-    """Submit every item to ``pool`` and yield (index, result) as each finishes; on an error or an early
-    exit the units of this call not yet started are cancelled (other callers' units stay queued)."""
+                       items: list[Item], stopped: threading.Event | None = None,
+                       poll_s: float = 0.5) -> Iterator[tuple[int, Result]]:
+    """Submit every item to ``pool`` and yield (index, result) as each finishes; on an error, an early
+    exit or ``stopped`` (checked every ``poll_s``) the units of this call not yet started are cancelled
+    (other callers' units stay queued)."""
+    def check_stopped() -> None:
+        if stopped is not None and stopped.is_set():
+            raise ExecutionError(f"{fn.__name__}: the shared pool was stopped (another of its callers "
+                                 "failed or was interrupted)")
+
+    check_stopped()
     futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
+    pending = set(futures)
     try:
-        for future in concurrent.futures.as_completed(futures):
-            try:
-                result = future.result()
-            except concurrent.futures.process.BrokenProcessPool as err:
-                raise ExecutionError(f"a worker process died while running {fn.__name__} "
-                                     f"(unit {futures[future]} of {len(items)}): {err}") from None
-            yield futures[future], result
+        while pending:
+            done, pending = concurrent.futures.wait(pending, timeout=poll_s,
+                                                    return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in sorted(done, key=futures.__getitem__):
+                try:
+                    result = future.result()
+                except concurrent.futures.process.BrokenProcessPool as err:
+                    raise ExecutionError(f"a worker process died while running {fn.__name__} "
+                                         f"(unit {futures[future]} of {len(items)}): {err}") from None
+                yield futures[future], result
+            if pending:
+                check_stopped()
     finally:
         for future in futures:
             future.cancel()
