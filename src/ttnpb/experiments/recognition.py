@@ -406,21 +406,21 @@ class _ComparisonUnit:
 
 
 def _run_comparison_unit(unit: _ComparisonUnit) -> dict[str, Any]:
-    from ttnpb.model.checkpoint import load_model
     from ttnpb.model.encoder import load_encoder_for
 
-    model = load_model(unit.model_path)
+    model = cached_model(unit.model_path)
     encoder = (None if unit.estimator == "paper"
                else load_encoder_for(unit.model_path, model, unit.encoder_path))
     run = run_recognition(model, unit.surface, unit.steps, unit.seed, change_to=unit.change_to,
                           change_at=unit.change_at, estimator=unit.estimator, encoder=encoder)
     tail = run.pb_history[-min(100, len(run.pb_history)):]  # (<=100, 2) the last 100 steps
+    last_nearest = run.nearest[-100:]
     return {"estimator": unit.estimator, "kind": unit.kind, "surface": run.surface, "seed": unit.seed,
             "steps_to_switch": run.steps_to_switch(), "alarms": run.alarms,
             "final_nearest": run.final_nearest, "distances": run.distances,
             "final_pb": run.final_pb.tolist(), "wander": float(np.linalg.norm(tail.std(0))),
-            "nearest_changes_last_100": int(sum(a != b for a, b in zip(run.nearest[-100:-1],
-                                                                       run.nearest[-99:], strict=True))),
+            "nearest_changes_last_100": int(sum(a != b for a, b in zip(last_nearest[:-1], last_nearest[1:],
+                                                                       strict=True))),
             "stopped": run.stopped, "pb_history": run.pb_history.tolist(), "nearest": run.nearest}
 
 
@@ -430,8 +430,11 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                        change_steps: int = 100, constant_steps: int = 300,
                        trained_surfaces: Sequence[str] | None = None,
                        unseen_surfaces: Sequence[SurfaceLike] = COMPARISON_UNSEEN, workers: int = 1,
-                       progress: bool = True) -> dict[str, Any]:
-    """The three online estimators side by side, ``seeds`` runs each of random motion:
+                       progress: bool = True, first_seed: int = 0, constant_seeds: int | None = None,
+                       executor: Executor | None = None) -> dict[str, Any]:
+    """The three online estimators side by side, ``seeds`` runs each of random motion (seeds
+    ``first_seed`` onwards; the constant-surface runs below use the first ``constant_seeds`` of them,
+    default all):
 
     - ``switch``: ``change[0]`` for ``change_at`` steps, then ``change[1]`` for ``change_steps``: steps
       until the PB is nearest ``change[1]`` for good (per seed, median, how many seeds switched);
@@ -447,7 +450,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     Writes ``comparison.json`` and ``comparison.png`` (the switch, per estimator and seed) into
     ``out_dir``, and each run's record to ``runs.jsonl`` the moment it finishes (an interrupted comparison
     keeps them, and a rerun into the same folder runs only the missing ones). Returns the metrics dict
-    (without the per-step trajectories, which the JSON keeps).
+    (without the per-step trajectories, which the JSON keeps). The runs are units of work on
+    ``executor`` (default: ``workers`` local processes).
     """
     from ttnpb.execution import make_executor
     from ttnpb.model.checkpoint import load_model
@@ -460,19 +464,24 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
             raise RecognitionError(f"estimator {name!r}: expected one of {', '.join(ESTIMATORS)}")
     if any(e != "paper" for e in estimators):
         load_encoder_for(model_path, model, encoder_path)  # fail before any run
-    if seeds < 1 or change_at < 1 or change_steps < 1 or constant_steps <= _APPROACH_STEPS:
+    constant_seeds = seeds if constant_seeds is None else constant_seeds
+    if (seeds < 1 or change_at < 1 or change_steps < 1 or constant_steps <= _APPROACH_STEPS
+            or not 1 <= constant_seeds <= seeds or first_seed < 0):
         raise RecognitionError(f"seeds {seeds}, change_at {change_at}, change_steps {change_steps}, "
-                               f"constant_steps {constant_steps}: expected >= 1 each and constant_steps > "
-                               f"{_APPROACH_STEPS}")
+                               f"constant_steps {constant_steps}, constant_seeds {constant_seeds}, "
+                               f"first_seed {first_seed}: expected >= 1 each, constant_steps > "
+                               f"{_APPROACH_STEPS}, constant_seeds <= seeds and first_seed >= 0")
     trained = list(trained_surfaces) if trained_surfaces is not None else list(model.surfaces)
     units = []
     for estimator in estimators:
-        for seed in range(seeds):
+        for seed in range(first_seed, first_seed + seeds):
             if change is not None:
                 units.append(_ComparisonUnit(str(model_path),
                                              None if encoder_path is None else str(encoder_path),
                                              estimator, "change", change[0], seed, change_at + change_steps,
                                              change[1], change_at))
+            if seed >= first_seed + constant_seeds:
+                continue
             for surface in [*trained, *unseen_surfaces]:
                 units.append(_ComparisonUnit(str(model_path),
                                              None if encoder_path is None else str(encoder_path),
@@ -494,8 +503,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     bar = _progress_bar(len(todo), "estimator comparison (runs)", progress)
     try:
         with log.open("a") as handle:
-            for index, record in make_executor(workers).as_completed(_run_comparison_unit,
-                                                                     [units[i] for i in todo]):
+            runner = executor if executor is not None else make_executor(workers)
+            for index, record in runner.as_completed(_run_comparison_unit, [units[i] for i in todo]):
                 done[keys[todo[index]]] = record
                 handle.write(json.dumps({"unit": keys[todo[index]], "record": record},
                                         default=_json_default) + "\n")
@@ -505,7 +514,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
         bar.close()
     records = [done[key] for key in keys]
     metrics = summarize_comparison(model, records, trained, change, change_at)
-    metrics["settings"] = {"seeds": seeds, "change": list(change) if change else None, "change_at": change_at,
+    metrics["settings"] = {"seeds": seeds, "first_seed": first_seed, "constant_seeds": constant_seeds,
+                           "change": list(change) if change else None, "change_at": change_at,
                            "change_steps": change_steps, "constant_steps": constant_steps,
                            "approach_steps": _APPROACH_STEPS, "estimators": list(estimators)}
     (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
@@ -535,9 +545,10 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
                 false_alarms[surface] = [sum(a >= _APPROACH_STEPS for a in r["alarms"]) for r in runs]
             if surface in trained:
                 final[surface] = {"distance": float(np.mean([r["distances"][surface] for r in runs])),
-                                  "nearest_own": sum(r["final_nearest"] == surface for r in runs) / len(runs)}
+                                  "nearest_own": sum(r["final_nearest"] == surface for r in runs) / len(runs),
+                                  "runs": len(runs)}
             else:
-                unseen[surface] = {
+                unseen[surface] = {"runs": len(runs),
                     "nearest_counts": dict(Counter(r["final_nearest"] for r in runs)),
                     "distance_to_nearest": float(np.mean([r["distances"][r["final_nearest"]] for r in runs])),
                     "wander": float(np.mean([r["wander"] for r in runs])),
@@ -556,6 +567,69 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
             "stopped": [f"{r['surface']} seed {r['seed']}: {r['stopped']}" for r in mine if r["stopped"]],
         }
     return metrics
+
+
+def _weighted_mean(entries: Sequence[dict[str, Any]], key: str) -> float | None:
+    """The mean of ``key`` over runs, each entry weighted by its ``runs`` (entries without it count 1)."""
+    pairs = [(e[key], int(e.get("runs", 1))) for e in entries if e.get(key) is not None]
+    total = sum(n for _, n in pairs)
+    return float(sum(v * n for v, n in pairs) / total) if total else None
+
+
+def pool_comparisons(per_replica: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Comparisons of several replicas (each :func:`compare_estimators`'s metrics, their own seeds) as one
+    over all their runs: the per-seed lists are joined and the median, the counts of seeds that switched
+    and switched within 10 steps recomputed from them; false alarms are joined per surface and summed;
+    the final distances and the unseen surfaces' figures are means over all runs (each replica weighted
+    by its runs), the nearest-surface counts summed. ``settings`` are the first replica's, with the seeds
+    of every replica under ``seeds_per_replica``."""
+    pooled: dict[str, Any] = {}
+    estimators = list(dict.fromkeys(e for m in per_replica for e in m if e != "settings"))
+    for estimator in estimators:
+        rows = [m[estimator] for m in per_replica if isinstance(m.get(estimator), dict)]
+        switches = [r["switch"] for r in rows if r.get("switch")]
+        switch = None
+        if switches:
+            per_seed = [s for sw in switches for s in sw["per_seed"]]
+            done = [s for s in per_seed if s is not None]
+            switch = {"from": switches[0]["from"], "to": switches[0]["to"], "per_seed": per_seed,
+                      "median": float(np.median(done)) if done else None, "switched": len(done),
+                      "seeds": len(per_seed), "within_10": sum(s <= 10 for s in done),
+                      "alarm_delays": (None if any(sw.get("alarm_delays") is None for sw in switches)
+                                       else [d for sw in switches for d in sw["alarm_delays"]])}
+        has_detector = all(r.get("false_alarms") is not None for r in rows)
+        false_alarms: dict[str, list[int]] = {}
+        final: dict[str, Any] = {}
+        unseen: dict[str, Any] = {}
+        for r in rows:
+            for surface, counts in (r.get("false_alarms") or {}).items():
+                false_alarms.setdefault(surface, []).extend(counts)
+        for surface in dict.fromkeys(s for r in rows for s in r.get("final_distance", {})):
+            entries = [r["final_distance"][surface] for r in rows if surface in r.get("final_distance", {})]
+            final[surface] = {"distance": _weighted_mean(entries, "distance"),
+                              "nearest_own": _weighted_mean(entries, "nearest_own"),
+                              "runs": sum(int(e.get("runs", 1)) for e in entries)}
+        for surface in dict.fromkeys(s for r in rows for s in r.get("unseen", {})):
+            entries = [r["unseen"][surface] for r in rows if surface in r.get("unseen", {})]
+            counts: Counter[str] = Counter()
+            for e in entries:
+                counts.update(e["nearest_counts"])
+            unseen[surface] = {"runs": sum(int(e.get("runs", 1)) for e in entries),
+                               "nearest_counts": dict(counts),
+                               "distance_to_nearest": _weighted_mean(entries, "distance_to_nearest"),
+                               "wander": _weighted_mean(entries, "wander"),
+                               "nearest_changes_last_100": [c for e in entries
+                                                            for c in e["nearest_changes_last_100"]]}
+        pooled[estimator] = {
+            "switch": switch, "false_alarms": false_alarms if has_detector else None,
+            "false_alarms_total": sum(map(sum, false_alarms.values())) if has_detector else None,
+            "final_distance": final, "unseen": unseen,
+            "stopped": [s for r in rows for s in r.get("stopped", [])]}
+    settings = [m.get("settings") for m in per_replica if isinstance(m.get("settings"), dict)]
+    if settings:
+        pooled["settings"] = {**settings[0], "seeds_per_replica": [
+            list(range(s.get("first_seed", 0), s.get("first_seed", 0) + s["seeds"])) for s in settings]}
+    return pooled
 
 
 def plot_comparison(model, records: Sequence[dict[str, Any]], path: str | Path,

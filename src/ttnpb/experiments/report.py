@@ -264,13 +264,22 @@ def paper_claims(metrics: Mapping[str, Any]) -> list[Claim]:
                   if runs["correct"]["mean"]}
         below_basic = all(runs["adaptive"]["mean"] < (1.0 - CLEAR_MARGIN) * runs["basic"]["mean"]
                           for _, runs in adaptive)
+        estimator = _adaptive_estimator(metrics)
         claims.append(Claim(
-            "Beyond the paper", "Adaptive (PB estimated during control from 0) comes close to Correct",
+            "Beyond the paper", "Adaptive (PB estimated during control from 0"
+            + (f", the {estimator} estimator" if estimator else "") + ") comes close to Correct",
             "E_ave(Adaptive) / E_ave(Correct): " + ", ".join(f"{k} {r:.2f}" for k, r in ratios.items()),
             bool(below_basic and all(r <= 1.0 + ADAPTIVE_MARGIN for r in ratios.values())),
             f"E_ave(Adaptive) ≤ (1 + {ADAPTIVE_MARGIN:.0%}) E_ave(Correct) and below Basic by more than "
             f"{CLEAR_MARGIN:.0%}, for each task", "adaptive"))
     return claims
+
+
+def _adaptive_estimator(metrics: Mapping[str, Any]) -> str | None:
+    """The online PB estimator Adaptive ran with (the control stage's settings), if recorded."""
+    settings = metrics.get("control", {}).get("settings")
+    estimator = settings.get("estimator") if isinstance(settings, Mapping) else None
+    return str(estimator) if estimator else None
 
 
 def _cpus_available() -> int:
@@ -306,6 +315,9 @@ def figure_sections(results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     pb_value = results.get("pb_value")
     if isinstance(pb_value, Mapping):
         sections["pb_value"] = {k: v for k, v in pb_value.items() if k in ("cold_start", "unseen", "reason")}
+    comparison = results.get("comparison")
+    if isinstance(comparison, Mapping):
+        sections["estimator_comparison"] = dict(comparison)
     return _nan_to_null(sections)
 
 
@@ -402,6 +414,11 @@ def build_metrics(config: Mapping[str, Any], results: Any,
     combined = {key: combine_replicas([section.get(key) for section in sections]) for key in sections[0]}
     combined["control"] = pooled_control([section["control"] for section in sections])
     _pool_counts(combined, sections)
+    comparisons = [section.get("estimator_comparison") for section in sections]
+    if comparisons and all(isinstance(c, Mapping) and "reason" not in c for c in comparisons):
+        from ttnpb.experiments.recognition import pool_comparisons
+
+        combined["estimator_comparison"] = pool_comparisons(comparisons)
     judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections],
                                  CLEAR_MARGIN, ADAPTIVE_MARGIN)
     metrics: dict[str, Any] = {
@@ -508,6 +525,88 @@ def _pb_value_tables(metrics: Mapping[str, Any]) -> list[tuple[str, list[str], l
 Table = tuple[str, list[str], list[list[str]]]  # (title, header, rows)
 
 
+def _measured_cause(key: str, metrics: Mapping[str, Any]) -> str:
+    """What was measured about a failing claim; Adaptive's cause was measured with the paper's update, so
+    it is shown only where Adaptive ran that estimator."""
+    if key == "adaptive" and _adaptive_estimator(metrics) not in (None, "paper"):
+        return ""
+    return MEASURED_CAUSES.get(key, "")
+
+
+def _switch_cells(switch: Mapping[str, Any] | None) -> list[str]:
+    """Per seed, median, within 10 steps of one estimator's change of surface."""
+    if not isinstance(switch, Mapping):
+        return ["n/a", "n/a", "n/a"]
+    per_seed = ", ".join("never" if s is None else str(s) for s in switch.get("per_seed", []))
+    median = "never" if switch.get("median") is None else _fmt(switch["median"], 3)
+    return [per_seed, median, f"{switch.get('within_10', 0)} of {switch.get('seeds', 0)}"]
+
+
+def _false_alarm_cell(row: Mapping[str, Any]) -> str:
+    alarms = row.get("false_alarms")
+    if not isinstance(alarms, Mapping):
+        return "no detector"
+    return f"{row.get('false_alarms_total')} in all; " + ", ".join(
+        f"{surface} {sum(counts)} in {len(counts)} runs" for surface, counts in alarms.items())
+
+
+def _comparison_tables(metrics: Mapping[str, Any]) -> list[Table]:
+    """The estimators side by side: pooled over replicas, and each replica's figures."""
+    pooled = metrics.get("estimator_comparison")
+    if not isinstance(pooled, Mapping):
+        return []
+    settings = pooled.get("settings", {}) if isinstance(pooled.get("settings"), Mapping) else {}
+    estimators = _ordered([e for e in pooled if e != "settings" and isinstance(pooled[e], Mapping)],
+                          ("paper", "encoder", "hybrid"))
+    if not estimators:
+        return []
+    change = settings.get("change") or ["?", "?"]
+    at = settings.get("change_at", "?")
+    replicas = metrics.get("replicas", 1)
+    adaptive = _adaptive_estimator(metrics)
+    header = ["estimator", f"{change[0]} → {change[1]} at step {at}: steps to switch per seed", "median",
+              "within 10 steps", f"false alarms after step {settings.get('approach_steps', 20)} on a "
+              f"constant surface ({settings.get('constant_steps', '?')}-step runs)",
+              "final distance to the trained PB (nearest own)", "unseen surfaces: final nearest (runs), "
+              "distance to it, wander"]
+    rows = []
+    for estimator in estimators:
+        row = pooled[estimator]
+        final = ", ".join(f"{s} {_fmt(v.get('distance'), 3)} ({_fmt(v.get('nearest_own'), 2)})"
+                          for s, v in row.get("final_distance", {}).items())
+        unseen = "; ".join(
+            f"{s}: {', '.join(f'{k} {n}' for k, n in v.get('nearest_counts', {}).items())}, "
+            f"{_fmt(v.get('distance_to_nearest'), 3)}, {_fmt(v.get('wander'), 3)}"
+            for s, v in row.get("unseen", {}).items())
+        label = estimator + (" (Adaptive's)" if estimator == adaptive else "")
+        rows.append([label, *_switch_cells(row.get("switch")), _false_alarm_cell(row), final, unseen])
+    tables: list[Table] = [(
+        f"Recognising a change of surface: the online PB estimators over {replicas} "
+        f"replica{'s' if replicas != 1 else ''} (every replica's runs pooled; paper: the paper's update from "
+        "p = 0, encoder: the encoder's PB of the newest steps with the change detector, hybrid: the encoder "
+        f"refined by the paper's update; Adaptive in the control table runs {adaptive or 'paper'})",
+        header, rows)]
+    per_replica = [(r.get("replica"), r.get("estimator_comparison")) for r in metrics.get("per_replica", [])]
+    per_replica = [(i, c) for i, c in per_replica if isinstance(c, Mapping)]
+    if len(per_replica) > 1:
+        rows = []
+        for replica, comparison in per_replica:
+            seeds = comparison.get("settings", {}).get("first_seed")
+            for estimator in (e for e in estimators if isinstance(comparison.get(e), Mapping)):
+                row = comparison[estimator]
+                distances = [v.get("distance") for v in row.get("final_distance", {}).values()]
+                distances = [d for d in distances if _is_number(d)]
+                rows.append([str(replica), "" if seeds is None else str(seeds), estimator,
+                             *_switch_cells(row.get("switch")),
+                             "no detector" if row.get("false_alarms_total") is None
+                             else str(row["false_alarms_total"]),
+                             _fmt(sum(distances) / len(distances), 3) if distances else "n/a"])
+        tables.append(("Recognising a change of surface: each replica (its own seeds)",
+                       ["replica", "first seed", "estimator", "steps to switch per seed", "median",
+                        "within 10 steps", "false alarms", "mean final distance to the trained PB"], rows))
+    return tables
+
+
 def _as_typed(metrics: Metrics | Mapping[str, Any]) -> Metrics:
     return metrics if isinstance(metrics, Metrics) else validate_metrics(metrics)
 
@@ -528,7 +627,7 @@ def _tables(typed: Metrics) -> list[Table]:
                     "measured cause where it fails"],
                    [[c.topic, c.paper, f"{c.holds_in} of {replicas}", c.measured, each_replica(c),
                      _holds_text(c.holds), c.rule,
-                     MEASURED_CAUSES.get(c.key, "") if c.holds is False else ""] for c in typed.claims]))
+                     _measured_cause(c.key, metrics) if c.holds is False else ""] for c in typed.claims]))
     if typed.per_replica:
         tables.append(("Replicas: the seeds each one used (replica 0: the preset's own)",
                        ["replica", "folder", "collection seed", "training seeds", "recognition seeds",
@@ -592,11 +691,14 @@ def _tables(typed: Metrics) -> list[Table]:
         keys = _ordered(change, ("from", "to", "change_at", "steps_to_switch", "switched_fraction"))
         tables.append(("Change of surface during a run (steps until the online PB is nearest the new "
                        "surface for good)", keys, [[_fmt(change[k]) for k in keys]]))
+    tables += _comparison_tables(metrics)
     control = typed.control.tasks()
     if control:
         controllers = _ordered(_unique([c for runs in control.values() for c in runs]),
                                typed.config.control.controllers)
-        tables.append(("E_ave per task and controller (mean ± std over seeds; smaller is better)",
+        estimator = _adaptive_estimator(metrics)
+        tables.append(("E_ave per task and controller (mean ± std over seeds; smaller is better"
+                       + (f"; Adaptive: the {estimator} estimator" if estimator else "") + ")",
                        ["task", *(CONTROLLER_LABELS.get(c, c) for c in controllers)],
                        [[t, *(f"{_fmt(runs[c].mean)} ± {_fmt(runs[c].std, 2)}" if c in runs else ""
                               for c in controllers)] for t, runs in control.items()]))
@@ -816,6 +918,13 @@ def collect_figures(run_dir: str | Path, replicas: Any,
                _side_by_side(run_dir, folders, "recognition/surface_change.png", "surface_change.png"),
                "the recognition stage ran no change of surface"),
     ]
+    figures.append(_found("estimator_comparison", "Recognising a change of surface: the estimators",
+                          "Distance of the online PB to the new surface's trained PB over the change of "
+                          "surface, one panel per estimator (paper, encoder, hybrid), one line per seed, "
+                          f"with its steps to switch ({every}).",
+                          _side_by_side(run_dir, folders, "comparison/comparison.png",
+                                        "estimator_comparison.png"),
+                          "the comparison stage did not run (comparison.enabled: false)"))
     figures.append(_found("e_ave", "E_ave per task and controller",
                           "Mean of E over the run after the approach (bars) and its spread over seeds "
                           f"(± std); smaller is better ({every}).",

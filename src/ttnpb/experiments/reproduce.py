@@ -48,7 +48,8 @@ from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
 from ttnpb.version import __version__
 
-__all__ = ["PRESETS", "CollectSettings", "ControlSettings", "PBValueSettings", "PipelineError",
+__all__ = ["PRESETS", "CollectSettings", "ComparisonSettings", "ControlSettings", "EncoderSettings",
+           "PBValueSettings", "PipelineError",
            "RecognitionSettings", "RenderSettings", "ReproduceConfig", "preset", "replica_config",
            "replica_stages", "reproduce", "run_replica", "run_stages"]
 
@@ -119,6 +120,9 @@ class RecognitionSettings:
 
 CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
 TASKS = (1, 2, 3)
+# the online PB estimators (ttnpb.model.recognition.ESTIMATORS, which imports torch; a test checks that
+# they agree)
+ESTIMATORS = ("paper", "encoder", "hybrid")
 
 
 @dataclass(frozen=True)
@@ -134,9 +138,11 @@ class ControlSettings:
     steps: int = 150  # control steps per run
     warmup: int = 20  # first steps left out of E_ave (the approach to the surface takes about 16)
     first_seed: int = 0  # runs use seeds first_seed, first_seed + 1, ... (replica r: r * seeds)
+    estimator: str = "hybrid"  # Adaptive's online PB: paper | encoder | hybrid (with the encoder stage's)
 
     def __post_init__(self) -> None:
         _check_names("control.tasks", self.tasks, TASKS)
+        _check_names("control.estimator", (self.estimator,), ESTIMATORS)
         _check_seed("control.first_seed", self.first_seed)
         if not 0 <= self.warmup < self.steps:
             raise ConfigError(f"control.warmup = {self.warmup!r}: expected 0 <= warmup < control.steps "
@@ -180,6 +186,70 @@ class PBValueSettings:
 
 
 @dataclass(frozen=True)
+class EncoderSettings:
+    """The PB encoder of the fast recognition (:func:`ttnpb.model.encoder.fit_encoder`), fitted on the
+    replica's model and training set; the fields of :class:`ttnpb.model.encoder.EncoderConfig` that a
+    preset changes (its width and learning rate stay the documented defaults)."""
+
+    window: int = 10  # [transitions] the longest history the encoder reads
+    iterations: int = 3000  # Adam steps
+    batch: int = 256  # windows per step
+    seed: int = 0  # seed of the init and the window sampling (replica r: seed + r)
+
+    def __post_init__(self) -> None:
+        for name in ("window", "iterations", "batch"):
+            _check_positive(f"encoder.{name}", getattr(self, name))
+        _check_seed("encoder.seed", self.seed)
+
+    def encoder_config(self) -> Any:
+        from ttnpb.model.encoder import EncoderConfig
+
+        return EncoderConfig(window=self.window, iterations=self.iterations, batch=self.batch, seed=self.seed)
+
+
+@dataclass(frozen=True)
+class ComparisonSettings:
+    """The online estimators side by side (:func:`ttnpb.experiments.recognition.compare_estimators`):
+    ``change_from`` for ``change_at`` steps, then ``change_to`` for ``change_steps``, ``seeds`` runs per
+    estimator; then ``constant_steps`` on every trained surface and on each of ``unseen`` (preset names
+    or SurfaceSpec YAML files, relative to the working directory) with the first ``constant_seeds`` of
+    them. Replica r uses seeds ``first_seed + r * seeds`` onwards."""
+
+    enabled: bool = True
+    estimators: tuple[str, ...] = ESTIMATORS
+    seeds: int = 2
+    change_from: str = "desk"
+    change_to: str = "foam"
+    change_at: int = 60  # [steps] on change_from before the change
+    change_steps: int = 100  # [steps] on change_to after it
+    constant_seeds: int = 1
+    constant_steps: int = 150  # alarms in the first 20 steps are the approach, not counted
+    unseen: tuple[str, ...] = ("thin_cardboard", "examples/surfaces/rubber_mat.yaml",
+                               "examples/surfaces/cork_board.yaml")
+    first_seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_names("comparison.estimators", self.estimators, ESTIMATORS)
+        for name in ("seeds", "change_at", "change_steps", "constant_seeds"):
+            _check_positive(f"comparison.{name}", getattr(self, name))
+        _check_seed("comparison.first_seed", self.first_seed)
+        if self.constant_seeds > self.seeds:
+            raise ConfigError(f"comparison.constant_seeds = {self.constant_seeds!r}: expected at most "
+                              f"comparison.seeds ({self.seeds})")
+        if self.constant_steps <= COMPARISON_APPROACH_STEPS:
+            raise ConfigError(f"comparison.constant_steps = {self.constant_steps!r}: expected more than the "
+                              f"{COMPARISON_APPROACH_STEPS} steps of the approach")
+        if self.change_from == self.change_to:
+            raise ConfigError(f"comparison.change_to = {self.change_to!r}: must differ from "
+                              "comparison.change_from")
+        if self.unseen:
+            _check_names("comparison.unseen", self.unseen)
+
+
+COMPARISON_APPROACH_STEPS = 20  # [steps] the comparison's alarms before this are the first contact
+
+
+@dataclass(frozen=True)
 class ReproduceConfig:
     """Everything the reproduction depends on; stored in metrics.json as ``config``.
 
@@ -195,6 +265,8 @@ class ReproduceConfig:
     control: ControlSettings = field(default_factory=ControlSettings)
     render: RenderSettings = field(default_factory=RenderSettings)
     pb_value: PBValueSettings = field(default_factory=PBValueSettings)
+    encoder: EncoderSettings = field(default_factory=EncoderSettings)
+    comparison: ComparisonSettings = field(default_factory=ComparisonSettings)
     replicas: int = 1  # independent replicas of everything random (replica_config)
     # training seeds of the evaluation's TTNPB vs no-PB comparison (the model's own and the next ones;
     # each other seed trains both networks once more)
@@ -210,7 +282,9 @@ class ReproduceConfig:
             raise ConfigError(f"pb_value.unseen = {list(self.pb_value.unseen)!r}: {overlap} are trained on "
                               f"(collect.surfaces is {list(self.collect.surfaces)})")
         for where, name in (("control.surface", self.control.surface),
-                            ("control.wrong_surface", self.control.wrong_surface)):
+                            ("control.wrong_surface", self.control.wrong_surface),
+                            ("comparison.change_from", self.comparison.change_from),
+                            ("comparison.change_to", self.comparison.change_to)):
             if name not in trained:
                 raise ConfigError(f"{where} = {name!r}: the model must be trained on it; collect.surfaces "
                                   f"is {list(self.collect.surfaces)}")
@@ -241,7 +315,8 @@ PRESETS: dict[str, ReproduceConfig] = {
         preset="full",
         replicas=3,
         estimates_s={"collect": 120, "train": 210, "seeds": 420, "evaluate": 30, "recognition": 130,
-                     "control": 300, "pb_value": 40, "render": 15, "report": 10},
+                     "encoder": 30, "comparison": 100, "control": 300, "pb_value": 40, "render": 15,
+                     "report": 10},
     ),
     # the same report on less data (aim: < 3 min on 2 cores)
     "quick": ReproduceConfig(
@@ -256,10 +331,12 @@ PRESETS: dict[str, ReproduceConfig] = {
         control=ControlSettings(seeds=2, steps=60),
         render=RenderSettings(steps=25),
         pb_value=PBValueSettings(steps=200),
+        encoder=EncoderSettings(iterations=1000),
+        comparison=ComparisonSettings(change_at=40, change_steps=50, constant_steps=60),
         prediction_seeds=1,
         replicas=1,  # one replica: the report says that it shows no spread over replicas
-        estimates_s={"collect": 25, "train": 40, "seeds": 0, "evaluate": 10, "recognition": 15, "control": 35,
-                     "pb_value": 10, "render": 10, "report": 5},
+        estimates_s={"collect": 25, "train": 40, "seeds": 0, "evaluate": 10, "recognition": 15, "encoder": 10,
+                     "comparison": 40, "control": 35, "pb_value": 10, "render": 10, "report": 5},
     ),
     # the CI end-to-end test: every stage and every figure on the smallest data that still has them, in two
     # replicas side by side (one core each)
@@ -272,10 +349,13 @@ PRESETS: dict[str, ReproduceConfig] = {
         control=ControlSettings(seeds=1, steps=30),
         render=RenderSettings(steps=10, frames=2, width=240, height=180),
         pb_value=PBValueSettings(steps=60),
+        encoder=EncoderSettings(iterations=100, batch=64),
+        comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=15, constant_steps=25,
+                                      unseen=("thin_cardboard",)),
         prediction_seeds=2,
         replicas=2,
-        estimates_s={"collect": 6, "train": 10, "seeds": 10, "evaluate": 4, "recognition": 6, "control": 10,
-                     "pb_value": 4, "render": 5, "report": 6},
+        estimates_s={"collect": 6, "train": 10, "seeds": 10, "evaluate": 4, "recognition": 6, "encoder": 2,
+                     "comparison": 8, "control": 10, "pb_value": 4, "render": 5, "report": 6},
     ),
 }
 
@@ -313,13 +393,16 @@ def replica_config(config: ReproduceConfig, replica: int, workers: int | None = 
     if replica < 0 or replica >= config.replicas:
         raise ConfigError(f"replica {replica!r}: expected 0 <= replica < replicas ({config.replicas})")
     c, r, k = config.collect, config.recognition, config.control
+    e, m = config.encoder, config.comparison
     train = {**config.train, "seed": _base_train_seed(config) + replica * config.prediction_seeds,
              "num_threads": 1}
     return dataclasses.replace(
         config, replicas=1, train=train,
         collect=dataclasses.replace(c, seed=c.seed + replica, workers=workers or c.workers),
         recognition=dataclasses.replace(r, first_seed=r.first_seed + replica * r.seeds),
-        control=dataclasses.replace(k, first_seed=k.first_seed + replica * k.seeds))
+        control=dataclasses.replace(k, first_seed=k.first_seed + replica * k.seeds),
+        encoder=dataclasses.replace(e, seed=e.seed + replica),
+        comparison=dataclasses.replace(m, first_seed=m.first_seed + replica * m.seeds))
 
 
 def replica_seeds(config: ReproduceConfig) -> dict[str, Any]:
@@ -330,7 +413,10 @@ def replica_seeds(config: ReproduceConfig) -> dict[str, Any]:
             "recognition": list(range(config.recognition.first_seed,
                                       config.recognition.first_seed + config.recognition.seeds)),
             "control": list(range(config.control.first_seed,
-                                  config.control.first_seed + config.control.seeds))}
+                                  config.control.first_seed + config.control.seeds)),
+            "encoder": config.encoder.seed,
+            "comparison": list(range(config.comparison.first_seed,
+                                     config.comparison.first_seed + config.comparison.seeds))}
 
 
 def replica_workers(config: ReproduceConfig) -> tuple[int, int]:
@@ -383,6 +469,9 @@ NO_PB_MODEL = "model/no_pb.pt"  # the same network trained with p fixed to 0 (th
 SEEDS_DIR = "seeds"  # both networks trained with the other seeds of the comparison over seeds
 EVALUATION_DIR = "evaluate"
 RECOGNITION_DIR = "recognition"
+ENCODER_DIR = "encoder"
+ENCODER = f"{ENCODER_DIR}/ttnpb.encoder.pt"  # the PB encoder of MODEL (the encoder stage's, not model/'s)
+COMPARISON_DIR = "comparison"
 CONTROL_DIR = "control"
 PB_VALUE_DIR = "pb_value"
 UNSEEN_DATASET = f"{PB_VALUE_DIR}/unseen.h5"
@@ -513,7 +602,58 @@ def _control(ctx: StageContext) -> dict[str, Any]:
                                       surface=c.surface, wrong_surface=c.wrong_surface, tasks=tuple(c.tasks),
                                       controllers=tuple(c.controllers), seeds=c.seeds, steps=c.steps,
                                       warmup=c.warmup, progress=ctx.progress, first_seed=c.first_seed,
-                                      executor=ctx.executor))
+                                      executor=ctx.executor, estimator=c.estimator,
+                                      encoder_path=None if c.estimator == "paper" else ctx.run_dir / ENCODER))
+
+
+def _encoder(ctx: StageContext) -> dict[str, Any]:
+    """The PB encoder of the replica's model, fitted on its training set (``ttnpb train-encoder`` with the
+    preset's settings), in its own folder: the train stage's ``model/`` stays as that stage wrote it."""
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.encoder import fit_encoder, save_encoder
+    from ttnpb.model.training import read_dataset
+
+    settings: EncoderSettings = ctx.config.encoder
+    with _one_torch_thread():
+        fitted, report = fit_encoder(load_model(ctx.run_dir / MODEL), read_dataset(ctx.run_dir / DATASET),
+                                     settings.encoder_config())
+    save_encoder(fitted, ctx.path(ENCODER))
+    return {"encoder": ENCODER, **{k: v for k, v in report.items() if k not in _TIMING_METADATA}}
+
+
+def comparison_surfaces(settings: ComparisonSettings) -> list[Any]:
+    """The comparison's unseen surfaces, each as what the simulator will be given (a SurfaceSpec's fields
+    for a YAML file, so the stage's key follows the file's content); a bad name or file raises a
+    one-line error naming ``comparison.unseen``."""
+    from ttnpb.errors import TTNPBError
+    from ttnpb.robot.surface import surface_ref
+
+    surfaces = []
+    for name in settings.unseen:
+        try:
+            ref = surface_ref(name)
+        except TTNPBError as err:
+            raise ConfigError(f"comparison.unseen: {err}") from None
+        surfaces.append(name if ref.spec is None or ref.name == name else to_dict(ref.spec))
+    return surfaces
+
+
+def _comparison(ctx: StageContext) -> dict[str, Any]:
+    """The estimators side by side (paper, encoder, hybrid) with the encoder stage's encoder:
+    :func:`ttnpb.experiments.recognition.compare_estimators`, the replica's own seeds."""
+    from ttnpb.experiments.recognition import compare_estimators
+
+    m: ComparisonSettings = ctx.config.comparison
+    if not m.enabled:
+        return {"reason": "disabled in the config (comparison.enabled: false)"}
+    comparison_surfaces(m)  # a bad surface fails before any run
+    with _one_torch_thread():
+        return dict(compare_estimators(
+            ctx.run_dir / MODEL, ctx.path(f"{COMPARISON_DIR}/x").parent, encoder_path=ctx.run_dir / ENCODER,
+            estimators=tuple(m.estimators), seeds=m.seeds, first_seed=m.first_seed,
+            change=(m.change_from, m.change_to), change_at=m.change_at, change_steps=m.change_steps,
+            constant_seeds=m.constant_seeds, constant_steps=m.constant_steps,
+            unseen_surfaces=tuple(m.unseen), progress=ctx.progress, executor=ctx.executor))
 
 
 def _pb_value(ctx: StageContext) -> dict[str, Any]:
@@ -550,13 +690,18 @@ def replica_stages() -> list[Stage]:
               outputs=(DATASET,)),
         Stage("train", _train, params=lambda c: dict(c.train), after=("collect",),
               outputs=(str(Path(MODEL).parent),)),
+        Stage("encoder", _encoder, params=lambda c: to_dict(c.encoder), after=("collect", "train"),
+              outputs=(ENCODER_DIR,)),
         Stage("seeds", _seeds, params=lambda c: {"train": dict(c.train), "seeds": _other_seeds(c)},
               after=("collect", "train"), outputs=(SEEDS_DIR,)),
         Stage("evaluate", _evaluate, params=lambda c: {"prediction_seeds": c.prediction_seeds},
               after=("collect", "train", "seeds"), outputs=(EVALUATION_DIR,)),
         Stage("recognition", _recognition, params=lambda c: to_dict(c.recognition), after=("train",),
               outputs=(RECOGNITION_DIR,)),
-        Stage("control", _control, params=lambda c: to_dict(c.control), after=("train",),
+        Stage("comparison", _comparison,
+              params=lambda c: {**to_dict(c.comparison), "unseen": comparison_surfaces(c.comparison)},
+              after=("train", "encoder"), outputs=(COMPARISON_DIR,)),
+        Stage("control", _control, params=lambda c: to_dict(c.control), after=("train", "encoder"),
               outputs=(CONTROL_DIR,)),
         Stage("pb_value", _pb_value,
               params=lambda c: {"pb_value": to_dict(c.pb_value), "seed": c.collect.seed,
@@ -710,6 +855,8 @@ def reproduce(out: str | Path, config: ReproduceConfig | None = None, *, progres
     ``executor``: where the replicas run (default: ``collect.workers`` local processes)."""
     config = config or PRESETS["full"]
     _train_config(config.train)  # a bad training field fails now, not after the collection
+    if config.comparison.enabled:
+        comparison_surfaces(config.comparison)  # so does a comparison surface that does not exist
     stages = run_stages()
     stages[0] = dataclasses.replace(stages[0], outputs=_replica_outputs(config))
     side_by_side, _ = replica_workers(config)

@@ -12,7 +12,8 @@ What the models check:
 - the sections are complete for the run's config (:meth:`Metrics.complete_for_config`): every trained
   surface has its 4-step prediction errors, every recognition surface its ``correct_fraction`` (null only
   for an untrained surface without an expected neighbour) and ``nearest``, every task every controller's
-  E_ave, every stage its time; K replicas give K ``per_replica`` entries and K verdicts per claim.
+  E_ave, every estimator of an enabled comparison its change of surface (and, with a detector, its false
+  alarms), every stage its time; K replicas give K ``per_replica`` entries and K verdicts per claim.
 
 A problem is reported as one line naming its field path, e.g. ``missing control.task1.basic.mean`` or
 ``pb_map.silhouette = None: expected a finite number`` (:func:`schema_errors`).
@@ -132,6 +133,11 @@ class ControlConfig(_Section):
     controllers: list[str]
 
 
+class ComparisonConfig(_Section):
+    enabled: bool = True
+    estimators: list[str] = []
+
+
 class RunConfig(_Section):
     """The preset as run (``to_dict`` of the reproduction's config); its other keys are kept as they are."""
 
@@ -139,6 +145,7 @@ class RunConfig(_Section):
     collect: SurfacesConfig
     recognition: SurfacesConfig
     control: ControlConfig
+    comparison: ComparisonConfig | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -232,6 +239,50 @@ class ControlTable(_Section):
         """The task tables, in task order."""
         extra = self.__pydantic_extra__ or {}
         return {k: extra[k] for k in sorted(extra) if k.startswith("task")}
+
+
+class EstimatorSwitch(_Section):
+    """A change of surface mid-run: steps until the online PB is nearest the new surface for good."""
+
+    from_: str | None = Field(None, alias="from")
+    to: str | None = None
+    per_seed: list[Count | None]  # null: never switched
+    median: Number | None = None  # over the seeds that switched; null: none did
+    switched: Count
+    seeds: Count
+    within_10: Count  # seeds that switched within 10 steps
+
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+
+class FinalDistance(_Section):
+    """On a trained surface: the mean final distance of the online PB to its trained PB, and the fraction
+    of runs that end nearest it."""
+
+    distance: Number
+    nearest_own: Number
+    runs: PositiveCount | None = None
+
+
+class EstimatorFigures(_Section):
+    """One estimator of the comparison (:func:`~ttnpb.experiments.recognition.compare_estimators`)."""
+
+    switch: EstimatorSwitch | None = None
+    false_alarms: dict[str, list[Count]] | None = None  # per constant surface, per run; null: no detector
+    false_alarms_total: Count | None = None
+    final_distance: dict[str, FinalDistance] = {}
+    unseen: dict[str, dict[str, Any]] = {}
+
+
+class EstimatorComparison(_Section):
+    """The online estimators side by side: one :class:`EstimatorFigures` per estimator (the extra keys),
+    pooled over the replicas' runs, and the settings."""
+
+    __pydantic_extra__: dict[str, EstimatorFigures] = Field(init=False)
+    settings: dict[str, Any] | None = None
+
+    def estimators(self) -> dict[str, EstimatorFigures]:
+        return dict(self.__pydantic_extra__ or {})
 
 
 class PBValue(_Section):
@@ -345,6 +396,7 @@ class Metrics(_Section):
     recognition: Recognition = Recognition()
     control: ControlTable = ControlTable()
     pb_value: PBValue | None = None
+    estimator_comparison: EstimatorComparison | None = None
     timing: Timing
     resources: Resources
     config: RunConfig
@@ -384,6 +436,15 @@ class Metrics(_Section):
                 if controller not in tasks.get(f"task{task}", {}):
                     problems += [f"missing control.task{task}.{controller}.mean",
                                  f"missing control.task{task}.{controller}.std"]
+        wanted = self.config.comparison
+        if wanted is not None and wanted.enabled:
+            compared = self.estimator_comparison.estimators() if self.estimator_comparison else {}
+            for estimator in wanted.estimators:
+                entry = compared.get(estimator)
+                if entry is None or entry.switch is None:
+                    problems.append(f"missing estimator_comparison.{estimator}.switch")
+                if estimator != "paper" and (entry is None or entry.false_alarms_total is None):
+                    problems.append(f"missing estimator_comparison.{estimator}.false_alarms_total")
         stage_times = self.timing.stages()
         problems += [f"missing timing.{stage}_s" for stage in self.stages if f"{stage}_s" not in stage_times]
         if len(self.per_replica) != self.replicas:
