@@ -246,3 +246,58 @@ def test_fit_pb_rejects_what_it_cannot_fit() -> None:
     no_pb = TrainedModel(network, model.pbs, model.trials, TrainConfig(network=network.config, use_pb=False))
     with pytest.raises(PBFitError, match="without PB"):
         fit_pb(no_pb, good)
+
+
+def _replica_comparison(first_seed: int, paper_switch: list, hybrid_switch: list, hybrid_alarms: dict,
+                        desk: tuple, thin_counts: dict, thin_distance: float) -> dict:
+    """One replica's comparison metrics (the shape compare_estimators returns), made by hand."""
+    def switch(per_seed: list) -> dict:
+        done = [s for s in per_seed if s is not None]
+        return {"from": "desk", "to": "foam", "per_seed": per_seed, "median": None, "switched": len(done),
+                "seeds": len(per_seed), "within_10": sum(s <= 10 for s in done), "alarm_delays": None}
+
+    runs = sum(thin_counts.values())
+
+    def row(per_seed: list, alarms: dict | None) -> dict:
+        return {"switch": switch(per_seed), "false_alarms": alarms,
+                "false_alarms_total": None if alarms is None else sum(map(sum, alarms.values())),
+                "final_distance": {"desk": {"distance": desk[0], "nearest_own": desk[1], "runs": desk[2]}},
+                "unseen": {"thin_cardboard": {
+                    "runs": runs, "nearest_counts": thin_counts, "distance_to_nearest": thin_distance,
+                    "wander": thin_distance / 2, "nearest_changes_last_100": [1] * runs}},
+                "stopped": []}
+
+    return {"paper": row(paper_switch, None), "hybrid": row(hybrid_switch, hybrid_alarms),
+            "settings": {"seeds": len(paper_switch), "first_seed": first_seed, "change_at": 60}}
+
+
+def test_pooled_comparison_joins_the_replicas_runs_and_recomputes_the_summary() -> None:
+    from ttnpb.experiments.recognition import pool_comparisons
+
+    first = _replica_comparison(0, [52, None], [3, 16], {"desk": [0], "foam": [1]}, (0.2, 1.0, 1),
+                                {"paper": 1}, 0.10)
+    second = _replica_comparison(2, [87, 55], [6, 8], {"desk": [2], "foam": [0]}, (0.5, 0.0, 3),
+                                 {"paper": 2, "cardboard": 1}, 0.30)
+    pooled = pool_comparisons([first, second])
+    paper, hybrid = pooled["paper"], pooled["hybrid"]
+    assert paper["switch"]["per_seed"] == [52, None, 87, 55]
+    assert paper["switch"]["median"] == 55.0  # of 52, 55, 87 (the seed that never switched left out)
+    assert (paper["switch"]["switched"], paper["switch"]["seeds"], paper["switch"]["within_10"]) == (3, 4, 0)
+    assert hybrid["switch"]["per_seed"] == [3, 16, 6, 8] and hybrid["switch"]["median"] == 7.0
+    assert hybrid["switch"]["within_10"] == 3 and hybrid["switch"]["switched"] == 4
+    assert paper["false_alarms"] is None and paper["false_alarms_total"] is None
+    assert hybrid["false_alarms"] == {"desk": [0, 2], "foam": [1, 0]} and hybrid["false_alarms_total"] == 3
+    # means over runs: replica 0 has 1 desk run, replica 1 has 3
+    assert hybrid["final_distance"]["desk"]["distance"] == pytest.approx((0.2 + 3 * 0.5) / 4)
+    assert hybrid["final_distance"]["desk"]["nearest_own"] == pytest.approx(0.25)
+    assert hybrid["final_distance"]["desk"]["runs"] == 4
+    thin = hybrid["unseen"]["thin_cardboard"]
+    assert thin["nearest_counts"] == {"paper": 3, "cardboard": 1} and thin["runs"] == 4
+    assert thin["distance_to_nearest"] == pytest.approx((0.10 + 3 * 0.30) / 4)
+    assert thin["wander"] == pytest.approx((0.05 + 3 * 0.15) / 4)
+    assert thin["nearest_changes_last_100"] == [1, 1, 1, 1]
+    assert pooled["settings"]["seeds_per_replica"] == [[0, 1], [2, 3]]
+    # one replica pools to its own figures
+    alone = pool_comparisons([second])["hybrid"]
+    assert alone["switch"]["per_seed"] == [6, 8] and alone["switch"]["median"] == 7.0
+    assert alone["false_alarms_total"] == 2

@@ -19,7 +19,9 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from ttnpb.config import ConfigError
 from ttnpb.experiments.reproduce import (
@@ -403,12 +405,53 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
     assert merged.control.seeds == 2 and merged.collect == PRESETS["tiny"].collect
 
 
+@pytest.mark.parametrize(("yaml", "message"), [
+    ("control: {estimator: fast}", r"control.estimator = 'fast': expected one of paper, encoder, hybrid"),
+    ("encoder: {iterations: 0}", r"encoder.iterations = 0: expected a positive integer"),
+    ("comparison: {seeds: 1, constant_seeds: 2}", r"comparison.constant_seeds = 2: expected at most "
+     r"comparison.seeds \(1\)"),
+    ("comparison: {change_to: thin_cardboard}", r"comparison.change_to = 'thin_cardboard': the model must "
+     "be trained on it"),
+    ("comparison: {constant_steps: 20}", r"comparison.constant_steps = 20: expected more than the 20 steps"),
+])
+def test_bad_encoder_and_comparison_settings_fail_in_one_line(tmp_path, yaml, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml + "\n")
+    with pytest.raises(ConfigError, match=message) as error:
+        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
+    assert "\n" not in str(error.value)
+
+
+def test_a_missing_comparison_surface_fails_before_anything_runs(tmp_path):
+    from ttnpb.experiments.reproduce import ComparisonSettings, reproduce
+
+    config = dataclasses.replace(PRESETS["tiny"], comparison=ComparisonSettings(
+        unseen=("thin_cardboard", str(tmp_path / "no_such_mat.yaml"))))
+    with pytest.raises(ConfigError, match=r"comparison.unseen: .*no_such_mat.yaml") as error:
+        reproduce(tmp_path / "run", config, log=_quiet)
+    assert "\n" not in str(error.value) and not (tmp_path / "run").exists()
+
+
+def test_the_control_stage_reads_the_encoder_stage_and_names_the_same_estimators():
+    from ttnpb.experiments.reproduce import ESTIMATORS
+    from ttnpb.model.recognition import ESTIMATORS as MODEL_ESTIMATORS
+
+    assert ESTIMATORS == MODEL_ESTIMATORS
+    after = {stage.name: stage.after for stage in replica_stages()}
+    assert "encoder" in after["control"] and "encoder" in after["comparison"] and "train" in after["encoder"]
+    assert PRESETS["full"].control.estimator == "hybrid"
+    # the encoder's own folder: the train stage's model/ is not another stage's output
+    outputs = {stage.name: stage.outputs for stage in replica_stages()}
+    assert outputs["encoder"] == ("encoder",) and outputs["train"] == ("model",)
+
+
 # --------------------------------------------------------------------------------------------------
 # End to end: the tiny preset through every real stage
 # --------------------------------------------------------------------------------------------------
 
 ALL_STAGES = ["replicas", "render", "report"]
-REPLICA_STAGES = ["collect", "train", "seeds", "evaluate", "recognition", "control", "pb_value"]
+REPLICA_STAGES = ["collect", "train", "encoder", "seeds", "evaluate", "recognition", "comparison", "control",
+                  "pb_value"]
 
 
 def _tiny(out: Path, log=_quiet):
@@ -469,6 +512,17 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert sorted(cold["surfaces"]) == sorted(tiny.collect.surfaces)
     unseen = metrics["per_replica"][1]["pb_value"]["unseen"]["surfaces"]
     assert sorted(unseen) == ["rubber_mat", "thin_cardboard"]
+    # the estimators side by side, each replica on its own seeds, pooled over both
+    compared = metrics["estimator_comparison"]
+    assert [r["seeds"]["comparison"] for r in metrics["per_replica"]] == [[0], [1]]
+    for estimator in ("paper", "encoder", "hybrid"):
+        switch = compared[estimator]["switch"]
+        assert switch["per_seed"] == [r["estimator_comparison"][estimator]["switch"]["per_seed"][0]
+                                      for r in metrics["per_replica"]]
+        assert (switch["from"], switch["to"], switch["seeds"]) == ("desk", "foam", 2)
+        assert sorted(compared[estimator]["final_distance"]) == sorted(tiny.collect.surfaces)
+        assert set(compared[estimator]["unseen"]) == {"thin_cardboard"}
+    assert compared["paper"]["false_alarms"] is None and compared["hybrid"]["false_alarms_total"] >= 0
 
     html = (out / "report.html").read_text()
     embedded = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
@@ -484,9 +538,44 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert "over 2 independent replicas" in markdown and "Rule over replicas" in markdown
     assert "Cold start" in markdown and "A surface never trained on" in markdown
     assert "How well the model predicts the one-step change of what u moves" in markdown
+    assert "## Recognising a change of surface: the online PB estimators over 2 replicas" in markdown
+    assert "## Recognising a change of surface: each replica" in markdown
+    assert "Adaptive: the hybrid estimator" in markdown and '<figure id="estimator_comparison"><h3>' in html
     assert set(metrics["summary_change_r2"]) == {"ttnpb", "no_pb"}
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
     assert len(links) == len(pngs) and all((out / link).is_file() for link in links)
+
+
+def test_adaptive_in_the_control_stage_runs_hybrid_with_the_encoder_stage_s_encoder(tiny_run):
+    """The Adaptive run the control stage logged is the run of the hybrid estimator with the encoder the
+    encoder stage wrote (replayed here step for step), not the paper's update."""
+    from ttnpb.experiments.control import run_control
+    from ttnpb.experiments.reproduce import ENCODER, MODEL
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.model.encoder import load_encoder
+
+    out, _, _ = tiny_run
+    replica = out / "replica1"
+    settings = json.loads((replica / "control" / "control.json").read_text())["settings"]
+    assert settings["estimator"] == "hybrid"
+    assert not (replica / "model" / "ttnpb.encoder.pt").exists() and (replica / ENCODER).is_file()
+    model = load_model(replica / MODEL)
+    control = PRESETS["tiny"].control
+    seed = settings["first_seed"]
+    with np.load(replica / "control" / "runs" / f"task1_adaptive_seed{seed}.npz") as logged:
+        logged_pbs = np.asarray(logged["pbs"])  # (T, 2)
+    kwargs = {"steps": control.steps, "seed": seed, "pb_surface": control.surface,
+              "wrong_surface": control.wrong_surface, "warmup": control.warmup}
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the stage runs
+    try:
+        hybrid = run_control(model, control.surface, 1, "adaptive", estimator="hybrid",
+                             encoder=load_encoder(replica / ENCODER, model), **kwargs)
+        paper = run_control(model, control.surface, 1, "adaptive", estimator="paper", **kwargs)
+    finally:
+        torch.set_num_threads(torch_threads)
+    np.testing.assert_allclose(hybrid.pbs, logged_pbs, rtol=0, atol=1e-6)
+    assert not np.allclose(paper.pbs, logged_pbs, atol=1e-6)
 
 
 def test_a_second_tiny_run_skips_every_stage_and_keeps_the_report(tiny_run):

@@ -142,7 +142,8 @@ class ControlSettings:
 
     def __post_init__(self) -> None:
         _check_names("control.tasks", self.tasks, TASKS)
-        _check_names("control.estimator", (self.estimator,), ESTIMATORS)
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"control.estimator = {self.estimator!r}: expected one of {', '.join(ESTIMATORS)}")
         _check_seed("control.first_seed", self.first_seed)
         if not 0 <= self.warmup < self.steps:
             raise ConfigError(f"control.warmup = {self.warmup!r}: expected 0 <= warmup < control.steps "
