@@ -16,10 +16,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "reproduce",
         help="run every experiment of the paper in simulation and write the report",
-        description="Collect the training set (surfaces x σ settings), train TTNPB, draw the PB map, run "
-        "online recognition and the control experiment (tasks 1-3 x Basic, Correct, Wrong, Adaptive), and "
-        "write report.html, report.md and metrics.json into --out. Each stage is cached in the run folder "
-        "and skipped when its inputs are unchanged; an interrupted run resumes when started again.",
+        description="Collect the training set (surfaces x σ settings), train TTNPB and its PB encoder, draw "
+        "the PB map, run online recognition, the comparison of the online PB estimators (paper, encoder, "
+        "hybrid) and the control experiment (tasks 1-3 x Basic, Correct, Wrong, Adaptive with the hybrid "
+        "estimator), and write report.html, report.md and metrics.json into --out. Each stage is cached in "
+        "the run folder and skipped when its inputs are unchanged; an interrupted run resumes when started "
+        "again.",
     )
     parser.add_argument("--out", type=Path, required=True, metavar="DIR",
                         help="run folder, e.g. runs/demo (created; reused to skip or resume stages)")
@@ -29,7 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     scale.add_argument("--preset", choices=("full", "quick", "tiny"), default=None,
                        help="full (the paper's scale, default), quick, or tiny (the CI end-to-end test)")
     parser.add_argument("--config", type=Path, default=None, metavar="YAML",
-                        help="override fields of the preset (collect, train, recognition, control, render)")
+                        help="override fields of the preset (collect, train, encoder, recognition, "
+                        "comparison, control, pb_value, render)")
     parser.add_argument("--replicas", type=int, default=None, metavar="K",
                         help="independent replicas of everything random (collection, training and experiment "
                         "seeds), each in runs/NAME/replica<r>; every claim is judged in each and over them "

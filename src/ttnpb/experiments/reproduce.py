@@ -3,9 +3,12 @@
 A run is K *replicas* (``replicas``, ``--replicas K``) of everything that is random, and one report over
 them. Replica r lives in ``<run>/replica<r>/`` with its own cached, resumable stages:
 ``collect`` (the training set: surfaces x σ settings), ``train`` (TTNPB and its PBs, and the no-PB
-baseline), ``seeds`` (both networks again with other training seeds), ``evaluate`` (prediction errors with
-baselines, also over the seeds; the PB map), ``recognition`` (online PB on Desk, Foam, Cardboard, Thin
-Cardboard), ``control`` (tasks 1–3 x Basic, Correct, Wrong, Adaptive over seeds) and ``pb_value`` (where
+baseline), ``encoder`` (the PB encoder of the fast recognition, :mod:`ttnpb.model.encoder`), ``seeds``
+(both networks again with other training seeds), ``evaluate`` (prediction errors with baselines, also over
+the seeds; the PB map), ``recognition`` (online PB on Desk, Foam, Cardboard, Thin Cardboard),
+``comparison`` (the online estimators paper, encoder and hybrid side by side: a change of surface, false
+alarms, unseen surfaces), ``control`` (tasks 1–3 x Basic, Correct, Wrong, Adaptive over seeds; Adaptive
+with ``control.estimator``, by default hybrid with the encoder stage's encoder) and ``pb_value`` (where
 the PB matters: cold start and a surface never trained on, :mod:`ttnpb.experiments.pb_value`). Replica r
 derives every seed from r (:func:`replica_config`); replica 0 keeps the preset's own seeds, so a run with
 K = 1 is the single run of before.
@@ -143,7 +146,8 @@ class ControlSettings:
     def __post_init__(self) -> None:
         _check_names("control.tasks", self.tasks, TASKS)
         if self.estimator not in ESTIMATORS:
-            raise ConfigError(f"control.estimator = {self.estimator!r}: expected one of {', '.join(ESTIMATORS)}")
+            raise ConfigError(f"control.estimator = {self.estimator!r}: expected one of "
+                              f"{', '.join(ESTIMATORS)}")
         _check_seed("control.first_seed", self.first_seed)
         if not 0 <= self.warmup < self.steps:
             raise ConfigError(f"control.warmup = {self.warmup!r}: expected 0 <= warmup < control.steps "
