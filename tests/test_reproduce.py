@@ -433,10 +433,11 @@ def test_a_missing_comparison_surface_fails_before_anything_runs(tmp_path):
 
 
 def test_the_control_stage_reads_the_encoder_stage_and_names_the_same_estimators():
-    from ttnpb.experiments.reproduce import ESTIMATORS
+    from ttnpb.experiments import recognition
+    from ttnpb.experiments.reproduce import COMPARISON_APPROACH_STEPS, ESTIMATORS
     from ttnpb.model.recognition import ESTIMATORS as MODEL_ESTIMATORS
 
-    assert ESTIMATORS == MODEL_ESTIMATORS
+    assert ESTIMATORS == MODEL_ESTIMATORS and COMPARISON_APPROACH_STEPS == recognition._APPROACH_STEPS
     after = {stage.name: stage.after for stage in replica_stages()}
     assert "encoder" in after["control"] and "encoder" in after["comparison"] and "train" in after["encoder"]
     assert PRESETS["full"].control.estimator == "hybrid"
