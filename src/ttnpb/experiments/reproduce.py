@@ -355,7 +355,7 @@ PRESETS: dict[str, ReproduceConfig] = {
         render=RenderSettings(steps=10, frames=2, width=240, height=180),
         pb_value=PBValueSettings(steps=60),
         encoder=EncoderSettings(iterations=100, batch=64),
-        comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=15, constant_steps=25,
+        comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=10, constant_steps=22,
                                       unseen=("thin_cardboard",)),
         prediction_seeds=2,
         replicas=2,
