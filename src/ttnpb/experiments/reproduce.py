@@ -611,18 +611,32 @@ def _control(ctx: StageContext) -> dict[str, Any]:
                                       encoder_path=None if c.estimator == "paper" else ctx.run_dir / ENCODER))
 
 
-def _encoder(ctx: StageContext) -> dict[str, Any]:
-    """The PB encoder of the replica's model, fitted on its training set (``ttnpb train-encoder`` with the
-    preset's settings), in its own folder: the train stage's ``model/`` stays as that stage wrote it."""
+def _fit_encoder_unit(job: tuple[str, str, str, Any]) -> dict[str, Any]:
+    """The encoder fit as a unit of work: (model file, dataset file, encoder file to write, EncoderConfig)
+    -> the fit's report. It seeds torch's global generator (the encoder's initial weights), which belongs
+    to the process, so it runs in a process of its own, never beside another replica's fit in threads."""
     from ttnpb.model.checkpoint import load_model
     from ttnpb.model.encoder import fit_encoder, save_encoder
     from ttnpb.model.training import read_dataset
 
+    model_path, dataset_path, out_path, encoder_config = job
+    fitted, report = fit_encoder(load_model(model_path), read_dataset(dataset_path), encoder_config)
+    save_encoder(fitted, out_path)
+    return report
+
+
+def _encoder(ctx: StageContext) -> dict[str, Any]:
+    """The PB encoder of the replica's model, fitted on its training set (``ttnpb train-encoder`` with the
+    preset's settings), in its own folder: the train stage's ``model/`` stays as that stage wrote it. On
+    the run's executor when there is one (a unit of work), else here with one torch thread."""
     settings: EncoderSettings = ctx.config.encoder
-    with _one_torch_thread():
-        fitted, report = fit_encoder(load_model(ctx.run_dir / MODEL), read_dataset(ctx.run_dir / DATASET),
-                                     settings.encoder_config())
-    save_encoder(fitted, ctx.path(ENCODER))
+    job = (str(ctx.run_dir / MODEL), str(ctx.run_dir / DATASET), str(ctx.path(ENCODER)),
+           settings.encoder_config())
+    if ctx.executor is not None:
+        (report,) = ctx.executor.map(_fit_encoder_unit, [job])
+    else:
+        with _one_torch_thread():
+            report = _fit_encoder_unit(job)
     return {"encoder": ENCODER, **{k: v for k, v in report.items() if k not in _TIMING_METADATA}}
 
 

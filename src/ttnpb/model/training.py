@@ -636,7 +636,9 @@ def train_models(dataset_path: str | Path, jobs: dict[str, tuple[str | Path, Tra
     """
     executor = executor if executor is not None else make_executor(workers)
     dataset = str(dataset_path)
-    parallel = executor.workers >= 2 and len(jobs) >= 2
+    # a pooled executor is shared with other callers working in threads of this process: every training
+    # goes to it, since a training here would seed torch's global generator beside theirs
+    parallel = getattr(executor, "pooled", False) or (executor.workers >= 2 and len(jobs) >= 2)
     units = [(dataset, str(out), replace(cfg, num_threads=1) if parallel else cfg, resume,
               progress and (i == 0 or not parallel))
              for i, (out, cfg) in enumerate(jobs.values())]
