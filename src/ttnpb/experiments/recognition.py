@@ -527,6 +527,14 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
 _APPROACH_STEPS = 20  # [steps] alarms before this are the first contact, not false (as WARMUP_STEPS)
 
 
+def switch_counts(per_seed: Sequence[int | None]) -> dict[str, Any]:
+    """Steps to switch per seed (None: never) -> their median over the seeds that switched, how many
+    switched, out of how many, and how many within 10 steps."""
+    done = [s for s in per_seed if s is not None]
+    return {"median": float(np.median(done)) if done else None, "switched": len(done),
+            "seeds": len(per_seed), "within_10": sum(s <= 10 for s in done)}
+
+
 def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequence[str],
                          change: tuple[str, str] | None, change_at: int) -> dict[str, Any]:
     """The comparison's metrics dict from its run records (see :func:`compare_estimators`)."""
@@ -534,7 +542,6 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
     for estimator in dict.fromkeys(r["estimator"] for r in records):
         mine = [r for r in records if r["estimator"] == estimator]
         switches = [r["steps_to_switch"] for r in mine if r["kind"] == "change"]
-        done = [s for s in switches if s is not None]
         has_detector = estimator != "paper"
         false_alarms: dict[str, list[int]] = {}
         final: dict[str, Any] = {}
@@ -557,9 +564,7 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
                          for r in mine if r["kind"] == "change"]
         metrics[estimator] = {
             "switch": None if change is None else {
-                       "from": change[0], "to": change[1], "per_seed": switches,
-                       "median": float(np.median(done)) if done else None, "switched": len(done),
-                       "seeds": len(switches), "within_10": sum(s <= 10 for s in done),
+                       "from": change[0], "to": change[1], "per_seed": switches, **switch_counts(switches),
                        "alarm_delays": change_alarms if has_detector else None},
             "false_alarms": false_alarms if has_detector else None,
             "false_alarms_total": sum(map(sum, false_alarms.values())) if has_detector else None,
@@ -591,10 +596,8 @@ def pool_comparisons(per_replica: Sequence[dict[str, Any]]) -> dict[str, Any]:
         switch = None
         if switches:
             per_seed = [s for sw in switches for s in sw["per_seed"]]
-            done = [s for s in per_seed if s is not None]
             switch = {"from": switches[0]["from"], "to": switches[0]["to"], "per_seed": per_seed,
-                      "median": float(np.median(done)) if done else None, "switched": len(done),
-                      "seeds": len(per_seed), "within_10": sum(s <= 10 for s in done),
+                      **switch_counts(per_seed),
                       "alarm_delays": (None if any(sw.get("alarm_delays") is None for sw in switches)
                                        else [d for sw in switches for d in sw["alarm_delays"]])}
         has_detector = all(r.get("false_alarms") is not None for r in rows)
