@@ -8,8 +8,9 @@ train TTNPB on all of them, and measure how the trained PBs group by material an
 
 A surface ``material@shape`` is a curved sheet of that material wiped along its scanned surface
 (``ttnpb collect``); a plain name is the flat sheet (shape ``flat``). The data set (``train.h5``) and each
-seed's model (``ttnpb_seed<k>.pt``) in ``--out`` are reused when already there, so an interrupted run goes
-on where it stopped. Per model, over the trained PBs (2 per surface: the two σ settings):
+seed's model (``ttnpb_seed<k>.pt``) in ``--out`` are resumed (``ttnpb collect --resume``, ``ttnpb train
+--resume``), so an interrupted run goes on where it stopped and a finished one is read back. Per model,
+over the trained PBs (2 per surface: the two σ settings):
 
 - ``nn_same_material`` / ``nn_same_shape``: the share of trials whose nearest trial of *another* surface
   (Euclidean, in PB space; the other σ setting of its own surface left out, since it shares both) has the
@@ -34,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from ttnpb.experiments.evaluation import pb_pca, project_pbs, silhouette_score
-from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
 
 DEFAULT_SURFACES = ("desk,foam,plastic,paper,cardboard,"
@@ -121,15 +121,14 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     dataset = args.out / "train.h5"
     surfaces = [s.strip() for s in args.surfaces.split(",") if s.strip()]
-    if not dataset.is_file():
-        collect_dataset(dataset, surfaces, "both", args.steps, seed=args.collection_seed,
-                        workers=args.workers, progress=False)
+    # an interrupted collection or training goes on where it stopped (a finished one is read back)
+    collect_dataset(dataset, surfaces, "both", args.steps, seed=args.collection_seed, workers=args.workers,
+                    resume=dataset.is_file(), progress=False)
     results: dict[str, Any] = {"dataset": str(dataset), "surfaces": surfaces, "seeds": {}}
     for seed in [int(s) for s in args.seeds.split(",")]:
         path = args.out / f"ttnpb_seed{seed}.pt"
-        if not path.is_file():
-            train(dataset, path, TrainConfig(seed=seed, epochs=args.epochs, num_threads=1), progress=False)
-        model = load_model(path)
+        model = train(dataset, path, TrainConfig(seed=seed, epochs=args.epochs, num_threads=1), resume=True,
+                      progress=False)
         metrics = shape_metrics(model.pbs_numpy(), [t.surface for t in model.trials])
         metrics["validation_loss"] = model.metadata.get("validation_loss")
         metrics["persistence_validation_loss"] = model.metadata.get("persistence_validation_loss")
@@ -146,4 +145,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from ttnpb.errors import TTNPBError
+
+    try:
+        main()
+    except TTNPBError as err:  # a bad surface, shape, data set or model file: one line, no traceback
+        raise SystemExit(f"pb_map_shapes: {err}") from None
