@@ -639,3 +639,31 @@ def test_a_failing_replica_stops_the_run_with_its_own_error(tmp_path, monkeypatc
     assert sorted(started) == [0, 1, 2]
     monkeypatch.setattr(module, "run_replica", lambda unit, executor=None: {"replica": unit.index})
     assert [r["replica"] for r in module._replicas(ctx)["replicas"]] == [0, 1, 2]
+
+
+def test_replica_threads_compute_with_one_torch_thread_and_the_count_comes_back():
+    import threading
+    import time
+
+    import torch
+
+    from ttnpb.experiments.reproduce import _one_torch_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    seen: list[int] = []
+
+    def replica(pause: float) -> None:
+        with _one_torch_thread():
+            time.sleep(pause)  # the blocks overlap and leave in another order than they entered
+            seen.append(torch.get_num_threads())
+
+    try:
+        threads = [threading.Thread(target=replica, args=(pause,)) for pause in (0.2, 0.05, 0.1)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert seen == [1, 1, 1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -558,8 +558,17 @@ def _evaluate(ctx: StageContext) -> dict[str, Any]:
                          workers=ctx.config.collect.workers, executor=ctx.executor))
 
 
-_TORCH_THREADS_LOCK = threading.Lock()
-_torch_threads_users = [0, 0]  # [blocks inside _one_torch_thread now, torch's thread count before the first]
+@dataclass
+class _TorchThreadsHeld:
+    """How many blocks of this process are inside :func:`_one_torch_thread` now, and torch's thread
+    count from before the first of them entered."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    blocks: int = 0
+    count_before: int = 0
+
+
+_TORCH_THREADS = _TorchThreadsHeld()
 
 
 @contextlib.contextmanager
@@ -572,18 +581,19 @@ def _one_torch_thread() -> Iterator[None]:
     so no replica's computation ever sees another count."""
     import torch
 
-    with _TORCH_THREADS_LOCK:
-        if _torch_threads_users[0] == 0:
-            _torch_threads_users[1] = torch.get_num_threads()
+    held = _TORCH_THREADS
+    with held.lock:
+        if held.blocks == 0:
+            held.count_before = torch.get_num_threads()
             torch.set_num_threads(1)
-        _torch_threads_users[0] += 1
+        held.blocks += 1
     try:
         yield
     finally:
-        with _TORCH_THREADS_LOCK:
-            _torch_threads_users[0] -= 1
-            if _torch_threads_users[0] == 0:
-                torch.set_num_threads(_torch_threads_users[1])
+        with held.lock:
+            held.blocks -= 1
+            if held.blocks == 0:
+                torch.set_num_threads(held.count_before)
 
 
 def _recognition(ctx: StageContext) -> dict[str, Any]:
