@@ -19,7 +19,7 @@ from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
 from ttnpb.model.recognition import fit_pb, pb_bounds
 from ttnpb.model.training import train
-from ttnpb.planning.tasks import Task
+from ttnpb.planning.tasks import Task, load_task
 
 SMALL = NetworkConfig(encoder_units=(96, 64, 48), lstm_units=48, decoder_units=(48, 64, 96))
 
@@ -58,6 +58,13 @@ def test_mpc_with_the_correct_pb_beats_basic_on_task_3(small_model: Path) -> Non
     correct = run_control(model, "foam", 3, "correct", steps=60, seed=0)
     assert basic.stopped is None and correct.stopped is None
     assert correct.e_ave < 0.85 * basic.e_ave, (correct.e_ave, basic.e_ave)
+    # the run also measures the loss the planner minimised, frame by frame, after the same warm-up
+    task = load_task(3)
+    assert correct.losses.shape == correct.errors.shape
+    assert correct.loss_ave == pytest.approx(
+        np.mean([task.frame_loss(f) for f in correct.forces[correct.warmup:]]), rel=1e-6)
+    assert correct.loss_ave < basic.loss_ave
+    assert basic.input_ave == pytest.approx([0.0, 0.0, 200.0])
 
 
 def test_a_user_defined_task_runs_end_to_end_from_the_command_line(small_model: Path, tmp_path: Path) -> None:

@@ -123,3 +123,15 @@ def test_a_loss_of_the_wrong_shape_is_reported() -> None:
     task = Task("summed", lambda forces, u: forces.sum())
     with pytest.raises(TaskError, match=r"returned shape \(\), expected \(2,\)"):
         task.objective(torch.zeros(2, 4, 24, 3), torch.zeros(2, 4, 3))
+
+
+def test_frame_loss_is_the_planned_loss_on_a_measured_frame_and_differs_from_e2():
+    from ttnpb.planning.tasks import TASK2
+
+    rng = np.random.default_rng(0)
+    frame = rng.normal(0.0, 5.0, size=(24, 3))
+    frame[:, 1] += 100.0
+    assert TASK2.frame_loss(frame) == pytest.approx(np.var(frame[:, 1] / 10.0), rel=1e-5)
+    # pressing half as hard halves F_y: the loss falls four-fold, E2 (spread over mean |F_y|) not at all
+    assert TASK2.frame_loss(frame / 2) == pytest.approx(TASK2.frame_loss(frame) / 4, rel=1e-5)
+    assert TASK2.evaluate(frame / 2) == pytest.approx(TASK2.evaluate(frame), rel=1e-9)

@@ -124,3 +124,47 @@ def test_figures_over_replicas_are_means_and_each_replica_keeps_its_own():
     del metrics["per_replica"][2]
     with pytest.raises(Exception, match="per_replica"):
         validate_metrics(metrics)
+
+
+def _with_losses(replica, correct_loss, basic_loss=(0.70, 0.72, 0.71), f_ref_correct=130.0):
+    """``replica`` with L_ave per seed (the task's loss on the measured forces) and mean inputs on task 2."""
+    task2 = replica["results"]["control"]["task2"]
+    for controller, losses, f_ref in (("correct", correct_loss, f_ref_correct),
+                                      ("basic", basic_loss, 200.0), ("wrong", basic_loss, 260.0),
+                                      ("adaptive", correct_loss, f_ref_correct)):
+        task2[controller] = {**task2[controller], "loss_per_seed": list(losses),
+                             "loss_mean": sum(losses) / len(losses), "loss_std": 0.0,
+                             "input_per_seed": [[0.0, 0.0, f_ref]] * len(losses)}
+    return replica
+
+
+def test_the_measured_loss_is_pooled_over_replicas_like_e_ave():
+    replicas = [_with_losses(_replica(r, correct=(1.0, 1.1, 0.9)), correct_loss=(0.2 + r, 0.3, 0.25))
+                for r in range(2)]
+    runs = _metrics(replicas)["control"]["task2"]["correct"]
+    assert runs["loss_per_seed"] == [0.2, 0.3, 0.25, 1.2, 0.3, 0.25]
+    assert runs["loss_per_replica_mean"] == pytest.approx([0.25, 0.5833333])
+    assert runs["loss_mean"] == pytest.approx(sum(runs["loss_per_seed"]) / 6)
+    assert len(runs["input_per_seed"]) == 6
+    validate_metrics(_metrics(replicas))
+
+
+def test_a_failing_claim_reports_what_its_measured_loss_says():
+    from ttnpb.experiments.report import _task_loss_diagnosis
+
+    # task 2: E_ave of Correct above Basic with opposite signs over replicas (fails), while on the loss
+    # it minimises Correct is far below Basic in every pair
+    e_ave = [(2.0, 2.1, 1.9), (3.5, 3.6, 3.4), (3.4, 3.5, 3.6)]  # Correct's E_ave per replica and seed
+    loss = [(0.26, 0.28, 0.27), (0.27, 0.29, 0.26), (0.25, 0.27, 0.28)]  # Correct's L_ave
+    replicas = [_with_losses(_replica(r, correct=e_ave[r], wrong=(5.0, 5.1, 4.9)), correct_loss=loss[r])
+                for r in range(3)]
+    metrics = _metrics(replicas)
+    assert _claim(metrics, "control_task2")["holds"] is False
+    text = _task_loss_diagnosis("control_task2", metrics)
+    assert "task2: 0.99 Basic - Correct" in text and "the claim's way, beyond the spread" in text
+    assert "Correct 130 / 130 / 130" in text and "Basic 200 / 200 / 200" in text
+    assert "Wrong - Correct" not in text  # Correct beats Wrong on E_ave beyond the spread: not a failure
+    # a claim that holds needs no diagnosis, and a run without the loss figures gives none
+    assert _task_loss_diagnosis("control_task1", metrics) == ""
+    plain = _metrics([_replica(r, correct=(3.5, 3.6, 3.4)) for r in range(3)])
+    assert _task_loss_diagnosis("control_task2", plain) == ""

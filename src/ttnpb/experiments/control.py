@@ -8,8 +8,12 @@ surface name, ``online`` or a pair ``x,y`` (:func:`resolve_pb`).
 
 E_ave is the mean of the task's evaluation value E over the steps after ``warmup`` (**choice**: 20 steps,
 the approach from the start height takes about 16 steps at the 5 mm/step limit of the P-controller, and is
-the same for every controller). Every run keeps its per-step log (forces, u, E, PB), so a report can draw
-taxel heat maps of any run.
+the same for every controller). Beside it each run keeps L_ave, the mean of the task's own loss on the
+measured forces over the same steps: what the planner minimises, measured rather than predicted. The
+paper's E2 is not its task-2 loss (E2 divides the shear spread by mean |F_y|; the loss, Variance(F_y), is
+lowered by pressing less), so a controller can win on one and lose on the other, and the report shows
+both. Every run keeps its per-step log (forces, u, E, the loss, PB), so a report can draw taxel heat maps
+of any run.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ class ControlRun:
     controller: str  # basic | correct | wrong | adaptive | the --pb text
     seed: int
     errors: np.ndarray  # (T,) E_t of the task on the measured forces
+    losses: np.ndarray  # (T,) the task's loss (no smoothing term) on the measured forces
     inputs: np.ndarray  # (T, 3) u_t applied
     forces: np.ndarray  # (T, 24, 3) F_t [sensor unit]
     positions: np.ndarray  # (T, 3) x_t [mm]
@@ -54,22 +59,37 @@ class ControlRun:
     key_input: int  # index of u that matters most for the task
     stopped: str | None = None
 
+    def _after_warmup(self, values: np.ndarray) -> np.ndarray:
+        """The steps after the warm-up (all of them in a run no longer than the warm-up)."""
+        tail = values[self.warmup:]
+        return tail if len(tail) else values
+
     @property
     def e_ave(self) -> float:
         """Mean E over the steps after the warm-up."""
-        tail = self.errors[self.warmup:]
-        return float(np.mean(tail if len(tail) else self.errors))
+        return float(np.mean(self._after_warmup(self.errors)))
+
+    @property
+    def loss_ave(self) -> float:
+        """Mean of the task's loss on the measured forces over the steps after the warm-up."""
+        return float(np.mean(self._after_warmup(self.losses)))
+
+    @property
+    def input_ave(self) -> list[float]:
+        """Mean applied u = (τ_ref_roll, τ_ref_pitch, f_ref_z) over the steps after the warm-up."""
+        return [float(v) for v in np.mean(self._after_warmup(self.inputs), axis=0)]
 
     def save(self, path: str | Path) -> Path:
         """The per-step log as .npz (forces, inputs, errors, positions, pbs) with the run's attributes."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, forces=self.forces, inputs=self.inputs, errors=self.errors,
-                            positions=self.positions,
+                            losses=self.losses, positions=self.positions,
                             pbs=self.pbs if self.pbs is not None else np.zeros((0, 2)),
                             attrs=json.dumps({"surface": self.surface, "task": self.task,
                                               "controller": self.controller, "seed": self.seed,
                                               "warmup": self.warmup, "e_ave": self.e_ave,
+                                              "loss_ave": self.loss_ave,
                                               "key_input": INPUT_NAMES[self.key_input],
                                               "stopped": self.stopped}))
         return path
@@ -116,10 +136,12 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     pb = resolve_pb(model, controller, pb_surface or surface_name, wrong_surface)
     policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
     errors: list[float] = []
+    losses: list[float] = []
     pbs: list[np.ndarray] = []
 
     def on_step(record: StepRecord) -> None:
         errors.append(task.evaluate(record.forces))
+        losses.append(task.frame_loss(record.forces))
         if isinstance(policy, MPCPolicy):
             pbs.append(policy.pb)
 
@@ -138,7 +160,7 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
         raise ControllerError(f"control on {surface_name!r} recorded no step ({result.violation})")
     return ControlRun(
         surface=surface_name, task=task.name, controller=str(controller), seed=seed,
-        errors=np.asarray(errors), inputs=np.stack([r.u for r in records]),
+        errors=np.asarray(errors), losses=np.asarray(losses), inputs=np.stack([r.u for r in records]),
         forces=np.stack([r.forces for r in records]), positions=np.stack([r.hand_position for r in records]),
         pbs=np.stack(pbs) if pbs else None, warmup=warmup, key_input=task.key_input,
         stopped=_stop_reason(result),
@@ -234,7 +256,9 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     ``estimator``: Adaptive's online PB estimator (paper | encoder | hybrid); default (None): ``hybrid``
     when the model has an encoder (``encoder_path`` or the file beside the model), else ``paper``.
 
-    Returns ``{"task1": {"basic": {"mean", "std", "per_seed"}, ...}, ..., "settings": {...}}`` and writes
+    Returns ``{"task1": {"basic": {"mean", "std", "per_seed", "loss_mean", "loss_std", "loss_per_seed",
+    "input_per_seed"}, ...}, ..., "settings": {...}}`` (E_ave; L_ave, the task's loss on the measured
+    forces; each run's mean u after the warm-up) and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
     log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``. Each run is a unit of work on
     ``executor`` (default: one after the other in this process); this process writes every file.
@@ -275,8 +299,12 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
                     group.append(run)
                 runs.extend(group)
                 values = np.array([r.e_ave for r in group])
+                losses = np.array([r.loss_ave for r in group])
                 table[controller] = {"mean": float(values.mean()), "std": float(values.std()),
                                      "per_seed": values.tolist(),
+                                     "loss_mean": float(losses.mean()), "loss_std": float(losses.std()),
+                                     "loss_per_seed": losses.tolist(),
+                                     "input_per_seed": [r.input_ave for r in group],
                                      "stopped": [r.stopped for r in group if r.stopped]}
             results[task.name] = table
             label = f"{task.name} on {surface} (wrong PB: {wrong_surface})"

@@ -343,24 +343,36 @@ def combine_replicas(values: Sequence[Any]) -> Any:
     return copy.deepcopy(present[0])
 
 
+# the per-run figures of a controller's runs pooled over replicas: (per-seed key, mean, std, per replica)
+_POOLED_RUN_FIGURES = (("per_seed", "mean", "std", "per_replica_mean"),
+                       ("loss_per_seed", "loss_mean", "loss_std", "loss_per_replica_mean"))
+
+
 def pooled_control(controls: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """E_ave over replicas x seeds per task and controller: ``mean``, ``std`` (ddof 0) and ``per_seed`` of
-    all runs, ``per_replica_mean``; the other keys as :func:`combine_replicas`."""
+    all runs, ``per_replica_mean``; L_ave (``loss_*``) the same way; each run's mean input
+    (``input_per_seed``) concatenated; the other keys as :func:`combine_replicas`."""
     combined = combine_replicas(list(controls)) or {}
     if len(controls) <= 1:
         return dict(combined)
     for task in [k for k in combined if k.startswith("task")]:
         for controller in list(combined[task]):
             runs = [c.get(task, {}).get(controller) for c in controls]
-            if not all(isinstance(r, Mapping) and isinstance(r.get("per_seed"), list) for r in runs):
+            if not all(isinstance(r, Mapping) for r in runs):
                 continue
-            values = [float(v) for r in runs for v in r["per_seed"] if _is_number(v)]
-            if values:
-                mean = sum(values) / len(values)
-                combined[task][controller] = {
-                    **combined[task][controller], "mean": mean,
-                    "std": math.sqrt(sum((v - mean) ** 2 for v in values) / len(values)), "per_seed": values,
-                    "per_replica_mean": [r.get("mean") for r in runs]}
+            entry = dict(combined[task][controller])
+            for per_seed, mean_key, std_key, per_replica in _POOLED_RUN_FIGURES:
+                if not all(isinstance(r.get(per_seed), list) for r in runs):
+                    continue
+                values = [float(v) for r in runs for v in r[per_seed] if _is_number(v)]
+                if values:
+                    mean = sum(values) / len(values)
+                    std = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+                    entry.update({mean_key: mean, std_key: std, per_seed: values,
+                                  per_replica: [r.get(mean_key) for r in runs]})
+            if all(isinstance(r.get("input_per_seed"), list) for r in runs):
+                entry["input_per_seed"] = [list(u) for r in runs for u in r["input_per_seed"]]
+            combined[task][controller] = entry
     return combined
 
 
@@ -526,11 +538,86 @@ Table = tuple[str, list[str], list[list[str]]]  # (title, header, rows)
 
 
 def _measured_cause(key: str, metrics: Mapping[str, Any]) -> str:
-    """What was measured about a failing claim; Adaptive's cause was measured with the paper's update, so
-    it is shown only where Adaptive ran that estimator."""
-    if key == "adaptive" and _adaptive_estimator(metrics) not in (None, "paper"):
+    """What was measured about a failing claim: the finding of docs/findings.md (:data:`MEASURED_CAUSES`;
+    Adaptive's was measured with the paper's update, so it is shown only where Adaptive ran that
+    estimator), and for a controller claim what this run's own runs say on the task's measured loss
+    (:func:`_task_loss_diagnosis`)."""
+    known = "" if key == "adaptive" and _adaptive_estimator(metrics) not in (None, "paper") else \
+        MEASURED_CAUSES.get(key, "")
+    return "; ".join(part for part in (known, _task_loss_diagnosis(key, metrics)) if part)
+
+
+def _task_loss_diagnosis(key: str, metrics: Mapping[str, Any]) -> str:
+    """For each comparison of a controller claim that is not beyond its spread on E_ave, the same paired
+    comparison on L_ave (the task's loss on the measured forces, what the planner minimises) and the
+    controllers' mean f_ref_z per replica: whether the planner failed at its own loss, or met it while
+    the paper's E went the other way (task 2: E2 divides the spread by mean |F_y|, the loss does not)."""
+    from ttnpb.experiments.verdicts import L_AVE, comparisons_for
+
+    claim = next((c for c in metrics.get("claims", []) if c.get("key") == key), None)
+    failing = {c.get("label") for c in (claim or {}).get("comparisons", [])
+               if c.get("beyond_spread") is not True}
+    replicas = metrics.get("per_replica") or [{"control": metrics.get("control", {})}]
+    controls = [r.get("control", {}) for r in replicas]
+    on_loss = comparisons_for(key, controls, CLEAR_MARGIN, ADAPTIVE_MARGIN, figure=L_AVE) or ()
+    parts, named = [], []
+    for comparison in on_loss:
+        if comparison.label not in failing or comparison.interval is None:
+            continue
+        low, high = comparison.interval
+        verdict = ("the claim's way, beyond the spread" if low > 0 else
+                   "the other way, beyond the spread" if high < 0 else "within the spread")
+        parts.append(f"{comparison.label}: mean {comparison.mean:.4g}, "
+                     f"CI [{low:.4g}, {high:.4g}] ({verdict})")
+        task = comparison.label.split(":")[0]
+        named += [(task, c) for c in _controllers_named(comparison.label) if (task, c) not in named]
+    if not parts:
         return ""
-    return MEASURED_CAUSES.get(key, "")
+    forces = "; ".join(f"{task} {CONTROLLER_LABELS.get(c, c)} {_f_ref_per_replica(controls, task, c)}"
+                       for task, c in named)
+    return ("on the task's loss measured on the forces (L_ave, what the planner minimises): "
+            f"{'; '.join(parts)}; mean f_ref_z per replica: {forces}")
+
+
+def _controllers_named(label: str) -> list[str]:
+    """The controllers a comparison's label names, e.g. "task2: 0.99 Basic - Correct" -> basic, correct."""
+    return [c for c, name in CONTROLLER_LABELS.items() if name in label.split(":", 1)[-1]]
+
+
+def _f_ref_per_replica(controls: Sequence[Mapping[str, Any]], task: str, controller: str) -> str:
+    """The mean f_ref_z of a controller's runs in each replica, "a / b / c" (n/a where not recorded)."""
+    cells = []
+    for control in controls:
+        inputs = control.get(task, {}).get(controller, {}).get("input_per_seed")
+        cells.append(_fmt(sum(u[2] for u in inputs) / len(inputs), 3) if inputs else "n/a")
+    return " / ".join(cells)
+
+
+def _task_loss_tables(control: Mapping[str, Mapping[str, Any]], controllers: Sequence[str]) -> list[Table]:
+    """L_ave (the task's loss on the measured forces) and the mean applied f_ref_z per task and controller,
+    pooled over replicas x seeds with each replica's mean; empty for a run that did not record them."""
+    rows = []
+    for task, runs in control.items():
+        cells = []
+        for c in controllers:
+            run = runs.get(c)
+            if run is None or run.loss_mean is None:
+                cells.append("")
+                continue
+            per_replica = (" (" + " / ".join(_fmt(v, 3) for v in run.loss_per_replica_mean) + ")"
+                           if run.loss_per_replica_mean and len(run.loss_per_replica_mean) > 1 else "")
+            f_ref = (f"; f_ref_z {_fmt(sum(u[2] for u in run.input_per_seed) / len(run.input_per_seed), 3)}"
+                     if run.input_per_seed else "")
+            cells.append(f"{_fmt(run.loss_mean)} ± {_fmt(run.loss_std, 2)}{per_replica}{f_ref}")
+        if any(cells):
+            rows.append([task, *cells])
+    if not rows:
+        return []
+    return [("The task's loss on the measured forces (L_ave, what the planner minimises; mean ± std over "
+             "replicas x seeds, each replica's mean in brackets; the mean applied f_ref_z after the "
+             "warm-up). E_ave above is the paper's evaluation, which for task 2 is not the loss: E2 "
+             "divides the shear spread by mean |F_y|, the loss does not",
+             ["task", *(CONTROLLER_LABELS.get(c, c) for c in controllers)], rows)]
 
 
 def _switch_cells(switch: Mapping[str, Any] | None) -> list[str]:
@@ -702,6 +789,7 @@ def _tables(typed: Metrics) -> list[Table]:
                        ["task", *(CONTROLLER_LABELS.get(c, c) for c in controllers)],
                        [[t, *(f"{_fmt(runs[c].mean)} ± {_fmt(runs[c].std, 2)}" if c in runs else ""
                               for c in controllers)] for t, runs in control.items()]))
+        tables += _task_loss_tables(control, controllers)
     seconds = {**typed.timing.stages(), "total_s": typed.timing.total_s}  # stages in the order they ran
     tables.append(("Time and memory", ["figure", "value"],
                    [[k, f"{v:.1f} s"] for k, v in seconds.items()]

@@ -221,12 +221,18 @@ class Recognition(_Section):
 
 
 class ControllerRuns(_Section):
-    """E_ave of one controller on one task, over seeds (and replicas x seeds in the pooled table)."""
+    """E_ave of one controller on one task, over seeds (and replicas x seeds in the pooled table); L_ave,
+    the task's loss on the measured forces (what the planner minimises), likewise; each run's mean u."""
 
     mean: Number
     std: Number  # ddof 0
     per_seed: list[Number | None] | None = None
     per_replica_mean: list[Number | None] | None = None
+    loss_mean: Number | None = None
+    loss_std: Number | None = None  # ddof 0
+    loss_per_seed: list[Number | None] | None = None
+    loss_per_replica_mean: list[Number | None] | None = None
+    input_per_seed: list[list[Number]] | None = None  # (seeds, 3): mean (τ_ref_roll, τ_ref_pitch, f_ref_z)
 
 
 class ControlTable(_Section):

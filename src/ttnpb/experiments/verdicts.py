@@ -160,18 +160,24 @@ class ReplicatedClaim:
                 "comparisons": [c.as_dict() for c in self.comparisons]}
 
 
-def _per_seed(control: Mapping[str, Any], task: str, controller: str) -> list[float] | None:
+E_AVE = "per_seed"  # the control table's per-run E_ave, what the claims judge
+L_AVE = "loss_per_seed"  # the per-run mean of the task's loss on the measured forces (a diagnosis)
+
+
+def _per_seed(control: Mapping[str, Any], task: str, controller: str, figure: str = E_AVE
+              ) -> list[float] | None:
     entry = control.get(task, {}).get(controller) if isinstance(control.get(task), Mapping) else None
-    values = entry.get("per_seed") if isinstance(entry, Mapping) else None
+    values = entry.get(figure) if isinstance(entry, Mapping) else None
     return [float(v) for v in values] if isinstance(values, list) else None
 
 
 def _pooled(controls: Sequence[Mapping[str, Any]], task: str, better: str, worse: str,
-            worse_scale: float) -> list[float] | None:
-    """worse_scale * E(worse) - E(better) over replicas x seeds (paired by replica and seed)."""
+            worse_scale: float, figure: str = E_AVE) -> list[float] | None:
+    """worse_scale * E(worse) - E(better) over replicas x seeds (paired by replica and seed); ``figure``
+    the per-run figure compared (:data:`E_AVE` or :data:`L_AVE`)."""
     out: list[float] = []
     for control in controls:
-        a, b = _per_seed(control, task, better), _per_seed(control, task, worse)
+        a, b = _per_seed(control, task, better, figure), _per_seed(control, task, worse, figure)
         if a is None or b is None or len(a) != len(b):
             return None
         out.extend(worse_scale * y - x for x, y in zip(a, b, strict=True))
@@ -179,10 +185,11 @@ def _pooled(controls: Sequence[Mapping[str, Any]], task: str, better: str, worse
 
 
 def comparisons_for(key: str, controls: Sequence[Mapping[str, Any]], clear_margin: float,
-                    adaptive_margin: float) -> tuple[PairedComparison, ...] | None:
+                    adaptive_margin: float, figure: str = E_AVE) -> tuple[PairedComparison, ...] | None:
     """The paired comparisons of a controller claim (None: ``key`` is not one), with the claim's margins:
     ``clear_margin`` (relative difference below which two controllers count as equal) and
-    ``adaptive_margin`` (how far above Correct's E_ave Adaptive's may lie)."""
+    ``adaptive_margin`` (how far above Correct's E_ave Adaptive's may lie). ``figure``: what is compared,
+    E_ave (the claim) or L_ave (:data:`L_AVE`, the same comparison on the task's measured loss)."""
     specs: list[tuple[str, str, str, str, float]] = []  # (label, task, better, worse, scale)
     if key.startswith("control_task"):
         task = key.removeprefix("control_")
@@ -200,7 +207,7 @@ def comparisons_for(key: str, controls: Sequence[Mapping[str, Any]], clear_margi
         return None
     out = []
     for label, task, better, worse, scale in specs:
-        differences = _pooled(controls, task, better, worse, scale)
+        differences = _pooled(controls, task, better, worse, scale, figure)
         if differences is None:
             continue
         out.append(PairedComparison(label, tuple(differences), paired_interval(differences)))

@@ -152,9 +152,17 @@ class Task:
 
     def evaluate(self, forces: np.ndarray) -> float:
         """The evaluation value E of one measured frame (24, 3) [sensor unit]."""
-        forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
         if self.evaluate_fn is not None:
+            forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
             return float(self.evaluate_fn(forces))
+        return self.frame_loss(forces)
+
+    def frame_loss(self, forces: np.ndarray) -> float:
+        """The task's loss (without the smoothing term) on one measured frame (24, 3) [sensor unit]: what
+        the planner minimises, measured on the forces it got rather than predicted. Where the paper's
+        evaluation E is not the loss (task 2: E2 divides the spread by mean |F_y|, the loss does not),
+        the two can disagree."""
+        forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
         with torch.no_grad():
             f = torch.as_tensor(forces, dtype=torch.float32)[None, None]  # (1, 1, 24, 3)
             return float(self.loss(f, torch.zeros(1, 1, 3))[0])
