@@ -121,3 +121,38 @@ def test_a_stopped_pool_cancels_the_queued_units_of_every_caller():
             pool.map(_square, [1, 2])
     with LocalExecutor(2) as pool:  # reopened: works again
         assert pool.map(_square, [2, 3]) == [4, 9]
+
+
+def _busy(seconds: float) -> int:
+    """Spin on the CPU for ``seconds`` of this process's CPU time."""
+    import time
+
+    start = time.process_time()
+    while time.process_time() - start < seconds:
+        pass
+    return os.getpid()
+
+
+def test_counting_cpu_counts_the_units_of_this_thread_wherever_they_ran():
+    import concurrent.futures
+    import time
+
+    from ttnpb.execution import counting_cpu
+
+    with counting_cpu() as inline:  # in this thread: counted as this thread's time
+        LocalExecutor(1).map(_busy, [0.1, 0.1])
+    assert inline.units_s == 0.0 and inline.thread_s >= 0.19
+    with LocalExecutor(2) as pool:
+        pool.map(_square, [1, 2])  # the processes are up
+
+        def caller(seconds: float) -> tuple[float, float]:
+            with counting_cpu() as count:
+                pool.map(_busy, [seconds] * 2)
+                time.sleep(0.2)  # waiting costs wall time, not CPU time
+            return count.units_s, count.thread_s
+
+        # two callers share the pool: each is charged for its own units only
+        with concurrent.futures.ThreadPoolExecutor(2) as threads:
+            light, heavy = threads.map(caller, [0.05, 0.3])
+    assert 0.1 <= light[0] < 0.3 and 0.6 <= heavy[0] < 1.0
+    assert light[1] < 0.1 and heavy[1] < 0.1

@@ -27,9 +27,12 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import contextvars
 import multiprocessing
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
 from ttnpb.errors import TTNPBError
@@ -140,6 +143,46 @@ def _process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
                                                   initializer=pin_torch_to_one_thread)
 
 
+@dataclass
+class CPUCount:
+    """CPU time [s] that one piece of work cost: ``thread_s`` in the thread that ran it (its own code and
+    any unit it ran in that thread) and ``units_s`` in the processes of a pool that ran its units. Wall
+    time says how long a caller waited; with callers sharing a pool, only CPU time says what its work
+    cost the machine."""
+
+    thread_s: float = 0.0
+    units_s: float = 0.0
+
+    @property
+    def total_s(self) -> float:
+        return self.thread_s + self.units_s
+
+
+_CPU_COUNT: contextvars.ContextVar[CPUCount | None] = contextvars.ContextVar("ttnpb_cpu_count", default=None)
+
+
+@contextlib.contextmanager
+def counting_cpu() -> Iterator[CPUCount]:
+    """Count the CPU time of the work inside the block: this thread's (``time.thread_time``) and that of
+    every unit a :class:`LocalExecutor` runs in its processes for this thread meanwhile. Units on Ray are
+    not counted. The count is filled in as units finish and complete when the block ends."""
+    count = CPUCount()
+    token = _CPU_COUNT.set(count)
+    start = time.thread_time()
+    try:
+        yield count
+    finally:
+        count.thread_s = time.thread_time() - start
+        _CPU_COUNT.reset(token)
+
+
+def _unit_with_cpu_time(fn: Callable[[Item], Result], item: Item) -> tuple[Result, float]:
+    """In a pool's process: ``fn(item)`` and the CPU time [s] the process spent on it."""
+    start = time.process_time()
+    result = fn(item)
+    return result, time.process_time() - start
+
+
 def _pool_as_completed(pool: concurrent.futures.ProcessPoolExecutor, fn: Callable[[Item], Result],
                        items: list[Item], stopped: threading.Event | None = None,
                        poll_s: float = 0.5) -> Iterator[tuple[int, Result]]:
@@ -152,7 +195,8 @@ def _pool_as_completed(pool: concurrent.futures.ProcessPoolExecutor, fn: Callabl
                                  "failed or was interrupted)")
 
     check_stopped()
-    futures = {pool.submit(fn, item): index for index, item in enumerate(items)}
+    futures = {pool.submit(_unit_with_cpu_time, fn, item): index for index, item in enumerate(items)}
+    count = _CPU_COUNT.get()
     pending = set(futures)
     try:
         while pending:
@@ -160,10 +204,12 @@ def _pool_as_completed(pool: concurrent.futures.ProcessPoolExecutor, fn: Callabl
                                                     return_when=concurrent.futures.FIRST_COMPLETED)
             for future in sorted(done, key=futures.__getitem__):
                 try:
-                    result = future.result()
+                    result, cpu_s = future.result()
                 except concurrent.futures.process.BrokenProcessPool as err:
                     raise ExecutionError(f"a worker process died while running {fn.__name__} "
                                          f"(unit {futures[future]} of {len(items)}): {err}") from None
+                if count is not None:
+                    count.units_s += cpu_s
                 yield futures[future], result
             if pending:
                 check_stopped()

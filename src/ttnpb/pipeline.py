@@ -34,6 +34,7 @@ import resource
 import shutil
 import sys
 import textwrap
+import threading
 import time
 import types
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -44,6 +45,7 @@ from typing import Any
 
 from ttnpb.config import to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import counting_cpu
 from ttnpb.version import __version__
 
 PACKAGE = "ttnpb"
@@ -106,6 +108,7 @@ class StageRecord:
     started: str  # ISO time (UTC)
     finished: str | None = None
     seconds: float | None = None  # [s] wall time of the attempt that finished it
+    cpu_seconds: float | None = None  # [s] CPU time of that attempt (its thread and its units' processes)
     resumed: bool = False  # that attempt continued an interrupted one
     peak_rss_mb: float | None = None  # [MiB] peak resident memory of the process or its largest child
     peak_total_rss_mb: float | None = None  # [MiB] peak of the process and its children together (sampled)
@@ -214,6 +217,17 @@ def _imported_modules(tree: ast.AST, module: str, is_package: bool) -> set[str]:
     return names
 
 
+# CPython 3.11's compiler keeps a recursion-depth counter that is not safe across threads: two threads
+# parsing at once (the replicas of a reproduction hashing their stages' code) can fail with "SystemError:
+# AST constructor recursion depth mismatch". Every parse of this module holds this lock.
+_PARSE_LOCK = threading.Lock()
+
+
+def _parse(source: str | bytes, filename: str = "<unknown>") -> ast.Module:
+    with _PARSE_LOCK:
+        return ast.parse(source, filename=filename)
+
+
 def module_closure(modules: Iterable[str], package_dir: Path = PACKAGE_DIR) -> list[Path]:
     """Source files of ``modules`` and of every package module they import, transitively (sorted)."""
     files: dict[str, Path] = {}
@@ -226,7 +240,7 @@ def module_closure(modules: Iterable[str], package_dir: Path = PACKAGE_DIR) -> l
         if path is None:
             continue
         files[name] = path
-        tree = ast.parse(path.read_bytes(), filename=str(path))
+        tree = _parse(path.read_bytes(), str(path))
         stack.extend(_imported_modules(tree, name, path.name == "__init__.py") - set(files))
     return sorted(set(files.values()))
 
@@ -260,7 +274,7 @@ def code_closure(function: Callable[..., Any],
         module_name = getattr(item, "__module__", "") or ""
         module = sys.modules.get(module_name)
         namespace = vars(module) if module is not None else getattr(item, "__globals__", {})
-        tree = ast.parse(source)
+        tree = _parse(source)
         modules |= _imported_modules(tree, module_name, False)
         for node in ast.walk(tree):
             if not isinstance(node, ast.Name) or node.id not in namespace:
@@ -515,7 +529,7 @@ def run_pipeline(
                                results={name: records[name].result for name in records}, progress=progress,
                                records=dict(records), log=log, executor=executor)
             t0 = time.perf_counter()
-            with MemorySampler() as memory:
+            with MemorySampler() as memory, counting_cpu() as cpu:
                 result = stage.run(ctx)
             seconds = time.perf_counter() - t0
             if not isinstance(result, dict):
@@ -523,6 +537,7 @@ def run_pipeline(
             record.status = "done"
             record.finished = _now()
             record.seconds = seconds
+            record.cpu_seconds = cpu.total_s
             record.peak_rss_mb = peak_rss_mb()
             record.peak_total_rss_mb = memory.peak_mb
             record.outputs = {rel: hash_output(run_dir / rel) for rel in stage.outputs}

@@ -791,13 +791,35 @@ def _tables(typed: Metrics) -> list[Table]:
                               for c in controllers)] for t, runs in control.items()]))
         tables += _task_loss_tables(control, controllers)
     seconds = {**typed.timing.stages(), "total_s": typed.timing.total_s}  # stages in the order they ran
-    tables.append(("Time and memory", ["figure", "value"],
+    cpu = typed.timing.per_replica_cpu_s or {}
+
+    def replica_stage(replica: str, stage: str, wall: float) -> str:
+        used = cpu.get(replica, {}).get(stage)
+        return f"{wall:.1f} s" + (f" (CPU {used:.1f} s)" if used is not None else "")
+
+    tables.append(("Time and memory (wall time; a replica's stage also waits in the shared pool's queue, "
+                   "its CPU time does not)", ["figure", "value"],
                    [[k, f"{v:.1f} s"] for k, v in seconds.items()]
-                   + [[f"replica {r} {k}", f"{v:.1f} s"]
+                   + [[f"replica {r} {k}", replica_stage(r, k, v)]
                       for r, stages in (typed.timing.per_replica_s or {}).items() for k, v in stages.items()]
                    + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)]
                       for k, v in metrics["resources"].items() if _is_number(v)]))
+    tables += _cpu_share_table(cpu)
     return tables
+
+
+def _cpu_share_table(cpu: Mapping[str, Mapping[str, float]]) -> list[Table]:
+    """Where the work went: each stage's CPU time summed over the replicas, and its share of the total."""
+    by_stage: dict[str, float] = {}
+    for stages in cpu.values():
+        for stage, used in stages.items():
+            by_stage[stage] = by_stage.get(stage, 0.0) + float(used)
+    total = sum(by_stage.values())
+    if total <= 0:
+        return []
+    rows = [[stage, f"{used:.0f} s", f"{100 * used / total:.0f}%"] for stage, used in by_stage.items()]
+    return [(f"CPU time per stage, summed over the {len(cpu)} replica(s): where the work goes",
+             ["stage", "CPU time", "share"], [*rows, ["all", f"{total:.0f} s", "100%"]])]
 
 
 def write_markdown(path: Path, metrics: Metrics | Mapping[str, Any], figures: Sequence[Figure],

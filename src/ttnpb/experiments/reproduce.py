@@ -458,7 +458,8 @@ def run_replica(unit: ReplicaUnit, executor: Any = None) -> dict[str, Any]:
         result = run_pipeline(replica_stages(), unit.run_dir, unit.config, progress=unit.progress,
                               estimates_s=unit.config.estimates_s, log=log, executor=executor)
     stages = {o.name: {"key": o.record.key, "outputs": o.record.outputs, "ran": o.ran,
-                       "seconds": float(o.record.seconds or 0.0), "peak_rss_mb": o.record.peak_rss_mb,
+                       "seconds": float(o.record.seconds or 0.0), "cpu_seconds": o.record.cpu_seconds,
+                       "peak_rss_mb": o.record.peak_rss_mb,
                        "peak_total_rss_mb": o.record.peak_total_rss_mb} for o in result.outcomes}
     return {"replica": unit.index, "folder": replica_folder(unit.index), "seeds": replica_seeds(unit.config),
             "results": result.results, "stages": stages}
@@ -843,6 +844,9 @@ def _report(ctx: StageContext) -> dict[str, Any]:
     timing = {name: float(record.seconds or 0.0) for name, record in ctx.records.items()}
     per_replica_s = {str(r["replica"]): {name: stage["seconds"] for name, stage in r["stages"].items()}
                      for r in replicas}
+    per_replica_cpu_s = {str(r["replica"]): {name: stage["cpu_seconds"] for name, stage in r["stages"].items()
+                                             if stage.get("cpu_seconds") is not None}
+                         for r in replicas}
     peaks = [peak_rss_mb(), *(rec.peak_rss_mb or 0.0 for rec in ctx.records.values()),
              *(s["peak_rss_mb"] or 0.0 for r in replicas for s in r["stages"].values())]
     peak_total = max([0.0, *(rec.peak_total_rss_mb or 0.0 for rec in ctx.records.values())])
@@ -853,6 +857,8 @@ def _report(ctx: StageContext) -> dict[str, Any]:
                             extra={"ttnpb_version": __version__, "created": _now(),
                                    "render": ctx.results.get("render", {})})
     metrics["timing"]["per_replica_s"] = per_replica_s
+    if any(per_replica_cpu_s.values()):
+        metrics["timing"]["per_replica_cpu_s"] = per_replica_cpu_s
     metrics["resources"]["peak_total_rss_mb"] = peak_total
     paths = write_report(ctx.run_dir, metrics, figures)
     return {name: str(path.relative_to(ctx.run_dir)) for name, path in paths.items()}

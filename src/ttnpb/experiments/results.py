@@ -301,11 +301,14 @@ class PBValue(_Section):
 
 
 class Timing(_Section):
-    """Wall-clock time [s]: ``<stage>_s`` per stage (extra keys), their total, and each replica's."""
+    """Wall-clock time [s]: ``<stage>_s`` per stage (extra keys), their total, and each replica's; each
+    replica's CPU time [s] per stage (its thread and the pool processes that ran its units), which unlike
+    the wall time does not count a unit's wait in the shared pool's queue."""
 
     __pydantic_extra__: dict[str, Number] = Field(init=False)
     total_s: Number
     per_replica_s: dict[str, dict[str, Number]] | None = None
+    per_replica_cpu_s: dict[str, dict[str, Number]] | None = None
 
     def stages(self) -> dict[str, int | float]:
         return dict(self.__pydantic_extra__ or {})
