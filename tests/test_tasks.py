@@ -135,3 +135,20 @@ def test_frame_loss_is_the_planned_loss_on_a_measured_frame_and_differs_from_e2(
     # pressing half as hard halves F_y: the loss falls four-fold, E2 (spread over mean |F_y|) not at all
     assert TASK2.frame_loss(frame / 2) == pytest.approx(TASK2.frame_loss(frame) / 4, rel=1e-5)
     assert TASK2.evaluate(frame / 2) == pytest.approx(TASK2.evaluate(frame), rel=1e-9)
+
+
+def test_the_relative_shear_loss_is_e2_squared_and_does_not_reward_pressing_less():
+    from ttnpb.planning.tasks import TASK2_RELATIVE, load_task
+
+    rng = np.random.default_rng(1)
+    frame = rng.normal(0.0, 5.0, size=(24, 3))
+    frame[:, 1] += 100.0
+    assert load_task("ttnpb.planning.tasks:TASK2_RELATIVE") is TASK2_RELATIVE
+    e2 = TASK2_RELATIVE.evaluate(frame)
+    assert TASK2_RELATIVE.frame_loss(frame) == pytest.approx(e2 ** 2 * 20.0 ** 2, rel=1e-5)
+    assert TASK2_RELATIVE.frame_loss(frame / 2) == pytest.approx(TASK2_RELATIVE.frame_loss(frame), rel=1e-5)
+    # differentiable in the forces, one value per candidate
+    forces = torch.tensor(np.stack([frame, frame / 2])[:, None], dtype=torch.float32, requires_grad=True)
+    loss = TASK2_RELATIVE.objective(forces, torch.zeros(2, 1, 3))
+    loss.sum().backward()
+    assert loss.shape == (2,) and torch.isfinite(forces.grad).all()

@@ -44,7 +44,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--pb", default=None,
                         help="SURFACE | online | x,y | basic (default: the PB of --pb-surface)")
     parser.add_argument("--steps", type=int, default=100, help="control steps (5 Hz), default 100")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the sensor noise (with --study: the first of --seeds seeds)")
     parser.add_argument("--warmup", type=int, default=None,
                         help="steps left out of E_ave (the approach), default 20")
     parser.add_argument("--gamma-max", type=float, default=None,
@@ -106,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
             results = experiment.run_control_study(
                 args.model, args.out, surface=surface, pb_surface=args.pb_surface,
                 wrong_surface=args.wrong_surface, tasks=tasks,
-                controllers=controllers, seeds=args.seeds, steps=args.steps, warmup=warmup,
-                planner=planner, wipe_config=wipe_config, sim_config=sim_config,
+                controllers=controllers, seeds=args.seeds, first_seed=args.seed, steps=args.steps,
+                warmup=warmup, planner=planner, wipe_config=wipe_config, sim_config=sim_config,
                 progress=not args.no_progress, executor=executor, estimator=args.estimator,
                 encoder_path=args.encoder)
         print(f"Adaptive's estimator: {results['settings']['estimator']}")

@@ -91,6 +91,21 @@ def right_line_loss(forces: torch.Tensor, u: torch.Tensor, f_ref: float = F_REF_
     return err.pow(2).mean(-1).mean(-1)
 
 
+def relative_shear_loss(forces: torch.Tensor, u: torch.Tensor, f_ref: float = F_REF_Z,
+                        force_scale: float = SHEAR_SCALE, eps: float = 1.0) -> torch.Tensor:
+    """Task 2 measured as the paper evaluates it (beyond the paper): the squared coefficient of variation
+    of F_y,pred among the taxels, Var(F_y) / mean(|F_y|)², averaged over the horizon. -> (B,).
+
+    The paper's task-2 loss, Variance(F_y), is lowered by pressing less (F_y scales with the normal
+    force); E2 divides the spread by mean |F_y| so that it is not. This loss is E2² on the predicted
+    forces, so the planner is asked for what E2 measures. It is scaled by (f_ref / force_scale)², i.e.
+    it equals the paper's loss at a mean |F_y| of ``f_ref`` (``eps`` [sensor unit] guards against no
+    contact)."""
+    fy = forces[..., 1]  # (B, H, 24)
+    spread = fy.var(dim=-1, unbiased=False) / fy.abs().mean(dim=-1).clamp_min(eps).pow(2)  # (B, H)
+    return spread.mean(-1) * (f_ref / force_scale) ** 2
+
+
 def e1_normal_force(forces: np.ndarray, f_ref: float = F_REF_Z) -> float:
     """E1 = ||F_z − F_ref_z||_2 over the 24 taxels. forces: (24, 3) [sensor unit]."""
     return float(np.linalg.norm(forces[:, 2] - f_ref))
@@ -182,6 +197,10 @@ TASK2 = Task("task2", shear_variance_loss, e2_shear_spread, key_input=TAU_REF_RO
 TASK3 = Task("task3", right_line_loss, e3_right_line, key_input=TAU_REF_ROLL,
              description="press with the right line of taxels only (F_ref = 200 there, 0 elsewhere)")
 PAPER_TASKS: dict[int, Task] = {1: TASK1, 2: TASK2, 3: TASK3}
+# Beyond the paper: task 2 with a loss that is its evaluation E2 (see relative_shear_loss); on the command
+# line ``--task ttnpb.planning.tasks:TASK2_RELATIVE``.
+TASK2_RELATIVE = Task("task2_relative", relative_shear_loss, e2_shear_spread, key_input=F_REF,
+                      description="even shear force F_y relative to its mean (E2 itself as the loss)")
 
 
 def load_task(spec: int | str | Task) -> Task:
