@@ -73,6 +73,10 @@ MEASURED_CAUSES = {
     "pb_map_pc2_softness": "seed-dependent: where it fails, the surfaces' centres spread on PC2 only about "
     "1.4 times as far as one surface's two σ trials (2.8-3.1 where it holds), so PC2's order is noise; the "
     "summary term of the loss is what flattens the map onto PC1",
+    "control_task2": "E2 = Std(F_y) / mean |F_y| is a ratio of two small numbers where the stroke reverses "
+    "and F_y passes through 0: the tenth of the frames with the least shear make 19-60% of Correct's E_ave "
+    "(Basic 27%), while on the median frame Correct's E2 is below Basic's in 8 of 9 runs; and the "
+    "paper's loss, Variance(F_y), is lowered by pressing less, which E2 discounts",
     "control_task3": "the loss's ideal force lies outside u's range (τ_roll -53.8, mean F_z 50), so the best "
     "reachable input is the corner (-50, 0, 50) for every PB, in the simulator and in the model; the PB "
     "only changes τ_ref_pitch, and Correct and Wrong end within about 1% of each other",
