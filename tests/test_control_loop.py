@@ -64,6 +64,7 @@ def test_mpc_with_the_correct_pb_beats_basic_on_task_3(small_model: Path) -> Non
     assert correct.loss_ave == pytest.approx(
         np.mean([task.frame_loss(f) for f in correct.forces[correct.warmup:]]), rel=1e-6)
     assert correct.loss_ave < basic.loss_ave
+    assert correct.e_median == pytest.approx(float(np.median(correct.errors[correct.warmup:])))
     assert basic.input_ave == pytest.approx([0.0, 0.0, 200.0])
 
 

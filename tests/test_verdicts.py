@@ -133,6 +133,7 @@ def _with_losses(replica, correct_loss, basic_loss=(0.70, 0.72, 0.71), f_ref_cor
                                       ("basic", basic_loss, 200.0), ("wrong", basic_loss, 260.0),
                                       ("adaptive", correct_loss, f_ref_correct)):
         task2[controller] = {**task2[controller], "loss_per_seed": list(losses),
+                             "median_per_seed": [10 * v for v in losses],
                              "loss_mean": sum(losses) / len(losses), "loss_std": 0.0,
                              "input_per_seed": [[0.0, 0.0, f_ref]] * len(losses)}
     return replica
@@ -145,7 +146,7 @@ def test_the_measured_loss_is_pooled_over_replicas_like_e_ave():
     assert runs["loss_per_seed"] == [0.2, 0.3, 0.25, 1.2, 0.3, 0.25]
     assert runs["loss_per_replica_mean"] == pytest.approx([0.25, 0.5833333])
     assert runs["loss_mean"] == pytest.approx(sum(runs["loss_per_seed"]) / 6)
-    assert len(runs["input_per_seed"]) == 6
+    assert len(runs["input_per_seed"]) == 6 and len(runs["median_per_seed"]) == 6
     validate_metrics(_metrics(replicas))
 
 
@@ -163,6 +164,7 @@ def test_a_failing_claim_reports_what_its_measured_loss_says():
     text = _task_loss_diagnosis("control_task2", metrics)
     assert "task2: 0.99 Basic - Correct" in text and "the claim's way, beyond the spread" in text
     assert "Correct 130 / 130 / 130" in text and "Basic 200 / 200 / 200" in text
+    assert "on each run's median frame of E, 9 of 9 pairs go the claim's way" in text
     assert "Wrong - Correct" not in text  # Correct beats Wrong on E_ave beyond the spread: not a failure
     # a claim that holds needs no diagnosis, and a run without the loss figures gives none
     assert _task_loss_diagnosis("control_task1", metrics) == ""

@@ -70,6 +70,12 @@ class ControlRun:
         return float(np.mean(self._after_warmup(self.errors)))
 
     @property
+    def e_median(self) -> float:
+        """E of the median frame after the warm-up: unlike the mean, not carried by a few frames (task 2's
+        E2 is a ratio whose denominator falls towards 0 where the stroke reverses)."""
+        return float(np.median(self._after_warmup(self.errors)))
+
+    @property
     def loss_ave(self) -> float:
         """Mean of the task's loss on the measured forces over the steps after the warm-up."""
         return float(np.mean(self._after_warmup(self.losses)))
@@ -257,8 +263,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     when the model has an encoder (``encoder_path`` or the file beside the model), else ``paper``.
 
     Returns ``{"task1": {"basic": {"mean", "std", "per_seed", "loss_mean", "loss_std", "loss_per_seed",
-    "input_per_seed"}, ...}, ..., "settings": {...}}`` (E_ave; L_ave, the task's loss on the measured
-    forces; each run's mean u after the warm-up) and writes
+    "median_per_seed", "input_per_seed"}, ...}, ..., "settings": {...}}`` (E_ave; L_ave, the task's loss
+    on the measured forces; each run's median-frame E and mean u after the warm-up) and writes
     into ``out_dir``: ``e_ave.png``, per task ``<task>_errors.png`` and ``<task>_input.png``, every run's
     log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``. Each run is a unit of work on
     ``executor`` (default: one after the other in this process); this process writes every file.
@@ -304,6 +310,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
                                      "per_seed": values.tolist(),
                                      "loss_mean": float(losses.mean()), "loss_std": float(losses.std()),
                                      "loss_per_seed": losses.tolist(),
+                                     "median_per_seed": [r.e_median for r in group],
                                      "input_per_seed": [r.input_ave for r in group],
                                      "stopped": [r.stopped for r in group if r.stopped]}
             results[task.name] = table

@@ -74,9 +74,9 @@ MEASURED_CAUSES = {
     "1.4 times as far as one surface's two σ trials (2.8-3.1 where it holds), so PC2's order is noise; the "
     "summary term of the loss is what flattens the map onto PC1",
     "control_task2": "E2 = Std(F_y) / mean |F_y| is a ratio of two small numbers where the stroke reverses "
-    "and F_y passes through 0: the tenth of the frames with the least shear make 19-60% of Correct's E_ave "
-    "(Basic 27%), while on the median frame Correct's E2 is below Basic's in 8 of 9 runs; and the "
-    "paper's loss, Variance(F_y), is lowered by pressing less, which E2 discounts",
+    "and F_y passes through 0, and those few frames carry much of E_ave (up to 60% of Correct's from a "
+    "tenth of the frames, scripts/task2_frames.py); the paper's loss, Variance(F_y), is lowered by "
+    "pressing less, which E2 discounts",
     "control_task3": "the loss's ideal force lies outside u's range (τ_roll -53.8, mean F_z 50), so the best "
     "reachable input is the corner (-50, 0, 50) for every PB, in the simulator and in the model; the PB "
     "only changes τ_ref_pitch, and Correct and Wrong end within about 1% of each other",
@@ -354,8 +354,9 @@ _POOLED_RUN_FIGURES = (("per_seed", "mean", "std", "per_replica_mean"),
 
 def pooled_control(controls: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """E_ave over replicas x seeds per task and controller: ``mean``, ``std`` (ddof 0) and ``per_seed`` of
-    all runs, ``per_replica_mean``; L_ave (``loss_*``) the same way; each run's mean input
-    (``input_per_seed``) concatenated; the other keys as :func:`combine_replicas`."""
+    all runs, ``per_replica_mean``; L_ave (``loss_*``) the same way; each run's median-frame E and mean
+    input (``median_per_seed``, ``input_per_seed``) concatenated; the other keys as
+    :func:`combine_replicas`."""
     combined = combine_replicas(list(controls)) or {}
     if len(controls) <= 1:
         return dict(combined)
@@ -374,8 +375,9 @@ def pooled_control(controls: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                     std = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
                     entry.update({mean_key: mean, std_key: std, per_seed: values,
                                   per_replica: [r.get(mean_key) for r in runs]})
-            if all(isinstance(r.get("input_per_seed"), list) for r in runs):
-                entry["input_per_seed"] = [list(u) for r in runs for u in r["input_per_seed"]]
+            for per_run in ("median_per_seed", "input_per_seed"):  # per-run figures, concatenated
+                if all(isinstance(r.get(per_run), list) for r in runs):
+                    entry[per_run] = [copy.deepcopy(v) for r in runs for v in r[per_run]]
             combined[task][controller] = entry
     return combined
 
@@ -556,7 +558,7 @@ def _task_loss_diagnosis(key: str, metrics: Mapping[str, Any]) -> str:
     comparison on L_ave (the task's loss on the measured forces, what the planner minimises) and the
     controllers' mean f_ref_z per replica: whether the planner failed at its own loss, or met it while
     the paper's E went the other way (task 2: E2 divides the spread by mean |F_y|, the loss does not)."""
-    from ttnpb.experiments.verdicts import L_AVE, comparisons_for
+    from ttnpb.experiments.verdicts import E_MEDIAN, L_AVE, comparisons_for
 
     claim = next((c for c in metrics.get("claims", []) if c.get("key") == key), None)
     failing = {c.get("label") for c in (claim or {}).get("comparisons", [])
@@ -564,6 +566,8 @@ def _task_loss_diagnosis(key: str, metrics: Mapping[str, Any]) -> str:
     replicas = metrics.get("per_replica") or [{"control": metrics.get("control", {})}]
     controls = [r.get("control", {}) for r in replicas]
     on_loss = comparisons_for(key, controls, CLEAR_MARGIN, ADAPTIVE_MARGIN, figure=L_AVE) or ()
+    on_median = {c.label: c for c in comparisons_for(key, controls, CLEAR_MARGIN, ADAPTIVE_MARGIN,
+                                                     figure=E_MEDIAN) or ()}
     parts, named = [], []
     for comparison in on_loss:
         if comparison.label not in failing or comparison.interval is None:
@@ -571,8 +575,11 @@ def _task_loss_diagnosis(key: str, metrics: Mapping[str, Any]) -> str:
         low, high = comparison.interval
         verdict = ("the claim's way, beyond the spread" if low > 0 else
                    "the other way, beyond the spread" if high < 0 else "within the spread")
+        median = on_median.get(comparison.label)
+        median_text = (f"; on each run's median frame of E, {sum(d > 0 for d in median.differences)} of "
+                       f"{len(median.differences)} pairs go the claim's way" if median else "")
         parts.append(f"{comparison.label}: mean {comparison.mean:.4g}, "
-                     f"CI [{low:.4g}, {high:.4g}] ({verdict})")
+                     f"CI [{low:.4g}, {high:.4g}] ({verdict}){median_text}")
         task = comparison.label.split(":")[0]
         named += [(task, c) for c in _controllers_named(comparison.label) if (task, c) not in named]
     if not parts:

@@ -232,6 +232,7 @@ class ControllerRuns(_Section):
     loss_std: Number | None = None  # ddof 0
     loss_per_seed: list[Number | None] | None = None
     loss_per_replica_mean: list[Number | None] | None = None
+    median_per_seed: list[Number | None] | None = None  # E of each run's median frame
     input_per_seed: list[list[Number]] | None = None  # (seeds, 3): mean (τ_ref_roll, τ_ref_pitch, f_ref_z)
 
 

@@ -162,6 +162,7 @@ class ReplicatedClaim:
 
 E_AVE = "per_seed"  # the control table's per-run E_ave, what the claims judge
 L_AVE = "loss_per_seed"  # the per-run mean of the task's loss on the measured forces (a diagnosis)
+E_MEDIAN = "median_per_seed"  # the per-run E of the median frame (a diagnosis)
 
 
 def _per_seed(control: Mapping[str, Any], task: str, controller: str, figure: str = E_AVE
