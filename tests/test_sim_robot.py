@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -142,6 +143,35 @@ def test_same_seed_gives_bit_identical_observations() -> None:
         for name in ("forces", "joint_angles", "hand_position", "true_pad_pose", "pose_target"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
     assert not np.array_equal(first[-1].forces, other[-1].forces)  # the seed drives the sensor noise
+
+
+class _SensorsInEveryStep(SimRobot):
+    """The backend stepped as before the speed work: the contact sensors computed in every physics step."""
+
+    def _step_physics(self, nstep: int) -> None:
+        mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+
+@pytest.mark.parametrize("surface", ["foam", "cardboard"])
+def test_sensors_only_in_the_sampled_step_keep_physics_and_readings_bit_for_bit(surface: str) -> None:
+    def slide(robot_class: type[SimRobot]) -> tuple[list, np.ndarray]:
+        with robot_class(surface) as sim:
+            observations = [sim.start_trial(CENTRE, seed=1)]
+            for i in range(6):  # press into the surface, then slide along the path
+                target = CENTRE.replace(z=sim.surface_top - 7.0, y=CENTRE.y + 3.0 * max(i - 2, 0))
+                sim.send_action(target)
+                sim.wait_next_step()
+                observations.append(sim.get_observation())
+            assert sim.model is not None and sim.data is not None
+            assert sim.model.opt.disableflags == 0  # the sensors are back on after every sample
+            return observations, sim.data.qpos.copy()
+
+    (fast, fast_qpos), (reference, reference_qpos) = slide(SimRobot), slide(_SensorsInEveryStep)
+    assert fast[-1].forces[:, 2].mean() > 50  # pressing: the contacts carry load
+    np.testing.assert_array_equal(fast_qpos, reference_qpos)
+    for a, b in zip(fast, reference, strict=True):
+        for name in ("forces", "joint_angles", "true_pad_pose"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
 
 def test_observation_arrays_are_owned_copies(robot: SimRobot) -> None:

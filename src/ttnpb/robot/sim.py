@@ -118,12 +118,25 @@ class SimRobot(Robot):
                                          for k in range(N_TAXELS)]) if self.shape is not None else None)
 
     def _step_physics(self, nstep: int) -> None:
-        """``nstep`` physics steps; on a curved surface each taxel's tangent plane is first moved to the
-        point of the surface nearest to the taxel (see :mod:`ttnpb.sim.shapes`)."""
+        """``nstep`` physics steps, the skin's contact sensors computed in the last one only (the one
+        whose reading is taken); on a curved surface each taxel's tangent plane is first moved to the
+        point of the surface nearest to the taxel (see :mod:`ttnpb.sim.shapes`).
+
+        The sensors feed nothing back into the physics, so the trajectory is bit for bit the one with
+        sensors in every step; ``mj_step`` computes them from the state at the start of a step, so the
+        reading is that of the same instant either way. Skipping them saves the 24 sensors' scan of
+        the contacts in 4 of every 5 steps."""
         assert self.model is not None and self.data is not None
         if self.placed_shape is not None:
             self._place_tangent_planes()
-        mujoco.mj_step(self.model, self.data, nstep=nstep)
+        if nstep > 1:
+            flags = self.model.opt.disableflags
+            self.model.opt.disableflags = flags | mujoco.mjtDisableBit.mjDSBL_SENSOR
+            try:
+                mujoco.mj_step(self.model, self.data, nstep=nstep - 1)
+            finally:
+                self.model.opt.disableflags = flags
+        mujoco.mj_step(self.model, self.data)
 
     def _forward_after_jump(self) -> None:
         """mj_forward after the arm's state was set directly; on a curved surface the tangent points
@@ -232,7 +245,7 @@ class SimRobot(Robot):
         assert self.model is not None and self.data is not None
         self.data.ctrl[:] = np.deg2rad(set_points)
         self._hold_weight()
-        mujoco.mj_step(self.model, self.data, nstep=self._sample_steps)
+        self._step_physics(self._sample_steps)
         return self.skin.process(self._true_taxel_forces()[None])[0]
 
     # -- per control step --------------------------------------------------------------------------
