@@ -1,15 +1,24 @@
 """Real-time factor of the closed 5 Hz wiping loop on the simulator (IK, physics and sensor included), against
-the reference settings, and the fidelity figures of both.
+the reference settings, where the time goes, and the fidelity figures of both.
 
 Runs the Basic controller (``run_wipe`` with ``ConstantInput``) on one core and prints, for each surface,
 the median over several runs of the time per 0.2 s control step and the real-time factor, for the
-candidate settings (``SimConfig()``'s defaults, or ``--sim-config``) and for :data:`REFERENCE` (the
-settings the speed work started from), timed in turn in the same run, and the ratio of the two. Both
-wall-clock and process CPU time are shown (CPU time is the fairer figure on a shared machine). Pin it to
-one core:
+candidate (``SimConfig()``'s defaults and today's stepping, or ``--sim-config`` / ``--option``) and for
+:data:`REFERENCE` (the settings and stepping the speed work started from), timed in turn in the same run,
+and their ratio (of the CPU medians, and the median of the per-run ratios). Both wall-clock and process
+CPU time are shown (CPU time is the fairer figure on a shared machine). Pin it to one core:
 
     taskset -c 0 .venv/bin/python benchmarks/bench_sim.py [--steps 150] [--runs 5]
-        [--surfaces desk foam cardboard] [--sim-config Y] [--fidelity] [--smoke]
+        [--surfaces desk foam cardboard] [--sim-config Y] [--option NAME=VALUE ...] [--profile]
+        [--fidelity] [--smoke]
+
+``--option NAME=VALUE`` sets a MuJoCo solver option on the candidate's built model (``cone=pyramidal``,
+``tolerance=1e-6``, ``solver=CG``, ``noslip_iterations=1``, ``disable=refsafe``, ...): the levers that are
+not :class:`SimConfig` fields, so that every figure of the benchmarks' README can be reproduced.
+
+``--profile`` prints where a control step's time goes for both settings: physics (``mj_step``) against the
+rest (IK, skin model, controller, Python), and per physics step MuJoCo's own stage timers (collision,
+constraint construction, the constraint solver), the contacts, constraint rows and solver iterations.
 
 ``--fidelity`` also measures, for both settings, what the simulator must keep whatever its speed: the
 arm's compliance (``ttnpb compliance``'s rows on the Desk: true pad pose minus FK of the measured angles),
@@ -26,60 +35,212 @@ import os
 import statistics
 import time
 from pathlib import Path
+from typing import Any
 
+import mujoco
 import numpy as np
 
 from ttnpb.arm.kinematics import ArmKinematics
 from ttnpb.commands.sim import compliance_rows
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import ConstantInput, run_wipe
-from ttnpb.experiments.surface_proxies import check_orderings, measure_surface_proxies
+from ttnpb.experiments.surface_proxies import ProxyMeasurementError, check_orderings, proxies_from_records
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
-from ttnpb.sim.materials import PRESETS
+from ttnpb.sim.materials import PRESETS, get_surface
 
-# the settings the speed work started from, kept so that every run times and checks against them
-REFERENCE = SimConfig(physics_timestep=0.002)
+# MuJoCo options --option may set: those taken by name (the enum and its members' prefix), numbers, flags
+_ENUM_OPTIONS = {"cone": (mujoco.mjtCone, "mjCONE_"), "solver": (mujoco.mjtSolver, "mjSOL_"),
+                 "integrator": (mujoco.mjtIntegrator, "mjINT_"), "jacobian": (mujoco.mjtJacobian, "mjJAC_")}
+_NUMBER_OPTIONS = ("iterations", "tolerance", "ls_iterations", "ls_tolerance", "noslip_iterations",
+                   "noslip_tolerance", "impratio")
+_FLAG_OPTIONS = {"disable": ("disableflags", mujoco.mjtDisableBit, "mjDSBL_"),
+                 "enable": ("enableflags", mujoco.mjtEnableBit, "mjENBL_")}
 
 
-def time_run(surface: str, config: SimConfig, steps: int, seed: int) -> tuple[float, float, int]:
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """A simulator setting to time and check: the config, MuJoCo options set on the built model (the
+    levers that are not :class:`SimConfig` fields) and how the physics is stepped."""
+
+    config: SimConfig
+    options: tuple[tuple[str, Any], ...] = ()  # (MjOption field, value) set after each model build
+    # the stepping the speed work started from: the skin's contact sensors computed in every physics step
+    # (today's backend computes them only in the step whose reading is taken; the physics is the same)
+    sensors_every_step: bool = False
+
+    def robot(self, surface: Any, wipe: WipeConfig | None = None) -> SimRobot:
+        return _BenchRobot(self, surface=surface, config=self.config, wipe=wipe)
+
+
+class _BenchRobot(SimRobot):
+    """The simulator backend with a :class:`Setting`'s model options and stepping."""
+
+    def __init__(self, setting: Setting, **kwargs: Any) -> None:
+        self.setting = setting
+        super().__init__(**kwargs)
+
+    def _load(self, surface: Any) -> None:
+        super()._load(surface)
+        assert self.model is not None
+        for name, value in self.setting.options:
+            setattr(self.model.opt, name, value)
+
+    def _step_physics(self, nstep: int) -> None:
+        if not self.setting.sensors_every_step:
+            super()._step_physics(nstep)
+            return
+        assert self.model is not None and self.data is not None
+        if self.placed_shape is not None:
+            self._place_tangent_planes()
+        mujoco.mj_step(self.model, self.data, nstep=nstep)
+
+
+# the settings and stepping the speed work started from, kept so that every run times and checks against them
+REFERENCE = Setting(SimConfig(physics_timestep=0.002), sensors_every_step=True)
+
+
+def parse_option(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` -> (MjOption field, value); a bad name or value is a one-line error (argparse)."""
+    name, sep, value = text.partition("=")
+    name, value = name.strip(), value.strip()
+    if not sep or not value:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE, e.g. cone=pyramidal")
+    if name in _ENUM_OPTIONS:
+        enum, prefix = _ENUM_OPTIONS[name]
+        members = {key[len(prefix):].lower(): member for key, member in enum.__members__.items()}
+        if value.lower() not in members:
+            raise argparse.ArgumentTypeError(f"{name}={value!r}: expected one of "
+                                             f"{', '.join(sorted(members))}")
+        return name, int(members[value.lower()])
+    if name in _FLAG_OPTIONS:
+        field, enum, prefix = _FLAG_OPTIONS[name]
+        members = {key[len(prefix):].lower(): int(member) for key, member in enum.__members__.items()
+                   if key.startswith(prefix)}
+        if value.lower() not in members:
+            raise argparse.ArgumentTypeError(f"{name}={value!r}: expected one of "
+                                             f"{', '.join(sorted(members))}")
+        return field, members[value.lower()]
+    if name in _NUMBER_OPTIONS:
+        try:
+            number = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={value!r}: expected a number") from None
+        if not number >= 0:
+            raise argparse.ArgumentTypeError(f"{name}={value!r}: expected a number >= 0")
+        return name, int(number) if name.endswith("iterations") else number
+    valid = sorted([*_ENUM_OPTIONS, *_NUMBER_OPTIONS, *_FLAG_OPTIONS])
+    raise argparse.ArgumentTypeError(f"unknown option {name!r}; valid names are {', '.join(valid)}")
+
+
+def _merge_options(options: list[tuple[str, Any]]) -> tuple[tuple[str, Any], ...]:
+    """Options as (field, value), the disable/enable flags of several --option combined into one mask."""
+    merged: dict[str, Any] = {}
+    for field, value in options:
+        merged[field] = merged.get(field, 0) | value if field.endswith("flags") else value
+    return tuple(merged.items())
+
+
+def time_run(surface: str, setting: Setting, steps: int, seed: int) -> tuple[float, float, int]:
     """(wall s, cpu s, steps done) of one trial of ``steps`` control steps, after connecting."""
     wipe = WipeConfig()
-    with SimRobot(surface=surface, config=config, wipe=wipe) as robot:
+    with setting.robot(surface, wipe) as robot:
         wall, cpu = time.perf_counter(), time.process_time()
         result = run_wipe(robot, ConstantInput(), steps, wipe, seed=seed, keep_records=False)
         return time.perf_counter() - wall, time.process_time() - cpu, result.steps
 
 
-def speed(configs: dict[str, SimConfig], surfaces: list[str], steps: int, runs: int) -> None:
-    """Print ms per control step and real-time factor of each config on each surface, and their ratio."""
+def speed(settings: dict[str, Setting], surfaces: list[str], steps: int, runs: int) -> None:
+    """Print ms per control step and real-time factor of each setting on each surface, and their ratio."""
     print(f"closed 5 Hz loop, {steps} steps x {runs} runs per surface and setting (in turn)")
     print(f"{'surface':<11}{'setting':<11}{'wall ms/step':>13}{'cpu ms/step':>12}{'RTF (wall)':>12}"
           f"{'RTF (cpu)':>11}")
     for surface in surfaces:
-        samples: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in configs}
+        samples: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in settings}
         for run in range(runs):
-            for name, config in configs.items():
-                wall, cpu, done = time_run(surface, config, steps, seed=run)
+            for name, setting in settings.items():
+                wall, cpu, done = time_run(surface, setting, steps, seed=run)
                 if done < steps:
                     print(f"  note: {surface} ({name}) run {run} stopped early after {done} steps")
                 samples[name][0].append(wall / max(done, 1))
                 samples[name][1].append(cpu / max(done, 1))
         cpu_medians = {}
-        for name, config in configs.items():
+        for name, setting in settings.items():
             wall_step, cpu_step = (statistics.median(s) for s in samples[name])
             cpu_medians[name] = cpu_step
-            period = config.control_period
+            period = setting.config.control_period
             print(f"{surface:<11}{name:<11}{wall_step * 1e3:>13.2f}{cpu_step * 1e3:>12.2f}"
                   f"{period / wall_step:>11.1f}x{period / cpu_step:>10.1f}x")
+        pair_ratio = statistics.median(r / c for r, c in zip(samples["reference"][1], samples["candidate"][1],
+                                                             strict=True))
         print(f"{surface:<11}{'speed-up':<11}{cpu_medians['reference'] / cpu_medians['candidate']:>36.2f}x "
-              "(reference / candidate, CPU medians)")
+              f"(reference / candidate, CPU medians; median of the per-run ratios {pair_ratio:.2f}x)")
 
 
-def compliance_figures(config: SimConfig, steps: int = 60) -> dict[str, np.ndarray]:
+_STAGES = (("collision", mujoco.mjtTimer.mjTIMER_POS_COLLISION),
+           ("constraint build", mujoco.mjtTimer.mjTIMER_POS_MAKE),
+           ("solver", mujoco.mjtTimer.mjTIMER_CONSTRAINT))
+
+
+def profile(settings: dict[str, Setting], surfaces: list[str], steps: int) -> None:
+    """Print where a control step's time goes (see the module docstring), one trial per surface and
+    setting: the first times it as it runs, the second steps the physics one step at a time to count.
+    Wall time, as MuJoCo's timers measure; the trial's start (settling, offset) is included."""
+    wipe = WipeConfig()
+    print(f"\nwhere a control step's time goes ({steps} steps, one trial each; wall time, MuJoCo's timers)")
+    print(f"{'surface':<11}{'setting':<11}{'ms/step':>8}{'physics':>9}{'rest':>7} |{'phys/step':>10}"
+          f"{'us each':>8}" + "".join(f"{label:>18}" for label, _ in _STAGES)
+          + f"{'other':>7} |{'contacts':>9}{'rows':>6}{'iter':>6}{'iter first / others':>21}")
+    for surface in surfaces:
+        for name, setting in settings.items():
+            with setting.robot(surface, wipe) as robot:
+                assert robot.data is not None
+                before = {timer: (robot.data.timer[timer].duration, robot.data.timer[timer].number)
+                          for timer in (mujoco.mjtTimer.mjTIMER_STEP, *(t for _, t in _STAGES))}
+                wall = time.perf_counter()
+                run_wipe(robot, ConstantInput(), steps, wipe, seed=0, keep_records=False)
+                wall = time.perf_counter() - wall
+                spent = {timer: (robot.data.timer[timer].duration - d0, robot.data.timer[timer].number - n0)
+                         for timer, (d0, n0) in before.items()}  # [s], calls
+            physics, count = spent[mujoco.mjtTimer.mjTIMER_STEP]
+            count = max(count, 1)  # physics steps
+            per_step = physics / count  # [s]
+            stages = [spent[timer][0] / count for _, timer in _STAGES]  # [s] per physics step
+            contacts, rows, iterations, first, others = _count_per_step(setting, surface, steps, wipe)
+            print(f"{surface:<11}{name:<11}{wall / steps * 1e3:>8.2f}{physics / steps * 1e3:>9.2f}"
+                  f"{(wall - physics) / steps * 1e3:>7.2f} |{count / steps:>10.0f}{per_step * 1e6:>8.1f}"
+                  + "".join(f"{t * 1e6:>8.1f} us ({t / per_step:4.0%})" for t in stages)
+                  + f"{1 - sum(stages) / per_step:>7.0%} |{contacts:>9.1f}{rows:>6.1f}{iterations:>6.2f}"
+                  f"{first:>13.2f} / {others:4.2f}")
+
+
+def _count_per_step(setting: Setting, surface: str, steps: int,
+                    wipe: WipeConfig) -> tuple[float, float, float, float, float]:
+    """Means over a trial, per physics step: (contacts, constraint rows, solver iterations, iterations in
+    the first step after the servo set points change (every sensor sample), iterations in the others)."""
+    tally: list[tuple[int, int, int, int]] = []
+    with setting.robot(surface, wipe) as robot:
+        model, data = robot.model, robot.data
+
+        def one_at_a_time(nstep: int) -> None:
+            if robot.placed_shape is not None:
+                robot._place_tangent_planes()
+            for k in range(nstep):
+                mujoco.mj_step(model, data)
+                tally.append((data.ncon, data.nefc, int(data.solver_niter[0]), k))
+
+        robot._step_physics = one_at_a_time  # type: ignore[method-assign]
+        run_wipe(robot, ConstantInput(), steps, wipe, seed=0, keep_records=False)
+    counts = np.array(tally, dtype=float)  # (physics steps, 4)
+    first = counts[:, 3] == 0
+    return (*(float(v) for v in counts[:, :3].mean(axis=0)), float(counts[first, 2].mean()),
+            float(counts[~first, 2].mean()) if np.any(~first) else float("nan"))
+
+
+def compliance_figures(setting: Setting, steps: int = 60) -> dict[str, np.ndarray]:
     """``ttnpb compliance``'s rows on the Desk: label -> (|dxyz| [mm], droll, dpitch [deg])."""
     wipe = WipeConfig()
-    with SimRobot("desk", config=config, wipe=wipe) as robot:
+    with setting.robot("desk", wipe) as robot:
         result = run_wipe(robot, ConstantInput(), steps, wipe, seed=0)
     kinematics = ArmKinematics()
     out = {}
@@ -90,30 +251,44 @@ def compliance_figures(config: SimConfig, steps: int = 60) -> dict[str, np.ndarr
     return out
 
 
-def settle_figure(config: SimConfig, steps: int = 45) -> float:
+def settle_figure(setting: Setting, steps: int = 45) -> float:
     """Mean F^ave_z [sensor unit] of the Basic controller on the Desk over the last 15 of ``steps`` steps."""
-    with SimRobot("desk", config=config) as robot:
+    with setting.robot("desk") as robot:
         result = run_wipe(robot, ConstantInput(), steps, seed=0)
     return float(np.mean([r.forces[:, 2].mean() for r in result.records[-15:]]))
 
 
-def fidelity(configs: dict[str, SimConfig], proxy_steps: int, smoke: bool) -> None:
-    """Print the fidelity figures of each config side by side (see the module docstring)."""
-    names = list(configs)
+def proxy_figures(setting: Setting, surface: str, steps: int) -> Any:
+    """``ttnpb surfaces``' proxies of one preset under ``setting`` (as ``measure_surface_proxies``)."""
+    spec = get_surface(surface)
+    wipe = WipeConfig()
+    policy = ConstantInput()
+    with setting.robot(spec, wipe) as robot:
+        result = run_wipe(robot, policy, steps, wipe, seed=0)
+        top = robot.surface_top
+    if result.violation is not None:
+        raise ProxyMeasurementError(f"surface {spec.name!r}: the wipe stopped: {result.violation}")
+    return proxies_from_records(spec.name, result.records, f_ref=float(policy.u[2]),
+                                contact_threshold=wipe.safety.contact_threshold, surface_top=top)
+
+
+def fidelity(settings: dict[str, Setting], proxy_steps: int, smoke: bool) -> None:
+    """Print the fidelity figures of each setting side by side (see the module docstring)."""
+    names = list(settings)
     print("\nfidelity (reference | candidate | difference)")
-    settle = {name: settle_figure(config) for name, config in configs.items()}
+    settle = {name: settle_figure(setting) for name, setting in settings.items()}
     print(f"Basic on the Desk settles at F^ave_z {settle['reference']:.2f} | {settle['candidate']:.2f} | "
           f"{settle['candidate'] - settle['reference']:+.2f} (aim 200 ± 3)")
     if smoke:
         return
-    rows = {name: compliance_figures(config) for name, config in configs.items()}
+    rows = {name: compliance_figures(setting) for name, setting in settings.items()}
     print("compliance on the Desk, true pad pose minus FK(measured): |dxyz| [mm], droll, dpitch [deg]")
     for label in rows["reference"]:
         values = [rows[name].get(label, np.full(3, np.nan)) for name in names]
         print(f"  {label:<24}" + " | ".join(" ".join(f"{v:6.2f}" for v in row) for row in values)
               + " | " + " ".join(f"{v:+6.2f}" for v in values[1] - values[0]))
-    proxies = {name: {spec: measure_surface_proxies(spec, proxy_steps, sim_config=config, seed=0)
-                      for spec in PRESETS} for name, config in configs.items()}
+    proxies = {name: {spec: proxy_figures(setting, spec, proxy_steps) for spec in PRESETS}
+               for name, setting in settings.items()}
     fields = ("friction", "softness", "texture", "commanded_travel", "mean_fz")
     print(f"surface proxies ({proxy_steps} steps, seed 0): " + ", ".join(fields))
     for spec in PRESETS:
@@ -134,28 +309,42 @@ def main() -> None:
     parser.add_argument("--surfaces", nargs="+", default=["desk", "foam", "cardboard"])
     parser.add_argument("--sim-config", type=Path, default=None,
                         help="candidate simulator settings (YAML; default: SimConfig's defaults)")
+    parser.add_argument("--option", type=parse_option, action="append", default=[], metavar="NAME=VALUE",
+                        help="a MuJoCo option set on the candidate's model (cone, solver, integrator, "
+                             "jacobian, iterations, tolerance, ls_iterations, ls_tolerance, "
+                             "noslip_iterations, noslip_tolerance, impratio, disable=FLAG, enable=FLAG); "
+                             "repeatable")
+    parser.add_argument("--profile", action="store_true", help="also print where a control step's time goes")
     parser.add_argument("--fidelity", action="store_true", help="also measure the fidelity figures of both")
     parser.add_argument("--proxy-steps", type=int, default=150, help="steps per surface for the proxies")
     parser.add_argument("--smoke", action="store_true",
                         help="a few steps on one surface, to check the script runs (the tests run it)")
     args = parser.parse_args()
     if args.smoke:
-        args.steps, args.runs, args.surfaces, args.fidelity = 3, 1, ["desk"], True
+        args.steps, args.runs, args.surfaces, args.fidelity, args.profile = 3, 1, ["desk"], True, True
+    for name in ("steps", "runs", "proxy_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected at least 1")
     try:
         import torch
 
         torch.set_num_threads(1)
     except ImportError:
         pass
-    candidate = SimConfig.from_yaml(args.sim_config) if args.sim_config else SimConfig()
-    configs = {"reference": REFERENCE, "candidate": candidate}
+    config = SimConfig.from_yaml(args.sim_config) if args.sim_config else SimConfig()
+    candidate = Setting(config, _merge_options(args.option))
+    settings = {"reference": REFERENCE, "candidate": candidate}
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
-    changed = {f.name: getattr(candidate, f.name) for f in dataclasses.fields(SimConfig)
-               if getattr(candidate, f.name) != getattr(REFERENCE, f.name)}
-    print(f"cores {cores}; candidate differs from the reference in: {changed or 'nothing'}")
-    speed(configs, args.surfaces, args.steps, args.runs)
+    changed: dict[str, Any] = {f.name: getattr(config, f.name) for f in dataclasses.fields(SimConfig)
+                               if getattr(config, f.name) != getattr(REFERENCE.config, f.name)}
+    changed.update(dict(candidate.options))
+    changed["stepping"] = "contact sensors in the sampled physics step only (reference: in every step)"
+    print(f"cores {cores}; candidate differs from the reference in: {changed}")
+    speed(settings, args.surfaces, args.steps, args.runs)
+    if args.profile:
+        profile(settings, args.surfaces, args.steps)
     if args.fidelity:
-        fidelity(configs, args.proxy_steps, args.smoke)
+        fidelity(settings, args.proxy_steps, args.smoke)
 
 
 if __name__ == "__main__":

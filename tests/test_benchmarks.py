@@ -7,6 +7,7 @@ the figures themselves are timings and are never asserted.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -46,3 +47,46 @@ def test_benchmark_smoke_mode_runs(script: Path, tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, f"{script.name} --smoke failed:\n{done.stdout}\n{done.stderr}"
     assert EXPECTED[script.name] in done.stdout, done.stdout
+
+
+def _load_script(name: str):  # noqa: ANN202 - a module object
+    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), ROOT / "benchmarks" / name)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_sim_options_reach_the_candidates_model() -> None:
+    import mujoco
+
+    bench = _load_script("bench_sim.py")
+    options = [bench.parse_option(text) for text in
+               ("cone=pyramidal", "tolerance=1e-6", "iterations=4", "disable=refsafe", "disable=sensor")]
+    setting = bench.Setting(bench.SimConfig(), bench._merge_options(options))
+    with setting.robot("desk") as robot:
+        opt = robot.model.opt
+        assert opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL and opt.tolerance == 1e-6 and opt.iterations == 4
+        assert opt.disableflags == mujoco.mjtDisableBit.mjDSBL_REFSAFE | mujoco.mjtDisableBit.mjDSBL_SENSOR
+    with bench.REFERENCE.robot("desk") as robot:  # the reference's model keeps MuJoCo's defaults
+        assert robot.model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and robot.model.opt.disableflags == 0
+
+
+@pytest.mark.parametrize(("option", "message"), [
+    ("cone=round", "cone='round': expected one of elliptic, pyramidal"),
+    ("tolerance=small", "tolerance='small': expected a number"),
+    ("iterations=-1", "iterations='-1': expected a number >= 0"),
+    ("disable=everything", "disable='everything': expected one of"),
+    ("timestep=0.005", "unknown option 'timestep'"),
+    ("cone", "'cone': expected NAME=VALUE"),
+])
+def test_bench_sim_bad_option_is_a_one_line_error(option: str, message: str) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
+    script = ROOT / "benchmarks" / "bench_sim.py"
+    done = subprocess.run([sys.executable, str(script), "--smoke", "--option", option],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    assert message in done.stderr.strip().splitlines()[-1]
