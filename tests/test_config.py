@@ -9,6 +9,7 @@ from ttnpb.config import (
     PathConfig,
     WipeConfig,
     from_dict,
+    load_yaml,
     to_dict,
 )
 
@@ -25,6 +26,14 @@ def test_yaml_round_trip(tmp_path):
     config = WipeConfig.from_yaml(path)
     assert config.controller.k_z == 0.02 and config.path.amplitude == 30.0
     assert from_dict(WipeConfig, to_dict(config)) == config
+
+
+def test_yaml_reads_exponent_numbers_without_a_dot(tmp_path):
+    path = tmp_path / "numbers.yaml"
+    path.write_text('a: 1e-6\nb: -2E+3\nc: 1.5e-3\nd: 3\ne: "1e-6"\nf: x1e5\n')
+    assert load_yaml(path) == {"a": 1e-6, "b": -2000.0, "c": 1.5e-3, "d": 3, "e": "1e-6", "f": "x1e5"}
+    path.write_text("controller:\n  k_z: 3e-2\n")
+    assert WipeConfig.from_yaml(path).controller.k_z == 0.03
 
 
 def test_unknown_key_names_path_and_valid_keys(tmp_path):
