@@ -452,7 +452,7 @@ def test_the_control_stage_reads_the_encoder_stage_and_names_the_same_estimators
 
 ALL_STAGES = ["replicas", "render", "report"]
 REPLICA_STAGES = ["collect", "train", "encoder", "seeds", "evaluate", "recognition", "comparison", "control",
-                  "pb_value"]
+                  "pb_value", "curved"]
 
 
 def _tiny(out: Path, log=_quiet):
@@ -545,6 +545,22 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     assert set(metrics["summary_change_r2"]) == {"ttnpb", "no_pb"}
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", markdown)
     assert len(links) == len(pngs) and all((out / link).is_file() for link in links)
+    # the curved-surface section: each replica on its first control seed, or the reason it is missing
+    curved = metrics["curved"]
+    for key in ("curved_shapes", "curved_wiping"):
+        figure = re.search(rf'<figure id="{key}">.*?</figure>', html, re.S).group(0)
+        assert ("data:image/png" in figure) == ("reason" not in curved)
+    if "reason" in curved:
+        assert f"Absent: {curved['reason']}" in markdown
+    else:
+        assert curved["seeds"] == [0, 1] and sorted(curved["shapes"]) == ["cylinder", "wave"]
+        assert [a["key"] for a in curved["aims"]] == ["fit", "contact", "e_ave", "flat_path_fails"]
+        for replica in (0, 1):  # the flat reference is the control stage's own task-1 Correct run
+            reference = metrics["per_replica"][replica]["curved"]["reference"]
+            assert reference["e_ave"] == pytest.approx(
+                metrics["per_replica"][replica]["control"]["task1"]["correct"]["per_seed"][0])
+        assert "## Curved surfaces: the aims (over 2 replicas (seeds 0, 1))" in markdown
+        assert "## Curved surfaces: wiping along the fitted surface and along the flat plane" in markdown
 
 
 def test_adaptive_in_the_control_stage_runs_hybrid_with_the_encoder_stage_s_encoder(tiny_run):

@@ -322,6 +322,10 @@ def figure_sections(results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     comparison = results.get("comparison")
     if isinstance(comparison, Mapping):
         sections["estimator_comparison"] = dict(comparison)
+    curved = results.get("curved")
+    if isinstance(curved, Mapping):
+        sections["curved"] = {k: v for k, v in curved.items()
+                              if k in ("reason", "seed", "shapes", "reference")}
     return _nan_to_null(sections)
 
 
@@ -437,6 +441,10 @@ def build_metrics(config: Mapping[str, Any], results: Any,
         from ttnpb.experiments.recognition import pool_comparisons
 
         combined["estimator_comparison"] = pool_comparisons(comparisons)
+    if any("curved" in section for section in sections):
+        from ttnpb.experiments.curved import pool_curved
+
+        combined["curved"] = pool_curved([section.get("curved") for section in sections])
     judged = judge_over_replicas(per_replica_claims, [section["control"] for section in sections],
                                  CLEAR_MARGIN, ADAPTIVE_MARGIN)
     metrics: dict[str, Any] = {
@@ -705,6 +713,84 @@ def _comparison_tables(metrics: Mapping[str, Any]) -> list[Table]:
     return tables
 
 
+def _range_cell(entry: Any, digits: int = 3) -> str:
+    """A figure over replicas: ``min–max`` (one value where they agree or there is one replica)."""
+    if not isinstance(entry, Mapping) or entry.get("min") is None:
+        return "n/a"
+    low, high = _fmt(entry["min"], digits), _fmt(entry["max"], digits)
+    return low if low == high else f"{low}–{high}"
+
+
+def _curved_tables(metrics: Mapping[str, Any]) -> list[Table]:
+    """The curved-surface section: the aims judged, the fit and the wiping over replicas (ranges), and
+    each replica's figures; one line saying why where there are none."""
+    from ttnpb.experiments.curved import RUN_LABELS
+
+    pooled = metrics.get("curved")
+    if not isinstance(pooled, Mapping):
+        return []
+    if pooled.get("reason"):
+        return [("Curved surfaces", ["section"], [[f"Absent: {pooled['reason']}"]])]
+    replicas, seeds = pooled.get("replicas", 1), ", ".join(str(s) for s in pooled.get("seeds", []))
+    scope = f"over {replicas} replica{'s' if replicas != 1 else ''} (seeds {seeds}): min–max"
+    tables: list[Table] = [(
+        f"Curved surfaces: the aims ({scope.split(':')[0]})",
+        ["aim", "rule", "holds in", "over replicas", "each replica", "verdict"],
+        [[a["aim"], a["rule"], f"{a['holds_in']} of {len(a['per_replica'])}", a["measured"],
+          "; ".join(f"replica {v['replica']} ({_holds_text(v['holds'])}): {v['measured']}"
+                    for v in a["per_replica"]), _holds_text(a["holds"])] for a in pooled.get("aims", [])])]
+    shapes = pooled.get("shapes", {})
+    tables.append((f"Curved surfaces: the depth-camera fit on the wiping path ({scope})",
+                   ["shape", "height error max [mm]", "height error rms [mm]", "normal error max [deg]",
+                    "normal error rms [deg]"],
+                   [[name, *(_range_cell(entry["fit"].get(m)) for m in
+                             ("height_max_mm", "height_rms_mm", "normal_max_deg", "normal_rms_deg"))]
+                    for name, entry in shapes.items()]))
+    header = ["sheet", "path", "input", "contact share", "safety stops", "F^ave_z std after contact",
+              "max taxel Fz", "E_ave (task 1)"]
+
+    def row(sheet: str, path: str, controller: str, run: Mapping[str, Any]) -> list[str]:
+        return [sheet, path, controller, _range_cell(run.get("contact_share")),
+                f"{run.get('stopped', 0)} of {run.get('runs', 0)}", _range_cell(run.get("fz_std")),
+                _range_cell(run.get("max_taxel_fz")), _range_cell(run.get("e_ave"), 4)
+                if isinstance(run.get("e_ave"), Mapping) else ""]
+
+    rows = []
+    reference = pooled.get("reference")
+    surface = metrics.get("config", {}).get("curved", {}).get("surface", "")
+    if isinstance(reference, Mapping):
+        rows.append(row(f"flat {surface}".strip(), "flat", "MPC", reference))
+    for name, entry in shapes.items():
+        for key, run in entry["runs"].items():
+            controller, path = RUN_LABELS[key]
+            rows.append(row(name, path, controller, run))
+    tables.append((f"Curved surfaces: wiping along the fitted surface and along the flat plane ({scope})",
+                   header, rows))
+    rows = []
+    for replica in metrics.get("per_replica", []):
+        section = replica.get("curved")
+        if not isinstance(section, Mapping) or not isinstance(section.get("shapes"), Mapping):
+            continue
+        reference = section.get("reference")
+        runs = [("flat", "flat", "MPC", reference)] if isinstance(reference, Mapping) else []
+        runs += [(name, *RUN_LABELS[key][::-1], run) for name, entry in section["shapes"].items()
+                 for key, run in entry["runs"].items()]
+        for name, path, controller, run in runs:
+            fit = section["shapes"].get(name, {}).get("fit", {})
+            rows.append([str(replica.get("replica")), str(section.get("seed")), name,
+                         _fmt(fit.get("height_max_mm"), 3) if fit else "", _fmt(fit.get("normal_max_deg"), 3)
+                         if fit else "", path, controller, _fmt(run.get("contact_share"), 3),
+                         str(run.get("stopped") or "-"), _fmt(run.get("fz_std"), 3),
+                         _fmt(run.get("max_taxel_fz"), 3),
+                         _fmt(run.get("e_ave"), 4) if "e_ave" in run else ""])
+    if rows:
+        tables.append(("Curved surfaces: each replica (its seed)",
+                       ["replica", "seed", "sheet", "fit height max [mm]", "fit normal max [deg]", "path",
+                        "input", "contact share", "safety stop", "F^ave_z std", "max taxel Fz", "E_ave"],
+                       rows))
+    return tables
+
+
 def _as_typed(metrics: Metrics | Mapping[str, Any]) -> Metrics:
     return metrics if isinstance(metrics, Metrics) else validate_metrics(metrics)
 
@@ -801,6 +887,7 @@ def _tables(typed: Metrics) -> list[Table]:
                        [[t, *(f"{_fmt(runs[c].mean)} ± {_fmt(runs[c].std, 2)}" if c in runs else ""
                               for c in controllers)] for t, runs in control.items()]))
         tables += _task_loss_tables(control, controllers)
+    tables += _curved_tables(metrics)
     seconds = {**typed.timing.stages(), "total_s": typed.timing.total_s}  # stages in the order they ran
     cpu = typed.timing.per_replica_cpu_s or {}
 
@@ -1053,6 +1140,7 @@ def collect_figures(run_dir: str | Path, replicas: Any,
                           "the control stage drew no e_ave.png"))
     figures += control_figures(run_dir, results, source)
     figures += pb_value_figures(run_dir, sections)
+    figures += curved_figures(run_dir, folders, results)
     picture = render.get("picture") if isinstance(render, Mapping) else None
     if render is None:  # one run's results: the render stage's result is among them
         render = results.get("render", {})
@@ -1062,6 +1150,27 @@ def collect_figures(run_dir: str | Path, replicas: Any,
                           _copied(run_dir, run_dir / picture, "arm_wiping.png") if picture else None,
                           str(render.get("reason") if isinstance(render, Mapping) else "") or "not rendered"))
     return figures
+
+
+def curved_figures(run_dir: Path, folders: Sequence[Path], results: Mapping[str, Any]) -> list[Figure]:
+    """The curved-surface section's figures: the depth scan of each shape preset (the first replica's)
+    and F^ave_z along the fitted surface and the flat plane (one panel per replica)."""
+    curved = results.get("curved")
+    why = (str(curved.get("reason")) if isinstance(curved, Mapping) and curved.get("reason")
+           else "the curved stage did not run")
+    surface = curved.get("settings", {}).get("surface", "") if isinstance(curved, Mapping) else ""
+    every = "one panel per replica" if len(folders) > 1 else "this run"
+    return [
+        _found("curved_shapes", "Curved surfaces: the shape presets under the depth camera",
+               f"The simulated depth camera's image of each shape preset ({surface}, the first replica's "
+               "noise): depth [mm] along the optical axis, looking down from 450 mm, image right = base +y.",
+               _copied(run_dir, folders[0] / "curved/shapes.png", "curved_shapes.png"), why),
+        _found("curved_wiping", "Curved surfaces: the wiping",
+               "F^ave_z over each run on each wiped shape: the Basic input and the MPC (task 1), along the "
+               "fitted surface (solid) and along the flat plane (dashed), with the flat sheet's MPC run "
+               f"({every}).",
+               _side_by_side(run_dir, list(folders), "curved/wiping.png", "curved_wiping.png"), why),
+    ]
 
 
 def pb_value_figures(run_dir: Path, sections: Sequence[Mapping[str, Any]]) -> list[Figure]:

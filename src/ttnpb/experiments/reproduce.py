@@ -47,11 +47,13 @@ from pathlib import Path
 from typing import Any
 
 from ttnpb.config import ConfigError, from_dict, load_yaml, to_dict
+from ttnpb.experiments.curved import CurvedSettings
 from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
 from ttnpb.version import __version__
 
-__all__ = ["PRESETS", "CollectSettings", "ComparisonSettings", "ControlSettings", "EncoderSettings",
+__all__ = ["PRESETS", "CollectSettings", "ComparisonSettings", "ControlSettings", "CurvedSettings",
+           "EncoderSettings",
            "PBValueSettings", "PipelineError",
            "RecognitionSettings", "RenderSettings", "ReproduceConfig", "preset", "replica_config",
            "replica_stages", "reproduce", "run_replica", "run_stages"]
@@ -272,6 +274,7 @@ class ReproduceConfig:
     pb_value: PBValueSettings = field(default_factory=PBValueSettings)
     encoder: EncoderSettings = field(default_factory=EncoderSettings)
     comparison: ComparisonSettings = field(default_factory=ComparisonSettings)
+    curved: CurvedSettings = field(default_factory=CurvedSettings)
     replicas: int = 1  # independent replicas of everything random (replica_config)
     # training seeds of the evaluation's TTNPB vs no-PB comparison (the model's own and the next ones;
     # each other seed trains both networks once more)
@@ -289,7 +292,8 @@ class ReproduceConfig:
         for where, name in (("control.surface", self.control.surface),
                             ("control.wrong_surface", self.control.wrong_surface),
                             ("comparison.change_from", self.comparison.change_from),
-                            ("comparison.change_to", self.comparison.change_to)):
+                            ("comparison.change_to", self.comparison.change_to),
+                            *((("curved.surface", self.curved.surface),) if self.curved.enabled else ())):
             if name not in trained:
                 raise ConfigError(f"{where} = {name!r}: the model must be trained on it; collect.surfaces "
                                   f"is {list(self.collect.surfaces)}")
@@ -320,8 +324,8 @@ PRESETS: dict[str, ReproduceConfig] = {
         preset="full",
         replicas=3,
         estimates_s={"collect": 120, "train": 210, "seeds": 420, "evaluate": 30, "recognition": 130,
-                     "encoder": 30, "comparison": 100, "control": 300, "pb_value": 40, "render": 15,
-                     "report": 10},
+                     "encoder": 30, "comparison": 100, "control": 300, "pb_value": 40, "curved": 40,
+                     "render": 15, "report": 10},
     ),
     # the same report on less data (aim: < 3 min on 2 cores)
     "quick": ReproduceConfig(
@@ -338,10 +342,12 @@ PRESETS: dict[str, ReproduceConfig] = {
         pb_value=PBValueSettings(steps=200),
         encoder=EncoderSettings(iterations=1000),
         comparison=ComparisonSettings(change_at=40, change_steps=50, constant_steps=60),
+        curved=CurvedSettings(basic_steps=60),
         prediction_seeds=1,
         replicas=1,  # one replica: the report says that it shows no spread over replicas
         estimates_s={"collect": 25, "train": 40, "seeds": 0, "evaluate": 10, "recognition": 15, "encoder": 10,
-                     "comparison": 40, "control": 35, "pb_value": 10, "render": 10, "report": 5},
+                     "comparison": 40, "control": 35, "pb_value": 10, "curved": 15, "render": 10,
+                     "report": 5},
     ),
     # the CI end-to-end test: every stage and every figure on the smallest data that still has them, in two
     # replicas side by side (one core each)
@@ -357,10 +363,11 @@ PRESETS: dict[str, ReproduceConfig] = {
         encoder=EncoderSettings(iterations=100, batch=64),
         comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=10, constant_steps=22,
                                       unseen=("thin_cardboard",)),
+        curved=CurvedSettings(basic_steps=20),
         prediction_seeds=2,
         replicas=2,
         estimates_s={"collect": 6, "train": 10, "seeds": 10, "evaluate": 4, "recognition": 6, "encoder": 2,
-                     "comparison": 8, "control": 10, "pb_value": 4, "render": 5, "report": 6},
+                     "comparison": 8, "control": 10, "pb_value": 4, "curved": 8, "render": 5, "report": 6},
     ),
 }
 
@@ -482,6 +489,7 @@ CONTROL_DIR = "control"
 PB_VALUE_DIR = "pb_value"
 UNSEEN_DATASET = f"{PB_VALUE_DIR}/unseen.h5"
 UNSEEN_TRIAL_INDEX = 10_000  # the unseen trials' seed stream: trial_seed(collection seed, this)
+CURVED_DIR = "curved"
 RENDER_DIR = "render"
 ARM_PICTURE = f"{RENDER_DIR}/arm_wiping.png"
 
@@ -712,6 +720,37 @@ def _pb_value(ctx: StageContext) -> dict[str, Any]:
                                  warmups=tuple(settings.warmups), fit_fraction=settings.fit_fraction))
 
 
+def _curved_reference_log(config: ReproduceConfig) -> str | None:
+    """The control stage's log of the flat sheet's MPC task-1 run (Correct) on the curved stage's seed,
+    relative to the replica folder; None where the control stage does not run it."""
+    c, s = config.control, config.curved
+    if c.surface == s.surface and 1 in c.tasks and "correct" in c.controllers:
+        return f"{CONTROL_DIR}/runs/task1_correct_seed{c.first_seed}.npz"
+    return None
+
+
+def _curved(ctx: StageContext) -> dict[str, Any]:
+    """Curved surfaces (:func:`ttnpb.experiments.curved.run_curved_study`) on the replica's first control
+    seed, the MPC runs as long as the control stage's, its task-1 Correct run on the flat sheet reused as
+    the reference; the reason instead where it is disabled or offscreen OpenGL is missing."""
+    from ttnpb.experiments.curved import run_curved_study
+
+    settings: CurvedSettings = ctx.config.curved
+    if not settings.enabled:
+        return {"reason": "disabled in the config (curved.enabled: false)"}
+    control: ControlSettings = ctx.config.control
+    reference = _curved_reference_log(ctx.config)
+    with _one_torch_thread():
+        result = dict(run_curved_study(ctx.path(f"{CURVED_DIR}/x").parent, settings, seed=control.first_seed,
+                                       model_path=ctx.run_dir / MODEL, mpc_steps=control.steps,
+                                       warmup=control.warmup,
+                                       reference_log=None if reference is None else ctx.run_dir / reference,
+                                       executor=ctx.executor))
+    if "reason" in result and ctx.log is not None:
+        ctx.log(f"curved: no figures: {result['reason']}")
+    return result
+
+
 def replica_stages() -> list[Stage]:
     """One replica's stages in order (see the module docstring)."""
     collect_params = ("surfaces", "sigmas", "steps", "seed")  # not workers: the data do not depend on it
@@ -737,6 +776,11 @@ def replica_stages() -> list[Stage]:
               params=lambda c: {"pb_value": to_dict(c.pb_value), "seed": c.collect.seed,
                                 "user_surface": USER_SURFACE if c.pb_value.user_surface else None},
               after=("collect", "train"), outputs=(PB_VALUE_DIR,)),
+        Stage("curved", _curved,
+              params=lambda c: {"curved": to_dict(c.curved), "seed": c.control.first_seed,
+                                "mpc_steps": c.control.steps, "warmup": c.control.warmup,
+                                "reference": _curved_reference_log(c)},
+              after=("train", "control"), outputs=(CURVED_DIR,)),
     ]
 
 

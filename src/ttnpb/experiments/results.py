@@ -138,6 +138,11 @@ class ComparisonConfig(_Section):
     estimators: list[str] = []
 
 
+class CurvedConfig(_Section):
+    enabled: bool = True
+    shapes: list[str] = []
+
+
 class RunConfig(_Section):
     """The preset as run (``to_dict`` of the reproduction's config); its other keys are kept as they are."""
 
@@ -146,6 +151,7 @@ class RunConfig(_Section):
     recognition: SurfacesConfig
     control: ControlConfig
     comparison: ComparisonConfig | None = None
+    curved: CurvedConfig | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -301,6 +307,90 @@ class PBValue(_Section):
     reason: str | None = None
 
 
+class CurvedRun(_Section):
+    """One wipe of a sheet (:func:`ttnpb.experiments.curved.contact_figures`): the share of steps in contact
+    after the first contact, the spread of F^ave_z after it (null: never in contact), the largest taxel
+    F_z [sensor unit], the safety stop (null: none) and, for the MPC, task 1's E_ave."""
+
+    steps: Count | None = None
+    stopped: str | None = None
+    contact_share: Number
+    fz_std: Number | None = None
+    max_taxel_fz: Number
+    e_ave: Number | None = None
+
+
+class CurvedFit(_Section):
+    """The point-cloud fit against the true surface on the wiping path."""
+
+    height_max_mm: Number
+    height_rms_mm: Number
+    normal_max_deg: Number
+    normal_rms_deg: Number
+    samples: Count | None = None
+
+
+class CurvedShape(_Section):
+    fit: CurvedFit
+    runs: dict[str, CurvedRun]  # basic_follow, basic_flat_path, mpc_follow, mpc_flat_path
+
+
+class CurvedReplica(_Section):
+    """One replica's curved-surface figures (its seed), or the reason it has none."""
+
+    reason: str | None = None
+    seed: int | None = None
+    shapes: dict[str, CurvedShape] | None = None
+    reference: CurvedRun | None = None  # the flat sheet, MPC task 1, same seed
+
+
+class Range(_Section):
+    """A figure over replicas: its smallest, largest and mean value (nulls left out) and each replica's."""
+
+    min: Number | None = None
+    max: Number | None = None
+    mean: Number | None = None
+    per_replica: list[Number | None] = []
+
+
+class PooledCurvedRun(_Section):
+    contact_share: Range
+    fz_std: Range | None = None
+    max_taxel_fz: Range
+    e_ave: Range | None = None
+    stopped: Count  # runs that stopped on a safety limit
+    runs: Count
+
+
+class PooledCurvedShape(_Section):
+    fit: dict[str, Range]
+    runs: dict[str, PooledCurvedRun]
+
+
+class CurvedAim(_Section):
+    """An aim of the curved-surface work judged in each replica and over them."""
+
+    key: str = ""
+    aim: Name
+    rule: str
+    measured: str
+    holds: Verdict
+    holds_in: Count
+    per_replica: list[ReplicaVerdict]
+
+
+class CurvedPooled(_Section):
+    """The curved-surface figures over replicas (:func:`ttnpb.experiments.curved.pool_curved`), or the
+    reason there are none."""
+
+    reason: str | None = None
+    replicas: PositiveCount | None = None
+    seeds: list[int | None] = []
+    shapes: dict[str, PooledCurvedShape] = {}
+    reference: PooledCurvedRun | None = None
+    aims: list[CurvedAim] = []
+
+
 class Timing(_Section):
     """Wall-clock time [s]: ``<stage>_s`` per stage (extra keys), their total, and each replica's; each
     replica's CPU time [s] per stage (its thread and the pool processes that ran its units), which unlike
@@ -385,6 +475,7 @@ class ReplicaFigures(_Section):
     folder: str = ""
     seeds: ReplicaSeeds = ReplicaSeeds()
     claims: list[ReplicaClaim] = []
+    curved: CurvedReplica | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -407,6 +498,7 @@ class Metrics(_Section):
     control: ControlTable = ControlTable()
     pb_value: PBValue | None = None
     estimator_comparison: EstimatorComparison | None = None
+    curved: CurvedPooled | None = None
     timing: Timing
     resources: Resources
     config: RunConfig
@@ -455,6 +547,15 @@ class Metrics(_Section):
                     problems.append(f"missing estimator_comparison.{estimator}.switch")
                 if estimator != "paper" and (entry is None or entry.false_alarms_total is None):
                     problems.append(f"missing estimator_comparison.{estimator}.false_alarms_total")
+        curved = self.config.curved
+        if curved is not None and curved.enabled:
+            if self.curved is None:
+                problems.append("missing curved")
+            elif self.curved.reason is None:
+                problems += [f"missing curved.shapes.{shape}" for shape in curved.shapes
+                             if shape not in self.curved.shapes]
+                if not self.curved.aims:
+                    problems.append("missing curved.aims")
         stage_times = self.timing.stages()
         problems += [f"missing timing.{stage}_s" for stage in self.stages if f"{stage}_s" not in stage_times]
         if len(self.per_replica) != self.replicas:
