@@ -156,12 +156,16 @@ def test_the_report_has_the_curved_section_with_the_aims_judged(tmp_path):
     figures = [Figure("curved_shapes", "Curved surfaces: the shape presets", "", absent="not rendered here")]
     paths = write_report(tmp_path, metrics, figures)
     markdown = paths["markdown"].read_text()
-    assert "## Curved surfaces: the aims (over 2 replicas (seeds 0, 3))" in markdown
+    assert "## Curved surfaces: the aims (over 2 replicas, seeds 0, 3)" in markdown
     assert re.search(r"\| the surface-following MPC's task-1 E_ave is close to its flat-sheet value \| .*"
                      r"\| 1 of 2 \| holds on 1 of 2 seeds \| .* \| does not hold \|", markdown)
     assert "| cylinder | along the surface | MPC | 1 | 0 of 2 | 10 | 300 | 36–45 |" in markdown
     assert "| flat foam | flat | MPC | 1 | 0 of 2 | 4 | 290 | 30 |" in markdown
     assert "## Curved surfaces: each replica (its seed)" in markdown
+    each = markdown.split("## Curved surfaces: each replica (its seed)")[1]
+    order = re.findall(r"^\| 1 \| 3 \| cylinder \| [^|]+ \| [^|]+ \| ([^|]+) \| (\w+) \|", each, re.M)
+    assert order == [("along the surface", "Basic"), ("flat plane", "Basic"), ("along the surface", "MPC"),
+                     ("flat plane", "MPC")]
     html = paths["html"].read_text()
     assert "Curved surfaces: the depth-camera fit on the wiping path" in html and 'class="fails"' in html
     assert json.loads(paths["metrics"].read_text())["curved"]["aims"][0]["key"] == "fit"
@@ -204,3 +208,15 @@ def test_the_study_scans_fits_and_wipes_a_shape(tmp_path):
     tilted = tmp_path / "tilted"
     assert (tilted / "depth.npy").is_file() and not (tilted / "surface.npz").exists()
     assert json.loads((tmp_path / "curved.json").read_text())["seed"] == 1
+
+
+def test_without_offscreen_opengl_the_study_gives_the_reason_in_one_line(tmp_path, monkeypatch):
+    """A backend mujoco refuses stands for a machine without EGL and OSMesa: no figures, no traceback,
+    the reason naming the backend."""
+    from ttnpb.perception import depth_camera
+
+    monkeypatch.setattr(depth_camera, "GL_BACKENDS", ("no_such_gl",))
+    result = run_curved_study(tmp_path, CurvedSettings(shapes=("wave",), pictures=("wave",), basic_steps=5))
+    assert set(result) == {"reason"} and "\n" not in result["reason"]
+    assert result["reason"].startswith("no offscreen OpenGL for MuJoCo (no_such_gl: ")
+    assert not (tmp_path / "shapes.png").exists()

@@ -553,13 +553,13 @@ def test_tiny_reproduction_writes_a_report_that_matches_the_schema(tiny_run):
     if "reason" in curved:
         assert f"Absent: {curved['reason']}" in markdown
     else:
-        assert curved["seeds"] == [0, 1] and sorted(curved["shapes"]) == ["cylinder", "wave"]
+        assert curved["seeds"] == [0, 1] and list(curved["shapes"]) == ["cylinder"]
         assert [a["key"] for a in curved["aims"]] == ["fit", "contact", "e_ave", "flat_path_fails"]
         for replica in (0, 1):  # the flat reference is the control stage's own task-1 Correct run
             reference = metrics["per_replica"][replica]["curved"]["reference"]
             assert reference["e_ave"] == pytest.approx(
                 metrics["per_replica"][replica]["control"]["task1"]["correct"]["per_seed"][0])
-        assert "## Curved surfaces: the aims (over 2 replicas (seeds 0, 1))" in markdown
+        assert "## Curved surfaces: the aims (over 2 replicas, seeds 0, 1)" in markdown
         assert "## Curved surfaces: wiping along the fitted surface and along the flat plane" in markdown
 
 

@@ -32,7 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="full (the paper's scale, default), quick, or tiny (the CI end-to-end test)")
     parser.add_argument("--config", type=Path, default=None, metavar="YAML",
                         help="override fields of the preset (collect, train, encoder, recognition, "
-                        "comparison, control, pb_value, render)")
+                        "comparison, control, pb_value, curved, render)")
     parser.add_argument("--replicas", type=int, default=None, metavar="K",
                         help="independent replicas of everything random (collection, training and experiment "
                         "seeds), each in runs/NAME/replica<r>; every claim is judged in each and over them "

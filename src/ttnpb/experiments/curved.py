@@ -244,7 +244,7 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model = None if model_path is None else str(model_path)
-    names = list(dict.fromkeys([*settings.shapes, *settings.pictures]))
+    names = list(dict.fromkeys([*settings.pictures, *settings.shapes]))  # the picture's order
     jobs: list[Any] = [ShapeJob(name, settings.surface, seed, str(out / name), name in settings.shapes,
                                 settings.basic_steps, mpc_steps, warmup, model) for name in names]
     reference: dict[str, Any] | None = None

@@ -724,7 +724,7 @@ def _range_cell(entry: Any, digits: int = 3) -> str:
 def _curved_tables(metrics: Mapping[str, Any]) -> list[Table]:
     """The curved-surface section: the aims judged, the fit and the wiping over replicas (ranges), and
     each replica's figures; one line saying why where there are none."""
-    from ttnpb.experiments.curved import RUN_LABELS
+    from ttnpb.experiments.curved import RUN_KEYS, RUN_LABELS
 
     pooled = metrics.get("curved")
     if not isinstance(pooled, Mapping):
@@ -732,15 +732,16 @@ def _curved_tables(metrics: Mapping[str, Any]) -> list[Table]:
     if pooled.get("reason"):
         return [("Curved surfaces", ["section"], [[f"Absent: {pooled['reason']}"]])]
     replicas, seeds = pooled.get("replicas", 1), ", ".join(str(s) for s in pooled.get("seeds", []))
-    scope = f"over {replicas} replica{'s' if replicas != 1 else ''} (seeds {seeds}): min–max"
+    plural = "s" if replicas != 1 else ""
+    scope = f"over {replicas} replica{plural}, seed{plural} {seeds}"
     tables: list[Table] = [(
-        f"Curved surfaces: the aims ({scope.split(':')[0]})",
+        f"Curved surfaces: the aims ({scope})",
         ["aim", "rule", "holds in", "over replicas", "each replica", "verdict"],
         [[a["aim"], a["rule"], f"{a['holds_in']} of {len(a['per_replica'])}", a["measured"],
           "; ".join(f"replica {v['replica']} ({_holds_text(v['holds'])}): {v['measured']}"
                     for v in a["per_replica"]), _holds_text(a["holds"])] for a in pooled.get("aims", [])])]
     shapes = pooled.get("shapes", {})
-    tables.append((f"Curved surfaces: the depth-camera fit on the wiping path ({scope})",
+    tables.append((f"Curved surfaces: the depth-camera fit on the wiping path (min–max {scope})",
                    ["shape", "height error max [mm]", "height error rms [mm]", "normal error max [deg]",
                     "normal error rms [deg]"],
                    [[name, *(_range_cell(entry["fit"].get(m)) for m in
@@ -761,10 +762,11 @@ def _curved_tables(metrics: Mapping[str, Any]) -> list[Table]:
     if isinstance(reference, Mapping):
         rows.append(row(f"flat {surface}".strip(), "flat", "MPC", reference))
     for name, entry in shapes.items():
-        for key, run in entry["runs"].items():
+        for key in (k for k in RUN_KEYS if k in entry["runs"]):
             controller, path = RUN_LABELS[key]
-            rows.append(row(name, path, controller, run))
-    tables.append((f"Curved surfaces: wiping along the fitted surface and along the flat plane ({scope})",
+            rows.append(row(name, path, controller, entry["runs"][key]))
+    tables.append(("Curved surfaces: wiping along the fitted surface and along the flat plane (min–max "
+                   f"{scope})",
                    header, rows))
     rows = []
     for replica in metrics.get("per_replica", []):
@@ -773,8 +775,8 @@ def _curved_tables(metrics: Mapping[str, Any]) -> list[Table]:
             continue
         reference = section.get("reference")
         runs = [("flat", "flat", "MPC", reference)] if isinstance(reference, Mapping) else []
-        runs += [(name, *RUN_LABELS[key][::-1], run) for name, entry in section["shapes"].items()
-                 for key, run in entry["runs"].items()]
+        runs += [(name, *RUN_LABELS[key][::-1], entry["runs"][key])
+                 for name, entry in section["shapes"].items() for key in RUN_KEYS if key in entry["runs"]]
         for name, path, controller, run in runs:
             fit = section["shapes"].get(name, {}).get("fit", {})
             rows.append([str(replica.get("replica")), str(section.get("seed")), name,

@@ -9,7 +9,9 @@ the seeds; the PB map), ``recognition`` (online PB on Desk, Foam, Cardboard, Thi
 ``comparison`` (the online estimators paper, encoder and hybrid side by side: a change of surface, false
 alarms, unseen surfaces), ``control`` (tasks 1–3 x Basic, Correct, Wrong, Adaptive over seeds; Adaptive
 with ``control.estimator``, by default hybrid with the encoder stage's encoder) and ``pb_value`` (where
-the PB matters: cold start and a surface never trained on, :mod:`ttnpb.experiments.pb_value`). Replica r
+the PB matters: cold start and a surface never trained on, :mod:`ttnpb.experiments.pb_value`) and
+``curved`` (the depth-camera fit of curved sheets and wiping along them against the flat-plane path, on the
+replica's first control seed, :mod:`ttnpb.experiments.curved`). Replica r
 derives every seed from r (:func:`replica_config`); replica 0 keeps the preset's own seeds, so a run with
 K = 1 is the single run of before.
 
@@ -363,7 +365,7 @@ PRESETS: dict[str, ReproduceConfig] = {
         encoder=EncoderSettings(iterations=100, batch=64),
         comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=10, constant_steps=22,
                                       unseen=("thin_cardboard",)),
-        curved=CurvedSettings(basic_steps=20),
+        curved=CurvedSettings(shapes=("cylinder",), pictures=("cylinder", "wave"), basic_steps=20),
         prediction_seeds=2,
         replicas=2,
         estimates_s={"collect": 6, "train": 10, "seeds": 10, "evaluate": 4, "recognition": 6, "encoder": 2,

@@ -13,7 +13,8 @@ What the models check:
   surface has its 4-step prediction errors, every recognition surface its ``correct_fraction`` (null only
   for an untrained surface without an expected neighbour) and ``nearest``, every task every controller's
   E_ave, every estimator of an enabled comparison its change of surface (and, with a detector, its false
-  alarms), every stage its time; K replicas give K ``per_replica`` entries and K verdicts per claim.
+  alarms), an enabled curved section its wiped shapes and aims (or the reason it has none), every stage
+  its time; K replicas give K ``per_replica`` entries and K verdicts per claim.
 
 A problem is reported as one line naming its field path, e.g. ``missing control.task1.basic.mean`` or
 ``pb_map.silhouette = None: expected a finite number`` (:func:`schema_errors`).
