@@ -10,6 +10,10 @@ Writes ``seed<k>/curved.json`` (and its figures), ``curved.json`` (the figures p
 
     PYTHONPATH=src python benchmarks/bench_curved.py --out runs/bench_curved [--model model/ttnpb.pt]
 
+``--replica runs/demo/replica0``: that replica's model, and its control stage's task-1 Correct logs as the
+flat reference, as the reproduction's ``curved`` stage takes them; each seed's time is then the stage's
+cost, printed beside one control-stage unit (the flat MPC run, timed in the same process).
+
 ``--smoke``: one shape, one seed, 15 steps, no MPC: does it run.
 """
 
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 from pathlib import Path
 
@@ -31,6 +36,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="Basic-input steps per run")
     parser.add_argument("--model", type=Path, default=None, help="a trained TTNPB model: also run the MPC")
     parser.add_argument("--mpc-steps", type=int, default=150)
+    parser.add_argument("--replica", type=Path, default=None,
+                        help="a reproduction's replica folder: its model and control logs, as the curved "
+                             "stage takes them")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_curved"))
     parser.add_argument("--smoke", action="store_true", help="cylinder, 1 seed, 15 steps, no MPC")
     args = parser.parse_args()
@@ -38,20 +46,36 @@ def main() -> None:
         args.shapes, args.seeds, args.steps, args.model = "cylinder", 1, 15, None
     shapes = tuple(args.shapes.split(","))
     settings = CurvedSettings(shapes=shapes, pictures=shapes, basic_steps=args.steps)
+    if args.replica is not None:
+        args.model = args.replica / "model" / "ttnpb.pt"
     if args.model is not None:
         import torch
 
         torch.set_num_threads(1)
-    sections, seconds = [], []
+    sections, seconds, unit_seconds = [], [], []
     for seed in range(args.seeds):
+        reference = None
+        if args.replica is not None:
+            from ttnpb.experiments.curved import mpc_run
+            from ttnpb.experiments.recognition import cached_model
+
+            reference = args.replica / "control" / "runs" / f"task1_correct_seed{seed}.npz"
+            t0 = time.perf_counter()
+            mpc_run(cached_model(str(args.model)), settings.surface, args.mpc_steps, seed, 20)
+            unit_seconds.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         section = run_curved_study(args.out / f"seed{seed}", settings, seed=seed, model_path=args.model,
-                                   mpc_steps=args.mpc_steps)
+                                   mpc_steps=args.mpc_steps, reference_log=reference)
         seconds.append(time.perf_counter() - t0)
         if "reason" in section:
             raise SystemExit(f"error: {section['reason']}")
         sections.append(section)
-        print(f"seed {seed}: {seconds[-1]:.1f} s", flush=True)
+        print(f"seed {seed}: {seconds[-1]:.1f} s"
+              + (f"; one control-stage unit {unit_seconds[-1]:.1f} s" if unit_seconds else ""), flush=True)
+    if unit_seconds:
+        median, unit = statistics.median(seconds), statistics.median(unit_seconds)
+        print(f"median over seeds: {median:.1f} s, {median / unit:.1f} x one control-stage unit "
+              f"({unit:.1f} s)")
     pooled = pool_curved(sections)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "curved.json").write_text(json.dumps({"seeds": sections, "pooled": pooled,

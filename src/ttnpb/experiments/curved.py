@@ -248,11 +248,14 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
     jobs: list[Any] = [ShapeJob(name, settings.surface, seed, str(out / name), name in settings.shapes,
                                 settings.basic_steps, mpc_steps, warmup, model) for name in names]
     reference: dict[str, Any] | None = None
-    if model is not None and reference_log is not None and Path(reference_log).is_file():
+    reference_path, reused = out / "flat_mpc.npz", False  # made here, unless the control stage's log exists
+    if reference_log is not None and Path(reference_log).is_file():
+        reference_path, reused = Path(reference_log), True
+    if model is not None and reused:
         reference = {**control_log_figures(reference_log, WipeConfig().safety.contact_threshold),
                      "log": "control stage"}
     elif model is not None:
-        jobs.append(ReferenceJob(model, settings.surface, mpc_steps, seed, warmup, str(out / "flat_mpc.npz")))
+        jobs.append(ReferenceJob(model, settings.surface, mpc_steps, seed, warmup, str(reference_path)))
     done = _run_jobs(jobs, executor)
     failed = [d["render_error"] for d in done if isinstance(d, Mapping) and "render_error" in d]
     if failed:
@@ -263,8 +266,7 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
     result = {"settings": {**asdict(settings), "mpc_steps": mpc_steps, "warmup": warmup}, "seed": seed,
               "shapes": shapes, "reference": reference,
               "pictures": plot_shapes(out, names, settings.surface, out / "shapes.png").name,
-              "wiping": plot_wiping(out, settings.shapes, reference_log or out / "flat_mpc.npz",
-                                    out / "wiping.png").name}
+              "wiping": plot_wiping(out, settings.shapes, reference_path, out / "wiping.png").name}
     (out / "curved.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 
@@ -422,6 +424,10 @@ def pool_curved(sections: Sequence[Mapping[str, Any] | None]) -> dict[str, Any]:
         reasons = [s.get("reason") for s in sections if isinstance(s, Mapping) and s.get("reason")]
         return {"reason": str(reasons[0]) if reasons else "the curved stage did not run"}
     names = list(present[0]["shapes"])
+    def pooled_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        return {**{m: _range([r.get(m) for r in runs]) for m in FIGURE_METRICS if m in runs[0]},
+                "stopped": sum(1 for r in runs if r.get("stopped")), "runs": len(runs)}
+
     shapes: dict[str, Any] = {}
     for name in names:
         entries = [s["shapes"].get(name) or {} for s in present]
@@ -429,16 +435,11 @@ def pool_curved(sections: Sequence[Mapping[str, Any] | None]) -> dict[str, Any]:
         runs = {}
         for key in RUN_KEYS:
             per = [(e.get("runs") or {}).get(key) for e in entries]
-            if not all(isinstance(r, Mapping) for r in per):
-                continue
-            runs[key] = {**{m: _range([r.get(m) for r in per]) for m in FIGURE_METRICS if m in per[0]},
-                         "stopped": sum(1 for r in per if r.get("stopped")), "runs": len(per)}
+            if all(isinstance(r, Mapping) for r in per):
+                runs[key] = pooled_runs(per)
         shapes[name] = {"fit": fit, "runs": runs}
     references = [s.get("reference") for s in present]
-    reference = None
-    if all(isinstance(r, Mapping) for r in references):
-        reference = {**{m: _range([r.get(m) for r in references]) for m in FIGURE_METRICS},  # type: ignore[union-attr]
-                     "stopped": sum(1 for r in references if r.get("stopped")), "runs": len(references)}  # type: ignore[union-attr]
+    reference = pooled_runs(references) if all(isinstance(r, Mapping) for r in references) else None
     per_replica = [curved_aims(s) for s in present]
     aims = []
     for i, first in enumerate(per_replica[0]):
