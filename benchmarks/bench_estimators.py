@@ -52,7 +52,9 @@ def main() -> None:
     if args.model is None:
         torch.manual_seed(0)
         network = TTNPB(NetworkConfig()).eval()
-        encoder = FittedEncoder(PBEncoder(EncoderConfig()).eval(), network, torch.zeros(1, 2), {})
+        # a nominal held-out RMSE sizes hybrid's refinement radius (the cost does not depend on it)
+        encoder = FittedEncoder(PBEncoder(EncoderConfig()).eval(), network, torch.zeros(1, 2),
+                                {"validation_rmse": 0.05})
     else:
         model = load_model(args.model)
         network = model.network

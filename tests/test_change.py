@@ -65,9 +65,10 @@ def _network() -> TTNPB:
     return network.eval()
 
 
-def _encoder(network: TTNPB) -> FittedEncoder:
+def _encoder(network: TTNPB, rmse: float = 0.05) -> FittedEncoder:
     torch.manual_seed(1)
-    return FittedEncoder(PBEncoder(EncoderConfig(window=10, units=16)).eval(), network, torch.zeros(1, 2), {})
+    return FittedEncoder(PBEncoder(EncoderConfig(window=10, units=16)).eval(), network, torch.zeros(1, 2),
+                         {"validation_rmse": rmse})
 
 
 def _stream(n: int, level: float, seed: int) -> list[tuple[np.ndarray, ...]]:
@@ -153,3 +154,69 @@ def test_cli_estimator_options_fail_with_one_line(tmp_path, capsys) -> None:
     with pytest.raises(SystemExit):
         main(["recognize", "--model", str(path), "--out", out, "--estimator", "kalman"])
     assert "invalid choice: 'kalman'" in capsys.readouterr().err
+
+
+def test_limit_to_moves_p_onto_the_ball_and_keeps_the_momentum() -> None:
+    estimator = PBEstimator(_network(), RecognitionConfig(lr=0.5), initial_pb=np.array([0.3, 0.4]))
+    for transition in _stream(12, 80.0, 4):
+        estimator.add_transition(*transition)  # two updates: the momentum buffer is non-zero
+    momentum = estimator._optimizer.state[estimator._pb]["momentum_buffer"].clone()
+    center = estimator.pb + np.array([1.0, 0.0])
+    assert estimator.limit_to(center, 0.25)
+    np.testing.assert_allclose(np.linalg.norm(estimator.pb - center), 0.25, rtol=1e-5)
+    torch.testing.assert_close(estimator._optimizer.state[estimator._pb]["momentum_buffer"], momentum)
+    before = estimator.pb
+    assert not estimator.limit_to(center, 0.5)  # already inside: p stays
+    np.testing.assert_array_equal(estimator.pb, before)
+
+
+def test_hybrid_refinement_stays_within_its_radius_of_the_encoders_window_pb() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    stream = _stream(40, 80.0, 5)
+    never = ChangeDetectorConfig(threshold=1e9)  # the detector never fires here: the refinement alone
+    # a large learning rate: the paper's update alone carries p far from the encoder's estimate
+    free = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=1e9)
+    bounded = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=0.02)
+    free_gaps, bounded_gaps = [], []
+    for transition in stream:
+        for estimator, gaps in ((free, free_gaps), (bounded, bounded_gaps)):
+            estimator.add_transition(*transition)
+            window = encoder.estimate(*estimator.paper.newest(encoder.window))
+            gaps.append(float(np.linalg.norm(estimator.pb - window)))
+    assert bounded.paper.updates == free.paper.updates == 30
+    assert max(free_gaps) > 0.1  # unbounded, the refinement wanders off
+    assert max(bounded_gaps) <= 0.02 + 1e-6
+    assert max(bounded_gaps[10:]) > 0.01  # and the bounded one still refines, up to the radius
+
+
+def test_hybrids_default_radius_is_twice_the_encoders_held_out_rmse() -> None:
+    network = _network()
+    assert SwitchingEstimator(network, _encoder(network, rmse=0.04)).refine_radius == pytest.approx(0.08)
+    assert SwitchingEstimator(network, _encoder(network), refine=False).refine_radius == np.inf
+
+
+def test_bad_refinement_radius_or_an_encoder_without_held_out_rmse_is_rejected() -> None:
+    network = _network()
+    for radius in (0.0, -1.0, float("nan")):
+        with pytest.raises(ConfigError, match="refine_radius"):
+            SwitchingEstimator(network, _encoder(network), refine_radius=radius)
+    unmeasured = FittedEncoder(_encoder(network).encoder, network, torch.zeros(1, 2), {})
+    with pytest.raises(ConfigError, match="no held-out RMSE") as error:
+        make_estimator("hybrid", network, unmeasured)
+    assert "\n" not in str(error.value)
+    assert make_estimator("encoder", network, unmeasured).refine is False  # the encoder alone needs none
+
+
+def test_comparison_rejects_unseen_runs_no_longer_than_the_approach(tmp_path) -> None:
+    from ttnpb.experiments.recognition import RecognitionError, compare_estimators
+    from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
+    from ttnpb.model.training import TrainConfig
+
+    model = TrainedModel(network=_network(), pbs=torch.zeros(1, 2), trials=[TrialInfo("trial_000", "desk",
+                         (10.0, 30.0))], config=TrainConfig(network=SMALL))
+    path = save_model(model, tmp_path / "m.pt")
+    with pytest.raises(RecognitionError, match="unseen_steps 20") as error:
+        compare_estimators(path, tmp_path / "out", estimators=("paper",), constant_steps=300, unseen_steps=20,
+                           progress=False)
+    assert "\n" not in str(error.value) and not (tmp_path / "out").exists()  # nothing ran

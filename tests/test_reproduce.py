@@ -413,6 +413,7 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
     ("comparison: {change_to: thin_cardboard}", r"comparison.change_to = 'thin_cardboard': the model must "
      "be trained on it"),
     ("comparison: {constant_steps: 20}", r"comparison.constant_steps = 20: expected more than the 20 steps"),
+    ("comparison: {unseen_steps: 5}", r"comparison.unseen_steps = 5: expected more than the 20 steps"),
 ])
 def test_bad_encoder_and_comparison_settings_fail_in_one_line(tmp_path, yaml, message):
     path = tmp_path / "bad.yaml"

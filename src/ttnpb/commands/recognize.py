@@ -60,7 +60,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          "alarms and final distance over --constant-steps on each trained surface, and "
                          "the same runs on --unseen")
     compare.add_argument("--constant-steps", type=int, default=300,
-                         help="steps of each constant-surface run for --compare (default 300)")
+                         help="steps of each run on a trained surface for --compare (default 300)")
+    compare.add_argument("--unseen-steps", type=int, default=None,
+                         help="steps of each run on an --unseen surface (default: --constant-steps)")
     compare.add_argument("--unseen", default="thin_cardboard",
                          help="comma-separated surfaces without a trained PB for --compare (names or YAML "
                          "files; 'none' for none), default thin_cardboard")
@@ -133,7 +135,8 @@ def run(args: argparse.Namespace) -> int:
         metrics = experiment.compare_estimators(
             args.model, args.out, encoder_path=args.encoder, estimators=estimators, seeds=args.seeds,
             change=change, change_at=args.steps, change_steps=args.steps, constant_steps=args.constant_steps,
-            unseen_surfaces=unseen, workers=args.workers, progress=not args.no_progress)
+            unseen_steps=args.unseen_steps, unseen_surfaces=unseen, workers=args.workers,
+            progress=not args.no_progress)
         print(experiment.format_comparison_table(metrics))
         print(f"wrote {args.out / 'comparison.json'}, {args.out / 'comparison.png'}")
         return 0

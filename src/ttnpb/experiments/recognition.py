@@ -427,7 +427,7 @@ def _run_comparison_unit(unit: _ComparisonUnit) -> dict[str, Any]:
 def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_path: str | Path | None = None,
                        estimators: Sequence[str] = ("paper", "encoder", "hybrid"), seeds: int = 5,
                        change: tuple[str, str] | None = ("desk", "foam"), change_at: int = 100,
-                       change_steps: int = 100, constant_steps: int = 300,
+                       change_steps: int = 100, constant_steps: int = 300, unseen_steps: int | None = None,
                        trained_surfaces: Sequence[str] | None = None,
                        unseen_surfaces: Sequence[SurfaceLike] = COMPARISON_UNSEEN, workers: int = 1,
                        progress: bool = True, first_seed: int = 0, constant_seeds: int | None = None,
@@ -443,8 +443,9 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
       contact are a real change), per surface and seed; None for ``paper``, which has no detector;
     - ``final_distance``: on each trained surface, the final distance to its own trained PB, and the
       fraction of seeds that end nearest it;
-    - ``unseen``: the same runs on surfaces without a trained PB (Thin Cardboard, user YAML surfaces):
-      the final nearest surface per seed, the distance to it and the PB's wander (the norm of its std
+    - ``unseen``: runs of ``unseen_steps`` (default ``constant_steps``) on surfaces without a trained PB
+      (Thin Cardboard, user YAML surfaces), their alarms counted as on the trained surfaces: the final
+      nearest surface per seed, the distance to it and the PB's wander (the norm of its std
       over the last 100 steps) with how often the nearest surface changes in them.
 
     Writes ``comparison.json`` and ``comparison.png`` (the switch, per estimator and seed) into
@@ -465,12 +466,14 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     if any(e != "paper" for e in estimators):
         load_encoder_for(model_path, model, encoder_path)  # fail before any run
     constant_seeds = seeds if constant_seeds is None else constant_seeds
-    if (seeds < 1 or change_at < 1 or change_steps < 1 or constant_steps <= _APPROACH_STEPS
+    unseen_steps = constant_steps if unseen_steps is None else unseen_steps
+    if (seeds < 1 or change_at < 1 or change_steps < 1 or min(constant_steps, unseen_steps) <= _APPROACH_STEPS
             or not 1 <= constant_seeds <= seeds or first_seed < 0):
         raise RecognitionError(f"seeds {seeds}, change_at {change_at}, change_steps {change_steps}, "
-                               f"constant_steps {constant_steps}, constant_seeds {constant_seeds}, "
-                               f"first_seed {first_seed}: expected >= 1 each, constant_steps > "
-                               f"{_APPROACH_STEPS}, constant_seeds <= seeds and first_seed >= 0")
+                               f"constant_steps {constant_steps}, unseen_steps {unseen_steps}, "
+                               f"constant_seeds {constant_seeds}, first_seed {first_seed}: expected >= 1 "
+                               f"each, constant_steps and unseen_steps > {_APPROACH_STEPS}, "
+                               "constant_seeds <= seeds and first_seed >= 0")
     trained = list(trained_surfaces) if trained_surfaces is not None else list(model.surfaces)
     units = []
     for estimator in estimators:
@@ -482,10 +485,11 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                                              change[1], change_at))
             if seed >= first_seed + constant_seeds:
                 continue
-            for surface in [*trained, *unseen_surfaces]:
+            for surface, steps in [*((s, constant_steps) for s in trained),
+                                   *((s, unseen_steps) for s in unseen_surfaces)]:
                 units.append(_ComparisonUnit(str(model_path),
                                              None if encoder_path is None else str(encoder_path),
-                                             estimator, "constant", str(surface), seed, constant_steps))
+                                             estimator, "constant", str(surface), seed, steps))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # each finished run is appended to runs.jsonl at once; a rerun into the same folder skips those runs
@@ -517,7 +521,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     metrics["settings"] = {"seeds": seeds, "first_seed": first_seed, "constant_seeds": constant_seeds,
                            "change": list(change) if change else None, "change_at": change_at,
                            "change_steps": change_steps, "constant_steps": constant_steps,
-                           "approach_steps": _APPROACH_STEPS, "estimators": list(estimators)}
+                           "unseen_steps": unseen_steps, "approach_steps": _APPROACH_STEPS,
+                           "estimators": list(estimators)}
     (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
     if change is not None:
         plot_comparison(model, records, out / "comparison.png", change)

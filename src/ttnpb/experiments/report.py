@@ -672,7 +672,8 @@ def _comparison_tables(metrics: Mapping[str, Any]) -> list[Table]:
     adaptive = _adaptive_estimator(metrics)
     header = ["estimator", f"{change[0]} → {change[1]} at step {at}: steps to switch per seed", "median",
               "within 10 steps", f"false alarms after step {settings.get('approach_steps', 20)} on a "
-              f"constant surface ({settings.get('constant_steps', '?')}-step runs)",
+              f"constant surface ({settings.get('constant_steps', '?')}-step runs on a trained surface, "
+              f"{settings.get('unseen_steps', settings.get('constant_steps', '?'))} on an unseen one)",
               "final distance to the trained PB (nearest own)", "unseen surfaces: final nearest (runs), "
               "distance to it, wander"]
     rows = []

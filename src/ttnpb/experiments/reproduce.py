@@ -220,9 +220,10 @@ class EncoderSettings:
 class ComparisonSettings:
     """The online estimators side by side (:func:`ttnpb.experiments.recognition.compare_estimators`):
     ``change_from`` for ``change_at`` steps, then ``change_to`` for ``change_steps``, ``seeds`` runs per
-    estimator; then ``constant_steps`` on every trained surface and on each of ``unseen`` (preset names
-    or SurfaceSpec YAML files, relative to the working directory) with the first ``constant_seeds`` of
-    them. Replica r uses seeds ``first_seed + r * seeds`` onwards."""
+    estimator; then ``constant_steps`` on every trained surface (the false alarms: 300 at full, the aim's
+    length) and ``unseen_steps`` on each of ``unseen`` (preset names or SurfaceSpec YAML files, relative
+    to the working directory; their figures read the last 100 steps), with the first ``constant_seeds``
+    of them. Replica r uses seeds ``first_seed + r * seeds`` onwards."""
 
     enabled: bool = True
     estimators: tuple[str, ...] = ESTIMATORS
@@ -232,7 +233,8 @@ class ComparisonSettings:
     change_at: int = 60  # [steps] on change_from before the change
     change_steps: int = 100  # [steps] on change_to after it
     constant_seeds: int = 1
-    constant_steps: int = 150  # alarms in the first 20 steps are the approach, not counted
+    constant_steps: int = 300  # on each trained surface; alarms in the first 20 steps are the approach
+    unseen_steps: int = 150  # on each unseen surface (the same rule for alarms)
     unseen: tuple[str, ...] = ("thin_cardboard", "examples/surfaces/rubber_mat.yaml",
                                "examples/surfaces/cork_board.yaml")
     first_seed: int = 0
@@ -245,9 +247,10 @@ class ComparisonSettings:
         if self.constant_seeds > self.seeds:
             raise ConfigError(f"comparison.constant_seeds = {self.constant_seeds!r}: expected at most "
                               f"comparison.seeds ({self.seeds})")
-        if self.constant_steps <= COMPARISON_APPROACH_STEPS:
-            raise ConfigError(f"comparison.constant_steps = {self.constant_steps!r}: expected more than the "
-                              f"{COMPARISON_APPROACH_STEPS} steps of the approach")
+        for name in ("constant_steps", "unseen_steps"):
+            if not getattr(self, name) > COMPARISON_APPROACH_STEPS:
+                raise ConfigError(f"comparison.{name} = {getattr(self, name)!r}: expected more than the "
+                                  f"{COMPARISON_APPROACH_STEPS} steps of the approach")
         if self.change_from == self.change_to:
             raise ConfigError(f"comparison.change_to = {self.change_to!r}: must differ from "
                               "comparison.change_from")
@@ -326,7 +329,7 @@ PRESETS: dict[str, ReproduceConfig] = {
         preset="full",
         replicas=3,
         estimates_s={"collect": 120, "train": 210, "seeds": 420, "evaluate": 30, "recognition": 130,
-                     "encoder": 30, "comparison": 100, "control": 300, "pb_value": 40, "curved": 40,
+                     "encoder": 30, "comparison": 150, "control": 300, "pb_value": 40, "curved": 40,
                      "render": 15, "report": 10},
     ),
     # the same report on less data (aim: < 3 min on 2 cores)
@@ -343,7 +346,7 @@ PRESETS: dict[str, ReproduceConfig] = {
         render=RenderSettings(steps=25),
         pb_value=PBValueSettings(steps=200),
         encoder=EncoderSettings(iterations=1000),
-        comparison=ComparisonSettings(change_at=40, change_steps=50, constant_steps=60),
+        comparison=ComparisonSettings(change_at=40, change_steps=50, constant_steps=60, unseen_steps=60),
         curved=CurvedSettings(basic_steps=60),
         prediction_seeds=1,
         replicas=1,  # one replica: the report says that it shows no spread over replicas
@@ -364,7 +367,7 @@ PRESETS: dict[str, ReproduceConfig] = {
         pb_value=PBValueSettings(steps=60),
         encoder=EncoderSettings(iterations=100, batch=64),
         comparison=ComparisonSettings(seeds=1, change_at=15, change_steps=10, constant_steps=22,
-                                      unseen=("thin_cardboard",)),
+                                      unseen_steps=22, unseen=("thin_cardboard",)),
         curved=CurvedSettings(shapes=("cylinder",), pictures=("cylinder", "wave"), basic_steps=20),
         prediction_seeds=2,
         replicas=2,
@@ -692,7 +695,7 @@ def _comparison(ctx: StageContext) -> dict[str, Any]:
             ctx.run_dir / MODEL, ctx.path(f"{COMPARISON_DIR}/x").parent, encoder_path=ctx.run_dir / ENCODER,
             estimators=tuple(m.estimators), seeds=m.seeds, first_seed=m.first_seed,
             change=(m.change_from, m.change_to), change_at=m.change_at, change_steps=m.change_steps,
-            constant_seeds=m.constant_seeds, constant_steps=m.constant_steps,
+            constant_seeds=m.constant_seeds, constant_steps=m.constant_steps, unseen_steps=m.unseen_steps,
             unseen_surfaces=tuple(m.unseen), progress=ctx.progress, executor=ctx.executor))
 
 

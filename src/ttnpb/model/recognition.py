@@ -232,6 +232,17 @@ class PBEstimator(_StepFeeder):
         self._pb = torch.nn.Parameter(torch.tensor(np.asarray(pb, dtype=np.float32).reshape(1, 2)))
         self._optimizer = torch.optim.SGD([self._pb], lr=self.config.lr, momentum=self.config.momentum)
 
+    def limit_to(self, center: np.ndarray, radius: float) -> bool:
+        """Move p in place to the nearest point within ``radius`` of ``center`` (2,) if it lies farther;
+        the momentum is kept (the update goes on from there). Returns whether p moved."""
+        with torch.no_grad():
+            offset = self._pb[0] - torch.as_tensor(np.asarray(center, np.float32))  # (2,)
+            distance = float(offset.norm())
+            if distance <= radius:
+                return False
+            self._pb[0] -= offset * (1.0 - radius / distance)
+        return True
+
     def newest(self, count: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The newest ``count`` transitions, oldest first, as tensors (no copy to numpy): forces (n, 72),
         position (n, 3), u (n, 3), next_forces (n, 72), n = min(count, transitions held)."""
@@ -287,14 +298,26 @@ class SwitchingEstimator(_StepFeeder):
     (``encoder``) it is the encoder's PB from the newest ``encoder.window`` transitions of the buffer,
     every step; with ``refine=True``
     (``hybrid``) it is the encoder's PB while the buffer holds at most N_thre transitions since the last
-    reset, and from then on the paper's update (N_max 30, N_thre 10, 3 epochs) refines it from there.
+    reset, and from then on the paper's update (N_max 30, N_thre 10, 3 epochs) refines it from there,
+    kept within ``refine_radius`` of the encoder's PB of the newest ``encoder.window`` transitions.
+
+    Why the radius: on a constant surface the paper's update fits the newest 30 steps, and the PB that
+    fits them best moves with the phase of the wiping stroke (it reverses every 20 steps), not with the
+    surface; unbounded, the refined PB drifted up to 0.2 from the surface's trained PB within a
+    half-stroke while the encoder's window PB stayed within 0.03, and at the next reversal the drifted
+    PB mispredicted the newest transition so badly that the detector fired (docs/recognition.md). The
+    default radius is ``REFINE_RADIUS_RMSE`` = 2 times the encoder's held-out RMSE in the PB plane
+    (measured on the training trials' held-out parts when it was fitted, ``metadata["validation_rmse"]``):
+    for errors spread as a circular Gaussian, 98% of the true PBs lie that close to the encoder's
+    estimate, so the update may move the PB anywhere the encoder's error allows, and no farther.
 
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
     """
 
     def __init__(self, network: TTNPB, encoder, config: RecognitionConfig | None = None,
-                 detector_config=None, *, refine: bool = True, folded: bool = True) -> None:
+                 detector_config=None, *, refine: bool = True, folded: bool = True,
+                 refine_radius: float | None = None) -> None:
         from ttnpb.model.change import ChangeDetectorConfig
 
         self.paper = PBEstimator(network, config, folded=folded)
@@ -304,6 +327,12 @@ class SwitchingEstimator(_StepFeeder):
         self.encoder = encoder  # a ttnpb.model.encoder.FittedEncoder on the same network
         self.detector_config = detector_config or ChangeDetectorConfig()
         self.refine = refine
+        if refine_radius is None:
+            refine_radius = default_refine_radius(encoder) if refine else math.inf  # encoder: no refinement
+        self.refine_radius = refine_radius  # [PB plane] hybrid's refined PB stays this close to the encoder's
+        if not (isinstance(refine_radius, (int, float)) and refine_radius > 0):
+            raise ConfigError(f"refine_radius = {self.refine_radius!r}: expected a positive distance in "
+                              "the PB plane")
         self.reset()
 
     def reset(self, initial_pb: np.ndarray | None = None) -> None:
@@ -338,6 +367,7 @@ class SwitchingEstimator(_StepFeeder):
             refining = False
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
+            paper.limit_to(self.encoder.estimate(*paper.newest(self.encoder.window)), self.refine_radius)
         else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
             paper.set_pb(self.encoder.estimate(*paper.newest(self.encoder.window)))
         self.transitions += 1
@@ -357,6 +387,19 @@ class SwitchingEstimator(_StepFeeder):
     @property
     def n_transitions(self) -> int:
         return self.paper.n_transitions
+
+
+REFINE_RADIUS_RMSE = 2.0  # hybrid's refinement stays within this many encoder held-out RMSEs of its PB
+
+
+def default_refine_radius(encoder) -> float:
+    """The hybrid refinement's radius for ``encoder``: ``REFINE_RADIUS_RMSE`` times its held-out RMSE in
+    the PB plane, recorded when it was fitted (see :class:`SwitchingEstimator`)."""
+    rmse = (getattr(encoder, "metadata", None) or {}).get("validation_rmse")
+    if not (isinstance(rmse, (int, float)) and math.isfinite(rmse) and rmse > 0):
+        raise ConfigError(f"the PB encoder has no held-out RMSE (validation_rmse {rmse!r}) to size the "
+                          "hybrid's refinement by; fit it again with ttnpb train-encoder MODEL DATASET")
+    return REFINE_RADIUS_RMSE * float(rmse)
 
 
 def make_estimator(kind: str, network: TTNPB, encoder=None, config: RecognitionConfig | None = None,
