@@ -4,7 +4,8 @@ The paper's online recognition (:class:`~ttnpb.model.recognition.PBEstimator`) m
 and needs tens of steps to follow a change of surface. The encoder gives a PB from one forward pass over
 the newest ``window`` transitions, in the manner of RMA's adaptation module and CaDM's context encoder
 (both map a short history of state-action pairs to a latent in one pass). The hybrid estimator uses it
-as the starting point that the paper's update then refines.
+as the starting point that the paper's update then refines, and as the centre of the disc the refined
+PB is kept in (its radius from this encoder's held-out RMSE, ``metadata["validation_rmse"]``).
 
 Architecture (a set encoder, so any number of transitions from 1 to ``window`` is accepted): each
 transition (F_t, x_t, u_t, F_{t+1} - F_t), normalised with the TTNPB's own normaliser, goes through a

@@ -303,9 +303,10 @@ class SwitchingEstimator(_StepFeeder):
 
     Why the radius: on a constant surface the paper's update fits the newest 30 steps, and the PB that
     fits them best moves with the phase of the wiping stroke (it reverses every 20 steps), not with the
-    surface; unbounded, the refined PB drifted up to 0.2 from the surface's trained PB within a
-    half-stroke while the encoder's window PB stayed within 0.03, and at the next reversal the drifted
-    PB mispredicted the newest transition so badly that the detector fired (docs/recognition.md). The
+    surface; unbounded, the refined PB drifted far from the surface's trained PB within a half-stroke
+    while the encoder's window PB stayed close to it, and at the next reversal the drifted PB
+    mispredicted the newest transition so badly that the detector fired (measured in
+    docs/recognition.md, *False alarms on a constant surface*). The
     default radius is ``REFINE_RADIUS_RMSE`` = 2 times the encoder's held-out RMSE in the PB plane
     (measured on the training trials' held-out parts when it was fitted, ``metadata["validation_rmse"]``):
     for errors spread as a circular Gaussian, 98% of the true PBs lie that close to the encoder's
