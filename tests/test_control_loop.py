@@ -178,3 +178,24 @@ def test_fit_pb_names_the_surface_a_recording_was_made_on(small_model: Path, tmp
     assert len(err) == 1 and "no trial trial_009" in err[0] and "trial_000" in err[0]
     assert main(["fit-pb", str(tmp_path / "missing.h5"), "--model", str(small_model)]) == 2
     assert "missing.h5: no such file" in capsys.readouterr().err
+
+
+def test_the_detector_trace_script_records_every_step_of_a_change(small_model: Path, tmp_path: Path) -> None:
+    """scripts/detector_trace.py: the per-step evidence, CUSUM sum and distances of a Desk -> Foam run."""
+    import importlib.util
+
+    from ttnpb.model.encoder import EncoderConfig, fit_encoder
+
+    spec = importlib.util.spec_from_file_location(
+        "detector_trace", Path(__file__).resolve().parents[1] / "scripts" / "detector_trace.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    model = load_model(small_model)
+    encoder, _ = fit_encoder(model, read_trials(small_model.parent / "train.h5"),
+                             EncoderConfig(window=10, units=16, iterations=50))
+    forces, positions, inputs = script.record_motion("desk", 40, 0, "foam", 20)
+    assert forces.shape == (40, 24, 3) and positions.shape == (40, 3) and inputs.shape == (40, 3)
+    rows = script.trace(model, encoder, "hybrid", "foam", forces, positions, inputs)
+    assert all(len(values) == 39 for values in rows.values())  # one per completed transition
+    assert all(np.isfinite(rows[key]).all() for key in ("z", "S", "d_estimate", "d_window", "d_recent"))
+    assert min(rows["S"]) >= 0.0 and all(isinstance(a, bool) for a in rows["alarm"])
