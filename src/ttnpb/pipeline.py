@@ -77,6 +77,12 @@ class StageContext:
         out.parent.mkdir(parents=True, exist_ok=True)
         return out
 
+    def folder(self, relative: str) -> Path:
+        """A folder in the run folder, created if missing."""
+        out = self.run_dir / relative
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+
 
 @dataclass(frozen=True)
 class Stage:

@@ -555,7 +555,7 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
     seeds = _other_seeds(ctx.config)
     if not seeds:
         return {"seeds": []}
-    folder = ctx.path(f"{SEEDS_DIR}/x").parent
+    folder = ctx.folder(SEEDS_DIR)
     pairs = seed_pairs(load_model(ctx.run_dir / MODEL), ctx.run_dir / DATASET, folder, seeds,
                        workers=ctx.config.collect.workers, progress=ctx.progress, executor=ctx.executor)
     return {"seeds": seeds, "validation_loss": {str(seed): [pair[0].metadata.get("validation_loss"),
@@ -566,7 +566,7 @@ def _seeds(ctx: StageContext) -> dict[str, Any]:
 def _evaluate(ctx: StageContext) -> dict[str, Any]:
     from ttnpb.experiments.evaluation import evaluate
 
-    return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.path(f"{EVALUATION_DIR}/x").parent,
+    return dict(evaluate(ctx.run_dir / MODEL, ctx.run_dir / DATASET, ctx.folder(EVALUATION_DIR),
                          no_pb_model_path=ctx.run_dir / NO_PB_MODEL, progress=ctx.progress,
                          seeds=ctx.config.prediction_seeds, seed_folder=ctx.run_dir / SEEDS_DIR,
                          workers=ctx.config.collect.workers, executor=ctx.executor))
@@ -615,7 +615,7 @@ def _recognition(ctx: StageContext) -> dict[str, Any]:
 
     r: RecognitionSettings = ctx.config.recognition
     with _one_torch_thread():
-        return dict(run_recognition_study(ctx.run_dir / MODEL, ctx.path(f"{RECOGNITION_DIR}/x").parent,
+        return dict(run_recognition_study(ctx.run_dir / MODEL, ctx.folder(RECOGNITION_DIR),
                                           surfaces=tuple(r.surfaces), seeds=r.seeds, steps=r.steps,
                                           change=(r.change_from, r.change_to), change_steps=r.change_steps,
                                           progress=ctx.progress, first_seed=r.first_seed,
@@ -627,7 +627,7 @@ def _control(ctx: StageContext) -> dict[str, Any]:
 
     c: ControlSettings = ctx.config.control
     with _one_torch_thread():
-        return dict(run_control_study(ctx.run_dir / MODEL, ctx.path(f"{CONTROL_DIR}/x").parent,
+        return dict(run_control_study(ctx.run_dir / MODEL, ctx.folder(CONTROL_DIR),
                                       surface=c.surface, wrong_surface=c.wrong_surface, tasks=tuple(c.tasks),
                                       controllers=tuple(c.controllers), seeds=c.seeds, steps=c.steps,
                                       warmup=c.warmup, progress=ctx.progress, first_seed=c.first_seed,
@@ -692,7 +692,7 @@ def _comparison(ctx: StageContext) -> dict[str, Any]:
     comparison_surfaces(m)  # a bad surface fails before any run
     with _one_torch_thread():
         return dict(compare_estimators(
-            ctx.run_dir / MODEL, ctx.path(f"{COMPARISON_DIR}/x").parent, encoder_path=ctx.run_dir / ENCODER,
+            ctx.run_dir / MODEL, ctx.folder(COMPARISON_DIR), encoder_path=ctx.run_dir / ENCODER,
             estimators=tuple(m.estimators), seeds=m.seeds, first_seed=m.first_seed,
             change=(m.change_from, m.change_to), change_at=m.change_at, change_steps=m.change_steps,
             constant_seeds=m.constant_seeds, constant_steps=m.constant_steps, unseen_steps=m.unseen_steps,
@@ -721,7 +721,7 @@ def _pb_value(ctx: StageContext) -> dict[str, Any]:
                                  split="unseen", executor=ctx.executor)
     with _one_torch_thread():
         return dict(run_pb_value(ctx.run_dir / MODEL, ctx.run_dir / NO_PB_MODEL, ctx.run_dir / DATASET,
-                                 unseen, ctx.path(f"{PB_VALUE_DIR}/x").parent,
+                                 unseen, ctx.folder(PB_VALUE_DIR),
                                  warmups=tuple(settings.warmups), fit_fraction=settings.fit_fraction))
 
 
@@ -746,7 +746,7 @@ def _curved(ctx: StageContext) -> dict[str, Any]:
     control: ControlSettings = ctx.config.control
     reference = _curved_reference_log(ctx.config)
     with _one_torch_thread():
-        result = dict(run_curved_study(ctx.path(f"{CURVED_DIR}/x").parent, settings, seed=control.first_seed,
+        result = dict(run_curved_study(ctx.folder(CURVED_DIR), settings, seed=control.first_seed,
                                        model_path=ctx.run_dir / MODEL, mpc_steps=control.steps,
                                        warmup=control.warmup,
                                        reference_log=None if reference is None else ctx.run_dir / reference,
