@@ -180,22 +180,68 @@ def test_fit_pb_names_the_surface_a_recording_was_made_on(small_model: Path, tmp
     assert "missing.h5: no such file" in capsys.readouterr().err
 
 
-def test_the_detector_trace_script_records_every_step_of_a_change(small_model: Path, tmp_path: Path) -> None:
+def test_the_detector_trace_script_records_every_step_of_a_change(small_model: Path, small_encoder) -> None:
     """scripts/detector_trace.py: the per-step evidence, CUSUM sum and distances of a Desk -> Foam run."""
     import importlib.util
-
-    from ttnpb.model.encoder import EncoderConfig, fit_encoder
 
     spec = importlib.util.spec_from_file_location(
         "detector_trace", Path(__file__).resolve().parents[1] / "scripts" / "detector_trace.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     model = load_model(small_model)
-    encoder, _ = fit_encoder(model, read_trials(small_model.parent / "train.h5"),
-                             EncoderConfig(window=10, units=16, iterations=50))
     forces, positions, inputs = script.record_motion("desk", 40, 0, "foam", 20)
     assert forces.shape == (40, 24, 3) and positions.shape == (40, 3) and inputs.shape == (40, 3)
-    rows = script.trace(model, encoder, "hybrid", "foam", forces, positions, inputs)
+    rows = script.trace(model, small_encoder, "hybrid", "foam", forces, positions, inputs)
     assert all(len(values) == 39 for values in rows.values())  # one per completed transition
     assert all(np.isfinite(rows[key]).all() for key in ("z", "S", "d_estimate", "d_window", "d_recent"))
     assert min(rows["S"]) >= 0.0 and all(isinstance(a, bool) for a in rows["alarm"])
+
+
+SMALL_ENCODER = "encoder/small.encoder.pt"  # under the module's temporary folder, not beside the model (which
+# would make the model's default Adaptive estimator hybrid in the other tests)
+
+
+@pytest.fixture(scope="module")
+def small_encoder(small_model: Path):
+    from ttnpb.model.encoder import EncoderConfig, fit_encoder, save_encoder
+
+    model = load_model(small_model)
+    encoder, _ = fit_encoder(model, read_trials(small_model.parent / "train.h5"),
+                             EncoderConfig(window=10, units=16, iterations=50))
+    path = small_model.parent / SMALL_ENCODER
+    path.parent.mkdir(exist_ok=True)
+    save_encoder(encoder, path)
+    return encoder
+
+
+def test_one_run_feeds_every_estimator_what_it_would_see_alone(small_model: Path, small_encoder) -> None:
+    """The random motion never reads the PB, so estimators fed one run match their runs of their own."""
+    from ttnpb.experiments.recognition import run_recognition, run_recognitions
+
+    model = load_model(small_model)
+    together = run_recognitions(model, "desk", 30, seed=2, estimators=("paper", "hybrid"), change_to="foam",
+                                change_at=15, encoder=small_encoder)
+    for run in together:
+        alone = run_recognition(model, "desk", 30, seed=2, estimator=run.estimator, change_to="foam",
+                                change_at=15, encoder=small_encoder)
+        np.testing.assert_array_equal(run.pb_history, alone.pb_history)
+        np.testing.assert_array_equal(run.forces, alone.forces)
+        assert run.alarms == alone.alarms and run.nearest == alone.nearest
+    assert not np.array_equal(together[0].pb_history, together[1].pb_history)
+
+
+def test_a_comparison_rerun_runs_only_the_estimators_it_lacks(small_model: Path, small_encoder,
+                                                              tmp_path: Path) -> None:
+    from ttnpb.experiments.recognition import compare_estimators
+
+    settings = {"seeds": 1, "change": ("desk", "foam"), "change_at": 12, "change_steps": 10,
+                "constant_steps": 25, "trained_surfaces": ("desk",), "unseen_surfaces": (), "progress": False}
+    settings["encoder_path"] = small_model.parent / SMALL_ENCODER
+    first = compare_estimators(small_model, tmp_path, estimators=("paper",), **settings)
+    log = tmp_path / "runs.jsonl"
+    paper_lines = log.read_text().splitlines()
+    assert len(paper_lines) == 2  # the change run and the constant run, paper only
+    both = compare_estimators(small_model, tmp_path, estimators=("paper", "encoder"), **settings)
+    lines = log.read_text().splitlines()
+    assert lines[:2] == paper_lines and len(lines) == 4  # encoder's two records added, paper's kept
+    assert both["paper"] == first["paper"] and "encoder" in both

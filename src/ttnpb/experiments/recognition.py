@@ -9,6 +9,7 @@ its trials' PBs, as the PB map's nearest-neighbour metric counts), Euclidean in 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -87,9 +88,31 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
     ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
     ``sigma``: the random walk's (σ_θ, σ_z), a name of ``PAPER_SIGMAS`` or a pair.
     """
+    return run_recognitions(model, surface, steps, seed, estimators=(estimator,), change_to=change_to,
+                            change_at=change_at, recognition=recognition, sigma=sigma,
+                            wipe_config=wipe_config, sim_config=sim_config, backend=backend, robot=robot,
+                            progress=progress, encoder=encoder, detector=detector)[0]
+
+
+def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 0, *,
+                     estimators: Sequence[str] = ("paper",), change_to: SurfaceLike | None = None,
+                     change_at: int | None = None, recognition: RecognitionConfig | None = None,
+                     sigma: str | tuple[float, float] = "large", wipe_config: WipeConfig | None = None,
+                     sim_config: Any = None, backend: str = "sim", robot: Robot | None = None,
+                     progress: Any = None, encoder: Any = None, detector: Any = None) -> list[RecognitionRun]:
+    """:func:`run_recognition` for several estimators at once, on one run of the robot: one
+    :class:`RecognitionRun` per name in ``estimators``, in that order.
+
+    The motion is open loop with respect to the PB: the random walk draws u from its own seed and the
+    P-controller reads the measured forces, never the estimate, so every estimator fed the same steps
+    gets what it would have got on a run of its own (an estimator draws no random numbers), for the
+    cost of one run of the simulator (or of the arm) instead of one per estimator.
+    """
     from ttnpb.data.exploration import RandomWalkInput
     from ttnpb.robot.factory import create_robot
 
+    if not estimators:
+        raise RecognitionError("no estimator to run")
     on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
     surface = surface_ref(surface, simulated=on_simulator)
     change_to = None if change_to is None else surface_ref(change_to, simulated=on_simulator)
@@ -97,11 +120,8 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
     wipe_config = wipe_config or WipeConfig()
     walk = RandomWalkInput(ExplorationConfig(sigma_theta=sigmas[0], sigma_z=sigmas[1]),
                            wipe_config.input_range, seed=seed)
-    kind = estimator
-    estimator = make_estimator(kind, model.network, encoder, recognition, detector)
-    alarms: list[int] = []
-    history: list[np.ndarray] = []
-    nearest: list[str] = []
+    fed = [_FedEstimator(kind, make_estimator(kind, model.network, encoder, recognition, detector))
+           for kind in estimators]
     forces: list[np.ndarray] = []
     inputs: list[np.ndarray] = []
     own_robot = robot is None
@@ -110,13 +130,8 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
         robot.connect()
 
     def on_step(record: StepRecord) -> None:
-        fired = len(getattr(estimator, "alarms", ()))
-        estimator.observe(record.forces, record.hand_position, record.u)
-        if len(getattr(estimator, "alarms", ())) > fired:
-            alarms.append(int(record.step))
-        pb = estimator.pb
-        history.append(pb)
-        nearest.append(nearest_surface(model, pb))
+        for one in fed:
+            one.observe(model, record)
         forces.append(record.forces)
         inputs.append(record.u)
         if change_to is not None and change_at is not None and record.step == change_at - 1:
@@ -128,17 +143,35 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
     finally:
         if own_robot:
             robot.disconnect()
-    if not history:
+    if not forces:
         raise RecognitionError(f"recognition on {surface.name!r} recorded no step ({result.violation})")
-    final = history[-1]
-    return RecognitionRun(
-        surface=surface.name, seed=seed, pb_history=np.stack(history), nearest=nearest,
-        distances=surface_distances(model, final),
-        change=None if change_to is None else {"to": change_to.name, "at": int(change_at or 0)},
-        forces=np.stack(forces), inputs=np.stack(inputs),
-        stopped=_stop_reason(result), estimator=kind, alarms=alarms,
-        evidence=np.asarray(getattr(estimator, "evidence", ()), dtype=np.float64),
-    )
+    change = None if change_to is None else {"to": change_to.name, "at": int(change_at or 0)}
+    return [RecognitionRun(
+        surface=surface.name, seed=seed, pb_history=np.stack(one.history), nearest=one.nearest,
+        distances=surface_distances(model, one.history[-1]), change=change,
+        forces=np.stack(forces), inputs=np.stack(inputs), stopped=_stop_reason(result), estimator=one.kind,
+        alarms=one.alarms, evidence=np.asarray(getattr(one.estimator, "evidence", ()), dtype=np.float64),
+    ) for one in fed]
+
+
+@dataclass
+class _FedEstimator:
+    """One estimator of :func:`run_recognitions` and what it gave at each step."""
+
+    kind: str
+    estimator: Any  # PBEstimator | SwitchingEstimator
+    history: list[np.ndarray] = field(default_factory=list)  # (2,) per step
+    nearest: list[str] = field(default_factory=list)
+    alarms: list[int] = field(default_factory=list)
+
+    def observe(self, model, record: StepRecord) -> None:
+        fired = len(getattr(self.estimator, "alarms", ()))
+        self.estimator.observe(record.forces, record.hand_position, record.u)
+        if len(getattr(self.estimator, "alarms", ())) > fired:
+            self.alarms.append(int(record.step))
+        pb = self.estimator.pb
+        self.history.append(pb)
+        self.nearest.append(nearest_surface(model, pb))
 
 
 def _stop_reason(result) -> str | None:
@@ -392,11 +425,12 @@ COMPARISON_UNSEEN = ("thin_cardboard",)  # surfaces without a trained PB compare
 
 @dataclass(frozen=True)
 class _ComparisonUnit:
-    """One run of the comparison (picklable, for the executor)."""
+    """One simulated run of the comparison and the estimators fed its steps (picklable, for the
+    executor)."""
 
     model_path: str
     encoder_path: str | None
-    estimator: str
+    estimators: tuple[str, ...]
     kind: str  # change | constant
     surface: SurfaceLike  # a preset name, a YAML path or a reference
     seed: int
@@ -404,18 +438,28 @@ class _ComparisonUnit:
     change_to: SurfaceLike | None = None
     change_at: int | None = None
 
+    def record_key(self, estimator: str) -> str:
+        """The key of one estimator's record in runs.jsonl (what a rerun looks for)."""
+        return repr(("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
+                     None if self.change_to is None else str(self.change_to), self.change_at))
 
-def _run_comparison_unit(unit: _ComparisonUnit) -> dict[str, Any]:
+
+def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:
+    """The records of one simulated run, one per estimator of ``unit`` (:func:`run_recognitions`)."""
     from ttnpb.model.encoder import load_encoder_for
 
     model = cached_model(unit.model_path)
-    encoder = (None if unit.estimator == "paper"
+    encoder = (None if all(e == "paper" for e in unit.estimators)
                else load_encoder_for(unit.model_path, model, unit.encoder_path))
-    run = run_recognition(model, unit.surface, unit.steps, unit.seed, change_to=unit.change_to,
-                          change_at=unit.change_at, estimator=unit.estimator, encoder=encoder)
+    runs = run_recognitions(model, unit.surface, unit.steps, unit.seed, estimators=unit.estimators,
+                            change_to=unit.change_to, change_at=unit.change_at, encoder=encoder)
+    return [_comparison_record(unit, run) for run in runs]
+
+
+def _comparison_record(unit: _ComparisonUnit, run: RecognitionRun) -> dict[str, Any]:
     tail = run.pb_history[-min(100, len(run.pb_history)):]  # (<=100, 2) the last 100 steps
     last_nearest = run.nearest[-100:]
-    return {"estimator": unit.estimator, "kind": unit.kind, "surface": run.surface, "seed": unit.seed,
+    return {"estimator": run.estimator, "kind": unit.kind, "surface": run.surface, "seed": unit.seed,
             "steps_to_switch": run.steps_to_switch(), "alarms": run.alarms,
             "final_nearest": run.final_nearest, "distances": run.distances,
             "final_pb": run.final_pb.tolist(), "wander": float(np.linalg.norm(tail.std(0))),
@@ -475,24 +519,22 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                                f"each, constant_steps and unseen_steps > {_APPROACH_STEPS}, "
                                "constant_seeds <= seeds and first_seed >= 0")
     trained = list(trained_surfaces) if trained_surfaces is not None else list(model.surfaces)
-    units = []
-    for estimator in estimators:
-        for seed in range(first_seed, first_seed + seeds):
-            if change is not None:
-                units.append(_ComparisonUnit(str(model_path),
-                                             None if encoder_path is None else str(encoder_path),
-                                             estimator, "change", change[0], seed, change_at + change_steps,
-                                             change[1], change_at))
-            if seed >= first_seed + constant_seeds:
-                continue
-            for surface, steps in [*((s, constant_steps) for s in trained),
-                                   *((s, unseen_steps) for s in unseen_surfaces)]:
-                units.append(_ComparisonUnit(str(model_path),
-                                             None if encoder_path is None else str(encoder_path),
-                                             estimator, "constant", str(surface), seed, steps))
+    encoder_file = None if encoder_path is None else str(encoder_path)
+    runs = []  # (kind, surface, seed, steps, change_to, change_at): every estimator is fed each run
+    for seed in range(first_seed, first_seed + seeds):
+        if change is not None:
+            runs.append(("change", change[0], seed, change_at + change_steps, change[1], change_at))
+        if seed < first_seed + constant_seeds:
+            runs += [("constant", str(surface), seed, steps, None, None)
+                     for surface, steps in [*((s, constant_steps) for s in trained),
+                                            *((s, unseen_steps) for s in unseen_surfaces)]]
+    every = [_ComparisonUnit(str(model_path), encoder_file, tuple(estimators), *run) for run in runs]
+    # the records in the order of before: per estimator, then per run
+    keys = [unit.record_key(estimator) for estimator in estimators for unit in every]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    # each finished run is appended to runs.jsonl at once; a rerun into the same folder skips those runs
+    # each finished run's records are appended to runs.jsonl at once; a rerun into the same folder runs
+    # only the estimators whose record a run lacks
     log = out / "runs.jsonl"
     done: dict[str, dict[str, Any]] = {}
     if log.is_file():
@@ -502,16 +544,17 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
             except json.JSONDecodeError:  # a line cut by an interruption
                 continue
             done[entry["unit"]] = entry["record"]
-    keys = [repr(unit) for unit in units]
-    todo = [i for i, key in enumerate(keys) if key not in done]
+    todo = [dataclasses.replace(unit, estimators=missing) for unit in every
+            if (missing := tuple(e for e in estimators if unit.record_key(e) not in done))]
     bar = _progress_bar(len(todo), "estimator comparison (runs)", progress)
     try:
         with log.open("a") as handle:
             runner = executor if executor is not None else make_executor(workers)
-            for index, record in runner.as_completed(_run_comparison_unit, [units[i] for i in todo]):
-                done[keys[todo[index]]] = record
-                handle.write(json.dumps({"unit": keys[todo[index]], "record": record},
-                                        default=_json_default) + "\n")
+            for index, unit_records in runner.as_completed(_run_comparison_unit, todo):
+                for record in unit_records:
+                    key = todo[index].record_key(record["estimator"])
+                    done[key] = record
+                    handle.write(json.dumps({"unit": key, "record": record}, default=_json_default) + "\n")
                 handle.flush()
                 bar.update(1)
     finally:
