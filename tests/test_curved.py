@@ -11,7 +11,6 @@ import re
 import numpy as np
 import pytest
 
-from ttnpb.config import ConfigError
 from ttnpb.experiments.curved import (
     CurvedSettings,
     contact_figures,
@@ -20,7 +19,7 @@ from ttnpb.experiments.curved import (
     run_curved_study,
 )
 from ttnpb.experiments.report import Figure, build_metrics, validate_metrics, write_report
-from ttnpb.experiments.reproduce import PRESETS, ReproduceConfig
+from ttnpb.experiments.reproduce import ReproduceConfig
 
 
 def _run(contact=1.0, stopped=None, fz_std=10.0, max_fz=300.0, e_ave=None):
@@ -103,23 +102,6 @@ def test_contact_figures_count_from_the_first_contact():
     assert figures["max_taxel_fz"] == 900.0
     assert contact_figures(np.zeros((10, 24, 3)), 20.0) == {"contact_share": 0.0, "fz_std": None,
                                                             "max_taxel_fz": 0.0}
-
-
-@pytest.mark.parametrize(("yaml", "message"), [
-    ("curved: {shapes: [cylinder, saddle]}",
-     r"curved.shapes = \['cylinder', 'saddle'\]: unknown \['saddle'\]"),
-    ("curved: {shapes: []}", r"curved.shapes = \[\]: expected at least one shape preset"),
-    ("curved: {pictures: [wave, wave]}", r"curved.pictures = \['wave', 'wave'\]: values repeat"),
-    ("curved: {basic_steps: 0}", r"curved.basic_steps = 0: expected a positive integer"),
-    ("curved: {surface: plastic}", r"curved.surface = 'plastic': the model must be trained on it"),
-    ("curved: {colour: red}", r"curved.*colour"),
-])
-def test_bad_curved_settings_fail_in_one_line(tmp_path, yaml, message):
-    path = tmp_path / "bad.yaml"
-    path.write_text(yaml + "\n")
-    with pytest.raises(ConfigError, match=message) as error:
-        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])  # tiny trains desk, foam, cardboard
-    assert "\n" not in str(error.value)
 
 
 def test_a_disabled_curved_section_needs_no_trained_surface():

@@ -414,12 +414,19 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
      "be trained on it"),
     ("comparison: {constant_steps: 20}", r"comparison.constant_steps = 20: expected more than the 20 steps"),
     ("comparison: {unseen_steps: 5}", r"comparison.unseen_steps = 5: expected more than the 20 steps"),
+    ("curved: {shapes: [cylinder, saddle]}",
+     r"curved.shapes = \['cylinder', 'saddle'\]: unknown \['saddle'\]"),
+    ("curved: {shapes: []}", r"curved.shapes = \[\]: expected at least one shape preset"),
+    ("curved: {pictures: [wave, wave]}", r"curved.pictures = \['wave', 'wave'\]: values repeat"),
+    ("curved: {basic_steps: 0}", r"curved.basic_steps = 0: expected a positive integer"),
+    ("curved: {surface: plastic}", r"curved.surface = 'plastic': the model must be trained on it"),
+    ("curved: {colour: red}", r"curved.*colour"),
 ])
-def test_bad_encoder_and_comparison_settings_fail_in_one_line(tmp_path, yaml, message):
+def test_bad_encoder_comparison_and_curved_settings_fail_in_one_line(tmp_path, yaml, message):
     path = tmp_path / "bad.yaml"
     path.write_text(yaml + "\n")
     with pytest.raises(ConfigError, match=message) as error:
-        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
+        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])  # tiny trains desk, foam, cardboard
     assert "\n" not in str(error.value)
 
 
