@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ import torch
 from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import run_wipe
 from ttnpb.data.exploration import RandomWalkInput
+from ttnpb.errors import TTNPBError
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.encoder import load_encoder_for
 from ttnpb.model.recognition import make_estimator, surface_distances
@@ -83,7 +85,7 @@ def trace(model, encoder, kind: str, own: str, forces: np.ndarray, positions: np
     return rows
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", required=True)
     parser.add_argument("--encoder", default=None, help="encoder file (default: beside the model)")
@@ -98,12 +100,19 @@ def main() -> None:
     parser.add_argument("--out", required=True, help="figure (.png)")
     parser.add_argument("--json", default=None, help="also write the per-step record here")
     args = parser.parse_args()
+    if (args.change_to is None) != (args.change_at is None) or args.steps < 2 or (
+            args.change_at is not None and not 0 < args.change_at < args.steps):
+        parser.error("--change-to and --change-at go together, with 0 < --change-at < --steps (>= 2)")
     torch.set_num_threads(1)
-    model = load_model(args.model)
-    encoder = load_encoder_for(args.model, model, args.encoder)
-    own = args.change_to or surface_ref(args.surface).name
-    rows = trace(model, encoder, args.estimator, own,
-                 *record_motion(args.surface, args.steps, args.seed, args.change_to, args.change_at))
+    try:
+        model = load_model(args.model)
+        encoder = load_encoder_for(args.model, model, args.encoder)
+        own = surface_ref(args.change_to or args.surface).name
+        rows = trace(model, encoder, args.estimator, own,
+                     *record_motion(args.surface, args.steps, args.seed, args.change_to, args.change_at))
+    except TTNPBError as err:
+        print(f"detector_trace: error: {err}", file=sys.stderr)
+        return 2
     if args.json:
         Path(args.json).write_text(json.dumps(rows))
     steps = np.arange(1, len(rows["z"]) + 1)  # the transition t-1 -> t completes at step t
@@ -136,7 +145,8 @@ def main() -> None:
     for axes in (top, middle, bottom):
         axes.grid(alpha=0.3)
     save_figure(figure, args.out)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

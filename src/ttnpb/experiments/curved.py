@@ -277,7 +277,7 @@ def _curved_unit(job: ShapeJob | ReferenceJob) -> dict[str, Any]:
 
 def _run_jobs(jobs: Sequence[ShapeJob | ReferenceJob], executor: Any) -> list[dict[str, Any]]:
     """The jobs' results in order: on ``executor`` (one unit each), or one after the other here."""
-    if executor is None or getattr(executor, "workers", 1) == 1:
+    if executor is None:
         return [_curved_unit(job) for job in jobs]
     return list(executor.map(_curved_unit, list(jobs)))
 

@@ -603,13 +603,17 @@ def _controllers_named(label: str) -> list[str]:
     return [c for c, name in CONTROLLER_LABELS.items() if name in label.split(":", 1)[-1]]
 
 
+def _mean_f_ref(input_per_seed: Sequence[Sequence[float]] | None) -> str:
+    """The mean applied f_ref_z over runs, from each run's mean u (n/a where not recorded)."""
+    if not input_per_seed:
+        return "n/a"
+    return _fmt(sum(u[2] for u in input_per_seed) / len(input_per_seed), 3)
+
+
 def _f_ref_per_replica(controls: Sequence[Mapping[str, Any]], task: str, controller: str) -> str:
-    """The mean f_ref_z of a controller's runs in each replica, "a / b / c" (n/a where not recorded)."""
-    cells = []
-    for control in controls:
-        inputs = control.get(task, {}).get(controller, {}).get("input_per_seed")
-        cells.append(_fmt(sum(u[2] for u in inputs) / len(inputs), 3) if inputs else "n/a")
-    return " / ".join(cells)
+    """The mean f_ref_z of a controller's runs in each replica, "a / b / c"."""
+    return " / ".join(_mean_f_ref(control.get(task, {}).get(controller, {}).get("input_per_seed"))
+                      for control in controls)
 
 
 def _task_loss_tables(control: Mapping[str, Mapping[str, Any]], controllers: Sequence[str]) -> list[Table]:
@@ -625,8 +629,7 @@ def _task_loss_tables(control: Mapping[str, Mapping[str, Any]], controllers: Seq
                 continue
             per_replica = (" (" + " / ".join(_fmt(v, 3) for v in run.loss_per_replica_mean) + ")"
                            if run.loss_per_replica_mean and len(run.loss_per_replica_mean) > 1 else "")
-            f_ref = (f"; f_ref_z {_fmt(sum(u[2] for u in run.input_per_seed) / len(run.input_per_seed), 3)}"
-                     if run.input_per_seed else "")
+            f_ref = f"; f_ref_z {_mean_f_ref(run.input_per_seed)}" if run.input_per_seed else ""
             cells.append(f"{_fmt(run.loss_mean)} ± {_fmt(run.loss_std, 2)}{per_replica}{f_ref}")
         if any(cells):
             rows.append([task, *cells])
