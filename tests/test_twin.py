@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from model_data import make_trials
-from ttnpb.config import WipeConfig, from_dict
+from ttnpb.config import WipeConfig, from_dict, to_dict
 from ttnpb.control.loop import ConstantInput, run_wipe
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import read_trials, validate
@@ -24,6 +24,7 @@ from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
 from ttnpb.model.training import train_on_trials
 from ttnpb.robot.factory import create_robot
+from ttnpb.robot.mycobot.config import HardwareConfig
 from ttnpb.twin.faults import FaultError, Faults, ScheduledFault
 from ttnpb.twin.rig import DigitalTwin
 
@@ -99,6 +100,27 @@ def _inject_after(step, action):
     return on_step
 
 
+LOOSE_BOUND = 1.0  # [s] for the limits a fault is not about: far above any stall of a loaded 2-core host
+
+
+def _bounds_loose_except(fault, wipe, config):
+    """The wipe and hardware configs with the limits that ``fault`` does not test loosened to LOOSE_BOUND.
+
+    A busy host (CI runs the tests on 2 shared cores) can hold the skin's or the arm's reader thread for
+    a few hundred milliseconds; with every limit tight, such a pause before the injection trips a limit
+    the fault is not about, and the test would say nothing of the fault. The limit under test keeps its
+    tight bound, so the trip still has to come from the fault."""
+    wipe_safety = {"max_step_overrun": LOOSE_BOUND}
+    robot = {}
+    if fault == "stalled_serial":  # joint replies stop: the skin's age is not under test
+        wipe_safety["max_sensor_age"] = LOOSE_BOUND
+    elif fault in ("dropped_frames", "unplugged_sensor"):  # skin frames stop: the arm's read age is not
+        robot["max_read_age"] = LOOSE_BOUND
+    loose_wipe = from_dict(WipeConfig, {**to_dict(wipe), "safety": {**to_dict(wipe.safety), **wipe_safety}})
+    loose_config = from_dict(HardwareConfig, {**to_dict(config), "robot": {**to_dict(config.robot), **robot}})
+    return loose_wipe, loose_config
+
+
 @pytest.mark.parametrize("fault", ["latency", "dropped_frames", "stalled_serial", "unplugged_sensor"])
 def test_each_injected_fault_makes_the_watchdog_lift_off(healthy, fault):
     twin = healthy
@@ -111,10 +133,11 @@ def test_each_injected_fault_makes_the_watchdog_lift_off(healthy, fault):
     }
     if fault == "stalled_serial":
         twin.schedule.append(ScheduledFault("stall_serial", twin.arm.count + 5))
+    wipe, config = _bounds_loose_except(fault, WIPE, config)
     robot = create_robot("mycobot", hardware_config=config)
     with robot:
         action = injections[fault]
-        result = run_wipe(robot, ConstantInput((0.0, 0.0, 200.0)), 30, WIPE,
+        result = run_wipe(robot, ConstantInput((0.0, 0.0, 200.0)), 30, wipe,
                           on_step=_inject_after(4, action) if action else None)
         assert result.violation is not None, f"{fault}: the run finished without a trip"
         expected = {"latency": {"robot_read", "sensor_stale"}, "dropped_frames": {"sensor_stale"},
