@@ -192,6 +192,33 @@ def test_the_study_scans_fits_and_wipes_a_shape(tmp_path):
     assert json.loads((tmp_path / "curved.json").read_text())["seed"] == 1
 
 
+def test_a_rerun_of_the_study_runs_only_the_shapes_an_interrupted_run_did_not_finish(tmp_path, monkeypatch):
+    """Each finished shape is in units.jsonl at once; a rerun into the folder takes it from there (the
+    same figures), and a record cut by the interruption only costs that shape's rerun."""
+    from ttnpb.experiments import curved
+
+    settings = CurvedSettings(shapes=("cylinder",), pictures=("cylinder", "tilted"), basic_steps=8)
+    first = run_curved_study(tmp_path, settings, seed=2)
+    if "reason" in first:
+        pytest.skip(first["reason"])
+    log = tmp_path / curved.UNITS_LOG
+    assert len(log.read_text().splitlines()) == 2  # the wiped cylinder and the tilted plane's picture
+    ran = []
+    real_unit = curved._shape_unit
+
+    def counting_unit(job):
+        ran.append(job.shape)
+        return real_unit(job)
+
+    monkeypatch.setattr(curved, "_shape_unit", counting_unit)
+    assert run_curved_study(tmp_path, settings, seed=2) == first and ran == []
+    cylinder, tilted = log.read_text().splitlines()
+    log.write_text(tilted + "\n" + cylinder[: len(cylinder) // 2])  # the cylinder's record cut short
+    assert run_curved_study(tmp_path, settings, seed=2)["shapes"] == first["shapes"] and ran == ["cylinder"]
+    assert run_curved_study(tmp_path, settings, seed=3)["seed"] == 3  # another seed: other jobs, run anew
+    assert ran == ["cylinder", "cylinder", "tilted"]
+
+
 def test_without_offscreen_opengl_the_study_gives_the_reason_in_one_line(tmp_path, monkeypatch):
     """A backend mujoco refuses stands for a machine without EGL and OSMesa: no figures, no traceback,
     the reason naming the backend."""

@@ -44,6 +44,7 @@ RUN_LABELS = {"basic_follow": ("Basic", "along the surface"), "basic_flat_path":
               "mpc_follow": ("MPC", "along the surface"), "mpc_flat_path": ("MPC", "flat plane")}
 FIGURE_METRICS = ("contact_share", "fz_std", "max_taxel_fz", "e_ave")
 FIT_METRICS = ("height_max_mm", "height_rms_mm", "normal_max_deg", "normal_rms_deg")
+UNITS_LOG = "units.jsonl"  # in the study's folder: each finished job's figures (what a rerun reuses)
 
 
 def _shape_names() -> tuple[str, ...]:
@@ -235,7 +236,9 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
 
     ``model_path``: a trained TTNPB model (None: Basic runs only). ``reference_log``: the flat sheet's
     MPC task-1 run on this seed, as the control stage logged it; if it is missing, that run is made
-    here. Each shape is a unit of work on ``executor`` (default: one after the other here). Returns
+    here. Each shape is a unit of work on ``executor`` (default: one after the other here); a shape
+    finished by an earlier, interrupted call into the same folder is taken from its ``units.jsonl``
+    rather than run again. Returns
     ``{"settings", "seed", "shapes": {shape: {"fit", "runs"}}, "reference", "pictures"}``, or ``{"reason":
     ...}`` where offscreen OpenGL is missing."""
     from ttnpb.config import WipeConfig
@@ -256,7 +259,7 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
                      "log": "control stage"}
     elif model is not None:
         jobs.append(ReferenceJob(model, settings.surface, mpc_steps, seed, warmup, str(reference_path)))
-    done = _run_jobs(jobs, executor)
+    done = _run_jobs(jobs, executor, out / UNITS_LOG)
     failed = [d["render_error"] for d in done if isinstance(d, Mapping) and "render_error" in d]
     if failed:
         return {"reason": failed[0]}
@@ -275,11 +278,44 @@ def _curved_unit(job: ShapeJob | ReferenceJob) -> dict[str, Any]:
     return _shape_unit(job) if isinstance(job, ShapeJob) else _reference_unit(job)
 
 
-def _run_jobs(jobs: Sequence[ShapeJob | ReferenceJob], executor: Any) -> list[dict[str, Any]]:
-    """The jobs' results in order: on ``executor`` (one unit each), or one after the other here."""
-    if executor is None:
-        return [_curved_unit(job) for job in jobs]
-    return list(executor.map(_curved_unit, list(jobs)))
+def _job_key(job: ShapeJob | ReferenceJob) -> str:
+    """What a finished job's record in ``units.jsonl`` is found by: the job's fields, and the model file's
+    size and modification time (a model retrained to the same path makes its jobs run again)."""
+    model = Path(job.model_path) if job.model_path is not None else None
+    stamp = None
+    if model is not None and model.is_file():
+        stamp = (model.stat().st_size, model.stat().st_mtime_ns)
+    return repr((type(job).__name__, sorted(asdict(job).items()), stamp))
+
+
+def _run_jobs(jobs: Sequence[ShapeJob | ReferenceJob], executor: Any, log: Path) -> list[dict[str, Any]]:
+    """The jobs' results in order: on ``executor`` (one unit each), or one after the other here.
+
+    Each finished job's result is appended to ``log`` (JSON lines) the moment it finishes, and a job whose
+    record is there already is not run again: an interrupted study keeps every shape it finished, and a
+    rerun into the same folder runs only the rest."""
+    from ttnpb.execution import LocalExecutor
+
+    keys = [_job_key(job) for job in jobs]
+    done: dict[str, dict[str, Any]] = {}
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by an interruption
+                continue
+            if isinstance(entry, dict) and "job" in entry and isinstance(entry.get("result"), dict):
+                done[entry["job"]] = entry["result"]
+    todo = [index for index, key in enumerate(keys) if key not in done]
+    runner = executor if executor is not None else LocalExecutor(workers=1)
+    with log.open("a") as handle:
+        for position, result in runner.as_completed(_curved_unit, [jobs[i] for i in todo]):
+            key = keys[todo[position]]
+            done[key] = result
+            if "render_error" not in result:  # a machine without offscreen OpenGL records nothing
+                handle.write(json.dumps({"job": key, "result": result}) + "\n")
+                handle.flush()
+    return [done[key] for key in keys]
 
 
 # --------------------------------------------------------------------------------------------------
