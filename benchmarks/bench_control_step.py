@@ -65,7 +65,7 @@ def _products(network: TTNPB, buffer: int, epochs: int, horizon: int, batch: int
     gradients are not needed.
     Returns the PB update's products and the MPC's."""
     c = network.config
-    n_in = c.n_force + c.n_position + c.n_input + c.n_pb
+    n_in = c.n_force + c.x_width + c.n_input + c.n_pb
     units, layers = c.lstm_units, c.lstm_layers
     encoder = list(zip(c.encoder_units[:-1], c.encoder_units[1:], strict=True))  # after the first
     decoder_sizes = (c.lstm_units, *c.decoder_units, c.n_force)

@@ -14,6 +14,14 @@ Writes ``seed<k>/curved.json`` (and its figures), ``curved.json`` (the figures p
 flat reference, as the reproduction's ``curved`` stage takes them; each seed's time is then the stage's
 cost, printed beside one control-stage unit (the flat MPC run, timed in the same process).
 
+``--pb``: the PB of the MPC on the curved sheets: ``flat`` (default: the flat sheet's trained PB, as the
+reproduction runs it), ``own`` (the curved sheet's own trained PB, e.g. ``foam@cylinder``'s: the model must
+have been trained on it, as ``scripts/pb_map_shapes.py``'s models are), ``x,y`` or a trained surface's
+name. The flat reference run always takes the flat sheet's PB.
+
+    PYTHONPATH=src python benchmarks/bench_curved.py --model runs/pb_map_shapes/ttnpb_seed0.pt --pb own \
+        --out runs/bench_curved_own
+
 ``--smoke``: one shape, one seed, 15 steps, no MPC: does it run.
 """
 
@@ -36,6 +44,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200, help="Basic-input steps per run")
     parser.add_argument("--model", type=Path, default=None, help="a trained TTNPB model: also run the MPC")
     parser.add_argument("--mpc-steps", type=int, default=150)
+    parser.add_argument("--pb", default="flat", metavar="SPEC",
+                        help="the MPC's PB on the curved sheets: flat (the flat sheet's, default), own (the "
+                        "curved sheet's own trained PB), x,y or a trained surface")
     parser.add_argument("--replica", type=Path, default=None,
                         help="a reproduction's replica folder: its model and control logs, as the curved "
                              "stage takes them")
@@ -65,7 +76,7 @@ def main() -> None:
             unit_seconds.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         section = run_curved_study(args.out / f"seed{seed}", settings, seed=seed, model_path=args.model,
-                                   mpc_steps=args.mpc_steps, reference_log=reference)
+                                   mpc_steps=args.mpc_steps, reference_log=reference, curved_pb=args.pb)
         seconds.append(time.perf_counter() - t0)
         if "reason" in section:
             raise SystemExit(f"error: {section['reason']}")
@@ -108,4 +119,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from ttnpb.errors import TTNPBError
+
+    try:
+        main()
+    except TTNPBError as err:  # a bad model file, PB choice or shape: one line, no traceback
+        raise SystemExit(f"bench_curved: {err}") from None

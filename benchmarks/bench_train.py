@@ -187,7 +187,8 @@ def main() -> None:
             compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
             if not args.smoke:
                 return
-    sequences = prepare_trials(trials, config.validation_fraction)
+    sequences = prepare_trials(trials, config.validation_fraction,
+                               position_features=config.network.position_features)
     n_steps = sum(len(t) for t in trials)
     n_train = sum(s.n_train - 1 for s in sequences)
     print(f"dataset: {len(trials)} trials, {n_steps} steps ({n_train} training transitions); "

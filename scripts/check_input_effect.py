@@ -32,6 +32,7 @@ from scipy.stats import spearmanr
 
 from ttnpb.control.loop import run_wipe
 from ttnpb.model.checkpoint import load_model
+from ttnpb.model.features import PositionFeatureError, require_xyz
 from ttnpb.planning.tasks import load_task
 from ttnpb.robot.factory import create_robot
 
@@ -75,6 +76,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     model = load_model(args.model)
+    try:  # it builds x_t from the hand position alone
+        require_xyz(model.network.config, "scripts/check_input_effect.py")
+    except PositionFeatureError as err:
+        raise SystemExit(f"check_input_effect: {err}") from None
     task = load_task(args.task)
     start = np.array([float(v) for v in args.start.split(",")])
     candidates = CANDIDATES

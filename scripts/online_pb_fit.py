@@ -25,6 +25,7 @@ import torch
 
 from ttnpb.experiments.evaluation import pb_pca, project_pbs
 from ttnpb.model.checkpoint import load_model
+from ttnpb.model.features import PositionFeatureError, require_xyz
 
 
 def one_step_error(model, log: dict[str, np.ndarray], pb: np.ndarray, start: int) -> float:
@@ -76,6 +77,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     model = load_model(args.model)
+    try:  # it builds x_t from the hand position alone
+        require_xyz(model.network.config, "scripts/online_pb_fit.py")
+    except PositionFeatureError as err:
+        raise SystemExit(f"online_pb_fit: {err}") from None
     mean, components = pb_pca(model)
     trained = {s: model.pb_for_surface(s) for s in model.surfaces}
     trained_pc = {s: project_pbs(p, mean, components) for s, p in trained.items()}

@@ -4,7 +4,7 @@ train TTNPB on all of them, and measure how the trained PBs group by material an
 
     PYTHONPATH=src .venv/bin/python scripts/pb_map_shapes.py --out runs/pb_map_shapes \\
         [--surfaces desk,foam,plastic,paper,cardboard,foam@cylinder,foam@wave,plastic@cylinder,...] \\
-        [--steps 1000] [--seeds 0] [--workers 2]
+        [--steps 1000] [--seeds 0] [--workers 2] [--position-features xyz+orientation]
 
 A surface ``material@shape`` is a curved sheet of that material wiped along its scanned surface
 (``ttnpb collect``); a plain name is the flat sheet (shape ``flat``). The data set (``train.h5``) and each
@@ -22,7 +22,10 @@ over the trained PBs (2 per surface: the two σ settings):
   (above 1: the shape moves the PB further than a change of material does).
 
 Writes ``pb_map_shapes.json`` and ``pb_map_shapes_seed<k>.png`` (the PB map coloured by material, marked by
-shape) and prints a markdown table.
+shape) and prints a markdown table. ``--position-features xyz+orientation`` trains with x_t holding the
+pad's commanded roll and pitch too (:mod:`ttnpb.model.features`) on the same data set: its files are
+``ttnpb_orientation_seed<k>.pt``, ``pb_map_shapes_orientation.json`` and
+``pb_map_shapes_orientation_seed<k>.png``, beside the default's.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ import numpy as np
 
 from ttnpb.experiments.evaluation import pb_pca, project_pbs, silhouette_score
 from ttnpb.model.config import TrainConfig
+from ttnpb.model.features import POSITION_FEATURES
+from ttnpb.model.network import NetworkConfig
 
 DEFAULT_SURFACES = ("desk,foam,plastic,paper,cardboard,"
                     "foam@cylinder,foam@wave,plastic@cylinder,plastic@wave")
@@ -113,6 +118,9 @@ def main() -> None:
     parser.add_argument("--collection-seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--epochs", type=int, default=TrainConfig().epochs)
+    parser.add_argument("--position-features", choices=tuple(POSITION_FEATURES), default="xyz",
+                        help="what x_t holds (default xyz: the hand position; xyz+orientation: also the "
+                        "pad's commanded roll and pitch)")
     args = parser.parse_args()
 
     from ttnpb.data.collection import collect_dataset
@@ -124,23 +132,29 @@ def main() -> None:
     # an interrupted collection or training goes on where it stopped (a finished one is read back)
     collect_dataset(dataset, surfaces, "both", args.steps, seed=args.collection_seed, workers=args.workers,
                     resume=dataset.is_file(), progress=False)
-    results: dict[str, Any] = {"dataset": str(dataset), "surfaces": surfaces, "seeds": {}}
+    tag = "" if args.position_features == "xyz" else "_orientation"  # the files' names
+    network = NetworkConfig().with_position_features(args.position_features)
+    results: dict[str, Any] = {"dataset": str(dataset), "surfaces": surfaces,
+                               "position_features": args.position_features, "seeds": {}}
     for seed in [int(s) for s in args.seeds.split(",")]:
-        path = args.out / f"ttnpb_seed{seed}.pt"
-        model = train(dataset, path, TrainConfig(seed=seed, epochs=args.epochs, num_threads=1), resume=True,
-                      progress=False)
+        path = args.out / f"ttnpb{tag}_seed{seed}.pt"
+        config = TrainConfig(network=network, seed=seed, epochs=args.epochs, num_threads=1)
+        model = train(dataset, path, config, resume=True, progress=False)
         metrics = shape_metrics(model.pbs_numpy(), [t.surface for t in model.trials])
         metrics["validation_loss"] = model.metadata.get("validation_loss")
         metrics["persistence_validation_loss"] = model.metadata.get("persistence_validation_loss")
-        plot_shape_map(model, args.out / f"pb_map_shapes_seed{seed}.png", metrics)
+        plot_shape_map(model, args.out / f"pb_map_shapes{tag}_seed{seed}.png", metrics)
         results["seeds"][str(seed)] = metrics
-    (args.out / "pb_map_shapes.json").write_text(json.dumps(results, indent=2))
-    print("| seed | nearest same material | nearest same shape | silhouette material | silhouette shape | "
-          "shape shift (curved vs flat, in units of the nearest other material) |")
-    print("|---|---|---|---|---|---|")
+    (args.out / f"pb_map_shapes{tag}.json").write_text(json.dumps(results, indent=2))
+    print(f"position features: {args.position_features}")
+    print("| seed | held-out loss (persistence) | nearest same material | nearest same shape | "
+          "silhouette material | silhouette shape | shape shift (curved vs flat, in units of the nearest "
+          "other material) |")
+    print("|---|---|---|---|---|---|---|")
     for seed, m in results["seeds"].items():
         shifts = ", ".join(f"{k} {v:.2f}" for k, v in m["shape_shift"].items())
-        print(f"| {seed} | {m['nn_same_material']:.2f} | {m['nn_same_shape']:.2f} | "
+        print(f"| {seed} | {m['validation_loss']:.3f} ({m['persistence_validation_loss']:.3f}) | "
+              f"{m['nn_same_material']:.2f} | {m['nn_same_shape']:.2f} | "
               f"{m['silhouette_material']:.2f} | {m['silhouette_shape']:.2f} | {shifts} |")
 
 

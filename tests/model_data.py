@@ -75,7 +75,8 @@ def write_dataset(path, trials: list[Trial]):
                 "obs/forces": trial.forces, "obs/hand_position": trial.position,
                 "obs/joint_angles": np.zeros((n, 6)), "obs/joint_targets": np.zeros((n, 6)),
                 "obs/true_pad_pose": np.full((n, 6), np.nan), "actions": trial.inputs,
-                "pose_targets": np.zeros((n, 5)), "time": 0.2 * np.arange(n), "step": np.arange(n),
+                "pose_targets": np.zeros((n, 5)) if trial.pose_targets is None else trial.pose_targets,
+                "time": 0.2 * np.arange(n), "step": np.arange(n),
             })
             writer.set_status(trial.name, "complete")
     return path

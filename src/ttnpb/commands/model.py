@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from ttnpb.commands.common import add_executor_arguments, executor_from_args
+from ttnpb.model.features import POSITION_FEATURES
 
 # TrainConfig fields that have a command-line flag: flag name -> (field, type, help)
 _TRAIN_FLAGS: dict[str, tuple[str, type, str]] = {
@@ -46,6 +47,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for flag, (_, kind, help_text) in _TRAIN_FLAGS.items():
         train.add_argument(flag, type=kind, default=None, help=help_text)
     train.add_argument("--no-pb", action="store_true", help="train the no-PB baseline (p fixed to 0)")
+    train.add_argument("--position-features", choices=tuple(POSITION_FEATURES), default=None,
+                       help="what x_t holds: the hand position (xyz, the default) or also the pad's "
+                       "commanded roll and pitch (xyz+orientation: the local shape on a curved sheet; "
+                       "docs/curved.md)")
     train.add_argument("--resume", action="store_true",
                        help="continue from the resume checkpoint beside --out (epochs/patience may grow)")
     train.add_argument("--log-dir", type=Path, default=None,
@@ -90,6 +95,8 @@ def train_config_from_args(args: argparse.Namespace) -> Any:
     changes: dict[str, Any] = {field: value for field, value in given.items() if value is not None}
     if args.no_pb:
         changes["use_pb"] = False
+    if args.position_features is not None:
+        changes["network"] = config.network.with_position_features(args.position_features)
     try:
         return dataclasses.replace(config, **changes)
     except ConfigError as err:
@@ -107,6 +114,8 @@ def resume_command(args: argparse.Namespace) -> str:
             parts += [flag, str(value)]
     if args.no_pb:
         parts.append("--no-pb")
+    if args.position_features:
+        parts += ["--position-features", args.position_features]
     if args.log_dir:
         parts += ["--log-dir", str(args.log_dir)]
     return shlex.join([*parts, "--resume"])

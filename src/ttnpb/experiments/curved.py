@@ -3,10 +3,11 @@
 For each wiped shape (:class:`CurvedSettings`, by default the cylinder and the wave sheet, Foam): the
 simulated depth camera scans the sheet (its noise drawn from the run's seed), the surface is fitted from
 the point cloud and its height and normal errors are measured on the wiping path; then Foam on that
-shape is wiped four times, with the Basic input and with the MPC on task 1 (Foam's trained PB), each
-once along the fitted surface (:class:`ttnpb.control.surface_path.SurfacePath`) and once along the
-flat-plane path. The flat sheet of the same material, MPC task 1 on the same seed, is the reference of
-E_ave; the reproduction takes that run from its control stage (the same call, so one definition).
+shape is wiped four times, with the Basic input and with the MPC on task 1 (by default flat Foam's
+trained PB; ``curved_pb`` of :func:`run_curved_study`: the curved sheet's own, or any PB), each once along
+the fitted surface (:class:`ttnpb.control.surface_path.SurfacePath`) and once along the flat-plane path.
+The flat sheet of the same material, MPC task 1 on the same seed, is the reference of E_ave; the
+reproduction takes that run from its control stage (the same call, so one definition).
 
 Per run (:func:`contact_figures`): the share of steps in contact after the first contact, the safety
 stop (if any), the spread of F^ave_z after contact, the largest taxel F_z; for the MPC also E_ave.
@@ -141,6 +142,7 @@ class ShapeJob:
     mpc_steps: int = 0
     warmup: int = 0
     model_path: str | None = None  # None: no MPC runs
+    curved_pb: str = "flat"  # the PB of the MPC on the curved sheet: see :func:`curved_pb_choice`
 
 
 def _shape_unit(job: ShapeJob) -> dict[str, Any]:
@@ -190,20 +192,52 @@ def _shape_unit(job: ShapeJob) -> dict[str, Any]:
             "steps": basic.steps, "stopped": None if basic.violation is None else str(basic.violation.limit),
             **contact_figures(forces, threshold)}
         if model is not None:
-            run = mpc_run(model, job.surface, job.mpc_steps, job.seed, job.warmup, shape, surface_path)
+            controller, pb_surface = curved_pb_choice(job.curved_pb, job.surface, job.shape)
+            run = mpc_run(model, job.surface, job.mpc_steps, job.seed, job.warmup, shape, surface_path,
+                          controller=controller, pb_surface=pb_surface)
             run.save(out / f"mpc_{label}.npz")
             result["runs"][f"mpc_{label}"] = _control_run_figures(run, threshold)
     return result
 
 
 def mpc_run(model: Any, surface: str, steps: int, seed: int, warmup: int, shape: Any = None,
-            surface_path: Any = None) -> Any:
+            surface_path: Any = None, *, controller: str = "correct", pb_surface: str | None = None) -> Any:
     """The MPC on task 1 with ``surface``'s trained PB (the control stage's Correct run on the flat
-    sheet when ``shape`` is None)."""
+    sheet when ``shape`` is None); ``controller``/``pb_surface`` as :func:`ttnpb.experiments.control.
+    run_control` takes them choose another PB."""
     from ttnpb.experiments.control import run_control
 
-    return run_control(model, surface, 1, "correct", steps=steps, seed=seed, warmup=warmup, shape=shape,
-                       surface_path=surface_path)
+    return run_control(model, surface, 1, controller, steps=steps, seed=seed, warmup=warmup, shape=shape,
+                       surface_path=surface_path, pb_surface=pb_surface)
+
+
+CURVED_PB_CHOICES = ("flat", "own")  # named choices of curved_pb; anything else is a PB spec
+
+
+def curved_pb_choice(curved_pb: str, surface: str, shape: str) -> tuple[str, str | None]:
+    """The MPC's PB on ``surface`` curved to ``shape`` as run_control's (controller, pb_surface):
+    ``"flat"`` the flat sheet's trained PB (the default, what the reproduction runs), ``"own"`` the curved
+    sheet's own trained PB (``surface@shape``, which the model must have been trained on), otherwise a
+    PB spec of :func:`ttnpb.planning.policies.resolve_pb` (``x,y`` or a trained surface's name)."""
+    if curved_pb == "flat":
+        return "correct", surface
+    if curved_pb == "own":
+        return "correct", f"{surface}@{shape}"
+    return curved_pb, None
+
+
+def check_curved_pb(model_path: str, curved_pb: str, surface: str, shapes: Sequence[str]) -> None:
+    """Fail with one line, before any run, where the model has no PB for ``curved_pb`` on a shape."""
+    from ttnpb.experiments.recognition import cached_model
+    from ttnpb.planning.policies import resolve_pb
+
+    model = cached_model(model_path)
+    for shape in shapes:
+        controller, pb_surface = curved_pb_choice(curved_pb, surface, shape)
+        pb = resolve_pb(model, controller, pb_surface)
+        if pb is None or isinstance(pb, str):
+            raise ConfigError(f"curved PB {curved_pb!r}: expected flat, own, x,y or a trained surface "
+                              "(a fixed PB, not basic or online)")
 
 
 @dataclass(frozen=True)
@@ -229,13 +263,16 @@ def _reference_unit(job: ReferenceJob) -> dict[str, Any]:
 
 def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None, *, seed: int = 0,
                      model_path: str | Path | None = None, mpc_steps: int = 150, warmup: int = 20,
-                     reference_log: str | Path | None = None, executor: Any = None) -> dict[str, Any]:
+                     reference_log: str | Path | None = None, executor: Any = None,
+                     curved_pb: str = "flat") -> dict[str, Any]:
     """One seed's curved-surface figures into ``out_dir`` (``<shape>/`` folders with the depth scan,
     the fitted surface and the run logs; ``shapes.png``, ``wiping.png``; ``curved.json``).
 
     ``model_path``: a trained TTNPB model (None: Basic runs only). ``reference_log``: the flat sheet's
     MPC task-1 run on this seed, as the control stage logged it; if it is missing, that run is made
-    here. Each shape is a unit of work on ``executor`` (default: one after the other here). Returns
+    here (always with the flat sheet's PB). ``curved_pb``: the MPC's PB on the curved sheets
+    (:func:`curved_pb_choice`; default the flat sheet's). Each shape is a unit of work on ``executor``
+    (default: one after the other here). Returns
     ``{"settings", "seed", "shapes": {shape: {"fit", "runs"}}, "reference", "pictures"}``, or ``{"reason":
     ...}`` where offscreen OpenGL is missing."""
     from ttnpb.config import WipeConfig
@@ -245,8 +282,10 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
     out.mkdir(parents=True, exist_ok=True)
     model = None if model_path is None else str(model_path)
     names = list(dict.fromkeys([*settings.pictures, *settings.shapes]))  # the picture's order
+    if model is not None:
+        check_curved_pb(model, curved_pb, settings.surface, settings.shapes)
     jobs: list[Any] = [ShapeJob(name, settings.surface, seed, str(out / name), name in settings.shapes,
-                                settings.basic_steps, mpc_steps, warmup, model) for name in names]
+                                settings.basic_steps, mpc_steps, warmup, model, curved_pb) for name in names]
     reference: dict[str, Any] | None = None
     reference_path, reused = out / "flat_mpc.npz", False  # made here, unless the control stage's log exists
     if reference_log is not None and Path(reference_log).is_file():
@@ -263,7 +302,8 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
     if len(done) > len(names):
         reference = {**done[-1], "log": "this stage"}
     shapes = {name: done[i] for i, name in enumerate(names) if name in settings.shapes}
-    result = {"settings": {**asdict(settings), "mpc_steps": mpc_steps, "warmup": warmup}, "seed": seed,
+    result = {"settings": {**asdict(settings), "mpc_steps": mpc_steps, "warmup": warmup,
+                           "curved_pb": curved_pb}, "seed": seed,
               "shapes": shapes, "reference": reference,
               "pictures": plot_shapes(out, names, settings.surface, out / "shapes.png").name,
               "wiping": plot_wiping(out, settings.shapes, reference_path, out / "wiping.png").name}

@@ -577,7 +577,12 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
     else:
         if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
             raise EvaluationError("the no-PB baseline was trained on other trials than the model")
-    sequences = prepare_trials(matched, model.config.validation_fraction)
+        if no_pb_model.network.config.position_features != model.network.config.position_features:
+            raise EvaluationError(
+                f"the no-PB baseline's position features ({no_pb_model.network.config.position_features!r}) "
+                f"differ from the model's ({model.network.config.position_features!r})")
+    sequences = prepare_trials(matched, model.config.validation_fraction,
+                               position_features=model.network.config.position_features)
     predictors = {"ttnpb": model, "no_pb": no_pb_model, PERSISTENCE.name: PERSISTENCE}
     with torch_threads(model.config.num_threads):
         table = prediction_table(predictors, sequences, horizon, progress=progress)

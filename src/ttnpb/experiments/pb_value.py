@@ -27,6 +27,7 @@ from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.experiments.evaluation import HORIZON, rmse_over_horizon, rollout_squared_errors
 from ttnpb.model.checkpoint import TrainedModel
+from ttnpb.model.features import trial_position_features
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.model.training import prepare_trials, torch_threads
 
@@ -45,6 +46,10 @@ def _check_pair(model: TrainedModel, no_pb_model: TrainedModel | None) -> None:
         raise PBValueError("the model to analyse has no PB (it is a no-PB baseline)")
     if no_pb_model is not None and no_pb_model.uses_pb:
         raise PBValueError("the no-PB baseline model was trained with PBs (use_pb is true)")
+    ours, theirs = (m.network.config.position_features for m in (model, no_pb_model or model))
+    if ours != theirs:
+        raise PBValueError(f"the no-PB baseline's position features ({theirs!r}) differ from the model's "
+                           f"({ours!r})")
 
 
 @torch.no_grad()
@@ -62,7 +67,8 @@ def cold_start(model: TrainedModel, no_pb_model: TrainedModel, trials: Sequence[
     usable = [t for t in trials if t.surface in trained]
     if not usable:
         raise PBValueError(f"no trial of a trained surface ({', '.join(sorted(trained))}) to analyse")
-    sequences = prepare_trials(usable, model.config.validation_fraction)
+    sequences = prepare_trials(usable, model.config.validation_fraction,
+                               position_features=model.network.config.position_features)
     no_pb_pb = torch.zeros(2)
     surfaces: dict[str, dict[str, list[float]]] = {}
     with torch_threads(model.config.num_threads):
@@ -84,8 +90,9 @@ def fit_pb_online(model: TrainedModel, trial: Trial, steps: int,
     """(2,) the PB the online estimator holds after the first ``steps`` steps of ``trial`` (from p0)."""
     estimator = PBEstimator(model.network, config)
     forces = trial.flat_forces  # (T, 72)
+    positions = trial_position_features(model.network.config, trial)  # (T, N_x) x_t
     for t in range(min(steps, len(trial))):
-        estimator.observe(forces[t], trial.position[t], trial.inputs[t])
+        estimator.observe(forces[t], positions[t], trial.inputs[t])
     return estimator.pb
 
 
@@ -129,7 +136,9 @@ def unseen_surface(model: TrainedModel, trials: Sequence[Trial], fit_fraction: f
     nearest: dict[str, list[str]] = {}
     with torch_threads(model.config.num_threads):
         for trial in trials:
-            seq = prepare_trials([trial], 1.0 - fit_fraction)[0]  # rows [0, n_train) fit, the rest measured
+            # rows [0, n_train) fit, the rest measured
+            seq = prepare_trials([trial], 1.0 - fit_fraction,
+                                 position_features=model.network.config.position_features)[0]
             pb = fit_pb_online(model, trial, seq.n_train, config)
             near = nearest_surface(model, pb)
             errors = _unseen_squared(model, seq, {"online_pb": pb, "zero_pb": np.zeros(2),

@@ -25,6 +25,7 @@ from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor
+from ttnpb.model.features import RecordFeatures
 from ttnpb.model.recognition import RecognitionConfig, make_estimator, nearest_surface, surface_distances
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
@@ -120,8 +121,8 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
     wipe_config = wipe_config or WipeConfig()
     walk = RandomWalkInput(ExplorationConfig(sigma_theta=sigmas[0], sigma_z=sigmas[1]),
                            wipe_config.input_range, seed=seed)
-    fed = [_FedEstimator(kind, make_estimator(kind, model.network, encoder, recognition, detector))
-           for kind in estimators]
+    fed = [_FedEstimator(kind, make_estimator(kind, model.network, encoder, recognition, detector),
+                         RecordFeatures(model.network.config)) for kind in estimators]
     forces: list[np.ndarray] = []
     inputs: list[np.ndarray] = []
     own_robot = robot is None
@@ -160,13 +161,15 @@ class _FedEstimator:
 
     kind: str
     estimator: Any  # PBEstimator | SwitchingEstimator
+    features: RecordFeatures  # x_t of each record, as the model takes it
     history: list[np.ndarray] = field(default_factory=list)  # (2,) per step
     nearest: list[str] = field(default_factory=list)
     alarms: list[int] = field(default_factory=list)
 
     def observe(self, model, record: StepRecord) -> None:
         fired = len(getattr(self.estimator, "alarms", ()))
-        self.estimator.observe(record.forces, record.hand_position, record.u)
+        x = self.features(record.hand_position, record.pose_target, where=f"recognition step {record.step}")
+        self.estimator.observe(record.forces, x, record.u)
         if len(getattr(self.estimator, "alarms", ())) > fired:
             self.alarms.append(int(record.step))
         pb = self.estimator.pb

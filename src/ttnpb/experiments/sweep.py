@@ -195,7 +195,8 @@ def run_sweep_trial(config: SweepConfig, params: Mapping[str, Any], model_path: 
     metrics = pb_map_metrics(model)
     result = {"nn_same_surface": float(metrics["nn_same_surface"]),
               "silhouette": float(metrics["silhouette"])}
-    sequences = prepare_trials(read_dataset(config.dataset), model.config.validation_fraction)
+    sequences = prepare_trials(read_dataset(config.dataset), model.config.validation_fraction,
+                               position_features=model.network.config.position_features)
     table = prediction_table({"ttnpb": model}, sequences, HORIZON)
     result["ttnpb_1step"] = float(np.mean([row["ttnpb_1step"] for row in table.values()]))
     result[f"ttnpb_{HORIZON}step"] = float(np.mean([row[f"ttnpb_{HORIZON}step"] for row in table.values()]))

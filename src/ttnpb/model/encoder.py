@@ -38,6 +38,7 @@ from torch import nn
 from ttnpb import __version__
 from ttnpb.config import ConfigError, from_dict, to_dict
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, atomic_torch_save, read_torch_file
+from ttnpb.model.features import require_xyz
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
@@ -203,6 +204,7 @@ def fit_encoder(model: TrainedModel, trials: Sequence[Any], config: EncoderConfi
     target the trial's learned PB. Returns the encoder and a report: the validation RMSE in the PB plane
     on the held-out parts, windows of full length, against the chance level (the RMSE of predicting the
     mean trained PB), and the fraction of held-out windows whose estimate is nearest their own surface."""
+    require_xyz(model.network.config, "the PB encoder")
     config = config or EncoderConfig()
     fraction = model.config.validation_fraction
     network = model.network.eval()
@@ -265,6 +267,7 @@ def save_encoder(fitted: FittedEncoder, path: str | Path) -> Path:
 
 def load_encoder(path: str | Path, model: TrainedModel) -> FittedEncoder:
     """Read an encoder file for ``model``; a missing, damaged or foreign file raises ModelFileError."""
+    require_xyz(model.network.config, "the PB encoder")
     payload = read_torch_file(path, what="encoder file")
     where = str(path)
     if payload.get("format") != ENCODER_FORMAT:

@@ -33,7 +33,9 @@ the tensors' version counters and data pointers. Timings: ``docs/method.md`` (Th
 ``benchmarks/bench_control_step.py``.
 
 Shapes: B batch (Bc: the batch of a start, 1 or B, broadcast over B), H horizon, U LSTM units (100),
-E the first layer's width (300). Forces [sensor unit], positions [mm], inputs u in raw units.
+E the first layer's width (300), N_x the width of x_t (3, or 5 with ``position_features``
+"xyz+orientation", see :mod:`ttnpb.model.features`). Forces [sensor unit], positions x_t (N_x) in raw
+units ([mm], [deg]), inputs u in raw units.
 """
 
 from __future__ import annotations
@@ -126,9 +128,9 @@ class FoldedTTNPB:
         if net.lstm.proj_size or net.lstm.bidirectional or not net.lstm.bias or not net.lstm.batch_first:
             raise TypeError("FoldedTTNPB: expected a batch-first, biased, one-directional nn.LSTM")
 
-        # first Linear: columns [F | x | u | p] of the (E, 72 + 3 + 3 + 2) weight, normaliser folded in
-        weight, bias = f64(encoder[0].weight), f64(encoder[0].bias)  # (E, 80), (E,)
-        w_force, w_position, w_input, w_pb = torch.split(weight, [c.n_force, c.n_position, c.n_input,
+        # first Linear: columns [F | x | u | p] of the (E, 72 + N_x + 3 + 2) weight, normaliser folded in
+        weight, bias = f64(encoder[0].weight), f64(encoder[0].bias)  # (E, 77 + N_x), (E,)
+        w_force, w_position, w_input, w_pb = torch.split(weight, [c.n_force, c.x_width, c.n_input,
                                                                   c.n_pb], dim=1)
         folded_bias = bias.clone()
         blocks = []
@@ -136,7 +138,7 @@ class FoldedTTNPB:
             mean, std = f64(getattr(norm, f"{name}_mean")), f64(getattr(norm, f"{name}_std"))
             blocks.append(fold((w / std).T))  # (n, E): acts on raw values
             folded_bias -= w @ (mean / std)
-        self.w_force, self.w_position, self.w_input = blocks  # (72, E), (3, E), (3, E)
+        self.w_force, self.w_position, self.w_input = blocks  # (72, E), (N_x, E), (3, E)
         self.w_pb = fold(w_pb.T)  # (2, E): the PB is not normalised
         self.b_first = fold(folded_bias)  # (E,)
         # the rest of the encoder, every Linear followed by tanh: (in, out) weights and (out,) biases
@@ -246,8 +248,8 @@ class FoldedTTNPB:
     def start(self, forces: torch.Tensor, position: torch.Tensor, pb: torch.Tensor,
               state: LSTMState | None = None, input_scale: torch.Tensor | None = None,
               input_offset: torch.Tensor | None = None) -> RolloutStart:
-        """The part of a rollout that does not depend on u: forces (Bc, 72) F_t; position (Bc, 3) x held over
-        the horizon, or (Bc, H, 3) one x per step; pb (Bc, 2); state each (layers, Bc, U) (None: zero).
+        """The part of a rollout that does not depend on u: forces (Bc, 72) F_t; position (Bc, N_x) x held
+        over the horizon, or (Bc, H, N_x) one x per step; pb (Bc, 2); state each (layers, Bc, U) (None: zero).
 
         ``input_scale``, ``input_offset`` (3,): the inputs given to :meth:`rollout_from` are v with
         u = input_scale ⊙ v + input_offset (the planner's [-1, 1]-scaled u); the affine map is folded into
@@ -346,7 +348,7 @@ class FoldedTTNPB:
     def advance(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, pb: torch.Tensor,
                 state: LSTMState) -> LSTMState:
         """The LSTM state after one step, without the prediction (what the planner's state needs of a real
-        transition): forces (B, 72) F_t, position (B, 3), inputs (B, 3), pb (B, 2), state each
+        transition): forces (B, 72) F_t, position (B, N_x), inputs (B, 3), pb (B, 2), state each
         (layers, B, U) -> each (layers, B, U). :meth:`step`'s state, without running the decoder."""
         h, c = state  # each (layers, B, U)
         # the first layer's terms summed in the order of :meth:`start` + :meth:`rollout_from`, so that the
@@ -399,8 +401,8 @@ class FoldedTTNPB:
 
     def rollout(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, pb: torch.Tensor,
                 state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """:meth:`TTNPB.rollout`'s signature and result: forces (B, 72), position (B, H, 3) or (B, 3) held,
-        inputs (B, H, 3), pb (B, 2). Returns (B, H, 72) and the LSTM state after the last step."""
+        """:meth:`TTNPB.rollout`'s signature and result: forces (B, 72), position (B, H, N_x) or (B, N_x)
+        held, inputs (B, H, 3), pb (B, 2). Returns (B, H, 72) and the LSTM state after the last step."""
         predictions, state = self.rollout_from(self.start(forces, position, pb, state), inputs,
                                                return_state=True)
         assert state is not None
@@ -408,7 +410,7 @@ class FoldedTTNPB:
 
     def step(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor, pb: torch.Tensor,
              state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """One step: forces (B, 72) F_t, position (B, 3), inputs (B, 3), pb (B, 2) -> (B, 72) F_{t+1} and
+        """One step: forces (B, 72) F_t, position (B, N_x), inputs (B, 3), pb (B, 2) -> (B, 72) F_{t+1} and
         the LSTM state after it (each (layers, B, U))."""
         predictions, state = self.rollout(forces, position, inputs[:, None], pb, state)
         return predictions[:, 0], state

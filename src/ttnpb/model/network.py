@@ -10,18 +10,21 @@ saved in every checkpoint and the network takes and returns raw sensor units.
 normalised change F_{t+1} - F_t, added to F_t, because at 5 Hz F_{t+1} is close to F_t and a tanh network
 learns the identity slowly (``docs/method.md``, The network).
 
-Shapes: B batch, T time. forces (B, T, 72) [sensor unit], position (B, T, 3) [mm], inputs (B, T, 3) u,
-pb (B, 2) (one PB per sequence) or (B, T, 2).
+Shapes: B batch, T time. forces (B, T, 72) [sensor unit], position (B, T, N_x) x_t, inputs (B, T, 3) u,
+pb (B, 2) (one PB per sequence) or (B, T, 2). x_t is what ``NetworkConfig.position_features`` names, built
+by :mod:`ttnpb.model.features` for every user of the model: "xyz" (N_x = 3, the hand position [mm], the
+paper's and the default) or "xyz+orientation" (N_x = 5: then the pad's commanded roll and pitch [deg]).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
 
 from ttnpb.config import _check
+from ttnpb.model.features import POSITION_FEATURES
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
 
@@ -29,7 +32,12 @@ LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B,
 @dataclass(frozen=True)
 class NetworkConfig:
     n_force: int = 72  # N_F: 24 taxels x 3 axes
-    n_position: int = 3  # N_x: hand position
+    # N_x: the width of x_t; None: the width ``position_features`` gives (a file or YAML naming both must
+    # agree)
+    n_position: int | None = None
+    # what x_t holds (ttnpb.model.features): "xyz" the hand position [mm] (the paper's); "xyz+orientation"
+    # also the pad's commanded roll and pitch [deg], the local shape on a curved sheet (docs/curved.md)
+    position_features: str = "xyz"
     n_input: int = 3  # N_u: (τ_ref_roll, τ_ref_pitch, f_ref_z)
     n_pb: int = 2  # N_p: parametric bias
     encoder_units: tuple[int, ...] = (300, 200, 100)
@@ -41,6 +49,13 @@ class NetworkConfig:
     predict_change: bool = True
 
     def __post_init__(self) -> None:
+        _check(self.position_features in POSITION_FEATURES, "network.position_features",
+               self.position_features, f"one of {tuple(POSITION_FEATURES)}")
+        width = POSITION_FEATURES[self.position_features]
+        if self.n_position is None:
+            object.__setattr__(self, "n_position", width)
+        _check(self.n_position == width, "network.n_position", self.n_position,
+               f"{width}, the width of position_features {self.position_features!r}")
         for name in ("n_force", "n_position", "n_input", "n_pb", "lstm_units", "lstm_layers"):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= 1, name, value, "an integer >= 1")
@@ -48,6 +63,15 @@ class NetworkConfig:
             for i, units in enumerate(getattr(self, name)):
                 _check(isinstance(units, int) and units >= 1, f"{name}[{i}]", units,
                        "an integer >= 1")
+
+    def with_position_features(self, position_features: str) -> NetworkConfig:
+        """This config with x_t holding ``position_features`` (and N_x its width)."""
+        return replace(self, position_features=position_features, n_position=None)
+
+    @property
+    def x_width(self) -> int:
+        """N_x, the width of x_t (``n_position`` as resolved from ``position_features``)."""
+        return POSITION_FEATURES[self.position_features]
 
 
 class Normalizer(nn.Module):
@@ -92,8 +116,8 @@ class TTNPB(nn.Module):
     def __init__(self, config: NetworkConfig | None = None) -> None:
         super().__init__()
         self.config = c = config or NetworkConfig()
-        n_in = c.n_force + c.n_position + c.n_input + c.n_pb
-        self.normalizer = Normalizer(c.n_force, c.n_position, c.n_input)
+        n_in = c.n_force + c.x_width + c.n_input + c.n_pb
+        self.normalizer = Normalizer(c.n_force, c.x_width, c.n_input)
         self.encoder = _mlp([n_in, *c.encoder_units], last_activation=True)
         self.lstm = nn.LSTM(c.encoder_units[-1], c.lstm_units, num_layers=c.lstm_layers, batch_first=True)
         self.decoder = _mlp([c.lstm_units, *c.decoder_units, c.n_force], last_activation=False)

@@ -30,6 +30,7 @@ import torch
 from ttnpb.config import ConfigError
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
+from ttnpb.model.features import PositionFeatureError, sequence_position_features, uses_orientation
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
@@ -65,15 +66,26 @@ class _StepFeeder:
     (F_t, x_t, u_t, F_{t+1}) to the subclass's ``add_transition`` once the next step's F arrives."""
 
     _pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last observed step
+    network: TTNPB
+
+    def checked_position(self, position: np.ndarray) -> np.ndarray:
+        """x_t as (N_x,) float32; a vector of another width than the model's position features give (e.g.
+        the hand position alone for a model with orientation) is refused."""
+        position = np.asarray(position, np.float32)
+        width = self.network.config.x_width
+        if position.size != width:
+            raise ValueError(f"{type(self).__name__}: x_t has {position.size} values, the model's position "
+                             f"features {self.network.config.position_features!r} have {width}")
+        return position.reshape(width)
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray) -> bool:
         raise NotImplementedError
 
     def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
-        """Feed one control step (F_t (24, 3) or (72,), x_t (3,) [mm], u_t (3,)). The transition from the
+        """Feed one control step (F_t (24, 3) or (72,), x_t (N_x,), u_t (3,)). The transition from the
         previous step completes here; returns whether the estimate changed."""
-        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), np.asarray(position, np.float32),
+        step = (np.asarray(forces, dtype=np.float32).reshape(N_FORCE), self.checked_position(position),
                 np.asarray(u, np.float32))
         updated = False
         if self._pending is not None:
@@ -92,7 +104,8 @@ class PBEstimator(_StepFeeder):
         self.config = config or RecognitionConfig()
         n = self.config.buffer_size
         self._forces: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_t
-        self._positions: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) x_t [mm]
+        # each (N_x,) x_t as the model's position features name it (ttnpb.model.features)
+        self._positions: deque[torch.Tensor] = deque(maxlen=n)
         self._inputs: deque[torch.Tensor] = deque(maxlen=n)  # each (3,) u_t
         self._targets: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_{t+1}
         self.reset(initial_pb)
@@ -115,7 +128,7 @@ class PBEstimator(_StepFeeder):
         """Feed one transition (F_t, x_t, u_t → F_{t+1}); updates the PB once the buffer holds more than
         ``threshold`` transitions (never with ``update=False``: the buffer only). Returns whether it did."""
         self._forces.append(torch.as_tensor(np.asarray(forces, np.float32).reshape(N_FORCE)))
-        self._positions.append(torch.as_tensor(np.asarray(position, np.float32).reshape(3)))
+        self._positions.append(torch.as_tensor(self.checked_position(position)))
         self._inputs.append(torch.as_tensor(np.asarray(u, np.float32).reshape(3)))
         self._targets.append(torch.as_tensor(np.asarray(next_forces, np.float32).reshape(N_FORCE)))
         updated = update and len(self._forces) > self.config.threshold
@@ -129,7 +142,7 @@ class PBEstimator(_StepFeeder):
         """MSE (normalised units) of the network's one-step predictions over the buffer with PB ``pb``
         (1, 2); the buffer is one sequence from the zero LSTM state."""
         forces = torch.stack(tuple(self._forces))[None]  # (1, N, 72)
-        positions = torch.stack(tuple(self._positions))[None]  # (1, N, 3)
+        positions = torch.stack(tuple(self._positions))[None]  # (1, N, N_x)
         inputs = torch.stack(tuple(self._inputs))[None]  # (1, N, 3)
         targets = torch.stack(tuple(self._targets))[None]  # (1, N, 72)
         predicted, _ = self.network(forces, positions, inputs, pb)  # (1, N, 72)
@@ -268,7 +281,7 @@ class PBEstimator(_StepFeeder):
         return np.stack(self._history)
 
     def buffer(self) -> dict[str, np.ndarray]:
-        """Copies of the buffer, oldest first: forces (N, 72), position (N, 3), u (N, 3),
+        """Copies of the buffer, oldest first: forces (N, 72), position (N, N_x), u (N, 3),
         next_forces (N, 72)."""
         names = ("forces", "position", "u", "next_forces")
         buffers = (self._forces, self._positions, self._inputs, self._targets)
@@ -457,12 +470,17 @@ class PBFit:
     at_bound: bool = False  # the fit stopped at the edge of the box it is kept in (see :func:`fit_pb`)
 
 
-def recording_arrays(recording: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(F (T, 72), x (T, 3) [mm], u (T, 3)) of a :class:`~ttnpb.data.trial.Trial`, of a mapping with
+def recording_arrays(recording: Any, position_features: str = "xyz"
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(F (T, 72), x (T, N_x), u (T, 3)) of a :class:`~ttnpb.data.trial.Trial`, of a mapping with
     ``forces`` and ``position``/``positions``/``hand_position`` and ``inputs``/``u`` (a control or sim
-    ``log.npz``), or of step records with ``forces``, ``hand_position`` and ``u`` (the loop's records)."""
+    ``log.npz``), or of step records with ``forces``, ``hand_position`` and ``u`` (the loop's records).
+    x is what ``position_features`` names (:mod:`ttnpb.model.features`); with orientation it needs the
+    pose targets sent (``pose_targets``/``pose_target`` of a Trial, mapping or the records)."""
+    pose_targets = None  # (T, 5) [mm, deg] sent at each step, where recorded
     if isinstance(recording, Trial):
         forces, position, inputs = recording.flat_forces, recording.position, recording.inputs
+        pose_targets = recording.pose_targets
     elif isinstance(recording, Mapping) or hasattr(recording, "files"):  # dict or np.load(...) of an .npz
         keys = set(getattr(recording, "files", None) or recording.keys())
 
@@ -474,6 +492,8 @@ def recording_arrays(recording: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
         forces = pick("forces")
         position, inputs = pick("position", "positions", "hand_position"), pick("inputs", "u")
+        if uses_orientation(position_features):
+            pose_targets = pick("pose_targets", "pose_target")
     else:
         records = list(recording)
         fields = ("forces", "hand_position", "u")
@@ -483,11 +503,21 @@ def recording_arrays(recording: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray
         forces = np.stack([np.asarray(r.forces) for r in records])
         position = np.stack([np.asarray(r.hand_position) for r in records])
         inputs = np.stack([np.asarray(r.u) for r in records])
+        if all(hasattr(r, "pose_target") for r in records):
+            pose_targets = np.stack([np.asarray(r.pose_target) for r in records])
     forces = np.asarray(forces, dtype=np.float32)
     steps = len(forces)
     forces = forces.reshape(steps, -1)
     position, inputs = np.asarray(position, np.float32), np.asarray(inputs, np.float32)
-    for name, array, width in (("forces", forces, N_FORCE), ("position", position, 3), ("inputs", inputs, 3)):
+    if position.shape != (steps, 3):
+        raise PBFitError(f"recording: position has shape {position.shape}, expected ({steps}, 3)")
+    try:
+        position = sequence_position_features(position_features, position, pose_targets, where="recording")
+    except PositionFeatureError as err:
+        raise PBFitError(str(err)) from None
+    width_x = position.shape[1]
+    for name, array, width in (("forces", forces, N_FORCE), ("position", position, width_x),
+                               ("inputs", inputs, 3)):
         if array.shape != (steps, width):
             raise PBFitError(f"recording: {name} has shape {array.shape}, expected ({steps}, {width})")
         if not np.all(np.isfinite(array)):
@@ -523,7 +553,8 @@ def fit_pb(model, recording: Any, *, starts: Sequence[np.ndarray] | None = None,
 
     if not model.uses_pb:
         raise PBFitError("the model was trained without PB (--no-pb); it has no PB to fit")
-    forces, position, inputs = (torch.from_numpy(a) for a in recording_arrays(recording))
+    forces, position, inputs = (torch.from_numpy(a) for a in
+                                recording_arrays(recording, model.network.config.position_features))
     if len(forces) < 2:
         raise PBFitError(f"recording: {len(forces)} step(s); a PB needs at least one transition")
     network = model.network.eval()

@@ -53,6 +53,7 @@ from ttnpb.model.checkpoint import (
     save_model,
 )
 from ttnpb.model.config import FIELDS_BEFORE_ADDED, TrainConfig
+from ttnpb.model.features import trial_position_features
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.sensor.layout import FORCE_SUMMARY, force_modes
 
@@ -72,7 +73,7 @@ class Sequences:
 
     info: TrialInfo
     forces: torch.Tensor  # (T, 72) [sensor unit] F_t, taxel-major
-    position: torch.Tensor  # (T, 3) [mm] x_t
+    position: torch.Tensor  # (T, N_x) x_t (ttnpb.model.features: [mm], then [deg] with orientation)
     inputs: torch.Tensor  # (T, 3) u_t
     n_train: int  # rows [0, n_train) are the training part, [n_train, T) held out
 
@@ -86,14 +87,16 @@ def split_index(length: int, validation_fraction: float) -> int:
 
 
 def prepare_trials(trials: Sequence[Trial], validation_fraction: float, min_train_steps: int = 2,
-                   min_heldout_steps: int = 2) -> list[Sequences]:
-    """Trials as tensors with their split, checked (finite values, long enough parts)."""
+                   min_heldout_steps: int = 2, *, position_features: str = "xyz") -> list[Sequences]:
+    """Trials as tensors with their split, checked (finite values, long enough parts); x_t is what
+    ``position_features`` names (the model's ``NetworkConfig.position_features``,
+    :mod:`ttnpb.model.features`)."""
     if not trials:
         raise TrainingDataError("no trials to train on")
     prepared = []
     for trial in trials:
         forces = np.asarray(trial.flat_forces, dtype=np.float32)  # (T, 72)
-        arrays = {"forces": forces, "position": np.asarray(trial.position, dtype=np.float32),
+        arrays = {"forces": forces, "position": trial_position_features(position_features, trial),
                   "inputs": np.asarray(trial.inputs, dtype=np.float32)}
         for name, values in arrays.items():
             bad = ~np.isfinite(values)
@@ -207,7 +210,7 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
     for (_, n_train), indices in groups.items():
         group = [sequences[k] for k in indices]
         forces = torch.stack([seq.forces for seq in group])  # (G, T, 72)
-        position = torch.stack([seq.position for seq in group])  # (G, T, 3)
+        position = torch.stack([seq.position for seq in group])  # (G, T, N_x)
         inputs = torch.stack([seq.inputs for seq in group])  # (G, T, 3)
         pb = pbs[indices]  # (G, 2)
         first = n_train - 1  # transition t -> t+1 with t+1 the first held-out row
@@ -441,7 +444,8 @@ def train_on_trials(
     config = config or TrainConfig()
     out_path = Path(out_path)
     checkpoint_path = resume_path(out_path)
-    sequences = prepare_trials(trials, config.validation_fraction, min_train_steps=config.window + 1)
+    sequences = prepare_trials(trials, config.validation_fraction, min_train_steps=config.window + 1,
+                               position_features=config.network.position_features)
     segment = _segment_length(config, sequences)
     infos = [s.info for s in sequences]
 

@@ -17,8 +17,10 @@
    ``folded=False`` runs the reference rollout (tests and benchmarks compare).
 
 The future x is held at x_t (the model does not predict x, and the planner does not know the caller's
-path); the first plan starts from the Basic input repeated H times. ``offset_gain`` in (0, 1] (off by
-default, beyond the paper) adds the low-pass filtered last one-step error F_t − F̂_t to every predicted
+path; x_t is what the model's ``position_features`` name, built by :mod:`ttnpb.model.features`, with the
+commanded orientation, where the model takes it, from the observation's last pose target); the first
+plan starts from the Basic input repeated H times. ``offset_gain`` in (0, 1] (off by default, beyond the
+paper) adds the low-pass filtered last one-step error F_t − F̂_t to every predicted
 step, as offset-free MPC does, so a constant model bias does not become a constant control error. The
 defaults and their reasons: ``docs/method.md`` (The gradient MPC).
 """
@@ -32,6 +34,7 @@ import numpy as np
 import torch
 
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
+from ttnpb.model.features import position_features
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.planning.tasks import Task
@@ -234,7 +237,10 @@ class MPCPolicy:
     # -- internals ----------------------------------------------------------------------------------
     def _tensors(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         forces = torch.as_tensor(obs.forces, dtype=self.dtype).reshape(1, N_FORCE)  # (1, 72)
-        position = torch.as_tensor(obs.hand_position, dtype=self.dtype).reshape(1, 3)  # (1, 3) [mm]
+        # x_t as the model was trained on it: the pose target in effect is the last one sent
+        x = position_features(self.network.config, obs.hand_position, obs.pose_target.as_array(),
+                              where="MPC observation")
+        position = torch.as_tensor(x, dtype=self.dtype).reshape(1, -1)  # (1, N_x)
         return forces, position
 
     @property
@@ -274,12 +280,12 @@ class MPCPolicy:
                                           next_forces[0].numpy())
 
     def _positions(self, position: torch.Tensor) -> torch.Tensor:
-        """x over the horizon: held at x_t (choice, see the module docstring). (1, 3) -> (1, H, 3)."""
+        """x over the horizon: held at x_t (choice, see the module docstring). (1, N_x) -> (1, H, N_x)."""
         return position[:, None, :].expand(-1, self.planner.horizon, -1)
 
     def _rollout(self, forces: torch.Tensor, positions: torch.Tensor, pb: torch.Tensor,
                  state: LSTMState) -> Callable[[torch.Tensor], torch.Tensor]:
-        """h_expand from F_t (1, 72), x over the horizon (1, H, 3), p (1, 2) and the LSTM state, as a
+        """h_expand from F_t (1, 72), x over the horizon (1, H, N_x), p (1, 2) and the LSTM state, as a
         function of scaled input sequences (B, H, 3) -> (B, H, 72) F_{t+1}..F_{t+H}."""
         if self.folded is not None:
             folded, scaler = self.folded, self.scaler
