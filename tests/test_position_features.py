@@ -251,3 +251,41 @@ def test_the_curved_study_takes_another_pb_and_refuses_one_the_model_lacks(orien
         check_curved_pb(str(path), "own", "soft_grippy", ("wave",))
     with pytest.raises(ConfigError, match="curved PB 'online'"):
         check_curved_pb(str(path), "online", "soft_grippy", ("wave",))
+
+
+def test_the_mpc_reads_the_surface_paths_tilt_on_the_simulated_cylinder(oriented, monkeypatch) -> None:
+    """End to end in the closed loop: MuJoCo, the path along a (noise-free) fitted cylinder, the MPC with
+    the orientation model; x_t's orientation is the pose target the loop sent the step before."""
+    import ttnpb.planning.mpc as mpc_module
+    from ttnpb.config import PathConfig, WipeConfig
+    from ttnpb.control.surface_path import SurfacePath
+    from ttnpb.experiments.control import run_control
+    from ttnpb.perception import fit_surface, path_region
+    from ttnpb.sim.config import SimConfig
+    from ttnpb.sim.materials import get_surface
+    from ttnpb.sim.model_builder import place_shape
+    from ttnpb.sim.shapes import get_shape
+
+    model, *_ = oriented
+    truth = place_shape(SimConfig(), get_surface("foam"), get_shape("cylinder"))
+    x, y = np.meshgrid(np.arange(150.0, 230.0, 1.0), np.arange(-135.0, 8.0, 1.0))
+    path = SurfacePath(fit_surface(np.column_stack([x.ravel(), y.ravel(), truth.height(x, y).ravel()]),
+                                   path_region(PathConfig())))
+    seen: list[np.ndarray] = []
+    build = mpc_module.position_features
+
+    def spy(features, hand_position, pose_target, **kwargs):  # noqa: ANN001, ANN202
+        x_t = build(features, hand_position, pose_target, **kwargs)
+        seen.append(x_t)
+        return x_t
+
+    monkeypatch.setattr(mpc_module, "position_features", spy)
+    run = run_control(model, "foam", 1, "0.0,0.0", steps=8, seed=0, warmup=2, shape="cylinder",
+                      surface_path=path)
+    assert len(run.errors) == 8 and np.all(np.isfinite(run.inputs))
+    x_t = np.stack(seen)  # (8, 5)
+    assert x_t.shape == (8, 5)
+    np.testing.assert_allclose(x_t[:, :3], run.positions, atol=1e-3)  # the hand position it logged
+    start = path.start_pose(WipeConfig())
+    np.testing.assert_allclose(x_t[0, 3:], [start.roll, start.pitch], atol=1e-4)  # before the first send
+    assert np.ptp(x_t[:, 3]) > 0.5  # the commanded roll follows the cylinder's slope along the stroke
