@@ -247,8 +247,10 @@ def test_the_curved_study_takes_another_pb_and_refuses_one_the_model_lacks(orien
     assert curved_pb_choice("0.1,-0.2", "foam", "wave") == ("0.1,-0.2", None)
     check_curved_pb(str(path), "0.1,-0.2", "soft_grippy", ("wave",))
     check_curved_pb(str(path), "flat", "soft_grippy", ("wave",))
-    with pytest.raises(ControllerError, match="surface 'soft_grippy@wave'"):
+    with pytest.raises(ConfigError, match="no trained PB for 'soft_grippy@wave'"):
         check_curved_pb(str(path), "own", "soft_grippy", ("wave",))
+    with pytest.raises(ControllerError, match="--pb 'felt'"):
+        check_curved_pb(str(path), "felt", "soft_grippy", ("wave",))
     with pytest.raises(ConfigError, match="curved PB 'online'"):
         check_curved_pb(str(path), "online", "soft_grippy", ("wave",))
 
@@ -289,3 +291,21 @@ def test_the_mpc_reads_the_surface_paths_tilt_on_the_simulated_cylinder(oriented
     start = path.start_pose(WipeConfig())
     np.testing.assert_allclose(x_t[0, 3:], [start.roll, start.pitch], atol=1e-4)  # before the first send
     assert np.ptp(x_t[:, 3]) > 0.5  # the commanded roll follows the cylinder's slope along the stroke
+
+
+def test_bench_curved_refuses_a_pb_the_model_lacks_in_one_line(oriented, tmp_path) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, _, path, _ = oriented
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_curved.py"), "--model", str(path),
+                           "--pb", "own", "--seeds", "1", "--shapes", "cylinder", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120,
+                          env={**__import__("os").environ, "PYTHONPATH": str(root / "src")})
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        f"bench_curved: curved PB 'own': {path} has no trained PB for 'foam@cylinder' (it was trained on "
+        "soft_grippy, stiff_grippy, stiff_slippery); train on that sheet (scripts/pb_map_shapes.py) or give "
+        "a PB as x,y"]

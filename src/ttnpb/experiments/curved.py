@@ -234,6 +234,10 @@ def check_curved_pb(model_path: str, curved_pb: str, surface: str, shapes: Seque
     model = cached_model(model_path)
     for shape in shapes:
         controller, pb_surface = curved_pb_choice(curved_pb, surface, shape)
+        if curved_pb == "own" and pb_surface not in model.surfaces:
+            raise ConfigError(f"curved PB 'own': {model_path} has no trained PB for {pb_surface!r} (it was "
+                              f"trained on {', '.join(model.surfaces)}); train on that sheet "
+                              "(scripts/pb_map_shapes.py) or give a PB as x,y")
         pb = resolve_pb(model, controller, pb_surface)
         if pb is None or isinstance(pb, str):
             raise ConfigError(f"curved PB {curved_pb!r}: expected flat, own, x,y or a trained surface "
