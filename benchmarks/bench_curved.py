@@ -33,7 +33,7 @@ import statistics
 import time
 from pathlib import Path
 
-from ttnpb.experiments.curved import RUN_LABELS, CurvedSettings, pool_curved, run_curved_study
+from ttnpb.experiments.curved import RUN_LABELS, CurvedSettings, curved_aims, pool_curved, run_curved_study
 
 
 def main() -> None:
@@ -113,6 +113,12 @@ def main() -> None:
                       f"{fit['normal_max_deg']:.2f} | "
                       f"{path} | {controller} | {run['contact_share']:.3f} | {run['stopped'] or '-'} | "
                       f"{cell(run['fz_std'], '.1f')} | {run['max_taxel_fz']:.0f} | {e_ave} |")
+    print(f"\nthe MPC's PB on the curved sheets: {args.pb}; task-1 E_ave along the surface "
+          "(its ratio to flat Foam's):")
+    for section in sections:
+        e_ave = [aim for aim in curved_aims(section) if aim["key"] == "e_ave"]
+        if e_ave:
+            print(f"seed {section['seed']}: {e_ave[0]['measured']}")
     print("\n| aim | rule | measured | holds |\n|---|---|---|---|")
     for aim in pooled["aims"]:
         print(f"| {aim['aim']} | {aim['rule']} | {aim['measured']} | {aim['holds']} |")
