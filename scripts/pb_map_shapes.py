@@ -19,7 +19,9 @@ over the trained PBs (2 per surface: the two σ settings):
   by shape (scikit-learn; 1 well separated, about 0 mixed);
 - ``shape_shift`` per material on more than one shape: the distance from the flat sheet's mean PB to the
   curved sheet's, over the distance from the flat sheet's mean PB to the nearest other flat material's
-  (above 1: the shape moves the PB further than a change of material does).
+  (above 1: the shape moves the PB further than a change of material does);
+- ``nearest_flat`` per curved sheet: the flat sheet whose mean PB is nearest the curved sheet's mean PB
+  (what the nearest-surface rule would call it among the flat materials).
 
 Writes ``pb_map_shapes.json`` and ``pb_map_shapes_seed<k>.png`` (the PB map coloured by material, marked by
 shape) and prints a markdown table. ``--position-features xyz+orientation`` trains with x_t holding the
@@ -68,9 +70,12 @@ def shape_metrics(pbs: np.ndarray, surfaces: list[str]) -> dict[str, Any]:
                for name in dict.fromkeys(surfaces)}
     flat = {m: centres[m] for m in dict.fromkeys(materials) if m in centres}
     shifts: dict[str, float] = {}
+    nearest_flat: dict[str, str] = {}
     for name, centre in centres.items():
         material, shape = split_surface(name)
         others = [np.linalg.norm(flat[material] - c) for m, c in flat.items() if m != material]
+        if shape != "flat" and flat:
+            nearest_flat[name] = min(flat, key=lambda m: float(np.linalg.norm(flat[m] - centre)))
         if shape == "flat" or material not in flat or not others:
             continue
         shifts[name] = float(np.linalg.norm(centre - flat[material]) / min(others))
@@ -81,6 +86,7 @@ def shape_metrics(pbs: np.ndarray, surfaces: list[str]) -> dict[str, Any]:
         "silhouette_material": silhouette_score(pbs, materials),
         "silhouette_shape": silhouette_score(pbs, shapes),
         "shape_shift": shifts,
+        "nearest_flat": nearest_flat,
     }
 
 
@@ -149,13 +155,14 @@ def main() -> None:
     print(f"position features: {args.position_features}")
     print("| seed | held-out loss (persistence) | nearest same material | nearest same shape | "
           "silhouette material | silhouette shape | shape shift (curved vs flat, in units of the nearest "
-          "other material) |")
-    print("|---|---|---|---|---|---|---|")
+          "other material) | nearest flat sheet of each curved sheet |")
+    print("|---|---|---|---|---|---|---|---|")
     for seed, m in results["seeds"].items():
         shifts = ", ".join(f"{k} {v:.2f}" for k, v in m["shape_shift"].items())
         print(f"| {seed} | {m['validation_loss']:.3f} ({m['persistence_validation_loss']:.3f}) | "
               f"{m['nn_same_material']:.2f} | {m['nn_same_shape']:.2f} | "
-              f"{m['silhouette_material']:.2f} | {m['silhouette_shape']:.2f} | {shifts} |")
+              f"{m['silhouette_material']:.2f} | {m['silhouette_shape']:.2f} | {shifts} | "
+              + ", ".join(f"{k} {v}" for k, v in m["nearest_flat"].items()) + " |")
 
 
 if __name__ == "__main__":

@@ -309,3 +309,21 @@ def test_bench_curved_refuses_a_pb_the_model_lacks_in_one_line(oriented, tmp_pat
         f"bench_curved: curved PB 'own': {path} has no trained PB for 'foam@cylinder' (it was trained on "
         "soft_grippy, stiff_grippy, stiff_slippery); train on that sheet (scripts/pb_map_shapes.py) or give "
         "a PB as x,y"]
+
+
+def test_the_shape_map_figures_of_a_known_pb_layout() -> None:
+    """scripts/pb_map_shapes.py's grouping figures on PBs placed by hand: two flat materials 1 apart, each
+    curved sheet 0.5 from its own flat sheet except Plastic's, which sits on flat Foam."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "pb_map_shapes.py"
+    spec = importlib.util.spec_from_file_location("pb_map_shapes", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    surfaces = [name for name in ("foam", "plastic", "foam@wave", "plastic@wave") for _ in range(2)]
+    pbs = np.array([[0, 0], [0, 0.02], [1, 0], [1, 0.02], [0, 0.5], [0, 0.52], [0, -0.05], [0, -0.03]], float)
+    metrics = module.shape_metrics(pbs, surfaces)
+    assert metrics["nearest_flat"] == {"foam@wave": "foam", "plastic@wave": "foam"}
+    assert metrics["shape_shift"]["foam@wave"] == pytest.approx(0.5, abs=0.02)
+    assert metrics["shape_shift"]["plastic@wave"] == pytest.approx(1.0, abs=0.05)
