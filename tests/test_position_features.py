@@ -16,7 +16,7 @@ from ttnpb.cli import main
 from ttnpb.config import ConfigError
 from ttnpb.model.checkpoint import load_model, model_from_payload, model_payload, save_model
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.encoder import fit_encoder, load_encoder
+from ttnpb.model.encoder import fit_encoder, load_encoder, load_encoder_for
 from ttnpb.model.features import (
     PositionFeatureError,
     RecordFeatures,
@@ -213,6 +213,8 @@ def test_the_encoder_refuses_an_orientation_model(oriented, tmp_path) -> None:
         fit_encoder(model, trials)
     with pytest.raises(PositionFeatureError, match="the PB encoder"):
         load_encoder(tmp_path / "none.encoder.pt", model)
+    with pytest.raises(PositionFeatureError, match="the PB encoder"):  # before looking for the file
+        load_encoder_for(tmp_path / "m.pt", model)
 
 
 def test_training_refuses_trials_without_commanded_pose(tmp_path) -> None:

@@ -293,6 +293,7 @@ def load_encoder(path: str | Path, model: TrainedModel) -> FittedEncoder:
 def load_encoder_for(model_path: str | Path, model: TrainedModel, encoder_path: str | Path | None = None
                      ) -> FittedEncoder:
     """The encoder of the model file at ``model_path`` (beside it unless ``encoder_path`` is given)."""
+    require_xyz(model.network.config, "the PB encoder")
     path = Path(encoder_path) if encoder_path is not None else encoder_path_for(model_path)
     if not path.is_file():
         raise ModelFileError(f"{path}: no encoder for {model_path}; train one with "
