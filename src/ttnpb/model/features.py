@@ -54,11 +54,13 @@ def uses_orientation(features: str | NetworkConfig) -> bool:
 
 
 def position_features(features: str | NetworkConfig, hand_position: np.ndarray,
-                      pose_target: np.ndarray | None = None, *, where: str = "x_t") -> np.ndarray:
+                      pose_target: np.ndarray | None = None, *, where: str = "x_t",
+                      dtype: type = np.float32) -> np.ndarray:
     """x_t from the hand position (..., 3) [mm] and the pose target in effect (..., 5) [mm, deg] (needed
-    for "xyz+orientation"; see the module docstring for which one) -> (..., N_x) float32."""
+    for "xyz+orientation"; see the module docstring for which one) -> (..., N_x) of ``dtype`` (float32,
+    what training stores; the MPC asks for float64 and casts to its network's dtype)."""
     name = _name(features)
-    hand_position = np.asarray(hand_position, dtype=np.float32)
+    hand_position = np.asarray(hand_position, dtype=dtype)
     if hand_position.shape[-1:] != (3,):
         raise PositionFeatureError(f"{where}: hand position has shape {hand_position.shape}, "
                                    "expected (..., 3)")
@@ -67,7 +69,7 @@ def position_features(features: str | NetworkConfig, hand_position: np.ndarray,
     if pose_target is None:
         raise PositionFeatureError(f"{where}: position features {name!r} need the commanded pose "
                                    "(pose_targets), which is not recorded")
-    pose_target = np.asarray(pose_target, dtype=np.float32)
+    pose_target = np.asarray(pose_target, dtype=dtype)
     if pose_target.shape != hand_position.shape[:-1] + (5,):
         raise PositionFeatureError(f"{where}: pose target has shape {pose_target.shape}, expected "
                                    f"{hand_position.shape[:-1] + (5,)}")

@@ -239,7 +239,7 @@ class MPCPolicy:
         forces = torch.as_tensor(obs.forces, dtype=self.dtype).reshape(1, N_FORCE)  # (1, 72)
         # x_t as the model was trained on it: the pose target in effect is the last one sent
         x = position_features(self.network.config, obs.hand_position, obs.pose_target.as_array(),
-                              where="MPC observation")
+                              where="MPC observation", dtype=np.float64)
         position = torch.as_tensor(x, dtype=self.dtype).reshape(1, -1)  # (1, N_x)
         return forces, position
 
