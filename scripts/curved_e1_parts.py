@@ -75,12 +75,19 @@ def reference_log(study: Path, entry: dict) -> Path:
     return study / "flat_mpc.npz"
 
 
-def study_figures(study: Path) -> dict[str, dict[str, dict[str, float]]]:
-    """{sheet: {run: figures}} of one curved study folder (the one with curved.json)."""
+def read_study(path: Path) -> dict | None:
+    """One seed's curved.json, or None for a summary over seeds (bench_curved.py's top-level file)."""
     try:
-        entry = json.loads((study / "curved.json").read_text())
+        entry = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
-        raise TTNPBError(f"{study / 'curved.json'}: unreadable ({err})") from None
+        raise TTNPBError(f"{path}: unreadable ({err})") from None
+    if not isinstance(entry, dict):
+        raise TTNPBError(f"{path}: expected a JSON object")
+    return entry if "seed" in entry or "reason" in entry else None
+
+
+def study_figures(study: Path, entry: dict) -> dict[str, dict[str, dict[str, float]]]:
+    """{sheet: {run: figures}} of one curved study folder (the one with curved.json)."""
     if "reason" in entry:
         raise TTNPBError(f"{study}: the curved study has no figures ({entry['reason']})")
     figures = {"flat": {"mpc_follow": run_figures(reference_log(study, entry))}}
@@ -96,10 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write every run's figures here")
     args = parser.parse_args(argv)
     try:
-        studies = sorted(p.parent for p in args.run_dir.rglob("curved.json"))
+        studies = {path.parent: entry for path in sorted(args.run_dir.rglob("curved.json"))
+                   if (entry := read_study(path)) is not None}
         if not studies:
-            raise TTNPBError(f"{args.run_dir}: no curved study (no curved.json below it)")
-        table = {str(study.relative_to(args.run_dir)): study_figures(study) for study in studies}
+            raise TTNPBError(f"{args.run_dir}: no curved study (no one seed's curved.json below it)")
+        table = {str(study.relative_to(args.run_dir)): study_figures(study, entry)
+                 for study, entry in studies.items()}
     except TTNPBError as err:
         print(f"curved_e1_parts: error: {err}", file=sys.stderr)
         return 2
