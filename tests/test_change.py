@@ -220,3 +220,85 @@ def test_comparison_rejects_unseen_runs_no_longer_than_the_approach(tmp_path) ->
         compare_estimators(path, tmp_path / "out", estimators=("paper",), constant_steps=300, unseen_steps=20,
                            progress=False)
     assert "\n" not in str(error.value) and not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_hybrids_buffer_centre_holds_the_refinement_near_the_mean_of_the_encoders_window_pbs() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    never = ChangeDetectorConfig(threshold=1e9)  # the detector never fires here: the refinement alone
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_center="buffer"), never,
+                                   refine_radius=0.02)
+    window = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=0.02)
+    window_pbs, gaps_to_mean, gaps_to_newest = [], [], []
+    for transition in _stream(50, 80.0, 6):
+        estimator.add_transition(*transition)
+        window.add_transition(*transition)
+        window_pbs.append(encoder.estimate(*estimator.paper.newest(encoder.window)))
+        mean = np.mean(window_pbs[-30:], axis=0)  # the newest buffer_size = 30 window PBs
+        np.testing.assert_allclose(estimator.refine_center_pb(), mean, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(window.refine_center_pb(), window_pbs[-1], rtol=1e-6, atol=1e-9)
+        gaps_to_mean.append(float(np.linalg.norm(estimator.pb - mean)))
+        gaps_to_newest.append(float(np.linalg.norm(estimator.pb - window_pbs[-1])))
+    assert estimator.paper.updates == 40
+    assert gaps_to_newest[:10] == [0.0] * 10  # the encoder's PB until the update takes over
+    assert max(gaps_to_mean[10:]) <= 0.02 + 1e-6  # then the disc is centred on the mean ...
+    assert max(gaps_to_newest[10:]) > 0.02  # ... not on the newest window's PB
+    assert not np.allclose(estimator.history, window.history)  # so the two centres give other PBs
+
+
+def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="buffer"))
+    for transition in _stream(40, 80.0, 7):
+        estimator.add_transition(*transition)
+    assert len(estimator._window_pbs) == 30
+    estimator.detector.sum = estimator.detector.config.threshold + 100.0  # the next step fires
+    estimator.detector._since_zero = 3
+    estimator.add_transition(*_stream(1, 120.0, 8)[0])
+    assert estimator.alarms == [40]
+    # only the window PB read after the alarm, from the transitions kept, is averaged
+    np.testing.assert_allclose(estimator.refine_center_pb(),
+                               encoder.estimate(*estimator.paper.newest(encoder.window)), rtol=1e-6)
+    estimator.reset()
+    with pytest.raises(ValueError, match="at least one transition"):
+        estimator.refine_center_pb()
+
+
+def test_a_bad_refinement_centre_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
+    from ttnpb.commands.recognize import REFINE_CENTER_CHOICES
+    from ttnpb.model.recognition import REFINE_CENTERS
+
+    assert REFINE_CENTER_CHOICES == REFINE_CENTERS == ("window", "buffer")
+    assert RecognitionConfig().refine_center == "window"  # the default: today's hybrid
+    with pytest.raises(ConfigError, match="recognition.refine_center = 'middle': expected one of window, "
+                                          "buffer") as error:
+        RecognitionConfig(refine_center="middle")
+    assert "\n" not in str(error.value)
+    for command in ("control", "recognize"):
+        with pytest.raises(SystemExit):
+            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--refine-center",
+                  "middle"])
+        assert "invalid choice: 'middle'" in capsys.readouterr().err
+
+
+def test_the_command_lines_refinement_centre_reaches_the_estimators_settings() -> None:
+    import argparse
+
+    from ttnpb.commands.recognize import recognition_config_from_args
+
+    given = argparse.Namespace(refine_center="buffer", lr=None, momentum=0.5)
+    assert recognition_config_from_args(given) == RecognitionConfig(refine_center="buffer", momentum=0.5)
+    # control has no --lr/--momentum: the defaults, and the default centre when none is given
+    assert recognition_config_from_args(argparse.Namespace(refine_center=None)) == RecognitionConfig()
+
+
+def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings() -> None:
+    from ttnpb.experiments.recognition import _ComparisonUnit
+
+    def key(recognition):
+        return _ComparisonUnit("m.pt", None, ("hybrid",), "constant", "foam", 0, 300,
+                               recognition=recognition).record_key("hybrid")
+
+    assert key(None) == key(RecognitionConfig())  # the defaults: the keys of before, a rerun reuses them
+    assert key(RecognitionConfig(refine_center="buffer")) != key(None)

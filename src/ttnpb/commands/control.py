@@ -18,7 +18,7 @@ from ttnpb.commands.common import (
     surface_from_args,
     wipe_config_from_args,
 )
-from ttnpb.commands.recognize import add_estimator_arguments
+from ttnpb.commands.recognize import add_estimator_arguments, recognition_config_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
     if args.smoothing is not None and not args.smoothing >= 0:
         raise ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
+    recognition = recognition_config_from_args(args)
 
     def task_from(spec: str):
         task = load_task(spec)  # fails early on a bad task
@@ -108,9 +109,9 @@ def run(args: argparse.Namespace) -> int:
                 args.model, args.out, surface=surface, pb_surface=args.pb_surface,
                 wrong_surface=args.wrong_surface, tasks=tasks,
                 controllers=controllers, seeds=args.seeds, first_seed=args.seed, steps=args.steps,
-                warmup=warmup, planner=planner, wipe_config=wipe_config, sim_config=sim_config,
-                progress=not args.no_progress, executor=executor, estimator=args.estimator,
-                encoder_path=args.encoder)
+                warmup=warmup, planner=planner, recognition=recognition, wipe_config=wipe_config,
+                sim_config=sim_config, progress=not args.no_progress, executor=executor,
+                estimator=args.estimator, encoder_path=args.encoder)
         print(f"Adaptive's estimator: {results['settings']['estimator']}")
         print(f"E_ave on {surface.name} (mean ± std over {args.seeds} seeds; "
               f"Correct = PB of {results['settings']['pb_surface']}, Wrong = PB of {args.wrong_surface})")
@@ -137,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
     with robot:
         run_ = experiment.run_control(model, surface, task, pb_spec, args.steps, args.seed,
                                       pb_surface=pb_surface, warmup=warmup, planner=planner,
-                                      wipe_config=wipe_config, robot=robot, progress=bar.update,
+                                      recognition=recognition, wipe_config=wipe_config, robot=robot,
+                                      progress=bar.update,
                                       surface_path=surface_path, estimator=estimator, encoder=encoder)
     bar.close()
     run_.save(args.out / "log.npz")

@@ -20,6 +20,10 @@ from ttnpb.commands.common import (
     wipe_config_from_args,
 )
 
+# hybrid's refinement centres (ttnpb.model.recognition.REFINE_CENTERS, which imports torch; a test checks
+# that the two agree)
+REFINE_CENTER_CHOICES = ("window", "buffer")
+
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
     """--estimator and --encoder (shared by recognize and control)."""
@@ -29,6 +33,22 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         "default: hybrid when the model has an encoder beside it, else paper")
     parser.add_argument("--encoder", type=Path, default=None,
                         help="encoder file from ttnpb train-encoder (default: beside --model)")
+    parser.add_argument("--refine-center", choices=REFINE_CENTER_CHOICES, default=None,
+                        help="hybrid: centre of the disc its refined PB is kept in: the encoder's PB of "
+                        "the newest window (window, the default) or the mean of its window PBs over the "
+                        "buffer (buffer); see docs/recognition.md")
+
+
+def recognition_config_from_args(args: argparse.Namespace):
+    """The online estimator's settings from --refine-center (and --lr/--momentum where the command has
+    them); the defaults for what is not given."""
+    import dataclasses
+
+    from ttnpb.model.recognition import RecognitionConfig
+
+    options = (("lr", getattr(args, "lr", None)), ("momentum", getattr(args, "momentum", None)),
+               ("refine_center", args.refine_center))
+    return dataclasses.replace(RecognitionConfig(), **{k: v for k, v in options if v is not None})
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -98,15 +118,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.set_defaults(func=run_fit_pb)
 
 
-def _recognition_config(args: argparse.Namespace):
-    import dataclasses
-
-    from ttnpb.model.recognition import RecognitionConfig
-
-    changes = {k: v for k, v in (("lr", args.lr), ("momentum", args.momentum)) if v is not None}
-    return dataclasses.replace(RecognitionConfig(), **changes)
-
-
 def run(args: argparse.Namespace) -> int:
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import recognition as experiment
@@ -115,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
     pin_torch_to_one_thread()  # the estimator's batches are small: one thread is fastest, as in reproduce
-    config = _recognition_config(args)
+    config = recognition_config_from_args(args)
     wipe_config = wipe_config_from_args(args)
     change = None
     if args.change.lower() != "none":
@@ -136,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
             args.model, args.out, encoder_path=args.encoder, estimators=estimators, seeds=args.seeds,
             change=change, change_at=args.steps, change_steps=args.steps, constant_steps=args.constant_steps,
             unseen_steps=args.unseen_steps, unseen_surfaces=unseen, workers=args.workers,
-            progress=not args.no_progress)
+            progress=not args.no_progress, recognition=config)
         print(experiment.format_comparison_table(metrics))
         print(f"wrote {args.out / 'comparison.json'}, {args.out / 'comparison.png'}")
         return 0

@@ -437,11 +437,16 @@ class _ComparisonUnit:
     steps: int
     change_to: SurfaceLike | None = None
     change_at: int | None = None
+    recognition: RecognitionConfig | None = None  # None: the defaults
 
     def record_key(self, estimator: str) -> str:
-        """The key of one estimator's record in runs.jsonl (what a rerun looks for)."""
-        return repr(("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
-                     None if self.change_to is None else str(self.change_to), self.change_at))
+        """The key of one estimator's record in runs.jsonl (what a rerun looks for); settings other than
+        the defaults are part of it, so a rerun with other settings does not reuse these records."""
+        key = ("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
+               None if self.change_to is None else str(self.change_to), self.change_at)
+        if self.recognition is not None and self.recognition != RecognitionConfig():
+            key += (tuple(sorted(vars(self.recognition).items())),)
+        return repr(key)
 
 
 def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:
@@ -452,7 +457,8 @@ def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:
     encoder = (None if all(e == "paper" for e in unit.estimators)
                else load_encoder_for(unit.model_path, model, unit.encoder_path))
     runs = run_recognitions(model, unit.surface, unit.steps, unit.seed, estimators=unit.estimators,
-                            change_to=unit.change_to, change_at=unit.change_at, encoder=encoder)
+                            change_to=unit.change_to, change_at=unit.change_at, encoder=encoder,
+                            recognition=unit.recognition)
     return [_comparison_record(unit, run) for run in runs]
 
 
@@ -475,7 +481,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                        trained_surfaces: Sequence[str] | None = None,
                        unseen_surfaces: Sequence[SurfaceLike] = COMPARISON_UNSEEN, workers: int = 1,
                        progress: bool = True, first_seed: int = 0, constant_seeds: int | None = None,
-                       executor: Executor | None = None) -> dict[str, Any]:
+                       executor: Executor | None = None,
+                       recognition: RecognitionConfig | None = None) -> dict[str, Any]:
     """The three online estimators side by side, ``seeds`` runs each of random motion (seeds
     ``first_seed`` onwards; the constant-surface runs below use the first ``constant_seeds`` of them,
     default all):
@@ -491,6 +498,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
       (Thin Cardboard, user YAML surfaces), their alarms counted as on the trained surfaces: the final
       nearest surface per seed, the distance to it and the PB's wander (the norm of its std
       over the last 100 steps) with how often the nearest surface changes in them.
+
+    ``recognition``: the estimators' settings (default :class:`RecognitionConfig`'s), the same for all.
 
     Writes ``comparison.json`` and ``comparison.png`` (the switch, per estimator and seed) into
     ``out_dir``, and each run's record to ``runs.jsonl`` the moment it finishes (an interrupted comparison
@@ -528,7 +537,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
             runs += [("constant", str(surface), seed, steps, None, None)
                      for surface, steps in [*((s, constant_steps) for s in trained),
                                             *((s, unseen_steps) for s in unseen_surfaces)]]
-    every = [_ComparisonUnit(str(model_path), encoder_file, tuple(estimators), *run) for run in runs]
+    every = [_ComparisonUnit(str(model_path), encoder_file, tuple(estimators), *run, recognition=recognition)
+             for run in runs]
     # the records in the order of before: per estimator, then per run
     keys = [unit.record_key(estimator) for estimator in estimators for unit in every]
     out = Path(out_dir)
@@ -565,7 +575,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
                            "change": list(change) if change else None, "change_at": change_at,
                            "change_steps": change_steps, "constant_steps": constant_steps,
                            "unseen_steps": unseen_steps, "approach_steps": _APPROACH_STEPS,
-                           "estimators": list(estimators)}
+                           "estimators": list(estimators),
+                           "recognition": vars(recognition or RecognitionConfig())}
     (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
     if change is not None:
         plot_comparison(model, records, out / "comparison.png", change)

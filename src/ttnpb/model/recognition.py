@@ -34,6 +34,11 @@ from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
+# where hybrid's refinement disc is centred: ``window``, the encoder's PB of the newest ``encoder.window``
+# transitions; ``buffer``, the mean of the encoder's window PBs of the newest ``buffer_size`` steps since
+# the last reset (see SwitchingEstimator)
+REFINE_CENTERS = ("window", "buffer")
+
 
 @dataclass(frozen=True)
 class RecognitionConfig:
@@ -45,6 +50,8 @@ class RecognitionConfig:
     lr: float = 0.003  # learning rate of MomentumSGD on p (choice, see the module docstring)
     momentum: float = 0.9  # momentum of MomentumSGD (choice)
     initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
+    # hybrid only: the centre of the refinement's disc (REFINE_CENTERS; see SwitchingEstimator)
+    refine_center: str = "window"
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -58,6 +65,9 @@ class RecognitionConfig:
             raise ConfigError(f"recognition.lr = {self.lr!r}: expected a positive number")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"recognition.momentum = {self.momentum!r}: expected 0 <= momentum < 1")
+        if self.refine_center not in REFINE_CENTERS:
+            raise ConfigError(f"recognition.refine_center = {self.refine_center!r}: expected one of "
+                              f"{', '.join(REFINE_CENTERS)}")
 
 
 class _StepFeeder:
@@ -348,6 +358,9 @@ class SwitchingEstimator(_StepFeeder):
         self.evidence: list[float] = []  # the detector's z_t, each step
         self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
         self.transitions = 0
+        # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
+        # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
+        self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray) -> bool:
@@ -365,15 +378,28 @@ class SwitchingEstimator(_StepFeeder):
         if after_change is not None:
             self.alarms.append(self.transitions)
             paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
+            self._window_pbs.clear()  # they read the surface before the change
             refining = False
+        window_pb = self.encoder.estimate(*paper.newest(self.encoder.window))  # (2,)
+        self._window_pbs.append(window_pb)
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
-            paper.limit_to(self.encoder.estimate(*paper.newest(self.encoder.window)), self.refine_radius)
+            paper.limit_to(self.refine_center_pb(), self.refine_radius)
         else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
-            paper.set_pb(self.encoder.estimate(*paper.newest(self.encoder.window)))
+            paper.set_pb(window_pb)
         self.transitions += 1
         self._history.append(self.pb)
         return True
+
+    def refine_center_pb(self) -> np.ndarray:
+        """(2,) the centre of the refinement's disc (``config.refine_center``): the encoder's PB of the
+        newest window (``window``), or the mean of its window PBs over the newest ``buffer_size`` steps
+        since the last reset or alarm (``buffer``)."""
+        if not self._window_pbs:
+            raise ValueError("refine_center_pb needs at least one transition since the last reset")
+        if self.config.refine_center == "buffer":
+            return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
+        return self._window_pbs[-1]
 
     @property
     def pb(self) -> np.ndarray:
