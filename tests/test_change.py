@@ -266,20 +266,26 @@ def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None
 
 
 def test_a_bad_refinement_centre_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
-    from ttnpb.commands.recognize import REFINE_CENTER_CHOICES
-    from ttnpb.model.recognition import REFINE_CENTERS
+    from ttnpb.commands.recognize import REFINE_CENTER_CHOICES, REFINE_RADIUS_CHOICES
+    from ttnpb.model.recognition import REFINE_CENTERS, REFINE_RADII
 
     assert REFINE_CENTER_CHOICES == REFINE_CENTERS == ("window", "buffer")
-    assert RecognitionConfig().refine_center == "window"  # the default: today's hybrid
+    assert REFINE_RADIUS_CHOICES == REFINE_RADII == ("held_out", "scatter")
+    default = RecognitionConfig()
+    assert (default.refine_center, default.refine_radius_from) == ("window", "held_out")  # today's hybrid
     with pytest.raises(ConfigError, match="recognition.refine_center = 'middle': expected one of window, "
                                           "buffer") as error:
         RecognitionConfig(refine_center="middle")
     assert "\n" not in str(error.value)
+    with pytest.raises(ConfigError, match="recognition.refine_radius_from = 'guess': expected one of "
+                                          "held_out, scatter") as error:
+        RecognitionConfig(refine_radius_from="guess")
+    assert "\n" not in str(error.value)
     for command in ("control", "recognize"):
-        with pytest.raises(SystemExit):
-            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--refine-center",
-                  "middle"])
-        assert "invalid choice: 'middle'" in capsys.readouterr().err
+        for option in ("--refine-center", "--refine-radius-from"):
+            with pytest.raises(SystemExit):
+                main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), option, "middle"])
+            assert "invalid choice: 'middle'" in capsys.readouterr().err
 
 
 def test_the_command_lines_refinement_centre_reaches_the_estimators_settings() -> None:
@@ -287,10 +293,12 @@ def test_the_command_lines_refinement_centre_reaches_the_estimators_settings() -
 
     from ttnpb.commands.recognize import recognition_config_from_args
 
-    given = argparse.Namespace(refine_center="buffer", lr=None, momentum=0.5)
-    assert recognition_config_from_args(given) == RecognitionConfig(refine_center="buffer", momentum=0.5)
-    # control has no --lr/--momentum: the defaults, and the default centre when none is given
-    assert recognition_config_from_args(argparse.Namespace(refine_center=None)) == RecognitionConfig()
+    given = argparse.Namespace(refine_center="buffer", refine_radius_from="scatter", lr=None, momentum=0.5)
+    assert recognition_config_from_args(given) == RecognitionConfig(refine_center="buffer", momentum=0.5,
+                                                                    refine_radius_from="scatter")
+    # control has no --lr/--momentum: the defaults, and the default centre and radius when none is given
+    none = argparse.Namespace(refine_center=None, refine_radius_from=None)
+    assert recognition_config_from_args(none) == RecognitionConfig()
 
 
 def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings() -> None:
@@ -302,3 +310,26 @@ def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings() -> 
 
     assert key(None) == key(RecognitionConfig())  # the defaults: the keys of before, a rerun reuses them
     assert key(RecognitionConfig(refine_center="buffer")) != key(None)
+
+
+def test_the_scatter_radius_follows_the_window_pbs_scatter_never_below_the_held_out_radius() -> None:
+    network = _network()
+    encoder = _encoder(network, rmse=0.001)  # a held-out radius of 0.002: the scatter sizes the disc here
+    never = ChangeDetectorConfig(threshold=1e9)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_radius_from="scatter"),
+                                   never)
+    held_out = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never)
+    assert estimator.refine_radius == held_out.refine_radius == pytest.approx(0.002)
+    gaps, radii = [], []
+    for transition in _stream(40, 80.0, 9):
+        estimator.add_transition(*transition)
+        held_out.add_transition(*transition)
+        window_pbs = np.stack(tuple(estimator._window_pbs))  # (n, 2) the newest window PBs
+        scatter = np.sqrt(((window_pbs - window_pbs.mean(0)) ** 2).sum(1).mean())
+        radii.append(estimator.current_refine_radius())
+        assert radii[-1] == pytest.approx(max(0.002, 2.0 * scatter), rel=1e-6)
+        gaps.append(float(np.linalg.norm(estimator.pb - window_pbs[-1])))
+    assert min(radii[10:]) > 0.002  # the window PBs scatter more than the held-out RMSE here
+    assert max(g - r for g, r in zip(gaps, radii, strict=True)) <= 1e-6  # held within the current radius
+    assert max(gaps[10:]) > 0.002  # farther than the held-out radius would let it
+    assert held_out.current_refine_radius() == held_out.refine_radius  # held_out: the fixed radius

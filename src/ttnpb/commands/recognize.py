@@ -20,9 +20,10 @@ from ttnpb.commands.common import (
     wipe_config_from_args,
 )
 
-# hybrid's refinement centres (ttnpb.model.recognition.REFINE_CENTERS, which imports torch; a test checks
-# that the two agree)
+# hybrid's refinement centres and radii (ttnpb.model.recognition.REFINE_CENTERS and REFINE_RADII, which
+# import torch; a test checks that they agree)
 REFINE_CENTER_CHOICES = ("window", "buffer")
+REFINE_RADIUS_CHOICES = ("held_out", "scatter")
 
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,17 +38,21 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         help="hybrid: centre of the disc its refined PB is kept in: the encoder's PB of "
                         "the newest window (window, the default) or the mean of its window PBs over the "
                         "buffer (buffer); see docs/recognition.md")
+    parser.add_argument("--refine-radius-from", choices=REFINE_RADIUS_CHOICES, default=None,
+                        help="hybrid: size of that disc: 2 x the encoder's held-out RMSE (held_out, the "
+                        "default), or at least 2 x the RMS scatter of the window PBs it reads when they "
+                        "scatter more (scatter); see docs/recognition.md")
 
 
 def recognition_config_from_args(args: argparse.Namespace):
-    """The online estimator's settings from --refine-center (and --lr/--momentum where the command has
-    them); the defaults for what is not given."""
+    """The online estimator's settings from --refine-center, --refine-radius-from (and --lr/--momentum
+    where the command has them); the defaults for what is not given."""
     import dataclasses
 
     from ttnpb.model.recognition import RecognitionConfig
 
     options = (("lr", getattr(args, "lr", None)), ("momentum", getattr(args, "momentum", None)),
-               ("refine_center", args.refine_center))
+               ("refine_center", args.refine_center), ("refine_radius_from", args.refine_radius_from))
     return dataclasses.replace(RecognitionConfig(), **{k: v for k, v in options if v is not None})
 
 

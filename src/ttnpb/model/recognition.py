@@ -38,6 +38,10 @@ from ttnpb.sensor.layout import N_FORCE
 # transitions; ``buffer``, the mean of the encoder's window PBs of the newest ``buffer_size`` steps since
 # the last reset (see SwitchingEstimator)
 REFINE_CENTERS = ("window", "buffer")
+# how hybrid's refinement radius is sized: ``held_out``, REFINE_RADIUS_RMSE x the encoder's held-out RMSE;
+# ``scatter``, at least REFINE_RADIUS_RMSE x the RMS scatter of the window PBs the centre reads, when they
+# scatter more than the held-out RMSE (see SwitchingEstimator)
+REFINE_RADII = ("held_out", "scatter")
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,8 @@ class RecognitionConfig:
     initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
     # hybrid only: the centre of the refinement's disc (REFINE_CENTERS; see SwitchingEstimator)
     refine_center: str = "window"
+    # hybrid only: how the refinement's radius is sized (REFINE_RADII; see SwitchingEstimator)
+    refine_radius_from: str = "held_out"
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -68,6 +74,9 @@ class RecognitionConfig:
         if self.refine_center not in REFINE_CENTERS:
             raise ConfigError(f"recognition.refine_center = {self.refine_center!r}: expected one of "
                               f"{', '.join(REFINE_CENTERS)}")
+        if self.refine_radius_from not in REFINE_RADII:
+            raise ConfigError(f"recognition.refine_radius_from = {self.refine_radius_from!r}: expected one "
+                              f"of {', '.join(REFINE_RADII)}")
 
 
 class _StepFeeder:
@@ -322,6 +331,13 @@ class SwitchingEstimator(_StepFeeder):
     for errors spread as a circular Gaussian, 98% of the true PBs lie that close to the encoder's
     estimate, so the update may move the PB anywhere the encoder's error allows, and no farther.
 
+    The disc's centre is ``config.refine_center``: ``window`` (the default) the encoder's PB of the newest
+    window, as above; ``buffer`` the mean of the encoder's window PBs over the newest ``buffer_size`` steps
+    since the last reset or alarm. A single window's PB moves with the stroke's phase and, on closed-loop
+    data unlike the random walk the encoder was trained on, scatters farther from the surface's PB; the
+    mean over the span the update fits averages that scatter out (its effect is measured in
+    docs/recognition.md, *The centre of the refinement's disc*).
+
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
     """
@@ -384,7 +400,7 @@ class SwitchingEstimator(_StepFeeder):
         self._window_pbs.append(window_pb)
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
-            paper.limit_to(self.refine_center_pb(), self.refine_radius)
+            paper.limit_to(self.refine_center_pb(), self.current_refine_radius())
         else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
             paper.set_pb(window_pb)
         self.transitions += 1
@@ -400,6 +416,16 @@ class SwitchingEstimator(_StepFeeder):
         if self.config.refine_center == "buffer":
             return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
         return self._window_pbs[-1]
+
+    def current_refine_radius(self) -> float:
+        """[PB plane] the radius the refinement is held within now: ``refine_radius``, or with
+        ``config.refine_radius_from`` = ``scatter`` at least ``REFINE_RADIUS_RMSE`` times the RMS distance of
+        the window PBs held (those the ``buffer`` centre averages) from their mean."""
+        if self.config.refine_radius_from != "scatter" or len(self._window_pbs) < 2:
+            return self.refine_radius
+        window_pbs = np.stack(tuple(self._window_pbs))  # (n, 2)
+        scatter = float(np.sqrt(((window_pbs - window_pbs.mean(0)) ** 2).sum(1).mean()))
+        return max(self.refine_radius, REFINE_RADIUS_RMSE * scatter)
 
     @property
     def pb(self) -> np.ndarray:
