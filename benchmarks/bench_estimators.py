@@ -1,7 +1,7 @@
 """The time of one Adaptive control step with each online PB estimator, on one core.
 
     python benchmarks/bench_estimators.py --model runs/demo/model/ttnpb.pt [--encoder FILE] [--steps 100]
-        [--smoke]
+        [--refine-center buffer] [--refine-radius-from scatter] [--smoke]
 
 Three MPC policies (task 1, the paper's planner settings) run on the same random observations, step by step
 in turn so that all see the same machine state: Adaptive with the paper's update (``paper``), with the
@@ -9,7 +9,9 @@ encoder refined by the update (``hybrid``) and with the encoder alone (``encoder
 whole (the estimator's work on the new transition, the LSTM state advance and the MPC). Prints the median
 and p90 [ms] of each and the ratio of each median to ``paper``'s. The first ``--warmup`` steps (the
 estimators' buffers filling; the paper's update starts after N_thre = 10) are not timed, so the figures are
-those of the steady state, where the buffer is full. Without --model the paper-size TTNPB and the encoder
+those of the steady state, where the buffer is full. With --refine-center or --refine-radius-from a fourth
+policy, ``hybrid*``, runs the hybrid with those settings (``RecognitionConfig``) beside the default one.
+Without --model the paper-size TTNPB and the encoder
 have random weights (the cost does not depend on the weights). Measured figures: docs/recognition.md.
 """
 
@@ -24,7 +26,7 @@ import torch
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.encoder import EncoderConfig, FittedEncoder, PBEncoder, load_encoder_for
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.recognition import make_estimator
+from ttnpb.model.recognition import REFINE_CENTERS, REFINE_RADII, RecognitionConfig, make_estimator
 from ttnpb.planning.mpc import MPCPolicy
 from ttnpb.planning.tasks import load_task
 from ttnpb.robot.base import Observation, PoseTarget
@@ -44,6 +46,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100, help="timed steps per estimator")
     parser.add_argument("--warmup", type=int, default=35, help="untimed first steps (buffer filling)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--refine-center", choices=REFINE_CENTERS, default=None,
+                        help="also time hybrid with this refinement centre (as hybrid*)")
+    parser.add_argument("--refine-radius-from", choices=REFINE_RADII, default=None,
+                        help="also time hybrid with this refinement radius (as hybrid*)")
     parser.add_argument("--smoke", action="store_true", help="a few steps only (checks that it runs)")
     args = parser.parse_args()
     if args.smoke:
@@ -60,9 +66,15 @@ def main() -> None:
         network = model.network
         encoder = load_encoder_for(args.model, model, args.encoder)
     task = load_task(1)
-    names = ("paper", "hybrid", "encoder")
+    names: tuple[str, ...] = ("paper", "hybrid", "encoder")
     policies = {name: MPCPolicy(network, task, estimator=make_estimator(name, network, encoder))
                 for name in names}
+    if args.refine_center or args.refine_radius_from:
+        settings = RecognitionConfig(refine_center=args.refine_center or "window",
+                                     refine_radius_from=args.refine_radius_from or "held_out")
+        names += ("hybrid*",)
+        policies["hybrid*"] = MPCPolicy(network, task, estimator=make_estimator("hybrid", network, encoder,
+                                                                                 settings))
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {name: [] for name in names}
     for step in range(args.warmup + args.steps):
