@@ -335,8 +335,11 @@ class SwitchingEstimator(_StepFeeder):
     window, as above; ``buffer`` the mean of the encoder's window PBs over the newest ``buffer_size`` steps
     since the last reset or alarm. A single window's PB moves with the stroke's phase and, on closed-loop
     data unlike the random walk the encoder was trained on, scatters farther from the surface's PB; the
-    mean over the span the update fits averages that scatter out (its effect is measured in
-    docs/recognition.md, *The centre of the refinement's disc*).
+    mean over the span the update fits averages that scatter out. ``config.refine_radius_from`` =
+    ``scatter`` widens the radius to 2 times the RMS scatter of those window PBs about their mean where it
+    exceeds the held-out RMSE: the encoder's spread on the data at hand in place of its error on the random
+    walk it was trained on. Neither is the default: docs/recognition.md, *The centre of the refinement's
+    disc*, has what they gave.
 
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
