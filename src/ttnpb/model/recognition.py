@@ -35,6 +35,15 @@ from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
+# where hybrid's refinement disc is centred: ``window``, the encoder's PB of the newest ``encoder.window``
+# transitions; ``buffer``, the mean of the encoder's window PBs of the newest ``buffer_size`` steps since
+# the last reset (see SwitchingEstimator)
+REFINE_CENTERS = ("window", "buffer")
+# how hybrid's refinement radius is sized: ``held_out``, REFINE_RADIUS_RMSE x the encoder's held-out RMSE;
+# ``scatter``, at least REFINE_RADIUS_RMSE x the RMS scatter of the window PBs the centre reads, when they
+# scatter more than the held-out RMSE (see SwitchingEstimator)
+REFINE_RADII = ("held_out", "scatter")
+
 
 @dataclass(frozen=True)
 class RecognitionConfig:
@@ -46,6 +55,10 @@ class RecognitionConfig:
     lr: float = 0.003  # learning rate of MomentumSGD on p (choice, see the module docstring)
     momentum: float = 0.9  # momentum of MomentumSGD (choice)
     initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
+    # hybrid only: the centre of the refinement's disc (REFINE_CENTERS; see SwitchingEstimator)
+    refine_center: str = "window"
+    # hybrid only: how the refinement's radius is sized (REFINE_RADII; see SwitchingEstimator)
+    refine_radius_from: str = "held_out"
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -59,6 +72,12 @@ class RecognitionConfig:
             raise ConfigError(f"recognition.lr = {self.lr!r}: expected a positive number")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"recognition.momentum = {self.momentum!r}: expected 0 <= momentum < 1")
+        if self.refine_center not in REFINE_CENTERS:
+            raise ConfigError(f"recognition.refine_center = {self.refine_center!r}: expected one of "
+                              f"{', '.join(REFINE_CENTERS)}")
+        if self.refine_radius_from not in REFINE_RADII:
+            raise ConfigError(f"recognition.refine_radius_from = {self.refine_radius_from!r}: expected one "
+                              f"of {', '.join(REFINE_RADII)}")
 
 
 class _StepFeeder:
@@ -325,6 +344,16 @@ class SwitchingEstimator(_StepFeeder):
     for errors spread as a circular Gaussian, 98% of the true PBs lie that close to the encoder's
     estimate, so the update may move the PB anywhere the encoder's error allows, and no farther.
 
+    The disc's centre is ``config.refine_center``: ``window`` (the default) the encoder's PB of the newest
+    window, as above; ``buffer`` the mean of the encoder's window PBs over the newest ``buffer_size`` steps
+    since the last reset or alarm. A single window's PB moves with the stroke's phase and, on closed-loop
+    data unlike the random walk the encoder was trained on, scatters farther from the surface's PB; the
+    mean over the span the update fits averages that scatter out. ``config.refine_radius_from`` =
+    ``scatter`` widens the radius to 2 times the RMS scatter of those window PBs about their mean where it
+    exceeds the held-out RMSE: the encoder's spread on the data at hand in place of its error on the random
+    walk it was trained on. Neither is the default: docs/recognition.md, *The centre of the refinement's
+    disc*, has what they gave.
+
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
     """
@@ -361,6 +390,9 @@ class SwitchingEstimator(_StepFeeder):
         self.evidence: list[float] = []  # the detector's z_t, each step
         self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
         self.transitions = 0
+        # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
+        # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
+        self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray) -> bool:
@@ -378,15 +410,38 @@ class SwitchingEstimator(_StepFeeder):
         if after_change is not None:
             self.alarms.append(self.transitions)
             paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
+            self._window_pbs.clear()  # they read the surface before the change
             refining = False
+        window_pb = self.encoder.estimate(*paper.newest(self.encoder.window))  # (2,)
+        self._window_pbs.append(window_pb)
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
-            paper.limit_to(self.encoder.estimate(*paper.newest(self.encoder.window)), self.refine_radius)
+            paper.limit_to(self.refine_center_pb(), self.current_refine_radius())
         else:  # the encoder's PB: always for ``encoder``, until the update takes over for ``hybrid``
-            paper.set_pb(self.encoder.estimate(*paper.newest(self.encoder.window)))
+            paper.set_pb(window_pb)
         self.transitions += 1
         self._history.append(self.pb)
         return True
+
+    def refine_center_pb(self) -> np.ndarray:
+        """(2,) the centre of the refinement's disc (``config.refine_center``): the encoder's PB of the
+        newest window (``window``), or the mean of its window PBs over the newest ``buffer_size`` steps
+        since the last reset or alarm (``buffer``)."""
+        if not self._window_pbs:
+            raise ValueError("refine_center_pb needs at least one transition since the last reset")
+        if self.config.refine_center == "buffer":
+            return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
+        return self._window_pbs[-1]
+
+    def current_refine_radius(self) -> float:
+        """[PB plane] the radius the refinement is held within now: ``refine_radius``, or with
+        ``config.refine_radius_from`` = ``scatter`` at least ``REFINE_RADIUS_RMSE`` times the RMS distance of
+        the window PBs held (those the ``buffer`` centre averages) from their mean."""
+        if self.config.refine_radius_from != "scatter" or len(self._window_pbs) < 2:
+            return self.refine_radius
+        window_pbs = np.stack(tuple(self._window_pbs))  # (n, 2)
+        scatter = float(np.sqrt(((window_pbs - window_pbs.mean(0)) ** 2).sum(1).mean()))
+        return max(self.refine_radius, REFINE_RADIUS_RMSE * scatter)
 
     @property
     def pb(self) -> np.ndarray:
