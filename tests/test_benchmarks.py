@@ -7,13 +7,14 @@ the figures themselves are timings and are never asserted.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from repo_scripts import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCHMARKS = sorted((ROOT / "benchmarks").glob("bench_*.py"))
@@ -50,12 +51,7 @@ def test_benchmark_smoke_mode_runs(script: Path, tmp_path: Path) -> None:
 
 
 def _load_script(name: str):  # noqa: ANN202 - a module object
-    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), ROOT / "benchmarks" / name)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"benchmarks/{name}")
 
 
 def test_bench_sim_options_reach_the_candidates_model() -> None:

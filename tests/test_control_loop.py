@@ -182,12 +182,9 @@ def test_fit_pb_names_the_surface_a_recording_was_made_on(small_model: Path, tmp
 
 def test_the_detector_trace_script_records_every_step_of_a_change(small_model: Path, small_encoder) -> None:
     """scripts/detector_trace.py: the per-step evidence, CUSUM sum and distances of a Desk -> Foam run."""
-    import importlib.util
+    from repo_scripts import load_script
 
-    spec = importlib.util.spec_from_file_location(
-        "detector_trace", Path(__file__).resolve().parents[1] / "scripts" / "detector_trace.py")
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_script("scripts/detector_trace.py")
     model = load_model(small_model)
     forces, positions, inputs = script.record_motion("desk", 40, 0, "foam", 20)
     assert forces.shape == (40, 24, 3) and positions.shape == (40, 3) and inputs.shape == (40, 3)

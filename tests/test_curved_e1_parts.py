@@ -2,24 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from repo_scripts import load_script
 from ttnpb.planning.tasks import e1_normal_force
 from ttnpb.sensor.layout import TAXEL_XY_MM
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "curved_e1_parts.py"
-
 
 def _script():
-    spec = importlib.util.spec_from_file_location("curved_e1_parts", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("scripts/curved_e1_parts.py")
 
 
 def _frames(level: float, tilt_x: float, bulge: float, steps: int = 30) -> np.ndarray:

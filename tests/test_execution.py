@@ -156,3 +156,19 @@ def test_counting_cpu_counts_the_units_of_this_thread_wherever_they_ran():
             light, heavy = threads.map(caller, [0.05, 0.3])
     assert 0.1 <= light[0] < 0.3 and 0.6 <= heavy[0] < 1.0
     assert light[1] < 0.1 and heavy[1] < 0.1
+
+
+def test_finished_units_skips_cut_and_foreign_lines(tmp_path):
+    """The unit log an interrupted run leaves: whole entries count, a line cut mid-write or another
+    program's line does not (that unit runs again), and the last entry of a key wins."""
+    import json
+
+    from ttnpb.execution import finished_units
+
+    log = tmp_path / "runs.jsonl"
+    assert finished_units(log) == {}
+    lines = [json.dumps({"unit": "a", "record": {"e": 1}}), json.dumps({"unit": "b", "record": [2]}),
+             json.dumps({"note": "not a unit"}), json.dumps({"unit": "a", "record": {"e": 3}}),
+             json.dumps({"unit": "c", "record": {"e": 4}})[:15]]
+    log.write_text("\n".join(lines))
+    assert finished_units(log) == {"a": {"e": 3}, "b": [2]}

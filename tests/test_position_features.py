@@ -316,13 +316,9 @@ def test_bench_curved_refuses_a_pb_the_model_lacks_in_one_line(oriented, tmp_pat
 def test_the_shape_map_figures_of_a_known_pb_layout() -> None:
     """scripts/pb_map_shapes.py's grouping figures on PBs placed by hand: two flat materials 1 apart, each
     curved sheet 0.5 from its own flat sheet except Plastic's, which sits on flat Foam."""
-    import importlib.util
-    from pathlib import Path
+    from repo_scripts import load_script
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "pb_map_shapes.py"
-    spec = importlib.util.spec_from_file_location("pb_map_shapes", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("scripts/pb_map_shapes.py")
     surfaces = [name for name in ("foam", "plastic", "foam@wave", "plastic@wave") for _ in range(2)]
     pbs = np.array([[0, 0], [0, 0.02], [1, 0], [1, 0.02], [0, 0.5], [0, 0.52], [0, -0.05], [0, -0.03]], float)
     metrics = module.shape_metrics(pbs, surfaces)

@@ -28,11 +28,13 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import contextvars
+import json
 import multiprocessing
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from ttnpb.errors import TTNPBError
@@ -79,6 +81,24 @@ class Executor(Protocol):
 def _ordered(executor: Executor, fn: Callable[[Item], Result], items: Sequence[Item]) -> list[Result]:
     results: dict[int, Result] = dict(executor.as_completed(fn, items))
     return [results[i] for i in range(len(items))]
+
+
+def finished_units(log: Path) -> dict[str, Any]:
+    """``{unit key: record}`` of an append-only JSON-lines log of finished units of work, one
+    ``{"unit": key, "record": record}`` per line, written as each unit finishes (so an interrupted run
+    keeps them, and a rerun runs only the units missing here). A line cut by an interruption, or one that
+    is no such entry, is skipped: its unit runs again. {} where the log does not exist."""
+    done: dict[str, Any] = {}
+    if not log.is_file():
+        return done
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict) and isinstance(entry.get("unit"), str) and "record" in entry:
+            done[entry["unit"]] = entry["record"]
+    return done
 
 
 class LocalExecutor:

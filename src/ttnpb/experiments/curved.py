@@ -337,18 +337,10 @@ def _run_jobs(jobs: Sequence[ShapeJob | ReferenceJob], executor: Any, log: Path)
     Each finished job's result is appended to ``log`` (JSON lines) the moment it finishes, and a job whose
     record is there already is not run again: an interrupted study keeps every shape it finished, and a
     rerun into the same folder runs only the rest."""
-    from ttnpb.execution import LocalExecutor
+    from ttnpb.execution import LocalExecutor, finished_units
 
     keys = [_job_key(job) for job in jobs]
-    done: dict[str, dict[str, Any]] = {}
-    if log.is_file():
-        for line in log.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by an interruption
-                continue
-            if isinstance(entry, dict) and "job" in entry and isinstance(entry.get("result"), dict):
-                done[entry["job"]] = entry["result"]
+    done: dict[str, dict[str, Any]] = finished_units(log)
     todo = [index for index, key in enumerate(keys) if key not in done]
     runner = executor if executor is not None else LocalExecutor(workers=1)
     with log.open("a") as handle:
@@ -356,7 +348,7 @@ def _run_jobs(jobs: Sequence[ShapeJob | ReferenceJob], executor: Any, log: Path)
             key = keys[todo[position]]
             done[key] = result
             if "render_error" not in result:  # a machine without offscreen OpenGL records nothing
-                handle.write(json.dumps({"job": key, "result": result}) + "\n")
+                handle.write(json.dumps({"unit": key, "record": result}) + "\n")
                 handle.flush()
     return [done[key] for key in keys]
 

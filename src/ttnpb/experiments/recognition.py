@@ -24,7 +24,7 @@ import numpy as np
 from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.errors import TTNPBError
-from ttnpb.execution import Executor
+from ttnpb.execution import Executor, finished_units
 from ttnpb.model.features import RecordFeatures
 from ttnpb.model.recognition import RecognitionConfig, make_estimator, nearest_surface, surface_distances
 from ttnpb.plotting import pyplot, save_figure
@@ -549,14 +549,7 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     # each finished run's records are appended to runs.jsonl at once; a rerun into the same folder runs
     # only the estimators whose record a run lacks
     log = out / "runs.jsonl"
-    done: dict[str, dict[str, Any]] = {}
-    if log.is_file():
-        for line in log.read_text().splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by an interruption
-                continue
-            done[entry["unit"]] = entry["record"]
+    done: dict[str, dict[str, Any]] = finished_units(log)
     todo = [dataclasses.replace(unit, estimators=missing) for unit in every
             if (missing := tuple(e for e in estimators if unit.record_key(e) not in done))]
     bar = _progress_bar(len(todo), "estimator comparison (runs)", progress)
