@@ -48,6 +48,7 @@ from ttnpb.execution import Executor
 from ttnpb.model.baselines import PERSISTENCE, Persistence
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, load_model, read_torch_file
 from ttnpb.model.config import TrainConfig
+from ttnpb.model.features import baseline_mismatch
 from ttnpb.model.network import TTNPB
 from ttnpb.model.training import (
     Sequences,
@@ -577,10 +578,8 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
     else:
         if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
             raise EvaluationError("the no-PB baseline was trained on other trials than the model")
-        if no_pb_model.network.config.position_features != model.network.config.position_features:
-            raise EvaluationError(
-                f"the no-PB baseline's position features ({no_pb_model.network.config.position_features!r}) "
-                f"differ from the model's ({model.network.config.position_features!r})")
+        if (mismatch := baseline_mismatch(model.network.config, no_pb_model.network.config)) is not None:
+            raise EvaluationError(mismatch)
     sequences = prepare_trials(matched, model.config.validation_fraction,
                                position_features=model.network.config.position_features)
     predictors = {"ttnpb": model, "no_pb": no_pb_model, PERSISTENCE.name: PERSISTENCE}

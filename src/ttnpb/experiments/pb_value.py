@@ -27,7 +27,7 @@ from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.experiments.evaluation import HORIZON, rmse_over_horizon, rollout_squared_errors
 from ttnpb.model.checkpoint import TrainedModel
-from ttnpb.model.features import trial_position_features
+from ttnpb.model.features import baseline_mismatch, trial_position_features
 from ttnpb.model.recognition import PBEstimator, RecognitionConfig
 from ttnpb.model.training import prepare_trials, torch_threads
 
@@ -46,10 +46,9 @@ def _check_pair(model: TrainedModel, no_pb_model: TrainedModel | None) -> None:
         raise PBValueError("the model to analyse has no PB (it is a no-PB baseline)")
     if no_pb_model is not None and no_pb_model.uses_pb:
         raise PBValueError("the no-PB baseline model was trained with PBs (use_pb is true)")
-    ours, theirs = (m.network.config.position_features for m in (model, no_pb_model or model))
-    if ours != theirs:
-        raise PBValueError(f"the no-PB baseline's position features ({theirs!r}) differ from the model's "
-                           f"({ours!r})")
+    if no_pb_model is not None and (
+            mismatch := baseline_mismatch(model.network.config, no_pb_model.network.config)) is not None:
+        raise PBValueError(mismatch)
 
 
 @torch.no_grad()

@@ -35,6 +35,7 @@ class NetworkConfig(Protocol):
 
     position_features: str
 
+
 # NetworkConfig.position_features' values and the width N_x of x_t each gives
 POSITION_FEATURES = {"xyz": 3, "xyz+orientation": 5}
 ORIENTATION = slice(3, 5)  # roll, pitch [deg] in a (5,) pose target x, y, z [mm], roll, pitch [deg]
@@ -107,6 +108,14 @@ def trial_position_features(features: str | NetworkConfig, trial: Any) -> np.nda
     source = trial.attrs.get("file")  # the dataset file it was read from, where known
     where = f"{source}: {trial.name}" if source else f"trial {trial.name}"
     return sequence_position_features(features, trial.position, trial.pose_targets, where=where)
+
+
+def baseline_mismatch(model: NetworkConfig, baseline: NetworkConfig) -> str | None:
+    """Why a baseline network cannot be compared with the model on the same x_t (None: it can)."""
+    if model.position_features == baseline.position_features:
+        return None
+    return (f"the no-PB baseline's position features ({baseline.position_features!r}) differ from the "
+            f"model's ({model.position_features!r})")
 
 
 def require_xyz(features: str | NetworkConfig, what: str) -> None:

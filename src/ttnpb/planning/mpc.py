@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
-from ttnpb.model.features import position_features
+from ttnpb.model.features import position_features, uses_orientation
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.planning.tasks import Task
@@ -237,9 +237,11 @@ class MPCPolicy:
     # -- internals ----------------------------------------------------------------------------------
     def _tensors(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         forces = torch.as_tensor(obs.forces, dtype=self.dtype).reshape(1, N_FORCE)  # (1, 72)
-        # x_t as the model was trained on it: the pose target in effect is the last one sent
-        x = position_features(self.network.config, obs.hand_position, obs.pose_target.as_array(),
-                              where="MPC observation", dtype=np.float64)
+        # x_t as the model was trained on it: the pose target in effect is the last one sent (read only
+        # where the model takes the orientation)
+        pose = obs.pose_target.as_array() if uses_orientation(self.network.config) else None
+        x = position_features(self.network.config, obs.hand_position, pose, where="MPC observation",
+                              dtype=np.float64)
         position = torch.as_tensor(x, dtype=self.dtype).reshape(1, -1)  # (1, N_x)
         return forces, position
 
