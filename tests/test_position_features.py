@@ -325,3 +325,14 @@ def test_the_shape_map_figures_of_a_known_pb_layout() -> None:
     assert metrics["nearest_flat"] == {"foam@wave": "foam", "plastic@wave": "foam"}
     assert metrics["shape_shift"]["foam@wave"] == pytest.approx(0.5, abs=0.02)
     assert metrics["shape_shift"]["plastic@wave"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_a_baseline_with_other_position_features_is_named_as_the_mismatch():
+    from ttnpb.model.features import baseline_mismatch
+    from ttnpb.model.network import NetworkConfig
+
+    xyz, oriented = NetworkConfig(), NetworkConfig(position_features="xyz+orientation")
+    assert baseline_mismatch(xyz, NetworkConfig()) is None
+    message = baseline_mismatch(oriented, xyz)
+    assert message == ("the no-PB baseline's position features ('xyz') differ from the model's "
+                       "('xyz+orientation')")
