@@ -70,8 +70,9 @@ def main() -> None:
     policies = {name: MPCPolicy(network, task, estimator=make_estimator(name, network, encoder))
                 for name in names}
     if args.refine_center or args.refine_radius_from:
-        settings = RecognitionConfig(refine_center=args.refine_center or "window",
-                                     refine_radius_from=args.refine_radius_from or "held_out")
+        default = RecognitionConfig()
+        settings = RecognitionConfig(refine_center=args.refine_center or default.refine_center,
+                                     refine_radius_from=args.refine_radius_from or default.refine_radius_from)
         names += ("hybrid*",)
         policies["hybrid*"] = MPCPolicy(network, task, estimator=make_estimator("hybrid", network, encoder,
                                                                                  settings))

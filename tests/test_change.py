@@ -176,8 +176,9 @@ def test_hybrid_refinement_stays_within_its_radius_of_the_encoders_window_pb() -
     stream = _stream(40, 80.0, 5)
     never = ChangeDetectorConfig(threshold=1e9)  # the detector never fires here: the refinement alone
     # a large learning rate: the paper's update alone carries p far from the encoder's estimate
-    free = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=1e9)
-    bounded = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=0.02)
+    newest = RecognitionConfig(lr=2.0, refine_center="window")  # the disc centred on the newest window's PB
+    free = SwitchingEstimator(network, encoder, newest, never, refine_radius=1e9)
+    bounded = SwitchingEstimator(network, encoder, newest, never, refine_radius=0.02)
     free_gaps, bounded_gaps = [], []
     for transition in stream:
         for estimator, gaps in ((free, free_gaps), (bounded, bounded_gaps)):
@@ -228,7 +229,8 @@ def test_hybrids_buffer_centre_holds_the_refinement_near_the_mean_of_the_encoder
     never = ChangeDetectorConfig(threshold=1e9)  # the detector never fires here: the refinement alone
     estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_center="buffer"), never,
                                    refine_radius=0.02)
-    window = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never, refine_radius=0.02)
+    window = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_center="window"), never,
+                                refine_radius=0.02)
     window_pbs, gaps_to_mean, gaps_to_newest = [], [], []
     for transition in _stream(50, 80.0, 6):
         estimator.add_transition(*transition)
@@ -272,7 +274,7 @@ def test_a_bad_refinement_centre_is_rejected_in_the_config_and_on_the_command_li
     assert REFINE_CENTER_CHOICES == REFINE_CENTERS == ("window", "buffer")
     assert REFINE_RADIUS_CHOICES == REFINE_RADII == ("held_out", "scatter")
     default = RecognitionConfig()
-    assert (default.refine_center, default.refine_radius_from) == ("window", "held_out")  # today's hybrid
+    assert (default.refine_center, default.refine_radius_from) == ("buffer", "held_out")  # today's hybrid
     with pytest.raises(ConfigError, match="recognition.refine_center = 'middle': expected one of window, "
                                           "buffer") as error:
         RecognitionConfig(refine_center="middle")
@@ -308,17 +310,18 @@ def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings() -> 
         return _ComparisonUnit("m.pt", None, ("hybrid",), "constant", "foam", 0, 300,
                                recognition=recognition).record_key("hybrid")
 
-    assert key(None) == key(RecognitionConfig())  # the defaults: the keys of before, a rerun reuses them
-    assert key(RecognitionConfig(refine_center="buffer")) != key(None)
+    assert key(None) == key(RecognitionConfig())  # None means the defaults: a rerun reuses those records
+    assert key(RecognitionConfig(refine_center="window")) != key(None)
+    assert "'refine_center', 'buffer'" in key(None)  # the defaults are in the key: a changed default reruns
 
 
 def test_the_scatter_radius_follows_the_window_pbs_scatter_never_below_the_held_out_radius() -> None:
     network = _network()
     encoder = _encoder(network, rmse=0.001)  # a held-out radius of 0.002: the scatter sizes the disc here
     never = ChangeDetectorConfig(threshold=1e9)
-    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_radius_from="scatter"),
-                                   never)
-    held_out = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0), never)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_center="window",
+                                                                       refine_radius_from="scatter"), never)
+    held_out = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, refine_center="window"), never)
     assert estimator.refine_radius == held_out.refine_radius == pytest.approx(0.002)
     gaps, radii = [], []
     for transition in _stream(40, 80.0, 9):

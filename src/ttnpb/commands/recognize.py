@@ -35,9 +35,9 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoder", type=Path, default=None,
                         help="encoder file from ttnpb train-encoder (default: beside --model)")
     parser.add_argument("--refine-center", choices=REFINE_CENTER_CHOICES, default=None,
-                        help="hybrid: centre of the disc its refined PB is kept in: the encoder's PB of "
-                        "the newest window (window, the default) or the mean of its window PBs over the "
-                        "buffer (buffer); see docs/recognition.md")
+                        help="hybrid: centre of the disc its refined PB is kept in: the mean of the "
+                        "encoder's window PBs over the buffer (buffer, the default) or its PB of the "
+                        "newest window (window); see docs/recognition.md")
     parser.add_argument("--refine-radius-from", choices=REFINE_RADIUS_CHOICES, default=None,
                         help="hybrid: size of that disc: 2 x the encoder's held-out RMSE (held_out, the "
                         "default), or at least 2 x the RMS scatter of the window PBs it reads when they "

@@ -443,13 +443,12 @@ class _ComparisonUnit:
     recognition: RecognitionConfig | None = None  # None: the defaults
 
     def record_key(self, estimator: str) -> str:
-        """The key of one estimator's record in runs.jsonl (what a rerun looks for); settings other than
-        the defaults are part of it, so a rerun with other settings does not reuse these records."""
-        key = ("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
-               None if self.change_to is None else str(self.change_to), self.change_at)
-        if self.recognition is not None and self.recognition != RecognitionConfig():
-            key += (tuple(sorted(vars(self.recognition).items())),)
-        return repr(key)
+        """The key of one estimator's record in runs.jsonl (what a rerun looks for). The estimator's
+        settings, defaults included, are part of it, so a rerun with other settings, or after a default
+        changed, does not reuse these records."""
+        settings = tuple(sorted(vars(self.recognition or RecognitionConfig()).items()))
+        return repr(("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
+                     None if self.change_to is None else str(self.change_to), self.change_at, settings))
 
 
 def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:

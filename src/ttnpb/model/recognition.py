@@ -56,7 +56,7 @@ class RecognitionConfig:
     momentum: float = 0.9  # momentum of MomentumSGD (choice)
     initial_pb: tuple[float, float] = (0.0, 0.0)  # p0 (choice: 0, as in training)
     # hybrid only: the centre of the refinement's disc (REFINE_CENTERS; see SwitchingEstimator)
-    refine_center: str = "window"
+    refine_center: str = "buffer"
     # hybrid only: how the refinement's radius is sized (REFINE_RADII; see SwitchingEstimator)
     refine_radius_from: str = "held_out"
 
@@ -344,15 +344,17 @@ class SwitchingEstimator(_StepFeeder):
     for errors spread as a circular Gaussian, 98% of the true PBs lie that close to the encoder's
     estimate, so the update may move the PB anywhere the encoder's error allows, and no farther.
 
-    The disc's centre is ``config.refine_center``: ``window`` (the default) the encoder's PB of the newest
-    window, as above; ``buffer`` the mean of the encoder's window PBs over the newest ``buffer_size`` steps
-    since the last reset or alarm. A single window's PB moves with the stroke's phase and, on closed-loop
+    The disc's centre is ``config.refine_center``: ``buffer`` (the default) the mean of the encoder's
+    window PBs over the newest ``buffer_size`` steps since the last reset or alarm; ``window`` the encoder's
+    PB of the newest window alone. A single window's PB moves with the stroke's phase and, on closed-loop
     data unlike the random walk the encoder was trained on, scatters farther from the surface's PB; the
-    mean over the span the update fits averages that scatter out. ``config.refine_radius_from`` =
-    ``scatter`` widens the radius to 2 times the RMS scatter of those window PBs about their mean where it
-    exceeds the held-out RMSE: the encoder's spread on the data at hand in place of its error on the random
-    walk it was trained on. Neither is the default: docs/recognition.md, *The centre of the refinement's
-    disc*, has what they gave.
+    mean over the span the update fits averages that scatter out. After a change of surface the mean lags,
+    so the refined PB keeps mispredicting the new surface until the detector fires and restarts the
+    estimate from the encoder; the newest window's PB instead drags the refined PB across slowly, often
+    without an alarm. ``config.refine_radius_from`` = ``scatter`` widens the radius to 2 times the RMS
+    scatter of those window PBs about their mean where it exceeds the held-out RMSE: the encoder's spread
+    on the data at hand in place of its error on the random walk it was trained on (not the default).
+    docs/recognition.md, *The centre of the refinement's disc*, has what each gave.
 
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
