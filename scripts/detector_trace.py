@@ -10,7 +10,9 @@ estimator is fed the recorded steps afterwards, exactly as the loop would have f
 records the detector's evidence z_t and CUSUM sum S_t, and the distance to the surface's trained PB of
 (a) the estimator's PB, (b) the encoder's PB of the newest ``window`` transitions and (c) the encoder's PB
 of the newest ``recent`` transitions (the detector's alternative), with the pad's y position, whose
-triangle wave is the stroke's phase (reversals every 20 steps). The figure has three panels over the
+triangle wave is the stroke's phase (reversals every 20 steps), and the trained surface nearest the
+estimator's PB. With a change of surface it prints the steps after the change where that is not the new
+surface. The figure has three panels over the
 steps ``--from``..``--to``: S_t and z_t with the threshold and the alarms, the three distances, y.
 """
 
@@ -67,7 +69,7 @@ def trace(model, encoder, kind: str, own: str, forces: np.ndarray, positions: np
     """Feed the recorded steps to the estimator ``kind``; the per-step record (see the module docstring)."""
     estimator = make_estimator(kind, model.network, encoder)
     recent = estimator.detector_config.recent
-    keys = ("z", "S", "alarm", "d_estimate", "d_window", "d_recent", "y")
+    keys = ("z", "S", "alarm", "d_estimate", "d_window", "d_recent", "y", "nearest")
     rows: dict[str, list] = {key: [] for key in keys}
     for t in range(len(forces)):
         fired = len(estimator.alarms)
@@ -78,7 +80,9 @@ def trace(model, encoder, kind: str, own: str, forces: np.ndarray, positions: np
         statistic = estimator.detector.statistic  # S_t after each tested step, before the reset of an alarm
         rows["S"].append(statistic[-1] if statistic else 0.0)
         rows["alarm"].append(len(estimator.alarms) > fired)
-        rows["d_estimate"].append(surface_distances(model, estimator.pb)[own])
+        distances = surface_distances(model, estimator.pb)
+        rows["d_estimate"].append(distances[own])
+        rows["nearest"].append(min(distances, key=distances.get))
         for key, count in (("d_window", encoder.window), ("d_recent", recent)):
             rows[key].append(surface_distances(model, encoder.estimate(*estimator.paper.newest(count)))[own])
         rows["y"].append(float(positions[t][1]))
@@ -119,6 +123,12 @@ def main() -> int:
     shown = (steps >= args.first) & (steps <= (args.last if args.last is not None else steps[-1]))
     alarms = steps[np.asarray(rows["alarm"])]
     print(f"alarms at steps {alarms.tolist()}; largest S {max(rows['S']):.2f}")
+    if args.change_at is not None:
+        after = steps >= args.change_at
+        elsewhere = steps[after & (np.asarray(rows["nearest"]) != own)]
+        print(f"after the change at step {args.change_at}: the estimate is nearest {own} on "
+              f"{int(after.sum()) - elsewhere.size} of {int(after.sum())} steps; nearest another surface at "
+              f"steps {elsewhere.tolist()}")
     plt = pyplot()
     figure, (top, middle, bottom) = plt.subplots(3, 1, figsize=(7.5, 6.6), sharex=True,
                                                  constrained_layout=True)

@@ -17,7 +17,7 @@ from ttnpb.experiments.control import run_control
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
-from ttnpb.model.recognition import fit_pb, pb_bounds
+from ttnpb.model.recognition import fit_pb, pb_bounds, surface_distances
 from ttnpb.model.training import train
 from ttnpb.planning.tasks import Task, load_task
 
@@ -192,6 +192,8 @@ def test_the_detector_trace_script_records_every_step_of_a_change(small_model: P
     assert all(len(values) == 39 for values in rows.values())  # one per completed transition
     assert all(np.isfinite(rows[key]).all() for key in ("z", "S", "d_estimate", "d_window", "d_recent"))
     assert min(rows["S"]) >= 0.0 and all(isinstance(a, bool) for a in rows["alarm"])
+    trained = set(surface_distances(model, np.zeros(2)))
+    assert set(rows["nearest"]) <= trained  # the trained surface nearest the estimate, at each step
 
 
 SMALL_ENCODER = "encoder/small.encoder.pt"  # under the module's temporary folder, not beside the model (which
