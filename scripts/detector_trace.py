@@ -32,7 +32,7 @@ from ttnpb.data.exploration import RandomWalkInput
 from ttnpb.errors import TTNPBError
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.encoder import load_encoder_for
-from ttnpb.model.recognition import make_estimator, surface_distances
+from ttnpb.model.recognition import make_estimator, nearest_surface, surface_distances
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.factory import create_robot
 from ttnpb.robot.surface import surface_ref
@@ -80,9 +80,8 @@ def trace(model, encoder, kind: str, own: str, forces: np.ndarray, positions: np
         statistic = estimator.detector.statistic  # S_t after each tested step, before the reset of an alarm
         rows["S"].append(statistic[-1] if statistic else 0.0)
         rows["alarm"].append(len(estimator.alarms) > fired)
-        distances = surface_distances(model, estimator.pb)
-        rows["d_estimate"].append(distances[own])
-        rows["nearest"].append(min(distances, key=distances.get))
+        rows["d_estimate"].append(surface_distances(model, estimator.pb)[own])
+        rows["nearest"].append(nearest_surface(model, estimator.pb))
         for key, count in (("d_window", encoder.window), ("d_recent", recent)):
             rows[key].append(surface_distances(model, encoder.estimate(*estimator.paper.newest(count)))[own])
         rows["y"].append(float(positions[t][1]))
