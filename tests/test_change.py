@@ -267,16 +267,37 @@ def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None
         estimator.refine_center_pb()
 
 
+def test_the_run_centre_averages_every_window_pb_since_the_last_alarm() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="run"))
+    window_pbs = []
+    for transition in _stream(45, 80.0, 11):
+        estimator.add_transition(*transition)
+        window_pbs.append(encoder.estimate(*estimator.paper.newest(encoder.window)))
+    # all 45, not only the newest buffer_size = 30 that the ``buffer`` centre reads
+    np.testing.assert_allclose(estimator.refine_center_pb(), np.mean(window_pbs, axis=0), rtol=1e-6,
+                               atol=1e-9)
+    assert not np.allclose(estimator.refine_center_pb(), np.mean(window_pbs[-30:], axis=0), rtol=1e-3)
+    estimator.detector.sum = estimator.detector.config.threshold + 100.0  # the next step fires
+    estimator.detector._since_zero = 3
+    estimator.add_transition(*_stream(1, 120.0, 12)[0])
+    assert estimator.alarms == [45]
+    # after the alarm only the window PB read from the transitions kept is averaged
+    np.testing.assert_allclose(estimator.refine_center_pb(),
+                               encoder.estimate(*estimator.paper.newest(encoder.window)), rtol=1e-6)
+
+
 def test_a_bad_refinement_centre_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
     from ttnpb.commands.recognize import REFINE_CENTER_CHOICES, REFINE_RADIUS_CHOICES
     from ttnpb.model.recognition import REFINE_CENTERS, REFINE_RADII
 
-    assert REFINE_CENTER_CHOICES == REFINE_CENTERS == ("window", "buffer")
+    assert REFINE_CENTER_CHOICES == REFINE_CENTERS == ("window", "buffer", "run")
     assert REFINE_RADIUS_CHOICES == REFINE_RADII == ("held_out", "scatter")
     default = RecognitionConfig()
     assert (default.refine_center, default.refine_radius_from) == ("buffer", "held_out")  # today's hybrid
     with pytest.raises(ConfigError, match="recognition.refine_center = 'middle': expected one of window, "
-                                          "buffer") as error:
+                                          "buffer, run") as error:
         RecognitionConfig(refine_center="middle")
     assert "\n" not in str(error.value)
     with pytest.raises(ConfigError, match="recognition.refine_radius_from = 'guess': expected one of "
@@ -336,3 +357,51 @@ def test_the_scatter_radius_follows_the_window_pbs_scatter_never_below_the_held_
     assert max(g - r for g, r in zip(gaps, radii, strict=True)) <= 1e-6  # held within the current radius
     assert max(gaps[10:]) > 0.002  # farther than the held-out radius would let it
     assert held_out.current_refine_radius() == held_out.refine_radius  # held_out: the fixed radius
+
+
+def test_the_detectors_null_is_the_estimate_or_the_mean_of_the_window_pbs_held() -> None:
+    network = _network()
+    encoder = _encoder(network)
+    never = ChangeDetectorConfig(threshold=1e9)  # no alarm: the evidence alone is compared
+    for null in ("estimate", "center"):
+        estimator = SwitchingEstimator(network, encoder, RecognitionConfig(lr=2.0, change_null=null), never,
+                                       refine_radius=0.5)
+        gaps = []  # the null's distance from the current estimate, each step
+        for transition in _stream(40, 80.0, 10):
+            pb_before, windows_before = estimator.pb, list(estimator._window_pbs)
+            # the null reads what the estimator held before this transition: its PB, or the mean of the
+            # window PBs (the PB itself at the first transition, when none is held yet)
+            use_mean = null == "center" and windows_before
+            expected_null = np.mean(windows_before, axis=0) if use_mean else pb_before
+            np.testing.assert_allclose(estimator.null_pb(), expected_null, rtol=1e-6, atol=1e-9)
+            gaps.append(float(np.linalg.norm(expected_null - pb_before)))
+            estimator.add_transition(*transition)
+            recent = encoder.estimate(*estimator.paper.newest(estimator.detector_config.recent))
+            errors = estimator.paper.newest_errors_for(torch.tensor(np.stack([expected_null, recent])),
+                                                       estimator.detector_config.rows)
+            assert estimator.evidence[-1] == pytest.approx(float(torch.log(errors[0] / errors[1])), abs=1e-5)
+        if null == "estimate":
+            assert max(gaps) == 0.0
+        else:  # the refined PB leaves the window PBs' mean once the update runs
+            assert max(gaps[12:]) > 0.01
+
+
+def test_a_bad_change_null_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
+    import argparse
+
+    from ttnpb.commands.recognize import CHANGE_NULL_CHOICES, recognition_config_from_args
+    from ttnpb.model.recognition import CHANGE_NULLS
+
+    assert CHANGE_NULL_CHOICES == CHANGE_NULLS == ("estimate", "center")
+    assert RecognitionConfig().change_null == "estimate"
+    with pytest.raises(ConfigError, match="recognition.change_null = 'mean': expected one of estimate, "
+                                          "center") as error:
+        RecognitionConfig(change_null="mean")
+    assert "\n" not in str(error.value)
+    given = argparse.Namespace(refine_center=None, refine_radius_from=None, change_null="center")
+    assert recognition_config_from_args(given) == RecognitionConfig(change_null="center")
+    for command in ("control", "recognize"):
+        with pytest.raises(SystemExit):
+            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--change-null",
+                  "mean"])
+        assert "invalid choice: 'mean'" in capsys.readouterr().err

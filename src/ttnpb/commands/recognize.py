@@ -20,10 +20,11 @@ from ttnpb.commands.common import (
     wipe_config_from_args,
 )
 
-# hybrid's refinement centres and radii (ttnpb.model.recognition.REFINE_CENTERS and REFINE_RADII, which
-# import torch; a test checks that they agree)
-REFINE_CENTER_CHOICES = ("window", "buffer")
+# hybrid's refinement centres and radii and the change detector's null PBs (ttnpb.model.recognition's
+# REFINE_CENTERS, REFINE_RADII and CHANGE_NULLS, which import torch; a test checks that they agree)
+REFINE_CENTER_CHOICES = ("window", "buffer", "run")
 REFINE_RADIUS_CHOICES = ("held_out", "scatter")
+CHANGE_NULL_CHOICES = ("estimate", "center")  # ttnpb.model.recognition.CHANGE_NULLS
 
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,23 +37,30 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         help="encoder file from ttnpb train-encoder (default: beside --model)")
     parser.add_argument("--refine-center", choices=REFINE_CENTER_CHOICES, default=None,
                         help="hybrid: centre of the disc its refined PB is kept in: the mean of the "
-                        "encoder's window PBs over the buffer (buffer, the default) or its PB of the "
-                        "newest window (window); see docs/recognition.md")
+                        "encoder's window PBs over the buffer (buffer, the default), its PB of the newest "
+                        "window (window) or the mean of all its window PBs since the last alarm (run); see "
+                        "docs/recognition.md")
     parser.add_argument("--refine-radius-from", choices=REFINE_RADIUS_CHOICES, default=None,
                         help="hybrid: size of that disc: 2 x the encoder's held-out RMSE (held_out, the "
                         "default), or at least 2 x the RMS scatter of the window PBs it reads when they "
                         "scatter more (scatter); see docs/recognition.md")
+    parser.add_argument("--change-null", choices=CHANGE_NULL_CHOICES, default=None,
+                        help="encoder and hybrid: the PB the change detector's no-change prediction uses: "
+                        "the current estimate (estimate, the default) or the centre of hybrid's disc "
+                        "(center, --refine-center's mean of the encoder's window PBs); see "
+                        "docs/recognition.md")
 
 
 def recognition_config_from_args(args: argparse.Namespace):
-    """The online estimator's settings from --refine-center, --refine-radius-from (and --lr/--momentum
-    where the command has them); the defaults for what is not given."""
+    """The online estimator's settings from --refine-center, --refine-radius-from, --change-null (and
+    --lr/--momentum where the command has them); the defaults for what is not given."""
     import dataclasses
 
     from ttnpb.model.recognition import RecognitionConfig
 
     options = (("lr", getattr(args, "lr", None)), ("momentum", getattr(args, "momentum", None)),
-               ("refine_center", args.refine_center), ("refine_radius_from", args.refine_radius_from))
+               ("refine_center", args.refine_center), ("refine_radius_from", args.refine_radius_from),
+               ("change_null", getattr(args, "change_null", None)))
     return dataclasses.replace(RecognitionConfig(), **{k: v for k, v in options if v is not None})
 
 

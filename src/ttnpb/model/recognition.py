@@ -37,12 +37,16 @@ from ttnpb.sensor.layout import N_FORCE
 
 # where hybrid's refinement disc is centred: ``window``, the encoder's PB of the newest ``encoder.window``
 # transitions; ``buffer``, the mean of the encoder's window PBs of the newest ``buffer_size`` steps since
-# the last reset (see SwitchingEstimator)
-REFINE_CENTERS = ("window", "buffer")
+# the last reset or alarm; ``run``, the mean of all of them since then (see SwitchingEstimator)
+REFINE_CENTERS = ("window", "buffer", "run")
 # how hybrid's refinement radius is sized: ``held_out``, REFINE_RADIUS_RMSE x the encoder's held-out RMSE;
 # ``scatter``, at least REFINE_RADIUS_RMSE x the RMS scatter of the window PBs the centre reads, when they
 # scatter more than the held-out RMSE (see SwitchingEstimator)
 REFINE_RADII = ("held_out", "scatter")
+# the PB of the change detector's null hypothesis ("no change"): ``estimate``, the current PB estimate;
+# ``center``, the centre of hybrid's refinement disc, ``refine_center``'s mean of the encoder's window PBs
+# (see SwitchingEstimator)
+CHANGE_NULLS = ("estimate", "center")
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,8 @@ class RecognitionConfig:
     refine_center: str = "buffer"
     # hybrid only: how the refinement's radius is sized (REFINE_RADII; see SwitchingEstimator)
     refine_radius_from: str = "held_out"
+    # encoder and hybrid: the PB the change detector's "no change" prediction uses (CHANGE_NULLS)
+    change_null: str = "estimate"
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -78,6 +84,9 @@ class RecognitionConfig:
         if self.refine_radius_from not in REFINE_RADII:
             raise ConfigError(f"recognition.refine_radius_from = {self.refine_radius_from!r}: expected one "
                               f"of {', '.join(REFINE_RADII)}")
+        if self.change_null not in CHANGE_NULLS:
+            raise ConfigError(f"recognition.change_null = {self.change_null!r}: expected one of "
+                              f"{', '.join(CHANGE_NULLS)}")
 
 
 class _StepFeeder:
@@ -354,7 +363,14 @@ class SwitchingEstimator(_StepFeeder):
     without an alarm. ``config.refine_radius_from`` = ``scatter`` widens the radius to 2 times the RMS
     scatter of those window PBs about their mean where it exceeds the held-out RMSE: the encoder's spread
     on the data at hand in place of its error on the random walk it was trained on (not the default).
+    ``run`` (not the default) centres the disc on the mean of every window PB since the last reset or
+    alarm: whole strokes averaged, at the cost of a centre that follows no drift within a surface.
     docs/recognition.md, *The centre of the refinement's disc*, has what each gave.
+
+    The detector's "no change" prediction uses ``config.change_null``: ``estimate`` (the default) the
+    current PB, or ``center`` the disc's centre, so that it weighs the newest steps against the surface the
+    buffer shows rather than against the refined PB, which moves with the stroke's phase inside the disc
+    (docs/recognition.md, *The detector's null*).
 
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
@@ -395,6 +411,8 @@ class SwitchingEstimator(_StepFeeder):
         # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
         # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
         self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
+        # (2,) the sum and the count of every window PB since the last reset or alarm (the ``run`` centre)
+        self._window_pb_sum, self._window_pb_count = np.zeros(2), 0
 
     def add_transition(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray,
                        next_forces: np.ndarray) -> bool:
@@ -403,8 +421,8 @@ class SwitchingEstimator(_StepFeeder):
         refining = self.refine and paper.n_transitions >= paper.config.threshold  # the update runs now
         paper.add_transition(forces, position, u, next_forces, update=False)
         alternative = self.encoder.estimate(*paper.newest(self.detector_config.recent))  # (2,)
-        errors = paper.newest_errors_for(torch.tensor(np.stack([self.pb, alternative])),
-                                         self.detector_config.rows)  # (2,) current PB, recent PB
+        errors = paper.newest_errors_for(torch.tensor(np.stack([self.null_pb(), alternative])),
+                                         self.detector_config.rows)  # (2,) null PB, recent PB
         evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(current) - log e(recent)
         self.evidence.append(evidence)
         # the first transition only replaces p0 by the encoder's PB: no estimate from data to test yet
@@ -413,9 +431,12 @@ class SwitchingEstimator(_StepFeeder):
             self.alarms.append(self.transitions)
             paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
             self._window_pbs.clear()  # they read the surface before the change
+            self._window_pb_sum, self._window_pb_count = np.zeros(2), 0
             refining = False
         window_pb = self.encoder.estimate(*paper.newest(self.encoder.window))  # (2,)
         self._window_pbs.append(window_pb)
+        self._window_pb_sum = self._window_pb_sum + window_pb
+        self._window_pb_count += 1
         if refining and paper.n_transitions > paper.config.threshold:
             paper.update()
             paper.limit_to(self.refine_center_pb(), self.current_refine_radius())
@@ -428,12 +449,22 @@ class SwitchingEstimator(_StepFeeder):
     def refine_center_pb(self) -> np.ndarray:
         """(2,) the centre of the refinement's disc (``config.refine_center``): the encoder's PB of the
         newest window (``window``), or the mean of its window PBs over the newest ``buffer_size`` steps
-        since the last reset or alarm (``buffer``)."""
+        since the last reset or alarm (``buffer``), or over all of them since then (``run``)."""
         if not self._window_pbs:
             raise ValueError("refine_center_pb needs at least one transition since the last reset")
         if self.config.refine_center == "buffer":
             return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
+        if self.config.refine_center == "run":
+            return self._window_pb_sum / self._window_pb_count
         return self._window_pbs[-1]
+
+    def null_pb(self) -> np.ndarray:
+        """(2,) the PB of the change detector's "no change" hypothesis (``config.change_null``): the current
+        estimate (``estimate``), or the refinement disc's centre (``center``, :meth:`refine_center_pb`; the
+        current estimate while no window PB is held, at the first transition after a reset)."""
+        if self.config.change_null == "center" and self._window_pbs:
+            return self.refine_center_pb()
+        return self.pb
 
     def current_refine_radius(self) -> float:
         """[PB plane] the radius the refinement is held within now: ``refine_radius``, or with
