@@ -1,0 +1,190 @@
+#!/usr/bin/env python3
+"""Is Adaptive's gap to Correct the online PB's motion or its offset? Control runs with a fixed PB.
+
+    PYTHONPATH=src .venv/bin/python scripts/adaptive_pb_offset.py runs/demo [--task 2] [--surface foam] \\
+        [--jitter 0.01 --directions 8] [--workers 2] [--json out.json] [--figure out.png]
+
+For each replica of a reproduction (``replica<r>/model/ttnpb.pt`` and the control stage's logs
+``replica<r>/control/runs/task<k>_{adaptive,correct}_seed<s>.npz``; or a one-replica run folder) and each
+seed of the task's Adaptive runs:
+
+- Adaptive's and Correct's E_ave, read from the logs;
+- the mean of Adaptive's online PB after the warm-up, and its distance to the surface's trained PB;
+- **fixed at that mean**: E_ave of the same run (surface, task, seed, steps) with the PB held at that
+  mean from the start. If it lands near Adaptive's E_ave, Adaptive's gap comes from where its PB sits, not
+  from the PB moving while the planner plans with it;
+- **Correct rerun**: the same with the surface's trained PB, which must give Correct's logged E_ave (the
+  check that these runs are the control stage's);
+- the PB that :func:`~ttnpb.model.recognition.fit_pb` fits offline to Correct's own log (the PB that
+  best explains the closed-loop data under the model, whatever the estimator), its distance to the
+  trained PB, and **fixed at the fit**: E_ave of the same run with that PB held. Far from the trained PB,
+  an estimator that fits the data it sees while controlling lands off it, however well it fits.
+
+With ``--jitter R``: also Correct with its PB moved by R in each of ``--directions`` directions
+(R (cos θ, sin θ), θ evenly spaced), the same seed: the spread of E_ave under PB offsets far smaller than
+any estimator's error, i.e. how much of a gap to Correct one seed's E_ave can show at all.
+
+Each (replica, seed) is a unit of work on ``--workers`` local processes. ``--figure`` plots each seed's
+E_ave of every run above as a ratio to its Correct.
+
+The runs use the control stage's defaults (``WipeConfig()``, the simulator's defaults, the paper's planner);
+a run folder made with other settings gives a Correct rerun unequal to the log, and the script says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ttnpb.errors import TTNPBError
+from ttnpb.experiments.control import WARMUP_STEPS, run_control
+from ttnpb.model.checkpoint import load_model
+from ttnpb.model.recognition import fit_pb
+
+CHECK_TOLERANCE = 1e-6  # relative: the Correct rerun must give the logged E_ave to round-off
+
+
+def replica_folders(run_dir: Path) -> list[Path]:
+    """The folders with a model and control logs: each ``replica<r>``, or the run folder itself."""
+    replicas = sorted(run_dir.glob("replica*/"), key=lambda p: int(p.name[7:]))
+    folders = replicas or [run_dir]
+    for folder in folders:
+        if not (folder / "model" / "ttnpb.pt").is_file() or not (folder / "control" / "runs").is_dir():
+            raise TTNPBError(f"{folder}: expected model/ttnpb.pt and control/runs (a reproduction's folder)")
+    return folders
+
+
+def fixed_pb_e_ave(model, surface: str, task: int, pb: np.ndarray, steps: int, seed: int) -> float:
+    """E_ave of the control run (surface, task, seed, steps) with ``pb`` (2,) held fixed from the start."""
+    spec = f"{float(pb[0])!r},{float(pb[1])!r}"  # exact: repr of a float reads back as the same float
+    return run_control(model, surface, task, spec, steps=steps, seed=seed).e_ave
+
+
+def seed_figures(model, folder: Path, task: int, surface: str, seed: int, jitter: float = 0.0,
+                 directions: int = 8) -> dict[str, Any]:
+    """The figures of one seed (see the module docstring)."""
+    logs = {}
+    for controller in ("adaptive", "correct"):
+        path = folder / "control" / "runs" / f"task{task}_{controller}_seed{seed}.npz"
+        with np.load(path) as log:
+            logs[controller] = {k: np.asarray(log[k]) for k in ("forces", "positions", "inputs", "pbs")}
+            logs[controller]["attrs"] = json.loads(str(log["attrs"]))
+    steps = len(logs["adaptive"]["forces"])
+    trained = model.pb_for_surface(surface)  # (2,)
+    mean_pb = logs["adaptive"]["pbs"][WARMUP_STEPS:].mean(axis=0)  # (2,)
+    fitted = fit_pb(model, logs["correct"]).pb  # (2,)
+    angles = np.linspace(0.0, 2.0 * np.pi, directions, endpoint=False) if jitter else []
+    moved = [trained + jitter * np.array([np.cos(a), np.sin(a)]) for a in angles]  # each (2,)
+    return {"seed": seed, "adaptive": logs["adaptive"]["attrs"]["e_ave"],
+            "correct": logs["correct"]["attrs"]["e_ave"],
+            "correct_rerun": fixed_pb_e_ave(model, surface, task, trained, steps, seed),
+            "fixed_at_adaptive_mean": fixed_pb_e_ave(model, surface, task, mean_pb, steps, seed),
+            "fixed_at_fit_to_correct_log": fixed_pb_e_ave(model, surface, task, fitted, steps, seed),
+            "adaptive_mean_pb_distance": float(np.linalg.norm(mean_pb - trained)),
+            "fit_to_correct_log_distance": float(np.linalg.norm(fitted - trained)),
+            "adaptive_mean_pb": mean_pb.tolist(), "fit_to_correct_log": fitted.tolist(),
+            "jittered": [fixed_pb_e_ave(model, surface, task, pb, steps, seed) for pb in moved]}
+
+
+def _seed_unit(unit: tuple[str, int, str, int, float, int]) -> dict[str, Any]:
+    """One (replica folder, task, surface, seed, jitter, directions) unit: its figures, in a worker."""
+    folder, task, surface, seed, jitter, directions = unit
+    torch.set_num_threads(1)
+    model = load_model(Path(folder) / "model" / "ttnpb.pt")
+    return seed_figures(model, Path(folder), task, surface, seed, jitter, directions)
+
+
+def _line(replica: str, row: dict[str, Any], surface: str, jitter: float) -> str:
+    same = abs(row["correct_rerun"] - row["correct"]) <= CHECK_TOLERANCE * abs(row["correct"])
+    return (f"{replica} seed {row['seed']}: E_ave Correct {row['correct']:.4g}"
+            f"{'' if same else ' (RERUN DIFFERS: ' + format(row['correct_rerun'], '.4g') + ')'}, "
+            f"Adaptive {row['adaptive']:.4g}, fixed at Adaptive's mean PB "
+            f"{row['fixed_at_adaptive_mean']:.4g}; "
+            f"that PB {row['adaptive_mean_pb_distance']:.3f} from {surface}'s trained PB; the PB fitted to "
+            f"Correct's log {row['fit_to_correct_log_distance']:.3f} from it, fixed there "
+            f"{row['fixed_at_fit_to_correct_log']:.4g}"
+            + (f"; Correct's PB moved by {jitter}: {min(row['jittered']):.4g}–{max(row['jittered']):.4g} "
+               f"(median {np.median(row['jittered']):.4g})" if row["jittered"] else ""))
+
+
+def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int, jitter: float) -> None:
+    """Per replica and seed, each run's E_ave over that seed's Correct (see the module docstring)."""
+    from ttnpb.plotting import pyplot
+
+    plt = pyplot()
+    figure, axes = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)
+    labels = []
+    for x, (replica, row) in enumerate((r, row) for r, rows in results.items() for row in rows):
+        labels.append(f"{replica[7:] or replica}/{row['seed']}")
+        correct = row["correct"]
+        first = x == 0  # label each kind of marker once
+        if row["jittered"]:
+            axes.scatter([x] * len(row["jittered"]), np.array(row["jittered"]) / correct, s=12, color="grey",
+                         label=f"Correct's PB moved by {jitter}" if first else None)
+        axes.scatter(x, row["adaptive"] / correct, marker="x", color="C3",
+                     label="Adaptive" if first else None)
+        axes.scatter(x, row["fixed_at_adaptive_mean"] / correct, marker="^", facecolor="none",
+                     edgecolor="C0", label="fixed at Adaptive's mean PB" if first else None)
+        axes.scatter(x, row["fixed_at_fit_to_correct_log"] / correct, marker="s", facecolor="none",
+                     edgecolor="C2", label="fixed at the PB fitted to Correct's log" if first else None)
+    axes.axhline(1.0, color="black", linewidth=0.8)
+    axes.axhline(1.1, color="black", linewidth=0.8, linestyle=":")
+    axes.set_xticks(range(len(labels)), labels)
+    axes.set_xlabel("replica / seed")
+    axes.set_ylabel("E_ave / Correct's E_ave")
+    axes.set_title(f"task {task}: E_ave with the PB held off the trained PB")
+    axes.legend(fontsize=7)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ttnpb.execution import make_executor
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--task", type=int, default=2, help="task number (default 2)")
+    parser.add_argument("--surface", default="foam", help="the control stage's surface (default foam)")
+    parser.add_argument("--jitter", type=float, default=0.0, metavar="R",
+                        help="also run Correct with its PB moved by R (PB units) in --directions directions")
+    parser.add_argument("--directions", type=int, default=8, help="directions of --jitter (default 8)")
+    parser.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    parser.add_argument("--json", type=Path, default=None, help="write the figures to this JSON file")
+    parser.add_argument("--figure", type=Path, default=None, help="plot the ratios to Correct (PNG)")
+    args = parser.parse_args(argv)
+    if args.jitter < 0 or args.directions < 1 or args.workers < 1:
+        print(f"adaptive_pb_offset: --jitter {args.jitter}, --directions {args.directions}, --workers "
+              f"{args.workers}: expected >= 0, >= 1 and >= 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    try:
+        units = []
+        for folder in replica_folders(args.run_dir):
+            seeds = sorted(int(p.stem.rsplit("seed", 1)[1]) for p in
+                           (folder / "control" / "runs").glob(f"task{args.task}_adaptive_seed*.npz"))
+            if not seeds:
+                raise TTNPBError(f"{folder / 'control' / 'runs'}: no task{args.task}_adaptive_seed*.npz")
+            units += [(str(folder), args.task, args.surface, s, args.jitter, args.directions) for s in seeds]
+        rows = dict(make_executor(args.workers).as_completed(_seed_unit, units))
+    except (TTNPBError, OSError, KeyError) as err:
+        print(f"adaptive_pb_offset: {err}", file=sys.stderr)
+        return 1
+    results: dict[str, list[dict[str, Any]]] = {}
+    for index, unit in enumerate(units):  # in the order of the units, whatever order they finished in
+        results.setdefault(Path(unit[0]).name, []).append(rows[index])
+        print(_line(Path(unit[0]).name, rows[index], args.surface, args.jitter))
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=1))
+    if args.figure is not None:
+        plot_ratios(results, args.figure, args.task, args.jitter)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
