@@ -52,6 +52,9 @@ bench: setup
 	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
 	taskset -c 0 $(PYTHON) benchmarks/bench_lstm_backward.py
 	$(PYTHON) benchmarks/bench_twin.py --steps 100
+	taskset -c 0 $(PYTHON) benchmarks/bench_estimators.py --breakdown
+	$(PYTHON) benchmarks/bench_curved.py --out runs/bench_curved
+	$(PYTHON) benchmarks/bench_ray.py
 
 # every benchmark for a few steps (what tests/test_benchmarks.py runs): checks that they still run
 bench-smoke: setup

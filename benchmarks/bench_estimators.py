@@ -1,7 +1,7 @@
 """The time of one Adaptive control step with each online PB estimator, on one core.
 
     python benchmarks/bench_estimators.py --model runs/demo/model/ttnpb.pt [--encoder FILE] [--steps 100]
-        [--refine-center window] [--refine-radius-from scatter] [--smoke]
+        [--refine-center window] [--refine-radius-from scatter] [--breakdown] [--smoke]
 
 Three MPC policies (task 1, the paper's planner settings) run on the same random observations, step by step
 in turn so that all see the same machine state: Adaptive with the paper's update (``paper``), with the
@@ -11,7 +11,9 @@ and p90 [ms] of each and the ratio of each median to ``paper``'s. The first ``--
 estimators' buffers filling; the paper's update starts after N_thre = 10) are not timed, so the figures are
 those of the steady state, where the buffer is full. With --refine-center or --refine-radius-from a fourth
 policy, ``hybrid*``, runs the hybrid with those settings (``RecognitionConfig``) beside the default one.
-Without --model the paper-size TTNPB and the encoder
+With --breakdown, where the hybrid's step goes beyond the paper's: its parts timed alone on its final
+buffer (the paper's update, the change detector's batched prediction, the encoder's two passes, the
+projection onto the disc), medians of repeated calls. Without --model the paper-size TTNPB and the encoder
 have random weights (the cost does not depend on the weights). Measured figures: docs/recognition.md.
 """
 
@@ -50,10 +52,12 @@ def main() -> None:
                         help="also time hybrid with this refinement centre (as hybrid*)")
     parser.add_argument("--refine-radius-from", choices=REFINE_RADII, default=None,
                         help="also time hybrid with this refinement radius (as hybrid*)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also time the hybrid estimator's parts alone (see the module docstring)")
     parser.add_argument("--smoke", action="store_true", help="a few steps only (checks that it runs)")
     args = parser.parse_args()
     if args.smoke:
-        args.steps, args.warmup = 3, 12
+        args.steps, args.warmup, args.breakdown = 3, 12, True
     torch.set_num_threads(args.threads)
     if args.model is None:
         torch.manual_seed(0)
@@ -92,6 +96,37 @@ def main() -> None:
         ms = np.asarray(times[name])
         print(f"{name:<8} median {np.median(ms):6.2f} ms  p90 {np.percentile(ms, 90):6.2f} ms  "
               f"ratio to paper {np.median(ms) / reference:.3f}")
+    if args.breakdown:
+        repeats = 3 if args.smoke else 100
+        for part, ms in hybrid_parts(policies["hybrid"].estimator, repeats).items():
+            print(f"hybrid part: {part:<52} median {ms:6.3f} ms")
+
+
+def hybrid_parts(estimator, repeats: int) -> dict[str, float]:
+    """Median [ms] of each part of a hybrid step, called alone ``repeats`` times on the estimator's buffer
+    as it is (the calls leave the buffer as they found it; the update moves the PB, which costs the same)."""
+    paper, detector = estimator.paper, estimator.detector_config
+    pbs = torch.tensor(np.stack([estimator.pb, estimator.pb]))  # (2, 2): the null and the alternative
+    rows, recent, window = detector.rows, detector.recent, estimator.encoder.window
+    parts = {
+        "the paper's update (3 epochs on the buffer)": paper.update,
+        f"detector: prediction for 2 PBs over {rows} steps": lambda: paper.newest_errors_for(pbs, rows),
+        f"encoder: PB of the newest {recent} (the alternative)":
+            lambda: estimator.encoder.estimate(*paper.newest(recent)),
+        f"encoder: PB of the newest {window} (the window)":
+            lambda: estimator.encoder.estimate(*paper.newest(window)),
+        "projection onto the disc":
+            lambda: paper.limit_to(estimator.refine_center_pb(), estimator.current_refine_radius()),
+    }
+    medians = {}
+    for name, call in parts.items():
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            call()
+            times.append(1e3 * (time.perf_counter() - started))
+        medians[name] = float(np.median(times))
+    return medians
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ EXPECTED = {
     "bench_hardware.py": "get_angles",
     "bench_lstm_backward.py": "written out",
     "bench_twin.py": "behind real time",
-    "bench_estimators.py": "ratio to paper",
+    "bench_estimators.py": "hybrid part: projection onto the disc",
     "bench_curved.py": "| max taxel Fz |",
     "bench_ray.py": "overhead per unit",
 }
