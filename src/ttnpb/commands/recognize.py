@@ -46,9 +46,8 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         "scatter more (scatter); see docs/recognition.md")
     parser.add_argument("--change-null", choices=CHANGE_NULL_CHOICES, default=None,
                         help="encoder and hybrid: the PB the change detector's no-change prediction uses: "
-                        "the current estimate (estimate, the default) or the centre of hybrid's disc "
-                        "(center, --refine-center's mean of the encoder's window PBs); see "
-                        "docs/recognition.md")
+                        "the current estimate (estimate, the default) or the centre of hybrid's disc, "
+                        "where --refine-center places it (center); see docs/recognition.md")
 
 
 def recognition_config_from_args(args: argparse.Namespace):

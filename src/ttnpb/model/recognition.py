@@ -44,8 +44,7 @@ REFINE_CENTERS = ("window", "buffer", "run")
 # scatter more than the held-out RMSE (see SwitchingEstimator)
 REFINE_RADII = ("held_out", "scatter")
 # the PB of the change detector's null hypothesis ("no change"): ``estimate``, the current PB estimate;
-# ``center``, the centre of hybrid's refinement disc, ``refine_center``'s mean of the encoder's window PBs
-# (see SwitchingEstimator)
+# ``center``, the centre of hybrid's refinement disc, as ``refine_center`` places it (see SwitchingEstimator)
 CHANGE_NULLS = ("estimate", "center")
 
 
@@ -363,8 +362,9 @@ class SwitchingEstimator(_StepFeeder):
     without an alarm. ``config.refine_radius_from`` = ``scatter`` widens the radius to 2 times the RMS
     scatter of those window PBs about their mean where it exceeds the held-out RMSE: the encoder's spread
     on the data at hand in place of its error on the random walk it was trained on (not the default).
-    ``run`` (not the default) centres the disc on the mean of every window PB since the last reset or
-    alarm: whole strokes averaged, at the cost of a centre that follows no drift within a surface.
+    ``config.refine_center`` = ``run`` (not the default) centres the disc on the mean of every window PB
+    since the last reset or alarm: whole strokes averaged, at the cost of a centre that follows no drift
+    within a surface.
     docs/recognition.md, *The centre of the refinement's disc*, has what each gave.
 
     The detector's "no change" prediction uses ``config.change_null``: ``estimate`` (the default) the
