@@ -77,6 +77,12 @@ def _stream(n: int, level: float, seed: int) -> list[tuple[np.ndarray, ...]]:
             for _ in range(n)]
 
 
+def _fire_at_the_next_transition(estimator: SwitchingEstimator) -> None:
+    """Evidence built up far past the threshold over the last 3 steps: the next transition fires."""
+    estimator.detector.sum = estimator.detector.config.threshold + 100.0
+    estimator.detector._since_zero = 3
+
+
 def test_the_encoder_estimate_follows_the_encoder_and_an_alarm_drops_the_stale_buffer() -> None:
     network = _network()
     encoder = _encoder(network)
@@ -87,10 +93,8 @@ def test_the_encoder_estimate_follows_the_encoder_and_an_alarm_drops_the_stale_b
     expected = encoder.estimate(*(buffer[k] for k in ("forces", "position", "u", "next_forces")))
     np.testing.assert_allclose(estimator.pb, expected, rtol=1e-5)
     assert estimator.n_transitions == 30  # N_max
-    # evidence built up far past the threshold over the last 3 steps: the next step fires, and the
-    # change-point estimate keeps the 4 newest transitions (the 3 and this one)
-    estimator.detector.sum = estimator.detector.config.threshold + 100.0
-    estimator.detector._since_zero = 3
+    # the next step fires, and the change-point estimate keeps the 4 newest transitions (the 3 and this one)
+    _fire_at_the_next_transition(estimator)
     estimator.add_transition(*_stream(1, 80.0, 1)[0])
     assert estimator.alarms == [40]
     assert estimator.n_transitions == 4
@@ -255,8 +259,7 @@ def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None
     for transition in _stream(40, 80.0, 7):
         estimator.add_transition(*transition)
     assert len(estimator._window_pbs) == 30
-    estimator.detector.sum = estimator.detector.config.threshold + 100.0  # the next step fires
-    estimator.detector._since_zero = 3
+    _fire_at_the_next_transition(estimator)
     estimator.add_transition(*_stream(1, 120.0, 8)[0])
     assert estimator.alarms == [40]
     # only the window PB read after the alarm, from the transitions kept, is averaged
@@ -279,8 +282,7 @@ def test_the_run_centre_averages_every_window_pb_since_the_last_alarm() -> None:
     np.testing.assert_allclose(estimator.refine_center_pb(), np.mean(window_pbs, axis=0), rtol=1e-6,
                                atol=1e-9)
     assert not np.allclose(estimator.refine_center_pb(), np.mean(window_pbs[-30:], axis=0), rtol=1e-3)
-    estimator.detector.sum = estimator.detector.config.threshold + 100.0  # the next step fires
-    estimator.detector._since_zero = 3
+    _fire_at_the_next_transition(estimator)
     estimator.add_transition(*_stream(1, 120.0, 12)[0])
     assert estimator.alarms == [45]
     # after the alarm only the window PB read from the transitions kept is averaged
