@@ -408,6 +408,11 @@ class SwitchingEstimator(_StepFeeder):
         self.evidence: list[float] = []  # the detector's z_t, each step
         self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
         self.transitions = 0
+        self._forget_window_pbs()
+
+    def _forget_window_pbs(self) -> None:
+        """Drop the encoder's window PBs the disc's centres average: at a reset, and at an alarm (they read
+        the surface before the change)."""
         # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
         # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
         self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
@@ -423,15 +428,14 @@ class SwitchingEstimator(_StepFeeder):
         alternative = self.encoder.estimate(*paper.newest(self.detector_config.recent))  # (2,)
         errors = paper.newest_errors_for(torch.tensor(np.stack([self.null_pb(), alternative])),
                                          self.detector_config.rows)  # (2,) null PB, recent PB
-        evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(current) - log e(recent)
+        evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(null) - log e(recent)
         self.evidence.append(evidence)
         # the first transition only replaces p0 by the encoder's PB: no estimate from data to test yet
         after_change = self.detector.update(evidence) if self.transitions else None
         if after_change is not None:
             self.alarms.append(self.transitions)
             paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
-            self._window_pbs.clear()  # they read the surface before the change
-            self._window_pb_sum, self._window_pb_count = np.zeros(2), 0
+            self._forget_window_pbs()
             refining = False
         window_pb = self.encoder.estimate(*paper.newest(self.encoder.window))  # (2,)
         self._window_pbs.append(window_pb)
