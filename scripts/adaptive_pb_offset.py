@@ -44,6 +44,7 @@ import torch
 
 from ttnpb.errors import TTNPBError
 from ttnpb.experiments.control import WARMUP_STEPS, run_control
+from ttnpb.experiments.reproduce import replica_dirs
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.recognition import fit_pb
 
@@ -52,8 +53,7 @@ CHECK_TOLERANCE = 1e-6  # relative: the Correct rerun must give the logged E_ave
 
 def replica_folders(run_dir: Path) -> list[Path]:
     """The folders with a model and control logs: each ``replica<r>``, or the run folder itself."""
-    replicas = sorted(run_dir.glob("replica*/"), key=lambda p: int(p.name[7:]))
-    folders = replicas or [run_dir]
+    folders = replica_dirs(run_dir) or [run_dir]
     for folder in folders:
         if not (folder / "model" / "ttnpb.pt").is_file() or not (folder / "control" / "runs").is_dir():
             raise TTNPBError(f"{folder}: expected model/ttnpb.pt and control/runs (a reproduction's folder)")

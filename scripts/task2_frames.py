@@ -24,6 +24,7 @@ import numpy as np
 
 from ttnpb.errors import TTNPBError
 from ttnpb.experiments.control import WARMUP_STEPS
+from ttnpb.experiments.reproduce import replica_dirs
 from ttnpb.planning.tasks import load_task
 
 LOW_SHEAR_SHARE = 0.10  # the tenth of the frames with the smallest mean |F_y|
@@ -32,7 +33,7 @@ RUN_NAME = re.compile(r"^(?P<task>.+)_(?P<controller>[a-z]+)_seed(?P<seed>\d+)\.
 
 def run_folders(run_dir: Path) -> list[Path]:
     """The control-run folders of a reproduction: one per replica, or the run's own."""
-    replicas = sorted(run_dir.glob("replica*/control/runs"), key=lambda p: int(p.parts[-3][7:]))
+    replicas = [p / "control" / "runs" for p in replica_dirs(run_dir) if (p / "control" / "runs").is_dir()]
     if replicas:
         return replicas
     if (run_dir / "control" / "runs").is_dir():

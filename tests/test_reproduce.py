@@ -691,3 +691,13 @@ def test_replica_threads_compute_with_one_torch_thread_and_the_count_comes_back(
         assert seen == [1, 1, 1] and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_replica_dirs_are_the_replica_folders_in_replica_order(tmp_path) -> None:
+    from ttnpb.experiments.reproduce import replica_dirs
+
+    for name in ("replica10", "replica2", "replica0", "replica_old"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "replica3").write_text("a file, not a replica")
+    assert [p.name for p in replica_dirs(tmp_path)] == ["replica0", "replica2", "replica10"]
+    assert replica_dirs(tmp_path / "replica0") == []  # a one-replica run's own folder has none

@@ -394,6 +394,14 @@ def replica_folder(replica: int) -> str:
     return f"replica{replica}"
 
 
+def replica_dirs(run_dir: str | Path) -> list[Path]:
+    """The replica folders (``replica<r>``) of a reproduction's run folder, in replica order; empty for a
+    folder without them (a one-replica run's own layout)."""
+    found = ((int(p.name[len("replica"):]), p) for p in Path(run_dir).glob("replica*")
+             if p.is_dir() and p.name[len("replica"):].isdigit())
+    return [p for _, p in sorted(found)]
+
+
 def _base_train_seed(config: ReproduceConfig) -> int:
     return int(_train_config(config.train).seed)
 
