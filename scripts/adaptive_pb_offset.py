@@ -24,8 +24,10 @@ With ``--jitter R``: also Correct with its PB moved by R in each of ``--directio
 (R (cos θ, sin θ), θ evenly spaced), the same seed: the spread of E_ave under PB offsets far smaller than
 any estimator's error, i.e. how much of a gap to Correct one seed's E_ave can show at all.
 
-Each (replica, seed) is a unit of work on ``--workers`` local processes. ``--figure`` plots each seed's
-E_ave of every run above as a ratio to its Correct.
+Each (replica, seed) is a unit of work on ``--workers`` local processes. With ``--json out.json`` each
+finished unit is also appended to ``out.units.jsonl`` at once, so an interrupted run keeps them and a
+rerun with the same arguments runs only the missing ones. ``--figure`` plots each seed's E_ave of every
+run above as a ratio to its Correct.
 
 The runs use the control stage's defaults (``WipeConfig()``, the simulator's defaults, the paper's planner);
 a run folder made with other settings gives a Correct rerun unequal to the log, and the script says so.
@@ -34,6 +36,7 @@ a run folder made with other settings gives a Correct rerun unequal to the log, 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -144,9 +147,26 @@ def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int,
     plt.close(figure)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from ttnpb.execution import make_executor
+def _run_units(units: list[tuple], workers: int, log: Path | None) -> dict[int, dict[str, Any]]:
+    """{index into units: figures}; with ``log``, each finished unit is appended to it at once and the
+    units already there are not run again (:func:`~ttnpb.execution.finished_units`)."""
+    from ttnpb.execution import finished_units, make_executor
 
+    keys = [json.dumps(unit) for unit in units]
+    done = finished_units(log) if log is not None else {}
+    rows = {i: done[key] for i, key in enumerate(keys) if key in done}
+    todo = [i for i in range(len(units)) if i not in rows]
+    with contextlib.ExitStack() as stack:
+        handle = stack.enter_context(log.open("a")) if log is not None else None
+        for index, row in make_executor(workers).as_completed(_seed_unit, [units[i] for i in todo]):
+            rows[todo[index]] = row
+            if handle is not None:
+                handle.write(json.dumps({"unit": keys[todo[index]], "record": row}) + "\n")
+                handle.flush()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--task", type=int, default=2, help="task number (default 2)")
@@ -171,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             if not seeds:
                 raise TTNPBError(f"{folder / 'control' / 'runs'}: no task{args.task}_adaptive_seed*.npz")
             units += [(str(folder), args.task, args.surface, s, args.jitter, args.directions) for s in seeds]
-        rows = dict(make_executor(args.workers).as_completed(_seed_unit, units))
+        log = None if args.json is None else args.json.with_suffix(".units.jsonl")
+        rows = _run_units(units, args.workers, log)
     except (TTNPBError, OSError, KeyError) as err:
         print(f"adaptive_pb_offset: {err}", file=sys.stderr)
         return 1

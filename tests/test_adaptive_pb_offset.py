@@ -57,6 +57,16 @@ def test_fixed_pb_runs_reproduce_correct_and_place_adaptives_pb(tmp_path, capsys
     assert len(row["jittered"]) == 3 and all(np.isfinite(row["jittered"]))
     assert np.isfinite(row["fit_to_correct_log_distance"]) and figure.stat().st_size > 0
     assert "RERUN DIFFERS" not in capsys.readouterr().out
+    # each finished unit was logged: a rerun (an interrupted one, or this) runs none of them again
+    assert len((tmp_path / "offset.units.jsonl").read_text().splitlines()) == 1
+
+    def not_again(*args, **kwargs):
+        raise AssertionError("a logged unit ran again")
+
+    script.seed_figures = not_again
+    arguments = [str(tmp_path / "run"), "--jitter", "0.05", "--directions", "3", "--json", str(out)]
+    assert script.main(arguments) == 0
+    assert json.loads(out.read_text())["replica0"] == [row]
 
 
 def test_a_folder_without_control_logs_fails_with_one_line(tmp_path, capsys):
