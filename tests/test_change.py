@@ -86,7 +86,9 @@ def _fire_at_the_next_transition(estimator: SwitchingEstimator) -> None:
 def test_the_encoder_estimate_follows_the_encoder_and_an_alarm_drops_the_stale_buffer() -> None:
     network = _network()
     encoder = _encoder(network)
-    estimator = SwitchingEstimator(network, encoder, refine=False)
+    # every alarm counts as a change here: the same stream goes on, which the default's disc would set aside
+    # (that confirmation is tested below)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(confirm_change="none"), refine=False)
     for transition in _stream(40, 80.0, 0):
         estimator.add_transition(*transition)
     buffer = estimator.paper.buffer()
@@ -210,7 +212,11 @@ def test_bad_refinement_radius_or_an_encoder_without_held_out_rmse_is_rejected()
     with pytest.raises(ConfigError, match="no held-out RMSE") as error:
         make_estimator("hybrid", network, unmeasured)
     assert "\n" not in str(error.value)
-    assert make_estimator("encoder", network, unmeasured).refine is False  # the encoder alone needs none
+    # the encoder alone needs it only for the disc an alarm must leave (the default), and says so at once
+    with pytest.raises(ConfigError, match="no held-out RMSE"):
+        make_estimator("encoder", network, unmeasured)
+    every_alarm = RecognitionConfig(confirm_change="none")
+    assert make_estimator("encoder", network, unmeasured, every_alarm).refine is False
 
 
 def test_comparison_rejects_unseen_runs_no_longer_than_the_approach(tmp_path) -> None:
@@ -255,7 +261,9 @@ def test_hybrids_buffer_centre_holds_the_refinement_near_the_mean_of_the_encoder
 def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None:
     network = _network()
     encoder = _encoder(network)
-    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="buffer"))
+    # every alarm counts (the untrained encoder maps both streams inside one disc)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="buffer",
+                                                                       confirm_change="none"))
     for transition in _stream(40, 80.0, 7):
         estimator.add_transition(*transition)
     assert len(estimator._window_pbs) == 30
@@ -273,7 +281,9 @@ def test_an_alarm_restarts_the_buffer_centre_from_the_windows_after_it() -> None
 def test_the_run_centre_averages_every_window_pb_since_the_last_alarm() -> None:
     network = _network()
     encoder = _encoder(network)
-    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="run"))
+    # every alarm counts (the untrained encoder maps both streams inside one disc)
+    estimator = SwitchingEstimator(network, encoder, RecognitionConfig(refine_center="run",
+                                                                       confirm_change="none"))
     window_pbs = []
     for transition in _stream(45, 80.0, 11):
         estimator.add_transition(*transition)
@@ -407,3 +417,72 @@ def test_a_bad_change_null_is_rejected_in_the_config_and_on_the_command_line(tmp
             main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--change-null",
                   "mean"])
         assert "invalid choice: 'mean'" in capsys.readouterr().err
+
+
+def _fed(config: RecognitionConfig, refine_radius: float, seed: int = 13) -> SwitchingEstimator:
+    """A hybrid estimator fed 40 transitions of one stream, its detector unable to fire by itself."""
+    network = _network()
+    estimator = SwitchingEstimator(network, _encoder(network), config, ChangeDetectorConfig(threshold=1e9),
+                                   refine_radius=refine_radius)
+    for transition in _stream(40, 80.0, seed):
+        estimator.add_transition(*transition)
+    return estimator
+
+
+def test_a_confirmed_alarm_sets_an_alternative_inside_the_disc_aside_and_keeps_the_buffer() -> None:
+    config = RecognitionConfig(lr=0.5, confirm_change="disc")
+    estimator = _fed(config, refine_radius=10.0)  # every PB the encoder gives lies inside this disc
+    twin = _fed(config, refine_radius=10.0)  # the same, told by hand to restart from the disc's centre
+    twin.paper.set_pb(twin.refine_center_pb())
+    newest = _stream(1, 80.0, 14)[0]
+    _fire_at_the_next_transition(estimator)
+    estimator.add_transition(*newest)
+    twin.add_transition(*newest)
+    assert len(estimator.detector.alarms) == 1  # the detector fired ...
+    assert estimator.alarms == [] and estimator.recentred == [40]  # ... and the alarm was set aside
+    assert estimator.n_transitions == twin.n_transitions == 30  # the buffer kept, not cut to the newest 4
+    assert len(estimator._window_pbs) == 30
+    # the estimate restarted from the centre of the window PBs held before this transition, then the
+    # update ran from there as every step
+    np.testing.assert_allclose(estimator.pb, twin.pb, rtol=1e-6, atol=1e-9)
+
+
+def test_an_alarm_outside_the_disc_or_without_confirmation_drops_the_buffer_as_before() -> None:
+    newest = _stream(1, 80.0, 14)[0]
+    for config, radius in ((RecognitionConfig(lr=0.5, confirm_change="disc"), 1e-6),
+                           (RecognitionConfig(lr=0.5, confirm_change="none"), 10.0)):
+        estimator = _fed(config, refine_radius=radius)
+        assert estimator.shows_same_surface(estimator.refine_center_pb()) == (config.confirm_change == "disc")
+        alternative = estimator.encoder.estimate(*estimator.paper.newest(3))
+        _fire_at_the_next_transition(estimator)
+        estimator.add_transition(*newest)
+        assert estimator.alarms == [40] and estimator.recentred == []
+        assert estimator.n_transitions == 4  # the change-point estimate's newest transitions only
+        assert config.confirm_change == "none" or np.linalg.norm(alternative - estimator.pb) > 1e-6
+    # the encoder alone has no refinement radius: its disc is the one hybrid would use
+    network = _network()
+    encoder_only = SwitchingEstimator(network, _encoder(network, rmse=0.03),
+                                      RecognitionConfig(confirm_change="disc"), refine=False)
+    assert encoder_only.refine_radius == np.inf
+    assert encoder_only.same_surface_radius() == pytest.approx(0.06)
+
+
+def test_a_bad_alarm_confirmation_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
+    import argparse
+
+    from ttnpb.commands.recognize import CHANGE_CONFIRM_CHOICES, recognition_config_from_args
+    from ttnpb.model.recognition import CHANGE_CONFIRMS
+
+    assert CHANGE_CONFIRM_CHOICES == CHANGE_CONFIRMS == ("none", "disc")
+    assert RecognitionConfig().confirm_change == "disc"
+    with pytest.raises(ConfigError, match="recognition.confirm_change = 'ball': expected one of none, "
+                                          "disc") as error:
+        RecognitionConfig(confirm_change="ball")
+    assert "\n" not in str(error.value)
+    given = argparse.Namespace(refine_center=None, refine_radius_from=None, confirm_change="disc")
+    assert recognition_config_from_args(given) == RecognitionConfig(confirm_change="disc")
+    for command in ("control", "recognize"):
+        with pytest.raises(SystemExit):
+            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--confirm-change",
+                  "ball"])
+        assert "invalid choice: 'ball'" in capsys.readouterr().err

@@ -264,6 +264,7 @@ def _replica_comparison(first_seed: int, paper_switch: list, hybrid_switch: list
     def row(per_seed: list, alarms: dict | None) -> dict:
         return {"switch": switch(per_seed), "false_alarms": alarms,
                 "false_alarms_total": None if alarms is None else sum(map(sum, alarms.values())),
+                "recentred_total": None if alarms is None else len(alarms),
                 "final_distance": {"desk": {"distance": desk[0], "nearest_own": desk[1], "runs": desk[2]}},
                 "unseen": {"thin_cardboard": {
                     "runs": runs, "nearest_counts": thin_counts, "distance_to_nearest": thin_distance,
@@ -290,6 +291,7 @@ def test_pooled_comparison_joins_the_replicas_runs_and_recomputes_the_summary() 
     assert hybrid["switch"]["within_10"] == 3 and hybrid["switch"]["switched"] == 4
     assert paper["false_alarms"] is None and paper["false_alarms_total"] is None
     assert hybrid["false_alarms"] == {"desk": [0, 2], "foam": [1, 0]} and hybrid["false_alarms_total"] == 3
+    assert hybrid["recentred_total"] == 4 and paper["recentred_total"] is None  # 2 + 2 set aside
     # means over runs: replica 0 has 1 desk run, replica 1 has 3
     assert hybrid["final_distance"]["desk"]["distance"] == pytest.approx((0.2 + 3 * 0.5) / 4)
     assert hybrid["final_distance"]["desk"]["nearest_own"] == pytest.approx(0.25)

@@ -20,11 +20,13 @@ from ttnpb.commands.common import (
     wipe_config_from_args,
 )
 
-# hybrid's refinement centres and radii and the change detector's null PBs (ttnpb.model.recognition's
-# REFINE_CENTERS, REFINE_RADII and CHANGE_NULLS, which import torch; a test checks that they agree)
+# hybrid's refinement centres and radii, the change detector's null PBs and what confirms its alarms
+# (ttnpb.model.recognition's REFINE_CENTERS, REFINE_RADII, CHANGE_NULLS and CHANGE_CONFIRMS, which import
+# torch; a test checks that they agree)
 REFINE_CENTER_CHOICES = ("window", "buffer", "run")
 REFINE_RADIUS_CHOICES = ("held_out", "scatter")
 CHANGE_NULL_CHOICES = ("estimate", "center")  # ttnpb.model.recognition.CHANGE_NULLS
+CHANGE_CONFIRM_CHOICES = ("none", "disc")  # ttnpb.model.recognition.CHANGE_CONFIRMS
 
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,18 +50,26 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         help="encoder and hybrid: the PB the change detector's no-change prediction uses: "
                         "the current estimate (estimate, the default) or the centre of hybrid's disc, "
                         "where --refine-center places it (center); see docs/recognition.md")
+    parser.add_argument("--confirm-change", choices=CHANGE_CONFIRM_CHOICES, default=None,
+                        help="encoder and hybrid: what an alarm of the change detector must show to count "
+                        "as a change of surface: a PB outside the disc of 2 x the encoder's held-out RMSE "
+                        "around its window PBs' mean (disc, the default; an alarm inside it restarts the "
+                        "estimate from that mean and keeps the buffer), or nothing more (none); see "
+                        "docs/recognition.md")
 
 
 def recognition_config_from_args(args: argparse.Namespace):
-    """The online estimator's settings from --refine-center, --refine-radius-from, --change-null (and
-    --lr/--momentum where the command has them); the defaults for what is not given."""
+    """The online estimator's settings from --refine-center, --refine-radius-from, --change-null,
+    --confirm-change (and --lr/--momentum where the command has them); the defaults for what is not
+    given."""
     import dataclasses
 
     from ttnpb.model.recognition import RecognitionConfig
 
     options = (("lr", getattr(args, "lr", None)), ("momentum", getattr(args, "momentum", None)),
                ("refine_center", args.refine_center), ("refine_radius_from", args.refine_radius_from),
-               ("change_null", getattr(args, "change_null", None)))
+               ("change_null", getattr(args, "change_null", None)),
+               ("confirm_change", getattr(args, "confirm_change", None)))
     return dataclasses.replace(RecognitionConfig(), **{k: v for k, v in options if v is not None})
 
 

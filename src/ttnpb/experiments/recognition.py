@@ -53,6 +53,8 @@ class RecognitionRun:
     stopped: str | None = None  # why the run stopped early (safety), if it did
     estimator: str = "paper"  # paper | encoder | hybrid
     alarms: list[int] = field(default_factory=list)  # steps at which the change detector fired
+    # steps at which it fired but the alarm was set aside as the same surface (confirm_change = disc)
+    recentred: list[int] = field(default_factory=list)
     evidence: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (T - 1,) the detector's z_t
 
     @property
@@ -151,7 +153,8 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
         surface=surface.name, seed=seed, pb_history=np.stack(one.history), nearest=one.nearest,
         distances=surface_distances(model, one.history[-1]), change=change,
         forces=np.stack(forces), inputs=np.stack(inputs), stopped=_stop_reason(result), estimator=one.kind,
-        alarms=one.alarms, evidence=np.asarray(getattr(one.estimator, "evidence", ()), dtype=np.float64),
+        alarms=one.alarms, recentred=one.recentred,
+        evidence=np.asarray(getattr(one.estimator, "evidence", ()), dtype=np.float64),
     ) for one in fed]
 
 
@@ -165,13 +168,17 @@ class _FedEstimator:
     history: list[np.ndarray] = field(default_factory=list)  # (2,) per step
     nearest: list[str] = field(default_factory=list)
     alarms: list[int] = field(default_factory=list)
+    recentred: list[int] = field(default_factory=list)  # steps of alarms set aside (confirm_change = disc)
 
     def observe(self, model, record: StepRecord) -> None:
         fired = len(getattr(self.estimator, "alarms", ()))
+        set_aside = len(getattr(self.estimator, "recentred", ()))
         x = self.features(record.hand_position, record.pose_target, where=f"recognition step {record.step}")
         self.estimator.observe(record.forces, x, record.u)
         if len(getattr(self.estimator, "alarms", ())) > fired:
             self.alarms.append(int(record.step))
+        if len(getattr(self.estimator, "recentred", ())) > set_aside:
+            self.recentred.append(int(record.step))
         pb = self.estimator.pb
         self.history.append(pb)
         self.nearest.append(nearest_surface(model, pb))
@@ -468,7 +475,7 @@ def _comparison_record(unit: _ComparisonUnit, run: RecognitionRun) -> dict[str, 
     tail = run.pb_history[-min(100, len(run.pb_history)):]  # (<=100, 2) the last 100 steps
     last_nearest = run.nearest[-100:]
     return {"estimator": run.estimator, "kind": unit.kind, "surface": run.surface, "seed": unit.seed,
-            "steps_to_switch": run.steps_to_switch(), "alarms": run.alarms,
+            "steps_to_switch": run.steps_to_switch(), "alarms": run.alarms, "recentred": run.recentred,
             "final_nearest": run.final_nearest, "distances": run.distances,
             "final_pb": run.final_pb.tolist(), "wander": float(np.linalg.norm(tail.std(0))),
             "nearest_changes_last_100": int(sum(a != b for a, b in zip(last_nearest[:-1], last_nearest[1:],
@@ -622,6 +629,8 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
                        "alarm_delays": change_alarms if has_detector else None},
             "false_alarms": false_alarms if has_detector else None,
             "false_alarms_total": sum(map(sum, false_alarms.values())) if has_detector else None,
+            # alarms set aside as the same surface (confirm_change = disc), in all runs, approach included
+            "recentred_total": sum(len(r.get("recentred", ())) for r in mine) if has_detector else None,
             "final_distance": final, "unseen": unseen,
             "stopped": [f"{r['surface']} seed {r['seed']}: {r['stopped']}" for r in mine if r["stopped"]],
         }
@@ -680,6 +689,7 @@ def pool_comparisons(per_replica: Sequence[dict[str, Any]]) -> dict[str, Any]:
         pooled[estimator] = {
             "switch": switch, "false_alarms": false_alarms if has_detector else None,
             "false_alarms_total": sum(map(sum, false_alarms.values())) if has_detector else None,
+            "recentred_total": (sum(r.get("recentred_total") or 0 for r in rows) if has_detector else None),
             "final_distance": final, "unseen": unseen,
             "stopped": [s for r in rows for s in r.get("stopped", [])]}
     settings = [m.get("settings") for m in per_replica if isinstance(m.get("settings"), dict)]

@@ -46,6 +46,9 @@ REFINE_RADII = ("held_out", "scatter")
 # the PB of the change detector's null hypothesis ("no change"): ``estimate``, the current PB estimate;
 # ``center``, the centre of hybrid's refinement disc, as ``refine_center`` places it (see SwitchingEstimator)
 CHANGE_NULLS = ("estimate", "center")
+# what an alarm of the change detector must show to count as a change of surface: ``none``, nothing more;
+# ``disc``, the alternative PB lies outside the disc around the window PBs' centre (see SwitchingEstimator)
+CHANGE_CONFIRMS = ("none", "disc")
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,8 @@ class RecognitionConfig:
     refine_radius_from: str = "held_out"
     # encoder and hybrid: the PB the change detector's "no change" prediction uses (CHANGE_NULLS)
     change_null: str = "estimate"
+    # encoder and hybrid: what an alarm must show to count as a change of surface (CHANGE_CONFIRMS)
+    confirm_change: str = "disc"
 
     def __post_init__(self) -> None:
         if self.buffer_size < 1:
@@ -86,6 +91,9 @@ class RecognitionConfig:
         if self.change_null not in CHANGE_NULLS:
             raise ConfigError(f"recognition.change_null = {self.change_null!r}: expected one of "
                               f"{', '.join(CHANGE_NULLS)}")
+        if self.confirm_change not in CHANGE_CONFIRMS:
+            raise ConfigError(f"recognition.confirm_change = {self.confirm_change!r}: expected one of "
+                              f"{', '.join(CHANGE_CONFIRMS)}")
 
 
 class _StepFeeder:
@@ -372,6 +380,15 @@ class SwitchingEstimator(_StepFeeder):
     buffer shows rather than against the refined PB, which moves with the stroke's phase inside the disc
     (docs/recognition.md, *The detector's null*).
 
+    ``config.confirm_change`` = ``disc`` (the default; ``none`` turns it off) asks more of an alarm before
+    it counts as a change of surface: the alternative PB, the encoder's PB of the newest ``recent``
+    transitions, must lie outside the disc of radius :meth:`same_surface_radius` around
+    :meth:`refine_center_pb`, i.e. farther from what the buffer's windows show than the encoder's own error
+    allows. An alarm whose alternative lies inside says that the estimate mispredicts, not that the
+    surface changed (the refined PB drifts with the stroke's phase): the buffer and the window PBs are
+    kept, the estimate restarts from the disc's centre, and the step is recorded in ``recentred``, not in
+    ``alarms`` (docs/recognition.md, *Confirming an alarm*).
+
     The same interface as :class:`PBEstimator` (``observe``, ``add_transition``, ``pb``, ``history``,
     ``reset``, ``network``, ``folded``), so the MPC's Adaptive controller runs either.
     """
@@ -391,6 +408,10 @@ class SwitchingEstimator(_StepFeeder):
         if refine_radius is None:
             refine_radius = default_refine_radius(encoder) if refine else math.inf  # encoder: no refinement
         self.refine_radius = refine_radius  # [PB plane] hybrid's refined PB stays this close to the encoder's
+        # [PB plane] ``encoder`` with confirm_change = disc: the disc an alarm must leave (hybrid's radius),
+        # sized here so that an encoder without a held-out RMSE is refused at once, not at its first alarm
+        self._encoder_disc_radius = (default_refine_radius(encoder) if not refine
+                                     and self.config.confirm_change == "disc" else None)
         if not (isinstance(refine_radius, (int, float)) and refine_radius > 0):
             raise ConfigError(f"refine_radius = {self.refine_radius!r}: expected a positive distance in "
                               "the PB plane")
@@ -407,6 +428,8 @@ class SwitchingEstimator(_StepFeeder):
         self._history: list[np.ndarray] = [self.pb]
         self.evidence: list[float] = []  # the detector's z_t, each step
         self.alarms: list[int] = []  # transitions fed (0-based) at which the detector fired
+        # transitions fed (0-based) at which it fired but confirm_change = disc kept the surface
+        self.recentred: list[int] = []
         self.transitions = 0
         self._forget_window_pbs()
 
@@ -432,6 +455,10 @@ class SwitchingEstimator(_StepFeeder):
         self.evidence.append(evidence)
         # the first transition only replaces p0 by the encoder's PB: no estimate from data to test yet
         after_change = self.detector.update(evidence) if self.transitions else None
+        if after_change is not None and self.shows_same_surface(alternative):
+            self.recentred.append(self.transitions)
+            paper.set_pb(self.refine_center_pb())
+            after_change = None
         if after_change is not None:
             self.alarms.append(self.transitions)
             paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
@@ -469,6 +496,24 @@ class SwitchingEstimator(_StepFeeder):
         if self.config.change_null == "center" and self._window_pbs:
             return self.refine_center_pb()
         return self.pb
+
+    def same_surface_radius(self) -> float:
+        """[PB plane] how far from the disc's centre a PB may lie and still show the same surface:
+        hybrid's current refinement radius, or for ``encoder`` (no refinement) the radius hybrid would
+        use, ``REFINE_RADIUS_RMSE`` times the encoder's held-out RMSE."""
+        if self.refine:
+            return self.current_refine_radius()
+        assert self._encoder_disc_radius is not None  # set whenever confirm_change = disc
+        return self._encoder_disc_radius
+
+    def shows_same_surface(self, pb: np.ndarray) -> bool:
+        """Whether ``config.confirm_change`` = ``disc`` sets an alarm whose alternative is ``pb`` (2,) aside:
+        ``pb`` lies within :meth:`same_surface_radius` of :meth:`refine_center_pb` (never with ``none``, nor
+        at the first transition after a reset or alarm, when no window PB is held)."""
+        if self.config.confirm_change != "disc" or not self._window_pbs:
+            return False
+        distance = float(np.linalg.norm(np.asarray(pb, np.float64) - self.refine_center_pb()))
+        return distance <= self.same_surface_radius()
 
     def current_refine_radius(self) -> float:
         """[PB plane] the radius the refinement is held within now: ``refine_radius``, or with
