@@ -101,6 +101,8 @@ def test_recognize_writes_the_pb_trajectory_with_the_nearest_surface(small_model
     assert {row.rsplit(",", 1)[1] for row in rows[1:]} <= {"desk", "foam"}
     summary = json.loads((out / "recognition.json").read_text())
     assert summary["change"]["to"] == "foam" and summary["change"]["at"] == 12
+    # the small model has no encoder beside it: the paper's update, with no detector to fire or set aside
+    assert summary["estimator"] == "paper" and summary["alarms"] == summary["recentred"] == []
     assert (out / "pb_trajectory.png").exists() and (out / "surface_change.png").exists()
 
 

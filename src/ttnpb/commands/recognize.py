@@ -210,13 +210,15 @@ def run(args: argparse.Namespace) -> int:
     summary = {"surface": run_.surface, "seed": args.seed, "steps": len(run_.nearest),
                "final_pb": run_.final_pb.tolist(), "nearest": run_.final_nearest,
                "distances": run_.distances, "stopped": run_.stopped, "estimator": estimator,
-               "alarms": run_.alarms}
+               "alarms": run_.alarms, "recentred": run_.recentred}
     if run_.change is not None:
         experiment.plot_surface_change(model, run_, args.out / "surface_change.png")
         summary["change"] = {**run_.change, "steps_to_switch": run_.steps_to_switch()}
     (args.out / "recognition.json").write_text(json.dumps(summary, indent=2))
     distances = ", ".join(f"{k} {v:.3f}" for k, v in sorted(run_.distances.items(), key=lambda kv: kv[1]))
     fired = f"; change detector fired at steps {run_.alarms}" if run_.alarms else ""
+    if run_.recentred:  # alarms whose new PB stayed within the encoder's error (--confirm-change disc)
+        fired += f"; alarms set aside as the same surface at steps {run_.recentred}"
     print(f"estimator {estimator}{fired}")
     print(f"{run_.surface}: final PB ({run_.final_pb[0]:.3f}, {run_.final_pb[1]:.3f}), nearest "
           f"{run_.final_nearest}; distances {distances}")
