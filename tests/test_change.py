@@ -398,27 +398,6 @@ def test_the_detectors_null_is_the_estimate_or_the_mean_of_the_window_pbs_held()
             assert max(gaps[12:]) > 0.01
 
 
-def test_a_bad_change_null_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
-    import argparse
-
-    from ttnpb.commands.recognize import CHANGE_NULL_CHOICES, recognition_config_from_args
-    from ttnpb.model.recognition import CHANGE_NULLS
-
-    assert CHANGE_NULL_CHOICES == CHANGE_NULLS == ("estimate", "center")
-    assert RecognitionConfig().change_null == "estimate"
-    with pytest.raises(ConfigError, match="recognition.change_null = 'mean': expected one of estimate, "
-                                          "center") as error:
-        RecognitionConfig(change_null="mean")
-    assert "\n" not in str(error.value)
-    given = argparse.Namespace(refine_center=None, refine_radius_from=None, change_null="center")
-    assert recognition_config_from_args(given) == RecognitionConfig(change_null="center")
-    for command in ("control", "recognize"):
-        with pytest.raises(SystemExit):
-            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--change-null",
-                  "mean"])
-        assert "invalid choice: 'mean'" in capsys.readouterr().err
-
-
 def _fed(config: RecognitionConfig, refine_radius: float, seed: int = 13) -> SwitchingEstimator:
     """A hybrid estimator fed 40 transitions of one stream, its detector unable to fire by itself."""
     network = _network()
@@ -467,22 +446,29 @@ def test_an_alarm_outside_the_disc_or_without_confirmation_drops_the_buffer_as_b
     assert encoder_only.same_surface_radius() == pytest.approx(0.06)
 
 
-def test_a_bad_alarm_confirmation_is_rejected_in_the_config_and_on_the_command_line(tmp_path, capsys) -> None:
+@pytest.mark.parametrize(("field", "choices_name", "choices", "default", "other"), [
+    ("change_null", "CHANGE_NULL", ("estimate", "center"), "estimate", "center"),
+    ("confirm_change", "CHANGE_CONFIRM", ("none", "disc"), "disc", "none"),
+])
+def test_the_detectors_settings_reject_a_bad_value_in_the_config_and_on_the_command_line(
+        field, choices_name, choices, default, other, tmp_path, capsys) -> None:
     import argparse
 
-    from ttnpb.commands.recognize import CHANGE_CONFIRM_CHOICES, recognition_config_from_args
-    from ttnpb.model.recognition import CHANGE_CONFIRMS
+    from ttnpb.commands import recognize
+    from ttnpb.model import recognition
 
-    assert CHANGE_CONFIRM_CHOICES == CHANGE_CONFIRMS == ("none", "disc")
-    assert RecognitionConfig().confirm_change == "disc"
-    with pytest.raises(ConfigError, match="recognition.confirm_change = 'ball': expected one of none, "
-                                          "disc") as error:
-        RecognitionConfig(confirm_change="ball")
+    # the command line's choices (no torch import) are the model's
+    command_line_choices = getattr(recognize, f"{choices_name}_CHOICES")
+    assert command_line_choices == getattr(recognition, f"{choices_name}S") == choices
+    assert getattr(RecognitionConfig(), field) == default
+    with pytest.raises(ConfigError, match=f"recognition.{field} = 'ball': expected one of "
+                                          f"{', '.join(choices)}") as error:
+        RecognitionConfig(**{field: "ball"})
     assert "\n" not in str(error.value)
-    given = argparse.Namespace(refine_center=None, refine_radius_from=None, confirm_change="disc")
-    assert recognition_config_from_args(given) == RecognitionConfig(confirm_change="disc")
+    given = argparse.Namespace(refine_center=None, refine_radius_from=None, **{field: other})
+    assert recognize.recognition_config_from_args(given) == RecognitionConfig(**{field: other})
     for command in ("control", "recognize"):
         with pytest.raises(SystemExit):
-            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path), "--confirm-change",
-                  "ball"])
+            main([command, "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path),
+                  f"--{field.replace('_', '-')}", "ball"])
         assert "invalid choice: 'ball'" in capsys.readouterr().err
