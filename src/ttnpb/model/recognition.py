@@ -82,18 +82,11 @@ class RecognitionConfig:
             raise ConfigError(f"recognition.lr = {self.lr!r}: expected a positive number")
         if not 0 <= self.momentum < 1:
             raise ConfigError(f"recognition.momentum = {self.momentum!r}: expected 0 <= momentum < 1")
-        if self.refine_center not in REFINE_CENTERS:
-            raise ConfigError(f"recognition.refine_center = {self.refine_center!r}: expected one of "
-                              f"{', '.join(REFINE_CENTERS)}")
-        if self.refine_radius_from not in REFINE_RADII:
-            raise ConfigError(f"recognition.refine_radius_from = {self.refine_radius_from!r}: expected one "
-                              f"of {', '.join(REFINE_RADII)}")
-        if self.change_null not in CHANGE_NULLS:
-            raise ConfigError(f"recognition.change_null = {self.change_null!r}: expected one of "
-                              f"{', '.join(CHANGE_NULLS)}")
-        if self.confirm_change not in CHANGE_CONFIRMS:
-            raise ConfigError(f"recognition.confirm_change = {self.confirm_change!r}: expected one of "
-                              f"{', '.join(CHANGE_CONFIRMS)}")
+        for name, choices in (("refine_center", REFINE_CENTERS), ("refine_radius_from", REFINE_RADII),
+                              ("change_null", CHANGE_NULLS), ("confirm_change", CHANGE_CONFIRMS)):
+            value = getattr(self, name)
+            if value not in choices:
+                raise ConfigError(f"recognition.{name} = {value!r}: expected one of {', '.join(choices)}")
 
 
 class _StepFeeder:
