@@ -229,11 +229,15 @@ def test_collection_runs_on_the_hardware_backend_and_resumes_as_a_segment(tmp_pa
     from fakes.rig import FakeRig
 
     out = tmp_path / "hardware.h5"
+    # a step may be late by 0.5 s, not 0.1 s: the watchdog is tested in test_watchdog.py, and here a
+    # loaded test machine must not stop the trial (a late step stops it, as on the real arm)
+    patient = WipeConfig(safety=SafetyConfig(max_step_overrun=0.5))
     with FakeRig() as rig:
         config = rig.config()
-        collect_dataset(out, ["desk"], "small", 6, backend="mycobot", hardware_config=config, progress=False)
+        collect_dataset(out, ["desk"], "small", 6, backend="mycobot", hardware_config=config,
+                        wipe_config=patient, progress=False)
         collect_dataset(out, ["desk"], "small", 10, backend="mycobot", hardware_config=config, resume=True,
-                        progress=False)
+                        wipe_config=patient, progress=False)
     trial = read_trials(out)[0]
     assert len(trial) == 10 and trial.attrs["status"] == "complete" and trial.attrs["backend"] == "mycobot"
     assert trial.attrs["segment_starts"].tolist() == [0, 6]
