@@ -10,12 +10,15 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
-per-epoch validation (``heldout_losses``, trials of equal length as one batch) against the reference
-computation it replaced (one trial at a time, kept here), in turn, and prints both medians, their ratio
-and the difference of the losses. Nothing here is asserted.
+per-epoch validation as training runs it (``heldout_losses``: trials of equal length as one batch, the
+LSTM state warmed up over ``validation_warmup`` steps) against the batched validation over the whole
+training part and against the reference computation both replaced (one trial at a time from its start,
+kept here), in turn, and prints the medians, their ratios and the differences of the losses. Nothing
+here is asserted.
 
 ``--compare-reference`` instead trains, on each data set, the reference training (``REFERENCE``, kept
-here: the TrainConfig defaults of the measurements in benchmarks/README.md) and the candidate (the
+here: the TrainConfig defaults of the measurements in benchmarks/README.md, validation from each trial's
+start included) and the candidate (the
 TrainConfig of ``--config``, a YAML file as ``ttnpb train --config`` reads, else today's defaults) side by
 side, in two one-thread processes at once, and prints for each the epochs to the early stop, the wall
 time, the best held-out loss and how well the learned PBs separate the surfaces (the fraction of trials
@@ -37,6 +40,7 @@ import torch
 
 from ttnpb.config import to_dict
 from ttnpb.execution import LocalExecutor
+from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.training import (
     TrainingLoss,
@@ -51,7 +55,7 @@ from ttnpb.model.training import (
 # the fields a faster training would change; the others are the candidate's
 REFERENCE = {"window": 32, "segment": 32, "batch": 32, "lr": 1e-3, "pb_lr": 3e-3, "lr_decay_patience": 8,
              "lr_decay_factor": 0.5, "lr_schedule": "plateau", "weight_average": 0.0, "patience": 25,
-             "epochs": 400}
+             "epochs": 400, "validation_warmup": None}
 
 
 def _train_one(unit: tuple[str, str, TrainConfig]) -> dict[str, float]:
@@ -123,21 +127,48 @@ def reference_heldout_losses(network, pbs, sequences, loss) -> dict[str, float]:
     return {name: value / count for name, value in total.items()}
 
 
-def time_validation(model, sequences, config: TrainConfig, repeats: int) -> None:  # noqa: ANN001
-    """Median time of the batched validation and of the reference, in turn, and the losses' difference."""
+def time_validation(model, sequences, config: TrainConfig, repeats: int,  # noqa: ANN001
+                    warmups: tuple[int, ...] = ()) -> None:
+    """Median time of the per-epoch validation as training runs it (trials batched, the state warmed up
+    over ``config.validation_warmup`` steps, no persistence reference), of the batched validation over the
+    whole training part, and of the reference (one trial at a time, from its start), in turn; their ratios
+    and the losses' differences from the reference; then, for each of ``warmups``, the time and the loss
+    with that warm-up against the whole-trial loss."""
     loss = TrainingLoss.for_training(config, sequences)
-    times: dict[str, list[float]] = {"batched": [], "reference": []}
+
+    def training_validation(network, pbs, sequences, loss):  # noqa: ANN001, ANN202
+        return heldout_losses(network, pbs, sequences, loss, warmup=config.validation_warmup,
+                              persistence=False)
+
+    ways = (("training", training_validation), ("batched", heldout_losses),
+            ("reference", reference_heldout_losses))
+    times: dict[str, list[float]] = {name: [] for name, _ in ways}
     results = {}
     with torch.no_grad():
         for _ in range(repeats):
-            for name, function in (("batched", heldout_losses), ("reference", reference_heldout_losses)):
+            for name, function in ways:
                 started = time.perf_counter()
                 results[name] = function(model.network, model.pbs, sequences, loss)
                 times[name].append(time.perf_counter() - started)
-    batched, reference = (statistics.median(times[name]) for name in ("batched", "reference"))
-    difference = abs(results["batched"]["model"] - results["reference"]["model"])
-    print(f"validation per epoch: batched {batched * 1e3:.1f} ms, reference (one trial at a time) "
-          f"{reference * 1e3:.1f} ms, ratio {reference / batched:.2f}x; losses differ by {difference:.2g}")
+    for warmup in warmups:  # the held-out loss and the time of other warm-ups, against the whole trial
+        elapsed = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            result = heldout_losses(model.network, model.pbs, sequences, loss, warmup=warmup,
+                                    persistence=False)
+            elapsed.append(time.perf_counter() - started)
+        print(f"validation with a warm-up of {warmup} steps: {statistics.median(elapsed) * 1e3:.1f} ms, loss "
+              f"differs from the whole trial's by {result['model'] / results['batched']['model'] - 1:.1e} "
+              "relative")
+    medians = {name: statistics.median(values) for name, values in times.items()}
+    reference = results["reference"]["model"]
+    print(f"validation per epoch, medians of {repeats}: reference (one trial at a time, from its start) "
+          f"{medians['reference'] * 1e3:.1f} ms; batched, from the start {medians['batched'] * 1e3:.1f} ms "
+          f"({medians['reference'] / medians['batched']:.2f}x, loss differs by "
+          f"{abs(results['batched']['model'] / reference - 1):.1e} relative); as training runs it (warm-up "
+          f"{config.validation_warmup} steps, no persistence) {medians['training'] * 1e3:.1f} ms "
+          f"({medians['reference'] / medians['training']:.2f}x, loss differs by "
+          f"{abs(results['training']['model'] / reference - 1):.1e} relative)")
 
 
 def _smoke_dataset(out: Path) -> Path:
@@ -165,6 +196,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--epochs", type=int, default=None, help="epoch limit (default: TrainConfig's)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", type=Path, default=None,
+                        help="time the validation on this trained model (on the dataset) instead of training "
+                             "one first")
+    parser.add_argument("--warmups", default="10,20,50,100,200",
+                        help="comma-separated validation warm-ups [steps] to compare with the whole trial")
     parser.add_argument("--smoke", action="store_true",
                         help="2 epochs (on a tiny set collected here if no dataset is given), to check the "
                              "script runs (the test suite runs this)")
@@ -173,6 +209,10 @@ def main() -> None:
         parser.error("a dataset is required (or --smoke)")
     if len(args.dataset) > 1 and not args.compare_reference:
         parser.error("several datasets only with --compare-reference")
+    try:
+        warmups = tuple(int(w) for w in args.warmups.split(",") if w.strip())
+    except ValueError:
+        parser.error(f"--warmups {args.warmups!r}: expected comma-separated whole numbers of steps")
     candidate = TrainConfig.from_yaml(args.config) if args.config else TrainConfig()
     shared: dict[str, Any] = {"seed": args.seed}  # what both sides of a comparison train with
     if args.epochs is not None:
@@ -187,6 +227,14 @@ def main() -> None:
             compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
             if not args.smoke:
                 return
+    if args.model is not None:  # the validation alone, on a trained model
+        model = load_model(args.model)
+        sequences = prepare_trials(trials, model.config.validation_fraction,
+                                   position_features=model.config.network.position_features)
+        with torch_threads(args.threads):
+            validated = replace(model.config, validation_warmup=config.validation_warmup)
+            time_validation(model, sequences, validated, 11, warmups)
+        return
     sequences = prepare_trials(trials, config.validation_fraction,
                                position_features=config.network.position_features)
     n_steps = sum(len(t) for t in trials)
@@ -208,7 +256,7 @@ def main() -> None:
     print(f"median per epoch: {per_epoch:.2f} s; about {steps_per_epoch:.0f} gradient "
           f"steps per epoch, {1000 * per_epoch / max(steps_per_epoch, 1):.1f} ms each")
     with torch_threads(args.threads):
-        time_validation(model, sequences, config, 3 if args.smoke else 11)
+        time_validation(model, sequences, config, 3 if args.smoke else 11, warmups)
     print(f"held-out one-step loss {meta['validation_loss']:.4f} (persistence "
           f"{meta['persistence_validation_loss']:.4f})")
 

@@ -87,7 +87,7 @@ def test_training_learns_well_below_persistence(learned) -> None:
     loaded = load_model(out)
     sequences = prepare_trials(trials, LEARN.validation_fraction)
     objective = TrainingLoss.for_training(LEARN, sequences)  # what training minimised and validated with
-    losses = heldout_losses(loaded.network, loaded.pbs, sequences, objective)
+    losses = heldout_losses(loaded.network, loaded.pbs, sequences, objective, warmup=LEARN.validation_warmup)
     assert losses["persistence"] == pytest.approx(persistence)
     assert losses["model"] == pytest.approx(meta["validation_loss"], rel=1e-4)
     assert losses["model"] < 0.7 * persistence, (losses, meta["history"]["validation"][-5:])
@@ -364,6 +364,39 @@ def test_heldout_losses_batch_trials_of_equal_length_and_equal_one_trial_at_a_ti
     assert batched["persistence"] == pytest.approx(total["persistence"] / count, rel=1e-6)
 
 
+@pytest.mark.parametrize("warmup", [0, 5, 1000])
+def test_heldout_losses_warm_the_state_up_over_the_steps_before_the_heldout_part(warmup: int) -> None:
+    """With ``warmup`` the state starts from zero that many steps before the first held-out prediction (all
+    of the training part when it is shorter); the held-out rows and the persistence reference are the same."""
+    sequences = prepare_trials(make_trials(60, seed=3)[:3] + make_trials(45, seed=4)[:2], 0.2)
+    network, _ = init_model(TINY, sequences)
+    pbs = torch.randn(len(sequences), TINY.network.n_pb)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for k, seq in enumerate(sequences):  # one trial at a time, from the zero state at the warm-up's start
+            first = seq.n_train - 1
+            start = max(0, first - warmup)
+            predicted, _ = network(seq.forces[None, start:-1], seq.position[None, start:-1],
+                                   seq.inputs[None, start:-1], pbs[k : k + 1])
+            target = seq.forces[None, seq.n_train :]
+            total += normalized_mse(network, predicted[:, first - start :], target).item() * target.shape[1]
+            count += target.shape[1]
+    bounded = heldout_losses(network, pbs, sequences, warmup=warmup)
+    assert bounded["model"] == pytest.approx(total / count, rel=1e-5)
+    assert bounded["persistence"] == heldout_losses(network, pbs, sequences)["persistence"]
+    if warmup == 1000:  # longer than every training part: the whole-trial computation
+        assert bounded["model"] == pytest.approx(heldout_losses(network, pbs, sequences)["model"], rel=1e-6)
+    else:  # the state's history matters to this untrained network
+        assert bounded["model"] != pytest.approx(heldout_losses(network, pbs, sequences)["model"], rel=1e-6)
+    assert set(heldout_losses(network, pbs, sequences, warmup=warmup, persistence=False)) == {"model"}
+
+
+def test_a_negative_validation_warmup_is_refused() -> None:
+    with pytest.raises(ConfigError, match="training.validation_warmup = -1: expected >= 0 steps"):
+        TrainConfig(validation_warmup=-1)
+    assert TrainConfig(validation_warmup=None).validation_warmup is None  # the whole training part
+
+
 def test_row_shared_adam_steps_each_pb_along_its_gradient() -> None:
     # one (K, 2) table of PBs with gradients of very different scales per coordinate: per-element Adam's
     # first step is -lr·sign(g) (a diagonal of PB space), the row-shared step is parallel to -g
@@ -474,7 +507,8 @@ def test_averaged_training_keeps_the_average_and_resumes_exactly(small_trials, t
     loss = TrainingLoss.for_training(config, prepare_trials(small_trials, config.validation_fraction))
     sequences = prepare_trials(small_trials, config.validation_fraction)
     saved = load_model(tmp_path / "straight.pt")
-    assert heldout_losses(saved.network, saved.pbs, sequences, loss)["model"] == pytest.approx(
+    assert heldout_losses(saved.network, saved.pbs, sequences, loss,
+                          warmup=config.validation_warmup)["model"] == pytest.approx(
         saved.metadata["validation_loss"], rel=1e-5)
     state = torch.load(resume_path(tmp_path / "straight.pt"), weights_only=True)
     assert not torch.equal(state["average"]["pbs"], state["pbs"])  # the average lags the trained PBs

@@ -18,7 +18,7 @@ LR_SCHEDULES = ("plateau", "cosine")  # TrainConfig.lr_schedule's values
 # the values that describe how a model file or training checkpoint written before a field existed was
 # trained (where that differs from today's default): read in place of the default for a missing field
 FIELDS_BEFORE_ADDED = {"summary_weight": 0.0, "summary_axes": "z", "lr_schedule": "plateau",
-                       "weight_average": 0.0}
+                       "weight_average": 0.0, "validation_warmup": None}
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,9 @@ class TrainConfig:
     # rotated); see training.RowSharedAdam
     pb_second_moment: str = "element"
     validation_fraction: float = 0.2  # the last 20% of each trial is held out
+    # [steps] of each trial's history just before its held-out part that warm the LSTM state up from zero
+    # for validation (None: the whole training part, from the trial's start); see training.heldout_losses
+    validation_warmup: int | None = 64
     patience: int = 25  # [epochs] early stop after this many epochs without improvement
     lr_decay_patience: int = 8  # [epochs] without improvement before the learning rates are scaled ...
     lr_decay_factor: float = 0.5  # ... by this factor (ReduceLROnPlateau on the validation loss; 1: off)
@@ -71,6 +74,9 @@ class TrainConfig:
         _check(self.segment >= self.window, "training.segment", self.segment, f">= window ({self.window})")
         _check(0.0 < self.validation_fraction < 1.0, "training.validation_fraction",
                self.validation_fraction, "a fraction in (0, 1)")
+        if self.validation_warmup is not None:
+            _check(self.validation_warmup >= 0, "training.validation_warmup", self.validation_warmup,
+                   ">= 0 steps, or null for the whole training part")
         _check(self.patience >= 1, "training.patience", self.patience, ">= 1")
         _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
         _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,

@@ -9,7 +9,8 @@ on the predicted next-step forces. No labels are used.
 - Loss (:class:`TrainingLoss`): the normalised MSE of F_{t+1} plus ``summary_weight`` times the MSE of
   the predicted forces' lowest spatial modes (``summary_axes``), scaled so that persistence errs as much
   in them as in the MSE of F. Without it the network does not learn how τ_ref moves the roll moment.
-- Validation runs each whole trial teacher forced from the start and scores the held-out steps; training
+- Validation runs each trial teacher forced, the LSTM state warmed up over the ``validation_warmup``
+  steps before its held-out part, and scores the held-out steps (:func:`heldout_losses`); training
   stops after ``patience`` epochs without improvement, halves the learning rates after
   ``lr_decay_patience``, and keeps the best epoch's weights and PBs. The PBs have their own, larger,
   learning rate (``pb_lr``). Optionally (``lr_schedule="cosine"``) the rates follow a warm-up and a
@@ -192,17 +193,26 @@ class TrainingLoss:
 
 @torch.no_grad()
 def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequences],
-                   loss: TrainingLoss | None = None) -> dict[str, float]:
-    """One-step ``loss`` (default: the normalised MSE) over the held-out parts, teacher forced with the
-    state warmed up from the start of each trial: ``{"model": ..., "persistence": ...}`` (persistence:
-    F_{t+1} = F_t), the mean over every held-out row of every trial.
+                   loss: TrainingLoss | None = None, *, warmup: int | None = None,
+                   persistence: bool = True) -> dict[str, float]:
+    """One-step ``loss`` (default: the normalised MSE) over the held-out parts, teacher forced:
+    ``{"model": ..., "persistence": ...}`` (persistence: F_{t+1} = F_t; left out with
+    ``persistence=False``), the mean over every held-out row of every trial.
+
+    The LSTM state is warmed up from zero over the ``warmup`` steps of each trial just before its first
+    held-out prediction (None: over the whole training part, from the trial's start). **Why a bounded
+    warm-up** (``TrainConfig.validation_warmup``, 64 by default): training never carries the state over
+    more than one ``segment`` (32 steps), so nothing the network learned depends on older history, and on
+    the paper-scale set the held-out loss after 50 steps of warm-up equals the whole-trial one to 7e-8
+    (float32 round-off), while the warm-up over the whole training part was two thirds of the validation's
+    time (docs/method.md, Training).
 
     Trials of the same length and split run through the network as one batch (a data set's trials usually
-    all have the same length: one LSTM call instead of one per trial), and over their training part, which
-    only warms the state up, the decoder is not run (:meth:`TTNPB.hidden`): the same numbers to round-off.
-    Each trial's loss is then taken on its own rows, as for a batch of one."""
+    all have the same length: one LSTM call instead of one per trial), and over the warm-up, whose
+    predictions are not scored, the decoder is not run (:meth:`TTNPB.hidden`): the same numbers to
+    round-off. Each trial's loss is then taken on its own rows, as for a batch of one."""
     loss = loss or TrainingLoss()
-    total = {"model": 0.0, "persistence": 0.0}
+    total = {"model": 0.0, "persistence": 0.0} if persistence else {"model": 0.0}
     count = 0
     groups: dict[tuple[int, int], list[int]] = {}
     for k, seq in enumerate(sequences):
@@ -214,16 +224,22 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
         inputs = torch.stack([seq.inputs for seq in group])  # (G, T, 3)
         pb = pbs[indices]  # (G, 2)
         first = n_train - 1  # transition t -> t+1 with t+1 the first held-out row
-        # the state after rows 0..first-1, then the predictions of rows n_train..T-1
-        _, state = network.hidden(forces[:, :first], position[:, :first], inputs[:, :first], pb)
+        start = 0 if warmup is None else max(0, first - warmup)  # the warm-up's first row
+        # the state after rows start..first-1 (zero without warm-up), then the predictions of rows
+        # n_train..T-1
+        state = None
+        if first > start:
+            _, state = network.hidden(forces[:, start:first], position[:, start:first],
+                                      inputs[:, start:first], pb)
         predicted, _ = network(forces[:, first:-1], position[:, first:-1], inputs[:, first:-1], pb, state)
         for row, seq in enumerate(group):
             target = seq.forces[None, n_train:]  # (1, n_rows, 72)
             n_rows = target.shape[1]
             total["model"] += loss(network, predicted[row : row + 1], target).item() * n_rows
-            persisted, _ = PERSISTENCE(seq.forces[None, first:-1], seq.position[None, first:-1],
-                                       seq.inputs[None, first:-1], pb[row : row + 1])  # (1, n_rows, 72): F_t
-            total["persistence"] += loss(network, persisted, target).item() * n_rows
+            if persistence:
+                persisted, _ = PERSISTENCE(seq.forces[None, first:-1], seq.position[None, first:-1],
+                                           seq.inputs[None, first:-1], pb[row : row + 1])  # (1, n_rows, 72)
+                total["persistence"] += loss(network, persisted, target).item() * n_rows
             count += n_rows
     return {name: value / count for name, value in total.items()}
 
@@ -489,7 +505,8 @@ def train_on_trials(
             epoch, best_loss, best_epoch = state["epoch"], state["best_loss"], state["best_epoch"]
             best_payload, history, elapsed = state["best_model"], state["history"], state["elapsed_s"]
         loss_fn = TrainingLoss.for_training(config, sequences)
-        reference = heldout_losses(network, pbs.detach(), sequences, loss_fn)["persistence"]
+        reference = heldout_losses(network, pbs.detach(), sequences, loss_fn,
+                                   warmup=config.validation_warmup)["persistence"]
 
         writer = None
         if log_dir is not None:
@@ -537,7 +554,8 @@ def train_on_trials(
                 started = time.perf_counter()
                 train_loss = _train_epoch(network, pbs, optimizer, config, sequences, segment, generator,
                                           loss_fn, average)
-                val_loss = heldout_losses(scored, scored_pbs.detach(), sequences, loss_fn)["model"]
+                val_loss = heldout_losses(scored, scored_pbs.detach(), sequences, loss_fn,
+                                          warmup=config.validation_warmup, persistence=False)["model"]
                 epoch += 1
                 elapsed += time.perf_counter() - started
                 history["train"].append(train_loss)
