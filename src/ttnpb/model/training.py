@@ -202,10 +202,9 @@ def heldout_losses(network: TTNPB, pbs: torch.Tensor, sequences: Sequence[Sequen
     The LSTM state is warmed up from zero over the ``warmup`` steps of each trial just before its first
     held-out prediction (None: over the whole training part, from the trial's start). **Why a bounded
     warm-up** (``TrainConfig.validation_warmup``, 64 by default): training never carries the state over
-    more than one ``segment`` (32 steps), so nothing the network learned depends on older history, and on
-    the paper-scale set the held-out loss after 50 steps of warm-up equals the whole-trial one to 7e-8
-    (float32 round-off), while the warm-up over the whole training part was two thirds of the validation's
-    time (docs/method.md, Training).
+    more than one ``segment`` (32 steps), so nothing the network learned depends on older history; a
+    bounded warm-up gives the whole-trial loss to round-off at a fraction of its cost (measured in
+    docs/method.md, Training).
 
     Trials of the same length and split run through the network as one batch (a data set's trials usually
     all have the same length: one LSTM call instead of one per trial), and over the warm-up, whose
