@@ -51,6 +51,7 @@ bench: setup
 	$(PYTHON) benchmarks/bench_train.py data/train.h5 --threads 2
 	PYTHONPATH=tests $(PYTHON) benchmarks/bench_hardware.py
 	taskset -c 0 $(PYTHON) benchmarks/bench_lstm_backward.py
+	taskset -c 0 $(PYTHON) benchmarks/bench_compile.py
 	$(PYTHON) benchmarks/bench_twin.py --steps 100
 	taskset -c 0 $(PYTHON) benchmarks/bench_estimators.py --breakdown
 	$(PYTHON) benchmarks/bench_curved.py --out runs/bench_curved

@@ -18,17 +18,18 @@ here is asserted.
 
 ``--compare-reference`` instead trains, on each data set, the reference training (``REFERENCE``, kept
 here: the TrainConfig defaults of the measurements in benchmarks/README.md, validation from each trial's
-start included) and the candidate (the
-TrainConfig of ``--config``, a YAML file as ``ttnpb train --config`` reads, else today's defaults) side by
-side, in two one-thread processes at once, and prints for each the epochs to the early stop, the wall
-time, the best held-out loss and how well the learned PBs separate the surfaces (the fraction of trials
-whose nearest other PB is of the same surface, and the silhouette), then the ratio of the wall times;
-with ``--no-pb`` the same for the no-PB network.
+start included) and the candidate (the TrainConfig of ``--config``, a YAML file as ``ttnpb train
+--config`` reads, else today's defaults) side by side, in two one-thread processes at once, and prints for
+each the epochs to the early stop, the wall time, the best held-out loss and how well the learned PBs
+separate the surfaces (the fraction of trials whose nearest other PB is of the same surface, and the
+silhouette), then the ratio of the wall times and whether the two kept bit for bit the same weights and
+PBs; with ``--no-pb`` the same for the no-PB network.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import statistics
 import tempfile
 import time
@@ -69,8 +70,12 @@ def _train_one(unit: tuple[str, str, TrainConfig]) -> dict[str, float]:
         model = train_on_trials(trials, Path(folder) / "model.pt", config, progress=False)
         wall = time.perf_counter() - started
     meta = model.metadata
+    digest = hashlib.sha256()  # of the weights and PBs kept: equal digests, bit for bit the same model
+    for tensor in (*model.network.state_dict().values(), model.pbs):
+        digest.update(tensor.detach().contiguous().numpy().tobytes())
     result = {"epochs": meta["epochs_run"], "best_epoch": meta["best_epoch"], "wall": wall,
-              "loss": meta["validation_loss"], "persistence": meta["persistence_validation_loss"]}
+              "loss": meta["validation_loss"], "persistence": meta["persistence_validation_loss"],
+              "digest": digest.hexdigest()}
     if config.use_pb and len(model.surfaces) > 1:
         metrics = pb_map_metrics(model)
         result.update(nn_same_surface=metrics["nn_same_surface"], silhouette=metrics["silhouette"])
@@ -104,8 +109,10 @@ def compare_reference(datasets: list[Path], candidate: TrainConfig, shared: dict
             before = results[i - 1]  # the reference on the same data set, network and seed
             ratio = before["wall"] / result["wall"]
             ratios[config.use_pb].append(ratio)
+            same = "the same" if result["digest"] == before["digest"] else "other"
             print(f"{dataset} {network} time to early stop reference / new: {ratio:.2f}x, "
-                  f"held-out loss new / reference {result['loss'] / before['loss']:.3f}")
+                  f"held-out loss new / reference {result['loss'] / before['loss']:.3f}; {same} weights and "
+                  "PBs, bit for bit")
     for use_pb, values in ratios.items():
         if values:
             print(f"{'TTNPB' if use_pb else 'no-PB'}: median time ratio over {len(values)} data sets "
@@ -199,6 +206,9 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None,
                         help="time the validation on this trained model (on the dataset) instead of training "
                              "one first")
+    parser.add_argument("--profile", action="store_true",
+                        help="profile 3 epochs of training (torch.profiler: the operations by self CPU time) "
+                             "and stop")
     parser.add_argument("--warmups", default="10,20,50,100,200",
                         help="comma-separated validation warm-ups [steps] to compare with the whole trial")
     parser.add_argument("--smoke", action="store_true",
@@ -227,6 +237,13 @@ def main() -> None:
             compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
             if not args.smoke:
                 return
+    if args.profile:  # where an epoch's time goes
+        from torch.profiler import profile
+
+        with torch_threads(args.threads), tempfile.TemporaryDirectory() as folder, profile() as profiler:
+            train_on_trials(trials, Path(folder) / "ttnpb.pt", replace(config, epochs=3), progress=False)
+        print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+        return
     if args.model is not None:  # the validation alone, on a trained model
         model = load_model(args.model)
         sequences = prepare_trials(trials, model.config.validation_fraction,

@@ -30,6 +30,7 @@ EXPECTED = {
     "bench_estimators.py": "hybrid part: projection onto the disc",
     "bench_curved.py": "| max taxel Fz |",
     "bench_ray.py": "overhead per unit",
+    "bench_compile.py": "eager rollout: median",
 }
 
 
