@@ -58,6 +58,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=4, help="rollout steps (the paper's N_step = 4)")
     parser.add_argument("--smoke", action="store_true", help="a small network, one step, few calls")
     args = parser.parse_args()
+    if args.calls < 1 or args.horizon < 1:
+        parser.error(f"--calls {args.calls}, --horizon {args.horizon}: expected at least 1 each")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     if args.smoke:
