@@ -193,3 +193,12 @@ def test_a_file_from_before_the_schedule_fields_loads_as_trained(tmp_path: Path)
     torch.save(payload, path)
     config = load_model(path).config
     assert config.lr_schedule == "plateau" and config.weight_average == 0.0
+
+
+def test_a_file_from_before_the_validation_warmup_loads_as_validated_from_the_start(tmp_path: Path) -> None:
+    # files written before validation_warmup existed validated from each trial's start
+    payload = model_payload(_model())
+    del payload["config"]["training"]["validation_warmup"]
+    path = tmp_path / "old.pt"
+    torch.save(payload, path)
+    assert load_model(path).config.validation_warmup is None

@@ -274,6 +274,21 @@ def test_resume_refuses_another_config_or_dataset(small_trials, tmp_path: Path) 
         train_on_trials(small_trials, out, TINY, resume=True, progress=False)
 
 
+def test_a_checkpoint_from_before_the_validation_warmup_resumes_as_it_validated(small_trials,
+                                                                                tmp_path: Path) -> None:
+    # a checkpoint written before validation_warmup existed validated from each trial's start
+    out = tmp_path / "m.pt"
+    train_on_trials(small_trials, out, replace(TINY, epochs=1), progress=False)
+    state = torch.load(resume_path(out), weights_only=False)
+    del state["config"]["validation_warmup"]
+    torch.save(state, resume_path(out))
+    with pytest.raises(ModelFileError, match=r"different training config \(validation_warmup: None -> 64\)"):
+        train_on_trials(small_trials, out, replace(TINY, epochs=2), resume=True, progress=False)
+    resumed = train_on_trials(small_trials, out, replace(TINY, epochs=2, validation_warmup=None), resume=True,
+                              progress=False)
+    assert resumed.metadata["epochs_run"] == 2
+
+
 def test_early_stop_after_patience_epochs_without_improvement(small_trials, tmp_path: Path) -> None:
     # a learning rate too small to improve by 50%: only the first epoch counts as an improvement
     config = replace(TINY, epochs=20, patience=3, lr=1e-9, min_improvement=0.5)
