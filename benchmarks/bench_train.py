@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -40,6 +41,7 @@ from typing import Any
 import torch
 
 from ttnpb.config import to_dict
+from ttnpb.errors import TTNPBError
 from ttnpb.execution import LocalExecutor
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
@@ -222,7 +224,9 @@ def main() -> None:
     try:
         warmups = tuple(int(w) for w in args.warmups.split(",") if w.strip())
     except ValueError:
-        parser.error(f"--warmups {args.warmups!r}: expected comma-separated whole numbers of steps")
+        warmups = (-1,)
+    if any(w < 0 for w in warmups):
+        parser.error(f"--warmups {args.warmups!r}: expected comma-separated whole numbers of steps, >= 0")
     candidate = TrainConfig.from_yaml(args.config) if args.config else TrainConfig()
     shared: dict[str, Any] = {"seed": args.seed}  # what both sides of a comparison train with
     if args.epochs is not None:
@@ -279,4 +283,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except TTNPBError as error:  # a missing or malformed data set or model file: one line, no traceback
+        sys.exit(f"bench_train.py: error: {error}")
