@@ -168,3 +168,65 @@ def test_a_scalar_config_error_has_no_index(capsys, tmp_path):
     config.write_text("control_period: -0.2\n")
     code, err = run_cli(capsys, "sim", "--sim-config", config, "--steps", "2", "--out", tmp_path / "r")
     assert code == 2 and "control_period = -0.2: expected a number > 0.0" in err and "[0]" not in err
+
+
+# -- a config flag the chosen backend would not read --------------------------------------------------
+
+
+@pytest.fixture
+def hw_yaml(tmp_path):
+    path = tmp_path / "hw.yaml"
+    path.write_text("robot: {port: /dev/ttyUSB0}\n")
+    return path
+
+
+def test_a_hardware_config_with_the_simulator_is_refused_not_ignored(capsys, tmp_path, model_file, hw_yaml):
+    out = tmp_path / "c.h5"
+    code, err = run_cli(capsys, "collect", "--surfaces", "desk", "--steps", "2", "--out", out, "--config",
+                        hw_yaml, "--no-progress")
+    assert code == 2 and f"--config {hw_yaml}: a hardware config is read by --backend mycobot only" in err
+    assert not out.exists()
+    for command in (("control", "--task", "1"), ("recognize",)):
+        run = tmp_path / command[0]
+        code, err = run_cli(capsys, *command, "--model", model_file, "--surface", "desk", "--steps", "2",
+                            "--out", run, "--config", hw_yaml, "--no-progress")
+        assert code == 2 and "the simulator's parameters go in --sim-config" in err, command
+        assert not run.exists()  # nothing ran
+
+
+def test_simulator_parameters_with_the_real_arm_are_refused_before_it_moves(capsys, tmp_path, model_file,
+                                                                              hw_yaml):
+    sim_yaml = tmp_path / "sim.yaml"
+    sim_yaml.write_text("physics_timestep: 0.002\n")
+    run = tmp_path / "run"
+    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "1", "--surface", "desk",
+                        "--steps", "2", "--out", run, "--backend", "mycobot", "--config", hw_yaml,
+                        "--sim-config", sim_yaml, "--no-progress")
+    assert code == 2 and f"--sim-config {sim_yaml}: simulator parameters are read by --backend sim" in err
+    assert not run.exists()
+    out = tmp_path / "hw.h5"
+    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+                        "--out", out, "--yes", "--config", hw_yaml, "--sim-config", sim_yaml)
+    assert code == 2 and "--backend mycobot takes its hardware config from --config" in err
+    assert not out.exists()
+
+
+def test_a_study_on_the_real_arm_is_refused_not_run_in_simulation(capsys, tmp_path, model_file, hw_yaml):
+    for command in (("control", "--study"), ("recognize", "--study"), ("recognize", "--compare")):
+        out = tmp_path / "_".join(c.strip("-") for c in command)
+        code, err = run_cli(capsys, *command, "--model", model_file, "--out", out, "--backend", "mycobot",
+                            "--config", hw_yaml, "--no-progress")
+        assert code == 2 and f"{command[1]} runs in the simulator only" in err, command
+        assert not out.exists()
+
+
+def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file):
+    wipe_yaml = tmp_path / "wipe.yaml"
+    wipe_yaml.write_text("controller: {}\n")
+    code, err = run_cli(capsys, "recognize", "--compare", "--model", model_file, "--out", tmp_path / "cmp",
+                        "--wipe-config", wipe_yaml, "--no-progress")
+    assert code == 2 and f"--wipe-config {wipe_yaml}: --compare (it runs the simulator's default" in err
+    code, err = run_cli(capsys, "recognize", "--study", "--model", model_file, "--out", tmp_path / "study",
+                        "--shape", "cylinder", "--no-progress")
+    assert code == 2 and "--shape cylinder: --study (it runs on flat surfaces) does not read it" in err
+    assert not (tmp_path / "cmp").exists() and not (tmp_path / "study").exists()

@@ -42,18 +42,51 @@ def surface_from_args(args: argparse.Namespace, value: str | None = None) -> Sur
     return surface_ref(value if value is not None else args.surface, simulated=args.backend == "sim")
 
 
+def sim_config_from_args(args: argparse.Namespace):
+    """The simulator parameters of ``--sim-config`` (None: the defaults, or the real arm), after checking
+    that every config flag given is one ``--backend`` reads: ``--config`` is the real arm's, ``--sim-config``
+    and ``--shape`` the simulator's. A flag the backend would leave unread is refused, so that a run never
+    ignores a file its user named. Returns a :class:`ttnpb.sim.config.SimConfig` or None."""
+    simulated = args.backend == "sim"
+    if simulated and args.config is not None:
+        raise TTNPBError(f"--config {args.config}: a hardware config is read by --backend mycobot only; "
+                         "the simulator's parameters go in --sim-config")
+    sim_config_path = getattr(args, "sim_config", None)
+    if not simulated and sim_config_path is not None:
+        raise TTNPBError(f"--sim-config {sim_config_path}: simulator parameters are read by --backend sim "
+                         f"only; --backend {args.backend} takes its hardware config from --config")
+    shape = getattr(args, "shape", None)
+    if not simulated and shape is not None:
+        raise TTNPBError(f"--shape {shape}: shapes exist in the simulator only (--backend sim)")
+    if sim_config_path is None:
+        return None
+    from ttnpb.sim.config import SimConfig
+
+    return SimConfig.from_yaml(sim_config_path)
+
+
+def require_simulator(args: argparse.Namespace, what: str) -> None:
+    """Refuse ``--backend`` other than sim for ``what`` (a study: it builds every surface and seed it runs,
+    which only the simulator can), rather than run it in simulation while the user named the real arm."""
+    if args.backend != "sim":
+        raise TTNPBError(f"{what} runs in the simulator only (it builds each surface it runs on); drop "
+                         f"--backend {args.backend}, or run single trials on the real arm")
+
+
+def refuse_unread(args: argparse.Namespace, what: str, *names: str) -> None:
+    """Refuse each flag of ``names`` (argparse destinations, e.g. ``"sim_config"``) given with ``what``,
+    which does not read it: a setting the user named is never silently left out."""
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None:
+            raise TTNPBError(f"--{name.replace('_', '-')} {value}: {what} does not read it; drop it")
+
+
 def robot_from_args(args: argparse.Namespace, surface: SurfaceRef | None = None) -> Robot:
     """The robot the arguments name; ``surface`` is used by the simulator only."""
-    sim_config = None
-    if args.backend == "sim" and getattr(args, "sim_config", None):
-        from ttnpb.sim.config import SimConfig
-
-        sim_config = SimConfig.from_yaml(args.sim_config)
-    shape = getattr(args, "shape", None)
-    if shape is not None and args.backend != "sim":
-        raise TTNPBError(f"--shape {shape}: shapes exist in the simulator only (--backend sim)")
+    sim_config = sim_config_from_args(args)
     return create_robot(args.backend, surface=surface, sim_config=sim_config, hardware_config=args.config,
-                        shape=shape)
+                        shape=getattr(args, "shape", None))
 
 
 def add_executor_arguments(parser: argparse.ArgumentParser, workers_default: int = 1,

@@ -14,7 +14,9 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    require_simulator,
     robot_from_args,
+    sim_config_from_args,
     surface_from_args,
     wipe_config_from_args,
 )
@@ -99,11 +101,8 @@ def run(args: argparse.Namespace) -> int:
     if args.study:
         tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
-        sim_config = None
-        if args.backend == "sim" and args.sim_config:
-            from ttnpb.sim.config import SimConfig
-
-            sim_config = SimConfig.from_yaml(args.sim_config)
+        require_simulator(args, "--study")
+        sim_config = sim_config_from_args(args)
         with executor_from_args(args) as executor:
             results = experiment.run_control_study(
                 args.model, args.out, surface=surface, pb_surface=args.pb_surface,

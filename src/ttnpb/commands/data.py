@@ -12,6 +12,7 @@ from ttnpb.commands.common import (
     add_executor_arguments,
     executor_from_args,
     ray_arguments,
+    sim_config_from_args,
     wipe_config_from_args,
 )
 from ttnpb.data.collection import (
@@ -110,11 +111,7 @@ def run_collect(args: argparse.Namespace) -> int:
     if args.shape is not None:
         raise TTNPBError(f"--shape {args.shape}: name a curved surface in --surfaces as material@shape "
                          "(e.g. foam@cylinder), so flat and curved trials can share one file")
-    sim_config = None
-    if args.backend == "sim" and args.sim_config is not None:
-        from ttnpb.sim.config import SimConfig
-
-        sim_config = SimConfig.from_yaml(args.sim_config)
+    sim_config = sim_config_from_args(args)
     wipe_config = wipe_config_from_args(args)
     try:
         with executor_from_args(args) as executor:

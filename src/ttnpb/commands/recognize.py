@@ -15,7 +15,10 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    refuse_unread,
+    require_simulator,
     robot_from_args,
+    sim_config_from_args,
     surface_from_args,
     wipe_config_from_args,
 )
@@ -159,6 +162,9 @@ def run(args: argparse.Namespace) -> int:
     if args.compare:
         if args.study:
             raise experiment.RecognitionError("--compare and --study: choose one")
+        require_simulator(args, "--compare")
+        refuse_unread(args, "--compare (it runs the simulator's default parameters and wiping settings "
+                      "on flat surfaces)", "config", "sim_config", "wipe_config", "shape")
         if args.seeds < 1 or args.workers < 1:
             raise experiment.RecognitionError(
                 f"--seeds {args.seeds}, --workers {args.workers}: expected >= 1")
@@ -177,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
         if change is not None:  # the surfaces as references: a YAML surface keeps its declared name
             change = (surface_from_args(args, change[0]), surface_from_args(args, change[1]))
         surfaces = tuple(surface_from_args(args, s.strip()) for s in args.surfaces.split(",") if s.strip())
-        sim_config = _sim_config(args)
+        require_simulator(args, "--study")
+        refuse_unread(args, "--study (it runs on flat surfaces)", "shape")
+        sim_config = sim_config_from_args(args)
         with executor_from_args(args) as executor:
             results = experiment.run_recognition_study(
                 args.model, args.out, surfaces=surfaces, seeds=args.seeds, steps=args.steps, change=change,
@@ -229,14 +237,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"stopped early: {run_.stopped}")
     print(f"wrote {args.out / 'pb_trajectory.png'}, {args.out / 'pb_trajectory.csv'}")
     return 1 if run_.stopped else 0
-
-
-def _sim_config(args: argparse.Namespace):
-    if args.backend != "sim" or not args.sim_config:
-        return None
-    from ttnpb.sim.config import SimConfig
-
-    return SimConfig.from_yaml(args.sim_config)
 
 
 def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | None, object]]:
