@@ -246,3 +246,160 @@ def test_a_comparison_rerun_runs_only_the_estimators_it_lacks(small_model: Path,
     lines = log.read_text().splitlines()
     assert lines[:2] == paper_lines and len(lines) == 4  # encoder's two records added, paper's kept
     assert both["paper"] == first["paper"] and "encoder" in both
+
+
+# -- Ctrl-C: a single run keeps its steps, a study stops without counting a partial run ---------------
+
+
+class CtrlCAt:
+    """A policy that is ``policy`` until its ``at``-th call overall, where it raises KeyboardInterrupt (as
+    Ctrl-C would, in the middle of a control step); counted over every run it is given to."""
+
+    def __init__(self, policy, at: int) -> None:
+        self.policy, self.at, self.calls = policy, at, 0
+
+    def reset(self, obs) -> None:
+        self.policy.reset(obs)
+
+    def __call__(self, step: int, obs) -> np.ndarray:
+        self.calls += 1
+        if self.calls == self.at:
+            raise KeyboardInterrupt
+        return self.policy(step, obs)
+
+
+def interrupt_wipes_at(monkeypatch, module, at: int) -> None:
+    """Make ``module``'s run_wipe interrupt at the ``at``-th control step, counted over all its runs."""
+    from ttnpb.control import loop
+
+    counter = {"calls": 0}
+
+    def wipe(robot, policy, steps, *args, **kwargs):
+        wrapped = CtrlCAt(policy, at - counter["calls"])
+        try:
+            return loop.run_wipe(robot, wrapped, steps, *args, **kwargs)
+        finally:
+            counter["calls"] += wrapped.calls
+
+    monkeypatch.setattr(module, "run_wipe", wipe)
+
+
+def test_ctrl_c_keeps_a_single_runs_steps_and_lifts_off(small_model: Path, monkeypatch, caplog) -> None:
+    import logging
+
+    from ttnpb.control import loop
+    from ttnpb.experiments import control
+
+    interrupt_wipes_at(monkeypatch, control, at=5)
+    with caplog.at_level(logging.WARNING):
+        run = run_control(load_model(small_model), "foam", 1, "basic", steps=8, seed=0, warmup=2)
+    assert run.stopped == "interrupted" and len(run.errors) == 4  # the 4 steps before Ctrl-C are kept
+    assert any("interrupted (Ctrl-C)" in r.getMessage() for r in caplog.records)
+    interrupt_wipes_at(monkeypatch, control, at=5)
+    with loop.interruption_ends_the_study(), pytest.raises(KeyboardInterrupt):  # as a study's unit
+        run_control(load_model(small_model), "foam", 1, "basic", steps=8, seed=0, warmup=2)
+
+
+def test_ctrl_c_in_a_control_study_ends_it_instead_of_counting_a_partial_run(small_model: Path,
+                                                                              tmp_path: Path,
+                                                                              monkeypatch) -> None:
+    from ttnpb.experiments import control
+
+    interrupt_wipes_at(monkeypatch, control, at=8 + 3)  # in the second run's third step
+    out = tmp_path / "study"
+    with pytest.raises(KeyboardInterrupt):
+        control.run_control_study(small_model, out, tasks=(1,), controllers=("basic",), seeds=2, steps=8,
+                                  warmup=2, progress=False)
+    assert not (out / "control.json").exists()  # no table from a run cut short
+    assert len((out / "units.jsonl").read_text().splitlines()) == 1  # the first run is kept
+    monkeypatch.undo()
+    wipes = count_wipes(monkeypatch, control)
+    study = {"tasks": (1,), "controllers": ("basic",), "seeds": 2, "steps": 8, "warmup": 2, "progress": False}
+    results = control.run_control_study(small_model, out, **study)
+    assert wipes == [1]  # the rerun ran the missing run only
+    assert results["task1"]["basic"]["stopped"] == []
+    afresh = control.run_control_study(small_model, tmp_path / "afresh", **study)
+    assert wipes == [3]
+    assert results["task1"] == afresh["task1"]  # the kept run reads back as it was
+    for seed in (0, 1):
+        kept, new = (np.load(folder / "runs" / f"task1_basic_seed{seed}.npz")
+                     for folder in (out, tmp_path / "afresh"))
+        for name in ("forces", "inputs", "errors", "positions"):
+            np.testing.assert_array_equal(kept[name], new[name])
+    # another setting is another run: nothing kept is taken for it
+    control.run_control_study(small_model, out, **{**study, "steps": 9})
+    assert wipes == [5]
+
+
+def count_wipes(monkeypatch, module) -> list[int]:
+    """Count the calls of ``module``'s run_wipe, in a one-element list."""
+    from ttnpb.control import loop
+
+    calls = [0]
+
+    def wipe(*args, **kwargs):
+        calls[0] += 1
+        return loop.run_wipe(*args, **kwargs)
+
+    monkeypatch.setattr(module, "run_wipe", wipe)
+    return calls
+
+
+def test_a_recognition_study_rerun_takes_the_runs_it_finished(small_model: Path, tmp_path: Path,
+                                                            monkeypatch) -> None:
+    from ttnpb.experiments import recognition
+
+    study = {"surfaces": ("desk",), "seeds": 2, "steps": 6, "change": ("desk", "foam"), "change_steps": 4,
+             "progress": False}
+    first = recognition.run_recognition_study(small_model, tmp_path / "a", **study)
+    wipes = count_wipes(monkeypatch, recognition)
+    again = recognition.run_recognition_study(small_model, tmp_path / "a", **study)
+    assert wipes == [0] and again == first  # every run taken from units/, bit for bit the same figures
+    (tmp_path / "a" / "units.jsonl").write_text(
+        "\n".join((tmp_path / "a" / "units.jsonl").read_text().splitlines()[:-1]) + "\n")
+    partly = recognition.run_recognition_study(small_model, tmp_path / "a", **study)
+    assert wipes == [1] and partly == first  # a lost line: that run alone runs again
+
+
+def test_ctrl_c_in_a_comparison_keeps_the_finished_runs_and_records_no_partial_one(
+        small_model: Path, tmp_path: Path, monkeypatch) -> None:
+    from ttnpb.experiments import recognition
+
+    settings = {"seeds": 1, "change": None, "constant_steps": 25, "trained_surfaces": ("desk", "foam"),
+                "unseen_surfaces": (), "progress": False}
+    interrupt_wipes_at(monkeypatch, recognition, at=25 + 10)  # in the second run
+    with pytest.raises(KeyboardInterrupt):
+        recognition.compare_estimators(small_model, tmp_path, estimators=("paper",), **settings)
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["record"]["stopped"] is None  # the first run alone
+    monkeypatch.undo()
+    metrics = recognition.compare_estimators(small_model, tmp_path, estimators=("paper",), **settings)
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 2  # only the missing run ran
+    assert metrics["paper"]
+
+
+def test_a_kept_run_is_found_only_by_the_same_model_settings_and_task(small_model: Path,
+                                                                     tmp_path: Path) -> None:
+    import shutil
+
+    from ttnpb.experiments.recognition import unit_key
+    from ttnpb.planning.mpc import PlannerConfig
+
+    arguments = {"task": EVEN_FORCE, "steps": 8, "seed": 0, "planner": None, "encoder": None}
+    key = unit_key("control run", small_model, arguments)
+    assert unit_key("control run", small_model, dict(arguments)) == key
+    # a default written out is the same setting; another value is not
+    assert unit_key("control run", small_model, {**arguments, "planner": PlannerConfig()}) == key
+    assert unit_key("control run", small_model, {**arguments, "planner": PlannerConfig(iterations=2)}) != key
+    assert unit_key("control run", small_model, {**arguments, "seed": 1}) != key
+
+    def even_normal_force(forces, u):  # the same name, other code: an edited task
+        return forces[..., 2].var(dim=-1).mean(-1)
+
+    edited = Task("even_force", even_normal_force, EVEN_FORCE.evaluate_fn, key_input=0)
+    assert unit_key("control run", small_model, {**arguments, "task": edited}) != key
+    copy = tmp_path / "model.pt"
+    shutil.copy(small_model, copy)
+    assert unit_key("control run", copy, arguments) == key  # the model is known by its content
+    copy.write_bytes(copy.read_bytes() + b"\0")
+    assert unit_key("control run", copy, arguments) != key

@@ -9,8 +9,10 @@ F_{t+1} = h(F_t, x_t, u_t) holds between consecutive records.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -26,6 +28,28 @@ if TYPE_CHECKING:
     from ttnpb.control.surface_path import SurfacePath
 
 logger = logging.getLogger(__name__)
+
+
+# whether Ctrl-C during run_wipe propagates (after the lift-off) instead of ending the trial with a partial
+# result: set by interruption_ends_the_study() around the runs of a study
+_INTERRUPTION_ENDS_THE_STUDY: contextvars.ContextVar[bool] = contextvars.ContextVar(
+    "interruption_ends_the_study", default=False)
+
+
+@contextlib.contextmanager
+def interruption_ends_the_study() -> Iterator[None]:
+    """Within this block, Ctrl-C during :func:`run_wipe` lifts the pad off as always and then raises
+    ``KeyboardInterrupt`` instead of returning the steps recorded so far.
+
+    A single trial keeps its partial run (``result.interrupted``; the caller reports it). A study is many
+    runs whose figures are compared: a run cut short must not be counted as one of them, and the runs
+    after it should not start, so each study runs its units of work inside this block (in the process
+    that runs them: the block is a context variable, per thread and per process)."""
+    token = _INTERRUPTION_ENDS_THE_STUDY.set(True)
+    try:
+        yield
+    finally:
+        _INTERRUPTION_ENDS_THE_STUDY.reset(token)
 
 
 @dataclass(frozen=True)
@@ -207,7 +231,8 @@ def run_wipe(
     ``on_step`` receives each record as soon as it exists (the dataset writer flushes from there).
     The pad is lifted off along its normal at the end of every trial. A safety violation ends the trial
     early with ``result.violation`` set; Ctrl-C lifts
-    off, sets ``result.interrupted`` and returns (the caller decides how to report it).
+    off, sets ``result.interrupted`` and returns (the caller decides how to report it), or inside
+    :func:`interruption_ends_the_study` lifts off and raises ``KeyboardInterrupt``.
     """
     session = WipeSession(robot, config, surface_path)
     obs = session.start(seed=seed)
@@ -244,4 +269,6 @@ def run_wipe(
     # every trial ends with the pad off the surface: an arm left pressing with no loop running is unsafe
     # (and a hardware watchdog would otherwise report the end of the trial as a missed control step)
     session.lift_off()
+    if result.interrupted and _INTERRUPTION_ENDS_THE_STUDY.get():
+        raise KeyboardInterrupt
     return result

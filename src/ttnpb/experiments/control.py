@@ -269,7 +269,14 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     log as ``runs/<task>_<controller>_seed<k>.npz``, and ``control.json``. Each run is a unit of work on
     ``executor`` (default: one after the other in this process); this process writes every file.
     """
-    from ttnpb.experiments.recognition import StudyUnit, _json_default, _progress_bar, run_study_units
+    from ttnpb.experiments.recognition import (
+        FinishedRuns,
+        StudyUnit,
+        _json_default,
+        _progress_bar,
+        run_study_units,
+        unit_key,
+    )
     from ttnpb.model.checkpoint import load_model
 
     model = load_model(model_path)
@@ -287,13 +294,13 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     common = {"pb_surface": correct, "wrong_surface": wrong_surface, "warmup": warmup, "planner": planner,
               "recognition": recognition, "wipe_config": wipe_config, "sim_config": sim_config,
               "estimator": estimator, "encoder": encoder}
-    units = [StudyUnit(run_control, str(model_path),
-                       {"surface": ref, "task": task, "controller": controller, "steps": steps,
-                        "seed": seed, **common}, steps)
-             for task in loaded for controller in controllers
-             for seed in range(first_seed, first_seed + seeds)]
+    seed_range = range(first_seed, first_seed + seeds)
+    arguments = [{"surface": ref, "task": task, "controller": controller, "steps": steps, "seed": seed,
+                  **common} for task in loaded for controller in controllers for seed in seed_range]
+    units = [StudyUnit(run_control, str(model_path), a, steps, unit_key("control run", model_path, a))
+             for a in arguments]
     try:
-        done_runs = iter(run_study_units(model, units, executor, bar))
+        done_runs = iter(run_study_units(model, units, executor, bar, FinishedRuns(out, ControlRun)))
         for task in loaded:
             runs: list[ControlRun] = []
             table: dict[str, Any] = {}

@@ -318,7 +318,10 @@ def run_curved_study(out_dir: str | Path, settings: CurvedSettings | None = None
 
 
 def _curved_unit(job: ShapeJob | ReferenceJob) -> dict[str, Any]:
-    return _shape_unit(job) if isinstance(job, ShapeJob) else _reference_unit(job)
+    from ttnpb.control.loop import interruption_ends_the_study
+
+    with interruption_ends_the_study():  # a wipe cut short by Ctrl-C is never recorded as finished
+        return _shape_unit(job) if isinstance(job, ShapeJob) else _reference_unit(job)
 
 
 def _job_key(job: ShapeJob | ReferenceJob) -> str:

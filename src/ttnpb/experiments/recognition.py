@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
-from ttnpb.control.loop import StepRecord, run_wipe
+from ttnpb.control.loop import StepRecord, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, finished_units
 from ttnpb.model.features import RecordFeatures
@@ -289,21 +289,138 @@ class StudyUnit:
     model_path: str
     arguments: dict[str, Any]
     steps: int  # control steps the run takes (for the progress bar)
+    key: str | None = None  # what the run is found by among the study's finished runs (None: not kept)
+
+
+def unit_key(kind: str, model_path: str | Path, arguments: dict[str, Any]) -> str:
+    """The key of one study run among the finished runs a rerun may take (:class:`FinishedRuns`): the
+    model file's content (SHA-256) and every argument of the run, each setting with its defaults filled
+    in (None stands for a default, which a later version may change). A task is known by its name, its
+    settings and the source code of its loss and evaluation functions (an edited task is another task), an
+    encoder by the SHA-256 of its weights."""
+    import hashlib
+    import inspect
+
+    def source(function: Any) -> str | None:
+        try:
+            return hashlib.sha256(inspect.getsource(function).encode()).hexdigest()
+        except (OSError, TypeError):  # no source on disk (built in a session): its name stands for it
+            return getattr(function, "__qualname__", repr(function))
+
+    def described(name: str, value: Any) -> Any:
+        if name == "task":
+            return (value.name, value.key_input, value.smoothing_weight, source(value.loss),
+                    None if value.evaluate_fn is None else source(value.evaluate_fn))
+        if name == "encoder":
+            if value is None:
+                return None
+            digest = hashlib.sha256()
+            for tensor in value.encoder.state_dict().values():
+                digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+            return digest.hexdigest()
+        if value is None and name in _SETTING_DEFAULTS:
+            return repr(_SETTING_DEFAULTS[name]())
+        return repr(value)
+
+    model_digest = hashlib.sha256(Path(model_path).read_bytes()).hexdigest()
+    return repr((kind, model_digest, sorted((k, described(k, v)) for k, v in arguments.items())))
+
+
+def _planner_defaults() -> Any:
+    from ttnpb.planning.mpc import PlannerConfig
+
+    return PlannerConfig()
+
+
+def _sim_defaults() -> Any:
+    from ttnpb.sim.config import SimConfig
+
+    return SimConfig()
+
+
+_SETTING_DEFAULTS: dict[str, Callable[[], Any]] = {
+    "planner": _planner_defaults, "recognition": RecognitionConfig, "wipe_config": WipeConfig,
+    "sim_config": _sim_defaults}
+
+
+class FinishedRuns:
+    """The finished runs of a study, kept in ``folder`` the moment each one ends: the run as
+    ``units/<n>.npz`` (its arrays as they are, its other fields as JSON: read back bit for bit) and a line
+    of ``units.jsonl`` naming the file under the run's key (:func:`unit_key`). An interrupted study keeps
+    them, and a rerun into the same folder runs only the runs missing here. ``run_type``: the dataclass of
+    the runs (:class:`RecognitionRun`, :class:`ttnpb.experiments.control.ControlRun`)."""
+
+    def __init__(self, folder: str | Path, run_type: type) -> None:
+        self.folder = Path(folder)
+        self.log = self.folder / "units.jsonl"
+        self.run_type = run_type
+        self._files: dict[str, str] = {key: record["file"] for key, record in finished_units(self.log).items()
+                                       if isinstance(record, dict) and isinstance(record.get("file"), str)}
+
+    def get(self, key: str) -> Any | None:
+        """The run finished under ``key``, or None (never run, or its file lost or unreadable: it runs
+        again)."""
+        name = self._files.get(key)
+        if name is None:
+            return None
+        try:
+            with np.load(self.folder / "units" / name, allow_pickle=False) as stored:
+                values = {k: stored[k] for k in stored.files if k != "_fields"}
+                values.update(json.loads(str(stored["_fields"])))
+            return self.run_type(**values)
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def add(self, key: str, run: Any) -> None:
+        """Keep ``run`` under ``key``: its file first, then the line that names it (a line cut by an
+        interruption is skipped on reading, and its run runs again)."""
+        import hashlib
+
+        name = hashlib.sha256(key.encode()).hexdigest()[:20] + ".npz"
+        arrays = {f.name: getattr(run, f.name) for f in dataclasses.fields(run)
+                  if isinstance(getattr(run, f.name), np.ndarray)}
+        others = {f.name: getattr(run, f.name) for f in dataclasses.fields(run) if f.name not in arrays}
+        (self.folder / "units").mkdir(parents=True, exist_ok=True)
+        with open(self.folder / "units" / name, "wb") as handle:
+            np.savez_compressed(handle, **arrays, _fields=json.dumps(others, default=_json_default))
+        with self.log.open("a") as handle:
+            handle.write(json.dumps({"unit": key, "record": {"file": name}}) + "\n")
+        self._files[key] = name
 
 
 def _run_study_unit(unit: StudyUnit) -> Any:
-    return unit.runner(cached_model(unit.model_path), **unit.arguments)
+    with interruption_ends_the_study():
+        return unit.runner(cached_model(unit.model_path), **unit.arguments)
 
 
-def run_study_units(model: Any, units: Sequence[StudyUnit], executor: Executor | None, bar: Any) -> list[Any]:
+def run_study_units(model: Any, units: Sequence[StudyUnit], executor: Executor | None, bar: Any,
+                    finished: FinishedRuns | None = None) -> list[Any]:
     """The runs of a study in the order of ``units``: in this process with ``model`` (progress every step)
-    when there is no executor or it has one worker, else as units of work on ``executor``."""
-    if executor is None or executor.workers == 1 or len(units) <= 1:
-        return [unit.runner(model, **unit.arguments, progress=bar.update) for unit in units]
+    when there is no executor or it has one worker, else as units of work on ``executor``. Ctrl-C during
+    a run ends the study with ``KeyboardInterrupt`` (:func:`~ttnpb.control.loop.interruption_ends_the_study`):
+    no partial run is returned as a finished one. With ``finished``, a unit with a key whose run is kept
+    there is not run again, and each run that ends is kept there at once."""
     runs: dict[int, Any] = {}
-    for index, run in executor.as_completed(_run_study_unit, list(units)):
+    for index, unit in enumerate(units):
+        kept = finished.get(unit.key) if finished is not None and unit.key is not None else None
+        if kept is not None:
+            runs[index] = kept
+            bar.update(unit.steps)
+    todo = [index for index in range(len(units)) if index not in runs]
+
+    def keep(index: int, run: Any) -> None:
         runs[index] = run
-        bar.update(units[index].steps)
+        if finished is not None and units[index].key is not None:
+            finished.add(units[index].key, run)
+
+    if executor is None or executor.workers == 1 or len(todo) <= 1:
+        with interruption_ends_the_study():
+            for index in todo:
+                keep(index, units[index].runner(model, **units[index].arguments, progress=bar.update))
+    else:
+        for position, run in executor.as_completed(_run_study_unit, [units[i] for i in todo]):
+            keep(todo[position], run)
+            bar.update(units[todo[position]].steps)
     return [runs[i] for i in range(len(units))]
 
 
@@ -342,17 +459,16 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     common = {"recognition": recognition, "sigma": sigma, "wipe_config": wipe_config,
               "sim_config": sim_config, "estimator": estimator, "encoder": encoder}
     refs = [surface_ref(s) for s in surfaces]  # results are keyed by each surface's own name, not a path
-    units = [StudyUnit(run_recognition, str(model_path),
-                       {"surface": ref, "steps": steps, "seed": seed, **common}, steps)
-             for ref in refs for seed in range(first_seed, first_seed + seeds)]
+    arguments = [{"surface": ref, "steps": steps, "seed": seed, **common}
+                 for ref in refs for seed in range(first_seed, first_seed + seeds)]
     if change:
         source, target = (surface_ref(s) for s in change)
-        units += [StudyUnit(run_recognition, str(model_path),
-                            {"surface": source, "steps": 2 * change_steps, "seed": seed, "change_to": target,
-                             "change_at": change_steps, **common}, 2 * change_steps)
-                  for seed in range(first_seed, first_seed + seeds)]
+        arguments += [{"surface": source, "steps": 2 * change_steps, "seed": seed, "change_to": target,
+                       "change_at": change_steps, **common} for seed in range(first_seed, first_seed + seeds)]
+    units = [StudyUnit(run_recognition, str(model_path), a, a["steps"],
+                       unit_key("recognition run", model_path, a)) for a in arguments]
     try:
-        done_runs = run_study_units(model, units, executor, bar)
+        done_runs = run_study_units(model, units, executor, bar, FinishedRuns(out, RecognitionRun))
         for position, surface in enumerate(ref.name for ref in refs):
             runs = done_runs[position * seeds:(position + 1) * seeds]
             all_runs.extend(runs)
@@ -465,9 +581,10 @@ def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:
     model = cached_model(unit.model_path)
     encoder = (None if all(e == "paper" for e in unit.estimators)
                else load_encoder_for(unit.model_path, model, unit.encoder_path))
-    runs = run_recognitions(model, unit.surface, unit.steps, unit.seed, estimators=unit.estimators,
-                            change_to=unit.change_to, change_at=unit.change_at, encoder=encoder,
-                            recognition=unit.recognition)
+    with interruption_ends_the_study():  # a run cut short is never written to runs.jsonl
+        runs = run_recognitions(model, unit.surface, unit.steps, unit.seed, estimators=unit.estimators,
+                                change_to=unit.change_to, change_at=unit.change_at, encoder=encoder,
+                                recognition=unit.recognition)
     return [_comparison_record(unit, run) for run in runs]
 
 

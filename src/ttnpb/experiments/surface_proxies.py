@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.config import WipeConfig
-from ttnpb.control.loop import ConstantInput, run_wipe
+from ttnpb.control.loop import ConstantInput, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.materials import SurfaceSpec, get_surface
@@ -114,7 +114,8 @@ def measure_surface_proxies(surface: str | Path | SurfaceSpec, steps: int = 150,
     spec = get_surface(surface)
     wipe = wipe_config or WipeConfig()
     policy = ConstantInput()
-    with SimRobot(surface=spec, config=sim_config, wipe=wipe) as robot:
+    # a measurement: Ctrl-C ends it rather than leave proxies of a partial wipe
+    with SimRobot(surface=spec, config=sim_config, wipe=wipe) as robot, interruption_ends_the_study():
         result = run_wipe(robot, policy, steps, wipe, seed=seed)
         top = robot.surface_top
     if result.violation is not None:
