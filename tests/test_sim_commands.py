@@ -46,3 +46,40 @@ def test_compliance_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compliance", "--steps", "30"]) == 0
     out = capsys.readouterr().out
     assert "at rest" in out and out.count("pressing, path") == 3
+
+
+@pytest.fixture
+def ctrl_c_at_step_4(monkeypatch):
+    """run_wipe as Ctrl-C at the fourth control step would leave it (the real loop, its lift-off)."""
+    from ttnpb.control import loop
+
+    real_wipe = loop.run_wipe
+
+    class Interrupting:
+        def __init__(self, policy) -> None:
+            self.policy, self.calls = policy, 0
+
+        def reset(self, obs) -> None:
+            self.policy.reset(obs)
+
+        def __call__(self, step, obs):
+            self.calls += 1
+            if self.calls == 4:
+                raise KeyboardInterrupt
+            return self.policy(step, obs)
+
+    monkeypatch.setattr(loop, "run_wipe", lambda robot, policy, *args, **kwargs:
+                        real_wipe(robot, Interrupting(policy), *args, **kwargs))
+
+
+def test_ctrl_c_in_sim_keeps_the_log_and_says_it_stopped_early(tmp_path: Path, capsys, ctrl_c_at_step_4):
+    assert main(["sim", "--surface", "desk", "--steps", "10", "--out", str(tmp_path), "--no-plots"]) == 1
+    assert "stopped early: interrupted (Ctrl-C) after 3 of 10 steps" in capsys.readouterr().out
+    assert np.load(tmp_path / "log.npz")["forces"].shape == (3, 24, 3)  # the steps before it are kept
+
+
+def test_ctrl_c_ends_the_compliance_measurement_instead_of_measuring_a_partial_wipe(capsys, ctrl_c_at_step_4):
+    assert main(["compliance", "--steps", "30"]) == 130
+    captured = capsys.readouterr()
+    assert captured.err.strip().endswith("ttnpb: interrupted")  # after the progress bar
+    assert "pose target" not in captured.out  # no table of a partial wipe

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -85,11 +86,13 @@ def _check_steps(steps: int) -> None:
         raise TTNPBError(f"--steps = {steps}: expected at least 1")
 
 
-def _wipe(args: argparse.Namespace, steps: int, desc: str):  # noqa: ANN202
-    """Run the Basic wipe with a progress bar; returns (robot surface top, WipeResult, WipeConfig)."""
+def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool = False):  # noqa: ANN202
+    """Run the Basic wipe with a progress bar; returns (robot surface top, WipeResult, WipeConfig). A
+    ``measurement`` (compliance) is ended by Ctrl-C (``KeyboardInterrupt``) rather than computed from the
+    steps before it; a plain run keeps them."""
     from tqdm import tqdm
 
-    from ttnpb.control.loop import ConstantInput, run_wipe
+    from ttnpb.control.loop import ConstantInput, interruption_ends_the_study, run_wipe
     from ttnpb.robot.sim import SimRobot
 
     wipe = wipe_config_from_args(args)
@@ -100,7 +103,8 @@ def _wipe(args: argparse.Namespace, steps: int, desc: str):  # noqa: ANN202
 
         surface_path = SurfacePath.from_file(follow)
     with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe, shape=args.shape) as robot:
-        with tqdm(total=steps, desc=desc, unit="step", leave=False) as bar:
+        with (tqdm(total=steps, desc=desc, unit="step", leave=False) as bar,
+              interruption_ends_the_study() if measurement else contextlib.nullcontext()):
             result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update,
                               surface_path=surface_path)
         return robot, result, wipe
@@ -210,10 +214,11 @@ def run_sim(args: argparse.Namespace) -> int:
     if result.violation is not None:
         print(f"safety stop: {result.violation}")
     if result.interrupted:
-        print("interrupted: the pad was lifted off")
+        print(f"stopped early: interrupted (Ctrl-C) after {result.steps} of {args.steps} steps; the pad "
+              "was lifted off")
     for path in written:
         print(f"wrote {path}")
-    return 1 if result.violation is not None else 0
+    return 1 if result.violation is not None or result.interrupted else 0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -251,7 +256,7 @@ def run_compliance(args: argparse.Namespace) -> int:
     from ttnpb.arm.kinematics import ArmKinematics
 
     _check_steps(args.steps)
-    _, result, wipe = _wipe(args, args.steps, f"compliance {args.surface}")
+    _, result, wipe = _wipe(args, args.steps, f"compliance {args.surface}", measurement=True)
     records = result.records
     if result.violation is not None:
         print(f"safety stop: {result.violation}")
