@@ -296,3 +296,14 @@ def test_renders_rgb_frames_where_offscreen_opengl_exists():
         pytest.skip(f"no offscreen OpenGL here: {done.stderr.strip().splitlines()[-1]}")
     assert done.returncode == 0, done.stderr
     assert "rendered" in done.stdout
+
+
+@pytest.mark.parametrize(("action", "message"), [(np.zeros(2), r"action of shape \(2,\); expected \(3,\)"),
+                                                 ("abc", "is not an array of 3 numbers"),
+                                                 (np.array([0.0, np.nan, 0.0]), "is not finite")])
+def test_a_bad_action_is_refused_with_one_line_and_the_episode_goes_on(env, action, message):
+    observation, _ = env.reset(seed=0)
+    with pytest.raises(EnvError, match=message):
+        env.step(action)
+    _, reward, terminated, _, info = env.step(basic_agent(env)(observation))  # nothing was sent
+    assert np.isfinite(reward) and not terminated and info["step"] == 1

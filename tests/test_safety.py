@@ -58,3 +58,18 @@ def test_depth_below_first_contact():
     assert violation.limit == "max_depth_below_contact" and violation.value == pytest.approx(11.0)
     monitor.reset()
     assert monitor.contact_z is None
+
+
+@pytest.mark.parametrize(("where", "detail"), [("forces", "skin frame, entry 5"),
+                                               ("joint_angles", "joint angles, entry 1")])
+def test_a_nan_reading_is_a_violation_though_it_fails_no_bound(where, detail):
+    obs = _obs(200.0)
+    getattr(obs, where).reshape(-1)[5 if where == "forces" else 1] = np.nan  # NaN > bound is False
+    violation = SafetyMonitor().check(obs, PoseTarget(190.0, 0.0, 55.0))
+    assert violation.limit == "sensor_not_finite" and detail in str(violation)
+    assert str(violation).startswith("safety limit sensor_not_finite: value nan at t=1.50 s")
+
+
+def test_a_pose_target_with_a_nan_angle_is_never_sent():
+    violation = SafetyMonitor().check(_obs(200.0), PoseTarget(190.0, 0.0, 55.0, float("nan"), 0.0))
+    assert violation.limit == "target_not_finite" and "pose target roll" in violation.detail

@@ -3,6 +3,7 @@ off along its normal."""
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from ttnpb.config import SafetyConfig, WipeConfig
@@ -43,3 +44,27 @@ def test_limit_stops_the_wipe_and_lifts_off(robot, limits, limit):
 def test_no_limit_reached_runs_every_step(robot):
     result = run_wipe(robot, ConstantInput(), 15, WipeConfig(), seed=0)
     assert result.violation is None and result.steps == 15
+
+
+class NaNAfter:
+    """Basic's u, then from step ``at`` on a NaN τ_ref_roll (as a diverged model would plan)."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def reset(self, obs) -> None:
+        pass
+
+    def __call__(self, step, obs):
+        return np.array([np.nan if step >= self.at else 0.0, 0.0, 200.0])
+
+
+def test_a_nan_input_stops_the_wipe_before_anything_is_sent(robot, monkeypatch):
+    sent = []
+    send = robot.send_action
+    monkeypatch.setattr(robot, "send_action", lambda target: sent.append(target.as_array()) or send(target))
+    result = run_wipe(robot, NaNAfter(5), 20, WipeConfig(), seed=0)
+    assert result.steps == 5 and result.violation.limit == "input_not_finite"
+    assert "u[0] of the policy's u" in str(result.violation)
+    assert all(np.isfinite(target).all() for target in sent)  # the lift-off included
+    assert robot.true_pad_pose()[2] > result.records[-1].true_pad_pose[2] + 5.0  # and it lifted off

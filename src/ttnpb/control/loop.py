@@ -22,7 +22,7 @@ from ttnpb.arm.pose import start_pose
 from ttnpb.config import BASIC_INPUT, WipeConfig
 from ttnpb.control.proportional import ProportionalController
 from ttnpb.robot.base import Observation, Robot
-from ttnpb.robot.safety import SafetyMonitor, SafetyStop, SafetyViolation
+from ttnpb.robot.safety import INPUT_NOT_FINITE, SafetyMonitor, SafetyStop, SafetyViolation, first_not_finite
 
 if TYPE_CHECKING:
     from ttnpb.control.surface_path import SurfacePath
@@ -168,7 +168,12 @@ class WipeSession:
         """Clip ``u`` (3,) to the input range, run the P-controller, check the target, send it and return
         the step's record; ``None`` if the target broke a safety limit (nothing is sent then)."""
         obs = self._current()
-        u = np.clip(np.asarray(u, dtype=np.float64), self.low, self.high)  # (3,)
+        u = np.asarray(u, dtype=np.float64).reshape(3)  # (3,)
+        if (bad := first_not_finite(u)) is not None:  # e.g. a model that diverged: nothing is sent
+            self.violation = SafetyViolation(INPUT_NOT_FINITE, bad[1], float("nan"), obs.time,
+                                             f"u[{bad[0]}] of the policy's u = {np.array2string(u)}")
+            return None
+        u = np.clip(u, self.low, self.high)  # (3,)
         period = self.robot.control_period
         target = self.controller.step(obs.forces, u, self.config.path.xy((self.step_index + 1) * period))
         violation = self.safety.check(obs, target)

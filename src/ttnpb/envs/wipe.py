@@ -225,7 +225,17 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         if self._episode_over:
             raise EnvError("WipeEnv.step(): the episode has ended (terminated or truncated); call reset()")
         session = self._session
-        action = np.clip(np.asarray(action, dtype=np.float32).reshape(3), -1.0, 1.0)  # (3,)
+        try:
+            action = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise EnvError(f"WipeEnv.step(): action {action!r} is not an array of 3 numbers") from None
+        if action.size != 3:
+            raise EnvError(f"WipeEnv.step(): action of shape {action.shape}; expected (3,) (the scaled "
+                           "τ_ref_roll, τ_ref_pitch, f_ref_z in [-1, 1])")
+        if not np.all(np.isfinite(action)):  # a diverged policy: refused before anything is sent, so that
+            # no NaN reaches the arm or the reward (the episode goes on after a valid action)
+            raise EnvError(f"WipeEnv.step(): action {np.array2string(action.reshape(-1))} is not finite")
+        action = np.clip(action.reshape(3), -1.0, 1.0)  # (3,)
         u = self.input_from_action(action)  # (3,) raw
         record = session.apply(u)
         if record is not None:

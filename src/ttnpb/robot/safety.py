@@ -28,8 +28,25 @@ class SafetyViolation:
 
     def __str__(self) -> str:
         extra = f" ({self.detail})" if self.detail else ""
+        if self.limit in NOT_FINITE_LIMITS:  # no bound: the value is NaN or infinite
+            return f"safety limit {self.limit}: value {self.value:.4g} at t={self.time:.2f} s{extra}"
         return (f"safety limit {self.limit}: value {self.value:.4g} beyond {self.bound:.4g} "
                 f"at t={self.time:.2f} s{extra}")
+
+
+# the limits a NaN or an infinity breaks: a NaN fails no comparison with a bound, so it is caught here before
+# it could pass the force limits unseen or reach the arm as a set point
+SENSOR_NOT_FINITE = "sensor_not_finite"  # a skin frame or joint reading
+INPUT_NOT_FINITE = "input_not_finite"  # the policy's u
+TARGET_NOT_FINITE = "target_not_finite"  # the pose target about to be sent
+NOT_FINITE_LIMITS = (SENSOR_NOT_FINITE, INPUT_NOT_FINITE, TARGET_NOT_FINITE)
+
+
+def first_not_finite(values: np.ndarray) -> tuple[int, float] | None:
+    """(index, value) of the first NaN or infinite entry of ``values`` (flattened), or None."""
+    flat = np.asarray(values, dtype=np.float64).reshape(-1)
+    bad = np.flatnonzero(~np.isfinite(flat))
+    return None if len(bad) == 0 else (int(bad[0]), float(flat[bad[0]]))
 
 
 class SafetyStop(RobotError):
@@ -61,6 +78,14 @@ class SafetyMonitor:
 
     def check(self, obs: Observation, target: PoseTarget | None = None) -> SafetyViolation | None:
         c = self.config
+        for name, values in (("skin frame", obs.forces), ("joint angles", obs.joint_angles)):
+            bad = first_not_finite(values)
+            if bad is not None:
+                return SafetyViolation(SENSOR_NOT_FINITE, bad[1], float("nan"), obs.time,
+                                       f"{name}, entry {bad[0]}")
+        if target is not None and (bad := first_not_finite(target.as_array())) is not None:
+            axis = ("x", "y", "z", "roll", "pitch")[bad[0]]
+            return SafetyViolation(TARGET_NOT_FINITE, bad[1], float("nan"), obs.time, f"pose target {axis}")
         fz = obs.forces[:, 2]
         worst = int(np.argmax(np.abs(fz)))
         if abs(fz[worst]) > c.max_taxel_force:
