@@ -230,3 +230,13 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
                         "--shape", "cylinder", "--no-progress")
     assert code == 2 and "--shape cylinder: --study (it runs on flat surfaces) does not read it" in err
     assert not (tmp_path / "cmp").exists() and not (tmp_path / "study").exists()
+
+
+def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path, small_dataset, model_file):
+    in_the_way = tmp_path / "a_file"
+    in_the_way.write_text("")
+    code, err = run_cli(capsys, "train", small_dataset, "--out", in_the_way / "m.pt", "--epochs", "1")
+    assert code == 2 and err.startswith(f"ttnpb: error: {in_the_way}") and "Not a directory" in err
+    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
+                        "--steps", "2", "--out", in_the_way / "run", "--no-progress")
+    assert code == 2 and f"{in_the_way / 'run'}: Not a directory" in err

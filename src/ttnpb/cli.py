@@ -39,9 +39,21 @@ def main(argv: list[str] | None = None) -> int:
     except TTNPBError as err:
         print(f"ttnpb: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # the file system or the network refused: an --out that cannot be made, no
+        # permission, a full disk. What and where, in one line (the commands' own checks name the flag)
+        print(f"ttnpb: error: {describe_os_error(err)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("ttnpb: interrupted", file=sys.stderr)
         return 130
+
+
+def describe_os_error(err: OSError) -> str:
+    """``path: reason`` (``path -> other: reason`` for a rename or link) of an OSError, else its text."""
+    if err.filename is None:
+        return str(err)
+    where = str(err.filename) + ("" if err.filename2 is None else f" -> {err.filename2}")
+    return f"{where}: {err.strerror or err}"
 
 
 if __name__ == "__main__":
