@@ -232,10 +232,11 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
     assert not (tmp_path / "cmp").exists() and not (tmp_path / "study").exists()
 
 
-def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path, small_dataset, model_file):
+def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path, model_file):
     in_the_way = tmp_path / "a_file"
     in_the_way.write_text("")
-    code, err = run_cli(capsys, "train", small_dataset, "--out", in_the_way / "m.pt", "--epochs", "1")
+    data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
+    code, err = run_cli(capsys, "train", data, "--out", in_the_way / "m.pt", "--epochs", "1")
     assert code == 2 and err.startswith(f"ttnpb: error: {in_the_way}") and "Not a directory" in err
     code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
                         "--steps", "2", "--out", in_the_way / "run", "--no-progress")
