@@ -1,4 +1,5 @@
-"""The safety layer shared by every backend: force, depth, joint and workspace limits.
+"""The safety layer shared by every backend: force, depth, joint and workspace limits, and NaN or infinite
+readings, inputs and pose targets.
 
 :meth:`SafetyMonitor.check` looks at one observation (and the pose target about to be sent) and returns
 a :class:`SafetyViolation` naming the limit and the value, or ``None``. The wiping loop lifts the pad off
