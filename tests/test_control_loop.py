@@ -284,7 +284,8 @@ def interrupt_wipes_at(monkeypatch, module, at: int) -> None:
     monkeypatch.setattr(module, "run_wipe", wipe)
 
 
-def test_ctrl_c_keeps_a_single_runs_steps_and_lifts_off(small_model: Path, monkeypatch, caplog) -> None:
+def test_ctrl_c_keeps_a_single_runs_steps_and_a_study_unit_raises(small_model: Path, monkeypatch,
+                                                                   caplog) -> None:
     import logging
 
     from ttnpb.control import loop
