@@ -322,8 +322,19 @@ def unit_key(kind: str, model_path: str | Path, arguments: dict[str, Any]) -> st
             return repr(_SETTING_DEFAULTS[name]())
         return repr(value)
 
-    model_digest = hashlib.sha256(Path(model_path).read_bytes()).hexdigest()
+    stat = os.stat(model_path)
+    model_digest = _file_digest(str(model_path), stat.st_size, stat.st_mtime_ns)
     return repr((kind, model_digest, sorted((k, described(k, v)) for k, v in arguments.items())))
+
+
+@functools.lru_cache(maxsize=8)
+def _file_digest(path: str, size: int, modified_ns: int) -> str:
+    """SHA-256 of the file at ``path``, read once per (size, modification time): a study keys all its
+    units by one model file."""
+    import hashlib
+
+    del size, modified_ns  # part of the cache key only: a rewritten file is read again
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _planner_defaults() -> Any:

@@ -46,8 +46,11 @@ NOT_FINITE_LIMITS = (SENSOR_NOT_FINITE, INPUT_NOT_FINITE, TARGET_NOT_FINITE)
 def first_not_finite(values: np.ndarray) -> tuple[int, float] | None:
     """(index, value) of the first NaN or infinite entry of ``values`` (flattened), or None."""
     flat = np.asarray(values, dtype=np.float64).reshape(-1)
-    bad = np.flatnonzero(~np.isfinite(flat))
-    return None if len(bad) == 0 else (int(bad[0]), float(flat[bad[0]]))
+    finite = np.isfinite(flat)
+    if finite.all():  # every control step: one pass, no search
+        return None
+    index = int(np.argmin(finite))  # the first False
+    return index, float(flat[index])
 
 
 class SafetyStop(RobotError):
