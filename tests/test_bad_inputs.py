@@ -232,6 +232,66 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
     assert not (tmp_path / "cmp").exists() and not (tmp_path / "study").exists()
 
 
+@pytest.mark.parametrize(("argv", "message"), [
+    (("control", "--task", "1", "--seeds", "2"),
+     "--seeds 2: a single run (without --study) does not read it"),
+    (("control", "--task", "1", "--controllers", "basic"),
+     "--controllers basic: a single run (without --study)"),
+    (("control", "--task", "1", "--workers", "2"), "--workers 2: a single run (without --study) runs in this "
+     "process and does not read it"),
+    (("control", "--task", "1", "--ray"), "--ray: a single run (without --study) runs in this process"),
+    (("control", "--study", "--task", "2"), "--task 2: --study (it runs each of --tasks with each of "
+     "--controllers) does not read it"),
+    (("control", "--study", "--pb", "desk"), "--pb desk: --study"),
+    (("control", "--task", "1", "--pb", "desk", "--estimator", "paper"), "--estimator paper: a run with the "
+     "fixed PB desk (the estimator is for --pb online) does not read it"),
+    (("control", "--task", "1", "--pb", "basic", "--encoder", "e.pt"), "--encoder e.pt: a run with the fixed "
+     "PB basic"),
+    (("control", "--task", "1", "--pb", "online", "--estimator", "paper", "--refine-center", "window"),
+     "--refine-center window: a run with the paper estimator does not read it"),
+    (("control", "--study", "--controllers", "basic,correct", "--estimator", "paper"),
+     "--estimator paper: --study with --controllers basic,correct (no adaptive"),
+    (("recognize", "--seeds", "3"),
+     "--seeds 3: a single run (without --study or --compare) does not read it"),
+    (("recognize", "--change", "desk:foam"),
+     "--change desk:foam: a single run (without --study or --compare)"),
+    (("recognize", "--unseen", "cork_board"), "--unseen cork_board: a single run"),
+    (("recognize", "--workers", "2"), "--workers 2: a single run (without --study or --compare) runs in this "
+     "process"),
+    (("recognize", "--estimator", "paper", "--confirm-change", "none"), "--confirm-change none: a run with "
+     "the paper estimator does not read it"),
+    (("recognize", "--compare", "--surface", "desk"), "--surface desk: --compare (it runs the estimators of "
+     "--estimators on the same runs) does not read it"),
+    (("recognize", "--compare", "--estimator", "hybrid"), "--estimator hybrid: --compare"),
+    (("recognize", "--compare", "--sigma", "small"), "--sigma small: --compare"),
+    (("recognize", "--compare", "--estimators", "paper", "--change-null", "center"), "--change-null center: "
+     "--compare of paper does not read it"),
+    (("recognize", "--compare", "--ray"), "--ray: --compare runs its runs in --workers local processes"),
+    (("recognize", "--study", "--surface", "desk"), "--surface desk: --study (it runs each of --surfaces"),
+    (("recognize", "--study", "--constant-steps", "50"), "--constant-steps 50: --study"),
+    (("recognize", "--study", "--change-to", "foam"), "--change-to foam: --study"),
+    (("recognize", "--study", "--refine-radius-from", "scatter"), "--refine-radius-from scatter: --study "
+     "with the paper estimator"),
+])
+def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(capsys, tmp_path, model_file, argv,
+                                                                  message):
+    out = tmp_path / "out"
+    code, err = run_cli(capsys, *argv, "--model", model_file, "--out", out, "--steps", "2", "--no-progress")
+    assert code == 2 and message in err and "drop it" in err, err
+    assert not out.exists()
+
+
+def test_each_mode_still_runs_with_the_flags_it_reads_left_out(capsys, tmp_path, model_file):
+    """The defaults the parser leaves to the mode are filled in: a plain single run of each command runs."""
+    code = cli.main(["control", "--model", str(model_file), "--surface", "desk", "--steps", "2",
+                     "--out", str(tmp_path / "c"), "--no-progress"])
+    assert code == 0 and '"task": "task1"' in (tmp_path / "c" / "control.json").read_text()
+    code = cli.main(["recognize", "--model", str(model_file), "--steps", "2", "--out", str(tmp_path / "r"),
+                     "--no-progress"])
+    summary = (tmp_path / "r" / "recognition.json").read_text()
+    assert code == 0 and '"surface": "thin_cardboard"' in summary and '"seed": 0' in summary
+
+
 def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path, model_file):
     in_the_way = tmp_path / "a_file"
     in_the_way.write_text("")
@@ -241,3 +301,6 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
                         "--steps", "2", "--out", in_the_way / "run", "--no-progress")
     assert code == 2 and f"{in_the_way / 'run'}: Not a directory" in err
+    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
+                        "--steps", "2", "--out", in_the_way, "--no-progress")
+    assert code == 2 and err == f"ttnpb: error: {in_the_way}: is a file, where a folder is needed"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from ttnpb.errors import TTNPBError
@@ -53,6 +54,8 @@ def describe_os_error(err: OSError) -> str:
     if err.filename is None:
         return str(err)
     where = str(err.filename) + ("" if err.filename2 is None else f" -> {err.filename2}")
+    if isinstance(err, FileExistsError) and err.filename2 is None and not os.path.isdir(err.filename):
+        return f"{where}: is a file, where a folder is needed"  # mkdir on a file's path
     return f"{where}: {err.strerror or err}"
 
 

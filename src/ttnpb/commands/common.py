@@ -82,6 +82,25 @@ def refuse_unread(args: argparse.Namespace, what: str, *names: str) -> None:
             raise TTNPBError(f"--{name.replace('_', '-')} {value}: {what} does not read it; drop it")
 
 
+def fill_defaults(args: argparse.Namespace, **defaults: object) -> None:
+    """Give each destination of ``defaults`` the user left out (``None``) its default. A flag that only
+    one mode of a command reads defaults to ``None`` on the parser, so that :func:`refuse_unread` can
+    tell a flag the user gave from one left out, and gets its value here once the mode is known."""
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+
+def refuse_parallel_flags(args: argparse.Namespace, what: str) -> None:
+    """Refuse --workers N (N != 1) and --ray for ``what``, a single run in this process."""
+    given = [f"--workers {args.workers}"] if args.workers != 1 else []
+    ray = getattr(args, "ray", None)
+    if ray is not None:
+        given.append("--ray" if ray is True else f"--ray {ray}")
+    if given:
+        raise TTNPBError(f"{' '.join(given)}: {what} runs in this process and does not read it; drop it")
+
+
 def robot_from_args(args: argparse.Namespace, surface: SurfaceRef | None = None) -> Robot:
     """The robot the arguments name; ``surface`` is used by the simulator only."""
     sim_config = sim_config_from_args(args)

@@ -14,13 +14,27 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    fill_defaults,
+    refuse_parallel_flags,
+    refuse_unread,
     require_simulator,
     robot_from_args,
     sim_config_from_args,
     surface_from_args,
     wipe_config_from_args,
 )
-from ttnpb.commands.recognize import add_estimator_arguments, recognition_config_from_args
+from ttnpb.commands.recognize import (
+    add_estimator_arguments,
+    recognition_config_from_args,
+    refuse_unread_estimator_settings,
+)
+
+# what --study runs when its flags are left out
+STUDY_DEFAULTS = {"wrong_surface": "desk", "tasks": "1,2,3", "controllers": "basic,correct,wrong,adaptive",
+                  "seeds": 3}
+# the flags that set the online PB estimator: read only where a PB is estimated online
+ESTIMATOR_FLAGS = ("estimator", "encoder", "refine_center", "refine_radius_from", "change_null",
+                   "confirm_change")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "--backend mycobot, the name of what lies under the pad")
     parser.add_argument("--pb-surface", default=None, metavar="NAME",
                         help="the trained surface whose PB is the Correct one (default: --surface's name)")
-    parser.add_argument("--task", default="1", help="1, 2, 3 or package.module:name (default 1)")
+    parser.add_argument("--task", default=None, help="1, 2, 3 or package.module:name (default 1)")
     parser.add_argument("--pb", default=None,
                         help="SURFACE | online | x,y | basic (default: the PB of --pb-surface)")
     parser.add_argument("--steps", type=int, default=100, help="control steps (5 Hz), default 100")
@@ -58,11 +72,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_estimator_arguments(parser)
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
-    study.add_argument("--wrong-surface", default="desk", help="surface whose PB is the Wrong one (desk)")
-    study.add_argument("--tasks", default="1,2,3", help="comma-separated tasks for --study")
-    study.add_argument("--controllers", default="basic,correct,wrong,adaptive",
-                       help="comma-separated controllers for --study")
-    study.add_argument("--seeds", type=int, default=3, help="seeds per controller (default 3)")
+    # defaults None: a study flag given to a single run is refused (the defaults: STUDY_DEFAULTS)
+    study.add_argument("--wrong-surface", default=None, help="surface whose PB is the Wrong one (desk)")
+    study.add_argument("--tasks", default=None, help="comma-separated tasks for --study (1,2,3)")
+    study.add_argument("--controllers", default=None,
+                       help="comma-separated controllers for --study (basic,correct,wrong,adaptive)")
+    study.add_argument("--seeds", type=int, default=None, help="seeds per controller (default 3)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--follow", type=Path, default=None, metavar="SURFACE_NPZ",
                         help="wipe along this fitted surface (from ttnpb scan) instead of the flat plane")
@@ -99,8 +114,13 @@ def run(args: argparse.Namespace) -> int:
         raise ControllerError("--study runs on flat surfaces; drop --shape/--follow or run "
                                          "single controllers")
     if args.study:
+        refuse_unread(args, "--study (it runs each of --tasks with each of --controllers)", "task", "pb")
+        fill_defaults(args, **STUDY_DEFAULTS)
         tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        if "adaptive" not in controllers:
+            refuse_unread(args, f"--study with --controllers {args.controllers} (no adaptive: no PB is "
+                          "estimated online)", *ESTIMATOR_FLAGS)
         require_simulator(args, "--study")
         sim_config = sim_config_from_args(args)
         with executor_from_args(args) as executor:
@@ -118,14 +138,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'control.json'}, {args.out / 'e_ave.png'}")
         return 0
 
+    refuse_unread(args, "a single run (without --study)", *STUDY_DEFAULTS)
+    refuse_parallel_flags(args, "a single run (without --study)")
+    fill_defaults(args, task="1")
     model = load_model(args.model)
     task = task_from(args.task)
     pb_surface = args.pb_surface or surface.name
     pb_spec = args.pb if args.pb is not None else pb_surface
     # fail before the robot moves (with --pb left out, Correct's error names --pb-surface)
     online = isinstance(resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface), str)
+    if not online:
+        refuse_unread(args, f"a run with the fixed PB {pb_spec} (the estimator is for --pb online)",
+                      *ESTIMATOR_FLAGS)
     estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
                           if online else ("paper", None))
+    if online:
+        refuse_unread_estimator_settings(args, [estimator], f"a run with the {estimator} estimator")
     surface_path = None
     if args.follow is not None:
         from ttnpb.control.surface_path import SurfacePath

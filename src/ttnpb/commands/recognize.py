@@ -15,6 +15,8 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    fill_defaults,
+    refuse_parallel_flags,
     refuse_unread,
     require_simulator,
     robot_from_args,
@@ -30,6 +32,17 @@ REFINE_CENTER_CHOICES = ("window", "buffer", "run")
 REFINE_RADIUS_CHOICES = ("held_out", "scatter")
 CHANGE_NULL_CHOICES = ("estimate", "center")  # ttnpb.model.recognition.CHANGE_NULLS
 CHANGE_CONFIRM_CHOICES = ("none", "disc")  # ttnpb.model.recognition.CHANGE_CONFIRMS
+# the estimator settings that only hybrid reads, and those of the change detector (encoder and hybrid)
+HYBRID_FLAGS = ("refine_center", "refine_radius_from")
+DETECTOR_FLAGS = ("change_null", "confirm_change")
+
+# each mode's defaults of the flags that not every mode reads (None on the parser, so that a flag given
+# to a mode that does not read it is refused)
+SINGLE_RUN_DEFAULTS = {"surface": "thin_cardboard", "seed": 0, "sigma": "large"}
+STUDY_DEFAULTS = {"surfaces": "desk,foam,cardboard,thin_cardboard", "seeds": 5, "change": "desk:foam",
+                  "sigma": "large"}
+COMPARE_DEFAULTS = {"seeds": 5, "change": "desk:foam", "constant_steps": 300, "unseen": "thin_cardboard",
+                    "estimators": "paper,encoder,hybrid"}
 
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +74,16 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
                         "docs/recognition.md")
 
 
+def refuse_unread_estimator_settings(args: argparse.Namespace, estimators, what: str) -> None:
+    """Refuse hybrid's disc flags where no estimator of ``estimators`` is hybrid, and the change
+    detector's where none is encoder or hybrid (the paper's update has neither)."""
+    names = {e.strip() for e in estimators}
+    if "hybrid" not in names:
+        refuse_unread(args, what, *HYBRID_FLAGS)
+    if not names & {"encoder", "hybrid"}:
+        refuse_unread(args, what, *DETECTOR_FLAGS)
+
+
 def recognition_config_from_args(args: argparse.Namespace):
     """The online estimator's settings from --refine-center, --refine-radius-from, --change-null,
     --confirm-change (and --lr/--momentum where the command has them); the defaults for what is not
@@ -86,11 +109,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "measured-recognition table over several surfaces and seeds, and a change of surface mid-run.")
     parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--surface", default="thin_cardboard",
+    parser.add_argument("--surface", default=None,
                         help="preset name or surface YAML (simulator), default thin_cardboard")
     parser.add_argument("--steps", type=int, default=200, help="control steps (5 Hz), default 200")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random walk and sensor noise")
-    parser.add_argument("--sigma", choices=("large", "small"), default="large",
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the random walk and sensor noise (default 0)")
+    parser.add_argument("--sigma", choices=("large", "small"), default=None,
                         help="random-walk step sizes (σ_θ, σ_z): large (10, 30) or small (3, 10)")
     parser.add_argument("--change-to", default=None, metavar="SURFACE",
                         help="swap the simulated surface to this one after --change-at steps")
@@ -104,23 +128,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="paper vs encoder vs hybrid over --seeds: steps to switch for --change, false "
                          "alarms and final distance over --constant-steps on each trained surface, and "
                          "the same runs on --unseen")
-    compare.add_argument("--constant-steps", type=int, default=300,
+    compare.add_argument("--constant-steps", type=int, default=None,
                          help="steps of each run on a trained surface for --compare (default 300)")
     compare.add_argument("--unseen-steps", type=int, default=None,
                          help="steps of each run on an --unseen surface (default: --constant-steps)")
-    compare.add_argument("--unseen", default="thin_cardboard",
+    compare.add_argument("--unseen", default=None,
                          help="comma-separated surfaces without a trained PB for --compare (names or YAML "
                          "files; 'none' for none), default thin_cardboard")
-    compare.add_argument("--estimators", default="paper,encoder,hybrid",
-                         help="comma-separated estimators for --compare")
+    compare.add_argument("--estimators", default=None,
+                         help="comma-separated estimators for --compare (default paper,encoder,hybrid)")
     study = parser.add_argument_group("the measured-recognition table (--study)")
     study.add_argument("--study", action="store_true",
                        help="run the table: each of --surfaces over --seeds seeds, plus --change")
-    study.add_argument("--surfaces", default="desk,foam,cardboard,thin_cardboard",
-                       help="comma-separated surfaces for --study")
-    study.add_argument("--seeds", type=int, default=5, help="seeds per surface for --study (default 5)")
-    study.add_argument("--change", default="desk:foam", metavar="FROM:TO",
-                       help="change of surface for --study ('none' to skip), default desk:foam")
+    study.add_argument("--surfaces", default=None,
+                       help="comma-separated surfaces for --study (default "
+                       "desk,foam,cardboard,thin_cardboard)")
+    study.add_argument("--seeds", type=int, default=None,
+                       help="seeds per surface for --study, per estimator and run for --compare (default 5)")
+    study.add_argument("--change", default=None, metavar="FROM:TO",
+                       help="change of surface for --study and --compare ('none' to skip), default "
+                       "desk:foam")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(parser)
     add_executor_arguments(parser, workers_help="--study, --compare: processes running the runs in "
@@ -153,18 +180,40 @@ def run(args: argparse.Namespace) -> int:
     pin_torch_to_one_thread()  # the estimator's batches are small: one thread is fastest, as in reproduce
     config = recognition_config_from_args(args)
     wipe_config = wipe_config_from_args(args)
+    if args.compare and args.study:
+        raise experiment.RecognitionError("--compare and --study: choose one")
+    if args.compare:
+        mode = "--compare (it runs the estimators of --estimators on the same runs)"
+        refuse_unread(args, mode, "surface", "seed", "sigma", "change_to", "change_at", "surfaces",
+                      "estimator")
+        fill_defaults(args, **COMPARE_DEFAULTS)
+        refuse_unread_estimator_settings(args, args.estimators.split(","), f"--compare of {args.estimators}")
+    elif args.study:
+        mode = "--study (it runs each of --surfaces over --seeds seeds)"
+        refuse_unread(args, mode, "surface", "seed", "change_to", "change_at", "constant_steps",
+                      "unseen_steps", "unseen", "estimators")
+        fill_defaults(args, **STUDY_DEFAULTS)
+        refuse_unread_estimator_settings(args, [args.estimator or "paper"],
+                                         f"--study with the {args.estimator or 'paper'} estimator")
+    else:
+        mode = "a single run (without --study or --compare)"
+        refuse_unread(args, mode, "surfaces", "seeds", "change", "constant_steps", "unseen_steps", "unseen",
+                      "estimators")
+        refuse_parallel_flags(args, mode)
+        fill_defaults(args, **SINGLE_RUN_DEFAULTS)
     change = None
-    if args.change.lower() != "none":
+    if args.change is not None and args.change.lower() != "none":
         source, sep, target = args.change.partition(":")
         if not sep or not source or not target:
             raise experiment.RecognitionError(f"--change {args.change!r}: expected FROM:TO, e.g. desk:foam")
         change = (source, target)
     if args.compare:
-        if args.study:
-            raise experiment.RecognitionError("--compare and --study: choose one")
         require_simulator(args, "--compare")
         refuse_unread(args, "--compare (it runs the simulator's default parameters and wiping settings "
                       "on flat surfaces)", "config", "sim_config", "wipe_config", "shape")
+        if args.ray is not None:
+            raise experiment.RecognitionError("--ray: --compare runs its runs in --workers local processes "
+                                              "and does not read it; drop it")
         if args.seeds < 1 or args.workers < 1:
             raise experiment.RecognitionError(
                 f"--seeds {args.seeds}, --workers {args.workers}: expected >= 1")
@@ -202,6 +251,7 @@ def run(args: argparse.Namespace) -> int:
     from ttnpb.experiments.control import resolve_estimator
 
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
+    refuse_unread_estimator_settings(args, [estimator], f"a run with the {estimator} estimator")
     change_at = args.change_at if args.change_at is not None else args.steps // 2
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
