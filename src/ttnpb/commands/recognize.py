@@ -144,7 +144,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="comma-separated surfaces for --study (default "
                        "desk,foam,cardboard,thin_cardboard)")
     study.add_argument("--seeds", type=int, default=None,
-                       help="seeds per surface for --study, per estimator and run for --compare (default 5)")
+                       help="seeds per surface for --study, of each run for --compare (default 5)")
     study.add_argument("--change", default=None, metavar="FROM:TO",
                        help="change of surface for --study and --compare ('none' to skip), default "
                        "desk:foam")
