@@ -24,6 +24,7 @@ from ttnpb.experiments.report import (  # noqa: E402
     ReportError,
     build_metrics,
     load_metrics,
+    metrics_differences,
     metrics_schema_errors,
     paper_claims,
     validate_metrics,
@@ -227,6 +228,38 @@ def test_load_metrics_reports_bad_json_with_its_line(tmp_path):
     path.write_text('{"schema_version": 1,\n oops}')
     with pytest.raises(ReportError, match="line 2"):
         load_metrics(path)
+
+
+def test_two_runs_differ_where_a_figure_or_verdict_does_and_not_in_their_run_facts():
+    first = _metrics()
+    second = copy.deepcopy(first)
+    second["timing"]["total_s"] += 100.0  # the run facts differ between any two runs
+    second["created"] = "2030-01-01T00:00:00+00:00"
+    second["resources"]["peak_rss_mb"] += 1.0
+    assert metrics_differences(first, second) == []
+    second["control"]["task2"]["correct"]["mean"] += 1e-12  # the last digit of one figure
+    del second["pb_map"]["silhouette"]
+    second["claims"][0]["holds_in"] = 0
+    found = metrics_differences(first, second)
+    assert len(found) == 3, found
+    assert any(line.startswith("control.task2.correct.mean: ") for line in found)
+    assert "pb_map.silhouette: only in the first" in found
+    assert any(line.startswith("claims[0].holds_in: ") for line in found)
+
+
+def test_same_as_on_the_command_line_exits_1_on_a_difference(tmp_path):
+    first = _metrics()
+    second = copy.deepcopy(first)
+    (tmp_path / "a.json").write_text(json.dumps(first))
+    (tmp_path / "b.json").write_text(json.dumps(second))
+    command = [sys.executable, "-m", "ttnpb.experiments.report", str(tmp_path / "a.json"), "--same-as"]
+    same = subprocess.run(command + [str(tmp_path / "b.json")], capture_output=True, text=True)
+    assert same.returncode == 0 and "the same to the last digit" in same.stdout
+    second["control"]["task1"]["basic"]["std"] = 0.25
+    (tmp_path / "b.json").write_text(json.dumps(second))
+    other = subprocess.run(command + [str(tmp_path / "b.json")], capture_output=True, text=True)
+    assert other.returncode == 1 and "control.task1.basic.std: 0.2 != 0.25" in other.stdout
+    assert "1 difference(s)" in other.stdout
 
 
 CHECK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "check_report_browser.py"

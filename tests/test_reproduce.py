@@ -24,6 +24,7 @@ import pytest
 import torch
 
 from ttnpb.config import ConfigError
+from ttnpb.experiments.report import metrics_differences
 from ttnpb.experiments.reproduce import (
     PRESETS,
     ControlSettings,
@@ -611,17 +612,12 @@ def test_a_second_tiny_run_skips_every_stage_and_keeps_the_report(tiny_run):
     assert (out / "metrics.json").read_bytes() == before
 
 
-def _without_run_facts(metrics: dict) -> dict:
-    """metrics.json less what differs between two runs by nature: times, dates, memory."""
-    return {k: v for k, v in metrics.items() if k not in ("timing", "created", "resources")}
-
-
 def test_the_tiny_preset_gives_the_same_metrics_twice(tiny_run, tmp_path):
     out, _, _ = tiny_run
     _tiny(tmp_path / "again")
     first = json.loads((out / "metrics.json").read_text())
     second = json.loads((tmp_path / "again" / "metrics.json").read_text())
-    assert _without_run_facts(second) == _without_run_facts(first)
+    assert metrics_differences(first, second) == []  # times, dates, memory aside (RUN_FACTS)
 
 
 def test_the_command_line_refuses_a_bad_replica_count(tmp_path, capsys):

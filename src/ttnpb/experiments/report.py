@@ -133,6 +133,38 @@ def load_metrics(path: str | Path) -> dict[str, Any]:
     return read_metrics(path).as_json()
 
 
+# the top-level keys of metrics.json that differ between two runs of the same code by nature: wall and CPU
+# times, the date, memory, and the machine's OpenGL back-end for the picture
+RUN_FACTS = ("timing", "created", "resources", "render")
+
+
+def metrics_differences(first: Mapping[str, Any], second: Mapping[str, Any],
+                        ignore: Sequence[str] = RUN_FACTS) -> list[str]:
+    """Each place where two metrics.json's contents differ, as ``path: first != second`` (``path`` in
+    dotted keys and [list indices]), the top-level keys of ``ignore`` aside; empty when every figure,
+    verdict and setting is the same to the last digit. Two runs of the same code on one machine give none
+    (the reproduction is deterministic); another machine type's round-off gives many."""
+    found: list[str] = []
+
+    def walk(a: Any, b: Any, where: str) -> None:
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            for key in sorted(set(a) | set(b), key=str):
+                inner = f"{where}.{key}" if where else str(key)
+                if key not in a or key not in b:
+                    found.append(f"{inner}: only in the {'second' if key not in a else 'first'}")
+                else:
+                    walk(a[key], b[key], inner)
+        elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+            for index, (u, v) in enumerate(zip(a, b, strict=True)):
+                walk(u, v, f"{where}[{index}]")
+        elif a != b or type(a) is not type(b):
+            found.append(f"{where}: {json.dumps(a)[:80]} != {json.dumps(b)[:80]}")
+
+    walk({k: v for k, v in first.items() if k not in ignore},
+         {k: v for k, v in second.items() if k not in ignore}, "")
+    return found
+
+
 # --------------------------------------------------------------------------------------------------
 # The paper's claims
 # --------------------------------------------------------------------------------------------------
@@ -1326,12 +1358,26 @@ def plot_taxel_heatmaps(pairs: Sequence[tuple[str, Path, Path]], path: Path) -> 
 if __name__ == "__main__":
     import argparse
 
-    parser = argparse.ArgumentParser(description="Write a run's results as a Markdown page (docs/results.md)")
+    parser = argparse.ArgumentParser(description="Write a run's results as a Markdown page "
+                                     "(docs/results.md), or with --same-as, say whether two runs gave the "
+                                     "same figures")
     parser.add_argument("metrics", type=Path, help="the run's metrics.json")
-    parser.add_argument("--out", type=Path, required=True, help="the Markdown file to write")
+    output = parser.add_mutually_exclusive_group(required=True)
+    output.add_argument("--out", type=Path, help="the Markdown file to write")
+    output.add_argument("--same-as", type=Path, metavar="OTHER", help="another run's metrics.json: list "
+                        f"where the two differ, {', '.join(RUN_FACTS)} aside; exit 1 if anywhere")
     parser.add_argument("--command", default="make demo", help="the command that made the run")
     arguments = parser.parse_args()
     try:
+        if arguments.same_as is not None:
+            differences = metrics_differences(load_metrics(arguments.metrics),
+                                              load_metrics(arguments.same_as))
+            for line in differences[:50]:
+                print(line)
+            print(f"{arguments.metrics} and {arguments.same_as}: "
+                  + (f"{len(differences)} difference(s)" if differences else "the same to the last digit")
+                  + f" ({', '.join(RUN_FACTS)} aside)")
+            raise SystemExit(1 if differences else 0)
         print(write_results_doc(arguments.metrics, arguments.out, arguments.command))
     except ReportError as err:
         raise SystemExit(f"error: {err}") from None
