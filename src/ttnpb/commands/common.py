@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 from ttnpb.config import WipeConfig
@@ -82,13 +82,17 @@ def refuse_unread(args: argparse.Namespace, what: str, *names: str) -> None:
             raise TTNPBError(f"--{name.replace('_', '-')} {value}: {what} does not read it; drop it")
 
 
-def fill_defaults(args: argparse.Namespace, **defaults: object) -> None:
-    """Give each destination of ``defaults`` the user left out (``None``) its default. A flag that only
-    one mode of a command reads defaults to ``None`` on the parser, so that :func:`refuse_unread` can
-    tell a flag the user gave from one left out, and gets its value here once the mode is known."""
-    for name, value in defaults.items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
+def settle_mode_flags(args: argparse.Namespace, mode: str, what: str,
+                      flags: Mapping[str, Mapping[str, object]]) -> None:
+    """The flags that only some modes of a command read (``flags``: argparse destination -> {mode that
+    reads it: its default there}; ``None`` on the parser, so that a flag the user gave can be told from
+    one left out): refuse each one given that ``mode`` does not read (``what`` names the mode), and give
+    each one it reads and the user left out its default."""
+    for name, defaults in flags.items():
+        if mode not in defaults:
+            refuse_unread(args, what, name)
+        elif getattr(args, name) is None:
+            setattr(args, name, defaults[mode])
 
 
 def refuse_parallel_flags(args: argparse.Namespace, what: str) -> None:

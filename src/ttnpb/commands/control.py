@@ -14,27 +14,29 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
-    fill_defaults,
     refuse_parallel_flags,
     refuse_unread,
     require_simulator,
     robot_from_args,
+    settle_mode_flags,
     sim_config_from_args,
     surface_from_args,
     wipe_config_from_args,
 )
 from ttnpb.commands.recognize import (
+    DETECTOR_FLAGS,
+    HYBRID_FLAGS,
     add_estimator_arguments,
     recognition_config_from_args,
     refuse_unread_estimator_settings,
 )
 
-# what --study runs when its flags are left out
-STUDY_DEFAULTS = {"wrong_surface": "desk", "tasks": "1,2,3", "controllers": "basic,correct,wrong,adaptive",
-                  "seeds": 3}
+# the flags that only a single run ("single") or only --study ("study") reads: {mode: default there}
+MODE_FLAGS = {"task": {"single": "1"}, "pb": {"single": None}, "wrong_surface": {"study": "desk"},
+              "tasks": {"study": "1,2,3"}, "controllers": {"study": "basic,correct,wrong,adaptive"},
+              "seeds": {"study": 3}}
 # the flags that set the online PB estimator: read only where a PB is estimated online
-ESTIMATOR_FLAGS = ("estimator", "encoder", "refine_center", "refine_radius_from", "change_null",
-                   "confirm_change")
+ESTIMATOR_FLAGS = ("estimator", "encoder", *HYBRID_FLAGS, *DETECTOR_FLAGS)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -72,7 +74,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_estimator_arguments(parser)
     study = parser.add_argument_group("the paper's experiment (--study)")
     study.add_argument("--study", action="store_true", help="compare the controllers over seeds")
-    # defaults None: a study flag given to a single run is refused (the defaults: STUDY_DEFAULTS)
+    # defaults None: a study flag given to a single run is refused (the defaults: MODE_FLAGS)
     study.add_argument("--wrong-surface", default=None, help="surface whose PB is the Wrong one (desk)")
     study.add_argument("--tasks", default=None, help="comma-separated tasks for --study (1,2,3)")
     study.add_argument("--controllers", default=None,
@@ -114,8 +116,8 @@ def run(args: argparse.Namespace) -> int:
         raise ControllerError("--study runs on flat surfaces; drop --shape/--follow or run "
                                          "single controllers")
     if args.study:
-        refuse_unread(args, "--study (it runs each of --tasks with each of --controllers)", "task", "pb")
-        fill_defaults(args, **STUDY_DEFAULTS)
+        settle_mode_flags(args, "study", "--study (it runs each of --tasks with each of --controllers)",
+                          MODE_FLAGS)
         tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
         if "adaptive" not in controllers:
@@ -138,9 +140,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'control.json'}, {args.out / 'e_ave.png'}")
         return 0
 
-    refuse_unread(args, "a single run (without --study)", *STUDY_DEFAULTS)
+    settle_mode_flags(args, "single", "a single run (without --study)", MODE_FLAGS)
     refuse_parallel_flags(args, "a single run (without --study)")
-    fill_defaults(args, task="1")
     model = load_model(args.model)
     task = task_from(args.task)
     pb_surface = args.pb_surface or surface.name

@@ -15,11 +15,11 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
-    fill_defaults,
     refuse_parallel_flags,
     refuse_unread,
     require_simulator,
     robot_from_args,
+    settle_mode_flags,
     sim_config_from_args,
     surface_from_args,
     wipe_config_from_args,
@@ -36,13 +36,17 @@ CHANGE_CONFIRM_CHOICES = ("none", "disc")  # ttnpb.model.recognition.CHANGE_CONF
 HYBRID_FLAGS = ("refine_center", "refine_radius_from")
 DETECTOR_FLAGS = ("change_null", "confirm_change")
 
-# each mode's defaults of the flags that not every mode reads (None on the parser, so that a flag given
-# to a mode that does not read it is refused)
-SINGLE_RUN_DEFAULTS = {"surface": "thin_cardboard", "seed": 0, "sigma": "large"}
-STUDY_DEFAULTS = {"surfaces": "desk,foam,cardboard,thin_cardboard", "seeds": 5, "change": "desk:foam",
-                  "sigma": "large"}
-COMPARE_DEFAULTS = {"seeds": 5, "change": "desk:foam", "constant_steps": 300, "unseen": "thin_cardboard",
-                    "estimators": "paper,encoder,hybrid"}
+# the flags that not every mode reads: {mode that reads it: its default there}, for a single run
+# ("single"), --study ("study") and --compare ("compare")
+MODE_FLAGS = {
+    "surface": {"single": "thin_cardboard"}, "seed": {"single": 0}, "change_to": {"single": None},
+    "change_at": {"single": None}, "estimator": {"single": None, "study": None},
+    "sigma": {"single": "large", "study": "large"},
+    "surfaces": {"study": "desk,foam,cardboard,thin_cardboard"},
+    "seeds": {"study": 5, "compare": 5}, "change": {"study": "desk:foam", "compare": "desk:foam"},
+    "constant_steps": {"compare": 300}, "unseen_steps": {"compare": None},
+    "unseen": {"compare": "thin_cardboard"}, "estimators": {"compare": "paper,encoder,hybrid"},
+}
 
 
 def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
@@ -183,24 +187,18 @@ def run(args: argparse.Namespace) -> int:
     if args.compare and args.study:
         raise experiment.RecognitionError("--compare and --study: choose one")
     if args.compare:
-        mode = "--compare (it runs the estimators of --estimators on the same runs)"
-        refuse_unread(args, mode, "surface", "seed", "sigma", "change_to", "change_at", "surfaces",
-                      "estimator")
-        fill_defaults(args, **COMPARE_DEFAULTS)
+        settle_mode_flags(args, "compare", "--compare (it runs the estimators of --estimators on the same "
+                          "runs)", MODE_FLAGS)
         refuse_unread_estimator_settings(args, args.estimators.split(","), f"--compare of {args.estimators}")
     elif args.study:
-        mode = "--study (it runs each of --surfaces over --seeds seeds)"
-        refuse_unread(args, mode, "surface", "seed", "change_to", "change_at", "constant_steps",
-                      "unseen_steps", "unseen", "estimators")
-        fill_defaults(args, **STUDY_DEFAULTS)
+        settle_mode_flags(args, "study", "--study (it runs each of --surfaces over --seeds seeds)",
+                          MODE_FLAGS)
         refuse_unread_estimator_settings(args, [args.estimator or "paper"],
                                          f"--study with the {args.estimator or 'paper'} estimator")
     else:
         mode = "a single run (without --study or --compare)"
-        refuse_unread(args, mode, "surfaces", "seeds", "change", "constant_steps", "unseen_steps", "unseen",
-                      "estimators")
+        settle_mode_flags(args, "single", mode, MODE_FLAGS)
         refuse_parallel_flags(args, mode)
-        fill_defaults(args, **SINGLE_RUN_DEFAULTS)
     change = None
     if args.change is not None and args.change.lower() != "none":
         source, sep, target = args.change.partition(":")

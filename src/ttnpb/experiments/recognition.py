@@ -331,10 +331,10 @@ def unit_key(kind: str, model_path: str | Path, arguments: dict[str, Any]) -> st
 def _file_digest(path: str, size: int, modified_ns: int) -> str:
     """SHA-256 of the file at ``path``, read once per (size, modification time): a study keys all its
     units by one model file."""
-    import hashlib
+    from ttnpb.pipeline import hash_output
 
     del size, modified_ns  # part of the cache key only: a rewritten file is read again
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return hash_output(Path(path))
 
 
 def _planner_defaults() -> Any:
