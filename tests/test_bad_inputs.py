@@ -74,6 +74,14 @@ def test_collect_on_hardware_without_a_config_leaves_no_file(capsys, tmp_path):
     assert code == 2 and "robot.speed = 500" in err and not out.exists()
 
 
+def test_collect_refuses_yes_on_the_simulator_which_never_waits_for_enter(capsys, tmp_path):
+    out = tmp_path / "sim.h5"
+    code, err = run_cli(capsys, "collect", "--surfaces", "desk", "--steps", "2", "--out", out, "--yes",
+                        "--no-progress")
+    assert code == 2 and "--yes: the simulator (--backend sim) does not wait for Enter" in err
+    assert "drop it" in err and not out.exists()
+
+
 @pytest.fixture
 def model_file(tmp_path):
     torch.manual_seed(0)
@@ -249,6 +257,10 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
      "PB basic"),
     (("control", "--task", "1", "--pb", "online", "--estimator", "paper", "--refine-center", "window"),
      "--refine-center window: a run with the paper estimator does not read it"),
+    (("control", "--study", "--controllers", "adaptive", "--change-null", "center"), "--change-null center: "
+     "--study with the paper estimator does not read it"),
+    (("control", "--task", "1", "--pb", "online", "--estimator", "encoder", "--refine-center", "buffer"),
+     "--refine-center buffer: a run with the encoder estimator does not read it"),
     (("control", "--study", "--controllers", "basic,correct", "--estimator", "paper"),
      "--estimator paper: --study with --controllers basic,correct (no adaptive"),
     (("recognize", "--seeds", "3"),
@@ -260,6 +272,10 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
      "process"),
     (("recognize", "--estimator", "paper", "--confirm-change", "none"), "--confirm-change none: a run with "
      "the paper estimator does not read it"),
+    (("recognize", "--estimator", "encoder", "--lr", "0.01"), "--lr 0.01: a run with the encoder estimator "
+     "does not read it"),
+    (("recognize", "--compare", "--estimators", "encoder", "--momentum", "0.5"), "--momentum 0.5: --compare "
+     "of encoder does not read it"),
     (("recognize", "--compare", "--surface", "desk"), "--surface desk: --compare (it runs the estimators of "
      "--estimators on the same runs) does not read it"),
     (("recognize", "--compare", "--estimator", "hybrid"), "--estimator hybrid: --compare"),

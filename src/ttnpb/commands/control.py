@@ -123,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
         if "adaptive" not in controllers:
             refuse_unread(args, f"--study with --controllers {args.controllers} (no adaptive: no PB is "
                           "estimated online)", *ESTIMATOR_FLAGS)
+        else:
+            named = experiment.estimator_name(args.model, args.estimator, args.encoder)
+            refuse_unread_estimator_settings(args, [named], f"--study with the {named} estimator")
         require_simulator(args, "--study")
         sim_config = sim_config_from_args(args)
         with executor_from_args(args) as executor:
@@ -151,10 +154,11 @@ def run(args: argparse.Namespace) -> int:
     if not online:
         refuse_unread(args, f"a run with the fixed PB {pb_spec} (the estimator is for --pb online)",
                       *ESTIMATOR_FLAGS)
+    if online:  # the flags first: an estimator that needs an encoder fails on a missing one after them
+        named = experiment.estimator_name(args.model, args.estimator, args.encoder)
+        refuse_unread_estimator_settings(args, [named], f"a run with the {named} estimator")
     estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
                           if online else ("paper", None))
-    if online:
-        refuse_unread_estimator_settings(args, [estimator], f"a run with the {estimator} estimator")
     surface_path = None
     if args.follow is not None:
         from ttnpb.control.surface_path import SurfacePath

@@ -111,6 +111,9 @@ def run_collect(args: argparse.Namespace) -> int:
     if args.shape is not None:
         raise TTNPBError(f"--shape {args.shape}: name a curved surface in --surfaces as material@shape "
                          "(e.g. foam@cylinder), so flat and curved trials can share one file")
+    if args.yes and args.backend == "sim":
+        raise TTNPBError("--yes: the simulator (--backend sim) does not wait for Enter before a trial, so it "
+                         "does not read it; drop it")
     sim_config = sim_config_from_args(args)
     wipe_config = wipe_config_from_args(args)
     try:

@@ -32,9 +32,11 @@ REFINE_CENTER_CHOICES = ("window", "buffer", "run")
 REFINE_RADIUS_CHOICES = ("held_out", "scatter")
 CHANGE_NULL_CHOICES = ("estimate", "center")  # ttnpb.model.recognition.CHANGE_NULLS
 CHANGE_CONFIRM_CHOICES = ("none", "disc")  # ttnpb.model.recognition.CHANGE_CONFIRMS
-# the estimator settings that only hybrid reads, and those of the change detector (encoder and hybrid)
+# the estimator settings that only hybrid reads, those of the change detector (encoder and hybrid) and
+# those of the paper's gradient update (paper and hybrid; only recognize has them)
 HYBRID_FLAGS = ("refine_center", "refine_radius_from")
 DETECTOR_FLAGS = ("change_null", "confirm_change")
+UPDATE_FLAGS = ("lr", "momentum")
 
 # the flags that not every mode reads: {mode that reads it: its default there}, for a single run
 # ("single"), --study ("study") and --compare ("compare")
@@ -79,13 +81,16 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def refuse_unread_estimator_settings(args: argparse.Namespace, estimators, what: str) -> None:
-    """Refuse hybrid's disc flags where no estimator of ``estimators`` is hybrid, and the change
-    detector's where none is encoder or hybrid (the paper's update has neither)."""
+    """Refuse hybrid's disc flags where no estimator of ``estimators`` is hybrid, the change detector's
+    where none is encoder or hybrid (the paper's update has neither), and the update's learning rate and
+    momentum where none is paper or hybrid (the encoder alone runs no update)."""
     names = {e.strip() for e in estimators}
     if "hybrid" not in names:
         refuse_unread(args, what, *HYBRID_FLAGS)
     if not names & {"encoder", "hybrid"}:
         refuse_unread(args, what, *DETECTOR_FLAGS)
+    if not names & {"paper", "hybrid"}:
+        refuse_unread(args, what, *UPDATE_FLAGS)
 
 
 def recognition_config_from_args(args: argparse.Namespace):
@@ -243,13 +248,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0
 
+    from ttnpb.experiments.control import estimator_name, resolve_estimator
+
+    named = estimator_name(args.model, args.estimator, args.encoder)
+    refuse_unread_estimator_settings(args, [named], f"a run with the {named} estimator")
     surface = surface_from_args(args)
     change_to = None if args.change_to is None else surface_from_args(args, args.change_to)
     model = load_model(args.model)
-    from ttnpb.experiments.control import resolve_estimator
-
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
-    refuse_unread_estimator_settings(args, [estimator], f"a run with the {estimator} estimator")
     change_at = args.change_at if args.change_at is not None else args.steps // 2
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -106,14 +106,24 @@ def resolve_estimator(model_path: str | Path, model, estimator: str | None,
     """(estimator name, FittedEncoder or None) for Adaptive: ``None`` picks ``hybrid`` when the model
     has an encoder (``encoder_path``, or the file beside the model), else ``paper``; an estimator that
     needs the encoder fails here, before the robot moves, when there is none."""
-    from ttnpb.model.encoder import encoder_path_for, load_encoder_for
+    from ttnpb.model.encoder import load_encoder_for
 
-    if estimator is None:
-        has_encoder = Path(encoder_path or encoder_path_for(model_path)).is_file()
-        estimator = "hybrid" if has_encoder else "paper"
+    estimator = estimator_name(model_path, estimator, encoder_path)
     if estimator == "paper":
         return estimator, None
     return estimator, load_encoder_for(model_path, model, encoder_path)
+
+
+def estimator_name(model_path: str | Path, estimator: str | None, encoder_path: str | Path | None = None
+                   ) -> str:
+    """The estimator Adaptive runs: ``estimator``, or for ``None`` ``hybrid`` when the model has an
+    encoder (``encoder_path``, or the file beside the model) and ``paper`` when not. It opens no file, so
+    a command checks its flags against it before it loads anything."""
+    from ttnpb.model.encoder import encoder_path_for
+
+    if estimator is not None:
+        return estimator
+    return "hybrid" if Path(encoder_path or encoder_path_for(model_path)).is_file() else "paper"
 
 
 def run_control(model, surface: SurfaceLike, task: Task | int | str, controller: str = "correct",
