@@ -74,14 +74,6 @@ def test_collect_on_hardware_without_a_config_leaves_no_file(capsys, tmp_path):
     assert code == 2 and "robot.speed = 500" in err and not out.exists()
 
 
-def test_collect_refuses_yes_on_the_simulator_which_never_waits_for_enter(capsys, tmp_path):
-    out = tmp_path / "sim.h5"
-    code, err = run_cli(capsys, "collect", "--surfaces", "desk", "--steps", "2", "--out", out, "--yes",
-                        "--no-progress")
-    assert code == 2 and "--yes: the simulator (--backend sim) does not wait for Enter" in err
-    assert "drop it" in err and not out.exists()
-
-
 @pytest.fixture
 def model_file(tmp_path):
     torch.manual_seed(0)

@@ -50,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                          help="[s] most wall time between writes of a running trial's steps")
     collect.add_argument("--no-progress", action="store_true", help="no progress bars")
     collect.add_argument("--yes", action="store_true",
-                         help="hardware: do not wait for Enter before each trial")
+                         help="hardware: do not wait for Enter before each trial (the simulator never waits)")
     add_backend_arguments(collect)
     add_executor_arguments(collect, workers_help="processes recording trials in parallel (sim)")
     collect.set_defaults(func=run_collect)
@@ -111,9 +111,6 @@ def run_collect(args: argparse.Namespace) -> int:
     if args.shape is not None:
         raise TTNPBError(f"--shape {args.shape}: name a curved surface in --surfaces as material@shape "
                          "(e.g. foam@cylinder), so flat and curved trials can share one file")
-    if args.yes and args.backend == "sim":
-        raise TTNPBError("--yes: the simulator (--backend sim) does not wait for Enter before a trial, so it "
-                         "does not read it; drop it")
     sim_config = sim_config_from_args(args)
     wipe_config = wipe_config_from_args(args)
     try:
