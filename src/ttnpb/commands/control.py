@@ -151,12 +151,12 @@ def run(args: argparse.Namespace) -> int:
     pb_spec = args.pb if args.pb is not None else pb_surface
     # fail before the robot moves (with --pb left out, Correct's error names --pb-surface)
     online = isinstance(resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface), str)
-    if not online:
-        refuse_unread(args, f"a run with the fixed PB {pb_spec} (the estimator is for --pb online)",
-                      *ESTIMATOR_FLAGS)
     if online:  # the flags first: an estimator that needs an encoder fails on a missing one after them
         named = experiment.estimator_name(args.model, args.estimator, args.encoder)
         refuse_unread_estimator_settings(args, [named], f"a run with the {named} estimator")
+    else:
+        refuse_unread(args, f"a run with the fixed PB {pb_spec} (the estimator is for --pb online)",
+                      *ESTIMATOR_FLAGS)
     estimator, encoder = (experiment.resolve_estimator(args.model, model, args.estimator, args.encoder)
                           if online else ("paper", None))
     surface_path = None
