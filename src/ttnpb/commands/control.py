@@ -28,7 +28,7 @@ from ttnpb.commands.recognize import (
     HYBRID_FLAGS,
     add_estimator_arguments,
     recognition_config_from_args,
-    refuse_unread_estimator_settings,
+    refuse_settings_the_estimator_does_not_read,
 )
 
 # the flags that only a single run ("single") or only --study ("study") reads: {mode: default there}
@@ -124,8 +124,7 @@ def run(args: argparse.Namespace) -> int:
             refuse_unread(args, f"--study with --controllers {args.controllers} (no adaptive: no PB is "
                           "estimated online)", *ESTIMATOR_FLAGS)
         else:
-            named = experiment.estimator_name(args.model, args.estimator, args.encoder)
-            refuse_unread_estimator_settings(args, [named], f"--study with the {named} estimator")
+            refuse_settings_the_estimator_does_not_read(args, "--study")
         require_simulator(args, "--study")
         sim_config = sim_config_from_args(args)
         with executor_from_args(args) as executor:
@@ -152,8 +151,7 @@ def run(args: argparse.Namespace) -> int:
     # fail before the robot moves (with --pb left out, Correct's error names --pb-surface)
     online = isinstance(resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface), str)
     if online:  # the flags first: an estimator that needs an encoder fails on a missing one after them
-        named = experiment.estimator_name(args.model, args.estimator, args.encoder)
-        refuse_unread_estimator_settings(args, [named], f"a run with the {named} estimator")
+        refuse_settings_the_estimator_does_not_read(args, "a run")
     else:
         refuse_unread(args, f"a run with the fixed PB {pb_spec} (the estimator is for --pb online)",
                       *ESTIMATOR_FLAGS)

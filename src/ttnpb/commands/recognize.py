@@ -93,6 +93,16 @@ def refuse_unread_estimator_settings(args: argparse.Namespace, estimators, what:
         refuse_unread(args, what, *UPDATE_FLAGS)
 
 
+def refuse_settings_the_estimator_does_not_read(args: argparse.Namespace, mode: str) -> None:
+    """Refuse the estimator settings that the estimator of ``mode`` (e.g. "a run") does not read: the
+    one ``--estimator`` names, or else the model's default (``estimator_name``: hybrid when an encoder lies
+    beside the model). It opens no file, so a bad flag is named before a missing encoder."""
+    from ttnpb.experiments.control import estimator_name
+
+    named = estimator_name(args.model, args.estimator, args.encoder)
+    refuse_unread_estimator_settings(args, [named], f"{mode} with the {named} estimator")
+
+
 def recognition_config_from_args(args: argparse.Namespace):
     """The online estimator's settings from --refine-center, --refine-radius-from, --change-null,
     --confirm-change (and --lr/--momentum where the command has them); the defaults for what is not
@@ -248,10 +258,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.out / 'recognition.json'}, {args.out / 'pb_trajectories.png'}")
         return 0
 
-    from ttnpb.experiments.control import estimator_name, resolve_estimator
+    from ttnpb.experiments.control import resolve_estimator
 
-    named = estimator_name(args.model, args.estimator, args.encoder)
-    refuse_unread_estimator_settings(args, [named], f"a run with the {named} estimator")
+    refuse_settings_the_estimator_does_not_read(args, "a run")
     surface = surface_from_args(args)
     change_to = None if args.change_to is None else surface_from_args(args, args.change_to)
     model = load_model(args.model)
