@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import connected_components
 # bottom to top; names on one line share a layer
 LAYERS = [
     ["errors"],
-    ["config", "plotting", "execution", "version"],
+    ["config", "plotting", "execution", "array_files", "version"],
     ["arm", "sensor"],
     ["sim"],
     ["robot", "hardware"],

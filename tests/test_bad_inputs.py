@@ -312,3 +312,104 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
                         "--steps", "2", "--out", in_the_way, "--no-progress")
     assert code == 2 and err == f"ttnpb: error: {in_the_way}: is a file, where a folder is needed"
+
+
+@pytest.mark.parametrize("command", [
+    ("sim", "--surface", "desk", "--steps", "2"),
+    ("collect", "--surfaces", "desk", "--steps", "2", "--no-progress"),
+    ("train", "DATA", "--epochs", "1"),
+    ("train-encoder", "MODEL", "DATA"),
+    ("recognize", "--model", "MODEL", "--steps", "2", "--no-progress"),
+    ("control", "--model", "MODEL", "--task", "1", "--steps", "2", "--no-progress"),
+    ("control", "--model", "MODEL", "--study", "--seeds", "1", "--steps", "2", "--no-progress"),
+    ("scan", "--points", "POINTS"),
+    ("hw", "twin"),
+])
+@pytest.mark.parametrize("seed", ["-1", str(2**32)])
+def test_a_seed_outside_its_range_is_one_line_before_anything_runs(capsys, tmp_path, model_file, command,
+                                                                   seed):
+    """numpy refuses a negative seed only once a run has begun (a traceback), and an HDF5 attribute cannot
+    hold one beyond int64: every command's --seed is checked first, nothing is written."""
+    data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
+    points = tmp_path / "points.npy"
+    np.save(points, np.random.default_rng(0).uniform(0, 100, size=(200, 3)))
+    names = {"MODEL": model_file, "DATA": data, "POINTS": points}
+    out = tmp_path / ("out.h5" if command[0] == "collect" else "out.pt" if command[0] == "train" else "out")
+    argv = [names.get(a, a) for a in command]
+    code, err = run_cli(capsys, *argv, "--seed", seed, "--out", out)
+    assert code == 2 and err == f"ttnpb: error: --seed = {seed}: expected an integer from 0 to {2**32 - 1}"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [
+    ("control", "--model", "MODEL", "--study", "--steps", "2", "--no-progress"),
+    ("recognize", "--model", "MODEL", "--study", "--steps", "2", "--no-progress"),
+    ("recognize", "--model", "MODEL", "--compare", "--steps", "2", "--no-progress"),
+    ("evaluate", "MODEL", "DATA"),
+])
+def test_a_study_of_no_seeds_is_refused_not_run_into_an_empty_table(capsys, tmp_path, model_file, command):
+    data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
+    out = tmp_path / "out"
+    argv = [{"MODEL": model_file, "DATA": data}.get(a, a) for a in command]
+    code, err = run_cli(capsys, *argv, "--seeds", "0", "--out", out)
+    assert code == 2 and err == "ttnpb: error: --seeds = 0: expected a positive integer"
+    assert not out.exists()
+
+
+def test_the_studies_refuse_no_seeds_from_python_too(model_file, tmp_path):
+    from ttnpb.experiments.control import run_control_study
+    from ttnpb.experiments.recognition import RecognitionError, run_recognition_study
+    from ttnpb.planning.policies import ControllerError
+
+    with pytest.raises(ControllerError, match=r"seeds = 0: expected a positive integer"):
+        run_control_study(model_file, "foam", tmp_path / "c", seeds=0)
+    with pytest.raises(RecognitionError, match=r"first_seed = -2: expected an integer from 0"):
+        run_recognition_study(model_file, tmp_path / "r", first_seed=-2)
+    assert not (tmp_path / "c").exists() and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (("--change-at", "1"), "--change-at 1: a run without --change-to (no surface to change to) does not read "
+     "it; drop it"),
+    (("--change-to", "foam", "--change-at", "4"), "--change-at = 4: expected a step from 1 to 3, inside the "
+     "run of 4 steps"),
+    (("--change-to", "foam", "--change-at", "0"), "--change-at = 0: expected a step from 1 to 3"),
+    (("--change-to", "foam", "--steps", "1"), "--change-at (by default half of --steps) = 0: a change of "
+     "surface needs a run of at least 2 steps (this one has 1)"),
+])
+def test_a_change_of_surface_outside_the_run_is_refused_not_recorded(capsys, tmp_path, model_file, flags,
+                                                                     message):
+    """Before, a change after the run's end (or with no surface to change to) ran and recorded a change of
+    surface that never happened."""
+    out = tmp_path / "out"
+    steps = () if "--steps" in flags else ("--steps", "4")
+    code, err = run_cli(capsys, "recognize", "--model", model_file, "--surface", "desk", *steps, *flags,
+                        "--out", out, "--no-progress")
+    assert code == 2 and message in err, err
+    assert not out.exists()
+
+
+def test_a_change_of_surface_is_checked_against_the_run_in_python(model_file):
+    from ttnpb.experiments.recognition import RecognitionError, run_recognitions
+    from ttnpb.model.checkpoint import load_model
+
+    model = load_model(model_file)
+    with pytest.raises(RecognitionError, match=r"change_at = 5: expected a step from 1 to 4"):
+        run_recognitions(model, "desk", 5, change_to="foam", change_at=5)
+    with pytest.raises(RecognitionError, match=r"change_at = None: expected a step"):
+        run_recognitions(model, "desk", 5, change_to="foam")  # before: ran on desk, recorded a change at 0
+    with pytest.raises(RecognitionError, match=r"change_at = 2: no change_to surface"):
+        run_recognitions(model, "desk", 5, change_at=2)
+    run, = run_recognitions(model, "desk", 3, change_to="foam", change_at=2)
+    assert run.change == {"to": "foam", "at": 2}
+
+
+def test_seeds_in_config_files_are_checked_as_on_the_command_line():
+    from ttnpb.config import ConfigError, from_dict
+    from ttnpb.model.encoder import EncoderConfig
+
+    with pytest.raises(ConfigError, match=r"training.seed = -3: expected an integer from 0 to 4294967295"):
+        from_dict(TrainConfig, {"seed": -3})
+    with pytest.raises(ConfigError, match=r"encoder.seed = 4294967296: expected an integer from 0"):
+        EncoderConfig(seed=2**32)
+    assert TrainConfig(seed=np.int64(7)).seed == 7 and from_dict(TrainConfig, {"seed": 7}).seed == 7

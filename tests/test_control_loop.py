@@ -112,7 +112,12 @@ def test_bad_arguments_fail_with_one_clear_line(small_model: Path, tmp_path: Pat
                  str(tmp_path)]) == 2
     assert "cannot import module 'nope.module'" in capsys.readouterr().err
     assert main(["control", "--model", str(small_model), "--pb", "granite", "--out", str(tmp_path)]) == 2
-    assert "expected basic, online, x,y or a trained surface (desk, foam)" in capsys.readouterr().err
+    assert ("--pb 'granite': expected basic, correct, wrong, online (adaptive), x,y or a trained surface "
+            "(desk, foam)") in capsys.readouterr().err
+    assert main(["control", "--model", str(small_model), "--study", "--controllers", "basic,magic",
+                 "--out", str(tmp_path / "study")]) == 2
+    assert "controller 'magic': expected basic, correct" in capsys.readouterr().err
+    assert not (tmp_path / "study").exists()
     assert main(["control", "--model", str(small_model), "--gamma-max", "0", "--out", str(tmp_path)]) == 2
     assert "planner.gamma_max = 0.0: expected a positive number" in capsys.readouterr().err
     assert main(["control", "--model", str(small_model), "--smoothing", "-1", "--out", str(tmp_path)]) == 2

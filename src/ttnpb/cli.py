@@ -8,6 +8,7 @@ import importlib
 import os
 import sys
 
+from ttnpb.commands.common import check_seed_arguments
 from ttnpb.errors import TTNPBError
 from ttnpb.version import __version__
 
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        check_seed_arguments(args)
         return int(args.func(args) or 0)
     except TTNPBError as err:
         print(f"ttnpb: error: {err}", file=sys.stderr)

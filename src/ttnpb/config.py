@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import re
 import types
 import typing
@@ -146,6 +147,26 @@ def load_yaml(path: str | Path) -> Any:
 
 def _positive(where: str, value: float) -> None:
     _check(value > 0, where, value, "a positive number")
+
+
+MAX_SEED = 2**32 - 1  # seeds run from 0 to this (numpy's legacy range; HDF5 stores them as int64)
+
+
+def check_seed(where: str, value: Any, error: type[TTNPBError] = ConfigError) -> int:
+    """``value`` if it is a seed, an integer from 0 to ``MAX_SEED``; else ``error`` naming ``where``.
+    numpy's generators refuse negative seeds with a traceback, and an HDF5 attribute cannot hold one
+    beyond int64, so every seed a user gives is checked here first."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= MAX_SEED:
+        raise error(f"{where} = {value!r}: expected an integer from 0 to {MAX_SEED}")
+    return int(value)
+
+
+def check_count(where: str, value: Any, error: type[TTNPBError] = ConfigError) -> int:
+    """``value`` if it is a positive integer (a number of seeds, runs, steps); else ``error`` naming
+    ``where``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise error(f"{where} = {value!r}: expected a positive integer")
+    return int(value)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -7,7 +7,7 @@ import contextlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-from ttnpb.config import WipeConfig
+from ttnpb.config import WipeConfig, check_count, check_seed
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, make_executor, shutdown_executor
 from ttnpb.robot.base import Robot
@@ -63,6 +63,18 @@ def sim_config_from_args(args: argparse.Namespace):
     from ttnpb.sim.config import SimConfig
 
     return SimConfig.from_yaml(sim_config_path)
+
+
+def check_seed_arguments(args: argparse.Namespace) -> None:
+    """Check every command's ``--seed`` (an integer from 0 to ``ttnpb.config.MAX_SEED``) and ``--seeds``
+    (a positive count) before it runs: numpy refuses a negative seed only once a run has begun, with a
+    traceback, and a study of no seeds would end in an empty table. A flag left out (None) is skipped."""
+    seed = getattr(args, "seed", None)
+    if seed is not None:
+        check_seed("--seed", seed, TTNPBError)
+    seeds = getattr(args, "seeds", None)
+    if seeds is not None:
+        check_count("--seeds", seeds, TTNPBError)
 
 
 def require_simulator(args: argparse.Namespace, what: str) -> None:

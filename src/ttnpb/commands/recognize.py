@@ -138,7 +138,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--change-to", default=None, metavar="SURFACE",
                         help="swap the simulated surface to this one after --change-at steps")
     parser.add_argument("--change-at", type=int, default=None, metavar="STEP",
-                        help="step of the change of surface (default: half of --steps)")
+                        help="with --change-to: the step after which the surface changes, from 1 to "
+                        "--steps - 1 (default: half of --steps)")
     parser.add_argument("--lr", type=float, default=None, help="PB learning rate (default 0.003)")
     parser.add_argument("--momentum", type=float, default=None, help="PB momentum (default 0.9)")
     add_estimator_arguments(parser)
@@ -263,16 +264,23 @@ def run(args: argparse.Namespace) -> int:
     refuse_settings_the_estimator_does_not_read(args, "a run")
     surface = surface_from_args(args)
     change_to = None if args.change_to is None else surface_from_args(args, args.change_to)
+    change_at = None
+    if change_to is None:
+        refuse_unread(args, "a run without --change-to (no surface to change to)", "change_at")
+    else:  # checked here, before the model loads, with the flag's name
+        given = args.change_at is not None
+        change_at = args.change_at if given else args.steps // 2
+        experiment.check_change_step(change_at, args.steps,
+                                     "--change-at" if given else "--change-at (by default half of --steps)")
     model = load_model(args.model)
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
-    change_at = args.change_at if args.change_at is not None else args.steps // 2
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
     bar = experiment._progress_bar(args.steps, f"recognize on {surface.name}", not args.no_progress)
     with robot:
         run_ = experiment.run_recognition(
             model, surface, args.steps, args.seed, change_to=change_to,
-            change_at=change_at if change_to else None, recognition=config, sigma=args.sigma,
+            change_at=change_at, recognition=config, sigma=args.sigma,
             wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder)
     bar.close()
     experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",
@@ -304,8 +312,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | None, object]]:
     """(name, recorded surface or None, recording) of each recording in ``path``."""
-    import numpy as np
-
+    from ttnpb.array_files import load_arrays
     from ttnpb.model.recognition import PBFitError
 
     if not path.is_file():
@@ -314,12 +321,20 @@ def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | N
         if trials:
             raise PBFitError(f"--trial selects trials of a dataset; {path} is one run's log")
         try:
-            log = dict(np.load(path, allow_pickle=False))
-        except (OSError, ValueError) as err:
-            raise PBFitError(f"{path}: cannot read the log ({err})") from None
+            log = load_arrays(path)
+        except OSError as err:
+            raise PBFitError(f"{path}: cannot read the log ({err.strerror or err})") from None
+        except ValueError as err:
+            raise PBFitError(f"{path}: not a run's log.npz ({err})") from None
         surface = None
         if "attrs" in log:  # control's log: its attributes as JSON
-            surface = json.loads(str(log["attrs"])).get("surface")
+            try:
+                attrs = json.loads(str(log["attrs"]))
+            except ValueError:
+                attrs = None
+            if not isinstance(attrs, dict):
+                raise PBFitError(f"{path}: not a run's log.npz (its attrs are not a JSON object)")
+            surface = attrs.get("surface")
         elif "surface" in log:  # sim's log
             surface = str(log["surface"])
         return [(path.stem, surface, log)]
@@ -339,7 +354,7 @@ def run_fit_pb(args: argparse.Namespace) -> int:
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments.evaluation import pb_pca, project_pbs, surface_positions
     from ttnpb.model.checkpoint import load_model
-    from ttnpb.model.recognition import fit_pb
+    from ttnpb.model.recognition import PBFitError, fit_pb
 
     pin_torch_to_one_thread()
     recordings = _recordings(args.data, args.trial)  # a bad file fails before the model loads
@@ -350,7 +365,11 @@ def run_fit_pb(args: argparse.Namespace) -> int:
           + ", ".join(f"{s} ({p[0]:+.3f}, {p[1]:+.3f})" for s, p in positions.items()))
     fits = []
     for name, surface, recording in recordings:
-        fit = fit_pb(model, recording)
+        try:
+            fit = fit_pb(model, recording)
+        except PBFitError as err:  # say which file (and which trial of it) the message is about
+            where = str(args.data) if args.data.suffix == ".npz" else f"{args.data}, trial {name}"
+            raise PBFitError(f"{where}: {err}") from None
         pc = project_pbs(fit.pb, mean, components)
         fits.append({"recording": name, "recorded_surface": surface, "pb": fit.pb.tolist(),
                      "pc": pc.tolist(), "nearest": fit.nearest, "distances": fit.distances,

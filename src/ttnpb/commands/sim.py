@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +87,13 @@ def _check_steps(steps: int) -> None:
         raise TTNPBError(f"--steps = {steps}: expected at least 1")
 
 
-def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool = False):  # noqa: ANN202
+def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool = False,
+          before_run: Callable[[], None] | None = None):  # noqa: ANN202
     """Run the Basic wipe with a progress bar; returns (robot surface top, WipeResult, WipeConfig). A
     ``measurement`` (compliance) is ended by Ctrl-C (``KeyboardInterrupt``) rather than computed from the
-    steps before it; a plain run keeps them."""
+    steps before it; a plain run keeps them. ``before_run`` is called once every input has been read and
+    the robot built, before the first step (where a command makes its output folder: a bad input then
+    leaves none behind)."""
     from tqdm import tqdm
 
     from ttnpb.control.loop import ConstantInput, interruption_ends_the_study, run_wipe
@@ -103,6 +107,8 @@ def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool 
 
         surface_path = SurfacePath.from_file(follow)
     with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe, shape=args.shape) as robot:
+        if before_run is not None:
+            before_run()
         with (tqdm(total=steps, desc=desc, unit="step", leave=False) as bar,
               interruption_ends_the_study() if measurement else contextlib.nullcontext()):
             result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update,
@@ -187,11 +193,14 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int =
 
 def run_sim(args: argparse.Namespace) -> int:
     _check_steps(args.steps)
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"--out {args.out}: cannot create the folder ({err.strerror})") from None
-    robot, result, _ = _wipe(args, args.steps, f"sim {args.surface}")
+
+    def make_out() -> None:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OutputError(f"--out {args.out}: cannot create the folder ({err.strerror})") from None
+
+    robot, result, _ = _wipe(args, args.steps, f"sim {args.surface}", before_run=make_out)
     if not result.records:
         raise TTNPBError("the wipe recorded no step")
     arrays = records_to_arrays(result.records)

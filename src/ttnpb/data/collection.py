@@ -46,7 +46,7 @@ import numpy as np
 import yaml
 from tqdm.auto import tqdm
 
-from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, to_dict
+from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_seed, to_dict
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.data.dataset import (
     STATUS_COMPLETE,
@@ -463,8 +463,7 @@ def collect_dataset(
         raise CollectionError(f"steps = {steps!r}: expected a positive integer")
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise CollectionError(f"workers = {workers!r}: expected a positive integer")
-    if seed < 0:
-        raise CollectionError(f"seed = {seed!r}: expected an integer >= 0")
+    check_seed("seed", seed, CollectionError)
     if not flush_interval > 0:
         raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive number of seconds")
     if resume and overwrite:

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import WipeConfig
+from ttnpb.config import WipeConfig, check_count, check_seed
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
@@ -289,6 +289,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     )
     from ttnpb.model.checkpoint import load_model
 
+    check_count("seeds", seeds, ControllerError)
+    check_seed("first_seed", first_seed, ControllerError)
     model = load_model(model_path)
     estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
     ref = surface_ref(surface)
@@ -296,6 +298,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     if "correct" in controllers and correct not in model.surfaces:
         raise ControllerError(f"surface {correct!r} has no trained PB, so 'correct' is undefined; "
                               f"trained: {', '.join(model.surfaces)} (choose one with --pb-surface)")
+    for controller in controllers:  # a bad one fails here, before anything is written
+        resolve_pb(model, controller, correct, wrong_surface, what="controller")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bar = _progress_bar(len(tasks) * len(controllers) * seeds * steps, f"control on {surface}", progress)

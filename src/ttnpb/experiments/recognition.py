@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import numbers
 import os
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig
+from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_count, check_seed
 from ttnpb.control.loop import StepRecord, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, finished_units
@@ -77,6 +78,19 @@ class RecognitionRun:
         return None
 
 
+def check_change_step(change_at: Any, steps: int, where: str = "change_at") -> None:
+    """Refuse a change of surface after step ``change_at`` that does not fall inside a run of ``steps``
+    steps with a step on each surface (1 to ``steps`` - 1): outside, the run would record a change that
+    never happened. ``where`` names the setting in the message."""
+    if steps < 2:
+        raise RecognitionError(f"{where} = {change_at!r}: a change of surface needs a run of at least 2 "
+                               f"steps (this one has {steps})")
+    whole = isinstance(change_at, numbers.Integral) and not isinstance(change_at, bool)
+    if not whole or not 1 <= change_at < steps:
+        raise RecognitionError(f"{where} = {change_at!r}: expected a step from 1 to {steps - 1}, inside the "
+                               f"run of {steps} steps")
+
+
 def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0, *,
                     change_to: SurfaceLike | None = None, change_at: int | None = None,
                     recognition: RecognitionConfig | None = None, sigma: str | tuple[float, float] = "large",
@@ -87,7 +101,8 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
 
     ``estimator``: ``paper``, ``encoder`` or ``hybrid`` (:func:`ttnpb.model.recognition.make_estimator`;
     the last two need ``encoder``, a FittedEncoder, and take ``detector``, a ChangeDetectorConfig).
-    ``change_to``/``change_at``: swap the simulated surface after step ``change_at`` (``set_surface``).
+    ``change_to``/``change_at``: swap the simulated surface after step ``change_at`` (``set_surface``), a
+    step from 1 to ``steps`` - 1 (:func:`check_change_step`); ``change_at`` without ``change_to`` is refused.
     ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
     ``sigma``: the random walk's (σ_θ, σ_z), a name of ``PAPER_SIGMAS`` or a pair.
     """
@@ -116,6 +131,10 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
 
     if not estimators:
         raise RecognitionError("no estimator to run")
+    if change_to is not None:
+        check_change_step(change_at, steps)
+    elif change_at is not None:
+        raise RecognitionError(f"change_at = {change_at!r}: no change_to surface to change to")
     on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
     surface = surface_ref(surface, simulated=on_simulator)
     change_to = None if change_to is None else surface_ref(change_to, simulated=on_simulator)
@@ -137,7 +156,7 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
             one.observe(model, record)
         forces.append(record.forces)
         inputs.append(record.u)
-        if change_to is not None and change_at is not None and record.step == change_at - 1:
+        if change_to is not None and record.step == change_at - 1:
             robot.set_surface(change_to)
 
     try:
@@ -148,7 +167,7 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
             robot.disconnect()
     if not forces:
         raise RecognitionError(f"recognition on {surface.name!r} recorded no step ({result.violation})")
-    change = None if change_to is None else {"to": change_to.name, "at": int(change_at or 0)}
+    change = None if change_to is None else {"to": change_to.name, "at": int(change_at)}
     return [RecognitionRun(
         surface=surface.name, seed=seed, pb_history=np.stack(one.history), nearest=one.nearest,
         distances=surface_distances(model, one.history[-1]), change=change,
@@ -459,6 +478,8 @@ def run_recognition_study(model_path: str | Path, out_dir: str | Path,
     from ttnpb.model.checkpoint import load_model
     from ttnpb.model.encoder import load_encoder_for
 
+    check_count("seeds", seeds, RecognitionError)
+    check_seed("first_seed", first_seed, RecognitionError)
     model = load_model(model_path)
     encoder = None if estimator == "paper" else load_encoder_for(model_path, model, encoder_path)
     out = Path(out_dir)

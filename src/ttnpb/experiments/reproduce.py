@@ -48,7 +48,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb.config import ConfigError, from_dict, load_yaml, to_dict
+from ttnpb.config import ConfigError, check_seed, from_dict, load_yaml, to_dict
 from ttnpb.experiments.curved import CurvedSettings
 from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
@@ -82,11 +82,6 @@ def _check_positive(where: str, value: int) -> None:
         raise ConfigError(f"{where} = {value!r}: expected a positive integer")
 
 
-def _check_seed(where: str, value: int) -> None:
-    if value < 0:
-        raise ConfigError(f"{where} = {value!r}: expected an integer >= 0")
-
-
 @dataclass(frozen=True)
 class CollectSettings:
     """The training set: every surface with every σ setting (``ttnpb.config.PAPER_SIGMAS``)."""
@@ -98,7 +93,7 @@ class CollectSettings:
     workers: int = 2  # local cores of the run (replicas side by side; in each: trials, the two trainings)
 
     def __post_init__(self) -> None:
-        _check_seed("collect.seed", self.seed)
+        check_seed("collect.seed", self.seed)
         _check_names("collect.surfaces", self.surfaces)
         _check_names("collect.sigmas", self.sigmas, ("large", "small"))
         _check_positive("collect.steps", self.steps)
@@ -119,7 +114,7 @@ class RecognitionSettings:
 
     def __post_init__(self) -> None:
         _check_names("recognition.surfaces", self.surfaces)
-        _check_seed("recognition.first_seed", self.first_seed)
+        check_seed("recognition.first_seed", self.first_seed)
         _check_positive("recognition.seeds", self.seeds)
         _check_positive("recognition.steps", self.steps)
         _check_positive("recognition.change_steps", self.change_steps)
@@ -152,7 +147,7 @@ class ControlSettings:
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"control.estimator = {self.estimator!r}: expected one of "
                               f"{', '.join(ESTIMATORS)}")
-        _check_seed("control.first_seed", self.first_seed)
+        check_seed("control.first_seed", self.first_seed)
         if not 0 <= self.warmup < self.steps:
             raise ConfigError(f"control.warmup = {self.warmup!r}: expected 0 <= warmup < control.steps "
                               f"({self.steps})")
@@ -208,7 +203,7 @@ class EncoderSettings:
     def __post_init__(self) -> None:
         for name in ("window", "iterations", "batch"):
             _check_positive(f"encoder.{name}", getattr(self, name))
-        _check_seed("encoder.seed", self.seed)
+        check_seed("encoder.seed", self.seed)
 
     def encoder_config(self) -> Any:
         from ttnpb.model.encoder import EncoderConfig
@@ -243,7 +238,7 @@ class ComparisonSettings:
         _check_names("comparison.estimators", self.estimators, ESTIMATORS)
         for name in ("seeds", "change_at", "change_steps", "constant_seeds"):
             _check_positive(f"comparison.{name}", getattr(self, name))
-        _check_seed("comparison.first_seed", self.first_seed)
+        check_seed("comparison.first_seed", self.first_seed)
         if self.constant_seeds > self.seeds:
             raise ConfigError(f"comparison.constant_seeds = {self.constant_seeds!r}: expected at most "
                               f"comparison.seeds ({self.seeds})")

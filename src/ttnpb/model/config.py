@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ttnpb.config import _check, _positive, from_dict, load_yaml
+from ttnpb.config import _check, _positive, check_seed, from_dict, load_yaml
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
@@ -96,6 +96,7 @@ class TrainConfig:
         _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
         _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
                f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
+        check_seed("training.seed", self.seed)
         _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
         _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
                ">= 0")

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from ttnpb import __version__
-from ttnpb.config import ConfigError, from_dict, to_dict
+from ttnpb.config import ConfigError, check_seed, from_dict, to_dict
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, atomic_torch_save, read_torch_file
 from ttnpb.model.features import require_xyz
 from ttnpb.model.network import TTNPB
@@ -65,6 +65,7 @@ class EncoderConfig:
                 raise ConfigError(f"encoder.{name} = {value!r}: expected an integer >= 1")
         if not self.lr > 0:
             raise ConfigError(f"encoder.lr = {self.lr!r}: expected a positive number")
+        check_seed("encoder.seed", self.seed)
 
 
 class PBEncoder(nn.Module):

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ttnpb.array_files import load_array
 from ttnpb.errors import TTNPBError
 
 UNITS_TO_MM = {"mm": 1.0, "m": 1000.0}
@@ -92,7 +93,7 @@ def load_point_cloud(path: str | Path, units: str = "mm", transform: np.ndarray 
         raise PointCloudError(f"units = {units!r}: expected one of {sorted(UNITS_TO_MM)}")
     try:
         if path.suffix == ".npy":
-            points = np.load(path, allow_pickle=False)
+            points = load_array(path)
         elif path.suffix == ".ply":
             points = _read_ply(path)
         else:
@@ -114,7 +115,7 @@ def load_point_cloud(path: str | Path, units: str = "mm", transform: np.ndarray 
         matrix = transform
         if isinstance(transform, (str, Path)):
             try:
-                matrix = (np.load(transform) if str(transform).endswith(".npy") else np.loadtxt(transform))
+                matrix = load_array(transform) if str(transform).endswith(".npy") else np.loadtxt(transform)
             except (OSError, ValueError) as err:
                 raise PointCloudError(f"transform {transform}: cannot read a 4 x 4 matrix ({err})") from None
         matrix = np.asarray(matrix, dtype=np.float64)

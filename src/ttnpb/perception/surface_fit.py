@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ttnpb.array_files import load_arrays
 from ttnpb.config import ConfigError, PathConfig
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import PAD_SIZE_MM
@@ -101,13 +102,17 @@ class FittedSurface:
     def load(cls, path: str | Path) -> FittedSurface:
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as data:
-                fields = {name: np.asarray(data[name]) for name in ("x", "y", "heights", "gradients",
-                                                                    "points_used")}
-        except (OSError, ValueError) as err:
-            raise SurfaceFitError(f"{path}: cannot read a fitted surface ({err})") from None
-        except KeyError as err:
-            raise SurfaceFitError(f"{path}: not a fitted surface (no {err} array)") from None
+            data = load_arrays(path)
+        except OSError as err:
+            raise SurfaceFitError(f"{path}: cannot read a fitted surface ({err.strerror or err})") from None
+        except ValueError as err:
+            raise SurfaceFitError(f"{path}: not a fitted surface from ttnpb scan ({err})") from None
+        names = ("x", "y", "heights", "gradients", "points_used")  # what save() writes
+        missing = [name for name in names if name not in data]
+        if missing:
+            raise SurfaceFitError(f"{path}: not a fitted surface from ttnpb scan (no {', '.join(missing)} "
+                                  "array)")
+        fields = {name: data[name] for name in names}
         ny, nx = len(fields["y"]), len(fields["x"])
         if (fields["heights"].shape != (ny, nx) or fields["gradients"].shape != (ny, nx, 2)
                 or nx < 2 or ny < 2):

@@ -28,11 +28,12 @@ class ControllerError(TTNPBError, ValueError):
 
 
 def resolve_pb(model, spec: str, correct_surface: str | None,
-               wrong_surface: str | None = None) -> np.ndarray | str | None:
+               wrong_surface: str | None = None, what: str = "--pb") -> np.ndarray | str | None:
     """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
 
     ``basic``/``none``; ``correct`` (the PB of the trained surface ``correct_surface``), ``wrong`` (the PB
-    of ``wrong_surface``); ``adaptive``/``online``; a trained surface's name; or ``x,y``.
+    of ``wrong_surface``); ``adaptive``/``online``; a trained surface's name; or ``x,y``. ``what`` names
+    the spec in the message of a bad one (the flag, or ``controller``).
     """
     text = str(spec).strip().lower()
     if text in ("basic", "none"):
@@ -54,14 +55,14 @@ def resolve_pb(model, spec: str, correct_surface: str | None,
         try:
             values = np.array([float(v) for v in text.split(",")])
         except ValueError:
-            raise ControllerError(f"--pb {spec!r}: expected two numbers 'x,y'") from None
+            raise ControllerError(f"{what} {spec!r}: expected two numbers 'x,y'") from None
         if values.shape != (2,) or not np.all(np.isfinite(values)):
-            raise ControllerError(f"--pb {spec!r}: expected two finite numbers 'x,y'")
+            raise ControllerError(f"{what} {spec!r}: expected two finite numbers 'x,y'")
         return values
     if text in model.surfaces:
         return model.pb_for_surface(text)
-    raise ControllerError(f"--pb {spec!r}: expected basic, online, x,y or a trained surface "
-                          f"({', '.join(model.surfaces)})")
+    raise ControllerError(f"{what} {spec!r}: expected basic, correct, wrong, online (adaptive), x,y or a "
+                          f"trained surface ({', '.join(model.surfaces)})")
 
 
 def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: PlannerConfig | None = None,

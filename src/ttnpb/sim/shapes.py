@@ -41,6 +41,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ttnpb.array_files import load_array
 from ttnpb.config import ConfigError, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
 
@@ -268,7 +269,7 @@ def load_heights(path: Path, where: str) -> np.ndarray:
     """A heightfield array [mm] from ``.npy`` or a whitespace or comma separated text file."""
     try:
         if path.suffix == ".npy":
-            return np.load(path, allow_pickle=False)
+            return load_array(path)
         return np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, ndmin=2)
     except OSError as err:
         raise ShapeError(f"{where}: cannot read heightfield file {path} ({err.strerror or err})") from None
