@@ -232,5 +232,11 @@ def test_bad_folders_give_one_line_errors(store, tmp_path, capsys):
     (unnamed / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(LeRobotFormatError, match="codebase_version 'v2.1'; only v3.x is read"):
         import_lerobot(unnamed, tmp_path / "z.h5")
+    for fps in ("5", 0, None):  # before, a frame rate that is not a number was taken in as it was
+        info.update(codebase_version="v3.0", fps=fps)
+        (unnamed / "meta" / "info.json").write_text(json.dumps(info))
+        with pytest.raises(LeRobotFormatError, match=rf"fps = {fps!r}: expected a positive number of frames"):
+            import_lerobot(unnamed, tmp_path / "z.h5")
+    assert not (tmp_path / "z.h5").exists()
     with pytest.raises(LeRobotFormatError, match="already exists; choose another --out"):
         import_lerobot(out, store)

@@ -342,6 +342,9 @@ def read_info(folder: str | Path) -> dict[str, Any]:
             raise LeRobotFormatError(f"{path}: missing field {key!r}")
     if not str(info["codebase_version"]).startswith("v3"):
         raise LeRobotFormatError(f"{path}: codebase_version {info['codebase_version']!r}; only v3.x is read")
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
+        raise LeRobotFormatError(f"{path}: fps = {fps!r}: expected a positive number of frames per second")
     return info
 
 
