@@ -314,7 +314,7 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     assert code == 2 and err == f"ttnpb: error: {in_the_way}: is a file, where a folder is needed"
 
 
-@pytest.mark.parametrize("command", [
+SEEDED_COMMANDS = [
     ("sim", "--surface", "desk", "--steps", "2"),
     ("collect", "--surfaces", "desk", "--steps", "2", "--no-progress"),
     ("train", "DATA", "--epochs", "1"),
@@ -324,8 +324,14 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     ("control", "--model", "MODEL", "--study", "--seeds", "1", "--steps", "2", "--no-progress"),
     ("scan", "--points", "POINTS"),
     ("hw", "twin"),
-])
-@pytest.mark.parametrize("seed", ["-1", str(2**32)])
+]
+
+
+# the twin runs until it is stopped: it gets the negative seed only, which numpy itself refuses, so that a
+# missing check fails this test rather than hanging it
+@pytest.mark.parametrize(("command", "seed"), [
+    (command, seed) for command in SEEDED_COMMANDS for seed in ("-1", str(2**32))
+    if command[0] != "hw" or seed == "-1"])
 def test_a_seed_outside_its_range_is_one_line_before_anything_runs(capsys, tmp_path, model_file, command,
                                                                    seed):
     """numpy refuses a negative seed only once a run has begun (a traceback), and an HDF5 attribute cannot

@@ -92,8 +92,11 @@ def test_fit_needs_points_over_the_whole_path() -> None:
     cloud = _synthetic_cloud("wave", noise=0.5)
     with pytest.raises(SurfaceFitError, match="does not cover the wiping path"):
         fit_surface(cloud[cloud[:, 1] < -70.0], path_region(PATH))
-    with pytest.raises(SurfaceFitError, match="expected"):
+    with pytest.raises(SurfaceFitError, match=r"points have shape \(5, 2\), expected \(N, 3\)"):
         fit_surface(np.zeros((5, 2)), path_region(PATH))
+    with pytest.raises(SurfaceFitError, match="0 points, where the fit needs at least 40: the camera saw too "
+                       "little"):  # e.g. a surface beyond the camera's max_depth
+        fit_surface(np.zeros((0, 3)), path_region(PATH))
     with pytest.raises(ConfigError, match="degree"):
         FitConfig(degree=5)
 

@@ -127,8 +127,12 @@ def fit_surface(points: np.ndarray, region: tuple[float, float, float, float],
 
     config = config or FitConfig()
     points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) < config.min_points:
-        raise SurfaceFitError(f"points have shape {points.shape}, expected (N >= {config.min_points}, 3)")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise SurfaceFitError(f"points have shape {points.shape}, expected (N, 3)")
+    if len(points) < config.min_points:
+        raise SurfaceFitError(f"{len(points)} points, where the fit needs at least {config.min_points}: the "
+                              "camera saw too little of the surface (check its pose and max_depth, or a "
+                              "cloud's frame and units)")
     x_min, x_max, y_min, y_max = region
     xs = np.arange(x_min, x_max + 1e-9, config.spacing[0])  # (nx,)
     ys = np.arange(y_min, y_max + 1e-9, config.spacing[1])  # (ny,)
