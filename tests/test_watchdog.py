@@ -83,6 +83,10 @@ def test_background_thread_trips_without_anyone_calling():
 LIFT = 20.0  # [mm] SafetyConfig.lift_off_distance
 # sensor age and step overrun a little looser than the defaults: 2 cores shared by many test runs
 WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
+# for the sensor and arm faults: the step overrun loosened further, so that a scheduling stall of the shared
+# machine before the fault (once, in a full test run: no control step for 0.42 s at step 3) cannot trip the
+# missed-step limit first; that limit has its own test below, with WIPE's bound
+FAULT_WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 1.0}})
 
 
 @pytest.fixture(scope="module")
@@ -145,8 +149,8 @@ def _assert_lifted_off(rig, robot, result):
         robot.send_action(pressing)  # refuses to move until the next trial
 
 
-def _run(robot, policy, steps=12):
-    return run_wipe(robot, policy, steps, WIPE)
+def _run(robot, policy, steps=12, wipe=WIPE):
+    return run_wipe(robot, policy, steps, wipe)
 
 
 def test_healthy_run_does_not_trip(rig, healthy):
@@ -176,7 +180,7 @@ def test_hardware_faults_lift_off_and_say_which_and_when(rig, healthy, caplog, c
             rig.arm.reply_delay = 0.6
 
     with caplog.at_level(logging.WARNING):
-        result = _run(robot, Fault(5, fault))
+        result = _run(robot, Fault(5, fault), wipe=FAULT_WIPE)
     assert result.violation is not None and result.violation.limit == limit
     assert 6 <= result.steps < 12  # stopped within the allowed age (0.25 s) of the fault
     _assert_lifted_off(rig, robot, result)
