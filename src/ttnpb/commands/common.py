@@ -65,6 +65,15 @@ def sim_config_from_args(args: argparse.Namespace):
     return SimConfig.from_yaml(sim_config_path)
 
 
+def make_output_folder(out: Path) -> None:
+    """Make the command's --out folder; a command calls it once its inputs have been read, so that a bad
+    input leaves no folder behind."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise TTNPBError(f"--out {out}: cannot create the folder ({err.strerror})") from None
+
+
 def check_seed_arguments(args: argparse.Namespace) -> None:
     """Check every command's ``--seed`` (an integer from 0 to ``ttnpb.config.MAX_SEED``) and ``--seeds``
     (a positive count) before it runs: numpy refuses a negative seed only once a run has begun, with a

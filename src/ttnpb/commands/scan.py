@@ -13,8 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ttnpb.commands.common import wipe_config_from_args
-from ttnpb.errors import TTNPBError
+from ttnpb.commands.common import make_output_folder, wipe_config_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -67,12 +66,6 @@ def run_scan(args: argparse.Namespace) -> int:
     )
     from ttnpb.perception.surface_fit import FitConfig
 
-    def make_out() -> None:  # once the inputs have been read: a bad one leaves no folder behind
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise TTNPBError(f"--out {args.out}: cannot create the folder ({err.strerror})") from None
-
     wipe = wipe_config_from_args(args)
     fit_config = FitConfig()
     report: dict = {"path_region_mm": list(path_region(wipe.path, fit_config.margin))}
@@ -80,7 +73,7 @@ def run_scan(args: argparse.Namespace) -> int:
     if args.points is not None:
         points = load_point_cloud(args.points, units=args.units, transform=args.transform)
         report["source"] = str(args.points)
-        make_out()
+        make_output_folder(args.out)
     else:
         from ttnpb.sim.config import SimConfig
         from ttnpb.sim.materials import get_surface
@@ -90,7 +83,7 @@ def run_scan(args: argparse.Namespace) -> int:
         camera = DepthCameraConfig.from_yaml(args.camera) if args.camera else DepthCameraConfig()
         sim_config = SimConfig.from_yaml(args.sim_config) if args.sim_config else SimConfig()
         surface, shape = get_surface(args.surface), get_shape(args.shape)
-        make_out()
+        make_output_folder(args.out)
         depth, points = scan_surface(surface, shape, sim_config=sim_config, camera=camera, seed=args.seed)
         np.save(args.out / "depth.npy", depth.astype(np.float32))
         title = f"{surface.name} on {shape.name if shape else 'flat'}, seed {args.seed}"

@@ -11,18 +11,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from ttnpb.commands.common import wipe_config_from_args
+from ttnpb.commands.common import make_output_folder, wipe_config_from_args
 from ttnpb.config import BASIC_INPUT, WipeConfig
 from ttnpb.errors import TTNPBError
-
-
-class OutputError(TTNPBError, OSError):
-    """The output folder cannot be written."""
 
 
 def _add_sim_options(parser: argparse.ArgumentParser, surface_default: str | None = "desk") -> None:
@@ -88,12 +83,11 @@ def _check_steps(steps: int) -> None:
 
 
 def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool = False,
-          before_run: Callable[[], None] | None = None):  # noqa: ANN202
+          out: Path | None = None):  # noqa: ANN202
     """Run the Basic wipe with a progress bar; returns (robot surface top, WipeResult, WipeConfig). A
     ``measurement`` (compliance) is ended by Ctrl-C (``KeyboardInterrupt``) rather than computed from the
-    steps before it; a plain run keeps them. ``before_run`` is called once every input has been read and
-    the robot built, before the first step (where a command makes its output folder: a bad input then
-    leaves none behind)."""
+    steps before it; a plain run keeps them. ``out``: the output folder, made once every input has been read
+    and the robot built, before the first step (so a bad input leaves none behind)."""
     from tqdm import tqdm
 
     from ttnpb.control.loop import ConstantInput, interruption_ends_the_study, run_wipe
@@ -107,8 +101,8 @@ def _wipe(args: argparse.Namespace, steps: int, desc: str, *, measurement: bool 
 
         surface_path = SurfacePath.from_file(follow)
     with SimRobot(surface=args.surface, config=_sim_config(args), wipe=wipe, shape=args.shape) as robot:
-        if before_run is not None:
-            before_run()
+        if out is not None:
+            make_output_folder(out)
         with (tqdm(total=steps, desc=desc, unit="step", leave=False) as bar,
               interruption_ends_the_study() if measurement else contextlib.nullcontext()):
             result = run_wipe(robot, ConstantInput(), steps, wipe, seed=args.seed, progress=bar.update,
@@ -193,14 +187,7 @@ def plot_run(arrays: dict[str, np.ndarray], out: Path, title: str, frames: int =
 
 def run_sim(args: argparse.Namespace) -> int:
     _check_steps(args.steps)
-
-    def make_out() -> None:
-        try:
-            args.out.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise OutputError(f"--out {args.out}: cannot create the folder ({err.strerror})") from None
-
-    robot, result, _ = _wipe(args, args.steps, f"sim {args.surface}", before_run=make_out)
+    robot, result, _ = _wipe(args, args.steps, f"sim {args.surface}", out=args.out)
     if not result.records:
         raise TTNPBError("the wipe recorded no step")
     arrays = records_to_arrays(result.records)

@@ -46,7 +46,7 @@ import numpy as np
 import yaml
 from tqdm.auto import tqdm
 
-from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_seed, to_dict
+from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_count, check_seed, to_dict
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.data.dataset import (
     STATUS_COMPLETE,
@@ -459,10 +459,8 @@ def collect_dataset(
     wipe_config = wipe_config or WipeConfig()
     if isinstance(executor, LocalExecutor) and not executor.pooled:
         workers, executor = executor.workers, None
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-        raise CollectionError(f"steps = {steps!r}: expected a positive integer")
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise CollectionError(f"workers = {workers!r}: expected a positive integer")
+    check_count("steps", steps, CollectionError)
+    check_count("workers", workers, CollectionError)
     check_seed("seed", seed, CollectionError)
     if not flush_interval > 0:
         raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive number of seconds")

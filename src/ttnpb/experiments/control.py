@@ -295,10 +295,7 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
     estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
     ref = surface_ref(surface)
     surface, correct = ref.name, pb_surface or ref.name
-    if "correct" in controllers and correct not in model.surfaces:
-        raise ControllerError(f"surface {correct!r} has no trained PB, so 'correct' is undefined; "
-                              f"trained: {', '.join(model.surfaces)} (choose one with --pb-surface)")
-    for controller in controllers:  # a bad one fails here, before anything is written
+    for controller in controllers:  # a bad one (or 'correct' without a trained PB) fails before any write
         resolve_pb(model, controller, correct, wrong_surface, what="controller")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -48,7 +48,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb.config import ConfigError, check_seed, from_dict, load_yaml, to_dict
+from ttnpb.config import ConfigError, check_count, check_seed, from_dict, load_yaml, to_dict
 from ttnpb.experiments.curved import CurvedSettings
 from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
@@ -77,11 +77,6 @@ def _check_names(where: str, values: Sequence[Any], allowed: Sequence[Any] | Non
             raise ConfigError(f"{where} = {list(values)!r}: unknown {bad}; valid values are {list(allowed)}")
 
 
-def _check_positive(where: str, value: int) -> None:
-    if value <= 0:
-        raise ConfigError(f"{where} = {value!r}: expected a positive integer")
-
-
 @dataclass(frozen=True)
 class CollectSettings:
     """The training set: every surface with every σ setting (``ttnpb.config.PAPER_SIGMAS``)."""
@@ -96,8 +91,8 @@ class CollectSettings:
         check_seed("collect.seed", self.seed)
         _check_names("collect.surfaces", self.surfaces)
         _check_names("collect.sigmas", self.sigmas, ("large", "small"))
-        _check_positive("collect.steps", self.steps)
-        _check_positive("collect.workers", self.workers)
+        check_count("collect.steps", self.steps)
+        check_count("collect.workers", self.workers)
 
 
 @dataclass(frozen=True)
@@ -115,9 +110,9 @@ class RecognitionSettings:
     def __post_init__(self) -> None:
         _check_names("recognition.surfaces", self.surfaces)
         check_seed("recognition.first_seed", self.first_seed)
-        _check_positive("recognition.seeds", self.seeds)
-        _check_positive("recognition.steps", self.steps)
-        _check_positive("recognition.change_steps", self.change_steps)
+        check_count("recognition.seeds", self.seeds)
+        check_count("recognition.steps", self.steps)
+        check_count("recognition.change_steps", self.change_steps)
 
 
 CONTROLLERS = ("basic", "correct", "wrong", "adaptive")
@@ -152,8 +147,8 @@ class ControlSettings:
             raise ConfigError(f"control.warmup = {self.warmup!r}: expected 0 <= warmup < control.steps "
                               f"({self.steps})")
         _check_names("control.controllers", self.controllers, CONTROLLERS)
-        _check_positive("control.seeds", self.seeds)
-        _check_positive("control.steps", self.steps)
+        check_count("control.seeds", self.seeds)
+        check_count("control.steps", self.steps)
         if self.surface == self.wrong_surface:
             raise ConfigError(f"control.wrong_surface = {self.wrong_surface!r}: must differ from "
                               "control.surface")
@@ -182,7 +177,7 @@ class PBValueSettings:
         _check_names("pb_value.warmups", self.warmups)
         if any(w < 0 for w in self.warmups):
             raise ConfigError(f"pb_value.warmups = {list(self.warmups)!r}: expected steps >= 0")
-        _check_positive("pb_value.steps", self.steps)
+        check_count("pb_value.steps", self.steps)
         if not 0.0 < self.fit_fraction < 1.0:
             raise ConfigError(f"pb_value.fit_fraction = {self.fit_fraction!r}: expected a number in (0, 1)")
         if self.unseen:
@@ -202,7 +197,7 @@ class EncoderSettings:
 
     def __post_init__(self) -> None:
         for name in ("window", "iterations", "batch"):
-            _check_positive(f"encoder.{name}", getattr(self, name))
+            check_count(f"encoder.{name}", getattr(self, name))
         check_seed("encoder.seed", self.seed)
 
     def encoder_config(self) -> Any:
@@ -237,7 +232,7 @@ class ComparisonSettings:
     def __post_init__(self) -> None:
         _check_names("comparison.estimators", self.estimators, ESTIMATORS)
         for name in ("seeds", "change_at", "change_steps", "constant_seeds"):
-            _check_positive(f"comparison.{name}", getattr(self, name))
+            check_count(f"comparison.{name}", getattr(self, name))
         check_seed("comparison.first_seed", self.first_seed)
         if self.constant_seeds > self.seeds:
             raise ConfigError(f"comparison.constant_seeds = {self.constant_seeds!r}: expected at most "
@@ -282,8 +277,8 @@ class ReproduceConfig:
     estimates_s: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _check_positive("prediction_seeds", self.prediction_seeds)
-        _check_positive("replicas", self.replicas)
+        check_count("prediction_seeds", self.prediction_seeds)
+        check_count("replicas", self.replicas)
         trained = set(self.collect.surfaces)
         overlap = sorted(set(self.pb_value.unseen) & trained)
         if overlap:
