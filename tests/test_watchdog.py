@@ -81,12 +81,12 @@ def test_background_thread_trips_without_anyone_calling():
 # -- every case on the rig ---------------------------------------------------------------------------
 
 LIFT = 20.0  # [mm] SafetyConfig.lift_off_distance
-# sensor age and step overrun a little looser than the defaults: 2 cores shared by many test runs
-WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
-# for the sensor and arm faults: the step overrun loosened further, so that a scheduling stall of the shared
-# machine before the fault (once, in a full test run: no control step for 0.42 s at step 3) cannot trip the
-# missed-step limit first; that limit has its own test below, with WIPE's bound
-FAULT_WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 1.0}})
+# the sensor age a little looser than the default (2 cores shared by many test runs), and the step overrun
+# looser still: a scheduling stall of the shared machine (once, in a full test run: no control step for
+# 0.42 s at step 3) must not trip the missed-step limit in a test about another limit; that limit has its
+# own test below, with MISSED_STEP_WIPE's tighter bound
+WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 1.0}})
+MISSED_STEP_WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +180,7 @@ def test_hardware_faults_lift_off_and_say_which_and_when(rig, healthy, caplog, c
             rig.arm.reply_delay = 0.6
 
     with caplog.at_level(logging.WARNING):
-        result = _run(robot, Fault(5, fault), wipe=FAULT_WIPE)
+        result = _run(robot, Fault(5, fault))
     assert result.violation is not None and result.violation.limit == limit
     assert 6 <= result.steps < 12  # stopped within the allowed age (0.25 s) of the fault
     _assert_lifted_off(rig, robot, result)
@@ -219,7 +219,7 @@ def test_missed_control_step_lifts_off_while_the_loop_is_stuck(rig, healthy):
         time.sleep(0.8)
         stuck["until"] = time.monotonic()
 
-    result = _run(robot, Fault(5, slow_policy_step))
+    result = _run(robot, Fault(5, slow_policy_step), wipe=MISSED_STEP_WIPE)
     assert result.violation.limit == "missed_control_step"
     lift_time = rig.arm.sent[-1][0]
     assert lift_time < stuck["until"]  # the watchdog lifted off before the loop came back
