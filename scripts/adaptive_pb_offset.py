@@ -22,7 +22,11 @@ seed of the task's Adaptive runs:
 
 With ``--jitter R``: also Correct with its PB moved by R in each of ``--directions`` directions
 (R (cos θ, sin θ), θ evenly spaced), the same seed: the spread of E_ave under PB offsets far smaller than
-any estimator's error, i.e. how much of a gap to Correct one seed's E_ave can show at all.
+any estimator's error, i.e. how much of a gap to Correct one seed's E_ave can show at all. Beside E_ave,
+the moved runs record the E of each run's median frame and L_ave (the task's loss on the measured forces,
+what the planner minimises), as Correct's rerun does: where E_ave moves by far more than these, what moves
+it is a few frames of E (task 2's E2 is a ratio whose denominator falls towards 0 where the stroke
+reverses), not the control as a whole.
 
 Each (replica, seed) is a unit of work on ``--workers`` local processes. With ``--json out.json`` each
 finished unit is also appended to ``out.units.jsonl`` at once, so an interrupted run keeps them and a
@@ -46,7 +50,7 @@ import numpy as np
 import torch
 
 from ttnpb.errors import TTNPBError
-from ttnpb.experiments.control import WARMUP_STEPS, run_control
+from ttnpb.experiments.control import WARMUP_STEPS, ControlRun, run_control
 from ttnpb.experiments.reproduce import replica_dirs
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.recognition import fit_pb
@@ -63,10 +67,10 @@ def replica_folders(run_dir: Path) -> list[Path]:
     return folders
 
 
-def fixed_pb_e_ave(model, surface: str, task: int, pb: np.ndarray, steps: int, seed: int) -> float:
-    """E_ave of the control run (surface, task, seed, steps) with ``pb`` (2,) held fixed from the start."""
+def fixed_pb_run(model, surface: str, task: int, pb: np.ndarray, steps: int, seed: int) -> ControlRun:
+    """The control run (surface, task, seed, steps) with ``pb`` (2,) held fixed from the start."""
     spec = f"{float(pb[0])!r},{float(pb[1])!r}"  # exact: repr of a float reads back as the same float
-    return run_control(model, surface, task, spec, steps=steps, seed=seed).e_ave
+    return run_control(model, surface, task, spec, steps=steps, seed=seed)
 
 
 def seed_figures(model, folder: Path, task: int, surface: str, seed: int, jitter: float = 0.0,
@@ -83,16 +87,19 @@ def seed_figures(model, folder: Path, task: int, surface: str, seed: int, jitter
     mean_pb = logs["adaptive"]["pbs"][WARMUP_STEPS:].mean(axis=0)  # (2,)
     fitted = fit_pb(model, logs["correct"]).pb  # (2,)
     angles = np.linspace(0.0, 2.0 * np.pi, directions, endpoint=False) if jitter else []
-    moved = [trained + jitter * np.array([np.cos(a), np.sin(a)]) for a in angles]  # each (2,)
+    moved = [fixed_pb_run(model, surface, task, trained + jitter * np.array([np.cos(a), np.sin(a)]), steps,
+                          seed) for a in angles]
+    rerun = fixed_pb_run(model, surface, task, trained, steps, seed)
     return {"seed": seed, "adaptive": logs["adaptive"]["attrs"]["e_ave"],
             "correct": logs["correct"]["attrs"]["e_ave"],
-            "correct_rerun": fixed_pb_e_ave(model, surface, task, trained, steps, seed),
-            "fixed_at_adaptive_mean": fixed_pb_e_ave(model, surface, task, mean_pb, steps, seed),
-            "fixed_at_fit_to_correct_log": fixed_pb_e_ave(model, surface, task, fitted, steps, seed),
+            "correct_rerun": rerun.e_ave, "correct_median": rerun.e_median, "correct_loss": rerun.loss_ave,
+            "fixed_at_adaptive_mean": fixed_pb_run(model, surface, task, mean_pb, steps, seed).e_ave,
+            "fixed_at_fit_to_correct_log": fixed_pb_run(model, surface, task, fitted, steps, seed).e_ave,
             "adaptive_mean_pb_distance": float(np.linalg.norm(mean_pb - trained)),
             "fit_to_correct_log_distance": float(np.linalg.norm(fitted - trained)),
             "adaptive_mean_pb": mean_pb.tolist(), "fit_to_correct_log": fitted.tolist(),
-            "jittered": [fixed_pb_e_ave(model, surface, task, pb, steps, seed) for pb in moved]}
+            "jittered": [run.e_ave for run in moved], "jittered_median": [run.e_median for run in moved],
+            "jittered_loss": [run.loss_ave for run in moved]}
 
 
 def _seed_unit(unit: tuple[str, int, str, int, float, int]) -> dict[str, Any]:
@@ -113,7 +120,15 @@ def _line(replica: str, row: dict[str, Any], surface: str, jitter: float) -> str
             f"Correct's log {row['fit_to_correct_log_distance']:.3f} from it, fixed there "
             f"{row['fixed_at_fit_to_correct_log']:.4g}"
             + (f"; Correct's PB moved by {jitter}: {min(row['jittered']):.4g}–{max(row['jittered']):.4g} "
-               f"(median {np.median(row['jittered']):.4g})" if row["jittered"] else ""))
+               f"(median {np.median(row['jittered']):.4g}); over Correct's: E_ave "
+               f"{_ratio_range(row['jittered'], row['correct'])}, median frame "
+               f"{_ratio_range(row['jittered_median'], row['correct_median'])}, L_ave "
+               f"{_ratio_range(row['jittered_loss'], row['correct_loss'])}" if row["jittered"] else ""))
+
+
+def _ratio_range(values: list[float], reference: float) -> str:
+    ratios = np.asarray(values) / reference
+    return f"{ratios.min():.3f}–{ratios.max():.3f}"
 
 
 def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int, jitter: float) -> None:

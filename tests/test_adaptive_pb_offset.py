@@ -55,6 +55,14 @@ def test_fixed_pb_runs_reproduce_correct_and_place_adaptives_pb(tmp_path, capsys
     held = run_control(model, "foam", 2, f"{float(mean[0])!r},{float(mean[1])!r}", steps=STEPS, seed=0)
     assert row["fixed_at_adaptive_mean"] == pytest.approx(held.e_ave, rel=1e-12)
     assert len(row["jittered"]) == 3 and all(np.isfinite(row["jittered"]))
+    # each moved run's E_ave, median frame and L_ave are those of a run with that PB made here
+    moved = foam + 0.05 * np.array([np.cos(2 * np.pi / 3), np.sin(2 * np.pi / 3)])
+    again = run_control(model, "foam", 2, f"{float(moved[0])!r},{float(moved[1])!r}", steps=STEPS, seed=0)
+    assert [row["jittered"][1], row["jittered_median"][1], row["jittered_loss"][1]] == pytest.approx(
+        [again.e_ave, again.e_median, again.loss_ave], rel=1e-12)
+    correct = run_control(model, "foam", 2, "correct", steps=STEPS, seed=0)
+    assert [row["correct_median"], row["correct_loss"]] == pytest.approx([correct.e_median, correct.loss_ave],
+                                                                         rel=1e-9)
     assert np.isfinite(row["fit_to_correct_log_distance"]) and figure.stat().st_size > 0
     assert "RERUN DIFFERS" not in capsys.readouterr().out
     # each finished unit was logged: a rerun (an interrupted one, or this) runs none of them again

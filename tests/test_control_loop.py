@@ -4,6 +4,7 @@ it beats the Basic controller, user tasks and the adaptive PB run end to end, an
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -409,3 +410,23 @@ def test_a_kept_run_is_found_only_by_the_same_model_settings_and_task(small_mode
     assert unit_key("control run", copy, arguments) == key  # the model is known by its content
     copy.write_bytes(copy.read_bytes() + b"\0")
     assert unit_key("control run", copy, arguments) != key
+
+
+def test_a_pb_far_off_the_trained_map_runs_with_one_warning(small_model: Path, tmp_path: Path,
+                                                          caplog: pytest.LogCaptureFixture) -> None:
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.planning.policies import warn_if_off_the_map
+
+    model = load_model(small_model)
+    trained = model.pbs_numpy()  # (K, 2)
+    diameter = max(np.linalg.norm(a - b) for a in trained for b in trained)
+    assert not warn_if_off_the_map(model, trained.mean(axis=0))  # inside the map
+    assert not warn_if_off_the_map(model, trained[0] + [0.99 * diameter, 0.0])  # nearer than the diameter
+    with caplog.at_level(logging.WARNING, logger="ttnpb.planning.policies"):
+        assert main(["control", "--model", str(small_model), "--task", "1", "--pb", "1e9,0", "--steps", "3",
+                     "--out", str(tmp_path / "far"), "--no-progress"]) == 0
+    warned = [r.getMessage() for r in caplog.records if r.name == "ttnpb.planning.policies"]
+    assert len(warned) == 1  # checked before the run and resolved again where it starts: said once
+    assert warned[0].startswith("--pb 1e+09,0 lies 1e+09 from the nearest trained PB")
+    assert "an extrapolation" in warned[0]
+    assert (tmp_path / "far" / "log.npz").exists()  # the run was made: a far PB is a choice, not an error

@@ -11,9 +11,11 @@ trained PB. :func:`make_policy` turns the resolved PB into the loop's input poli
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import numpy as np
+from scipy.spatial.distance import pdist
 
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import ConstantInput, InputPolicy
@@ -23,8 +25,36 @@ from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.tasks import Task
 
 
+logger = logging.getLogger(__name__)
+_warned_off_the_map: set[tuple[float, ...]] = set()  # (PB, trained PBs) already warned about in this process
+
+
 class ControllerError(TTNPBError, ValueError):
     """An unknown controller or PB specification."""
+
+
+def warn_if_off_the_map(model, pb: np.ndarray, what: str = "--pb") -> bool:
+    """Log a warning, and return True, when ``pb`` (2,) lies farther from every trained PB than the trained
+    PBs lie from each other: the model never saw a PB there, so its predictions, and a plan made with
+    them, extrapolate. A PB far off the map is still a valid choice (e.g. to probe the model), so it is
+    not refused. A model whose PBs all coincide (the no-PB network) has no map to leave. Each PB is
+    warned about once per process and model (a run resolves its PB where it is checked and again where it
+    starts)."""
+    trained = model.pbs_numpy()  # (K, 2)
+    diameter = float(pdist(trained).max()) if len(trained) > 1 else 0.0
+    distances = np.linalg.norm(trained - pb, axis=1)  # (K,)
+    nearest = int(np.argmin(distances))
+    if diameter == 0.0 or distances[nearest] <= diameter:
+        return False
+    key = (*map(float, pb), *trained.ravel())
+    if key in _warned_off_the_map:
+        return True
+    _warned_off_the_map.add(key)
+    logger.warning("%s %s,%s lies %.3g from the nearest trained PB (%s's), farther than the trained PBs "
+                   "lie from each other (at most %.3g): the model's predictions there are an extrapolation",
+                   what, f"{pb[0]:g}", f"{pb[1]:g}", distances[nearest], model.trials[nearest].surface,
+                   diameter)
+    return True
 
 
 def resolve_pb(model, spec: str, correct_surface: str | None,
@@ -58,6 +88,7 @@ def resolve_pb(model, spec: str, correct_surface: str | None,
             raise ControllerError(f"{what} {spec!r}: expected two numbers 'x,y'") from None
         if values.shape != (2,) or not np.all(np.isfinite(values)):
             raise ControllerError(f"{what} {spec!r}: expected two finite numbers 'x,y'")
+        warn_if_off_the_map(model, values, what)
         return values
     if text in model.surfaces:
         return model.pb_for_surface(text)
