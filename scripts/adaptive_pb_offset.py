@@ -23,15 +23,17 @@ seed of the task's Adaptive runs:
 With ``--jitter R``: also Correct with its PB moved by R in each of ``--directions`` directions
 (R (cos θ, sin θ), θ evenly spaced), the same seed: the spread of E_ave under PB offsets far smaller than
 any estimator's error, i.e. how much of a gap to Correct one seed's E_ave can show at all. Beside E_ave,
-the moved runs record the E of each run's median frame and L_ave (the task's loss on the measured forces,
-what the planner minimises), as Correct's rerun does: where E_ave moves by far more than these, what moves
-it is a few frames of E (task 2's E2 is a ratio whose denominator falls towards 0 where the stroke
-reverses), not the control as a whole.
+the moved runs record the E of each run's median frame, L_ave (the task's loss on the measured forces,
+what the planner minimises) and the mean applied u after the warm-up, as Correct's rerun does: where E_ave
+moved by far more than these, a few frames of E would move it (task 2's E2 is a ratio whose denominator
+falls towards 0 where the stroke reverses); where these move with it, the control itself changed, and
+the mean u says how (e.g. which press force f_ref_z the plan settled at).
 
 Each (replica, seed) is a unit of work on ``--workers`` local processes. With ``--json out.json`` each
 finished unit is also appended to ``out.units.jsonl`` at once, so an interrupted run keeps them and a
 rerun with the same arguments runs only the missing ones. ``--figure`` plots each seed's E_ave of every
-run above as a ratio to its Correct.
+run above as a ratio to its Correct and, with ``--jitter``, each moved run's E_ave against its mean
+f_ref_z.
 
 The runs use the control stage's defaults (``WipeConfig()``, the simulator's defaults, the paper's planner);
 a run folder made with other settings gives a Correct rerun unequal to the log, and the script says so.
@@ -93,13 +95,15 @@ def seed_figures(model, folder: Path, task: int, surface: str, seed: int, jitter
     return {"seed": seed, "adaptive": logs["adaptive"]["attrs"]["e_ave"],
             "correct": logs["correct"]["attrs"]["e_ave"],
             "correct_rerun": rerun.e_ave, "correct_median": rerun.e_median, "correct_loss": rerun.loss_ave,
+            "correct_input": rerun.input_ave,
             "fixed_at_adaptive_mean": fixed_pb_run(model, surface, task, mean_pb, steps, seed).e_ave,
             "fixed_at_fit_to_correct_log": fixed_pb_run(model, surface, task, fitted, steps, seed).e_ave,
             "adaptive_mean_pb_distance": float(np.linalg.norm(mean_pb - trained)),
             "fit_to_correct_log_distance": float(np.linalg.norm(fitted - trained)),
             "adaptive_mean_pb": mean_pb.tolist(), "fit_to_correct_log": fitted.tolist(),
             "jittered": [run.e_ave for run in moved], "jittered_median": [run.e_median for run in moved],
-            "jittered_loss": [run.loss_ave for run in moved]}
+            "jittered_loss": [run.loss_ave for run in moved],
+            "jittered_input": [run.input_ave for run in moved]}
 
 
 def _seed_unit(unit: tuple[str, int, str, int, float, int]) -> dict[str, Any]:
@@ -123,7 +127,47 @@ def _line(replica: str, row: dict[str, Any], surface: str, jitter: float) -> str
                f"(median {np.median(row['jittered']):.4g}); over Correct's: E_ave "
                f"{_ratio_range(row['jittered'], row['correct'])}, median frame "
                f"{_ratio_range(row['jittered_median'], row['correct_median'])}, L_ave "
-               f"{_ratio_range(row['jittered_loss'], row['correct_loss'])}" if row["jittered"] else ""))
+               f"{_ratio_range(row['jittered_loss'], row['correct_loss'])}; mean f_ref_z Correct "
+               f"{row['correct_input'][2]:.0f}, moved {_f_ref_z(row['jittered_input'], row['jittered'])}"
+               if row["jittered"] else ""))
+
+
+def _f_ref_z(inputs: list[list[float]], e_aves: list[float]) -> str:
+    """Each moved run's mean f_ref_z with its E_ave, by f_ref_z."""
+    pairs = sorted((u[2], e) for u, e in zip(inputs, e_aves, strict=True))
+    return ", ".join(f"{f:.0f} ({e:.4g})" for f, e in pairs)
+
+
+def press_force_summary(results: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """Lines on the moved runs: per replica, the range of the mean f_ref_z their plans settled at and of
+    their E_ave, median frame and L_ave over Correct's; then the share of the moved runs' E_ave variance
+    within each seed that a quadratic in that f_ref_z accounts for (fitted per seed with 3 distinct
+    forces or more)."""
+    lines, residual, total = [], 0.0, 0.0
+    for replica, rows in results.items():
+        rows = [row for row in rows if row["jittered"]]
+        if not rows:
+            continue
+        force = [u[2] for row in rows for u in row["jittered_input"]]
+        lines.append(f"{replica}: moved runs' mean f_ref_z {min(force):.0f}–{max(force):.0f} (Correct "
+                     f"{', '.join(format(row['correct_input'][2], '.0f') for row in rows)}); over Correct's: "
+                     f"E_ave {_pooled_range(rows, 'jittered', 'correct')}, median frame "
+                     f"{_pooled_range(rows, 'jittered_median', 'correct_median')}, L_ave "
+                     f"{_pooled_range(rows, 'jittered_loss', 'correct_loss')}")
+        for row in rows:
+            f, e = np.array([u[2] for u in row["jittered_input"]]), np.array(row["jittered"])
+            if len(np.unique(f)) >= 3:  # a quadratic needs 3 distinct forces
+                residual += float(np.sum((e - np.polyval(np.polyfit(f, e, 2), f)) ** 2))
+                total += float(np.sum((e - e.mean()) ** 2))
+    if total > 0:
+        lines.append(f"a quadratic in the mean f_ref_z accounts for {1 - residual / total:.2f} of the moved "
+                     "runs' E_ave variance within seeds")
+    return lines
+
+
+def _pooled_range(rows: list[dict[str, Any]], key: str, reference: str) -> str:
+    ratios = [value / row[reference] for row in rows for value in row[key]]
+    return f"{min(ratios):.2f}–{max(ratios):.2f}"
 
 
 def _ratio_range(values: list[float], reference: float) -> str:
@@ -132,11 +176,16 @@ def _ratio_range(values: list[float], reference: float) -> str:
 
 
 def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int, jitter: float) -> None:
-    """Per replica and seed, each run's E_ave over that seed's Correct (see the module docstring)."""
+    """Left: per replica and seed, each run's E_ave over that seed's Correct (see the module docstring).
+    Right (with ``jitter``): each moved run's E_ave against the mean f_ref_z its plan applied, by replica,
+    with Correct's runs: whether E_ave follows the press force the plan settles at."""
     from ttnpb.plotting import pyplot
 
     plt = pyplot()
-    figure, axes = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)
+    moved = any(row["jittered"] for rows in results.values() for row in rows)
+    figure, panels = plt.subplots(1, 2 if moved else 1, figsize=(12.5 if moved else 7.5, 3.8),
+                                  constrained_layout=True, squeeze=False)
+    axes = panels[0, 0]
     labels = []
     for x, (replica, row) in enumerate((r, row) for r, rows in results.items() for row in rows):
         labels.append(f"{replica[7:] or replica}/{row['seed']}")
@@ -158,6 +207,20 @@ def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int,
     axes.set_ylabel("E_ave / Correct's E_ave")
     axes.set_title(f"task {task}: E_ave with the PB held off the trained PB")
     axes.legend(fontsize=7)
+    if moved:
+        axes = panels[0, 1]
+        for index, (replica, rows) in enumerate(results.items()):
+            color = f"C{index}"
+            axes.scatter([u[2] for row in rows for u in row["jittered_input"]],
+                         [e for row in rows for e in row["jittered"]], s=12, color=color,
+                         label=f"{replica}: Correct's PB moved by {jitter}")
+            axes.scatter([row["correct_input"][2] for row in rows], [row["correct"] for row in rows],
+                         marker="*", s=70, color=color, edgecolor="black", linewidth=0.5,
+                         label=f"{replica}: Correct")
+        axes.set_xlabel("mean f_ref_z applied after the warm-up [sensor unit]")
+        axes.set_ylabel("E_ave")
+        axes.set_title(f"task {task}: E_ave against the press force the plan settled at")
+        axes.legend(fontsize=7)
     figure.savefig(path, dpi=120)
     plt.close(figure)
 
@@ -215,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     for index, unit in enumerate(units):  # in the order of the units, whatever order they finished in
         results.setdefault(Path(unit[0]).name, []).append(rows[index])
         print(_line(Path(unit[0]).name, rows[index], args.surface, args.jitter))
+    for line in press_force_summary(results):
+        print(line)
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1))
     if args.figure is not None:

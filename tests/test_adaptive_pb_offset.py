@@ -60,9 +60,10 @@ def test_fixed_pb_runs_reproduce_correct_and_place_adaptives_pb(tmp_path, capsys
     again = run_control(model, "foam", 2, f"{float(moved[0])!r},{float(moved[1])!r}", steps=STEPS, seed=0)
     assert [row["jittered"][1], row["jittered_median"][1], row["jittered_loss"][1]] == pytest.approx(
         [again.e_ave, again.e_median, again.loss_ave], rel=1e-12)
+    assert row["jittered_input"][1] == pytest.approx(again.input_ave, rel=1e-12)
     correct = run_control(model, "foam", 2, "correct", steps=STEPS, seed=0)
-    assert [row["correct_median"], row["correct_loss"]] == pytest.approx([correct.e_median, correct.loss_ave],
-                                                                         rel=1e-9)
+    assert [row["correct_median"], row["correct_loss"], *row["correct_input"]] == pytest.approx(
+        [correct.e_median, correct.loss_ave, *correct.input_ave], rel=1e-9)
     assert np.isfinite(row["fit_to_correct_log_distance"]) and figure.stat().st_size > 0
     assert "RERUN DIFFERS" not in capsys.readouterr().out
     # each finished unit was logged: a rerun (an interrupted one, or this) runs none of them again
@@ -86,3 +87,22 @@ def test_a_folder_without_control_logs_fails_with_one_line(tmp_path, capsys):
     assert "\n" not in err
     assert script.main([str(tmp_path), "--jitter", "-1"]) == 2
     assert "--jitter -1.0" in capsys.readouterr().err
+
+
+def test_the_press_force_summary_measures_how_much_of_e_ave_the_settled_force_explains():
+    script = load_script("scripts/adaptive_pb_offset.py")
+    force = np.array([100.0, 150.0, 200.0, 250.0])
+
+    def row(e_ave):
+        return {"correct": 0.04, "correct_median": 0.02, "correct_loss": 0.5, "correct_input": [0, 0, 160.0],
+                "jittered": list(e_ave), "jittered_median": [0.02] * 4, "jittered_loss": [0.5, 1.0, 0.5, 0.5],
+                "jittered_input": [[0.0, 0.0, f] for f in force]}
+
+    exact = row(0.04 + 1e-6 * (force - 160.0) ** 2)  # E_ave a quadratic in the force: all of it explained
+    lines = script.press_force_summary({"replica0": [exact]})
+    assert lines[0].startswith("replica0: moved runs' mean f_ref_z 100–250 (Correct 160); over Correct's:")
+    assert lines[0].endswith("median frame 1.00–1.00, L_ave 1.00–2.00")
+    assert lines[-1].startswith("a quadratic in the mean f_ref_z accounts for 1.00 of")
+    alternating = row([0.04, 0.05, 0.04, 0.05])  # no quadratic follows a zigzag: part of it unexplained
+    share = float(script.press_force_summary({"replica0": [alternating]})[-1].split()[8])
+    assert 0.0 < share < 1.0

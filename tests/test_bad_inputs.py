@@ -419,3 +419,77 @@ def test_seeds_in_config_files_are_checked_as_on_the_command_line():
     with pytest.raises(ConfigError, match=r"encoder.seed = 4294967296: expected an integer from 0"):
         EncoderConfig(seed=2**32)
     assert TrainConfig(seed=np.int64(7)).seed == 7 and from_dict(TrainConfig, {"seed": 7}).seed == 7
+
+
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda: TrainConfig(batch="32"), "training.batch = '32': expected an integer"),
+    (lambda: TrainConfig(window=2.5), "training.window = 2.5: expected an integer"),
+    (lambda: TrainConfig(use_pb="no"), "training.use_pb = 'no': expected true or false"),
+    (lambda: TrainConfig(lr="1e-3"), "training.lr = '1e-3': expected a number"),
+    (lambda: TrainConfig(pb_lr="fast"), "training.pb_lr = 'fast': expected a number or null"),
+])
+def test_a_config_built_in_python_checks_its_field_types_as_a_file_does(make, message):
+    """Before, TrainConfig(batch="32") failed inside its own range check with "'>' not supported between
+    instances of 'str' and 'int'", and TrainConfig(window=2.5) was accepted and failed in training."""
+    from ttnpb.config import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        make()
+    assert str(err.value) == message
+
+
+def test_every_config_checks_its_field_types():
+    """Each config a user can build (or read from a file) refuses a value of the wrong type by name."""
+    import dataclasses
+
+    from ttnpb.config import ConfigError, WipeConfig
+    from ttnpb.experiments.reproduce import ReproduceConfig
+    from ttnpb.model.change import ChangeDetectorConfig
+    from ttnpb.model.encoder import EncoderConfig
+    from ttnpb.model.network import NetworkConfig
+    from ttnpb.model.recognition import RecognitionConfig
+    from ttnpb.planning.mpc import PlannerConfig
+    from ttnpb.robot.mycobot.config import XelaConfig
+    from ttnpb.sim.config import SimConfig
+
+    configs = [TrainConfig(), NetworkConfig(), RecognitionConfig(), EncoderConfig(), ChangeDetectorConfig(),
+               PlannerConfig(), XelaConfig(), SimConfig(), *(getattr(WipeConfig(), f.name)
+                                                            for f in dataclasses.fields(WipeConfig)),
+               *(getattr(ReproduceConfig(), name) for name in ("collect", "recognition", "control"))]
+    for config in configs:
+        name = next(f.name for f in dataclasses.fields(config) if f.type in ("int", "float"))
+        with pytest.raises(ConfigError, match=rf"{name} = 'x': expected an? (integer|number)"):
+            dataclasses.replace(config, **{name: "x"})
+    # numpy scalars and lists where a tuple is annotated are what Python callers pass: accepted
+    assert PlannerConfig(horizon=np.int64(4), gamma_max=np.float32(0.1)).horizon == 4
+    assert NetworkConfig(encoder_units=[100, 50, 20]).encoder_units == [100, 50, 20]
+
+
+def test_a_run_refuses_steps_seeds_and_a_warmup_that_are_not_counts_before_the_arm_moves(model_file):
+    from ttnpb.config import ConfigError
+    from ttnpb.control.loop import ConstantInput, run_wipe
+    from ttnpb.experiments.control import run_control
+    from ttnpb.model.checkpoint import load_model
+    from ttnpb.planning.policies import ControllerError
+    from ttnpb.robot.factory import create_robot
+
+    model = load_model(model_file)
+    for kwargs, message in [({"steps": 0}, r"steps = 0: expected a positive integer"),
+                            ({"steps": 2, "seed": -1}, r"seed = -1: expected an integer from 0"),
+                            ({"steps": 2, "warmup": -1}, r"warmup = -1: expected an integer >= 0")]:
+        with pytest.raises(ControllerError, match=message):  # before: "recorded no step" or numpy's error
+            run_control(model, "foam", 1, **kwargs)
+    class Watched(ConstantInput):
+        calls = 0
+
+        def reset(self, obs):
+            Watched.calls += 1
+            super().reset(obs)
+
+    with create_robot("sim", surface="desk") as robot:
+        for steps in (0, -1, 2.5):  # before: 0 and -1 returned an empty run, 2.5 failed in range()
+            with pytest.raises(ConfigError, match=rf"steps = {steps}: expected a positive integer"):
+                run_wipe(robot, Watched(), steps)
+    assert Watched.calls == 0  # refused before the trial started
+    # the path of a model file is taken as the model it holds (before: AttributeError on a str)
+    assert len(run_control(str(model_file), "foam", 1, steps=2, warmup=0).errors) == 2

@@ -3,13 +3,15 @@
 Each part of the system has one dataclass. Numbers carry their unit in the field comment. A config file
 is YAML whose top-level keys are the field names of the dataclass it configures (a subset is enough; e.g.
 :class:`WipeConfig` for ``--wipe-config``, nested by part); an unknown key, a value of the wrong type or
-out of range raises :class:`ConfigError`, which names the field path and the bad value. ``eval`` is never
-used. ``docs/method.md`` gives the reason for each default.
+out of range raises :class:`ConfigError`, which names the field path and the bad value. A config built in
+Python is checked the same way (:func:`check_field_types` first in each ``__post_init__``). ``eval`` is
+never used. ``docs/method.md`` gives the reason for each default.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 import re
@@ -99,6 +101,72 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+def _type_mismatch(tp: Any, value: Any) -> str | None:
+    """None if ``value`` fits annotation ``tp``, else what was expected (for a message). Python callers
+    may pass numpy scalars and lists where a tuple is annotated; types this does not know pass."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        expected = []
+        for arg in (a for a in args if a is not type(None)):
+            mismatch = _type_mismatch(arg, value)
+            if mismatch is None:
+                return None
+            expected.append(mismatch)
+        return " or ".join(expected + (["null"] if type(None) in args else []))
+    if origin is typing.Literal:
+        return None if value in args else f"one of {', '.join(map(repr, args))}"
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            return "a list"
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                return f"a list of {len(args)} values"
+            items = list(zip(args, value, strict=True))
+        else:
+            items = [(args[0], v) for v in value] if args else []
+        for item_type, item in items:
+            mismatch = _type_mismatch(item_type, item)
+            if mismatch is not None:
+                return f"a list of {mismatch.removeprefix('a ').removeprefix('an ')}s"
+        return None
+    if origin is dict:
+        return None if isinstance(value, dict) else "a mapping"
+    if tp is bool:
+        return None if isinstance(value, bool) else "true or false"
+    if tp is int:
+        return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
+    if tp is float:
+        return None if isinstance(value, numbers.Real) and not isinstance(value, bool) else "a number"
+    if tp is str:
+        return None if isinstance(value, str) else "a string"
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return None if isinstance(value, tp) else f"a {tp.__name__}"
+    return None
+
+
+@functools.cache
+def _field_types(cls: type) -> tuple[tuple[str, Any], ...]:
+    """(name, annotation) of each init field of dataclass ``cls``, the string annotations resolved."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name]) for f in dataclasses.fields(cls) if f.init)
+
+
+def check_field_types(obj: Any, section: str) -> None:
+    """Raise :class:`ConfigError` naming ``section.field`` (``section`` "": the field alone) and the value
+    for the first field of dataclass ``obj`` whose value does not fit its annotation. A config read from
+    YAML is converted field by field (:func:`from_dict`); one built in Python is not, so each config's
+    ``__post_init__`` calls this first, and ``TrainConfig(batch="32")`` fails with that line rather than
+    where the value is first used."""
+    for name, tp in _field_types(type(obj)):
+        value = getattr(obj, name)
+        expected = _type_mismatch(tp, value)
+        if expected is not None:
+            raise ConfigError(f"{section}.{name} = {value!r}: expected {expected}" if section
+                              else f"{name} = {value!r}: expected {expected}")
+
+
 def from_dict(cls: type[T], data: Any, where: str = "config") -> T:
     """Build dataclass ``cls`` from a mapping, failing on unknown keys and bad values."""
     if not isinstance(data, dict):
@@ -185,6 +253,7 @@ class ControllerConfig:
     dz_max: float = 5.0  # [mm] |Δx_z| per step
 
     def __post_init__(self) -> None:
+        check_field_types(self, "controller")
         for name in ("k_theta", "k_z", "dtheta_max", "theta_max", "dz_max"):
             _positive(f"controller.{name}", getattr(self, name))
 
@@ -198,6 +267,7 @@ class InputRange:
     f_max: float = 300.0  # [sensor unit] f_ref_z upper bound
 
     def __post_init__(self) -> None:
+        check_field_types(self, "input_range")
         _positive("input_range.tau_max", self.tau_max)
         _check(0 <= self.f_min < self.f_max, "input_range.f_min", self.f_min, "0 <= f_min < f_max")
 
@@ -231,6 +301,7 @@ class PathConfig:
     # simulated desk top is at z = 0, the thickest preset's top at 5 mm)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "path")
         for name in ("amplitude", "speed"):
             _positive(f"path.{name}", getattr(self, name))
 
@@ -264,6 +335,7 @@ class SafetyConfig:
     max_step_overrun: float = 0.1  # [s] a control step later than its period by more than this
 
     def __post_init__(self) -> None:
+        check_field_types(self, "safety")
         for name in ("max_taxel_force", "max_total_force", "max_depth_below_contact", "lift_off_distance",
                      "max_sensor_age", "max_step_overrun", "contact_threshold"):
             _positive(f"safety.{name}", getattr(self, name))
@@ -281,6 +353,7 @@ class ExplorationConfig:
     start: tuple[float, float, float] = BASIC_INPUT  # u at the first step
 
     def __post_init__(self) -> None:
+        check_field_types(self, "exploration")
         _check(self.sigma_theta >= 0, "exploration.sigma_theta", self.sigma_theta, ">= 0")
         _check(self.sigma_z >= 0, "exploration.sigma_z", self.sigma_z, ">= 0")
 
@@ -297,6 +370,9 @@ class WipeConfig:
     input_range: InputRange = field(default_factory=InputRange)
     path: PathConfig = field(default_factory=PathConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    def __post_init__(self) -> None:
+        check_field_types(self, "wipe")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> WipeConfig:

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from ttnpb.arm.pose import start_pose
-from ttnpb.config import BASIC_INPUT, WipeConfig
+from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, check_seed
 from ttnpb.control.proportional import ProportionalController
 from ttnpb.robot.base import Observation, Robot
 from ttnpb.robot.safety import INPUT_NOT_FINITE, SafetyMonitor, SafetyStop, SafetyViolation, first_not_finite
@@ -237,8 +237,13 @@ def run_wipe(
     The pad is lifted off along its normal at the end of every trial. A safety violation ends the trial
     early with ``result.violation`` set; Ctrl-C lifts
     off, sets ``result.interrupted`` and returns (the caller decides how to report it), or inside
-    :func:`interruption_ends_the_study` lifts off and raises ``KeyboardInterrupt``.
+    :func:`interruption_ends_the_study` lifts off and raises ``KeyboardInterrupt``. A ``steps`` that is not
+    a positive integer, or a ``seed`` that is not one, raises :class:`~ttnpb.config.ConfigError` before the
+    robot moves.
     """
+    check_count("steps", steps)
+    if seed is not None:
+        check_seed("seed", seed)
     session = WipeSession(robot, config, surface_path)
     obs = session.start(seed=seed)
     policy.reset(obs)

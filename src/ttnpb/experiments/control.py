@@ -19,6 +19,7 @@ of any run.
 from __future__ import annotations
 
 import json
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -126,6 +127,13 @@ def estimator_name(model_path: str | Path, estimator: str | None, encoder_path: 
     return "hybrid" if Path(encoder_path or encoder_path_for(model_path)).is_file() else "paper"
 
 
+def check_warmup(warmup: Any) -> int:
+    """``warmup`` (the first steps left out of E_ave) if it is an integer >= 0, else ControllerError."""
+    if isinstance(warmup, bool) or not isinstance(warmup, numbers.Integral) or warmup < 0:
+        raise ControllerError(f"warmup = {warmup!r}: expected an integer >= 0 (steps left out of E_ave)")
+    return int(warmup)
+
+
 def run_control(model, surface: SurfaceLike, task: Task | int | str, controller: str = "correct",
                 steps: int = 100, seed: int = 0, *, pb_surface: str | None = None,
                 wrong_surface: str | None = None, warmup: int = WARMUP_STEPS,
@@ -135,15 +143,22 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
                 surface_path: Any = None, estimator: str = "paper", encoder: Any = None) -> ControlRun:
     """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``.
 
-    ``controller`` is a controller or PB spec (:func:`~ttnpb.planning.policies.resolve_pb`); ``correct``
+    ``model``: a :class:`~ttnpb.model.checkpoint.TrainedModel` or the path of its file. ``controller``
+    is a controller or PB spec (:func:`~ttnpb.planning.policies.resolve_pb`); ``correct``
     uses the trained PB of ``pb_surface`` (default: the trained surface of ``surface``'s name).
     ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
     ``shape`` curves the simulated sheet and ``surface_path`` (a
     :class:`ttnpb.control.surface_path.SurfacePath`) wipes along a fitted surface (None: the flat-plane
     path); ``estimator`` and ``encoder``: the online PB estimator of Adaptive (see :func:`make_policy`).
     """
+    from ttnpb.model.checkpoint import load_model
     from ttnpb.robot.factory import create_robot
 
+    check_count("steps", steps, ControllerError)
+    check_seed("seed", seed, ControllerError)
+    check_warmup(warmup)
+    if isinstance(model, (str, Path)):
+        model = load_model(model)
     task = load_task(task)
     wipe_config = wipe_config or WipeConfig()
     on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
@@ -291,6 +306,8 @@ def run_control_study(model_path: str | Path, out_dir: str | Path, surface: Surf
 
     check_count("seeds", seeds, ControllerError)
     check_seed("first_seed", first_seed, ControllerError)
+    check_count("steps", steps, ControllerError)
+    check_warmup(warmup)
     model = load_model(model_path)
     estimator, encoder = resolve_estimator(model_path, model, estimator, encoder_path)
     ref = surface_ref(surface)

@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ttnpb.config import ConfigError
+from ttnpb.config import ConfigError, check_field_types
 
 __all__ = ["CONTACT_SHARE_MIN", "E_AVE_RATIO_MAX", "HEIGHT_ERROR_MAX_MM", "NORMAL_ERROR_MAX_DEG", "RUN_KEYS",
            "CurvedSettings", "contact_figures", "curved_aims", "pool_curved", "run_curved_study"]
@@ -68,6 +68,7 @@ class CurvedSettings:
     basic_steps: int = 200  # control steps of each Basic run
 
     def __post_init__(self) -> None:
+        check_field_types(self, "curved")
         presets = _shape_names()
         for where, names in (("curved.shapes", self.shapes), ("curved.pictures", self.pictures)):
             if len(names) == 0:

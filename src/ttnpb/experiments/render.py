@@ -12,7 +12,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from ttnpb.config import ConfigError
+from ttnpb.config import ConfigError, check_field_types
 
 
 @dataclass(frozen=True)
@@ -27,6 +27,7 @@ class RenderSettings:
     height: int = 360  # [px]
 
     def __post_init__(self) -> None:
+        check_field_types(self, "render")
         for name in ("steps", "frames", "width", "height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:

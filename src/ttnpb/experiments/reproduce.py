@@ -48,7 +48,15 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ttnpb.config import ConfigError, check_count, check_seed, from_dict, load_yaml, to_dict
+from ttnpb.config import (
+    ConfigError,
+    check_count,
+    check_field_types,
+    check_seed,
+    from_dict,
+    load_yaml,
+    to_dict,
+)
 from ttnpb.experiments.curved import CurvedSettings
 from ttnpb.experiments.render import RenderSettings
 from ttnpb.pipeline import PipelineError, PipelineResult, Stage, StageContext, peak_rss_mb, run_pipeline
@@ -88,6 +96,7 @@ class CollectSettings:
     workers: int = 2  # local cores of the run (replicas side by side; in each: trials, the two trainings)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "collect")
         check_seed("collect.seed", self.seed)
         _check_names("collect.surfaces", self.surfaces)
         _check_names("collect.sigmas", self.sigmas, ("large", "small"))
@@ -108,6 +117,7 @@ class RecognitionSettings:
     first_seed: int = 0  # runs use seeds first_seed, first_seed + 1, ... (replica r: r * seeds)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "recognition")
         _check_names("recognition.surfaces", self.surfaces)
         check_seed("recognition.first_seed", self.first_seed)
         check_count("recognition.seeds", self.seeds)
@@ -138,6 +148,7 @@ class ControlSettings:
     estimator: str = "hybrid"  # Adaptive's online PB: paper | encoder | hybrid (with the encoder stage's)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "control")
         _check_names("control.tasks", self.tasks, TASKS)
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"control.estimator = {self.estimator!r}: expected one of "
@@ -174,6 +185,7 @@ class PBValueSettings:
     fit_fraction: float = 0.5  # first share of that trial fits the PB online; the rest is measured
 
     def __post_init__(self) -> None:
+        check_field_types(self, "pb_value")
         _check_names("pb_value.warmups", self.warmups)
         if any(w < 0 for w in self.warmups):
             raise ConfigError(f"pb_value.warmups = {list(self.warmups)!r}: expected steps >= 0")
@@ -196,6 +208,7 @@ class EncoderSettings:
     seed: int = 0  # seed of the init and the window sampling (replica r: seed + r)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "encoder")
         for name in ("window", "iterations", "batch"):
             check_count(f"encoder.{name}", getattr(self, name))
         check_seed("encoder.seed", self.seed)
@@ -230,6 +243,7 @@ class ComparisonSettings:
     first_seed: int = 0
 
     def __post_init__(self) -> None:
+        check_field_types(self, "comparison")
         _check_names("comparison.estimators", self.estimators, ESTIMATORS)
         for name in ("seeds", "change_at", "change_steps", "constant_seeds"):
             check_count(f"comparison.{name}", getattr(self, name))
@@ -277,6 +291,7 @@ class ReproduceConfig:
     estimates_s: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "")
         check_count("prediction_seeds", self.prediction_seeds)
         check_count("replicas", self.replicas)
         trained = set(self.collect.surfaces)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ttnpb.config import ConfigError
+from ttnpb.config import ConfigError, check_field_types
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,7 @@ class ChangeDetectorConfig:
     rows: int = 10  # [transitions] both predictions run over the newest this many, from the zero state
 
     def __post_init__(self) -> None:
+        check_field_types(self, "change_detector")
         if not self.drift >= 0:
             raise ConfigError(f"change_detector.drift = {self.drift!r}: expected a number >= 0")
         if not self.threshold > 0:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ttnpb.config import _check, _positive, check_seed, from_dict, load_yaml
+from ttnpb.config import _check, _positive, check_field_types, check_seed, from_dict, load_yaml
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
@@ -67,6 +67,7 @@ class TrainConfig:
     checkpoint_interval: float = 20.0  # [s] least time between checkpoint writes (always at the end)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "training")
         for name in ("window", "segment", "batch", "epochs", "lr", "grad_clip"):
             _positive(f"training.{name}", getattr(self, name))
         if self.pb_lr is not None:

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from ttnpb import __version__
-from ttnpb.config import ConfigError, check_seed, from_dict, to_dict
+from ttnpb.config import ConfigError, check_field_types, check_seed, from_dict, to_dict
 from ttnpb.model.checkpoint import ModelFileError, TrainedModel, atomic_torch_save, read_torch_file
 from ttnpb.model.features import require_xyz
 from ttnpb.model.network import TTNPB
@@ -59,6 +59,7 @@ class EncoderConfig:
     seed: int = 0  # seed of the init and the window sampling
 
     def __post_init__(self) -> None:
+        check_field_types(self, "encoder")
         for name in ("window", "units", "iterations", "batch"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:

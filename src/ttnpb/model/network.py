@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from ttnpb.config import _check
+from ttnpb.config import _check, check_field_types
 from ttnpb.model.features import POSITION_FEATURES
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
@@ -49,6 +49,7 @@ class NetworkConfig:
     predict_change: bool = True
 
     def __post_init__(self) -> None:
+        check_field_types(self, "network")
         _check(self.position_features in POSITION_FEATURES, "network.position_features",
                self.position_features, f"one of {tuple(POSITION_FEATURES)}")
         width = POSITION_FEATURES[self.position_features]

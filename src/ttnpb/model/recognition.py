@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ttnpb.config import ConfigError
+from ttnpb.config import ConfigError, check_field_types
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.model.features import PositionFeatureError, sequence_position_features, uses_orientation
@@ -71,6 +71,7 @@ class RecognitionConfig:
     confirm_change: str = "disc"
 
     def __post_init__(self) -> None:
+        check_field_types(self, "recognition")
         if self.buffer_size < 1:
             raise ConfigError(f"recognition.buffer_size = {self.buffer_size!r}: expected an integer >= 1")
         if not 0 <= self.threshold < self.buffer_size:

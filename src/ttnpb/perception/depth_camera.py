@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import ConfigError, from_dict, load_yaml
+from ttnpb.config import ConfigError, check_field_types, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
 
 GL_BACKENDS = ("egl", "osmesa")
@@ -56,6 +56,7 @@ class DepthCameraConfig:
     max_depth: float = 2000.0  # [mm] farther returns are dropped (the background)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "camera")
         if len(self.position) != 3 or len(self.target) != 3:
             raise ConfigError("camera.position and camera.target: expected three numbers [mm] each")
         if np.allclose(self.position, self.target):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.array_files import load_arrays
-from ttnpb.config import ConfigError, PathConfig
+from ttnpb.config import ConfigError, PathConfig, check_field_types
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import PAD_SIZE_MM
 
@@ -39,6 +39,7 @@ class FitConfig:
     outlier_sigma: float = 3.0  # residuals beyond this many robust stds are dropped (one refit)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "fit")
         if self.radius <= 0 or min(self.spacing) <= 0 or self.margin < 0:
             raise ConfigError("fit.radius and fit.spacing must be > 0, fit.margin >= 0 [mm]")
         if self.degree not in (2, 3):

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ttnpb.config import BASIC_INPUT, ConfigError, InputRange
+from ttnpb.config import BASIC_INPUT, ConfigError, InputRange, check_field_types
 from ttnpb.model.features import position_features, uses_orientation
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
@@ -55,6 +55,7 @@ class PlannerConfig:
     iterations: int = 3  # N_epoch^control
 
     def __post_init__(self) -> None:
+        check_field_types(self, "planner")
         if self.horizon < 1:
             raise ConfigError(f"planner.horizon = {self.horizon!r}: expected an integer >= 1")
         if self.n_step_sizes < 2:

@@ -24,7 +24,6 @@ from ttnpb.model.recognition import RecognitionConfig, make_estimator
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.tasks import Task
 
-
 logger = logging.getLogger(__name__)
 _warned_off_the_map: set[tuple[float, ...]] = set()  # (PB, trained PBs) already warned about in this process
 

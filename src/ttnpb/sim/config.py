@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ttnpb.arm.kinematics import DEFAULT_TOOL_OFFSET_MM
-from ttnpb.config import ConfigError, from_dict, load_yaml
+from ttnpb.config import ConfigError, check_field_types, from_dict, load_yaml
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -68,6 +68,7 @@ class ArmConfig:
     servo_gravity_hold: float = 1.0  # [-]
 
     def __post_init__(self) -> None:
+        check_field_types(self, "arm")
         _check_all("arm.link_masses", self.link_masses, 0.0, True)
         _check_all("arm.servo_kp", self.servo_kp, 0.0, True)
         _check_all("arm.torque_limit", self.torque_limit, 0.0, True)
@@ -106,6 +107,7 @@ class SensorConfig:
     baseline_samples: int = 20  # no-contact samples averaged for the offset in start_trial
 
     def __post_init__(self) -> None:
+        check_field_types(self, "sensor")
         _check_all("sensor.gain", (self.gain,), 0.0, True)
         _check_all("sensor.sample_rate", (self.sample_rate,), 0.0, True)
         for name in ("offset_spread", "noise_std", "drift_rate", "lag_time_constant"):
@@ -133,6 +135,7 @@ class SimConfig:
     settle_time: float = 0.4  # [s] physics run at start_trial before the offset is taken
 
     def __post_init__(self) -> None:
+        check_field_types(self, "")
         _check_all("physics_timestep", (self.physics_timestep,), 0.0, True)
         _check_all("control_period", (self.control_period,), 0.0, True)
         ratio = self.control_period / self.physics_timestep

@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ttnpb.config import ConfigError, _check, _positive, from_dict, load_yaml
+from ttnpb.config import ConfigError, _check, _positive, check_field_types, from_dict, load_yaml
 
 #: (port, baud rate) of each myCobot 280 variant (the vendor's defaults): the M5 over its USB serial adapter
 #: (base set to "Transponder -> USB UART"), the Pi on its own UART.
@@ -50,6 +50,7 @@ class MyCobotConfig:
     #   and get_angles() is reported to echo the target on some firmware)
 
     def __post_init__(self) -> None:
+        check_field_types(self, "robot")
         _check(self.variant in VARIANT_SERIAL, "robot.variant", self.variant,
                f"one of {sorted(VARIANT_SERIAL)}")
         if self.port is not None:
@@ -92,6 +93,7 @@ class XelaConfig:
     reconnect_interval: float = 0.5  # [s] between reconnection attempts after a drop
 
     def __post_init__(self) -> None:
+        check_field_types(self, "skin")
         _check(bool(self.host.strip()), "skin.host", self.host, "a host name or address")
         _check(0 < self.port < 65536, "skin.port", self.port, "a TCP port in 1..65535")
         _check(self.sensor_id >= 1, "skin.sensor_id", self.sensor_id, "a sensor number >= 1")
@@ -120,6 +122,7 @@ class WatchdogConfig:
     check_interval: float = 0.01  # [s] how often it looks at sensor age, read age, forces, heartbeats
 
     def __post_init__(self) -> None:
+        check_field_types(self, "watchdog")
         _positive("watchdog.check_interval", self.check_interval)
 
 
@@ -133,6 +136,7 @@ class HardwareConfig:
     control_period: float = 0.2  # [s] 5 Hz, as in the paper
 
     def __post_init__(self) -> None:
+        check_field_types(self, "")
         _positive("control_period", self.control_period)
         if 1.0 / self.robot.read_rate > self.control_period:
             raise ConfigError(f"robot.read_rate = {self.robot.read_rate!r}: expected at least one joint "
