@@ -1,0 +1,74 @@
+"""scripts/plan_loss_scan.py: the planner's loss along one input during its own fixed-PB runs; on a small
+model and short runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from repo_scripts import load_script
+from ttnpb.config import InputRange
+from ttnpb.experiments.control import run_control
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
+from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.training import TrainConfig
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+SMALL = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    torch.manual_seed(0)
+    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
+    model = TrainedModel(network=TTNPB(SMALL).eval(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]),
+                         trials=trials, config=TrainConfig(network=SMALL))
+    return save_model(model, tmp_path / "ttnpb.pt")
+
+
+def test_local_minima_are_interior_points_below_both_neighbours():
+    script = load_script("scripts/plan_loss_scan.py")
+    grid = np.arange(7.0)
+    assert script.local_minima(np.array([3.0, 1.0, 2.0, 0.5, 0.7, 0.6, 0.1]), grid) == [1.0, 3.0]
+    assert script.local_minima(np.array([3.0, 2.0, 1.0, 0.0, -1.0, -2.0, -3.0]), grid) == []  # at an end
+
+
+def test_the_scanned_runs_are_the_control_stages_runs_and_record_each_scan(model_file, tmp_path, capsys):
+    script = load_script("scripts/plan_loss_scan.py")
+    out = tmp_path / "scan.json"
+    assert script.main([str(model_file), "--task", "2", "--seed", "0", "--steps", "23", "--at", "20,22",
+                        "--points", "5", "--input", "f_ref_z", "--jitter", "0.05", "--directions", "2",
+                        "--json", str(out)]) == 0
+    runs = json.loads(out.read_text())
+    assert list(runs) == ["trained", "moved 0.00 rad", "moved 3.14 rad"]
+    model = load_model(model_file)
+    for run in runs.values():
+        # scanning does not change the run: its E_ave and mean f_ref_z are those of run_control's run
+        pb = np.array(run["pb"])
+        control = run_control(model, "foam", 2, f"{float(pb[0])!r},{float(pb[1])!r}", steps=23, seed=0)
+        assert run["e_ave"] == pytest.approx(control.e_ave, rel=1e-12)
+        assert run["mean_applied"] == pytest.approx(control.input_ave[2], rel=1e-12)
+        assert [scan["step"] for scan in run["scans"]] == [20, 22]
+        for scan in run["scans"]:
+            f_range = InputRange()
+            assert scan["lowest"] in np.linspace(f_range.low[2], f_range.high[2], 5)  # a grid point
+            assert scan["lowest_at"] in ("low end", "high end", "inside")
+    np.testing.assert_allclose(runs["trained"]["pb"], model.pb_for_surface("foam"))
+    printed = capsys.readouterr().out.splitlines()
+    assert len(printed) == 3 and printed[0].startswith("trained: E_ave ")
+    assert "of 2 scanned steps; step 20: applied " in printed[0]
+
+
+def test_bad_arguments_are_one_line(model_file, capsys):
+    script = load_script("scripts/plan_loss_scan.py")
+    assert script.main([str(model_file), "--at", "3,x"]) == 2
+    assert capsys.readouterr().err.strip() == "plan_loss_scan: --at '3,x': expected steps separated by commas"
+    assert script.main([str(model_file), "--steps", "10", "--at", "10"]) == 2
+    assert "steps from 0 to --steps - 1" in capsys.readouterr().err
+    assert script.main([str(model_file), "--surface", "granite"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("plan_loss_scan: surface 'granite' is not in this model") and "\n" not in err
