@@ -16,7 +16,7 @@ from model_data import make_trials, write_dataset
 from ttnpb import cli
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.network import TTNPB
+from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.planning.tasks import TaskError, load_task
 
 
@@ -427,6 +427,8 @@ def test_seeds_in_config_files_are_checked_as_on_the_command_line():
     (lambda: TrainConfig(use_pb="no"), "training.use_pb = 'no': expected true or false"),
     (lambda: TrainConfig(lr="1e-3"), "training.lr = '1e-3': expected a number"),
     (lambda: TrainConfig(pb_lr="fast"), "training.pb_lr = 'fast': expected a number or null"),
+    (lambda: NetworkConfig(encoder_units=(100, "x", 20)),
+     "network.encoder_units = (100, 'x', 20): expected a list of integers"),
 ])
 def test_a_config_built_in_python_checks_its_field_types_as_a_file_does(make, message):
     """Before, TrainConfig(batch="32") failed inside its own range check with "'>' not supported between
@@ -446,7 +448,6 @@ def test_every_config_checks_its_field_types():
     from ttnpb.experiments.reproduce import ReproduceConfig
     from ttnpb.model.change import ChangeDetectorConfig
     from ttnpb.model.encoder import EncoderConfig
-    from ttnpb.model.network import NetworkConfig
     from ttnpb.model.recognition import RecognitionConfig
     from ttnpb.planning.mpc import PlannerConfig
     from ttnpb.robot.mycobot.config import XelaConfig

@@ -101,6 +101,10 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+_PLURALS = {"an integer": "integers", "a number": "numbers", "a string": "strings",
+            "true or false": "true/false values"}
+
+
 def _type_mismatch(tp: Any, value: Any) -> str | None:
     """None if ``value`` fits annotation ``tp``, else what was expected (for a message). Python callers
     may pass numpy scalars and lists where a tuple is annotated; types this does not know pass."""
@@ -129,7 +133,8 @@ def _type_mismatch(tp: Any, value: Any) -> str | None:
         for item_type, item in items:
             mismatch = _type_mismatch(item_type, item)
             if mismatch is not None:
-                return f"a list of {mismatch.removeprefix('a ').removeprefix('an ')}s"
+                plural = _PLURALS.get(mismatch)
+                return f"a list of {plural}" if plural else f"a list whose every item is {mismatch}"
         return None
     if origin is dict:
         return None if isinstance(value, dict) else "a mapping"
