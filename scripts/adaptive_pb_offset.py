@@ -232,6 +232,8 @@ def _run_units(units: list[tuple], workers: int, log: Path | None) -> dict[int, 
 
     keys = [json.dumps(unit) for unit in units]
     done = finished_units(log) if log is not None else {}
+    # a unit logged by an older version of this script lacks the newer figures: it runs again
+    done = {key: row for key, row in done.items() if {"correct_input", "jittered_input"} <= set(row)}
     rows = {i: done[key] for i, key in enumerate(keys) if key in done}
     todo = [i for i in range(len(units)) if i not in rows]
     with contextlib.ExitStack() as stack:
