@@ -71,7 +71,7 @@ class ScanningPolicy:
             with torch.no_grad():
                 losses = self.policy.sequence_loss(obs)(sequences).numpy()  # (points,)
             lowest = int(np.argmin(losses))
-            self.scans.append({"step": step, "applied": float(u[self.key]),
+            self.scans.append({"step": step, "applied": float(u[self.key]), "losses": losses.tolist(),
                                "local_minima": local_minima(losses, self.grid),
                                "lowest": float(self.grid[lowest]),
                                "lowest_at": ("low end" if lowest == 0 else
@@ -79,24 +79,70 @@ class ScanningPolicy:
         return u
 
 
+class BranchPolicy:
+    """The MPC policy until step ``at``; from there, for the horizon, the plan it made at ``at`` with input
+    ``key`` held at ``value`` [its unit]: what the scan's model loss at ``value`` predicts, done."""
+
+    def __init__(self, policy, key: int, at: int, value: float) -> None:
+        self.policy, self.key, self.at, self.value = policy, key, at, value
+        self.held: torch.Tensor | None = None  # (H, 3) scaled
+
+    def reset(self, obs) -> None:
+        self.policy.reset(obs)
+
+    def __call__(self, step: int, obs) -> np.ndarray:
+        if step < self.at:
+            return self.policy(step, obs)
+        if step == self.at:
+            self.policy(step, obs)  # the same plan as the scanned run's (the run is deterministic)
+            held = self.policy.solution.clone()  # (H, 3)
+            physical = torch.zeros(1, 3, dtype=held.dtype)
+            physical[0, self.key] = self.value
+            held[:, self.key] = self.policy.scaler.scale(physical)[0, self.key]
+            self.held = held
+        row = self.held[min(step - self.at, len(self.held) - 1)]
+        return self.policy.scaler.clip(self.policy.scaler.unscale(row).numpy().astype(np.float64))
+
+
+def _fixed_pb_run(model, surface: str, task, pb: np.ndarray, steps: int, seed: int, policy_of):
+    """The records of the fixed-PB run with ``policy_of(mpc_policy)`` as its input policy."""
+    wipe_config = WipeConfig()
+    policy = policy_of(make_policy(model, task, pb, None, None, wipe_config, "paper", None))
+    with create_robot("sim", surface=surface_ref(surface, simulated=True)) as robot:
+        return policy, run_wipe(robot, policy, steps, wipe_config, seed=seed).records
+
+
 def scan_run(model, surface: str, task_spec: int | str, pb: np.ndarray, steps: int, seed: int,
-             at: set[int], points: int, key: int | None = None) -> dict[str, Any]:
+             at: set[int], points: int, key: int | None = None, simulate: int = 0) -> dict[str, Any]:
     """One fixed-PB control run as :func:`~ttnpb.experiments.control.run_control` makes it, scanned
-    along input ``key`` (index into u; None: the task's key input)."""
+    along input ``key`` (index into u; None: the task's key input). With ``simulate`` K: at each scanned
+    step also the simulator's value of the planner's loss (the task's objective on the measured forces
+    of the horizon, the same held sequence) at K of the scan's values, evenly over the range, each from
+    a rerun of the run up to that step (:class:`BranchPolicy`)."""
     task = load_task(task_spec)
     key = task.key_input if key is None else key
-    wipe_config = WipeConfig()
-    policy = ScanningPolicy(make_policy(model, task, pb, None, None, wipe_config, "paper", None), key, at,
-                            points)
-    errors: list[float] = []
-    with create_robot("sim", surface=surface_ref(surface, simulated=True)) as robot:
-        result = run_wipe(robot, policy, steps, wipe_config, seed=seed,
-                          on_step=lambda record: errors.append(task.evaluate(record.forces)))
-    applied = np.array([record.u[key] for record in result.records])  # (T,)
+    scanning, records = _fixed_pb_run(model, surface, task, pb, steps, seed,
+                                      lambda mpc: ScanningPolicy(mpc, key, at, points))
+    errors = np.array([task.evaluate(record.forces) for record in records])  # (T,)
+    applied = np.array([record.u[key] for record in records])  # (T,)
     after = slice(WARMUP_STEPS, None) if len(applied) > WARMUP_STEPS else slice(None)  # as ControlRun
-    return {"pb": [float(v) for v in pb], "e_ave": float(np.mean(np.asarray(errors)[after])),
+    for scan in scanning.scans if simulate else []:
+        chosen = np.unique(np.linspace(0, points - 1, simulate).round().astype(int))  # grid indices
+        t, simulated = scan["step"], []
+        for index in chosen:
+            branch, branch_records = _fixed_pb_run(
+                model, surface, task, pb, t + 1 + scanning.policy.planner.horizon, seed,
+                lambda mpc, v=float(scanning.grid[index]), t=t: BranchPolicy(mpc, key, t, v))
+            measured = np.stack([r.forces for r in branch_records[t + 1:]])  # (H, 24, 3)
+            with torch.no_grad():
+                value = task.objective(torch.as_tensor(measured, dtype=branch.held.dtype)[None],
+                                       branch.held[None])
+            simulated.append(float(value[0]))
+        scan["simulated"] = {"values": [float(scanning.grid[i]) for i in chosen], "simulator": simulated,
+                             "model": [scan["losses"][i] for i in chosen]}
+    return {"pb": [float(v) for v in pb], "e_ave": float(np.mean(errors[after])),
             "mean_applied": float(np.mean(applied[after])),
-            "input": INPUT_NAMES[key], "scans": policy.scans}
+            "input": INPUT_NAMES[key], "scans": scanning.scans}
 
 
 def _line(name: str, run: dict[str, Any]) -> str:
@@ -104,9 +150,22 @@ def _line(name: str, run: dict[str, Any]) -> str:
     steps = "; ".join(f"step {s['step']}: applied {s['applied']:.0f}, minima "
                       f"{', '.join(format(m, '.0f') for m in s['local_minima']) or '-'}, "
                       f"lowest {s['lowest']:.0f}" for s in run["scans"])
-    return (f"{name}: E_ave {run['e_ave']:.4g}, mean {run['input']} {run['mean_applied']:.0f}; "
+    line = (f"{name}: E_ave {run['e_ave']:.4g}, mean {run['input']} {run['mean_applied']:.0f}; "
             f"the lowest point at the range's high end at {ends['high end']} and its low end at "
             f"{ends['low end']} of {len(run['scans'])} scanned steps; {steps}")
+    branched = [scan["simulated"] for scan in run["scans"] if "simulated" in scan]
+    if branched:
+        agree = sum(b["values"][int(np.argmin(b["model"]))] == b["values"][int(np.argmin(b["simulator"]))]
+                    for b in branched)
+        top = sum(int(np.argmin(b["simulator"])) == len(b["values"]) - 1 for b in branched)
+        line += (f"; simulated at {len(branched[0]['values'])} values: the model and the simulator pick the "
+                 f"same lowest value at {agree} of {len(branched)} steps, the simulator's lowest is the "
+                 f"range's high end at {top}; " + "; ".join(
+                     f"step {scan['step']}: simulator " + ", ".join(f"{v:.0f} {x:.3g}" for v, x in zip(
+                         scan["simulated"]["values"], scan["simulated"]["simulator"], strict=True))
+                     + " / model " + ", ".join(f"{x:.3g}" for x in scan["simulated"]["model"])
+                     for scan in run["scans"] if "simulated" in scan))
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--directions", type=int, default=8, help="directions of --jitter (default 8)")
     parser.add_argument("--at", default="30,50,70,90,110,130", help="steps to scan at (comma-separated)")
     parser.add_argument("--points", type=int, default=81, help="values of the key input scanned (default 81)")
+    parser.add_argument("--simulate", type=int, default=0, metavar="K",
+                        help="also the simulator's value of the loss at K of the scanned values (default 0)")
     parser.add_argument("--json", type=Path, default=None, help="write the runs and their scans to this file")
     args = parser.parse_args(argv)
     try:
@@ -131,11 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"plan_loss_scan: --at {args.at!r}: expected steps separated by commas", file=sys.stderr)
         return 2
-    if (args.jitter < 0 or args.directions < 1 or args.points < 3 or args.steps < 1
+    if (args.jitter < 0 or args.directions < 1 or args.points < 3 or args.steps < 1 or args.simulate < 0
             or not all(0 <= step < args.steps for step in at)):
         print(f"plan_loss_scan: --jitter {args.jitter}, --directions {args.directions}, --points "
-              f"{args.points}, --at {args.at}: expected >= 0, >= 1, >= 3 and steps from 0 to --steps - 1",
-              file=sys.stderr)
+              f"{args.points}, --simulate {args.simulate}, --at {args.at}: expected >= 0, >= 1, >= 3, >= 0 "
+              "and steps from 0 to --steps - 1", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
     try:
@@ -147,8 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         pbs = {"trained": trained, **moved}
         task = int(args.task) if args.task.isdigit() else args.task
         key = None if args.input is None else INPUT_NAMES.index(args.input)
-        runs = {name: scan_run(model, args.surface, task, pb, args.steps, args.seed, at, args.points, key)
-                for name, pb in pbs.items()}
+        runs = {name: scan_run(model, args.surface, task, pb, args.steps, args.seed, at, args.points, key,
+                               args.simulate) for name, pb in pbs.items()}
     except TTNPBError as err:
         print(f"plan_loss_scan: {err}", file=sys.stderr)
         return 1

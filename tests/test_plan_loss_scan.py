@@ -72,3 +72,25 @@ def test_bad_arguments_are_one_line(model_file, capsys):
     assert script.main([str(model_file), "--surface", "granite"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("plan_loss_scan: surface 'granite' is not in this model") and "\n" not in err
+
+
+def test_the_simulated_branch_replays_the_run_up_to_its_step_then_holds_the_plan(model_file):
+    """A branch with the key input held at the value the run applied at the step is the run itself up
+    to the first measured frame of the horizon; the simulated figures sit beside the model's own."""
+    from ttnpb.planning.tasks import load_task
+
+    script = load_script("scripts/plan_loss_scan.py")
+    model, task = load_model(model_file), load_task(2)
+    pb = model.pb_for_surface("foam")
+    run = script.scan_run(model, "foam", 2, pb, 26, 0, {21}, 5, key=2, simulate=3)
+    (scan,) = run["scans"]
+    grid = np.linspace(InputRange().low[2], InputRange().high[2], 5)
+    assert scan["simulated"]["values"] == list(grid[[0, 2, 4]])
+    assert scan["simulated"]["model"] == [scan["losses"][i] for i in (0, 2, 4)]
+    assert len(scan["simulated"]["simulator"]) == 3 and all(np.isfinite(scan["simulated"]["simulator"]))
+    _, original = script._fixed_pb_run(model, "foam", task, pb, 23, 0, lambda mpc: mpc)
+    branch, replayed = script._fixed_pb_run(model, "foam", task, pb, 23, 0,
+                                            lambda mpc: script.BranchPolicy(mpc, 2, 21, scan["applied"]))
+    np.testing.assert_allclose(replayed[21].forces, original[21].forces, rtol=0, atol=0)  # before: replay
+    np.testing.assert_allclose(replayed[22].forces, original[22].forces, atol=1e-3)  # u_21 the same
+    assert branch.held.shape == (4, 3)
