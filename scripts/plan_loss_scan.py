@@ -4,7 +4,7 @@ closed-loop runs with the PB held fixed.
 
     PYTHONPATH=src .venv/bin/python scripts/plan_loss_scan.py MODEL.pt --task 2 --seed 1 \\
         [--input f_ref_z] [--surface foam] [--jitter 0.01 --directions 8] [--at 30,50,70,90,110,130] \\
-        [--points 81] [--json scan.json]
+        [--points 81] [--simulate 6] [--json scan.json]
 
 For the surface's trained PB and, with ``--jitter R``, that PB moved by R in each of ``--directions``
 directions (as ``adaptive_pb_offset.py`` moves it), the script makes the control stage's fixed-PB run
@@ -17,6 +17,12 @@ the scan's local minima and its lowest point, and counts the steps whose lowest 
 input's range. A loss with two basins (an interior minimum and an end of the range) whose depths the PB
 reorders lets a small PB move send the warm-started descent of the plan (the paper's 3 line-search
 iterations a step, which only go downhill from the last plan) to another press force.
+
+``--simulate K`` asks whether the simulator agrees: at each scanned step, for K of the scanned values
+evenly over the range, the run is replayed up to that step and the step's plan, with the input held at
+the value, is applied over the horizon; the task's objective on the measured forces sits beside the
+model's. The script prints, per run, at how many steps the two pick the same lowest value and at how many
+the simulator's lowest is the top of the range.
 """
 
 from __future__ import annotations
