@@ -480,6 +480,8 @@ def test_a_run_refuses_steps_seeds_and_a_warmup_that_are_not_counts_before_the_a
                             ({"steps": 2, "warmup": -1}, r"warmup = -1: expected an integer >= 0")]:
         with pytest.raises(ControllerError, match=message):  # before: "recorded no step" or numpy's error
             run_control(model, "foam", 1, **kwargs)
+    with pytest.raises(ControllerError, match=r"^controller 'x': expected basic, correct"):  # not "--pb"
+        run_control(model, "foam", 1, controller="x", steps=2)
     class Watched(ConstantInput):
         calls = 0
 

@@ -538,8 +538,8 @@ class DatasetWriter:
         ``overwrite``: then it is deleted, once this writer holds the lock (never under another writer)."""
         path = Path(path)
         if path.exists() and not overwrite:
-            raise DatasetError(f"{path}: already exists; use --resume to continue it, --overwrite to record "
-                               "it afresh, or choose another --out")
+            raise DatasetError(f"{path}: already exists; use --resume (resume=True) to continue it, "
+                               "--overwrite (overwrite=True) to record it afresh, or choose another --out")
         path.parent.mkdir(parents=True, exist_ok=True)
         lock = _WriterLock(path)
         try:

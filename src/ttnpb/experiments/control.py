@@ -164,7 +164,7 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
     ref = surface_ref(surface, simulated=on_simulator)
     surface_name = ref.name
-    pb = resolve_pb(model, controller, pb_surface or surface_name, wrong_surface)
+    pb = resolve_pb(model, controller, pb_surface or surface_name, wrong_surface, what="controller")
     policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
     errors: list[float] = []
     losses: list[float] = []
