@@ -166,13 +166,16 @@ def press_force_summary(results: dict[str, list[dict[str, Any]]]) -> list[str]:
 
 
 def _pooled_range(rows: list[dict[str, Any]], key: str, reference: str) -> str:
-    ratios = [value / row[reference] for row in rows for value in row[key]]
-    return f"{min(ratios):.2f}–{max(ratios):.2f}"
+    """The range of ``row[key]`` over ``row[reference]`` pooled over the rows (seeds) of a replica."""
+    return _range_text([value / row[reference] for row in rows for value in row[key]], digits=2)
 
 
 def _ratio_range(values: list[float], reference: float) -> str:
-    ratios = np.asarray(values) / reference
-    return f"{ratios.min():.3f}–{ratios.max():.3f}"
+    return _range_text([value / reference for value in values], digits=3)
+
+
+def _range_text(ratios: list[float], digits: int) -> str:
+    return f"{min(ratios):.{digits}f}–{max(ratios):.{digits}f}"
 
 
 def plot_ratios(results: dict[str, list[dict[str, Any]]], path: Path, task: int, jitter: float) -> None:

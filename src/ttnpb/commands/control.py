@@ -101,9 +101,8 @@ def run(args: argparse.Namespace) -> int:
         raise ControllerError(f"--steps = {args.steps}: expected at least 1")
     pin_torch_to_one_thread()  # batches of 1 to 5 sequences: one thread is fastest, as in reproduce
     surface = surface_from_args(args)  # an unknown surface fails before the model loads
-    warmup = experiment.WARMUP_STEPS if args.warmup is None else args.warmup
-    if warmup < 0:
-        raise ControllerError(f"--warmup = {warmup}: expected an integer >= 0 (steps left out of E_ave)")
+    warmup = experiment.check_warmup(experiment.WARMUP_STEPS if args.warmup is None else args.warmup,
+                                     "--warmup")
     wipe_config = wipe_config_from_args(args)
     planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
     if args.smoothing is not None and not args.smoothing >= 0:

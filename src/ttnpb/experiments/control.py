@@ -127,10 +127,11 @@ def estimator_name(model_path: str | Path, estimator: str | None, encoder_path: 
     return "hybrid" if Path(encoder_path or encoder_path_for(model_path)).is_file() else "paper"
 
 
-def check_warmup(warmup: Any) -> int:
-    """``warmup`` (the first steps left out of E_ave) if it is an integer >= 0, else ControllerError."""
+def check_warmup(warmup: Any, where: str = "warmup") -> int:
+    """``warmup`` (the first steps left out of E_ave) if it is an integer >= 0, else ControllerError
+    naming ``where`` (the argument, or the command's flag)."""
     if isinstance(warmup, bool) or not isinstance(warmup, numbers.Integral) or warmup < 0:
-        raise ControllerError(f"warmup = {warmup!r}: expected an integer >= 0 (steps left out of E_ave)")
+        raise ControllerError(f"{where} = {warmup!r}: expected an integer >= 0 (steps left out of E_ave)")
     return int(warmup)
 
 

@@ -79,10 +79,9 @@ class CurvedSettings:
             if bad:
                 raise ConfigError(f"{where} = {list(names)!r}: unknown {bad}; valid shape presets are "
                                   f"{list(presets)}")
-        steps = self.basic_steps
-        if isinstance(steps, bool) or not isinstance(steps, int) or steps <= 0:
+        if self.basic_steps <= 0:  # an integer: check_field_types
             raise ConfigError(f"curved.basic_steps = {self.basic_steps!r}: expected a positive integer")
-        if not isinstance(self.surface, str) or not self.surface:
+        if not self.surface:
             raise ConfigError(f"curved.surface = {self.surface!r}: expected a trained surface's name")
 
 

@@ -30,7 +30,7 @@ class RenderSettings:
         check_field_types(self, "render")
         for name in ("steps", "frames", "width", "height"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            if value <= 0:  # an integer: check_field_types
                 raise ConfigError(f"render.{name} = {value!r}: expected a positive integer")
 
 

@@ -46,7 +46,7 @@ class ChangeDetectorConfig:
             raise ConfigError(f"change_detector.threshold = {self.threshold!r}: expected a positive number")
         for name in ("recent", "rows"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if value < 1:  # an integer: check_field_types
                 raise ConfigError(f"change_detector.{name} = {value!r}: expected an integer >= 1")
 
 

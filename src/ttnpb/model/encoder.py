@@ -62,7 +62,7 @@ class EncoderConfig:
         check_field_types(self, "encoder")
         for name in ("window", "units", "iterations", "batch"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
+            if value < 1:  # an integer: check_field_types
                 raise ConfigError(f"encoder.{name} = {value!r}: expected an integer >= 1")
         if not self.lr > 0:
             raise ConfigError(f"encoder.lr = {self.lr!r}: expected a positive number")

@@ -59,11 +59,10 @@ class NetworkConfig:
                f"{width}, the width of position_features {self.position_features!r}")
         for name in ("n_force", "n_position", "n_input", "n_pb", "lstm_units", "lstm_layers"):
             value = getattr(self, name)
-            _check(isinstance(value, int) and value >= 1, name, value, "an integer >= 1")
+            _check(value >= 1, name, value, "an integer >= 1")  # an integer: check_field_types
         for name in ("encoder_units", "decoder_units"):
             for i, units in enumerate(getattr(self, name)):
-                _check(isinstance(units, int) and units >= 1, f"{name}[{i}]", units,
-                       "an integer >= 1")
+                _check(units >= 1, f"{name}[{i}]", units, "an integer >= 1")
 
     def with_position_features(self, position_features: str) -> NetworkConfig:
         """This config with x_t holding ``position_features`` (and N_x its width)."""
