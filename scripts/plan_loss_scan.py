@@ -23,11 +23,15 @@ evenly over the range, the run is replayed up to that step and the step's plan, 
 the value, is applied over the horizon; the task's objective on the measured forces sits beside the
 model's. The script prints, per run, at how many steps the two pick the same lowest value and at how many
 the simulator's lowest is the top of the range.
+
+With ``--json scan.json`` each finished run is also appended to ``scan.units.jsonl`` at once, so an
+interrupted scan keeps them and a rerun with the same arguments makes only the missing ones.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -39,6 +43,7 @@ import torch
 from ttnpb.config import WipeConfig
 from ttnpb.control.loop import run_wipe
 from ttnpb.errors import TTNPBError
+from ttnpb.execution import finished_units
 from ttnpb.experiments.control import WARMUP_STEPS
 from ttnpb.model.checkpoint import load_model
 from ttnpb.planning.policies import make_policy
@@ -214,15 +219,28 @@ def main(argv: list[str] | None = None) -> int:
         pbs = {"trained": trained, **moved}
         task = int(args.task) if args.task.isdigit() else args.task
         key = None if args.input is None else INPUT_NAMES.index(args.input)
-        runs = {name: scan_run(model, args.surface, task, pb, args.steps, args.seed, at, args.points, key,
-                               args.simulate) for name, pb in pbs.items()}
-    except TTNPBError as err:
+        log = None if args.json is None else args.json.with_suffix(".units.jsonl")
+        done = finished_units(log) if log is not None else {}
+        runs = {}
+        with contextlib.ExitStack() as stack:
+            handle = stack.enter_context(log.open("a")) if log is not None else None
+            for name, pb in pbs.items():
+                unit = json.dumps([str(args.model), args.surface, args.task, [float(v) for v in pb],
+                                   args.steps, args.seed, sorted(at), args.points, key, args.simulate])
+                if unit not in done:  # each finished run is logged at once: a rerun skips it
+                    done[unit] = scan_run(model, args.surface, task, pb, args.steps, args.seed, at,
+                                          args.points, key, args.simulate)
+                    if handle is not None:
+                        handle.write(json.dumps({"unit": unit, "record": done[unit]}) + "\n")
+                        handle.flush()
+                runs[name] = done[unit]
+        for name, run in runs.items():
+            print(_line(name, run))
+        if args.json is not None:
+            args.json.write_text(json.dumps(runs, indent=1))
+    except (TTNPBError, OSError) as err:
         print(f"plan_loss_scan: {err}", file=sys.stderr)
         return 1
-    for name, run in runs.items():
-        print(_line(name, run))
-    if args.json is not None:
-        args.json.write_text(json.dumps(runs, indent=1))
     return 0
 
 

@@ -61,6 +61,17 @@ def test_the_scanned_runs_are_the_control_stages_runs_and_record_each_scan(model
     printed = capsys.readouterr().out.splitlines()
     assert len(printed) == 3 and printed[0].startswith("trained: E_ave ")
     assert "of 2 scanned steps; step 20: applied " in printed[0]
+    # each finished run was logged at once: a rerun (an interrupted one, or this) makes none of them again
+    assert len((tmp_path / "scan.units.jsonl").read_text().splitlines()) == 3
+
+    def not_again(*args, **kwargs):
+        raise AssertionError("a logged run was made again")
+
+    script.scan_run = not_again
+    assert script.main([str(model_file), "--task", "2", "--seed", "0", "--steps", "23", "--at", "20,22",
+                        "--points", "5", "--input", "f_ref_z", "--jitter", "0.05", "--directions", "2",
+                        "--json", str(out)]) == 0
+    assert json.loads(out.read_text()) == runs
 
 
 def test_bad_arguments_are_one_line(model_file, capsys):
@@ -69,6 +80,10 @@ def test_bad_arguments_are_one_line(model_file, capsys):
     assert capsys.readouterr().err.strip() == "plan_loss_scan: --at '3,x': expected steps separated by commas"
     assert script.main([str(model_file), "--steps", "10", "--at", "10"]) == 2
     assert "steps from 0 to --steps - 1" in capsys.readouterr().err
+    assert script.main([str(model_file), "--steps", "3", "--at", "1", "--json",
+                        str(model_file.parent / "missing" / "scan.json")]) == 1  # a folder that is not there
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("plan_loss_scan: ") and "No such file or directory" in err and "\n" not in err
     assert script.main([str(model_file), "--surface", "granite"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("plan_loss_scan: surface 'granite' is not in this model") and "\n" not in err
