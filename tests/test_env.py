@@ -225,6 +225,16 @@ def test_registered_id_makes_the_environment():
 def test_bad_arguments_are_named():
     with pytest.raises(EnvError, match="max_steps"):
         WipeEnv(max_steps=0)
+    # a fraction or a string is refused, not truncated or left to fail at the first comparison
+    for bad in (2.5, "5", True):
+        with pytest.raises(EnvError, match=r"WipeEnv max_steps = .*: expected a positive integer"):
+            WipeEnv(max_steps=bad)
+    for bad in (-1.0, float("nan"), float("inf"), "100"):
+        with pytest.raises(EnvError, match=r"WipeEnv violation_penalty = .*: expected a finite number >= 0"):
+            WipeEnv(violation_penalty=bad)
+    for bad in ((96,), (96, 0), (96.5, 64), "96x64"):
+        with pytest.raises(EnvError, match=r"WipeEnv render_size = .*: expected \(width, height\)"):
+            WipeEnv(render_size=bad)
     with pytest.raises(EnvError, match="render_mode"):
         WipeEnv(render_mode="human")
     with pytest.raises(Exception, match="task"):

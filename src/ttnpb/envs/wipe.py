@@ -33,6 +33,8 @@ same task and loop; :func:`mpc_agent` builds the paper's MPC for a trained model
 
 from __future__ import annotations
 
+import math
+import numbers
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +43,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ttnpb.config import BASIC_INPUT, WipeConfig
+from ttnpb.config import BASIC_INPUT, WipeConfig, check_count
 from ttnpb.control.loop import ConstantInput, InputPolicy, WipeSession
 from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
@@ -88,20 +90,28 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
                  max_steps: int = 150, flat_observation: bool = False, wipe_config: WipeConfig | None = None,
                  sim_config: Any = None, robot: Robot | None = None, violation_penalty: float = 100.0,
                  render_mode: str | None = None, render_size: tuple[int, int] = (480, 360)) -> None:
-        if max_steps < 1:
-            raise EnvError(f"WipeEnv max_steps = {max_steps!r}: expected a positive integer")
+        max_steps = check_count("WipeEnv max_steps", max_steps, EnvError)
+        if isinstance(violation_penalty, bool) or not isinstance(violation_penalty, numbers.Real) \
+                or not 0.0 <= violation_penalty < math.inf:
+            raise EnvError(f"WipeEnv violation_penalty = {violation_penalty!r}: expected a finite number "
+                           ">= 0")
+        if not (isinstance(render_size, tuple | list) and len(render_size) == 2
+                and all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and n > 0
+                        for n in render_size)):
+            raise EnvError(f"WipeEnv render_size = {render_size!r}: expected (width, height) in pixels, "
+                           "two positive integers")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise EnvError(f"WipeEnv render_mode = {render_mode!r}: expected one of "
                            f"{self.metadata['render_modes']} or None")
         self.task = self._resolve_task(task)
-        self.max_steps = int(max_steps)
+        self.max_steps = max_steps
         self.flat_observation = bool(flat_observation)
         self.config = wipe_config or WipeConfig()
         self.sim_config = sim_config
         self.surface = surface
         self.violation_penalty = float(violation_penalty)
         self.render_mode = render_mode
-        self.render_size = render_size
+        self.render_size = (int(render_size[0]), int(render_size[1]))
         self._robot = robot
         self._owns_robot = robot is None
         # the surface the robot is on now: a given robot is taken to be on ``surface`` (a simulator says)
