@@ -60,6 +60,24 @@ def test_unknown_shape_and_bad_parameters() -> None:
         SimRobot("foam", shape=Cylinder(radius=100.0))
 
 
+def test_a_hollow_tighter_than_a_taxel_is_refused(tmp_path: Path) -> None:
+    # a wave's valleys bend with radius 1 / ((A / 2) k²), k = 2π / λ: 2.03 mm for A = 10, λ = 20,
+    # tighter than the 3.5 mm taxel; 3.65 mm for A = 2, λ = 12, which the simulator represents
+    with pytest.raises(ShapeError, match=r"surface 'foam': shape 'wave' bends concavely with a radius of "
+                                         r"2\.0\d mm at .* tighter than the 3\.5 mm taxel"):
+        SimRobot("foam", shape=Wave(amplitude=10.0, wavelength=20.0))
+    with pytest.raises(ShapeError, match="bends concavely"):
+        SimRobot("foam", shape=Wave(amplitude=1e6))  # a kilometre-high wave, once accepted
+    assert SimRobot("foam", shape=Wave(amplitude=2.0, wavelength=12.0)).shape.name == "wave"
+    # a heightfield's hollow too (a narrow trough along x, 1 mm wide at the bottom)
+    heights = np.zeros((41, 41))
+    heights[:, 20] = -2.0
+    np.save(tmp_path / "trough.npy", heights)
+    (tmp_path / "trough.yaml").write_text("type: heightfield\nfile: trough.npy\nspacing: 1.0\n")
+    with pytest.raises(ShapeError, match="shape 'trough' bends concavely"):
+        SimRobot("foam", shape=load_shape(tmp_path / "trough.yaml"))
+
+
 def test_yaml_shapes_and_their_errors(tmp_path: Path) -> None:
     good = tmp_path / "big_cylinder.yaml"
     good.write_text("type: cylinder\nradius: 200\n")

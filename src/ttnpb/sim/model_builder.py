@@ -218,7 +218,7 @@ def place_shape(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | N
     (``shape`` None: the flat sheet, as a level plane)."""
     shape = shape if shape is not None else Tilted(angle=0.0, name="flat")
     half = (config.surface_size[0] / 2.0, config.surface_size[1] / 2.0)
-    shape.check_patch(half, f"surface {surface.name!r}")
+    shape.check_patch(half, f"surface {surface.name!r}", TAXEL_RADIUS_MM)
     return PlacedShape(shape, config.surface_center, surface_top(config, surface),
                        (surface.texture_amplitude, surface.texture_wavelength))
 

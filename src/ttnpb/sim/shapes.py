@@ -27,7 +27,8 @@ stiffness does not depend on a mesh or grid resolution (a heightfield collider g
 a few dozen prism contacts whose number changes as it slides, and so a stiffness that changes too). The
 approximation holds where the surface's radius of curvature is large against the 3.5 mm taxel, which
 is true for every preset (the wave's smallest radius is 32 mm); at the cusps between a texture's
-ridges it is only approximate.
+ridges it is only approximate. A shape whose hollows are tighter than a taxel is refused
+(:meth:`SurfaceShape.check_patch`).
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ import numpy as np
 from ttnpb.array_files import load_array
 from ttnpb.config import ConfigError, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
+
+CHECK_GRID_MM = 1.0  # [mm] spacing of the points at which check_patch tests a shape's curvature
 
 
 class ShapeError(TTNPBError, ValueError):
@@ -69,9 +72,33 @@ class SurfaceShape(abc.ABC):
         n = np.stack([-gu, -gv, np.ones_like(gu)], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
-    def check_patch(self, half_extent: tuple[float, float], where: str) -> None:  # noqa: B027
-        """Raise :class:`ShapeError` if the shape is undefined somewhere on the patch (half extents
-        [mm] along u, v). Shapes defined everywhere need not override it."""
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+        """Raise :class:`ShapeError` if the simulator cannot represent this shape on the patch (half
+        extents [mm] along u, v): where it bends concavely more tightly than a taxel's sphere
+        (``taxel_radius`` [mm]). Each taxel touches one tangent plane at its nearest point of the
+        surface; in a hollow narrower than the sphere the sphere would touch the surface at more than
+        one point, so that contact would be wrong. Shapes undefined somewhere on the patch override this
+        to say so first, then call it."""
+        step = CHECK_GRID_MM
+        u = np.arange(-half_extent[0], half_extent[0] + step / 2, step)  # (cols,) [mm]
+        v = np.arange(-half_extent[1], half_extent[1] + step / 2, step)  # (rows,) [mm]
+        uu, vv = np.meshgrid(u, v)  # (rows, cols)
+        gu, gv = self.gradient(uu, vv)  # (rows, cols) each [-]
+        if not (np.all(np.isfinite(gu)) and np.all(np.isfinite(gv))):
+            raise ShapeError(f"{where}: shape {self.name!r} has an undefined slope on the patch")
+        # the height's Hessian by central differences of the gradient [1/mm]; its larger eigenvalue
+        # over (1 + |grad h|²)^(3/2) is the sharpest concave (upward-opening) curvature there
+        h_uu, h_uv = np.gradient(gu, step, axis=1), np.gradient(gu, step, axis=0)
+        h_vu, h_vv = np.gradient(gv, step, axis=1), np.gradient(gv, step, axis=0)
+        mean, off = 0.5 * (h_uu + h_vv), 0.5 * (h_uv + h_vu)
+        concave = (mean + np.hypot(0.5 * (h_uu - h_vv), off)) / (1.0 + gu**2 + gv**2) ** 1.5  # [1/mm]
+        worst = np.unravel_index(int(np.argmax(concave)), concave.shape)
+        if concave[worst] * taxel_radius >= 1.0:
+            raise ShapeError(
+                f"{where}: shape {self.name!r} bends concavely with a radius of {1.0 / concave[worst]:.3g} "
+                f"mm at (u, v) = ({uu[worst]:.0f}, {vv[worst]:.0f}) mm, tighter than the {taxel_radius:g} "
+                "mm taxel: a taxel would touch it at more than one point, which the simulator's one "
+                "contact per taxel cannot represent")
 
 
 def _uv(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,8 +153,9 @@ class Cylinder(SurfaceShape):
         zero = np.zeros_like(slope)
         return (zero, slope) if self.axis == "x" else (slope, zero)
 
-    def check_patch(self, half_extent: tuple[float, float], where: str) -> None:
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
         _radius_check(self.name, self.radius, half_extent[1 if self.axis == "x" else 0], where)
+        super().check_patch(half_extent, where, taxel_radius)
 
 
 @dataclass(frozen=True)
@@ -151,8 +179,9 @@ class Bowl(SurfaceShape):
         root = np.sqrt(np.maximum(self.radius**2 - u**2 - v**2, 1e-9))
         return u / root, v / root
 
-    def check_patch(self, half_extent: tuple[float, float], where: str) -> None:
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
         _radius_check(self.name, self.radius, float(np.hypot(*half_extent)), where)
+        super().check_patch(half_extent, where, taxel_radius)
 
 
 @dataclass(frozen=True)
@@ -203,6 +232,9 @@ class Tilted(SurfaceShape):
     def height(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         u, v = _uv(u, v)
         return math.tan(math.radians(self.angle)) * (v if self.direction == "y" else u)
+
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+        """A plane does not bend: nothing to check (and the flat sheet is a ``Tilted`` at 0 deg)."""
 
     def gradient(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         shape = np.broadcast(np.asarray(u), np.asarray(v)).shape
