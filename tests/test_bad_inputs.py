@@ -429,6 +429,9 @@ def test_seeds_in_config_files_are_checked_as_on_the_command_line():
     (lambda: TrainConfig(pb_lr="fast"), "training.pb_lr = 'fast': expected a number or null"),
     (lambda: NetworkConfig(encoder_units=(100, "x", 20)),
      "network.encoder_units = (100, 'x', 20): expected a list of integers"),
+    # NaN and inf, which a config file's `.nan` / `.inf` cannot pass either
+    (lambda: TrainConfig(lr=float("nan")), "training.lr = nan: expected a finite number"),
+    (lambda: TrainConfig(pb_lr=float("inf")), "training.pb_lr = inf: expected a finite number or null"),
 ])
 def test_a_config_built_in_python_checks_its_field_types_as_a_file_does(make, message):
     """Before, TrainConfig(batch="32") failed inside its own range check with "'>' not supported between
@@ -457,10 +460,16 @@ def test_every_config_checks_its_field_types():
                PlannerConfig(), XelaConfig(), SimConfig(), *(getattr(WipeConfig(), f.name)
                                                             for f in dataclasses.fields(WipeConfig)),
                *(getattr(ReproduceConfig(), name) for name in ("collect", "recognition", "control"))]
+    checked_floats = 0
     for config in configs:
-        name = next(f.name for f in dataclasses.fields(config) if f.type in ("int", "float"))
-        with pytest.raises(ConfigError, match=rf"{name} = 'x': expected an? (integer|number)"):
-            dataclasses.replace(config, **{name: "x"})
+        field = next(f for f in dataclasses.fields(config) if f.type in ("int", "float"))
+        with pytest.raises(ConfigError, match=rf"{field.name} = 'x': expected an? (integer|number)"):
+            dataclasses.replace(config, **{field.name: "x"})
+        if field.type == "float":  # and NaN or inf, which a file's `.nan` / `.inf` cannot pass either
+            with pytest.raises(ConfigError, match=rf"{field.name} = inf: expected a finite number"):
+                dataclasses.replace(config, **{field.name: float("inf")})
+            checked_floats += 1
+    assert checked_floats >= 3
     # numpy scalars and lists where a tuple is annotated are what Python callers pass: accepted
     assert PlannerConfig(horizon=np.int64(4), gamma_max=np.float32(0.1)).horizon == 4
     assert NetworkConfig(encoder_units=[100, 50, 20]).encoder_units == [100, 50, 20]

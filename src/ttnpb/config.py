@@ -101,7 +101,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
-_PLURALS = {"an integer": "integers", "a number": "numbers", "a string": "strings",
+_PLURALS = {"an integer": "integers", "a number": "numbers", "a finite number": "finite numbers",
+            "a string": "strings",
             "true or false": "true/false values"}
 
 
@@ -143,7 +144,9 @@ def _type_mismatch(tp: Any, value: Any) -> str | None:
     if tp is int:
         return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
     if tp is float:
-        return None if isinstance(value, numbers.Real) and not isinstance(value, bool) else "a number"
+        if not isinstance(value, numbers.Real) or isinstance(value, bool):
+            return "a number"
+        return None if math.isfinite(value) else "a finite number"  # as from_dict refuses NaN and inf
     if tp is str:
         return None if isinstance(value, str) else "a string"
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
