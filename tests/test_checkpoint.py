@@ -163,6 +163,23 @@ def test_incompatible_shapes(tmp_path: Path) -> None:
         load_model(path)
 
 
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda p: p["state_dict"]["encoder.0.weight"].__setitem__((0, 0), float("nan")),
+     r"weights encoder\.0\.weight hold NaN or inf"),
+    (lambda p: p["state_dict"]["normalizer.force_std"].zero_(),
+     r"normaliser scale normalizer\.force_std has values <= 0"),
+    (lambda p: p.__setitem__("metadata", [1, 2]), r"metadata is a list, expected a mapping"),
+])
+def test_weights_that_would_predict_nan_are_refused(tmp_path: Path, change, message) -> None:
+    """Before, a NaN weight or a zero normaliser scale loaded, and the network predicted NaN or inf."""
+    payload = model_payload(_model())
+    change(payload)
+    path = tmp_path / "nan.pt"
+    torch.save(payload, path)
+    with pytest.raises(ModelFileError, match=rf"^{path}: {message}"):
+        load_model(path)
+
+
 def test_errors_are_ttnpb_errors() -> None:
     assert issubclass(ModelFileError, TTNPBError) and issubclass(UnknownSurfaceError, TTNPBError)
 

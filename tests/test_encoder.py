@@ -13,6 +13,7 @@ from ttnpb.config import ConfigError
 from ttnpb.model.checkpoint import ModelFileError
 from ttnpb.model.encoder import (
     EncoderConfig,
+    EncoderInputError,
     encoder_path_for,
     fit_encoder,
     load_encoder,
@@ -68,8 +69,12 @@ def test_estimate_reads_only_the_newest_window_and_accepts_one_transition(fitted
     newest = encoder.estimate(f[-QUICK.window:], x[-QUICK.window:], u[-QUICK.window:], nf[-QUICK.window:])
     np.testing.assert_allclose(full, newest, rtol=1e-6)
     assert encoder.estimate(f[-1:], x[-1:], u[-1:], nf[-1:]).shape == (2,)
-    with pytest.raises(ValueError, match="at least one transition"):
-        encoder.estimate(f[:0], x[:0], u[:0], nf[:0])
+    for args in ((f[:0], x[:0], u[:0], nf[:0]),  # no transition
+                 (f[:, :5], x, u, nf),  # forces of 5 values: before, a torch size mismatch
+                 (f, x[:2], u, nf)):  # positions of 2 rows for 20 transitions: before, torch.cat's error
+        with pytest.raises(EncoderInputError, match=r"encoder estimate: forces, positions, inputs, "
+                                                    r"next_forces have shapes .* with L >= 1"):
+            encoder.estimate(*args)
 
 
 def test_the_file_round_trips_beside_the_model_and_refuses_another_model(trained, fitted, tmp_path) -> None:
@@ -94,6 +99,16 @@ def test_the_file_round_trips_beside_the_model_and_refuses_another_model(trained
         load_encoder(tmp_path / "other.pt", model)
     with pytest.raises(ModelFileError, match="train-encoder"):
         load_encoder_for(tmp_path / "ttnpb.pt", model)
+    # a file whose contents would give NaN PBs, or that a loader would fail on with a raw error
+    payload = torch.load(path, weights_only=True)
+    for key, value, message in (("state_dict", {k: torch.full_like(v, float("nan"))
+                                                 for k, v in payload["state_dict"].items()},
+                                 r"weights \S+ hold NaN or inf"),
+                                ("trained_pbs", [[1.0, 2.0], [3.0]], r"damaged encoder file"),
+                                ("metadata", [1, 2], r"metadata is a list, expected a mapping")):
+        torch.save({**payload, key: value}, tmp_path / "odd.pt")
+        with pytest.raises(ModelFileError, match=rf"odd\.pt: {message}"):
+            load_encoder(tmp_path / "odd.pt", model)
 
 
 def test_bad_encoder_settings_are_rejected() -> None:

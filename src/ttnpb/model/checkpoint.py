@@ -203,6 +203,7 @@ def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
             f"{' '.join(line.strip() for line in first[:3])[:300]}"
         ) from None
     network.eval()
+    check_weights(network, where)
     pbs = payload["pbs"]
     expected = (len(trials), config.network.n_pb)
     if not isinstance(pbs, torch.Tensor) or tuple(pbs.shape) != expected:
@@ -210,8 +211,22 @@ def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
         raise ModelFileError(f"{where}: pbs has shape {shape}, expected {expected} (one PB per trial)")
     if not torch.isfinite(pbs).all():
         raise ModelFileError(f"{where}: pbs hold NaN or inf")
+    metadata = payload.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise ModelFileError(f"{where}: metadata is a {type(metadata).__name__}, expected a mapping")
     return TrainedModel(network=network, pbs=pbs.float(), trials=trials, config=config,
-                        metadata=dict(payload.get("metadata") or {}))
+                        metadata=dict(metadata))
+
+
+def check_weights(module: torch.nn.Module, where: str) -> None:
+    """Raise :class:`ModelFileError` naming the first parameter or buffer of ``module`` (just loaded from
+    ``where``) that holds NaN or inf, or the first normaliser scale (a buffer named ``*_std``) that is not
+    positive: such a network predicts NaN or inf, which a planner or estimator would act on."""
+    for name, tensor in (*module.named_parameters(), *module.named_buffers()):
+        if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+            raise ModelFileError(f"{where}: weights {name} hold NaN or inf")
+        if name.endswith("_std") and not (tensor > 0).all():
+            raise ModelFileError(f"{where}: normaliser scale {name} has values <= 0 (it divides the inputs)")
 
 
 def load_model(path: str | Path) -> TrainedModel:

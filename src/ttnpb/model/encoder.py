@@ -37,7 +37,14 @@ from torch import nn
 
 from ttnpb import __version__
 from ttnpb.config import ConfigError, check_field_types, check_seed, from_dict, to_dict
-from ttnpb.model.checkpoint import ModelFileError, TrainedModel, atomic_torch_save, read_torch_file
+from ttnpb.errors import TTNPBError
+from ttnpb.model.checkpoint import (
+    ModelFileError,
+    TrainedModel,
+    atomic_torch_save,
+    check_weights,
+    read_torch_file,
+)
 from ttnpb.model.features import require_xyz
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
@@ -45,6 +52,10 @@ from ttnpb.sensor.layout import N_FORCE
 ENCODER_FORMAT = "ttnpb-pb-encoder"
 ENCODER_FORMAT_VERSION = 1
 N_FEATURES = 2 * N_FORCE + 6  # F_t (72), x_t (3), u_t (3), F_{t+1} - F_t (72)
+
+
+class EncoderInputError(TTNPBError, ValueError):
+    """The transitions given to :meth:`FittedEncoder.estimate` do not have the shapes it reads."""
 
 
 @dataclass(frozen=True)
@@ -119,8 +130,13 @@ class FittedEncoder:
         are ignored)."""
         parts = [a.float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
                  for a in (forces, positions, inputs, next_forces)]
-        if parts[0].ndim != 2 or len(parts[0]) == 0:
-            raise ValueError("estimate needs at least one transition, forces of shape (L, 72)")
+        widths = (N_FORCE, self.network.config.x_width, 3, N_FORCE)
+        length = len(parts[0]) if parts[0].ndim == 2 else 0
+        if length == 0 or any(p.shape != (length, w) for p, w in zip(parts, widths, strict=True)):
+            shapes = ", ".join(str(tuple(p.shape)) for p in parts)
+            raise EncoderInputError(f"encoder estimate: forces, positions, inputs, next_forces have shapes "
+                                    f"{shapes}, expected (L, 72), (L, {widths[1]}), (L, 3), (L, 72) "
+                                    "with L >= 1")
         parts = [p[-self.window:] for p in parts]
         features = transition_features(self.network, *parts)[None]  # (1, L, 150)
         return self.encoder(features)[0].double().numpy()
@@ -282,10 +298,14 @@ def load_encoder(path: str | Path, model: TrainedModel) -> FittedEncoder:
         encoder = PBEncoder(config, model.network.config.n_pb)
         encoder.load_state_dict(payload["state_dict"], strict=True)
         trained_pbs = torch.as_tensor(payload["trained_pbs"]).float()
-    except (ConfigError, KeyError, TypeError, RuntimeError) as err:
+    except (ConfigError, KeyError, TypeError, ValueError, RuntimeError) as err:
         first = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
         raise ModelFileError(f"{where}: damaged encoder file ({first})") from None
-    fitted = FittedEncoder(encoder.eval(), model.network, trained_pbs, dict(payload.get("metadata") or {}))
+    check_weights(encoder, where)
+    metadata = payload.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise ModelFileError(f"{where}: metadata is a {type(metadata).__name__}, expected a mapping")
+    fitted = FittedEncoder(encoder.eval(), model.network, trained_pbs, dict(metadata))
     if not fitted.matches(model):
         raise ModelFileError(f"{where}: this encoder was fitted to another model (its trained PBs differ); "
                              "run ttnpb train-encoder MODEL DATASET again")
