@@ -1,6 +1,7 @@
 """The sweep YAML: what it accepts and the one-line errors for what it does not (no Ray needed; the sweep
 itself runs in tests/test_ray.py)."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -53,6 +54,58 @@ def test_a_planner_only_sweep_uses_the_given_model(tmp_path):
 def test_bad_sweep_configs_name_the_field(tmp_path, change, message):
     with pytest.raises(SweepConfigError, match=message):
         load_sweep_config(write(tmp_path, {**GOOD, **change}))
+
+
+CONTROL = {"objective": "e_ave", "control": {"surface": "foam", "task": 2}}
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"dataset": 5}, r"dataset = 5: expected the path of the training data"),
+    ({"dataset": None}, r"dataset = None: expected the path of the training data"),
+    ({"model": ["a", "b"]}, r"model = \['a', 'b'\]: expected the path of a trained model, or null"),
+    ({"search": {"train.pb_lr": {"uniform": [0.001, float("inf")]}}},
+     r"search.train.pb_lr.uniform\[1\] = inf: expected a finite number"),
+    ({"search": {"train.pb_lr": {"uniform": [0.0, 0.01]}}},
+     r"search.train.pb_lr.uniform\[0\]: training.pb_lr = 0.0: expected a positive number"),
+    ({"search": {"train.pb_lr": {"grid": ["abc", None]}}},
+     r"search.train.pb_lr.grid\[0\] = 'abc': expected a number"),
+    ({"search": {"train.epochs": {"grid": [-1, 0]}}},
+     r"search.train.epochs.grid\[0\]: training.epochs = -1: expected a positive number"),
+    ({"search": {"train.epochs": {"uniform": [1, 10]}}},
+     r"search.train.epochs.uniform: draws real numbers, but train.epochs takes an integer; use grid or"),
+    ({"search": {"train.window": {"choice": [64]}}, "train": {"segment": 32}},
+     r"search.train.window.choice\[0\]: training.segment = 32: expected >= window \(64\)"),
+    ({**CONTROL, "search": {"planner.gamma_max": {"grid": ["x"]}}},
+     r"search.planner.gamma_max.grid\[0\] = 'x': expected a number"),
+    ({**CONTROL, "search": {"planner.horizon": {"grid": [4, 0]}}},
+     r"search.planner.horizon.grid\[1\]: planner.horizon = 0: expected an integer >= 1"),
+    ({**CONTROL, "search": {"task.smoothing_weight": {"choice": [0.1, -1.0]}}},
+     r"search.task.smoothing_weight.choice\[1\]: task 'task2': smoothing_weight = -1.0, expected >= 0"),
+    ({**CONTROL, "control": {"steps": -5}}, r"control: steps = -5: expected a positive integer"),
+    ({**CONTROL, "control": {"seed": "x"}}, r"control.seed = 'x': expected an integer"),
+    ({**CONTROL, "control": {"task": 99}}, r"control: task 99: the paper's tasks are 1, 2 and 3"),
+    ({**CONTROL, "control": {"controller": "1,nan"}},
+     r"control: controller '1,nan': expected two finite numbers 'x,y'$"),
+    ({**CONTROL, "control": {"controller": "wrong"}},
+     r"control: controller = 'wrong': a sweep names no wrong surface"),
+    ({**CONTROL, "control": {"surface": "lava"}}, r"control: unknown surface 'lava'; valid names are"),
+])
+def test_bad_values_are_refused_when_the_file_is_read_not_in_a_trial(tmp_path, change, message):
+    with pytest.raises(SweepConfigError, match=f"^{re.escape(str(tmp_path / 'sweep.yaml'))}: {message}"):
+        load_sweep_config(write(tmp_path, {**GOOD, **change}))
+
+
+def test_searched_values_that_fit_their_field_are_accepted(tmp_path):
+    search = {"train.pb_lr": {"grid": [None, 0.01]}, "train.epochs": {"choice": [1, 10]},
+              "planner.gamma_max": {"uniform": [0.01, 0.3]}, "task.smoothing_weight": {"grid": [0.0, 1.0]}}
+    config = load_sweep_config(write(tmp_path, {**GOOD, **CONTROL, "search": search}))
+    assert config.search["train.pb_lr"] == Dimension("grid", (None, 0.01))
+    assert config.control.controller == "correct" and config.control.steps == 60
+    # a fixed PB and a trained surface's name (checked against each trial's model) are controllers too
+    for controller in ("0.5,-0.2", "desk", "adaptive"):
+        control = {"control": {**CONTROL["control"], "controller": controller}}
+        assert load_sweep_config(write(tmp_path, {**GOOD, **CONTROL, **control})).control.controller == \
+            controller
 
 
 def test_the_command_prints_one_line_for_a_bad_file(tmp_path, capsys):

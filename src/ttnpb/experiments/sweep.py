@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,15 @@ from typing import Any
 
 import yaml
 
-from ttnpb.config import ConfigError, from_dict
+from ttnpb.config import (
+    ConfigError,
+    _convert,
+    _type_mismatch,
+    check_count,
+    check_field_types,
+    check_seed,
+    from_dict,
+)
 from ttnpb.errors import TTNPBError
 
 OBJECTIVES = ("nn_same_surface", "silhouette", "ttnpb_1step", "ttnpb_4step", "e_ave")
@@ -62,13 +71,41 @@ class Dimension:
 
 @dataclass(frozen=True)
 class ControlObjective:
-    """The control run whose E_ave a trial reports."""
+    """The control run whose E_ave a trial reports, on the simulator: ``surface`` a preset or a surface
+    YAML, ``task`` as :func:`~ttnpb.planning.tasks.load_task` takes it, ``controller`` a controller or
+    PB spec as :func:`~ttnpb.planning.policies.resolve_pb` takes it, but not ``wrong`` (a sweep names no
+    wrong surface)."""
 
     surface: str = "foam"
     task: int | str = 1
     controller: str = "correct"
     steps: int = 60
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        from ttnpb.planning.policies import ControllerError, parse_pb_pair
+        from ttnpb.planning.tasks import TaskError, load_task
+        from ttnpb.robot.surface import SurfaceRefError, surface_ref
+        from ttnpb.sim.materials import UnknownSurfaceError
+
+        check_field_types(self, "")
+        check_count("steps", self.steps)
+        check_seed("seed", self.seed)
+        if self.controller.strip().lower() == "wrong":
+            raise ConfigError("controller = 'wrong': a sweep names no wrong surface; give the surface whose "
+                              "PB to use by its name, or x,y")
+        if "," in self.controller:  # a fixed PB
+            try:
+                parse_pb_pair(self.controller, what="controller")
+            except ControllerError as err:
+                raise ConfigError(str(err)) from None
+        # any other name is basic, correct, adaptive (online) or a trained surface's, which resolve_pb
+        # checks against each trial's model
+        try:
+            load_task(self.task)
+            surface_ref(self.surface)
+        except (TaskError, SurfaceRefError, UnknownSurfaceError) as err:
+            raise ConfigError(str(err)) from None
 
 
 @dataclass(frozen=True)
@@ -101,6 +138,44 @@ def _dimension(where: str, spec: Any) -> Dimension:
             raise SweepConfigError(f"{where}.{kind}: expected [low, high] with low < high"
                                    f"{' and low > 0' if kind == 'loguniform' else ''}, got {values!r}")
     return Dimension(kind, tuple(values))
+
+
+def _check_values(where: str, key: str, dim: Dimension, train: dict[str, Any],
+                  control: ControlObjective | None) -> None:
+    """Each value of ``dim`` (each bound of a range) as the setting ``key`` of a trial: the trial's config
+    is built with it, so the field's own type and range checks apply; a range must vary a real number."""
+    from ttnpb.model.config import TrainConfig
+    from ttnpb.planning.mpc import PlannerConfig
+    from ttnpb.planning.tasks import Task, TaskError, load_task
+
+    section, _, name = key.partition(".")
+    owner = {"train": TrainConfig, "planner": PlannerConfig, "task": Task}[section]
+    hint = typing.get_type_hints(owner)[name]
+    takes = _type_mismatch(hint, 0.5)
+    if dim.kind in ("uniform", "loguniform") and takes is not None:
+        raise SweepConfigError(f"{where}.{dim.kind}: draws real numbers, but {key} takes {takes}; "
+                               "use grid or choice")
+    for i, value in enumerate(dim.values):
+        at = f"{where}.{dim.kind}[{i}]"
+        try:
+            value = _convert(hint, value, at)
+            if section == "train":
+                from_dict(TrainConfig, {**train, name: value}, where=at)
+            elif section == "planner":
+                from_dict(PlannerConfig, {name: value}, where=at)
+            elif control is not None:  # task.smoothing_weight, which needs a control run
+                load_task(control.task).with_smoothing(value)
+        except ConfigError as err:
+            raise SweepConfigError(str(err)) from None
+        except TaskError as err:
+            raise SweepConfigError(f"{at}: {err}") from None
+
+
+def _path(where: str, value: Any, what: str, base: Path) -> str:
+    """``value``, a path relative to the sweep file's folder ``base``, made absolute."""
+    if not isinstance(value, str) or not value.strip():
+        raise SweepConfigError(f"{where} = {value!r}: expected the path of {what}")
+    return str((base / value).resolve())
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
@@ -157,9 +232,11 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
     if needs_control and control is None:
         raise SweepConfigError(f"{path}: the objective or the search needs a control run: add a 'control' "
                                "section (surface, task, controller, steps, seed)")
-    base = path.parent
-    dataset = str((base / data["dataset"]).resolve())
-    model = None if data.get("model") is None else str((base / data["model"]).resolve())
+    for key, dim in search.items():
+        _check_values(f"{path}: search.{key}", key, dim, train, control)
+    dataset = _path(f"{path}: dataset", data["dataset"], "the training data (HDF5)", path.parent)
+    model = None if data.get("model") is None else _path(f"{path}: model", data["model"],
+                                                          "a trained model, or null", path.parent)
     return SweepConfig(dataset=dataset, search=search, objective=objective, mode=mode, samples=samples,
                        train=dict(train), model=model, control=control)
 

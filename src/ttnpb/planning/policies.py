@@ -56,6 +56,18 @@ def warn_if_off_the_map(model, pb: np.ndarray, what: str = "--pb") -> bool:
     return True
 
 
+def parse_pb_pair(spec: str, what: str = "--pb") -> np.ndarray:
+    """A PB given as ``x,y`` -> (2,); a :class:`ControllerError` naming ``what`` unless it is two finite
+    numbers."""
+    try:
+        values = np.array([float(v) for v in str(spec).split(",")])
+    except ValueError:
+        raise ControllerError(f"{what} {spec!r}: expected two numbers 'x,y'") from None
+    if values.shape != (2,) or not np.all(np.isfinite(values)):
+        raise ControllerError(f"{what} {spec!r}: expected two finite numbers 'x,y'")
+    return values
+
+
 def resolve_pb(model, spec: str, correct_surface: str | None,
                wrong_surface: str | None = None, what: str = "--pb") -> np.ndarray | str | None:
     """A controller or PB spec -> a fixed PB (2,), ``"online"`` (adaptive) or None (basic).
@@ -81,12 +93,7 @@ def resolve_pb(model, spec: str, correct_surface: str | None,
             raise ControllerError("controller 'wrong' needs a wrong surface (e.g. --wrong-surface desk)")
         return model.pb_for_surface(wrong_surface)
     if "," in text:
-        try:
-            values = np.array([float(v) for v in text.split(",")])
-        except ValueError:
-            raise ControllerError(f"{what} {spec!r}: expected two numbers 'x,y'") from None
-        if values.shape != (2,) or not np.all(np.isfinite(values)):
-            raise ControllerError(f"{what} {spec!r}: expected two finite numbers 'x,y'")
+        values = parse_pb_pair(spec, what)
         warn_if_off_the_map(model, values, what)
         return values
     if text in model.surfaces:
