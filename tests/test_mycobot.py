@@ -2,6 +2,7 @@
 fake XELA server): fresh mode, asynchronous joint streaming with host IK, FK of the measured angles,
 failed reads that never block a step, the start move and taring, configs and clear errors."""
 
+import re
 import time
 from pathlib import Path
 
@@ -172,6 +173,14 @@ def test_bad_hardware_config_names_the_field(tmp_path, text, where):
     path.write_text(text)
     with pytest.raises(ConfigError, match=where):
         HardwareConfig.from_yaml(path)
+
+
+@pytest.mark.parametrize("load", [HardwareConfig.from_yaml, MyCobotRobot.from_config])
+@pytest.mark.parametrize("argument", [123, {"robot": {}}, None])
+def test_a_hardware_config_that_is_not_a_path_is_a_clear_error(load, argument):
+    with pytest.raises(ConfigError, match=f"^hardware config {re.escape(repr(argument))}: expected the path "
+                                          r"of a YAML file \(hw.yaml\)$"):
+        load(argument)
 
 
 def test_missing_serial_port_is_a_clear_error(rig):

@@ -9,13 +9,14 @@ import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import yaml
 
 from model_data import make_trials
-from ttnpb.config import WipeConfig, from_dict, to_dict
+from ttnpb.config import ConfigError, WipeConfig, from_dict, to_dict
 from ttnpb.control.loop import ConstantInput, run_wipe
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import read_trials, validate
@@ -26,7 +27,9 @@ from ttnpb.model.training import train_on_trials
 from ttnpb.robot.factory import create_robot
 from ttnpb.robot.mycobot.config import HardwareConfig
 from ttnpb.twin.faults import FaultError, Faults, ScheduledFault
+from ttnpb.twin.physics import TwinPhysics
 from ttnpb.twin.rig import DigitalTwin
+from ttnpb.twin.xela_server import XelaServer
 
 # sensor age and step overrun a little looser than the defaults: 2 cores shared by many test runs
 WIPE = from_dict(WipeConfig, {"safety": {"max_sensor_age": 0.25, "max_step_overrun": 0.25}})
@@ -160,6 +163,42 @@ def test_fault_settings_are_checked():
         Faults(latency=-0.1)
     with pytest.raises(FaultError, match="fault 'melt'"):
         ScheduledFault("melt", 3)
+    with pytest.raises(FaultError, match="^latency = inf: expected a finite number$"):
+        Faults(latency=float("inf"))
+    with pytest.raises(FaultError, match="^latency = '1': expected a number$"):
+        Faults(latency="1")
+    with pytest.raises(FaultError, match="^seed = 'abc': expected an integer$"):
+        Faults(seed="abc")
+    for after in ("3", 2.5, -1):
+        with pytest.raises(FaultError, match=f"^fault stall_serial after {after!r} commands: expected an "
+                                             "integer >= 0$"):
+            ScheduledFault("stall_serial", after)
+    assert ScheduledFault("stall_serial", 0).after == 0
+
+
+@pytest.mark.parametrize(("settings", "message"), [
+    ({"rate": 0.0}, r"XelaServer rate = 0.0: expected a positive number"),
+    ({"rate": -5.0}, r"XelaServer rate = -5.0: expected a positive number"),
+    ({"rate": "fast"}, r"XelaServer rate = 'fast': expected a number"),
+    ({"rotation": 7}, r"XelaServer rotation = 7: expected 0, 1, 2 or 3 quarter turns"),
+    ({"port": 70000}, r"XelaServer port = 70000: expected a TCP port in 0..65535 \(0: any free one\)"),
+    ({"encoding": "bogus"}, r"unknown XELA data encoding 'bogus'; expected one of \['hex', 'list'\]"),
+])
+def test_xela_server_settings_are_checked_before_it_serves(settings, message):
+    with pytest.raises(ConfigError, match=f"^{message}$"):
+        XelaServer(lambda sensor_id: np.zeros((24, 3)), **settings)
+
+
+@pytest.mark.parametrize(("settings", "message"), [
+    ({"servo_rate": 0.0}, r"TwinPhysics servo_rate = 0.0: expected a positive number"),
+    ({"servo_rate": -2.0}, r"TwinPhysics servo_rate = -2.0: expected a positive number"),
+    ({"ramp_time": -1.0}, r"TwinPhysics ramp_time = -1.0: expected seconds >= 0"),
+    ({"ramp_time": float("nan")}, r"TwinPhysics ramp_time = nan: expected a finite number"),
+])
+def test_twin_physics_settings_are_checked(settings, message):
+    robot = SimpleNamespace(control_period=0.2)  # the settings are checked before the robot is used
+    with pytest.raises(ConfigError, match=f"^{message}$"):
+        TwinPhysics(robot, None, **settings)
 
 
 def test_the_twin_command_serves_hw_check_in_another_process(tmp_path):

@@ -8,10 +8,12 @@ pad off for each once it exceeds the run's limits (tests/test_twin.py).
 
 from __future__ import annotations
 
+import numbers
 import random
 import threading
 from dataclasses import dataclass, field
 
+from ttnpb.config import ConfigError, check_field_types, check_seed
 from ttnpb.errors import TTNPBError
 
 FAULT_NAMES = ("stall_serial", "unplug_sensor")
@@ -38,10 +40,15 @@ class Faults:
         self._rng = random.Random(self.seed)
 
     def check(self) -> None:
+        try:
+            check_field_types(self, "")
+        except ConfigError as err:
+            raise FaultError(str(err)) from None
         if not self.latency >= 0:
             raise FaultError(f"latency = {self.latency!r}: expected seconds >= 0")
         if not 0.0 <= self.drop_rate <= 1.0:
             raise FaultError(f"drop rate = {self.drop_rate!r}: expected a share in 0..1")
+        check_seed("seed", self.seed, FaultError)
 
     def drop_this_frame(self) -> bool:
         """Draw whether the next skin frame is dropped."""
@@ -62,5 +69,5 @@ class ScheduledFault:
     def __post_init__(self) -> None:
         if self.name not in FAULT_NAMES:
             raise FaultError(f"fault {self.name!r}: expected one of {list(FAULT_NAMES)}")
-        if self.after < 0:
-            raise FaultError(f"fault {self.name} after {self.after} commands: expected a count >= 0")
+        if isinstance(self.after, bool) or not isinstance(self.after, numbers.Integral) or self.after < 0:
+            raise FaultError(f"fault {self.name} after {self.after!r} commands: expected an integer >= 0")

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from ttnpb.config import _check, _convert, _positive
 from ttnpb.robot.base import PoseTarget
 from ttnpb.robot.mycobot.xela import RAW_ZERO
 from ttnpb.robot.sim import SimRobot
@@ -54,14 +55,20 @@ class ServoRamp:
 
 
 class TwinPhysics:
-    """The MuJoCo arm and skin in real time, driven through :meth:`command` (an ``ArmModel``)."""
+    """The MuJoCo arm and skin in real time, driven through :meth:`command` (an ``ArmModel``). A bad
+    ``ramp_time`` or ``servo_rate`` raises :class:`~ttnpb.config.ConfigError` naming it."""
 
     def __init__(self, robot: SimRobot, start: PoseTarget, *, seed: int = 0, ramp_time: float | None = None,
                  servo_rate: float = DEFAULT_SERVO_RATE) -> None:
+        ramp_time = _convert(float, robot.control_period if ramp_time is None else ramp_time,
+                             "TwinPhysics ramp_time")
+        _check(ramp_time >= 0, "TwinPhysics ramp_time", ramp_time, "seconds >= 0")
+        servo_rate = _convert(float, servo_rate, "TwinPhysics servo_rate")
+        _positive("TwinPhysics servo_rate", servo_rate)
         self.robot = robot
         self.start_pose = start
         self.seed = seed
-        self.ramp_time = robot.control_period if ramp_time is None else ramp_time  # [s]
+        self.ramp_time = ramp_time  # [s]
         self.servo_rate = servo_rate  # [deg/s per speed unit]
         self.lag_events = 0  # times the thread fell more than MAX_LAG behind the wall clock
         self.samples = 0  # skin samples simulated

@@ -26,6 +26,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
+from ttnpb.config import ConfigError, _check, _convert, _positive
 from ttnpb.robot.mycobot.xela import from_pad_order
 from ttnpb.twin.faults import Faults
 
@@ -35,24 +36,35 @@ SERVER_VERSION = "1.7.7"  # what the welcome message announces
 SENSOR_MODEL = "XR1946"  # the 4 x 6 uSkin
 
 
+def check_encoding(encoding: str) -> None:
+    """Raise :class:`~ttnpb.config.ConfigError` unless ``encoding`` is one of ``ENCODINGS``."""
+    if encoding not in ENCODINGS:
+        raise ConfigError(f"unknown XELA data encoding {encoding!r}; expected one of {list(ENCODINGS)}")
+
+
 def encode_data(raw_streamed: np.ndarray, encoding: str) -> str | list[int]:
     """(24, 3) raw counts in server order -> one sensor entry's ``data`` (rounded, clipped to 16 bits)."""
+    check_encoding(encoding)
     counts = np.clip(np.rint(raw_streamed), 0, 0xFFFF).astype(int).reshape(-1)
     if encoding == "hex":
         return ",".join(f"{c:04x}" for c in counts)
-    if encoding == "list":
-        return [int(c) for c in counts]
-    raise ValueError(f"unknown XELA data encoding {encoding!r}; expected one of {list(ENCODINGS)}")
+    return [int(c) for c in counts]
 
 
 class XelaServer:
-    """``with XelaServer(source=...) as server: ... server.port`` (an ephemeral port unless given)."""
+    """``with XelaServer(source=...) as server: ... server.port`` (an ephemeral port unless given).
+    A bad setting raises :class:`~ttnpb.config.ConfigError` naming it."""
 
     def __init__(self, source: Source, sensors: tuple[int, ...] = (1,), encoding: str = "hex",
                  rate: float = 100.0, rotation: int = 0, welcome: bool = True,
                  faults: Faults | None = None, port: int = 0) -> None:
-        if encoding not in ENCODINGS:
-            raise ValueError(f"unknown XELA data encoding {encoding!r}; expected one of {list(ENCODINGS)}")
+        check_encoding(encoding)
+        rate = _convert(float, rate, "XelaServer rate")
+        _positive("XelaServer rate", rate)
+        rotation = _convert(int, rotation, "XelaServer rotation")
+        _check(rotation in (0, 1, 2, 3), "XelaServer rotation", rotation, "0, 1, 2 or 3 quarter turns")
+        port = _convert(int, port, "XelaServer port")
+        _check(0 <= port <= 65535, "XelaServer port", port, "a TCP port in 0..65535 (0: any free one)")
         self.sensors = sensors
         self.encoding = encoding
         self.rate = rate  # [Hz]

@@ -16,6 +16,7 @@ then 5 N of total normal force, about what the 280's servos can press with.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,4 +145,6 @@ class HardwareConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> HardwareConfig:
+        if not isinstance(path, (str, os.PathLike)):
+            raise ConfigError(f"hardware config {path!r}: expected the path of a YAML file (hw.yaml)")
         return from_dict(cls, load_yaml(path), where=str(path))
