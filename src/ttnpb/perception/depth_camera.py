@@ -32,6 +32,7 @@ import numpy as np
 
 from ttnpb.config import ConfigError, check_field_types, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
+from ttnpb.perception.point_cloud import real_array
 
 GL_BACKENDS = ("egl", "osmesa")
 CAMERA_NAME = "depth_camera"
@@ -66,11 +67,12 @@ class DepthCameraConfig:
         for name in ("width", "height"):
             if not 8 <= getattr(self, name) <= 4096:
                 raise ConfigError(f"camera.{name} = {getattr(self, name)!r}: expected pixels in [8, 4096]")
+        # the ranges are written "not value >= 0" so that a NaN fails them too
         for name in ("noise_std",):
-            if getattr(self, name) < 0:
+            if not getattr(self, name) >= 0:
                 raise ConfigError(f"camera.{name} = {getattr(self, name)!r}: expected a number >= 0")
         for name in ("reference_depth", "max_depth"):
-            if getattr(self, name) <= 0:
+            if not getattr(self, name) > 0:
                 raise ConfigError(f"camera.{name} = {getattr(self, name)!r}: expected a number > 0")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"camera.dropout = {self.dropout!r}: expected a share in [0, 1)")
@@ -168,8 +170,20 @@ def render_depth_offscreen(xml: str, camera: DepthCameraConfig, timeout_s: float
                       "(libegl-mesa0) or libosmesa6")
 
 
+def _check_depth(depth: Any, camera: Any) -> np.ndarray:
+    """``depth`` as a float64 array [mm], or :class:`ConfigError` naming the argument where ``camera`` is
+    no :class:`DepthCameraConfig` or ``depth`` no array of numbers."""
+    if not isinstance(camera, DepthCameraConfig):
+        raise ConfigError(f"camera = {camera!r}: expected a DepthCameraConfig")
+    return real_array(depth, "depth", ConfigError)
+
+
 def add_depth_noise(depth: np.ndarray, camera: DepthCameraConfig, rng: np.random.Generator) -> np.ndarray:
-    """(H, W) depth [mm] with the camera's noise; pixels without a return are NaN."""
+    """(H, W) depth [mm] with the camera's noise; pixels without a return are NaN. The noise is per
+    pixel, so any image size is taken."""
+    depth = _check_depth(depth, camera)
+    if not isinstance(rng, np.random.Generator):
+        raise ConfigError(f"rng = {rng!r}: expected a numpy Generator (numpy.random.default_rng(seed))")
     std = camera.noise_std * (depth / camera.reference_depth) ** 2  # (H, W) [mm]
     noisy = depth + rng.normal(0.0, 1.0, depth.shape) * std
     noisy[rng.random(depth.shape) < camera.dropout] = np.nan
@@ -178,7 +192,13 @@ def add_depth_noise(depth: np.ndarray, camera: DepthCameraConfig, rng: np.random
 
 
 def depth_to_points(depth: np.ndarray, camera: DepthCameraConfig) -> np.ndarray:
-    """(N, 3) points [mm] in the base frame from a (H, W) depth image [mm] (NaN pixels skipped)."""
+    """(N, 3) points [mm] in the base frame from a (H, W) depth image [mm] (NaN pixels skipped); the image
+    must be the camera's size: the pixel geometry (image centre, focal length) comes from the config, so
+    an image of another size would give points in the wrong places rather than an error."""
+    depth = _check_depth(depth, camera)
+    if depth.shape != (camera.height, camera.width):
+        raise ConfigError(f"depth has shape {depth.shape}, expected (camera.height, camera.width) = "
+                          f"({camera.height}, {camera.width}) pixels")
     rows, cols = np.indices(depth.shape)
     f = camera.focal_pixels
     valid = np.isfinite(depth) & (depth > 0)

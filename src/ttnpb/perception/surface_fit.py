@@ -11,6 +11,8 @@ unit normal ``(-p_x, -p_y, 1) / |...|``. Points are in the base frame [mm] (see
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,8 +20,9 @@ from typing import Any
 import numpy as np
 
 from ttnpb.array_files import load_arrays
-from ttnpb.config import ConfigError, PathConfig, check_field_types
+from ttnpb.config import ConfigError, PathConfig, check_count, check_field_types
 from ttnpb.errors import TTNPBError
+from ttnpb.perception.point_cloud import finite_rows, real_array
 from ttnpb.sensor.layout import PAD_SIZE_MM
 
 
@@ -40,8 +43,14 @@ class FitConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "fit")
-        if self.radius <= 0 or min(self.spacing) <= 0 or self.margin < 0:
-            raise ConfigError("fit.radius and fit.spacing must be > 0, fit.margin >= 0 [mm]")
+        # each range is written "not value > 0" so that a NaN fails it too
+        for name, unit in (("radius", " [mm]"), ("outlier_sigma", " [robust standard deviations]")):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"fit.{name} = {getattr(self, name)!r}: expected a number > 0{unit}")
+        if not all(step > 0 for step in self.spacing):
+            raise ConfigError(f"fit.spacing = {self.spacing!r}: expected two numbers > 0 [mm]")
+        if not self.margin >= 0:
+            raise ConfigError(f"fit.margin = {self.margin!r}: expected a number >= 0 [mm]")
         if self.degree not in (2, 3):
             raise ConfigError(f"fit.degree = {self.degree!r}: expected 2 or 3")
         if self.min_points < 10:
@@ -94,9 +103,30 @@ class FittedSurface:
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
     def save(self, path: str | Path) -> Path:
+        """Write the grid as ``.npz`` to ``path`` (``.npz`` appended where the name lacks it, as numpy
+        would) and return the path written. The write goes to a temporary file in the same folder, then
+        is renamed onto ``path``, so a failure leaves no half-written file; a folder that does not exist
+        or cannot be written raises :class:`SurfaceFitError` naming the path."""
         path = Path(path)
-        np.savez_compressed(path, x=self.x, y=self.y, heights=self.heights, gradients=self.gradients,
-                            points_used=self.points_used)
+        if not path.name:
+            raise SurfaceFitError(f"{str(path)!r}: expected a file name for the fitted surface")
+        if path.suffix != ".npz":
+            path = path.with_name(path.name + ".npz")
+        try:
+            fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        except OSError as err:  # no such folder, or no permission
+            raise _cannot_write(path, err) from None
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                np.savez_compressed(handle, x=self.x, y=self.y, heights=self.heights,
+                                    gradients=self.gradients, points_used=self.points_used)
+            os.replace(tmp_name, path)
+        except OSError as err:  # e.g. the disk is full, or path is a folder
+            Path(tmp_name).unlink(missing_ok=True)
+            raise _cannot_write(path, err) from None
+        except BaseException:
+            Path(tmp_name).unlink(missing_ok=True)
+            raise
         return path
 
     @classmethod
@@ -114,27 +144,81 @@ class FittedSurface:
             raise SurfaceFitError(f"{path}: not a fitted surface from ttnpb scan (no {', '.join(missing)} "
                                   "array)")
         fields = {name: data[name] for name in names}
-        ny, nx = len(fields["y"]), len(fields["x"])
-        if (fields["heights"].shape != (ny, nx) or fields["gradients"].shape != (ny, nx, 2)
-                or nx < 2 or ny < 2):
-            raise SurfaceFitError(f"{path}: inconsistent grid shapes")
+        problem = _grid_problem(fields)
+        if problem:
+            raise SurfaceFitError(f"{path}: not a usable fitted surface: {problem}")
         return cls(**fields)
+
+
+def _cannot_write(path: Path, err: OSError) -> SurfaceFitError:
+    """The one-line error for a fitted surface that cannot be written to ``path``."""
+    return SurfaceFitError(f"{path}: cannot write the fitted surface ({err.strerror or err})")
+
+
+def _grid_problem(fields: dict[str, np.ndarray]) -> str | None:
+    """What keeps loaded arrays from being a grid that :meth:`FittedSurface.height` and ``normal`` can
+    interpolate, or None: x (nx,) and y (ny,) strictly ascending finite numbers, two nodes or more each
+    (scipy's interpolator refuses anything else, but only at the first query); heights (ny, nx) and
+    gradients (ny, nx, 2) finite; points_used (ny, nx) whole numbers >= 0."""
+    for name, values in fields.items():
+        if values.dtype.kind not in "iuf":
+            return f"{name} holds {values.dtype} values, expected numbers"
+    for name in ("x", "y"):
+        axis = fields[name]
+        if axis.ndim != 1 or len(axis) < 2:
+            return f"{name} has shape {axis.shape}, expected (n,) with n >= 2 grid nodes"
+        if not (np.all(np.isfinite(axis)) and np.all(np.diff(axis) > 0)):
+            return f"{name} is not strictly ascending finite numbers [mm]"
+    ny, nx = len(fields["y"]), len(fields["x"])
+    for name, shape in (("heights", (ny, nx)), ("gradients", (ny, nx, 2)), ("points_used", (ny, nx))):
+        if fields[name].shape != shape:
+            return f"{name} has shape {fields[name].shape}, expected {shape} (y has {ny} nodes, x {nx})"
+    for name in ("heights", "gradients"):
+        if not np.all(np.isfinite(fields[name])):
+            return f"{name} has NaN or infinite values"
+    if fields["points_used"].dtype.kind not in "iu" or np.any(fields["points_used"] < 0):
+        return "points_used is not whole numbers >= 0"
+    return None
+
+
+def _check_region(region: Any) -> tuple[float, float, float, float]:
+    """``region`` as (x_min, x_max, y_min, y_max) [mm], or :class:`SurfaceFitError` naming it: four finite
+    numbers, each maximum above its minimum (else the grid below would be empty or numpy's arange would
+    fail)."""
+    values = real_array(region, f"region = {region!r}", SurfaceFitError)  # (4,) [mm]
+    if (values.shape != (4,) or not np.all(np.isfinite(values))
+            or not (values[0] < values[1] and values[2] < values[3])):
+        raise SurfaceFitError(f"region = {region!r}: expected (x_min, x_max, y_min, y_max), four finite "
+                              "numbers [mm] with x_min < x_max and y_min < y_max")
+    x_min, x_max, y_min, y_max = (float(v) for v in values)
+    return x_min, x_max, y_min, y_max
 
 
 def fit_surface(points: np.ndarray, region: tuple[float, float, float, float],
                 config: FitConfig | None = None) -> FittedSurface:
-    """Fit the surface over ``region`` (x_min, x_max, y_min, y_max) [mm] from points (N, 3) [mm]."""
+    """Fit the surface over ``region`` (x_min, x_max, y_min, y_max) [mm] from points (N, 3) [mm].
+
+    Rows with a NaN or infinite coordinate are dropped, as :func:`ttnpb.perception.load_point_cloud`
+    drops them (a pixel without a return), and the fit needs ``config.min_points`` finite points at
+    least; points that are no (N, 3) array of numbers, a bad ``region`` or a ``config`` that is no
+    :class:`FitConfig` raise one line naming the argument."""
     from scipy.spatial import cKDTree
 
-    config = config or FitConfig()
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise SurfaceFitError(f"points have shape {points.shape}, expected (N, 3)")
+    if config is None:
+        config = FitConfig()
+    elif not isinstance(config, FitConfig):
+        raise ConfigError(f"config = {config!r}: expected a FitConfig")
+    given = real_array(points, "points", SurfaceFitError)
+    if given.ndim != 2 or given.shape[1] != 3:
+        raise SurfaceFitError(f"points have shape {given.shape}, expected (N, 3)")
+    points = finite_rows(given)  # (n, 3) [mm]
     if len(points) < config.min_points:
+        dropped = len(given) - len(points)
+        note = f"; {dropped} of {len(given)} rows had a NaN or infinite coordinate" if dropped else ""
         raise SurfaceFitError(f"{len(points)} points, where the fit needs at least {config.min_points}: the "
                               "camera saw too little of the surface (check its pose and max_depth, or a "
-                              "cloud's frame and units)")
-    x_min, x_max, y_min, y_max = region
+                              f"cloud's frame and units){note}")
+    x_min, x_max, y_min, y_max = _check_region(region)
     xs = np.arange(x_min, x_max + 1e-9, config.spacing[0])  # (nx,)
     ys = np.arange(y_min, y_max + 1e-9, config.spacing[1])  # (ny,)
     if len(xs) < 2 or len(ys) < 2:
@@ -184,7 +268,9 @@ class FitErrors:
 
 def fit_errors(fitted: FittedSurface, truth: Any, path: PathConfig, samples: int = 201) -> FitErrors:
     """Height and normal errors of ``fitted`` against ``truth`` (anything with ``height(x, y)`` and
-    ``normal(x, y)``, e.g. :class:`ttnpb.sim.shapes.PlacedShape`) at ``samples`` points of the path."""
+    ``normal(x, y)``, e.g. :class:`ttnpb.sim.shapes.PlacedShape`) at ``samples`` points of the path
+    (a positive integer: the maxima and means below need one sample at least)."""
+    samples = check_count("samples", samples, SurfaceFitError)
     y = np.linspace(path.center_y - path.amplitude, path.center_y + path.amplitude, samples)
     x = np.full_like(y, path.center_x)
     dh = fitted.height(x, y) - truth.height(x, y)
