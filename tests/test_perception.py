@@ -365,3 +365,8 @@ def test_scan_command_with_a_point_cloud_file(tmp_path: Path, capsys: pytest.Cap
     assert json.loads((tmp_path / "out" / "fit.json").read_text())["source"].endswith("cloud.npy")
     assert main(["scan", "--points", str(tmp_path / "missing.ply"), "--out", str(tmp_path / "o2")]) == 2
     assert "missing.ply" in capsys.readouterr().err
+    # a cloud the fit refuses (none of its points near the wiping path) leaves no output folder behind;
+    # before, the folder and its points.npy were written first
+    np.save(tmp_path / "far.npy", _synthetic_cloud("tilted", noise=0.5) + [1000.0, 0.0, 0.0])
+    assert main(["scan", "--points", str(tmp_path / "far.npy"), "--out", str(tmp_path / "o3")]) == 2
+    assert "ttnpb: error:" in capsys.readouterr().err and not (tmp_path / "o3").exists()

@@ -73,7 +73,7 @@ def run_scan(args: argparse.Namespace) -> int:
     if args.points is not None:
         points = load_point_cloud(args.points, units=args.units, transform=args.transform)
         report["source"] = str(args.points)
-        make_output_folder(args.out)
+        depth = None
     else:
         from ttnpb.sim.config import SimConfig
         from ttnpb.sim.materials import get_surface
@@ -83,16 +83,18 @@ def run_scan(args: argparse.Namespace) -> int:
         camera = DepthCameraConfig.from_yaml(args.camera) if args.camera else DepthCameraConfig()
         sim_config = SimConfig.from_yaml(args.sim_config) if args.sim_config else SimConfig()
         surface, shape = get_surface(args.surface), get_shape(args.shape)
-        make_output_folder(args.out)
+        truth = place_shape(sim_config, surface, shape)  # checks the shape before the camera renders it
         depth, points = scan_surface(surface, shape, sim_config=sim_config, camera=camera, seed=args.seed)
-        np.save(args.out / "depth.npy", depth.astype(np.float32))
-        title = f"{surface.name} on {shape.name if shape else 'flat'}, seed {args.seed}"
-        _plot_depth(depth, args.out / "depth.png", title)
-        truth = place_shape(sim_config, surface, shape)
         report.update(source="simulated depth camera", surface=surface.name,
                       shape=None if shape is None else shape.name, seed=args.seed)
-    np.save(args.out / "points.npy", points.astype(np.float32))
+    # the fit first: points it refuses (too few, none on the path) leave no output folder behind
     fitted = fit_surface(points, path_region(wipe.path, fit_config.margin), fit_config)
+    make_output_folder(args.out)
+    if depth is not None:
+        np.save(args.out / "depth.npy", depth.astype(np.float32))
+        _plot_depth(depth, args.out / "depth.png", f"{report['surface']} on {report['shape'] or 'flat'}, "
+                    f"seed {args.seed}")
+    np.save(args.out / "points.npy", points.astype(np.float32))
     fitted.save(args.out / "surface.npz")
     print(f"{len(points)} points; fitted {fitted.heights.size} grid nodes over the wiping path")
     if truth is not None:
