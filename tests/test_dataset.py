@@ -1,5 +1,7 @@
 """The HDF5 store: round trip, masks, replay checks, a writer killed for real, and every kind of bad file."""
 
+import dataclasses
+import re
 import signal
 import subprocess
 import sys
@@ -309,3 +311,96 @@ def test_open_dataset_reads_a_file_while_it_is_written(tmp_path):
     assert len(read_trials(path)[0]) == 7
     writer.close()
 
+
+
+def test_a_format_version_that_is_not_a_number_is_reported(good_file):
+    with h5py.File(good_file, "r+") as file:
+        file.attrs["format_version"] = "abc"
+    message = f"{good_file}: attribute 'format_version' = 'abc' is not an integer"
+    assert validate(good_file) == [message]  # before, validate raised ValueError from int()
+    with pytest.raises(DatasetError, match="attribute 'format_version' = 'abc' is not an integer"):
+        read_trials(good_file)
+
+
+def test_a_trial_that_is_not_a_group(good_file):
+    with h5py.File(good_file, "r+") as file:
+        del file["data/trial_000"]
+        file["data/trial_000"] = np.zeros(3)
+    with pytest.raises(DatasetError, match=r"good\.h5: data/trial_000: expected a trial group"):
+        summarize(good_file)  # before, AttributeError
+    assert f"{good_file}: data/trial_000: expected a trial group" in validate(good_file)
+
+
+def _replace(file, path, data):
+    del file[path]
+    file[path] = data
+
+
+@pytest.mark.parametrize(("dataset", "data", "problem"), [
+    ("segment_starts", np.array([b"abc"]), r"trial_000/segment_starts: dtype \|S3, expected integers"),
+    ("sensor_offsets", np.zeros((0, 24, 3)), "trial_000/sensor_offsets: 0 offsets for 1 segments"),
+    ("segment_starts", np.array([3]), r"trial_000/segment_starts: \[3\] do not begin at step 0"),
+    ("segment_starts", np.array([0, 41]), r"trial_000/segment_starts: \[0, 41\]: step 41 is past the "
+                                          "trial's 40 steps"),
+], ids=["starts-text", "offsets-missing", "starts-not-from-0", "starts-past-the-end"])
+def test_bad_segments(good_file, dataset, data, problem):
+    """Segment starts and offsets that do not fit the steps: validate reports them, read_trials refuses."""
+    with h5py.File(good_file, "r+") as file:
+        _replace(file, f"data/trial_000/{dataset}", data)
+        if dataset == "segment_starts":
+            _replace(file, "data/trial_000/sensor_offsets", np.zeros((len(data), 24, 3)))
+    problems = validate(good_file)
+    assert len(problems) == 1 and problems[0].startswith(f"{good_file}: ")
+    assert re.search(problem, problems[0])
+    with pytest.raises(DatasetError, match=problem):
+        read_trials(good_file)
+
+
+def test_a_mask_that_is_a_group_and_a_split_that_is_not_text(good_file):
+    with h5py.File(good_file, "r+") as file:
+        del file["mask/foam"]
+        file.create_group("mask/foam")
+    assert validate(good_file) == [f"{good_file}: mask/foam: expected a dataset of trial names"]
+    with pytest.raises(DatasetError, match=r"good\.h5: mask/foam: expected a dataset of trial names"):
+        read_trials(good_file, split="foam")
+    with pytest.raises(DatasetError, match=r"good\.h5: split = 5: expected the name of a mask \(text\)"):
+        read_trials(good_file, split=5)
+
+
+def test_write_mask_refuses_a_file_that_is_not_a_dataset(tmp_path):
+    path = tmp_path / "other.h5"
+    with h5py.File(path, "w") as file:
+        file.attrs["x"] = 1
+    with pytest.raises(DatasetError, match=r"other\.h5: missing attribute 'format' \(not a ttnpb dataset"):
+        write_mask(path, "valid", ["trial_000"])  # before, KeyError for the missing 'data' group
+
+
+@pytest.mark.parametrize(("headers", "masks", "message"), [
+    ([header(0), header(0)], {}, "trial name 'trial_000' is used twice"),
+    ([dataclasses.replace(header(0), name="a/b")], {}, "trial name 'a/b': expected a name without '/'"),
+    ([dataclasses.replace(header(0), index=-3)], {}, "trial_000: attribute 'index' = -3 is negative"),
+    ([dataclasses.replace(header(0), seed=-1)], {}, "trial_000: attribute 'seed' = -1 is negative"),
+    ([header(0)], {"train": ["trial_999"]}, r"masks name trials that are not in the file: \['trial_999'\]"),
+], ids=["duplicate", "slash", "negative-index", "negative-seed", "mask-unknown-trial"])
+def test_the_writer_refuses_headers_the_store_cannot_hold(tmp_path, headers, masks, message):
+    path = tmp_path / "new.h5"
+    with pytest.raises(DatasetError, match=message):
+        DatasetWriter.create(path, headers, ROOT, masks)
+    assert not path.exists() and not (tmp_path / "new.h5.lock").exists()
+
+
+def test_the_writer_refuses_malformed_calls(tmp_path):
+    path = tmp_path / "calls.h5"
+    writer = DatasetWriter.create(path, [header(0)], ROOT, {"train": ["trial_000"]})
+    writer.start_recording()
+    with pytest.raises(DatasetError, match=r"trial_000/sensor_offsets: offset of shape \(5,\), expected"):
+        writer.begin_segment("trial_000", 0, np.zeros(5))
+    writer.begin_segment("trial_000", 0, None)
+    batch = steps_batch(0, 4)
+    del batch["actions"]
+    with pytest.raises(DatasetError, match=r"trial_000: the batch has no \['actions'\]; nothing was stored"):
+        writer.append("trial_000", batch)
+    with pytest.raises(DatasetError, match=r"trial_000/status: 5: expected text such as 'complete'"):
+        writer.set_status("trial_000", 5)
+    writer.close()
+    assert validate(path) == [] and read_trials(path) == []

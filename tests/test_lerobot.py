@@ -15,7 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ttnpb import cli
-from ttnpb.data.dataset import DatasetWriter, TrialHeader, read_trials, validate
+from ttnpb.data.dataset import DatasetError, DatasetWriter, TrialHeader, read_trials, validate
 from ttnpb.data.lerobot import LeRobotFormatError, export_lerobot, import_lerobot
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
@@ -240,3 +240,141 @@ def test_bad_folders_give_one_line_errors(store, tmp_path, capsys):
     assert not (tmp_path / "z.h5").exists()
     with pytest.raises(LeRobotFormatError, match="already exists; choose another --out"):
         import_lerobot(out, store)
+
+
+# -- bad folders: each refused with one line naming the file, the episode or trial and the field, and
+# -- leaving no output file behind ------------------------------------------------------------------------
+
+EPISODES = "meta/episodes/chunk-000/file-000.parquet"
+DATA = "data/chunk-000/file-000.parquet"
+
+
+def _set_column(table: pa.Table, name: str, values: list, type_: pa.DataType) -> pa.Table:
+    return table.set_column(table.column_names.index(name), name, pa.array(values, type=type_))
+
+
+def _broken(exported: Path, folder: Path, info=None, episodes=None, data=None, foreign=False) -> Path:
+    """A copy of an export with info.json's dict edited in place by ``info`` and the episodes or data
+    table replaced by ``episodes(table)`` / ``data(table)``; ``foreign`` strips what ttnpb adds first."""
+    if foreign:
+        _as_foreign(exported, folder)
+    else:
+        shutil.copytree(exported, folder)
+    if info is not None:
+        content = json.loads((folder / "meta" / "info.json").read_text())
+        info(content)
+        (folder / "meta" / "info.json").write_text(json.dumps(content))
+    for edit, name in ((episodes, EPISODES), (data, DATA)):
+        if edit is not None:
+            pq.write_table(edit(pq.read_table(folder / name)), folder / name)
+    return folder
+
+
+def _starts(table: pa.Table, starts: list[list[int]]) -> pa.Table:
+    return _set_column(table, "ttnpb/segment_starts", starts, pa.list_(pa.int64()))
+
+
+@pytest.mark.parametrize(("starts", "problem"), [
+    ([[50000], [50000]], r"episode 0 \(trial_000\): ttnpb/segment_starts: \[50000\] do not begin at step 0"),
+    ([[0, 50000], [0, 12]], r"episode 0 \(trial_000\): ttnpb/segment_starts: \[0, 50000\]: step 50000 is "
+                            "past the trial's 30 steps"),
+    ([[0], [12, 0]], r"episode 1 \(trial_001\): ttnpb/segment_starts: \[12, 0\] do not begin at step 0"),
+    ([[0], [0, 12, 12]], r"episode 1 \(trial_001\): ttnpb/segment_starts: \[0, 12, 12\] do not ascend"),
+    ([[0], []], r"episode 1 \(trial_001\): ttnpb/segment_starts: none for 20 steps"),
+])
+def test_segment_starts_that_would_drop_frames_are_refused(store, tmp_path, starts, problem):
+    """Before, starts of [50000] imported every trial with 0 of its steps, "complete" and valid."""
+    export_lerobot(store, tmp_path / "lerobot")
+    folder = _broken(tmp_path / "lerobot", tmp_path / "broken", episodes=lambda t: _starts(t, starts))
+    out = tmp_path / "out.h5"
+    with pytest.raises(LeRobotFormatError, match=rf"broken/{EPISODES}: {problem}"):
+        import_lerobot(folder, out)
+    assert not out.exists() and not (tmp_path / "out.h5.lock").exists()
+
+
+def _nan_time(table: pa.Table) -> pa.Table:
+    return _set_column(table, "ttnpb.time", [float("nan")] * table.num_rows, pa.float64())
+
+
+def test_a_refused_import_leaves_no_file(store, tmp_path, monkeypatch):
+    export_lerobot(store, tmp_path / "lerobot")
+    out = tmp_path / "out.h5"
+    nan = _broken(tmp_path / "lerobot", tmp_path / "nan", data=_nan_time)
+    with pytest.raises(LeRobotFormatError,
+                       match=rf"nan/{DATA}: episode 0 \(trial_000\): ttnpb\.time: NaN or inf at frame 0"):
+        import_lerobot(nan, out)  # before, refused with the store half written: 0 steps per trial
+    assert not out.exists()
+    # root attributes the store's validation rejects: written, validated, removed
+    bad_root = _broken(tmp_path / "lerobot", tmp_path / "root",
+                       info=lambda i: i["ttnpb"]["root_attrs"].update(format_version="abc"))
+    with pytest.raises(LeRobotFormatError, match=r"refused, the imported store would fail validation: "
+                                                 r".*out\.h5: attribute 'format_version' = 'abc' is not an"):
+        import_lerobot(bad_root, out)
+    assert not out.exists()
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(DatasetWriter, "append", full_disk)  # a failure while writing
+    with pytest.raises(OSError, match="No space left on device"):
+        import_lerobot(tmp_path / "lerobot", out)
+    assert not out.exists() and not (tmp_path / "out.h5.lock").exists()
+
+
+def _drop(*columns: str):
+    return lambda table: table.drop_columns(list(columns))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    ({"info": lambda i: i.update(features=[1, 2])},
+     r"meta/info\.json: features = \[1, 2\]: expected an object mapping each feature's name"),
+    ({"info": lambda i: i.update(data_path=5)},
+     r"meta/info\.json: data_path = 5: expected a pattern with \{chunk_index\} and \{file_index\}"),
+    ({"info": lambda i: i.update(data_path="data/{bogus}.parquet")},
+     r"meta/info\.json: data_path = 'data/\{bogus\}\.parquet': expected a pattern"),
+    ({"info": lambda i: i["ttnpb"].update(empty_trials={"trial_099": {}})},
+     r"meta/info\.json: ttnpb\.empty_trials\.trial_099\.attrs = None: expected a JSON object"),
+    ({"info": lambda i: i["ttnpb"].update(root_attrs=[1, 2, 3])},
+     r"meta/info\.json: ttnpb\.root_attrs = \[1, 2, 3\]: expected a JSON object"),
+    ({"info": lambda i: i["ttnpb"].update(masks={"train": ["trial_777"]})},
+     r"meta/info\.json: ttnpb\.masks\.train: names trials that are not in the folder: \['trial_777'\]"),
+    ({"episodes": lambda t: _set_column(t, "ttnpb/attrs", ["{bad"] * t.num_rows, pa.string())},
+     rf"{EPISODES}: episode 0 \(trial_000\): ttnpb/attrs is not valid JSON"),
+    ({"episodes": lambda t: _set_column(t, "ttnpb/attrs", ['{"index": 0}'] * t.num_rows, pa.string())},
+     rf"{EPISODES}: episode 0 \(trial_000\): ttnpb/attrs: missing attribute 'surface'"),
+    ({"episodes": _drop("episode_index")}, rf"{EPISODES}: no 'episode_index' column"),
+    ({"episodes": lambda t: _set_column(t, "ttnpb/sensor_offsets", [[1.0, 2.0]] * t.num_rows,
+                                        pa.list_(pa.float64()))},
+     rf"{EPISODES}: episode 0 \(trial_000\): ttnpb/sensor_offsets: 2 values, expected 1 segment\(s\) x 24"),
+    ({"data": _drop("ttnpb.obs.forces")},
+     rf"{DATA}: episode 0 \(trial_000\): no 'ttnpb\.obs\.forces' column"),
+    ({"foreign": True, "info": lambda i: i["features"]["observation.state"].update(shape=[])},
+     r"observation\.state has shape \[\], expected \[n\]: one value per name"),
+    ({"foreign": True, "info": lambda i: i["features"]["observation.tactile"].update(shape="24x3")},
+     r"meta/info\.json: observation\.tactile\.shape = '24x3': expected a list of positive integers"),
+    ({"foreign": True, "data": _drop("frame_index")}, rf"{DATA}: no 'frame_index' column"),
+    ({"foreign": True, "data": lambda t: _set_column(t, "action", [[0.0, float("nan"), 0.0]] * t.num_rows,
+                                                     pa.list_(pa.float32(), 3))},
+     rf"{DATA}: episode 0: action: NaN or inf at frame 0"),
+], ids=["features-list", "data_path-int", "data_path-placeholder", "empty_trial-no-attrs", "root_attrs-list",
+        "mask-unknown-trial", "attrs-bad-json", "attrs-incomplete", "no-episode_index", "sensor_offsets-size",
+        "no-lossless-column", "foreign-state-shape", "foreign-tactile-shape", "foreign-no-frame_index",
+        "foreign-nan-action"])
+def test_malformed_folders_give_one_line_errors(store, tmp_path, edit, message):
+    """Before, each of these raised a raw AttributeError, KeyError, ValueError, TypeError or
+    JSONDecodeError, or (the mask) imported a store that validate rejects."""
+    export_lerobot(store, tmp_path / "lerobot")
+    folder = _broken(tmp_path / "lerobot", tmp_path / "broken", **edit)
+    out = tmp_path / "out.h5"
+    with pytest.raises(LeRobotFormatError, match=message) as caught:
+        import_lerobot(folder, out)
+    assert str(caught.value).startswith(str(folder)) and "\n" not in str(caught.value)
+    assert not out.exists()
+
+
+def test_export_refuses_a_store_with_a_bad_format_version(store, tmp_path):
+    with h5py.File(store, "r+") as file:
+        file.attrs["format_version"] = "abc"
+    with pytest.raises(DatasetError, match="cannot export a file that fails validation: .*attribute "
+                                           "'format_version' = 'abc' is not an integer"):
+        export_lerobot(store, tmp_path / "lerobot")  # before, a raw ValueError from int()

@@ -192,7 +192,9 @@ def _check_root(file: h5py.File, where: str) -> list[str]:
     elif _text(fmt) != FORMAT_NAME:
         problems.append(f"{where}: attribute 'format' is {_text(fmt)!r}, expected {FORMAT_NAME!r}")
     version = file.attrs.get("format_version")
-    if version is not None and int(version) > FORMAT_VERSION:
+    if version is not None and not _is_int(version):
+        problems.append(f"{where}: attribute 'format_version' = {_plain(version)!r} is not an integer")
+    elif version is not None and int(version) > FORMAT_VERSION:
         problems.append(f"{where}: format_version {int(version)} is newer than this ttnpb reads "
                         f"({FORMAT_VERSION}); upgrade ttnpb")
     for name in ROOT_ATTRS:
@@ -215,6 +217,11 @@ def _first_different_row(a: np.ndarray, b: np.ndarray) -> int | None:
     return int(rows[0]) if len(rows) else None
 
 
+def _is_int(value: Any) -> bool:
+    """An integer (Python or numpy), not a bool: what an index, seed or version attribute must be."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
 def _text(value: Any) -> str:
     if isinstance(value, bytes):
         return value.decode()
@@ -234,39 +241,83 @@ def _committed_length(group: h5py.Group, where: str, problems: list[str]) -> int
     return step.shape[0]
 
 
-def _unrecorded(group: h5py.Group) -> set[str]:
-    """The fields a trial recorded elsewhere lacks (its ``unrecorded`` attribute; empty if none)."""
-    return set(json.loads(_text(group.attrs["unrecorded"]))) if "unrecorded" in group.attrs else set()
+def _parse_unrecorded(attrs: Mapping[str, Any]) -> set[str] | None:
+    """The fields listed in a trial's ``unrecorded`` attribute (empty if there is none), or None when
+    it is not a JSON list of field names."""
+    if "unrecorded" not in attrs:
+        return set()
+    try:
+        names = json.loads(_text(attrs["unrecorded"]))
+    except (json.JSONDecodeError, TypeError):
+        return None
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        return None
+    return set(names)
+
+
+def trial_attr_problems(attrs: Mapping[str, Any], where: str) -> list[str]:
+    """What is wrong with a trial's attributes (a group's, a header's or imported ones): a missing or
+    mistyped one of :data:`TRIAL_ATTRS`, a negative index, seed or steps_requested, a surface_params
+    that is not JSON, an ``unrecorded`` that names fields other than :data:`UNRECORDABLE`."""
+    problems = []
+    for name, kind in TRIAL_ATTRS.items():
+        if name not in attrs:
+            problems.append(f"{where}: missing attribute '{name}'")
+            continue
+        value = attrs[name]
+        ok = (isinstance(value, (str, bytes)) if kind is str
+              else _is_int(value) if kind is int
+              else isinstance(value, (np.floating, float)) or _is_int(value))
+        if not ok:
+            problems.append(f"{where}: attribute '{name}' = {value!r} is not a {kind.__name__}")
+        elif kind is int and value < 0:
+            problems.append(f"{where}: attribute '{name}' = {value!r} is negative")
+    if "surface_params" in attrs:
+        try:
+            json.loads(_text(attrs["surface_params"]))
+        except json.JSONDecodeError:
+            problems.append(f"{where}: attribute 'surface_params' is not valid JSON")
+    unrecorded = _parse_unrecorded(attrs)
+    if unrecorded is None:
+        problems.append(f"{where}: attribute 'unrecorded' is not a JSON list of field names")
+    elif not unrecorded <= set(UNRECORDABLE):
+        problems.append(f"{where}: attribute 'unrecorded' names {sorted(unrecorded - set(UNRECORDABLE))}; "
+                        f"only {list(UNRECORDABLE)} may be missing")
+    return problems
+
+
+def segment_starts_problem(starts: Sequence[Any], length: int) -> str | None:
+    """Why ``starts`` cannot be the segment starts of a trial of ``length`` committed steps, or None.
+
+    They must be integers, begin at 0 (a trial with steps has at least one segment), ascend strictly and
+    lie within the steps: a start equal to ``length`` is a resume killed before its first step, one past
+    it would leave steps outside every segment (the LeRobot import would drop them).
+    """
+    if not all(_is_int(s) for s in starts):
+        return f"{list(starts)} are not all integers"
+    starts = [int(s) for s in starts]
+    if length > 0 and not starts:
+        return f"none for {length} steps (the first segment starts at step 0)"
+    if starts and starts[0] != 0:
+        return f"{starts} do not begin at step 0"
+    if any(b <= a for a, b in zip(starts, starts[1:], strict=False)):
+        return f"{starts} do not ascend strictly"
+    if starts and starts[-1] > length:
+        return f"{starts}: step {starts[-1]} is past the trial's {length} steps"
+    return None
+
+
+def _first_bad_row(values: np.ndarray, nan_allowed: bool) -> int | None:
+    """The first row (along axis 0) holding inf, or NaN unless ``nan_allowed``; None if there is none."""
+    bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
+    rows = np.flatnonzero(bad.reshape(len(values), -1).any(axis=1))
+    return int(rows[0]) if len(rows) else None
 
 
 def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int, list[str]]:
     """(committed length, problems) of one trial group; ``load`` also reads the arrays (NaN, checksums)."""
-    problems: list[str] = []
-    for name, kind in TRIAL_ATTRS.items():
-        if name not in group.attrs:
-            problems.append(f"{where}: missing attribute '{name}'")
-            continue
-        value = group.attrs[name]
-        ok = (isinstance(value, (str, bytes)) if kind is str
-              else isinstance(value, (np.integer, int)) if kind is int
-              else isinstance(value, (np.floating, float, np.integer, int)))
-        if not ok:
-            problems.append(f"{where}: attribute '{name}' = {value!r} is not a {kind.__name__}")
-    if "surface_params" in group.attrs:
-        try:
-            json.loads(_text(group.attrs["surface_params"]))
-        except json.JSONDecodeError:
-            problems.append(f"{where}: attribute 'surface_params' is not valid JSON")
-    unrecorded: set[str] = set()
-    if "unrecorded" in group.attrs:
-        try:
-            unrecorded = _unrecorded(group)
-        except (json.JSONDecodeError, TypeError):
-            problems.append(f"{where}: attribute 'unrecorded' is not a JSON list of field names")
-        if not unrecorded <= set(UNRECORDABLE):
-            extra = sorted(unrecorded - set(UNRECORDABLE))
-            problems.append(f"{where}: attribute 'unrecorded' names {extra}; "
-                            f"only {list(UNRECORDABLE)} may be missing")
+    problems = trial_attr_problems(group.attrs, where)
+    unrecorded = _parse_unrecorded(group.attrs) or set()
     length = _committed_length(group, where, problems)
     for field in _ALL_STEP_FIELDS:
         ds = group.get(field.path)
@@ -298,21 +349,46 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
                 problems.append(f"{where}/step: not 0..T-1 (step[{first}] = {values[first]})")
             continue
         nan_allowed = field.nan_allowed or field.path in unrecorded
-        bad = ~np.isfinite(values) if not nan_allowed else np.isinf(values)
-        if bad.any():
-            row = int(np.flatnonzero(bad.reshape(length, -1).any(axis=1))[0])
+        row = _first_bad_row(values, nan_allowed)
+        if row is not None:
+            bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
             what = "NaN or inf" if not nan_allowed else "inf"
             problems.append(f"{where}/{field.path}: {what} at step {row} ({int(bad.sum())} values in all)")
-    for name, shape in (("sensor_offsets", (N_TAXELS, N_AXES)), ("segment_starts", ())):
-        ds = group.get(name)
-        if not isinstance(ds, h5py.Dataset):
-            problems.append(f"{where}/{name}: missing dataset")
-        elif ds.shape[1:] != shape:
-            problems.append(f"{where}/{name}: shape {ds.shape}, expected {_shape_text('S', shape)}")
+    problems += _segment_problems(group, where, length, load)
     status = group.get("status")
     if not isinstance(status, h5py.Dataset) or status.shape != ():
         problems.append(f"{where}/status: missing scalar dataset")
     return length, problems
+
+
+def _segment_problems(group: h5py.Group, where: str, length: int, load: bool) -> list[str]:
+    """Problems of a trial's ``segment_starts`` (S,) and ``sensor_offsets`` (S, 24, 3): shapes, types,
+    an offset for every segment (the writer stores the offset first, so it may hold one more), and with
+    ``load`` the starts themselves (:func:`segment_starts_problem`)."""
+    problems = []
+    datasets = {}
+    for name, shape, kinds in (("sensor_offsets", (N_TAXELS, N_AXES), "fiu"), ("segment_starts", (), "iu")):
+        ds = group.get(name)
+        if not isinstance(ds, h5py.Dataset):
+            problems.append(f"{where}/{name}: missing dataset")
+        elif ds.shape[1:] != shape or ds.ndim != 1 + len(shape):
+            problems.append(f"{where}/{name}: shape {ds.shape}, expected {_shape_text('S', shape)}")
+        elif ds.dtype.kind not in kinds:
+            problems.append(f"{where}/{name}: dtype {ds.dtype}, expected "
+                            f"{'integers' if kinds == 'iu' else 'numbers'}")
+        else:
+            datasets[name] = ds
+    if len(datasets) < 2:
+        return problems
+    n_segments = datasets["segment_starts"].shape[0]
+    if datasets["sensor_offsets"].shape[0] < n_segments:
+        problems.append(f"{where}/sensor_offsets: {datasets['sensor_offsets'].shape[0]} offsets for "
+                        f"{n_segments} segments in segment_starts")
+    if load:
+        problem = segment_starts_problem(datasets["segment_starts"][:].tolist(), length)
+        if problem:
+            problems.append(f"{where}/segment_starts: {problem}")
+    return problems
 
 
 def validate(path: str | Path) -> list[str]:
@@ -333,7 +409,11 @@ def validate(path: str | Path) -> list[str]:
             masks = file.get("mask")
             if isinstance(masks, h5py.Group):
                 for mask in sorted(masks):
-                    unknown = sorted(set(_mask_names(masks[mask])) - names)
+                    try:
+                        unknown = sorted(set(_mask_names(masks[mask], f"{path}: mask/{mask}")) - names)
+                    except DatasetError as err:
+                        problems.append(str(err))
+                        continue
                     if unknown:
                         problems.append(f"{path}: mask/{mask}: names trials that do not exist: {unknown}")
     except DatasetError as err:
@@ -341,8 +421,19 @@ def validate(path: str | Path) -> list[str]:
     return problems
 
 
-def _mask_names(ds: h5py.Dataset) -> list[str]:
-    return [_text(v) for v in np.asarray(ds[()]).reshape(-1)]
+def _mask_names(obj: h5py.HLObject, where: str) -> list[str]:
+    """The trial names of a mask dataset; :class:`DatasetError` naming ``where`` if it is not one."""
+    if not isinstance(obj, h5py.Dataset) or obj.dtype.kind not in "OSU":
+        raise DatasetError(f"{where}: expected a dataset of trial names")
+    return [_text(v) for v in np.asarray(obj[()]).reshape(-1)]
+
+
+def _trial_group(data: h5py.Group, name: str, path: Path) -> h5py.Group:
+    """``data/<name>``, which must be a group (a dataset there is an error, not a trial)."""
+    group = data[name]
+    if not isinstance(group, h5py.Group):
+        raise DatasetError(f"{path}: data/{name}: expected a trial group")
+    return group
 
 
 # --------------------------------------------------------------------------------------------------
@@ -379,7 +470,7 @@ def summarize(path: str | Path) -> list[TrialSummary]:
         if problems:
             raise DatasetError("; ".join(problems))
         for name in sorted(file["data"]):
-            group = file["data"][name]
+            group = _trial_group(file["data"], name, path)
             length, problems = _check_trial(group, f"{path}: {name}", load=False)
             if problems:
                 raise DatasetError("; ".join(problems))
@@ -430,12 +521,7 @@ def read_trials(path: str | Path, split: str | None = None,
         data = file["data"]
         names = sorted(data)
         if split is not None:
-            masks = file.get("mask")
-            if not isinstance(masks, h5py.Group) or split not in masks:
-                have = sorted(masks) if isinstance(masks, h5py.Group) else []
-                raise DatasetError(f"{path}: no split {split!r}; masks in the file: {have}")
-            selected = set(_mask_names(masks[split]))
-            names = [n for n in names if n in selected]
+            names = [n for n in names if n in _split_names(file, split, path)]
         if wanted_surfaces is not None:
             present = sorted({_text(data[n].attrs.get("surface", "")) for n in data})
             unknown = [s for s in wanted_surfaces if s not in present]
@@ -445,11 +531,8 @@ def read_trials(path: str | Path, split: str | None = None,
             names = [n for n in names if _text(data[n].attrs.get("surface", "")) in wanted_surfaces]
         root = {k: _plain(v) for k, v in file.attrs.items()}
         for name in names:
-            group = data[name]
-            where = f"{path}: {name}"
-            if not isinstance(group, h5py.Group):
-                raise DatasetError(f"{path}: data/{name}: expected a trial group")
-            length, problems = _check_trial(group, where)
+            group = _trial_group(data, name, path)
+            length, problems = _check_trial(group, f"{path}: {name}")
             if problems:
                 raise DatasetError("; ".join(problems))
             if length == 0:
@@ -472,6 +555,17 @@ def read_trials(path: str | Path, split: str | None = None,
     return trials
 
 
+def _split_names(file: h5py.File, split: Any, path: Path) -> set[str]:
+    """The trial names of ``mask/<split>``; :class:`DatasetError` if there is no such mask."""
+    if not isinstance(split, str):
+        raise DatasetError(f"{path}: split = {split!r}: expected the name of a mask (text)")
+    masks = file.get("mask")
+    if not isinstance(masks, h5py.Group) or split not in masks:
+        have = sorted(masks) if isinstance(masks, h5py.Group) else []
+        raise DatasetError(f"{path}: no split {split!r}; masks in the file: {have}")
+    return set(_mask_names(masks[split], f"{path}: mask/{split}"))
+
+
 def write_mask(path: str | Path, name: str, trial_names: Sequence[str]) -> None:
     """Add or replace ``mask/<name>`` (e.g. a validation split) in a finished dataset file."""
     path = Path(path)
@@ -484,6 +578,9 @@ def write_mask(path: str | Path, name: str, trial_names: Sequence[str]) -> None:
 
 def _write_mask(path: Path, name: str, trial_names: Sequence[str]) -> None:
     with _open_for_update(path) as file:
+        problems = _check_root(file, str(path))
+        if problems:
+            raise DatasetError("; ".join(problems))
         unknown = sorted(set(trial_names) - set(file["data"]))
         if unknown:
             raise DatasetError(f"{path}: mask/{name}: no such trials {unknown}")
@@ -515,6 +612,26 @@ def _open_for_update(path: Path) -> Iterator[h5py.File]:
 # --------------------------------------------------------------------------------------------------
 
 
+def check_headers(headers: Sequence[TrialHeader], where: str) -> None:
+    """Refuse trials the store cannot hold before anything is written: a name that is not one HDF5 name
+    (empty, or with "/": a nested group), a name used twice, attributes :func:`validate` would reject."""
+    seen: set[str] = set()
+    for header in headers:
+        name = header.name
+        if not isinstance(name, str) or not name or "/" in name or name in (".", ".."):
+            raise DatasetError(f"{where}: trial name {name!r}: expected a name without '/'")
+        if name in seen:
+            raise DatasetError(f"{where}: trial name {name!r} is used twice")
+        seen.add(name)
+        try:
+            attrs = header.attrs()
+        except (TypeError, ValueError) as err:
+            raise DatasetError(f"{where}: {name}: {_short(err)}") from None
+        problems = trial_attr_problems(attrs, f"{where}: {name}")
+        if problems:
+            raise DatasetError(problems[0])
+
+
 class DatasetWriter:
     """The one writer of a dataset file (see the module docstring for why a kill loses nothing).
 
@@ -540,6 +657,10 @@ class DatasetWriter:
         if path.exists() and not overwrite:
             raise DatasetError(f"{path}: already exists; use --resume (resume=True) to continue it, "
                                "--overwrite (overwrite=True) to record it afresh, or choose another --out")
+        check_headers(trials, str(path))
+        unknown = sorted({m for members in masks.values() for m in members} - {h.name for h in trials})
+        if unknown:
+            raise DatasetError(f"{path}: masks name trials that are not in the file: {unknown}")
         path.parent.mkdir(parents=True, exist_ok=True)
         lock = _WriterLock(path)
         try:
@@ -574,9 +695,7 @@ class DatasetWriter:
                 mask_group.create_dataset(name, data=np.array(list(members), dtype=h5py.string_dtype()))
             file.flush()
         except BaseException:
-            file.close()
-            path.unlink(missing_ok=True)
-            lock.release()
+            cls(path, file, lock).discard()
             raise
         return cls(path, file, lock)
 
@@ -657,6 +776,11 @@ class DatasetWriter:
         sensor offset (24, 3) the backend removed (None: unknown, stored as NaN). A segment that is already
         stored (a deterministic replay) is checked instead of added."""
         group = self._group(name)
+        if not _is_int(first_step) or first_step < 0:
+            raise DatasetError(f"{self.path}: {name}: segment at step {first_step!r}: expected a step >= 0")
+        if sensor_offset is not None and np.size(sensor_offset) != N_TAXELS * N_AXES:
+            raise DatasetError(f"{self.path}: {name}/sensor_offsets: offset of shape "
+                               f"{np.shape(sensor_offset)}, expected ({N_TAXELS}, {N_AXES})")
         offset = (np.full((N_TAXELS, N_AXES), np.nan) if sensor_offset is None
                   else np.asarray(sensor_offset, dtype=np.float64).reshape(N_TAXELS, N_AXES))
         starts = group["segment_starts"]
@@ -686,26 +810,29 @@ class DatasetWriter:
         continue it without a gap.
         """
         group = self._group(name)
+        missing = [f.path for f in _ALL_STEP_FIELDS if f.path not in batch]
+        if missing:
+            raise DatasetError(f"{self.path}: {name}: the batch has no {missing}; nothing was stored")
         steps = np.asarray(batch["step"], dtype=np.int64)  # (n,)
         n = len(steps)
         if n == 0:
             return self.committed_steps(name)
         if not np.array_equal(steps, np.arange(steps[0], steps[0] + n)):
             raise DatasetError(f"{self.path}: {name}: batch steps are not consecutive: {steps.tolist()}")
-        unrecorded = _unrecorded(group)
+        unrecorded = _parse_unrecorded(group.attrs) or set()
         for field in STEP_FIELDS:
-            values = batch[field.path]
-            if values.shape != (n, *field.shape):
-                raise DatasetError(f"{self.path}: {name}/{field.path}: batch shape {values.shape}, "
-                                   f"expected {(n, *field.shape)}")
-            nan_allowed = field.nan_allowed or field.path in unrecorded
-            bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
-            if bad.any():
-                row = int(np.flatnonzero(bad.reshape(n, -1).any(axis=1))[0])
+            values = np.asarray(batch[field.path])
+            if values.shape != (n, *field.shape) or values.dtype.kind not in "fiu":
+                raise DatasetError(f"{self.path}: {name}/{field.path}: batch of shape {values.shape} and "
+                                   f"dtype {values.dtype}, expected numbers of shape {(n, *field.shape)}")
+            row = _first_bad_row(values, field.nan_allowed or field.path in unrecorded)
+            if row is not None:
                 raise DatasetError(f"{self.path}: {name}/{field.path}: the backend returned NaN or inf at "
                                    f"step {int(steps[row])}; nothing of this step was stored")
         committed = self.committed_steps(name)
         first = int(steps[0])
+        if first < 0:
+            raise DatasetError(f"{self.path}: {name}: batch starts at step {first}; steps count from 0")
         if first > committed:
             raise DatasetError(f"{self.path}: {name}: batch starts at step {first}, but only {committed} "
                                "steps are stored (a gap)")
@@ -735,6 +862,9 @@ class DatasetWriter:
         return end
 
     def set_status(self, name: str, status: str) -> None:
+        if not isinstance(status, str):
+            raise DatasetError(f"{self.path}: {name}/status: {status!r}: expected text such as "
+                               f"{STATUS_COMPLETE!r}")
         encoded = status.encode()[: int(_STATUS_DTYPE[1:])]
         self._group(name)["status"][()] = encoded
         self._file.flush()
@@ -742,6 +872,13 @@ class DatasetWriter:
     def close(self) -> None:
         if self._file.id.valid:
             self._file.close()
+        self._lock.release()
+
+    def discard(self) -> None:
+        """Close and delete the file: a create or an import that fails leaves nothing half-written."""
+        if self._file.id.valid:
+            self._file.close()
+        self.path.unlink(missing_ok=True)
         self._lock.release()
 
     def __enter__(self) -> DatasetWriter:

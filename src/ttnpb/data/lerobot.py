@@ -47,10 +47,16 @@ from ttnpb.data.dataset import (
     DatasetError,
     DatasetWriter,
     TrialHeader,
+    _first_bad_row,
+    _is_int,
     _mask_names,
+    _parse_unrecorded,
     _plain,
     _status,
+    check_headers,
     open_dataset,
+    segment_starts_problem,
+    trial_attr_problems,
     validate,
 )
 from ttnpb.sensor.layout import N_AXES, N_COLS, N_TAXELS
@@ -192,7 +198,7 @@ def _read_store(path: Path) -> tuple[dict[str, Any], dict[str, list[str]], list[
         raise DatasetError(f"{path}: cannot export a file that fails validation: {problems[0]}")
     with open_dataset(path) as file:
         root = {k: _plain(v) for k, v in file.attrs.items()}
-        masks = {name: _mask_names(ds) for name, ds in file["mask"].items()}
+        masks = {name: _mask_names(ds, f"{path}: mask/{name}") for name, ds in file.get("mask", {}).items()}
         trials = []
         for name in sorted(file["data"]):
             group = file["data"][name]
@@ -345,7 +351,21 @@ def read_info(folder: str | Path) -> dict[str, Any]:
     fps = info["fps"]
     if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < float("inf"):
         raise LeRobotFormatError(f"{path}: fps = {fps!r}: expected a positive number of frames per second")
+    if not isinstance(info["features"], dict):
+        raise LeRobotFormatError(f"{path}: features = {_brief(info['features'])}: expected an object mapping "
+                                 "each feature's name to its dtype, shape and names")
+    try:
+        info["data_path"].format(chunk_index=0, file_index=0)
+    except (AttributeError, KeyError, IndexError, ValueError):
+        raise LeRobotFormatError(f"{path}: data_path = {_brief(info['data_path'])}: expected a pattern with "
+                                 f"{{chunk_index}} and {{file_index}}, such as {DATA_PATH!r}") from None
     return info
+
+
+def _brief(value: Any) -> str:
+    """repr of a value read from a file, cut short for a one-line message."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def import_lerobot(folder: str | Path, out: str | Path) -> Path:
@@ -358,6 +378,10 @@ def import_lerobot(folder: str | Path, out: str | Path) -> Path:
     fields it does not carry (joint targets, pose targets, the true pad pose) are stored as NaN and listed
     in the trial's ``unrecorded`` attribute; each episode's surface is its task's ("wipe the foam
     surface" -> foam). Enough to train on: training reads F, x and u only.
+
+    Everything is read and checked before ``out`` is created, and a store that would fail
+    :func:`validate` is removed again: a refused import raises :class:`LeRobotFormatError` (naming the
+    file, the episode or trial and the field) and leaves no file behind.
     """
     folder, out = Path(folder), Path(out)
     if out.exists():
@@ -371,20 +395,9 @@ def import_lerobot(folder: str | Path, out: str | Path) -> Path:
         trials, root, masks = _exported_trials(folder, extra, episodes, frames)
     else:
         trials, root, masks = _foreign_trials(folder, info, episodes, frames)
-    with DatasetWriter.create(out, [t["header"] for t in trials], {}, masks) as writer:
-        writer.update_attrs(root, {t["header"].name: t["attrs"] for t in trials})
-        writer.start_recording()
-        for trial in trials:
-            name, batch = trial["header"].name, trial["batch"]
-            if batch is not None:
-                starts = trial["starts"]
-                bounds = [*starts, len(batch["step"])]
-                for segment, first in enumerate(starts):
-                    writer.begin_segment(name, first, trial["offsets"][segment])
-                    part = {k: v[first:bounds[segment + 1]] for k, v in batch.items()}
-                    if len(part["step"]):
-                        writer.append(name, part)
-            writer.set_status(name, trial["status"])
+    check_headers([t["header"] for t in trials], str(folder))
+    _check_masks(masks, {t["header"].name for t in trials}, f"{folder / 'meta' / 'info.json'}: ttnpb.masks")
+    _write_store(folder, out, trials, root, masks)
     return out
 
 
@@ -392,23 +405,72 @@ def import_lerobot(folder: str | Path, out: str | Path) -> Path:
 _Imported = tuple[list[dict[str, Any]], dict[str, Any], dict[str, list[str]]]
 
 
+def _write_store(folder: Path, out: Path, trials: list[dict[str, Any]], root: dict[str, Any],
+                 masks: dict[str, list[str]]) -> None:
+    """Write the checked trials into the new store ``out``, then validate it. Any failure removes the
+    file (:meth:`DatasetWriter.discard`): a refused import leaves nothing half-written."""
+    writer = DatasetWriter.create(out, [t["header"] for t in trials], {}, masks)
+    try:
+        writer.update_attrs(root, {t["header"].name: t["attrs"] for t in trials})
+        writer.start_recording()
+        for trial in trials:
+            _write_trial(writer, trial)
+    except BaseException:
+        writer.discard()
+        raise
+    writer.close()
+    problems = validate(out)
+    if problems:
+        out.unlink(missing_ok=True)
+        raise LeRobotFormatError(f"{folder}: refused, the imported store would fail validation: "
+                                 f"{problems[0]}")
+
+
+def _write_trial(writer: DatasetWriter, trial: dict[str, Any]) -> None:
+    """One trial's segments (each with its sensor offset), steps and status."""
+    name, batch = trial["header"].name, trial["batch"]
+    if batch is not None:
+        starts = trial["starts"]
+        bounds = [*starts, len(batch["step"])]
+        for segment, first in enumerate(starts):
+            writer.begin_segment(name, first, trial["offsets"][segment])
+            part = {k: v[first:bounds[segment + 1]] for k, v in batch.items()}
+            if len(part["step"]):
+                writer.append(name, part)
+    writer.set_status(name, trial["status"])
+
+
+_EPISODE_KEYS = ("episode_index", "length", "data/chunk_index", "data/file_index")  # where the frames are
+
+
 def _read_episodes(folder: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
+    """The rows of meta/episodes in episode order, each with the keys that locate its frames checked and
+    ``"_file"``, the episodes file it came from (for messages)."""
     episode_files = sorted((folder / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not episode_files:
         raise LeRobotFormatError(f"{folder}: no meta/episodes/chunk-*/file-*.parquet")
-    try:
-        episodes = pa.concat_tables([pq.read_table(p) for p in episode_files], promote_options="default")
-    except (OSError, pa.ArrowInvalid) as err:
-        raise LeRobotFormatError(f"{folder}: cannot read meta/episodes ({err})") from None
-    rows = sorted(episodes.to_pylist(), key=lambda row: row["episode_index"])
+    rows: list[dict[str, Any]] = []
+    for path in episode_files:
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowInvalid) as err:
+            raise LeRobotFormatError(f"{folder}: cannot read meta/episodes ({err})") from None
+        for key in _EPISODE_KEYS:
+            if key not in table.column_names:
+                raise LeRobotFormatError(f"{path}: no {key!r} column")
+        for row in table.to_pylist():
+            for key in _EPISODE_KEYS:
+                if not _is_int(row[key]) or row[key] < 0:
+                    raise LeRobotFormatError(f"{path}: episode {row['episode_index']!r}: {key} = "
+                                             f"{row[key]!r}: expected an integer >= 0")
+            rows.append({**row, "_file": path})
+    rows.sort(key=lambda row: row["episode_index"])
+    for before, row in zip(rows, rows[1:], strict=False):
+        if row["episode_index"] == before["episode_index"]:
+            raise LeRobotFormatError(f"{row['_file']}: episode_index {row['episode_index']} appears twice")
     if len(rows) != info["total_episodes"]:
         raise LeRobotFormatError(f"{folder}: {len(rows)} episodes in meta/episodes, info.json says "
                                  f"{info['total_episodes']}")
-    for row in rows:
-        for key in ("episode_index", "length", "data/chunk_index", "data/file_index"):
-            if row.get(key) is None:
-                raise LeRobotFormatError(f"{folder}: meta/episodes: episode {row.get('episode_index')} has "
-                                         f"no {key!r}")
     return rows
 
 
@@ -419,14 +481,23 @@ class _FrameReader:
         self.folder, self.info = folder, info
         self._tables: dict[tuple[int, int], pa.Table] = {}
 
+    def path(self, row: dict[str, Any]) -> Path:
+        """The data file that holds the frames of episode ``row``."""
+        return self.folder / self.info["data_path"].format(chunk_index=row["data/chunk_index"],
+                                                           file_index=row["data/file_index"])
+
     def __call__(self, row: dict[str, Any]) -> pa.Table:
-        key = (int(row["data/chunk_index"]), int(row["data/file_index"]))
+        key = (row["data/chunk_index"], row["data/file_index"])
+        path = self.path(row)
         if key not in self._tables:
-            path = self.folder / self.info["data_path"].format(chunk_index=key[0], file_index=key[1])
             try:
-                self._tables[key] = pq.read_table(path)
+                table = pq.read_table(path)
             except (OSError, pa.ArrowInvalid) as err:
                 raise LeRobotFormatError(f"{path}: cannot read ({err})") from None
+            for column in ("episode_index", "frame_index"):
+                if column not in table.column_names:
+                    raise LeRobotFormatError(f"{path}: no {column!r} column")
+            self._tables[key] = table
         table = self._tables[key]
         table = table.filter(pc.equal(table["episode_index"], row["episode_index"]))
         if table.num_rows != row["length"]:
@@ -436,34 +507,133 @@ class _FrameReader:
         return table.take(pa.array(np.argsort(table["frame_index"].to_numpy(), kind="stable")))
 
 
+def _feature_values(table: pa.Table, key: str, shape: tuple[int, ...], where: str,
+                    nan_allowed: bool | None = False) -> np.ndarray:
+    """Column ``key`` of a data file as (n, *shape) float64 values, checked for NaN and inf unless
+    ``nan_allowed`` is None (inf only, where it is True)."""
+    if key not in table.column_names:
+        raise LeRobotFormatError(f"{where}: no {key!r} column")
+    values = _values(table[key], shape, "float64", f"{where}: {key}")
+    row = None if nan_allowed is None else _first_bad_row(values, nan_allowed)
+    if row is not None:
+        raise LeRobotFormatError(f"{where}: {key}: {'inf' if nan_allowed else 'NaN or inf'} at frame {row}")
+    return values
+
+
 def _exported_trials(folder: Path, extra: dict[str, Any], episodes: list[dict[str, Any]],
                      frames: _FrameReader) -> _Imported:
     """The trials of a ttnpb export, exactly as they were stored."""
-    trials = []
-    for row in episodes:
-        where = f"{folder}: episode {row['episode_index']}"
-        if row.get("ttnpb/attrs") is None:
-            raise LeRobotFormatError(f"{where}: no ttnpb/attrs column in meta/episodes")
-        attrs = json.loads(row["ttnpb/attrs"])
-        table = frames(row)
-        batch = {f.path: _values(table[LOSSLESS_PREFIX + f.path.replace("/", ".")], f.shape, "float64",
-                                 f"{where}: {LOSSLESS_PREFIX}{f.path}") for f in STEP_FIELDS}
-        batch["step"] = np.arange(table.num_rows, dtype=np.int64)
-        trials.append({"header": _header(row["ttnpb/trial"], attrs, where), "attrs": attrs, "batch": batch,
-                       "starts": [int(s) for s in row["ttnpb/segment_starts"]],
-                       "offsets": np.reshape(row["ttnpb/sensor_offsets"], (-1, N_TAXELS, N_AXES)),
-                       "status": row["ttnpb/status"]})
-    for name, empty in extra.get("empty_trials", {}).items():
-        trials.append({"header": _header(name, empty["attrs"], f"{folder}: empty trial {name}"),
-                       "attrs": empty["attrs"], "batch": None, "status": empty["status"]})
-    return trials, dict(extra.get("root_attrs", {})), dict(extra.get("masks", {}))
+    trials = [_exported_trial(row, frames) for row in episodes]
+    info_path = folder / "meta" / "info.json"
+    empty = _mapping(extra.get("empty_trials", {}), f"{info_path}: ttnpb.empty_trials")
+    for name, spec in empty.items():
+        where = f"{info_path}: ttnpb.empty_trials.{name}"
+        spec = _mapping(spec, where)
+        attrs = _trial_attrs(spec.get("attrs"), f"{where}.attrs")
+        trials.append({"header": _header(name, attrs, where), "attrs": attrs, "batch": None,
+                       "status": _text_value(spec.get("status"), f"{where}.status")})
+    root = _mapping(extra.get("root_attrs", {}), f"{info_path}: ttnpb.root_attrs")
+    _check_storable(root, f"{info_path}: ttnpb.root_attrs")
+    masks = _mapping(extra.get("masks", {}), f"{info_path}: ttnpb.masks")
+    return trials, root, masks
+
+
+def _exported_trial(row: dict[str, Any], frames: _FrameReader) -> dict[str, Any]:
+    """One episode of a ttnpb export: its arrays from the data file, the rest from its ttnpb/ columns."""
+    where = f"{row['_file']}: episode {row['episode_index']}"
+    name = _text_value(row.get("ttnpb/trial"), f"{where}: ttnpb/trial")
+    where = f"{where} ({name})"
+    attrs = _trial_attrs(_json_column(row, "ttnpb/attrs", where), f"{where}: ttnpb/attrs")
+    unrecorded = _parse_unrecorded(attrs) or set()
+    table = frames(row)
+    data_where = f"{frames.path(row)}: episode {row['episode_index']} ({name})"
+    batch = {f.path: _feature_values(table, LOSSLESS_PREFIX + f.path.replace("/", "."), f.shape, data_where,
+                                     nan_allowed=f.nan_allowed or f.path in unrecorded) for f in STEP_FIELDS}
+    batch["step"] = np.arange(table.num_rows, dtype=np.int64)
+    starts = row.get("ttnpb/segment_starts")
+    problem = ("is not a list of steps" if not isinstance(starts, list)
+               else segment_starts_problem(starts, table.num_rows))
+    if problem:
+        raise LeRobotFormatError(f"{where}: ttnpb/segment_starts: {problem}")
+    return {"header": _header(name, attrs, where), "attrs": attrs, "batch": batch, "starts": starts,
+            "offsets": _sensor_offsets(row.get("ttnpb/sensor_offsets"), len(starts), where),
+            "status": _text_value(row.get("ttnpb/status"), f"{where}: ttnpb/status")}
+
+
+def _sensor_offsets(values: Any, n_segments: int, where: str) -> np.ndarray:
+    """The flat ttnpb/sensor_offsets column as (S, 24, 3), one offset per segment."""
+    expected = n_segments * N_TAXELS * N_AXES
+    if not isinstance(values, list) or not all(isinstance(v, (int, float)) for v in values):
+        raise LeRobotFormatError(f"{where}: ttnpb/sensor_offsets = {_brief(values)}: expected a list of "
+                                 "numbers")
+    if len(values) != expected:
+        raise LeRobotFormatError(f"{where}: ttnpb/sensor_offsets: {len(values)} values, expected "
+                                 f"{n_segments} segment(s) x {N_TAXELS} x {N_AXES} = {expected}")
+    return np.asarray(values, dtype=np.float64).reshape(n_segments, N_TAXELS, N_AXES)
+
+
+def _json_column(row: dict[str, Any], key: str, where: str) -> Any:
+    """The JSON text in column ``key`` of an episode row, parsed."""
+    text = row.get(key)
+    if text is None:
+        raise LeRobotFormatError(f"{where}: no {key} column in meta/episodes")
+    try:
+        return json.loads(text)
+    except (TypeError, json.JSONDecodeError) as err:
+        raise LeRobotFormatError(f"{where}: {key} is not valid JSON ({err})") from None
+
+
+def _mapping(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise LeRobotFormatError(f"{where} = {_brief(value)}: expected a JSON object")
+    return value
+
+
+def _text_value(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise LeRobotFormatError(f"{where} = {_brief(value)}: expected text")
+    return value
+
+
+def _trial_attrs(value: Any, where: str) -> dict[str, Any]:
+    """Exported trial attributes, checked as :func:`validate` checks a trial group's."""
+    attrs = _mapping(value, where)
+    problems = trial_attr_problems(attrs, where)
+    if problems:
+        raise LeRobotFormatError(problems[0])
+    _check_storable(attrs, where)
+    return attrs
+
+
+def _check_storable(attrs: dict[str, Any], where: str) -> None:
+    """Each value must be one an HDF5 attribute holds: text, a number, or a flat list of either."""
+    for key, value in attrs.items():
+        items = value if isinstance(value, list) else [value]
+        kinds = {isinstance(v, str) for v in items}
+        if not all(isinstance(v, (str, int, float)) for v in items) or len(kinds) > 1:
+            raise LeRobotFormatError(f"{where}: {key} = {_brief(value)}: expected text, a number or a list "
+                                     "of either")
+
+
+def _check_masks(masks: dict[str, Any], names: set[str], where: str) -> None:
+    """Every mask is a list of the names of imported trials (validate rejects a store where not)."""
+    for mask, members in masks.items():
+        if not isinstance(members, list) or not all(isinstance(m, str) for m in members):
+            raise LeRobotFormatError(f"{where}.{mask} = {_brief(members)}: expected a list of trial names")
+        unknown = sorted(set(members) - names)
+        if unknown:
+            raise LeRobotFormatError(f"{where}.{mask}: names trials that are not in the folder: {unknown}")
 
 
 def _feature_shape(info: dict[str, Any], key: str, folder: Path) -> list[int]:
     spec = info["features"].get(key)
     if not isinstance(spec, dict) or "shape" not in spec:
         raise LeRobotFormatError(f"{folder}: meta/info.json has no feature {key!r}, which the store needs")
-    return [int(v) for v in spec["shape"]]
+    shape = spec["shape"]
+    if not isinstance(shape, list) or not all(_is_int(v) and v > 0 for v in shape):
+        raise LeRobotFormatError(f"{folder}: meta/info.json: {key}.shape = {_brief(shape)}: expected a list "
+                                 "of positive integers")
+    return shape
 
 
 def _state_indices(info: dict[str, Any], folder: Path) -> tuple[list[int], list[int] | None]:
@@ -483,6 +653,7 @@ def _state_indices(info: dict[str, Any], folder: Path) -> tuple[list[int], list[
 
 def _surface_of(row: dict[str, Any]) -> str:
     tasks = row.get("tasks") or []
+    tasks = [tasks] if isinstance(tasks, str) else tasks
     text = str(tasks[0]) if tasks else "unknown"
     if text.startswith("wipe the ") and text.endswith(" surface"):
         return text[len("wipe the "):-len(" surface")]
@@ -500,28 +671,29 @@ def _foreign_trials(folder: Path, info: dict[str, Any], episodes: list[dict[str,
         shape = info["features"]["action"]["shape"]
         raise LeRobotFormatError(f"{folder}: action has shape {shape}, expected [3]: "
                                  "u = (tau_ref_roll, tau_ref_pitch, f_ref_z)")
-    (n_state,) = _feature_shape(info, "observation.state", folder)[:1]
+    state_shape = _feature_shape(info, "observation.state", folder)
+    if len(state_shape) != 1:
+        raise LeRobotFormatError(f"{folder}: observation.state has shape {state_shape}, expected [n]: "
+                                 "one value per name")
+    n_state = state_shape[0]
     xyz, joints = _state_indices(info, folder)
     unrecorded = [p for p in UNRECORDABLE if not (joints is not None and p == "obs/joint_angles")]
     trials = []
     for row in episodes:
-        where = f"{folder}: episode {row['episode_index']}"
+        where = f"{frames.path(row)}: episode {row['episode_index']}"
         table = frames(row)
         n = table.num_rows
-        forces = _values(table["observation.tactile"], (N_TAXELS, N_AXES), "float64",
-                         f"{where}: observation.tactile")
-        state = _values(table["observation.state"], (n_state,), "float64", f"{where}: observation.state")
-        action = _values(table["action"], (3,), "float64", f"{where}: action")
-        if "timestamp" in table.column_names:
-            time = _values(table["timestamp"], (), "float64", f"{where}: timestamp")
-        else:
-            time = np.arange(n) / float(info["fps"])
-        for name, values in (("observation.tactile", forces), ("observation.state", state[:, xyz]),
-                             ("action", action), ("timestamp", time)):
-            if not np.all(np.isfinite(values)):
-                raise LeRobotFormatError(f"{where}: {name} has NaN or inf values")
+        forces = _feature_values(table, "observation.tactile", (N_TAXELS, N_AXES), where)
+        state = _feature_values(table, "observation.state", (n_state,), where, nan_allowed=None)
+        position = state[:, xyz]
+        row_bad = _first_bad_row(position, nan_allowed=False)
+        if row_bad is not None:
+            raise LeRobotFormatError(f"{where}: observation.state: NaN or inf in x, y, z at frame {row_bad}")
+        action = _feature_values(table, "action", (3,), where)
+        time = (_feature_values(table, "timestamp", (), where) if "timestamp" in table.column_names
+                else np.arange(n) / float(info["fps"]))
         unknown6 = np.full((n, 6), np.nan)
-        batch = {"obs/forces": forces, "obs/hand_position": state[:, xyz],
+        batch = {"obs/forces": forces, "obs/hand_position": position,
                  "obs/joint_angles": state[:, joints] if joints is not None else unknown6,
                  "obs/joint_targets": unknown6, "obs/true_pad_pose": unknown6, "actions": action,
                  "pose_targets": np.full((n, 5), np.nan), "time": time, "step": np.arange(n, dtype=np.int64)}
@@ -544,7 +716,7 @@ def _foreign_trials(folder: Path, info: dict[str, Any], episodes: list[dict[str,
 
 
 def _header(name: str, attrs: dict[str, Any], where: str) -> TrialHeader:
-    """The store's trial header from the exported group attributes."""
+    """The store's trial header from the exported group attributes (checked by :func:`_trial_attrs`)."""
     try:
         return TrialHeader(name=name, index=attrs["index"], surface=attrs["surface"],
                            surface_params=json.loads(attrs["surface_params"]), sigma_name=attrs["sigma_name"],
