@@ -46,6 +46,7 @@ from typing import Any
 from ttnpb.config import to_dict
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import counting_cpu
+from ttnpb.files import atomic_write_text
 from ttnpb.version import __version__
 
 PACKAGE = "ttnpb"
@@ -349,9 +350,7 @@ def stable_json(value: Any) -> str:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
 def peak_rss_mb() -> float:

@@ -15,6 +15,7 @@ import numpy as np
 from ttnpb.arm.pose import start_pose
 from ttnpb.config import WipeConfig
 from ttnpb.errors import TTNPBError
+from ttnpb.files import atomic_write_text
 from ttnpb.sensor.layout import N_COLS, N_ROWS, as_grid
 
 if TYPE_CHECKING:
@@ -201,9 +202,7 @@ def run_twin(args: argparse.Namespace) -> int:
         text = twin.hw_yaml()
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = args.out.with_name(args.out.name + ".tmp")
-            tmp.write_text(text)
-            tmp.replace(args.out)  # whole file or none: a waiting script may read it at once
+            atomic_write_text(args.out, text)  # whole file or none: a waiting script may read it at once
         print(text, flush=True)
         where = f" (written to {args.out})" if args.out is not None else ""
         print(f"# twin running on {twin.physics.robot.surface.name}{where}; Ctrl-C stops it", file=sys.stderr,

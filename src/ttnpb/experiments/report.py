@@ -48,6 +48,7 @@ from ttnpb.experiments.results import (
     parse_metrics,
     schema_errors,
 )
+from ttnpb.files import atomic_write_text
 from ttnpb.sensor.layout import SUMMARY_NAMES
 
 __all__ = ["METRICS_SCHEMA_VERSION", "PREDICTION_KEYS", "Claim", "Figure", "Metrics", "ReportError",
@@ -1070,10 +1071,7 @@ METRICS_SCHEMA_FILE = "metrics.schema.json"  # the JSON schema of metrics.json, 
 
 def _write_json(path: Path, content: Any) -> Path:
     """Write ``content`` as strict JSON (no NaN), replacing ``path`` in one step."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(content, indent=2, sort_keys=False, allow_nan=False) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic_write_text(path, json.dumps(content, indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -20,10 +20,8 @@ the file and the problem.
 from __future__ import annotations
 
 import io
-import os
 import pickle
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +31,7 @@ import torch
 
 from ttnpb.config import ConfigError, from_dict, to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.files import atomic_write
 from ttnpb.model.config import FIELDS_BEFORE_ADDED, TrainConfig
 from ttnpb.model.network import TTNPB
 from ttnpb.version import __version__
@@ -114,20 +113,11 @@ def model_payload(model: TrainedModel) -> dict[str, Any]:
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then ``os.replace`` onto ``path``."""
+    """``torch.save`` to ``path`` whole or not at all (:func:`ttnpb.files.atomic_write`), its folder made
+    if needed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(obj, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda handle: torch.save(obj, handle))
 
 
 def save_model(model: TrainedModel, path: str | Path) -> Path:

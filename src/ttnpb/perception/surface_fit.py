@@ -11,8 +11,6 @@ unit normal ``(-p_x, -p_y, 1) / |...|``. Points are in the base frame [mm] (see
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +20,7 @@ import numpy as np
 from ttnpb.array_files import load_arrays
 from ttnpb.config import ConfigError, PathConfig, check_count, check_field_types
 from ttnpb.errors import TTNPBError
+from ttnpb.files import atomic_write
 from ttnpb.perception.point_cloud import finite_rows, real_array
 from ttnpb.sensor.layout import PAD_SIZE_MM
 
@@ -104,30 +103,21 @@ class FittedSurface:
 
     def save(self, path: str | Path) -> Path:
         """Write the grid as ``.npz`` to ``path`` (``.npz`` appended where the name lacks it, as numpy
-        would) and return the path written. The write goes to a temporary file in the same folder, then
-        is renamed onto ``path``, so a failure leaves no half-written file; a folder that does not exist
-        or cannot be written raises :class:`SurfaceFitError` naming the path."""
+        would) and return the path written. The file is written whole or not at all
+        (:func:`ttnpb.files.atomic_write`); a folder that does not exist or cannot be written raises
+        :class:`SurfaceFitError` naming the path."""
         path = Path(path)
         if not path.name:
             raise SurfaceFitError(f"{str(path)!r}: expected a file name for the fitted surface")
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
         try:
-            fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        except OSError as err:  # no such folder, or no permission
-            raise _cannot_write(path, err) from None
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                np.savez_compressed(handle, x=self.x, y=self.y, heights=self.heights,
-                                    gradients=self.gradients, points_used=self.points_used)
-            os.replace(tmp_name, path)
-        except OSError as err:  # e.g. the disk is full, or path is a folder
-            Path(tmp_name).unlink(missing_ok=True)
-            raise _cannot_write(path, err) from None
-        except BaseException:
-            Path(tmp_name).unlink(missing_ok=True)
-            raise
-        return path
+            return atomic_write(path, lambda handle: np.savez_compressed(
+                handle, x=self.x, y=self.y, heights=self.heights, gradients=self.gradients,
+                points_used=self.points_used))
+        except OSError as err:  # no such folder, no permission, the disk is full, path is a folder
+            raise SurfaceFitError(f"{path}: cannot write the fitted surface ({err.strerror or err})") \
+                from None
 
     @classmethod
     def load(cls, path: str | Path) -> FittedSurface:
@@ -148,11 +138,6 @@ class FittedSurface:
         if problem:
             raise SurfaceFitError(f"{path}: not a usable fitted surface: {problem}")
         return cls(**fields)
-
-
-def _cannot_write(path: Path, err: OSError) -> SurfaceFitError:
-    """The one-line error for a fitted surface that cannot be written to ``path``."""
-    return SurfaceFitError(f"{path}: cannot write the fitted surface ({err.strerror or err})")
 
 
 def _grid_problem(fields: dict[str, np.ndarray]) -> str | None:

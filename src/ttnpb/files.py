@@ -1,0 +1,45 @@
+"""Writing a file whole or not at all.
+
+A model, a fitted surface, a stage's record or a report's metrics is read back by a later command (a
+resumed run, a cluster worker, a script waiting for ``hw twin``'s config). If a crash, a full disk or
+Ctrl-C stops the write halfway, the reader must find the old file, or none, but never half of a new one.
+:func:`atomic_write` therefore writes to a temporary file in the same folder, flushes it to the disk, and
+renames it onto the path (``os.replace``, atomic within one file system). Any failure removes the
+temporary file and re-raises.
+
+The temporary file is created with ``open(..., "x")``, so its permissions follow the umask as a plain
+``open`` would. A file on shared storage stays readable by the others that need it; ``tempfile.mkstemp``
+would make it 0600.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[Any]], object], *, text: bool = False) -> Path:
+    """Call ``write(handle)`` on a new temporary file beside ``path``, flush and fsync it, then rename it
+    onto ``path``; returns ``path``. ``text``: the handle is opened for text (UTF-8), else binary. The
+    folder must exist. On any failure (``write`` raising included) the temporary file is removed and the
+    exception re-raised, and ``path`` is left as it was."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "x" if text else "xb", **({"encoding": "utf-8"} if text else {})) as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, content: str) -> Path:
+    """``content`` written to ``path`` as UTF-8 text by :func:`atomic_write`; returns ``path``."""
+    return atomic_write(path, lambda handle: handle.write(content), text=True)
