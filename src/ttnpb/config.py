@@ -45,12 +45,14 @@ _Loader.add_implicit_resolver(
 )
 
 
-def _check(condition: bool, where: str, value: Any, expected: str) -> None:
+def check_value(condition: bool, where: str, value: Any, expected: str) -> None:
+    """Raise :class:`ConfigError` "``where`` = ``value``: expected ``expected``" unless ``condition``: the
+    one message every config check gives."""
     if not condition:
         raise ConfigError(f"{where} = {value!r}: expected {expected}")
 
 
-def _convert(tp: Any, value: Any, where: str) -> Any:
+def convert_value(tp: Any, value: Any, where: str) -> Any:
     """Convert ``value`` to the annotated type ``tp`` or raise ConfigError naming ``where``."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
@@ -66,35 +68,35 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
             if arg is type(None):
                 continue
             try:
-                return _convert(arg, value, where)
+                return convert_value(arg, value, where)
             except ConfigError as err:
                 errors.append(str(err))
         raise ConfigError(errors[0] if errors else f"{where} = {value!r}: unexpected value")
     if origin is tuple:
-        _check(isinstance(value, (list, tuple)), where, value, "a list")
+        check_value(isinstance(value, (list, tuple)), where, value, "a list")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        _check(len(value) == len(args), where, value, f"a list of {len(args)} values")
+            return tuple(convert_value(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        check_value(len(value) == len(args), where, value, f"a list of {len(args)} values")
         pairs = enumerate(zip(args, value, strict=True))
-        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in pairs)
+        return tuple(convert_value(a, v, f"{where}[{i}]") for i, (a, v) in pairs)
     if origin is list:
-        _check(isinstance(value, (list, tuple)), where, value, "a list")
-        return [_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+        check_value(isinstance(value, (list, tuple)), where, value, "a list")
+        return [convert_value(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin is dict:
-        _check(isinstance(value, dict), where, value, "a mapping")
-        return {str(k): _convert(args[1], v, f"{where}.{k}") for k, v in value.items()}
+        check_value(isinstance(value, dict), where, value, "a mapping")
+        return {str(k): convert_value(args[1], v, f"{where}.{k}") for k, v in value.items()}
     if tp is float:
-        _check(isinstance(value, (int, float)) and not isinstance(value, bool), where, value, "a number")
-        _check(math.isfinite(float(value)), where, value, "a finite number")
+        check_value(isinstance(value, (int, float)) and not isinstance(value, bool), where, value, "a number")
+        check_value(math.isfinite(float(value)), where, value, "a finite number")
         return float(value)
     if tp is int:
-        _check(isinstance(value, int) and not isinstance(value, bool), where, value, "an integer")
+        check_value(isinstance(value, int) and not isinstance(value, bool), where, value, "an integer")
         return int(value)
     if tp is bool:
-        _check(isinstance(value, bool), where, value, "true or false")
+        check_value(isinstance(value, bool), where, value, "true or false")
         return value
     if tp is str:
-        _check(isinstance(value, str), where, value, "a string")
+        check_value(isinstance(value, str), where, value, "a string")
         return value
     if tp is Any:
         return value
@@ -106,7 +108,7 @@ _PLURALS = {"an integer": "integers", "a number": "numbers", "a finite number": 
             "true or false": "true/false values"}
 
 
-def _type_mismatch(tp: Any, value: Any) -> str | None:
+def type_mismatch(tp: Any, value: Any) -> str | None:
     """None if ``value`` fits annotation ``tp``, else what was expected (for a message). Python callers
     may pass numpy scalars and lists where a tuple is annotated; types this does not know pass."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
@@ -115,7 +117,7 @@ def _type_mismatch(tp: Any, value: Any) -> str | None:
             return None
         expected = []
         for arg in (a for a in args if a is not type(None)):
-            mismatch = _type_mismatch(arg, value)
+            mismatch = type_mismatch(arg, value)
             if mismatch is None:
                 return None
             expected.append(mismatch)
@@ -132,7 +134,7 @@ def _type_mismatch(tp: Any, value: Any) -> str | None:
         else:
             items = [(args[0], v) for v in value] if args else []
         for item_type, item in items:
-            mismatch = _type_mismatch(item_type, item)
+            mismatch = type_mismatch(item_type, item)
             if mismatch is not None:
                 plural = _PLURALS.get(mismatch)
                 return f"a list of {plural}" if plural else f"a list whose every item is {mismatch}"
@@ -169,7 +171,7 @@ def check_field_types(obj: Any, section: str) -> None:
     where the value is first used."""
     for name, tp in _field_types(type(obj)):
         value = getattr(obj, name)
-        expected = _type_mismatch(tp, value)
+        expected = type_mismatch(tp, value)
         if expected is not None:
             raise ConfigError(f"{section}.{name} = {value!r}: expected {expected}" if section
                               else f"{name} = {value!r}: expected {expected}")
@@ -188,7 +190,7 @@ def from_dict(cls: type[T], data: Any, where: str = "config") -> T:
                      and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
     if missing:
         raise ConfigError(f"{where}: missing required key(s) {missing}")
-    kwargs = {name: _convert(hints[name], value, f"{where}.{name}") for name, value in data.items()}
+    kwargs = {name: convert_value(hints[name], value, f"{where}.{name}") for name, value in data.items()}
     try:
         return cls(**kwargs)
     except ConfigError as err:
@@ -221,8 +223,9 @@ def load_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML{at}: {getattr(err, 'problem', err)}") from None
 
 
-def _positive(where: str, value: float) -> None:
-    _check(value > 0, where, value, "a positive number")
+def check_positive(where: str, value: float) -> None:
+    """:func:`check_value` of ``value > 0`` (a NaN fails it too)."""
+    check_value(value > 0, where, value, "a positive number")
 
 
 MAX_SEED = 2**32 - 1  # seeds run from 0 to this (numpy's legacy range; HDF5 stores them as int64)
@@ -263,7 +266,7 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         check_field_types(self, "controller")
         for name in ("k_theta", "k_z", "dtheta_max", "theta_max", "dz_max"):
-            _positive(f"controller.{name}", getattr(self, name))
+            check_positive(f"controller.{name}", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -276,8 +279,8 @@ class InputRange:
 
     def __post_init__(self) -> None:
         check_field_types(self, "input_range")
-        _positive("input_range.tau_max", self.tau_max)
-        _check(0 <= self.f_min < self.f_max, "input_range.f_min", self.f_min, "0 <= f_min < f_max")
+        check_positive("input_range.tau_max", self.tau_max)
+        check_value(0 <= self.f_min < self.f_max, "input_range.f_min", self.f_min, "0 <= f_min < f_max")
 
     @property
     def low(self) -> tuple[float, float, float]:
@@ -311,7 +314,7 @@ class PathConfig:
     def __post_init__(self) -> None:
         check_field_types(self, "path")
         for name in ("amplitude", "speed"):
-            _positive(f"path.{name}", getattr(self, name))
+            check_positive(f"path.{name}", getattr(self, name))
 
     def xy(self, time_s: float) -> tuple[float, float]:
         """Path point [mm] at ``time_s`` seconds after the start of the trial."""
@@ -346,10 +349,10 @@ class SafetyConfig:
         check_field_types(self, "safety")
         for name in ("max_taxel_force", "max_total_force", "max_depth_below_contact", "lift_off_distance",
                      "max_sensor_age", "max_step_overrun", "contact_threshold"):
-            _positive(f"safety.{name}", getattr(self, name))
+            check_positive(f"safety.{name}", getattr(self, name))
         for i in range(3):
-            _check(self.workspace_min[i] < self.workspace_max[i], f"safety.workspace_min[{i}]",
-                   self.workspace_min[i], "below workspace_max")
+            check_value(self.workspace_min[i] < self.workspace_max[i], f"safety.workspace_min[{i}]",
+                        self.workspace_min[i], "below workspace_max")
 
 
 @dataclass(frozen=True)
@@ -362,8 +365,8 @@ class ExplorationConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "exploration")
-        _check(self.sigma_theta >= 0, "exploration.sigma_theta", self.sigma_theta, ">= 0")
-        _check(self.sigma_z >= 0, "exploration.sigma_z", self.sigma_z, ">= 0")
+        check_value(self.sigma_theta >= 0, "exploration.sigma_theta", self.sigma_theta, ">= 0")
+        check_value(self.sigma_z >= 0, "exploration.sigma_z", self.sigma_z, ">= 0")
 
 
 PAPER_SIGMAS: dict[str, tuple[float, float]] = {"large": (10.0, 30.0), "small": (3.0, 10.0)}

@@ -39,12 +39,12 @@ import yaml
 
 from ttnpb.config import (
     ConfigError,
-    _convert,
-    _type_mismatch,
     check_count,
     check_field_types,
     check_seed,
+    convert_value,
     from_dict,
+    type_mismatch,
 )
 from ttnpb.errors import TTNPBError
 
@@ -151,14 +151,14 @@ def _check_values(where: str, key: str, dim: Dimension, train: dict[str, Any],
     section, _, name = key.partition(".")
     owner = {"train": TrainConfig, "planner": PlannerConfig, "task": Task}[section]
     hint = typing.get_type_hints(owner)[name]
-    takes = _type_mismatch(hint, 0.5)
+    takes = type_mismatch(hint, 0.5)
     if dim.kind in ("uniform", "loguniform") and takes is not None:
         raise SweepConfigError(f"{where}.{dim.kind}: draws real numbers, but {key} takes {takes}; "
                                "use grid or choice")
     for i, value in enumerate(dim.values):
         at = f"{where}.{dim.kind}[{i}]"
         try:
-            value = _convert(hint, value, at)
+            value = convert_value(hint, value, at)
             if section == "train":
                 from_dict(TrainConfig, {**train, name: value}, where=at)
             elif section == "planner":

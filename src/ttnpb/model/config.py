@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ttnpb.config import _check, _positive, check_field_types, check_seed, from_dict, load_yaml
+from ttnpb.config import check_field_types, check_positive, check_seed, check_value, from_dict, load_yaml
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
@@ -69,38 +69,39 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check_field_types(self, "training")
         for name in ("window", "segment", "batch", "epochs", "lr", "grad_clip"):
-            _positive(f"training.{name}", getattr(self, name))
+            check_positive(f"training.{name}", getattr(self, name))
         if self.pb_lr is not None:
-            _positive("training.pb_lr", self.pb_lr)
-        _check(self.segment >= self.window, "training.segment", self.segment, f">= window ({self.window})")
-        _check(0.0 < self.validation_fraction < 1.0, "training.validation_fraction",
-               self.validation_fraction, "a fraction in (0, 1)")
+            check_positive("training.pb_lr", self.pb_lr)
+        check_value(self.segment >= self.window, "training.segment", self.segment,
+                    f">= window ({self.window})")
+        check_value(0.0 < self.validation_fraction < 1.0, "training.validation_fraction",
+                    self.validation_fraction, "a fraction in (0, 1)")
         if self.validation_warmup is not None:
-            _check(self.validation_warmup >= 0, "training.validation_warmup", self.validation_warmup,
-                   ">= 0 steps, or null for the whole training part")
-        _check(self.patience >= 1, "training.patience", self.patience, ">= 1")
-        _check(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
-        _check(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
-               "a factor in (0, 1]")
-        _check(self.lr_schedule in LR_SCHEDULES, "training.lr_schedule", self.lr_schedule,
-               f"one of {LR_SCHEDULES}")
-        _check(self.lr_warmup_epochs >= 0, "training.lr_warmup_epochs", self.lr_warmup_epochs, ">= 0")
-        _check(self.lr_cosine_epochs > self.lr_warmup_epochs, "training.lr_cosine_epochs",
-               self.lr_cosine_epochs, f"> lr_warmup_epochs ({self.lr_warmup_epochs})")
-        _check(0.0 < self.lr_final_fraction <= 1.0, "training.lr_final_fraction", self.lr_final_fraction,
-               "a fraction in (0, 1]")
-        _check(self.pb_second_moment in PB_SECOND_MOMENTS, "training.pb_second_moment",
-               self.pb_second_moment, f"one of {PB_SECOND_MOMENTS}")
-        _check(0.0 <= self.weight_average < 1.0, "training.weight_average", self.weight_average,
-               "a decay in [0, 1)")
-        _check(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
-        _check(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
-        _check(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
-               f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
+            check_value(self.validation_warmup >= 0, "training.validation_warmup", self.validation_warmup,
+                        ">= 0 steps, or null for the whole training part")
+        check_value(self.patience >= 1, "training.patience", self.patience, ">= 1")
+        check_value(self.lr_decay_patience >= 0, "training.lr_decay_patience", self.lr_decay_patience, ">= 0")
+        check_value(0.0 < self.lr_decay_factor <= 1.0, "training.lr_decay_factor", self.lr_decay_factor,
+                    "a factor in (0, 1]")
+        check_value(self.lr_schedule in LR_SCHEDULES, "training.lr_schedule", self.lr_schedule,
+                    f"one of {LR_SCHEDULES}")
+        check_value(self.lr_warmup_epochs >= 0, "training.lr_warmup_epochs", self.lr_warmup_epochs, ">= 0")
+        check_value(self.lr_cosine_epochs > self.lr_warmup_epochs, "training.lr_cosine_epochs",
+                    self.lr_cosine_epochs, f"> lr_warmup_epochs ({self.lr_warmup_epochs})")
+        check_value(0.0 < self.lr_final_fraction <= 1.0, "training.lr_final_fraction", self.lr_final_fraction,
+                    "a fraction in (0, 1]")
+        check_value(self.pb_second_moment in PB_SECOND_MOMENTS, "training.pb_second_moment",
+                    self.pb_second_moment, f"one of {PB_SECOND_MOMENTS}")
+        check_value(0.0 <= self.weight_average < 1.0, "training.weight_average", self.weight_average,
+                    "a decay in [0, 1)")
+        check_value(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")
+        check_value(self.summary_weight >= 0, "training.summary_weight", self.summary_weight, ">= 0")
+        check_value(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
+                    f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
         check_seed("training.seed", self.seed)
-        _check(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
-        _check(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
-               ">= 0")
+        check_value(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
+        check_value(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
+                    ">= 0")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> TrainConfig:

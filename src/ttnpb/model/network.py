@@ -23,7 +23,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from ttnpb.config import _check, check_field_types
+from ttnpb.config import check_field_types, check_value
 from ttnpb.model.features import POSITION_FEATURES
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
@@ -50,19 +50,19 @@ class NetworkConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "network")
-        _check(self.position_features in POSITION_FEATURES, "network.position_features",
-               self.position_features, f"one of {tuple(POSITION_FEATURES)}")
+        check_value(self.position_features in POSITION_FEATURES, "network.position_features",
+                    self.position_features, f"one of {tuple(POSITION_FEATURES)}")
         width = POSITION_FEATURES[self.position_features]
         if self.n_position is None:
             object.__setattr__(self, "n_position", width)
-        _check(self.n_position == width, "network.n_position", self.n_position,
-               f"{width}, the width of position_features {self.position_features!r}")
+        check_value(self.n_position == width, "network.n_position", self.n_position,
+                    f"{width}, the width of position_features {self.position_features!r}")
         for name in ("n_force", "n_position", "n_input", "n_pb", "lstm_units", "lstm_layers"):
             value = getattr(self, name)
-            _check(value >= 1, name, value, "an integer >= 1")  # an integer: check_field_types
+            check_value(value >= 1, name, value, "an integer >= 1")  # an integer: check_field_types
         for name in ("encoder_units", "decoder_units"):
             for i, units in enumerate(getattr(self, name)):
-                _check(units >= 1, f"{name}[{i}]", units, "an integer >= 1")
+                check_value(units >= 1, f"{name}[{i}]", units, "an integer >= 1")
 
     def with_position_features(self, position_features: str) -> NetworkConfig:
         """This config with x_t holding ``position_features`` (and N_x its width)."""

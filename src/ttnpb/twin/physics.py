@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from ttnpb.config import _check, _convert, _positive
+from ttnpb.config import check_positive, check_value, convert_value
 from ttnpb.robot.base import PoseTarget
 from ttnpb.robot.mycobot.xela import RAW_ZERO
 from ttnpb.robot.sim import SimRobot
@@ -60,11 +60,11 @@ class TwinPhysics:
 
     def __init__(self, robot: SimRobot, start: PoseTarget, *, seed: int = 0, ramp_time: float | None = None,
                  servo_rate: float = DEFAULT_SERVO_RATE) -> None:
-        ramp_time = _convert(float, robot.control_period if ramp_time is None else ramp_time,
-                             "TwinPhysics ramp_time")
-        _check(ramp_time >= 0, "TwinPhysics ramp_time", ramp_time, "seconds >= 0")
-        servo_rate = _convert(float, servo_rate, "TwinPhysics servo_rate")
-        _positive("TwinPhysics servo_rate", servo_rate)
+        ramp_time = convert_value(float, robot.control_period if ramp_time is None else ramp_time,
+                                  "TwinPhysics ramp_time")
+        check_value(ramp_time >= 0, "TwinPhysics ramp_time", ramp_time, "seconds >= 0")
+        servo_rate = convert_value(float, servo_rate, "TwinPhysics servo_rate")
+        check_positive("TwinPhysics servo_rate", servo_rate)
         self.robot = robot
         self.start_pose = start
         self.seed = seed

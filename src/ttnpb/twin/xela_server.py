@@ -26,7 +26,7 @@ import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
-from ttnpb.config import ConfigError, _check, _convert, _positive
+from ttnpb.config import ConfigError, check_positive, check_value, convert_value
 from ttnpb.robot.mycobot.xela import from_pad_order
 from ttnpb.twin.faults import Faults
 
@@ -59,12 +59,12 @@ class XelaServer:
                  rate: float = 100.0, rotation: int = 0, welcome: bool = True,
                  faults: Faults | None = None, port: int = 0) -> None:
         check_encoding(encoding)
-        rate = _convert(float, rate, "XelaServer rate")
-        _positive("XelaServer rate", rate)
-        rotation = _convert(int, rotation, "XelaServer rotation")
-        _check(rotation in (0, 1, 2, 3), "XelaServer rotation", rotation, "0, 1, 2 or 3 quarter turns")
-        port = _convert(int, port, "XelaServer port")
-        _check(0 <= port <= 65535, "XelaServer port", port, "a TCP port in 0..65535 (0: any free one)")
+        rate = convert_value(float, rate, "XelaServer rate")
+        check_positive("XelaServer rate", rate)
+        rotation = convert_value(int, rotation, "XelaServer rotation")
+        check_value(rotation in (0, 1, 2, 3), "XelaServer rotation", rotation, "0, 1, 2 or 3 quarter turns")
+        port = convert_value(int, port, "XelaServer port")
+        check_value(0 <= port <= 65535, "XelaServer port", port, "a TCP port in 0..65535 (0: any free one)")
         self.sensors = sensors
         self.encoding = encoding
         self.rate = rate  # [Hz]

@@ -20,7 +20,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ttnpb.config import ConfigError, _check, _positive, check_field_types, from_dict, load_yaml
+from ttnpb.config import ConfigError, check_field_types, check_positive, check_value, from_dict, load_yaml
 
 #: (port, baud rate) of each myCobot 280 variant (the vendor's defaults): the M5 over its USB serial adapter
 #: (base set to "Transponder -> USB UART"), the Pi on its own UART.
@@ -52,20 +52,20 @@ class MyCobotConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "robot")
-        _check(self.variant in VARIANT_SERIAL, "robot.variant", self.variant,
-               f"one of {sorted(VARIANT_SERIAL)}")
+        check_value(self.variant in VARIANT_SERIAL, "robot.variant", self.variant,
+                    f"one of {sorted(VARIANT_SERIAL)}")
         if self.port is not None:
-            _check(bool(self.port.strip()), "robot.port", self.port, "a serial device path")
+            check_value(bool(self.port.strip()), "robot.port", self.port, "a serial device path")
         if self.baudrate is not None:
-            _check(self.baudrate > 0, "robot.baudrate", self.baudrate, "a positive integer")
+            check_value(self.baudrate > 0, "robot.baudrate", self.baudrate, "a positive integer")
         for name in ("speed", "move_speed", "lift_speed"):
             value = getattr(self, name)
-            _check(1 <= value <= 100, f"robot.{name}", value, "an integer in 1..100")
+            check_value(1 <= value <= 100, f"robot.{name}", value, "an integer in 1..100")
         if self.tool_offset is not None:
-            _positive("robot.tool_offset", self.tool_offset)
+            check_positive("robot.tool_offset", self.tool_offset)
         for name in ("serial_timeout", "read_rate", "max_read_age", "start_tolerance", "start_timeout"):
-            _positive(f"robot.{name}", getattr(self, name))
-        _check(self.settle_time >= 0, "robot.settle_time", self.settle_time, ">= 0")
+            check_positive(f"robot.{name}", getattr(self, name))
+        check_value(self.settle_time >= 0, "robot.settle_time", self.settle_time, ">= 0")
 
     @property
     def serial_port(self) -> str:
@@ -95,16 +95,16 @@ class XelaConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "skin")
-        _check(bool(self.host.strip()), "skin.host", self.host, "a host name or address")
-        _check(0 < self.port < 65536, "skin.port", self.port, "a TCP port in 1..65535")
-        _check(self.sensor_id >= 1, "skin.sensor_id", self.sensor_id, "a sensor number >= 1")
-        _check(self.rotation in (0, 1, 2, 3), "skin.rotation", self.rotation, "0, 1, 2 or 3")
+        check_value(bool(self.host.strip()), "skin.host", self.host, "a host name or address")
+        check_value(0 < self.port < 65536, "skin.port", self.port, "a TCP port in 1..65535")
+        check_value(self.sensor_id >= 1, "skin.sensor_id", self.sensor_id, "a sensor number >= 1")
+        check_value(self.rotation in (0, 1, 2, 3), "skin.rotation", self.rotation, "0, 1, 2 or 3")
         for i, sign in enumerate(self.axis_signs):
-            _check(sign in (1.0, -1.0), f"skin.axis_signs[{i}]", sign, "1 or -1")
+            check_value(sign in (1.0, -1.0), f"skin.axis_signs[{i}]", sign, "1 or -1")
         for name in ("gain", "units_per_newton", "max_taxel_newton", "tare_duration", "connect_timeout",
                      "reconnect_interval"):
-            _positive(f"skin.{name}", getattr(self, name))
-        _check(self.min_tare_frames >= 1, "skin.min_tare_frames", self.min_tare_frames, ">= 1")
+            check_positive(f"skin.{name}", getattr(self, name))
+        check_value(self.min_tare_frames >= 1, "skin.min_tare_frames", self.min_tare_frames, ">= 1")
 
     @property
     def url(self) -> str:
@@ -124,7 +124,7 @@ class WatchdogConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "watchdog")
-        _positive("watchdog.check_interval", self.check_interval)
+        check_positive("watchdog.check_interval", self.check_interval)
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ class HardwareConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self, "")
-        _positive("control_period", self.control_period)
+        check_positive("control_period", self.control_period)
         if 1.0 / self.robot.read_rate > self.control_period:
             raise ConfigError(f"robot.read_rate = {self.robot.read_rate!r}: expected at least one joint "
                               f"reading per control period ({1.0 / self.control_period:g} Hz)")
