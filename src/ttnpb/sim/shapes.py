@@ -87,7 +87,8 @@ class SurfaceShape(abc.ABC):
         if not (np.all(np.isfinite(gu)) and np.all(np.isfinite(gv))):
             raise ShapeError(f"{where}: shape {self.name!r} has an undefined slope on the patch")
         # the height's Hessian by central differences of the gradient [1/mm]; its larger eigenvalue
-        # over (1 + |grad h|²)^(3/2) is the sharpest concave (upward-opening) curvature there
+        # over (1 + |grad h|²)^(3/2) is the sharpest concave (upward-opening) curvature there (exact
+        # where that bend runs along the slope or the slope is 0, and close to it for gentle slopes)
         h_uu, h_uv = np.gradient(gu, step, axis=1), np.gradient(gu, step, axis=0)
         h_vu, h_vv = np.gradient(gv, step, axis=1), np.gradient(gv, step, axis=0)
         mean, off = 0.5 * (h_uu + h_vv), 0.5 * (h_uv + h_vu)
