@@ -144,7 +144,7 @@ def type_mismatch(tp: Any, value: Any) -> str | None:
     if tp is bool:
         return None if isinstance(value, bool) else "true or false"
     if tp is int:
-        return None if isinstance(value, numbers.Integral) and not isinstance(value, bool) else "an integer"
+        return None if is_integer(value) else "an integer"
     if tp is float:
         if not isinstance(value, numbers.Real) or isinstance(value, bool):
             return "a number"
@@ -228,6 +228,12 @@ def check_positive(where: str, value: float) -> None:
     check_value(value > 0, where, value, "a positive number")
 
 
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is an integer (Python's or numpy's) and not a bool: what a count, a step, an index
+    or a seed must be (``True`` is an ``int`` in Python; ``2.0`` is not an integer)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 MAX_SEED = 2**32 - 1  # seeds run from 0 to this (numpy's legacy range; HDF5 stores them as int64)
 
 
@@ -235,7 +241,7 @@ def check_seed(where: str, value: Any, error: type[TTNPBError] = ConfigError) ->
     """``value`` if it is a seed, an integer from 0 to ``MAX_SEED``; else ``error`` naming ``where``.
     numpy's generators refuse negative seeds with a traceback, and an HDF5 attribute cannot hold one
     beyond int64, so every seed a user gives is checked here first."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= MAX_SEED:
+    if not is_integer(value) or not 0 <= value <= MAX_SEED:
         raise error(f"{where} = {value!r}: expected an integer from 0 to {MAX_SEED}")
     return int(value)
 
@@ -243,7 +249,7 @@ def check_seed(where: str, value: Any, error: type[TTNPBError] = ConfigError) ->
 def check_count(where: str, value: Any, error: type[TTNPBError] = ConfigError) -> int:
     """``value`` if it is a positive integer (a number of seeds, runs, steps); else ``error`` naming
     ``where``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+    if not is_integer(value) or value < 1:
         raise error(f"{where} = {value!r}: expected a positive integer")
     return int(value)
 

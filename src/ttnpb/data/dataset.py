@@ -47,6 +47,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from ttnpb.config import is_integer
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_AXES, N_TAXELS
@@ -192,7 +193,7 @@ def _check_root(file: h5py.File, where: str) -> list[str]:
     elif _text(fmt) != FORMAT_NAME:
         problems.append(f"{where}: attribute 'format' is {_text(fmt)!r}, expected {FORMAT_NAME!r}")
     version = file.attrs.get("format_version")
-    if version is not None and not _is_int(version):
+    if version is not None and not is_integer(version):
         problems.append(f"{where}: attribute 'format_version' = {_plain(version)!r} is not an integer")
     elif version is not None and int(version) > FORMAT_VERSION:
         problems.append(f"{where}: format_version {int(version)} is newer than this ttnpb reads "
@@ -215,11 +216,6 @@ def _first_different_row(a: np.ndarray, b: np.ndarray) -> int | None:
     same = (a == b) | (np.isnan(a) & np.isnan(b))
     rows = np.flatnonzero(~same.reshape(len(a), -1).all(axis=1))
     return int(rows[0]) if len(rows) else None
-
-
-def _is_int(value: Any) -> bool:
-    """An integer (Python or numpy), not a bool: what an index, seed or version attribute must be."""
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def _text(value: Any) -> str:
@@ -266,8 +262,8 @@ def trial_attr_problems(attrs: Mapping[str, Any], where: str) -> list[str]:
             continue
         value = attrs[name]
         ok = (isinstance(value, (str, bytes)) if kind is str
-              else _is_int(value) if kind is int
-              else isinstance(value, (np.floating, float)) or _is_int(value))
+              else is_integer(value) if kind is int
+              else isinstance(value, (np.floating, float)) or is_integer(value))
         if not ok:
             problems.append(f"{where}: attribute '{name}' = {value!r} is not a {kind.__name__}")
         elif kind is int and value < 0:
@@ -293,7 +289,7 @@ def segment_starts_problem(starts: Sequence[Any], length: int) -> str | None:
     lie within the steps: a start equal to ``length`` is a resume killed before its first step, one past
     it would leave steps outside every segment (the LeRobot import would drop them).
     """
-    if not all(_is_int(s) for s in starts):
+    if not all(is_integer(s) for s in starts):
         return f"{list(starts)} are not all integers"
     starts = [int(s) for s in starts]
     if length > 0 and not starts:
@@ -307,10 +303,14 @@ def segment_starts_problem(starts: Sequence[Any], length: int) -> str | None:
     return None
 
 
+def _bad_values(values: np.ndarray, nan_allowed: bool) -> np.ndarray:
+    """Where ``values`` hold inf, or NaN unless ``nan_allowed`` (a bool mask of their shape)."""
+    return np.isinf(values) if nan_allowed else ~np.isfinite(values)
+
+
 def _first_bad_row(values: np.ndarray, nan_allowed: bool) -> int | None:
     """The first row (along axis 0) holding inf, or NaN unless ``nan_allowed``; None if there is none."""
-    bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
-    rows = np.flatnonzero(bad.reshape(len(values), -1).any(axis=1))
+    rows = np.flatnonzero(_bad_values(values, nan_allowed).reshape(len(values), -1).any(axis=1))
     return int(rows[0]) if len(rows) else None
 
 
@@ -351,9 +351,9 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
         nan_allowed = field.nan_allowed or field.path in unrecorded
         row = _first_bad_row(values, nan_allowed)
         if row is not None:
-            bad = np.isinf(values) if nan_allowed else ~np.isfinite(values)
             what = "NaN or inf" if not nan_allowed else "inf"
-            problems.append(f"{where}/{field.path}: {what} at step {row} ({int(bad.sum())} values in all)")
+            problems.append(f"{where}/{field.path}: {what} at step {row} "
+                            f"({int(_bad_values(values, nan_allowed).sum())} values in all)")
     problems += _segment_problems(group, where, length, load)
     status = group.get("status")
     if not isinstance(status, h5py.Dataset) or status.shape != ():
@@ -776,7 +776,7 @@ class DatasetWriter:
         sensor offset (24, 3) the backend removed (None: unknown, stored as NaN). A segment that is already
         stored (a deterministic replay) is checked instead of added."""
         group = self._group(name)
-        if not _is_int(first_step) or first_step < 0:
+        if not is_integer(first_step) or first_step < 0:
             raise DatasetError(f"{self.path}: {name}: segment at step {first_step!r}: expected a step >= 0")
         if sensor_offset is not None and np.size(sensor_offset) != N_TAXELS * N_AXES:
             raise DatasetError(f"{self.path}: {name}/sensor_offsets: offset of shape "

@@ -41,6 +41,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from ttnpb.config import is_integer
 from ttnpb.data.dataset import (
     STEP_FIELDS,
     UNRECORDABLE,
@@ -48,7 +49,6 @@ from ttnpb.data.dataset import (
     DatasetWriter,
     TrialHeader,
     _first_bad_row,
-    _is_int,
     _mask_names,
     _parse_unrecorded,
     _plain,
@@ -460,7 +460,7 @@ def _read_episodes(folder: Path, info: dict[str, Any]) -> list[dict[str, Any]]:
                 raise LeRobotFormatError(f"{path}: no {key!r} column")
         for row in table.to_pylist():
             for key in _EPISODE_KEYS:
-                if not _is_int(row[key]) or row[key] < 0:
+                if not is_integer(row[key]) or row[key] < 0:
                     raise LeRobotFormatError(f"{path}: episode {row['episode_index']!r}: {key} = "
                                              f"{row[key]!r}: expected an integer >= 0")
             rows.append({**row, "_file": path})
@@ -630,7 +630,7 @@ def _feature_shape(info: dict[str, Any], key: str, folder: Path) -> list[int]:
     if not isinstance(spec, dict) or "shape" not in spec:
         raise LeRobotFormatError(f"{folder}: meta/info.json has no feature {key!r}, which the store needs")
     shape = spec["shape"]
-    if not isinstance(shape, list) or not all(_is_int(v) and v > 0 for v in shape):
+    if not isinstance(shape, list) or not all(is_integer(v) and v > 0 for v in shape):
         raise LeRobotFormatError(f"{folder}: meta/info.json: {key}.shape = {_brief(shape)}: expected a list "
                                  "of positive integers")
     return shape

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ttnpb.config import BASIC_INPUT, WipeConfig, check_count
+from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, is_integer
 from ttnpb.control.loop import ConstantInput, InputPolicy, WipeSession
 from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
@@ -96,8 +96,7 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
             raise EnvError(f"WipeEnv violation_penalty = {violation_penalty!r}: expected a finite number "
                            ">= 0")
         if not (isinstance(render_size, tuple | list) and len(render_size) == 2
-                and all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and n > 0
-                        for n in render_size)):
+                and all(is_integer(n) and n > 0 for n in render_size)):
             raise EnvError(f"WipeEnv render_size = {render_size!r}: expected (width, height) in pixels, "
                            "two positive integers")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:

@@ -19,7 +19,6 @@ of any run.
 from __future__ import annotations
 
 import json
-import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import WipeConfig, check_count, check_seed
+from ttnpb.config import WipeConfig, check_count, check_seed, is_integer
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
@@ -130,7 +129,7 @@ def estimator_name(model_path: str | Path, estimator: str | None, encoder_path: 
 def check_warmup(warmup: Any, where: str = "warmup") -> int:
     """``warmup`` (the first steps left out of E_ave) if it is an integer >= 0, else ControllerError
     naming ``where`` (the argument, or the command's flag)."""
-    if isinstance(warmup, bool) or not isinstance(warmup, numbers.Integral) or warmup < 0:
+    if not is_integer(warmup) or warmup < 0:
         raise ControllerError(f"{where} = {warmup!r}: expected an integer >= 0 (steps left out of E_ave)")
     return int(warmup)
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import numbers
 import os
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -22,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_count, check_seed
+from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_count, check_seed, is_integer
 from ttnpb.control.loop import StepRecord, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, finished_units
@@ -85,8 +84,7 @@ def check_change_step(change_at: Any, steps: int, where: str = "change_at") -> N
     if steps < 2:
         raise RecognitionError(f"{where} = {change_at!r}: a change of surface needs a run of at least 2 "
                                f"steps (this one has {steps})")
-    whole = isinstance(change_at, numbers.Integral) and not isinstance(change_at, bool)
-    if not whole or not 1 <= change_at < steps:
+    if not is_integer(change_at) or not 1 <= change_at < steps:
         raise RecognitionError(f"{where} = {change_at!r}: expected a step from 1 to {steps - 1}, inside the "
                                f"run of {steps} steps")
 

@@ -130,13 +130,14 @@ class FittedEncoder:
         are ignored)."""
         parts = [a.float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
                  for a in (forces, positions, inputs, next_forces)]
-        widths = (N_FORCE, self.network.config.x_width, 3, N_FORCE)
-        length = len(parts[0]) if parts[0].ndim == 2 else 0
-        if length == 0 or any(p.shape != (length, w) for p, w in zip(parts, widths, strict=True)):
-            shapes = ", ".join(str(tuple(p.shape)) for p in parts)
+        # one list comparison (about 3 µs; this runs twice in each step of the hybrid estimator): rows that
+        # do not match would be cut to the window below and paired up wrongly, without an error
+        shapes = [tuple(p.shape) for p in parts]
+        length, x_width = (shapes[0][0] if len(shapes[0]) == 2 else 0), self.network.config.x_width
+        if length == 0 or shapes != [(length, N_FORCE), (length, x_width), (length, 3), (length, N_FORCE)]:
             raise EncoderInputError(f"encoder estimate: forces, positions, inputs, next_forces have shapes "
-                                    f"{shapes}, expected (L, 72), (L, {widths[1]}), (L, 3), (L, 72) "
-                                    "with L >= 1")
+                                    f"{', '.join(map(str, shapes))}, expected (L, 72), (L, {x_width}), "
+                                    "(L, 3), (L, 72) with L >= 1")
         parts = [p[-self.window:] for p in parts]
         features = transition_features(self.network, *parts)[None]  # (1, L, 150)
         return self.encoder(features)[0].double().numpy()

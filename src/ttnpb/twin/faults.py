@@ -8,12 +8,11 @@ pad off for each once it exceeds the run's limits (tests/test_twin.py).
 
 from __future__ import annotations
 
-import numbers
 import random
 import threading
 from dataclasses import dataclass, field
 
-from ttnpb.config import ConfigError, check_field_types, check_seed
+from ttnpb.config import ConfigError, check_field_types, check_seed, is_integer
 from ttnpb.errors import TTNPBError
 
 FAULT_NAMES = ("stall_serial", "unplug_sensor")
@@ -69,5 +68,5 @@ class ScheduledFault:
     def __post_init__(self) -> None:
         if self.name not in FAULT_NAMES:
             raise FaultError(f"fault {self.name!r}: expected one of {list(FAULT_NAMES)}")
-        if isinstance(self.after, bool) or not isinstance(self.after, numbers.Integral) or self.after < 0:
+        if not is_integer(self.after) or self.after < 0:
             raise FaultError(f"fault {self.name} after {self.after!r} commands: expected an integer >= 0")
