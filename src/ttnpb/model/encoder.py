@@ -130,8 +130,8 @@ class FittedEncoder:
         are ignored)."""
         parts = [a.float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
                  for a in (forces, positions, inputs, next_forces)]
-        # one list comparison (about 3 µs; this runs twice in each step of the hybrid estimator): rows that
-        # do not match would be cut to the window below and paired up wrongly, without an error
+        # one list comparison (this runs twice in each step of the hybrid estimator): rows that do not
+        # match would be cut to the window below and paired up wrongly, without an error
         shapes = [tuple(p.shape) for p in parts]
         length, x_width = (shapes[0][0] if len(shapes[0]) == 2 else 0), self.network.config.x_width
         if length == 0 or shapes != [(length, N_FORCE), (length, x_width), (length, 3), (length, N_FORCE)]:
