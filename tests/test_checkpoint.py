@@ -163,6 +163,15 @@ def test_incompatible_shapes(tmp_path: Path) -> None:
         load_model(path)
 
 
+def test_a_trial_named_twice_is_refused(tmp_path: Path) -> None:
+    payload = model_payload(_model())
+    payload["trials"][3]["name"] = "trial_001"  # two PBs for one trial name: the evaluation pairs by name
+    path = tmp_path / "twice.pt"
+    torch.save(payload, path)
+    with pytest.raises(ModelFileError, match=r"twice\.pt: the trial list names trial_001 more than once"):
+        load_model(path)
+
+
 @pytest.mark.parametrize(("change", "message"), [
     (lambda p: p["state_dict"]["encoder.0.weight"].__setitem__((0, 0), float("nan")),
      r"weights encoder\.0\.weight hold NaN or inf"),

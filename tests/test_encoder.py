@@ -77,6 +77,24 @@ def test_estimate_reads_only_the_newest_window_and_accepts_one_transition(fitted
             encoder.estimate(*args)
 
 
+def test_estimate_refuses_nan_or_inf_in_the_window_it_reads(fitted) -> None:
+    encoder, _ = fitted
+    rng = np.random.default_rng(2)
+    f, x, u = rng.normal(80, 30, (12, 72)), rng.normal(0, 10, (12, 3)), rng.normal(0, 30, (12, 3))
+    nf = f + rng.normal(0, 5, (12, 72))
+    f[0, 0] = np.nan  # older than the window of 6: never read
+    assert np.isfinite(encoder.estimate(f, x, u, nf)).all()
+    bad_forces = f.copy()
+    bad_forces[-1, 4] = np.inf  # an inf the MLP's tanh would saturate into a finite PB
+    with pytest.raises(EncoderInputError, match=r"encoder estimate: forces hold NaN or inf "
+                                                r"\(row 5 of the newest 6, column 4\)"):
+        encoder.estimate(bad_forces, x, u, nf)
+    bad_inputs = u.copy()
+    bad_inputs[-3, 2] = np.nan
+    with pytest.raises(EncoderInputError, match=r"inputs hold NaN or inf \(row 3 of the newest 6, column 2\)"):
+        encoder.estimate(f, x, bad_inputs, nf)
+
+
 def test_the_file_round_trips_beside_the_model_and_refuses_another_model(trained, fitted, tmp_path) -> None:
     model, _, folder = trained
     encoder, _ = fitted

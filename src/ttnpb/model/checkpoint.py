@@ -22,6 +22,7 @@ from __future__ import annotations
 import io
 import pickle
 import re
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -183,6 +184,10 @@ def model_from_payload(payload: dict[str, Any], where: str) -> TrainedModel:
         ]
     except (ConfigError, KeyError, TypeError, IndexError, ValueError) as err:
         raise ModelFileError(f"{where}: incompatible config or trial list in model file: {err}") from None
+    repeated = sorted(name for name, count in Counter(t.name for t in trials).items() if count > 1)
+    if repeated:  # the evaluation pairs each trained PB with the data set's trial of the same name
+        raise ModelFileError(f"{where}: the trial list names {', '.join(repeated)} more than once; each "
+                             "trained PB belongs to one trial")
     network = TTNPB(config.network)
     try:
         network.load_state_dict(payload["state_dict"], strict=True)

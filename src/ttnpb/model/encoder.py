@@ -25,6 +25,7 @@ records the trained PBs of the model it was fitted to, so an encoder is never us
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -109,6 +110,16 @@ def transition_features(network: TTNPB, forces: torch.Tensor, positions: torch.T
                       n.encode("change", next_forces - forces)], dim=-1)
 
 
+def _first_non_finite(parts: Sequence[torch.Tensor]) -> str:
+    """Where the first NaN or inf of the encoder's inputs (forces, positions, inputs, next_forces) lies."""
+    for name, part in zip(("forces", "positions", "inputs", "next_forces"), parts, strict=True):
+        bad = (~torch.isfinite(part)).nonzero()
+        if len(bad):
+            row, column = (int(i) for i in bad[0])
+            return f"{name} hold NaN or inf (row {row} of the newest {len(part)}, column {column})"
+    return "the normalised transitions overflow float32 (values too large)"
+
+
 @dataclass
 class FittedEncoder:
     """A trained encoder with the TTNPB normaliser it reads through and the PBs it was fitted to."""
@@ -140,6 +151,10 @@ class FittedEncoder:
                                     "(L, 3), (L, 72) with L >= 1")
         parts = [p[-self.window:] for p in parts]
         features = transition_features(self.network, *parts)[None]  # (1, L, 150)
+        # on the hot path, one sum (finite unless a value is NaN or inf, or the values overflow): the MLP
+        # would give NaN, or a finite PB from an inf that its tanh saturates, and the planner would act on it
+        if not math.isfinite(float(features.sum())):
+            raise EncoderInputError(f"encoder estimate: {_first_non_finite(parts)}")
         return self.encoder(features)[0].double().numpy()
 
     def matches(self, model: TrainedModel) -> bool:
