@@ -91,7 +91,8 @@ def test_estimate_refuses_nan_or_inf_in_the_window_it_reads(fitted) -> None:
         encoder.estimate(bad_forces, x, u, nf)
     bad_inputs = u.copy()
     bad_inputs[-3, 2] = np.nan
-    with pytest.raises(EncoderInputError, match=r"inputs hold NaN or inf \(row 3 of the newest 6, column 2\)"):
+    with pytest.raises(EncoderInputError,
+                       match=r"inputs hold NaN or inf \(row 3 of the newest 6, column 2\)"):
         encoder.estimate(f, x, bad_inputs, nf)
 
 

@@ -108,6 +108,19 @@ def test_searched_values_that_fit_their_field_are_accepted(tmp_path):
             controller
 
 
+def test_train_settings_are_checked_in_every_combination_they_are_swept_in(tmp_path):
+    # the window may pass the base segment where the segment is swept up with it ...
+    both = {"train.window": {"grid": [16, 48]}, "train.segment": {"grid": [48, 64]}}
+    config = load_sweep_config(write(tmp_path, {**GOOD, "search": both, "train": {"segment": 32}}))
+    assert config.search["train.window"].values == (16, 48)
+    # ... and a combination that one trial would run is refused when the file is read
+    clash = {"train.window": {"grid": [16, 48]}, "train.segment": {"choice": [32, 64]}}
+    with pytest.raises(SweepConfigError, match=r"sweep.yaml: search.train.segment.choice\[0\] with "
+                                               r"search.train.window.grid\[1\]: training.segment = 32: "
+                                               r"expected >= window \(48\)$"):
+        load_sweep_config(write(tmp_path, {**GOOD, "search": clash}))
+
+
 def test_the_command_prints_one_line_for_a_bad_file(tmp_path, capsys):
     assert main(["sweep", str(write(tmp_path, "dataset: [unclosed")), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

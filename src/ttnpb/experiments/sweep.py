@@ -28,6 +28,7 @@ running the same command again resumes the sweep (finished trials are kept, unfi
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import typing
 from collections.abc import Mapping
@@ -140,10 +141,11 @@ def _dimension(where: str, spec: Any) -> Dimension:
     return Dimension(kind, tuple(values))
 
 
-def _check_values(where: str, key: str, dim: Dimension, train: dict[str, Any],
-                  control: ControlObjective | None) -> None:
-    """Each value of ``dim`` (each bound of a range) as the setting ``key`` of a trial: the trial's config
-    is built with it, so the field's own type and range checks apply; a range must vary a real number."""
+def _check_values(where: str, key: str, dim: Dimension, control: ControlObjective | None) -> list[Any]:
+    """Each value of ``dim`` (each bound of a range) as the setting ``key`` of a trial: converted to the
+    field's type, and for the planner and the task its config built with it, so the field's own checks
+    apply (``train`` settings are checked together, :func:`_check_train_combinations`); a range must vary
+    a real number. Returns the converted values."""
     from ttnpb.model.config import TrainConfig
     from ttnpb.planning.mpc import PlannerConfig
     from ttnpb.planning.tasks import Task, TaskError, load_task
@@ -155,20 +157,51 @@ def _check_values(where: str, key: str, dim: Dimension, train: dict[str, Any],
     if dim.kind in ("uniform", "loguniform") and takes is not None:
         raise SweepConfigError(f"{where}.{dim.kind}: draws real numbers, but {key} takes {takes}; "
                                "use grid or choice")
+    converted = []
     for i, value in enumerate(dim.values):
         at = f"{where}.{dim.kind}[{i}]"
         try:
             value = convert_value(hint, value, at)
-            if section == "train":
-                from_dict(TrainConfig, {**train, name: value}, where=at)
-            elif section == "planner":
+            if section == "planner":
                 from_dict(PlannerConfig, {name: value}, where=at)
-            elif control is not None:  # task.smoothing_weight, which needs a control run
+            elif section == "task" and control is not None:  # task.smoothing_weight needs a control run
                 load_task(control.task).with_smoothing(value)
         except ConfigError as err:
             raise SweepConfigError(str(err)) from None
         except TaskError as err:
             raise SweepConfigError(f"{at}: {err}") from None
+        converted.append(value)
+    return converted
+
+
+# [trainings] a grid larger than this is checked one swept value at a time, the others at the base values
+MAX_CHECKED_COMBINATIONS = 10_000
+
+
+def _check_train_combinations(where: str, search: dict[str, Dimension], values: dict[str, list[Any]],
+                              train: dict[str, Any]) -> None:
+    """Every combination of the swept ``train`` values (``values``, converted; a range by its two bounds)
+    with the base ``train`` section builds a TrainConfig, so that a setting checked against another
+    (``segment >= window``) is checked against the value that other setting takes in the same trial, not
+    against its base value. Past ``MAX_CHECKED_COMBINATIONS`` each value is checked alone instead.
+    ``where`` begins each message (the file)."""
+    from ttnpb.model.config import TrainConfig
+
+    keys = [key for key in search if key.startswith("train.")]
+    if not keys:
+        return
+    if math.prod(len(values[key]) for key in keys) > MAX_CHECKED_COMBINATIONS:
+        combinations = [[(key, i)] for key in keys for i in range(len(values[key]))]
+    else:
+        combinations = [list(zip(keys, picks, strict=True))
+                        for picks in itertools.product(*(range(len(values[key])) for key in keys))]
+    for combination in combinations:
+        at = where + " with ".join(f"search.{key}.{search[key].kind}[{i}]" for key, i in combination)
+        settings = {key.partition(".")[2]: values[key][i] for key, i in combination}
+        try:
+            from_dict(TrainConfig, {**train, **settings}, where=at)
+        except ConfigError as err:
+            raise SweepConfigError(str(err)) from None
 
 
 def _path(where: str, value: Any, what: str, base: Path) -> str:
@@ -232,8 +265,8 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
     if needs_control and control is None:
         raise SweepConfigError(f"{path}: the objective or the search needs a control run: add a 'control' "
                                "section (surface, task, controller, steps, seed)")
-    for key, dim in search.items():
-        _check_values(f"{path}: search.{key}", key, dim, train, control)
+    values = {key: _check_values(f"{path}: search.{key}", key, dim, control) for key, dim in search.items()}
+    _check_train_combinations(f"{path}: ", search, values, train)
     dataset = _path(f"{path}: dataset", data["dataset"], "the training data (HDF5)", path.parent)
     model = None if data.get("model") is None else _path(f"{path}: model", data["model"],
                                                           "a trained model, or null", path.parent)
