@@ -217,6 +217,30 @@ def test_steps_beyond_the_committed_length_are_ignored(good_file):
     assert validate(good_file) == []
 
 
+def test_a_resume_killed_while_writing_its_segment_start_loses_nothing(good_file):
+    """begin_segment grows segment_starts, then writes the start: a kill between the two leaves HDF5's fill
+    value 0 as the last start, with no step after it. Readers skip it; a resume drops it and goes on."""
+    with h5py.File(good_file, "r+") as file:
+        group = file["data/trial_000"]
+        group["sensor_offsets"].resize(2, axis=0)  # the offset is written first
+        group["sensor_offsets"][1] = 1.5
+        group["segment_starts"].resize(2, axis=0)  # ... then the array grows; the start never lands
+        assert group["segment_starts"][:].tolist() == [0, 0]
+    assert validate(good_file) == []  # before, "[0, 0] do not ascend strictly": nothing could read it
+    trial = read_trials(good_file)[0]
+    assert len(trial) == 40 and trial.attrs["segment_starts"].tolist() == [0]
+    assert trial.attrs["sensor_offsets"].shape == (1, 24, 3)
+    writer = DatasetWriter.resume(good_file)
+    writer.start_recording()
+    writer.begin_segment("trial_000", 40, np.full((24, 3), 2.0))
+    writer.append("trial_000", steps_batch(40, 5))
+    writer.close()
+    assert validate(good_file) == []
+    trial = read_trials(good_file)[0]
+    assert len(trial) == 45 and trial.attrs["segment_starts"].tolist() == [0, 40]
+    np.testing.assert_array_equal(trial.attrs["sensor_offsets"][1], np.full((24, 3), 2.0))
+
+
 # -- bad input: each names the file, the trial and the field ------------------------------------------
 
 

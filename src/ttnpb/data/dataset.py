@@ -361,6 +361,16 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
     return length, problems
 
 
+def landed_segment_starts(starts: h5py.Dataset) -> np.ndarray:
+    """(S,) the segment starts of a trial that were written: all of them, but a last one that reads 0
+    after others, HDF5's fill value. :meth:`DatasetWriter.begin_segment` grows the array, then writes the
+    start; a kill between the two leaves that 0, and no step after it (a segment's steps are recorded only
+    once begin_segment has returned), so that segment never began. The writer drops it when it opens the
+    file; readers skip it."""
+    values = np.asarray(starts[:], dtype=np.int64)
+    return values[:-1] if len(values) >= 2 and values[-1] == 0 else values
+
+
 def _segment_problems(group: h5py.Group, where: str, length: int, load: bool) -> list[str]:
     """Problems of a trial's ``segment_starts`` (S,) and ``sensor_offsets`` (S, 24, 3): shapes, types,
     an offset for every segment (the writer stores the offset first, so it may hold one more), and with
@@ -380,12 +390,12 @@ def _segment_problems(group: h5py.Group, where: str, length: int, load: bool) ->
             datasets[name] = ds
     if len(datasets) < 2:
         return problems
-    n_segments = datasets["segment_starts"].shape[0]
-    if datasets["sensor_offsets"].shape[0] < n_segments:
+    starts = landed_segment_starts(datasets["segment_starts"])
+    if datasets["sensor_offsets"].shape[0] < len(starts):
         problems.append(f"{where}/sensor_offsets: {datasets['sensor_offsets'].shape[0]} offsets for "
-                        f"{n_segments} segments in segment_starts")
+                        f"{len(starts)} segments in segment_starts")
     if load:
-        problem = segment_starts_problem(datasets["segment_starts"][:].tolist(), length)
+        problem = segment_starts_problem(starts.tolist(), length)
         if problem:
             problems.append(f"{where}/segment_starts: {problem}")
     return problems
@@ -541,11 +551,11 @@ def read_trials(path: str | Path, split: str | None = None,
                       for f in STEP_FIELDS if f.trial_attr}
             attrs = {k: _plain(v) for k, v in group.attrs.items()}
             attrs["surface_params"] = json.loads(attrs["surface_params"])
-            n_segments = group["segment_starts"].shape[0]
+            starts = landed_segment_starts(group["segment_starts"])
             attrs.update(
                 status=_status(group),
-                segment_starts=np.asarray(group["segment_starts"][:n_segments], dtype=np.int64),
-                sensor_offsets=np.asarray(group["sensor_offsets"][:n_segments], dtype=np.float64),
+                segment_starts=starts,
+                sensor_offsets=np.asarray(group["sensor_offsets"][:len(starts)], dtype=np.float64),
                 wipe_config=root.get("wipe_config", ""), sim_config=root.get("sim_config", ""),
                 ttnpb_version=root.get("ttnpb_version", ""), file=str(path),
             )
@@ -729,7 +739,9 @@ class DatasetWriter:
         for field in STEP_FIELDS:
             if group[field.path].shape[0] != length:
                 group[field.path].resize(length, axis=0)
-        n_segments = group["segment_starts"].shape[0]
+        n_segments = len(landed_segment_starts(group["segment_starts"]))
+        if group["segment_starts"].shape[0] != n_segments:
+            group["segment_starts"].resize(n_segments, axis=0)
         if group["sensor_offsets"].shape[0] != n_segments:
             group["sensor_offsets"].resize(n_segments, axis=0)
 

@@ -54,6 +54,7 @@ from ttnpb.data.dataset import (
     _plain,
     _status,
     check_headers,
+    landed_segment_starts,
     open_dataset,
     segment_starts_problem,
     trial_attr_problems,
@@ -203,15 +204,15 @@ def _read_store(path: Path) -> tuple[dict[str, Any], dict[str, list[str]], list[
         for name in sorted(file["data"]):
             group = file["data"][name]
             length = int(group["step"].shape[0])
-            n_segments = int(group["segment_starts"].shape[0])
+            starts = landed_segment_starts(group["segment_starts"])
             trials.append({
                 "name": name, "length": length,
                 "attrs": {k: _plain(v) for k, v in group.attrs.items()},
                 "status": _status(group),
                 "arrays": {f.path: np.asarray(group[f.path][:length]) for f in (*STEP_FIELDS,)},
                 "step": np.asarray(group["step"][:length]),
-                "segment_starts": np.asarray(group["segment_starts"][:n_segments]),
-                "sensor_offsets": np.asarray(group["sensor_offsets"][:n_segments]),
+                "segment_starts": starts,
+                "sensor_offsets": np.asarray(group["sensor_offsets"][:len(starts)]),
             })
     trials.sort(key=lambda t: t["attrs"]["index"])
     return root, masks, trials
