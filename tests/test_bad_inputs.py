@@ -3,6 +3,7 @@ clear line through the command line (exit 2, or exit 1 where a check failed) and
 
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 import textwrap
@@ -255,6 +256,10 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
      "--refine-center buffer: a run with the encoder estimator does not read it"),
     (("control", "--study", "--controllers", "basic,correct", "--estimator", "paper"),
      "--estimator paper: --study with --controllers basic,correct (no adaptive"),
+    (("control", "--task", "1", "--pb", "basic", "--horizon", "8"),
+     "--horizon 8: a Basic run (--pb basic runs no MPC) does not read it"),
+    (("control", "--study", "--controllers", "basic", "--gamma-max", "0.5"),
+     "--gamma-max 0.5: --study with --controllers basic (Basic runs no MPC) does not read it"),
     (("recognize", "--seeds", "3"),
      "--seeds 3: a single run (without --study or --compare) does not read it"),
     (("recognize", "--change", "desk:foam"),
@@ -287,6 +292,29 @@ def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(capsys, tmp_pa
     code, err = run_cli(capsys, *argv, "--model", model_file, "--out", out, "--steps", "2", "--no-progress")
     assert code == 2 and message in err and "drop it" in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (("--horizon", "0"), "--horizon = 0: expected a positive integer"),
+    (("--iterations", "-2"), "--iterations = -2: expected a positive integer"),
+    (("--gamma-max", "-1"), "planner.gamma_max = -1.0: expected a positive number"),
+])
+def test_bad_planner_settings_are_refused_before_the_run(capsys, tmp_path, model_file, flags, message):
+    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--steps", "2",
+                        *flags, "--out", tmp_path / "c", "--no-progress")
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "c").exists()
+
+
+def test_the_planner_settings_a_run_used_are_recorded(tmp_path, model_file):
+    code = cli.main(["control", "--model", str(model_file), "--surface", "desk", "--steps", "2",
+                     "--horizon", "2", "--iterations", "1", "--out", str(tmp_path / "c"), "--no-progress"])
+    summary = json.loads((tmp_path / "c" / "control.json").read_text())
+    assert code == 0 and summary["planner"]["horizon"] == 2 and summary["planner"]["iterations"] == 1
+    assert summary["planner"]["gamma_max"] == 0.1  # the rest stay the paper's
+    code = cli.main(["control", "--model", str(model_file), "--surface", "desk", "--steps", "2",
+                     "--pb", "basic", "--out", str(tmp_path / "b"), "--no-progress"])
+    assert code == 0 and json.loads((tmp_path / "b" / "control.json").read_text())["planner"] is None
 
 
 def test_each_mode_still_runs_with_the_flags_it_reads_left_out(capsys, tmp_path, model_file):

@@ -30,6 +30,7 @@ from ttnpb.commands.recognize import (
     recognition_config_from_args,
     refuse_settings_the_estimator_does_not_read,
 )
+from ttnpb.config import check_count
 
 # the flags that only a single run ("single") or only --study ("study") reads: {mode: default there}
 MODE_FLAGS = {"task": {"single": "1"}, "pb": {"single": None}, "wrong_surface": {"study": "desk"},
@@ -68,6 +69,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="steps left out of E_ave (the approach), default 20")
     parser.add_argument("--gamma-max", type=float, default=None,
                         help="largest MPC step size on u scaled to [-1, 1] (default 0.1, the paper's)")
+    parser.add_argument("--horizon", type=int, default=None,
+                        help="steps the MPC rolls the model out over (default 4, the paper's)")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="MPC gradient iterations per control step (default 3, the paper's)")
     parser.add_argument("--smoothing", type=float, default=None,
                         help="weight of the smoothing term on u added to the task's loss (default: the "
                              "task's own, 1 for the paper's tasks)")
@@ -88,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+PLANNER_FLAGS = ("gamma_max", "horizon", "iterations")  # the MPC's settings: unread by Basic
+
+
 def run(args: argparse.Namespace) -> int:
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import control as experiment
@@ -104,7 +112,12 @@ def run(args: argparse.Namespace) -> int:
     warmup = experiment.check_warmup(experiment.WARMUP_STEPS if args.warmup is None else args.warmup,
                                      "--warmup")
     wipe_config = wipe_config_from_args(args)
-    planner = None if args.gamma_max is None else PlannerConfig(gamma_max=args.gamma_max)
+    for flag, value in (("--horizon", args.horizon), ("--iterations", args.iterations)):
+        if value is not None:
+            check_count(flag, value, ControllerError)
+    planner_flags = {"gamma_max": args.gamma_max, "horizon": args.horizon, "iterations": args.iterations}
+    given = {name: value for name, value in planner_flags.items() if value is not None}
+    planner = PlannerConfig(**given) if given else None  # None: the paper's settings
     if args.smoothing is not None and not args.smoothing >= 0:
         raise ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
     recognition = recognition_config_from_args(args)
@@ -121,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
                           MODE_FLAGS)
         tasks = [task_from(t.strip()) for t in args.tasks.split(",") if t.strip()]
         controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        if all(c.lower() in ("basic", "none") for c in controllers):
+            refuse_unread(args, f"--study with --controllers {args.controllers} (Basic runs no MPC)",
+                          *PLANNER_FLAGS)
         if "adaptive" not in controllers:
             refuse_unread(args, f"--study with --controllers {args.controllers} (no adaptive: no PB is "
                           "estimated online)", *ESTIMATOR_FLAGS)
@@ -150,7 +166,10 @@ def run(args: argparse.Namespace) -> int:
     pb_surface = args.pb_surface or surface.name
     pb_spec = args.pb if args.pb is not None else pb_surface
     # fail before the robot moves (with --pb left out, Correct's error names --pb-surface)
-    online = isinstance(resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface), str)
+    pb = resolve_pb(model, pb_spec if args.pb is not None else "correct", pb_surface)
+    if pb is None:
+        refuse_unread(args, "a Basic run (--pb basic runs no MPC)", *PLANNER_FLAGS)
+    online = isinstance(pb, str)
     if online:  # the flags first: an estimator that needs an encoder fails on a missing one after them
         refuse_settings_the_estimator_does_not_read(args, "a run")
     else:
@@ -180,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
     summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
                "estimator": estimator if online else None,
+               "planner": None if pb is None else vars(planner or PlannerConfig()),  # None: Basic, no MPC
                "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
                "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))

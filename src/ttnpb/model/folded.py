@@ -97,8 +97,8 @@ class FoldedTTNPB:
     # -- building ---------------------------------------------------------------------------------------
     def refresh(self) -> bool:
         """Rebuild the folded weights if a parameter or buffer of the network was written to since they were
-        built; returns whether it did. About 10 µs when nothing changed. A parameter or buffer *replaced* by
-        a new tensor object (``module.weight = nn.Parameter(...)``) is not seen: call :meth:`rebuild`."""
+        built; returns whether it did. A parameter or buffer *replaced* by a new tensor object
+        (``module.weight = nn.Parameter(...)``) is not seen: call :meth:`rebuild`."""
         if _signature(self._tensors) == self._signature:
             return False
         self.rebuild()
