@@ -1,6 +1,6 @@
 # A sweep for `ttnpb sweep examples/sweep.yaml --out runs/sweep --workers 2` (or --ray HEAD:6379).
 # Paths are relative to this file; on a cluster they must be readable on every node (shared storage).
-dataset: ../runs/demo/data/train.h5
+dataset: ../runs/demo/replica0/data/train.h5   # a make demo's replica 0
 objective: e_ave          # nn_same_surface, silhouette, ttnpb_1step, ttnpb_4step or e_ave
 mode: min                 # min or max
 samples: 1                # repeats of the grid (random draws for uniform / loguniform)

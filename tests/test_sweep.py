@@ -27,7 +27,7 @@ def test_the_example_loads_with_paths_relative_to_its_file():
     assert config.objective == "e_ave" and config.mode == "min" and config.control.task == 2
     assert config.search["train.pb_lr"] == Dimension("grid", (0.001, 0.003, 0.01))
     assert config.search["task.smoothing_weight"].kind == "choice"
-    assert config.dataset == str((EXAMPLE.parent / "../runs/demo/data/train.h5").resolve())
+    assert config.dataset == str((EXAMPLE.parent / "../runs/demo/replica0/data/train.h5").resolve())
     assert config.trains
 
 
