@@ -7,6 +7,7 @@ import base64
 import copy
 import json
 import math
+import platform
 import re
 import shutil
 import subprocess
@@ -18,12 +19,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 from ttnpb.experiments.report import (  # noqa: E402
     Figure,
     ReportError,
     build_metrics,
     load_metrics,
+    machines_differ,
     metrics_differences,
     metrics_schema_errors,
     paper_claims,
@@ -86,6 +89,9 @@ def test_built_metrics_hold_every_required_key():
                                                        "per_seed": [0.95, 1.05, 1.15]}
     assert metrics["timing"]["train_s"] == 1.5 and metrics["timing"]["total_s"] == 6.0
     assert metrics["resources"]["peak_rss_mb"] == 812.0
+    machine = metrics["resources"]["machine"]  # what the round-off depends on
+    assert machine["cpu"] and machine["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert machine["torch"] == torch.__version__ and machine["python"] == platform.python_version()
     assert metrics["config"]["collect"]["surfaces"] == SURFACES
     json.dumps(metrics, allow_nan=False)  # plain JSON
 
@@ -259,7 +265,26 @@ def test_same_as_on_the_command_line_exits_1_on_a_difference(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps(second))
     other = subprocess.run(command + [str(tmp_path / "b.json")], capture_output=True, text=True)
     assert other.returncode == 1 and "control.task1.basic.std: 0.2 != 0.25" in other.stdout
-    assert "1 difference(s)" in other.stdout
+    assert "1 difference(s)" in other.stdout and "note:" not in other.stdout
+
+
+def test_same_as_says_when_the_two_runs_ran_on_different_cpu_types(tmp_path):
+    first = _metrics()
+    second = copy.deepcopy(first)
+    assert machines_differ(first, second) is None
+    second["resources"]["machine"]["torch_cpu_capability"] = "OTHER"
+    ours = first["resources"]["machine"]["torch_cpu_capability"]
+    assert f"torch_cpu_capability {ours} against OTHER" in machines_differ(first, second)
+    older = copy.deepcopy(first)
+    del older["resources"]["machine"]  # a run of a version that did not record its machine
+    validate_metrics(older)
+    assert machines_differ(first, older) is None
+    (tmp_path / "a.json").write_text(json.dumps(first))
+    (tmp_path / "b.json").write_text(json.dumps(second))
+    result = subprocess.run([sys.executable, "-m", "ttnpb.experiments.report", str(tmp_path / "a.json"),
+                             "--same-as", str(tmp_path / "b.json")], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr  # the machine is a run fact: no figure differs
+    assert "note: the two runs ran on different machines (torch_cpu_capability" in result.stdout
 
 
 CHECK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "check_report_browser.py"

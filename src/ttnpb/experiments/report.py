@@ -135,7 +135,8 @@ def load_metrics(path: str | Path) -> dict[str, Any]:
 
 
 # the top-level keys of metrics.json that differ between two runs of the same code by nature: wall and CPU
-# times, the date, memory, and the machine's OpenGL back-end for the picture
+# times, the date, memory and the machine (its CPU type, whose round-off moves the figures), and the
+# machine's OpenGL back-end for the picture
 RUN_FACTS = ("timing", "created", "resources", "render")
 
 
@@ -327,6 +328,53 @@ def _cpus_available() -> int:
         return os.cpu_count() or 1
 
 
+def machine_facts() -> dict[str, str | None]:
+    """What the run's figures depend on beyond the code and the seeds: the CPU (its name, with its family
+    and model on x86 Linux, since a virtual machine may name only the vendor), the vector instructions
+    torch picked its kernels for (``AVX2``, ``AVX512``, ...: their round-off differs, and over hundreds of
+    training epochs so do the models), and the numerical libraries' versions. Two runs of the same code
+    agree to the last digit only where these agree."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        fields: dict[str, str] = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():  # the first processor's entry
+            key, colon, value = line.partition(":")
+            if colon and key.strip() in ("model name", "cpu family", "model"):
+                fields.setdefault(key.strip(), value.strip())
+        if fields.get("model name"):
+            cpu = fields["model name"] + (f" (family {fields['cpu family']}, model {fields['model']})"
+                                          if {"cpu family", "model"} <= set(fields) else "")
+    except OSError:  # not Linux
+        pass
+
+    def installed(package: str) -> str | None:
+        try:
+            return version(package)
+        except PackageNotFoundError:
+            return None
+
+    return {"cpu": cpu, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "python": platform.python_version(), "torch": torch.__version__,
+            "numpy": installed("numpy"), "mujoco": installed("mujoco")}
+
+
+def machines_differ(first: Mapping[str, Any], second: Mapping[str, Any]) -> str | None:
+    """A line saying how two runs' machines differ (their CPU or its kernels, or a library's version),
+    or None where they match or a run does not record its machine."""
+    a, b = (m.get("resources", {}).get("machine") for m in (first, second))
+    if not isinstance(a, Mapping) or not isinstance(b, Mapping):
+        return None
+    changed = [f"{key} {a.get(key)} against {b.get(key)}" for key in sorted(set(a) | set(b))
+               if a.get(key) != b.get(key)]
+    return ("the two runs ran on different machines (" + "; ".join(changed) + "): their round-off "
+            "differs, so their figures may too") if changed else None
+
+
 def figure_sections(results: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """One replica's figures, in metrics.json's sections, from its stage results (``evaluate``,
     ``recognition``, ``control``, ``pb_value``)."""
@@ -487,7 +535,8 @@ def build_metrics(config: Mapping[str, Any], results: Any,
         **combined,
         "timing": {**{f"{name}_s": float(seconds) for name, seconds in timing_s.items()},
                    "total_s": float(sum(timing_s.values()))},
-        "resources": {"peak_rss_mb": float(peak_rss_mb), "cpus_available": _cpus_available()},
+        "resources": {"peak_rss_mb": float(peak_rss_mb), "cpus_available": _cpus_available(),
+                      "machine": machine_facts()},
         "config": dict(config),
         "spread_rule": SPREAD_RULE,
         "per_replica": [{"replica": int(r["replica"]), "folder": str(r.get("folder", "")),
@@ -940,7 +989,9 @@ def _tables(typed: Metrics) -> list[Table]:
                    + [[f"replica {r} {k}", replica_stage(r, k, v)]
                       for r, stages in (typed.timing.per_replica_s or {}).items() for k, v in stages.items()]
                    + [[k, f"{v:.0f} MiB" if k.endswith("_mb") else str(v)]
-                      for k, v in metrics["resources"].items() if _is_number(v)]))
+                      for k, v in metrics["resources"].items() if _is_number(v)]
+                   + [[f"machine: {k}", str(v)]
+                      for k, v in (metrics["resources"].get("machine") or {}).items()]))
     tables += _cpu_share_table(cpu)
     return tables
 
@@ -1368,10 +1419,13 @@ if __name__ == "__main__":
     arguments = parser.parse_args()
     try:
         if arguments.same_as is not None:
-            differences = metrics_differences(load_metrics(arguments.metrics),
-                                              load_metrics(arguments.same_as))
+            first, second = load_metrics(arguments.metrics), load_metrics(arguments.same_as)
+            differences = metrics_differences(first, second)
             for line in differences[:50]:
                 print(line)
+            note = machines_differ(first, second)
+            if note:
+                print(f"note: {note}")
             print(f"{arguments.metrics} and {arguments.same_as}: "
                   + (f"{len(differences)} difference(s)" if differences else "the same to the last digit")
                   + f" ({', '.join(RUN_FACTS)} aside)")

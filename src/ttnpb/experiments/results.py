@@ -406,10 +406,19 @@ class Timing(_Section):
         return dict(self.__pydantic_extra__ or {})
 
 
+class Machine(_Section):
+    """The machine a run's figures came from (``report.machine_facts``); another CPU type's round-off
+    gives other figures."""
+
+    cpu: str  # the CPU's name (with family and model on x86 Linux)
+    torch_cpu_capability: str  # the vector instructions torch's kernels use: AVX2, AVX512, ...
+
+
 class Resources(_Section):
     peak_rss_mb: Number  # the largest resident memory of the run's processes [MiB]
     cpus_available: int | None = None
     peak_total_rss_mb: Number | None = None  # all processes of the run together [MiB]
+    machine: Machine | None = None  # absent from the runs of versions that did not record it
 
 
 # --------------------------------------------------------------------------------------------------
