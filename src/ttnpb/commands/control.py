@@ -112,11 +112,10 @@ def run(args: argparse.Namespace) -> int:
     warmup = experiment.check_warmup(experiment.WARMUP_STEPS if args.warmup is None else args.warmup,
                                      "--warmup")
     wipe_config = wipe_config_from_args(args)
-    for flag, value in (("--horizon", args.horizon), ("--iterations", args.iterations)):
-        if value is not None:
-            check_count(flag, value, ControllerError)
-    planner_flags = {"gamma_max": args.gamma_max, "horizon": args.horizon, "iterations": args.iterations}
-    given = {name: value for name, value in planner_flags.items() if value is not None}
+    given = {name: getattr(args, name) for name in PLANNER_FLAGS if getattr(args, name) is not None}
+    for name in ("horizon", "iterations"):  # counts, refused by their flag's name
+        if name in given:
+            check_count(f"--{name}", given[name], ControllerError)
     planner = PlannerConfig(**given) if given else None  # None: the paper's settings
     if args.smoothing is not None and not args.smoothing >= 0:
         raise ControllerError(f"--smoothing = {args.smoothing}: expected a weight >= 0")
