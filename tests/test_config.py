@@ -68,6 +68,13 @@ def test_malformed_yaml_names_file_and_line(tmp_path):
         WipeConfig.from_yaml(tmp_path / "missing.yaml")
 
 
+def test_a_config_file_that_is_not_text_names_the_file(tmp_path):
+    path = tmp_path / "model.yaml"
+    path.write_bytes(b"\x80\x02\x8a\nbinary")  # e.g. a model file given where a config goes
+    with pytest.raises(ConfigError, match=r"model\.yaml: not a YAML text file \(byte 0 is not UTF-8 text\)"):
+        WipeConfig.from_yaml(path)
+
+
 def test_path_is_a_triangle_wave_along_y():
     path = PathConfig(center_x=190, center_y=0, amplitude=40, speed=20)
     assert path.xy(0.0) == (190.0, 0.0)

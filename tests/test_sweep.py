@@ -127,3 +127,8 @@ def test_the_command_prints_one_line_for_a_bad_file(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("ttnpb: error: ") and "not valid YAML" in err[0]
     assert main(["sweep", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "out")]) == 2
     assert "cannot read the sweep config" in capsys.readouterr().err
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(b"\xc4\x00 not text")
+    assert main(["sweep", str(binary), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"ttnpb: error: {binary}: not a YAML text file (byte 0 is not UTF-8 text)"]

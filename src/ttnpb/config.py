@@ -212,9 +212,11 @@ def load_yaml(path: str | Path) -> Any:
     """Read a YAML file, turning syntax errors into a ConfigError that names the file and line."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a YAML text file (byte {err.start} is not UTF-8 text)") from None
     try:
         return yaml.load(text, Loader=_Loader) or {}  # the safe loader above
     except yaml.YAMLError as err:

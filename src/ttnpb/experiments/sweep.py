@@ -218,9 +218,11 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except OSError as err:
         raise SweepConfigError(f"{path}: cannot read the sweep config: {err.strerror}") from None
+    except UnicodeDecodeError as err:
+        raise SweepConfigError(f"{path}: not a YAML text file (byte {err.start} is not UTF-8 text)") from None
     except yaml.YAMLError as err:
         raise SweepConfigError(f"{path}: not valid YAML: {str(err).splitlines()[0]}") from None
     if not isinstance(data, dict):
