@@ -342,6 +342,32 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     assert code == 2 and err == f"ttnpb: error: {in_the_way}: is a file, where a folder is needed"
 
 
+@pytest.mark.parametrize("command", [
+    ("train", "DATA", "--epochs", "1"),
+    ("train-encoder", "MODEL", "DATA", "--iterations", "1", "--no-progress"),
+    ("fit-pb", "DATA", "--model", "MODEL"),
+])
+def test_an_output_file_over_an_input_or_a_folder_is_refused_before_any_work(capsys, tmp_path, model_file,
+                                                                             command):
+    """Written at the end, the output would destroy the file the command read, or fail on a folder after the
+    whole training; each is refused first, and the inputs are left as they were."""
+    data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
+    inputs = {"DATA": data, "MODEL": model_file}
+    argv = [inputs.get(a, a) for a in command]
+    before = {path: path.read_bytes() for path in inputs.values()}
+    for name, path in inputs.items():
+        if name in command:
+            code, err = run_cli(capsys, *argv, "--out", path)
+            assert code == 2 and err == (f"ttnpb: error: --out {path}: is the input file {path}, which "
+                                         "writing it would destroy; choose another --out")
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    code, err = run_cli(capsys, *argv, "--out", folder)
+    assert code == 2 and err == f"ttnpb: error: --out {folder}: is a folder, where a file is needed"
+    assert {path: path.read_bytes() for path in inputs.values()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_folder", "train.h5", "ttnpb.pt"]
+
+
 SEEDED_COMMANDS = [
     ("sim", "--surface", "desk", "--steps", "2"),
     ("collect", "--surfaces", "desk", "--steps", "2", "--no-progress"),

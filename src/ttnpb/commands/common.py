@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
@@ -72,6 +73,18 @@ def make_output_folder(out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise TTNPBError(f"--out {out}: cannot create the folder ({err.strerror})") from None
+
+
+def check_output_file(flag: str, out: Path, *inputs: Path | None) -> None:
+    """Refuse the output file ``out`` (the command's ``flag``) before any work is done if it is a folder
+    (the work would be lost when the file is written at the end) or the same file as one of ``inputs``,
+    the files the command reads (None: not given), which writing it would destroy."""
+    if out.is_dir():
+        raise TTNPBError(f"{flag} {out}: is a folder, where a file is needed")
+    for path in inputs:
+        if path is not None and out.exists() and path.exists() and os.path.samefile(out, path):
+            raise TTNPBError(f"{flag} {out}: is the input file {path}, which writing it would destroy; "
+                             f"choose another {flag}")
 
 
 def check_seed_arguments(args: argparse.Namespace) -> None:

@@ -9,6 +9,8 @@ import argparse
 import json
 from pathlib import Path
 
+from ttnpb.commands.common import check_output_file
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -46,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
         from ttnpb.config import ConfigError
 
         raise ConfigError(f"--threads = {args.threads}: expected an integer >= 1")
+    out = args.out or encoder_path_for(args.model)
+    check_output_file("--out", out, args.model, args.dataset)
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
     trials = read_dataset(args.dataset)
@@ -54,7 +58,6 @@ def run(args: argparse.Namespace) -> int:
         fitted, report = fit_encoder(model, trials, config, progress=bar.update)
     finally:
         bar.close()
-    out = args.out or encoder_path_for(args.model)
     save_encoder(fitted, out)
     print(json.dumps({k: v for k, v in report.items() if k != "config"}, indent=2))
     print(f"wrote {out}")

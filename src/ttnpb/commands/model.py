@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ttnpb.commands.common import add_executor_arguments, executor_from_args
+from ttnpb.commands.common import add_executor_arguments, check_output_file, executor_from_args
 from ttnpb.model.features import POSITION_FEATURES
 
 # TrainConfig fields that have a command-line flag: flag name -> (field, type, help)
@@ -125,6 +125,7 @@ def run_train(args: argparse.Namespace) -> int:
     from ttnpb.model.training import train
 
     config = train_config_from_args(args)
+    check_output_file("--out", args.out, args.dataset, args.config)
     log_dir = args.log_dir or args.out.parent / "runs" / args.out.stem
     try:
         model = train(args.dataset, args.out, config, resume=args.resume, progress=not args.no_progress,

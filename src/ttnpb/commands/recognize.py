@@ -14,6 +14,7 @@ from pathlib import Path
 from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
+    check_output_file,
     executor_from_args,
     refuse_parallel_flags,
     refuse_unread,
@@ -357,6 +358,8 @@ def run_fit_pb(args: argparse.Namespace) -> int:
     from ttnpb.model.recognition import PBFitError, fit_pb
 
     pin_torch_to_one_thread()
+    if args.out is not None:
+        check_output_file("--out", args.out, args.data, args.model)
     recordings = _recordings(args.data, args.trial)  # a bad file fails before the model loads
     model = load_model(args.model)
     mean, components = pb_pca(model)
