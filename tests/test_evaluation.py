@@ -260,6 +260,39 @@ def test_evaluate_refuses_a_mismatched_dataset_or_baseline(trials, tiny_model, t
         evaluate_trials(no_pb, trials, tmp_path, progress=False)
 
 
+def test_evaluate_refuses_a_horizon_no_rollout_completes_before_any_training(trials, tiny_model,
+                                                                              tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    held_out = max(len(seq) - seq.n_train for seq in prepare_trials(trials, TINY.validation_fraction))
+    with pytest.raises(EvaluationError, match=r"horizon = 0: expected a positive integer"):
+        evaluate_trials(tiny_model, trials, out, horizon=0, progress=False)
+    with pytest.raises(EvaluationError, match=rf"horizon = {held_out + 1}: longer than the longest held-out "
+                                              rf"part of a trial \({held_out} steps\)"):
+        evaluate_trials(tiny_model, trials, out, horizon=held_out + 1, progress=False)
+    with pytest.raises(EvaluationError, match=r"short_history = -1: expected an integer >= 0"):
+        evaluate_trials(tiny_model, trials, out, short_history=-1, progress=False)
+    assert not out.exists()  # refused before the no-PB baseline is trained into it
+
+
+@pytest.mark.parametrize(("flags", "message"), [
+    (("--horizon", "0"), "--horizon = 0: expected a positive integer"),
+    (("--horizon", "-3"), "--horizon = -3: expected a positive integer"),
+    (("--horizon", "100000"), "horizon = 100000: longer than the longest held-out part of a trial"),
+    (("--short-history", "-1"), "--short-history = -1: expected an integer >= 0 steps (0 skips the table)"),
+])
+def test_the_command_refuses_a_bad_horizon_in_one_line(trials, tiny_model, tmp_path: Path, capsys, flags,
+                                                       message) -> None:
+    from ttnpb import cli
+
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    model_path = save_model(tiny_model, tmp_path / "ttnpb.pt")
+    code = cli.main(["evaluate", str(model_path), str(dataset), "--out", str(tmp_path / "out"), *flags,
+                     "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"ttnpb: error: {message}")
+    assert not (tmp_path / "out").exists()
+
+
 def test_evaluate_from_files_and_the_command(trials, tiny_model, evaluated, tmp_path: Path, capsys) -> None:
     result, out = evaluated
     dataset = write_dataset(tmp_path / "train.h5", trials)

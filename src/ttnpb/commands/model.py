@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from ttnpb.commands.common import add_executor_arguments, check_output_file, executor_from_args
+from ttnpb.config import check_count
+from ttnpb.errors import TTNPBError
 from ttnpb.model.features import POSITION_FEATURES
 
 # TrainConfig fields that have a command-line flag: flag name -> (field, type, help)
@@ -153,6 +155,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from ttnpb.experiments.evaluation import evaluate, format_prediction_table, format_seed_table
     from ttnpb.sensor.layout import SUMMARY_NAMES
 
+    check_count("--horizon", args.horizon, TTNPBError)
+    if args.short_history < 0:
+        raise TTNPBError(f"--short-history = {args.short_history}: expected an integer >= 0 steps (0 skips "
+                         "the table)")
     with executor_from_args(args) as executor:
         result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
                           horizon=args.horizon, progress=not args.no_progress,

@@ -41,7 +41,7 @@ import torch
 from sklearn.decomposition import PCA
 from tqdm.auto import tqdm
 
-from ttnpb.config import to_dict
+from ttnpb.config import is_integer, to_dict
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor
@@ -557,6 +557,20 @@ def no_pb_baseline(model: TrainedModel, trials: Sequence[Trial], path: str | Pat
                                dataset_label=str(model.metadata.get("dataset", "")))
 
 
+def check_horizons(horizon: Any, short_history: Any, sequences: Sequence[Sequences]) -> None:
+    """Raise EvaluationError unless ``horizon`` is a positive integer no longer than the longest held-out
+    part of ``sequences`` (beyond it no rollout is complete and the table is all NaN) and
+    ``short_history`` is None or an integer >= 0."""
+    if not is_integer(horizon) or horizon < 1:
+        raise EvaluationError(f"horizon = {horizon!r}: expected a positive integer")
+    longest = max(len(seq) - seq.n_train for seq in sequences)
+    if horizon > longest:
+        raise EvaluationError(f"horizon = {horizon}: longer than the longest held-out part of a trial "
+                              f"({longest} steps), so no rollout of it would be complete")
+    if short_history is not None and (not is_integer(short_history) or short_history < 0):
+        raise EvaluationError(f"short_history = {short_history!r}: expected an integer >= 0 steps")
+
+
 def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,
                     no_pb_model: TrainedModel | None = None, horizon: int = HORIZON,
                     progress: bool = True, short_history: int | None = SHORT_HISTORY,
@@ -567,10 +581,13 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
     result also holds ``prediction_seeds`` (:func:`seed_comparison` over these and the model's own pair).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if not model.uses_pb:
         raise EvaluationError("the model to evaluate has no PB (it is a no-PB baseline)")
     matched = _match_trials(model, trials, "dataset")
+    sequences = prepare_trials(matched, model.config.validation_fraction,
+                               position_features=model.network.config.position_features)
+    check_horizons(horizon, short_history, sequences)
+    out_dir.mkdir(parents=True, exist_ok=True)
     if no_pb_model is None:
         no_pb_model = no_pb_baseline(model, matched, out_dir / "no_pb_model.pt", progress=progress)
     elif no_pb_model.uses_pb:
@@ -580,8 +597,6 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
             raise EvaluationError("the no-PB baseline was trained on other trials than the model")
         if (mismatch := baseline_mismatch(model.network.config, no_pb_model.network.config)) is not None:
             raise EvaluationError(mismatch)
-    sequences = prepare_trials(matched, model.config.validation_fraction,
-                               position_features=model.network.config.position_features)
     predictors = {"ttnpb": model, "no_pb": no_pb_model, PERSISTENCE.name: PERSISTENCE}
     with torch_threads(model.config.num_threads):
         table = prediction_table(predictors, sequences, horizon, progress=progress)
