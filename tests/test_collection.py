@@ -306,6 +306,8 @@ def test_bad_settings_fail_before_anything_is_written(tmp_path, capsys):
         collect_dataset(out, ["foam", "foam"], "both", 10, progress=False)
     with pytest.raises(CollectionError, match="split = 'foam'"):
         collect_dataset(out, ["foam"], "both", 10, split="foam", progress=False)
+    with pytest.raises(CollectionError, match=r"split = 'train/a': expected a name without '/'"):
+        collect_dataset(out, ["foam"], "both", 10, split="train/a", progress=False)
     assert not out.exists()
     assert main(["collect", "--surfaces", "marble", "--steps", "5", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()

@@ -480,6 +480,8 @@ def collect_dataset(
     if not split or split in {name for name, _, _ in resolved_surfaces} or split.startswith("sigma_"):
         raise CollectionError(f"split = {split!r}: expected a name that is neither a surface nor 'sigma_...' "
                               "(the masks share one namespace)")
+    if "/" in split:  # HDF5 would make it a group of groups, and the file would fail validation
+        raise CollectionError(f"split = {split!r}: expected a name without '/' (it names a mask in the file)")
     plan = _plan(resolved_surfaces, resolved_sigmas, int(seed), backend, split)
     trials = _plan_trials(resolved_surfaces, resolved_sigmas, int(seed), int(steps), backend)
     headers = [header for header, _, _ in trials]
