@@ -368,6 +368,15 @@ def test_an_output_file_over_an_input_or_a_folder_is_refused_before_any_work(cap
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_folder", "train.h5", "ttnpb.pt"]
 
 
+def test_a_run_no_longer_than_its_warmup_says_which_steps_e_ave_averages(capsys, tmp_path, model_file):
+    code = cli.main(["control", "--model", str(model_file), "--surface", "desk", "--task", "1",
+                     "--steps", "3", "--warmup", "10", "--out", str(tmp_path / "run"), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert "(mean of E over all 3 steps: the run is not longer than the warm-up of 10)" in printed
+    assert "steps 10..2" not in printed
+
+
 SEEDED_COMMANDS = [
     ("sim", "--surface", "desk", "--steps", "2"),
     ("collect", "--surfaces", "desk", "--steps", "2", "--no-progress"),

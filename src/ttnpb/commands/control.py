@@ -202,8 +202,11 @@ def run(args: argparse.Namespace) -> int:
                "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
                "stopped": run_.stopped}
     (args.out / "control.json").write_text(json.dumps(summary, indent=2))
-    print(f"{task.name} on {run_.surface} with PB {pb_spec}: E_ave = {run_.e_ave:.4g} "
-          f"(mean of E over steps {warmup}..{len(run_.errors) - 1})")
+    steps = len(run_.errors)
+    averaged = (f"steps {warmup}..{steps - 1}" if steps > warmup  # as ControlRun.e_ave averages them
+                else f"all {steps} steps: the run is not longer than the warm-up of {warmup}")
+    print(f"{task.name} on {run_.surface} with PB {pb_spec}: E_ave = {run_.e_ave:.4g} (mean of E over "
+          f"{averaged})")
     if run_.stopped:
         print(f"stopped early: {run_.stopped}")
     print(f"wrote {args.out / 'log.npz'}, log.csv, errors.png, input.png")
