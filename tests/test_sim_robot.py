@@ -244,6 +244,16 @@ def test_sim_config_yaml_errors(tmp_path: Path) -> None:
     path.write_text("control_period: 0.201\n")
     with pytest.raises(ConfigError, match="control_period"):
         SimConfig.from_yaml(path)
+    path.write_text("physics_timestep: 1e-9\n")  # a control step of 2e8 physics steps: no end in sight
+    with pytest.raises(ConfigError, match=r"sim\.yaml: control_period = 0\.2 over physics_timestep = 1e-09: "
+                                          r"2e\+08 physics steps per control step, expected at most 10000"):
+        SimConfig.from_yaml(path)
+    path.write_text("control_period: 1e6\n")  # its skin samples alone would fill 54 GiB
+    with pytest.raises(ConfigError, match=r"control_period = 1000000\.0 over physics_timestep = 0\.002"):
+        SimConfig.from_yaml(path)
+    path.write_text("settle_time: 1e9\n")
+    with pytest.raises(ConfigError, match=r"settle_time = 1000000000\.0: expected at most 60\.0 s"):
+        SimConfig.from_yaml(path)
 
 
 def test_unreachable_target_returns_the_reachable_pose(robot: SimRobot) -> None:

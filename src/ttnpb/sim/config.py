@@ -116,6 +116,10 @@ class SensorConfig:
             raise ConfigError(f"sensor.baseline_samples = {self.baseline_samples!r}: expected >= 1")
 
 
+MAX_SUBSTEPS = 10_000  # physics steps per control step (100 at the defaults): beyond, a step takes minutes
+MAX_SETTLE_TIME = 60.0  # [s] of physics before each trial's offset is taken (0.4 by default)
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Everything the MuJoCo backend needs beyond the surface."""
@@ -139,6 +143,10 @@ class SimConfig:
         _check_all("physics_timestep", (self.physics_timestep,), 0.0, True)
         _check_all("control_period", (self.control_period,), 0.0, True)
         ratio = self.control_period / self.physics_timestep
+        if ratio > MAX_SUBSTEPS:  # each control step would run (and hold the skin's samples of) that many
+            raise ConfigError(f"control_period = {self.control_period!r} over physics_timestep = "
+                              f"{self.physics_timestep!r}: {ratio:.3g} physics steps per control step, "
+                              f"expected at most {MAX_SUBSTEPS}")
         if abs(ratio - round(ratio)) > 1e-6:
             raise ConfigError(f"control_period = {self.control_period!r}: expected a whole multiple of "
                               f"physics_timestep = {self.physics_timestep!r}")
@@ -147,6 +155,8 @@ class SimConfig:
         _check_all("skin_timeconst", (self.skin_timeconst,), 0.0, False)
         _check_all("skin_depth", (self.skin_depth,), 0.0, False)
         _check_all("settle_time", (self.settle_time,), 0.0, False)
+        if self.settle_time > MAX_SETTLE_TIME:
+            raise ConfigError(f"settle_time = {self.settle_time!r}: expected at most {MAX_SETTLE_TIME} s")
 
     @property
     def substeps(self) -> int:
