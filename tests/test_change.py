@@ -336,16 +336,45 @@ def test_the_command_lines_refinement_centre_reaches_the_estimators_settings() -
     assert recognition_config_from_args(none) == RecognitionConfig()
 
 
-def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings() -> None:
+def test_a_comparisons_records_are_kept_apart_for_other_estimator_settings(tmp_path) -> None:
     from ttnpb.experiments.recognition import _ComparisonUnit
 
+    (tmp_path / "m.pt").write_bytes(b"model")
+    (tmp_path / "m.encoder.pt").write_bytes(b"encoder")
+
     def key(recognition):
-        return _ComparisonUnit("m.pt", None, ("hybrid",), "constant", "foam", 0, 300,
+        return _ComparisonUnit(str(tmp_path / "m.pt"), None, ("hybrid",), "constant", "foam", 0, 300,
                                recognition=recognition).record_key("hybrid")
 
     assert key(None) == key(RecognitionConfig())  # None means the defaults: a rerun reuses those records
     assert key(RecognitionConfig(refine_center="window")) != key(None)
     assert "'refine_center', 'buffer'" in key(None)  # the defaults are in the key: a changed default reruns
+
+
+def test_a_comparisons_records_are_kept_apart_for_another_model_encoder_or_surface(tmp_path) -> None:
+    """A rerun into the same folder reuses a record only for the same model and encoder files (by
+    content) and the same material: another model's records must not enter its figures."""
+    from ttnpb.experiments.recognition import _ComparisonUnit
+
+    model, encoder, surface = tmp_path / "m.pt", tmp_path / "m.encoder.pt", tmp_path / "mat.yaml"
+    model.write_bytes(b"model")
+    encoder.write_bytes(b"encoder")
+    surface.write_text("name: mat\nfriction: 0.5\ntimeconst: 0.04\ncompliant_depth: 1.5\n")
+
+    def key(estimator, surface="foam"):
+        return _ComparisonUnit(str(model), None, (estimator,), "constant", str(surface), 0, 300
+                               ).record_key(estimator)
+
+    before = {estimator: key(estimator) for estimator in ("paper", "hybrid")}
+    on_yaml = key("paper", surface)
+    encoder.write_bytes(b"another encoder")
+    assert key("paper") == before["paper"]  # the paper's update reads no encoder
+    assert key("hybrid") != before["hybrid"]
+    model.write_bytes(b"another model")
+    assert key("paper") != before["paper"]
+    surface.write_text("name: mat\nfriction: 0.7\ntimeconst: 0.04\ncompliant_depth: 1.5\n")
+    model.write_bytes(b"model")
+    assert key("paper") == before["paper"] and key("paper", surface) != on_yaml
 
 
 def test_the_scatter_radius_follows_the_window_pbs_scatter_never_below_the_held_out_radius() -> None:

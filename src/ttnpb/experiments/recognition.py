@@ -339,9 +339,7 @@ def unit_key(kind: str, model_path: str | Path, arguments: dict[str, Any]) -> st
             return repr(_SETTING_DEFAULTS[name]())
         return repr(value)
 
-    stat = os.stat(model_path)
-    model_digest = _file_digest(str(model_path), stat.st_size, stat.st_mtime_ns)
-    return repr((kind, model_digest, sorted((k, described(k, v)) for k, v in arguments.items())))
+    return repr((kind, _file_key(model_path), sorted((k, described(k, v)) for k, v in arguments.items())))
 
 
 @functools.lru_cache(maxsize=8)
@@ -596,12 +594,26 @@ class _ComparisonUnit:
     recognition: RecognitionConfig | None = None  # None: the defaults
 
     def record_key(self, estimator: str) -> str:
-        """The key of one estimator's record in runs.jsonl (what a rerun looks for). The estimator's
-        settings, defaults included, are part of it, so a rerun with other settings, or after a default
-        changed, does not reuse these records."""
+        """The key of one estimator's record in runs.jsonl (what a rerun looks for). The model file's
+        content (SHA-256), the encoder file's for an estimator that reads it, each surface's material and
+        the estimator's settings, defaults included, are part of it, so a rerun into the same folder with
+        another model or encoder, an edited surface YAML or other settings, or after a default changed,
+        does not reuse these records."""
+        from ttnpb.model.encoder import encoder_path_for
+
         settings = tuple(sorted(vars(self.recognition or RecognitionConfig()).items()))
-        return repr(("comparison run", estimator, self.kind, str(self.surface), self.seed, self.steps,
-                     None if self.change_to is None else str(self.change_to), self.change_at, settings))
+        encoder = (None if estimator == "paper"
+                   else _file_key(self.encoder_path or encoder_path_for(self.model_path)))
+        return repr(("comparison run", estimator, _file_key(self.model_path), encoder, self.kind,
+                     repr(surface_ref(self.surface)), self.seed, self.steps,
+                     None if self.change_to is None else repr(surface_ref(self.change_to)), self.change_at,
+                     settings))
+
+
+def _file_key(path: str | Path) -> str:
+    """The SHA-256 of the file at ``path`` (read once per size and modification time)."""
+    stat = os.stat(path)
+    return _file_digest(str(path), stat.st_size, stat.st_mtime_ns)
 
 
 def _run_comparison_unit(unit: _ComparisonUnit) -> list[dict[str, Any]]:
