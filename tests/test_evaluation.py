@@ -365,6 +365,12 @@ def test_seed_pairs_train_both_networks_per_seed_and_are_reused(trials, tiny_mod
     longer = replace(tiny_model, config=replace(tiny_model.config, epochs=3))
     retrained = seed_pairs(longer, dataset, folder, [5], workers=1, progress=False)
     assert retrained[5][0].config.epochs == 3 and retrained[5][1].config.epochs == 3
+    # nor one trained on another recording with the same trials (names, lengths)
+    other = write_dataset(tmp_path / "other.h5", make_trials(steps=80, seed=1))
+    stamps = {p.name: p.stat().st_mtime_ns for p in folder.glob("*.pt")}
+    elsewhere = seed_pairs(longer, other, folder, [5], workers=1, progress=False)
+    assert all(p.stat().st_mtime_ns != stamps[p.name] for p in folder.glob("*_seed5.pt"))
+    assert not torch.equal(elsewhere[5][0].pbs, retrained[5][0].pbs)
 
 
 def test_evaluate_over_seeds_from_the_command(trials, tiny_model, tmp_path: Path, capsys) -> None:

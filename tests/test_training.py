@@ -269,9 +269,23 @@ def test_resume_refuses_another_config_or_dataset(small_trials, tmp_path: Path) 
         train_on_trials(small_trials, out, replace(TINY, lr=1e-2), resume=True, progress=False)
     with pytest.raises(ModelFileError, match="trials .* differ"):
         train_on_trials(small_trials[:-1], out, TINY, resume=True, progress=False)
+    # another recording with the same trials (names, lengths): its steps are not the ones trained on
+    with pytest.raises(ModelFileError, match="recorded steps differ"):
+        train_on_trials(make_trials(steps=120, seed=1), out, TINY, resume=True, progress=False)
     resume_path(out).write_bytes(b"\x00garbage")
     with pytest.raises(ModelFileError, match="damaged or not a ttnpb training checkpoint"):
         train_on_trials(small_trials, out, TINY, resume=True, progress=False)
+
+
+def test_a_checkpoint_from_before_the_data_digest_resumes_on_names_and_lengths(small_trials,
+                                                                             tmp_path: Path) -> None:
+    out = tmp_path / "m.pt"
+    train_on_trials(small_trials, out, replace(TINY, epochs=1), progress=False)
+    state = torch.load(resume_path(out), weights_only=False)
+    del state["data_digest"]
+    torch.save(state, resume_path(out))
+    resumed = train_on_trials(small_trials, out, replace(TINY, epochs=2), resume=True, progress=False)
+    assert resumed.metadata["epochs_run"] == 2
 
 
 def test_a_checkpoint_from_before_the_validation_warmup_resumes_as_it_validated(small_trials,

@@ -53,6 +53,7 @@ from ttnpb.model.network import TTNPB
 from ttnpb.model.training import (
     Sequences,
     controlled_summary,
+    data_digest,
     no_pb_config,
     prepare_trials,
     read_dataset,
@@ -285,9 +286,11 @@ def _what_trains(config: TrainConfig | dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if k not in _HOW_TO_RUN}
 
 
-def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
-    """Whether the model file at ``path`` is a finished training with ``config`` on these trials (a file
-    written while training still ran has neither stopped early nor run every epoch)."""
+def _reusable(path: Path, config: TrainConfig, trial_names: list[str], digest: str) -> bool:
+    """Whether the model file at ``path`` is a finished training with ``config`` on these trials, whose
+    steps have the SHA-256 ``digest`` (:func:`~ttnpb.model.training.data_digest`; a file written before it
+    was kept has none), and a file written while training still ran has neither stopped early nor run
+    every epoch."""
     try:
         model = load_model(path)
     except ModelFileError:
@@ -295,7 +298,8 @@ def _reusable(path: Path, config: TrainConfig, trial_names: list[str]) -> bool:
     metadata = model.metadata
     finished = bool(metadata.get("stopped_early")) or metadata.get("epochs_run", 0) >= config.epochs
     same = (_what_trains(model.config) == _what_trains(config)
-            and [t.name for t in model.trials] == trial_names)
+            and [t.name for t in model.trials] == trial_names
+            and metadata.get("data_digest", digest) == digest)
     return finished and same
 
 
@@ -310,16 +314,20 @@ def seed_pairs(model: TrainedModel, dataset_path: str | Path, folder: str | Path
     folder.mkdir(parents=True, exist_ok=True)
     trial_names = [t.name for t in model.trials]
     configs = seed_pair_configs(model.config, seeds)
+    # what the trainings read of the dataset (every seed's config splits and features it alike)
+    digest = data_digest(prepare_trials(read_dataset(dataset_path), model.config.validation_fraction,
+                                        position_features=model.config.network.position_features))
     jobs = {}
     for name, config in configs.items():
         path = folder / f"{name}.pt"
-        if _reusable(path, config, trial_names):
+        if _reusable(path, config, trial_names, digest):
             continue
         checkpoint = resume_path(path)
         if checkpoint.is_file():
             try:
-                saved = read_torch_file(checkpoint, "training checkpoint").get("config") or {}
-                stale = _what_trains(saved) != _what_trains(config)
+                state = read_torch_file(checkpoint, "training checkpoint")
+                stale = (_what_trains(state.get("config") or {}) != _what_trains(config)
+                         or state.get("data_digest", digest) != digest)
             except ModelFileError:
                 stale = True
             if stale:

@@ -24,6 +24,7 @@ for each default, with the measurements behind them, are in ``docs/method.md`` (
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import time
 from collections.abc import Sequence
@@ -444,6 +445,21 @@ def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequ
     if [list(t) for t in state["trials"]] != trials:
         raise ModelFileError(f"{where}: cannot resume: the dataset's trials (names, lengths) differ from "
                              "the checkpoint's")
+    digest = data_digest(sequences)  # a checkpoint written before it was kept has none: names, lengths do
+    if state.get("data_digest", digest) != digest:
+        raise ModelFileError(f"{where}: cannot resume: the dataset's recorded steps differ from the ones "
+                             "the checkpoint trained on (another dataset with the same trials?)")
+
+
+def data_digest(sequences: Sequence[Sequences]) -> str:
+    """SHA-256 of what training reads of the trials: each one's name, surface, σ, split and arrays."""
+    digest = hashlib.sha256()
+    for s in sequences:
+        digest.update(repr((s.info.name, s.info.surface, tuple(s.info.sigma), s.n_train)).encode())
+        for values in (s.forces, s.position, s.inputs):
+            digest.update(repr(tuple(values.shape)).encode())
+            digest.update(values.contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def train_on_trials(
@@ -463,6 +479,7 @@ def train_on_trials(
                                position_features=config.network.position_features)
     segment = _segment_length(config, sequences)
     infos = [s.info for s in sequences]
+    digest = data_digest(sequences)
 
     with torch_threads(config.num_threads):
         network, pbs = init_model(config, sequences)
@@ -518,7 +535,7 @@ def train_on_trials(
                 "dataset": dataset_label, "trial_lengths": [len(s) for s in sequences],
                 "n_train": [s.n_train for s in sequences], "segment": segment, "best_epoch": best_epoch,
                 "epochs_run": epoch, "validation_loss": val_loss, "persistence_validation_loss": reference,
-                "stopped_early": stopped_early, "train_seconds": elapsed,
+                "stopped_early": stopped_early, "train_seconds": elapsed, "data_digest": digest,
                 "summary_scale": list(loss_fn.summary_scale),
                 "history": {k: list(v) for k, v in history.items()},
             }
@@ -529,7 +546,8 @@ def train_on_trials(
             """The state after the last completed epoch (tensors copied: training goes on in place)."""
             return {
                 "format": TRAIN_STATE_FORMAT, "version": TRAIN_STATE_VERSION, "config": to_dict(config),
-                "trials": [[s.info.name, len(s)] for s in sequences], "epoch": epoch,
+                "trials": [[s.info.name, len(s)] for s in sequences], "data_digest": digest,
+                "epoch": epoch,
                 "network": {k: v.detach().clone() for k, v in network.state_dict().items()},
                 "pbs": pbs.detach().clone(), "optimizer": copy.deepcopy(optimizer.state_dict()),
                 "scheduler": None if scheduler is None else copy.deepcopy(scheduler.state_dict()),
@@ -674,6 +692,7 @@ __all__ = [
     "WeightAverage",
     "controlled_summary",
     "cosine_lr_factor",
+    "data_digest",
     "heldout_losses",
     "init_model",
     "no_pb_config",
