@@ -205,6 +205,31 @@ def test_ctrl_c_ends_the_trial_cleanly_and_prints_the_command_that_resumes(refer
     assert_same_trials(read_trials(out), reference)
 
 
+def test_a_second_ctrl_c_during_the_lift_off_keeps_the_steps_recorded_before_it(reference, tmp_path,
+                                                                               monkeypatch):
+    from ttnpb.data import collection
+    from ttnpb.data.collection import CollectionInterrupted
+
+    real_run_wipe = collection.run_wipe
+
+    def second_ctrl_c_in_the_lift_off(robot, policy, steps, *args, **kwargs):
+        real_run_wipe(robot, policy, 7, *args, **kwargs)  # 7 steps, held back by the flush interval
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collection, "run_wipe", second_ctrl_c_in_the_lift_off)
+    out = tmp_path / "twice.h5"
+    with pytest.raises(CollectionInterrupted):
+        collect_dataset(out, SURFACES, "large", STEPS, seed=SEED, wipe_config=RELAXED, progress=False,
+                        flush_interval=1e9)
+    trials = read_trials(out)
+    # every step recorded is kept; the collection stopped at once: the next trial never started
+    assert [len(t) for t in trials] == [7] and trials[0].attrs["status"] == "interrupted"
+    monkeypatch.undo()
+    collect_dataset(out, SURFACES, "large", STEPS, seed=SEED, wipe_config=RELAXED, resume=True,
+                    progress=False)
+    assert_same_trials(read_trials(out), reference)
+
+
 def test_resume_without_replay_continues_the_trial_as_a_new_segment(reference, tmp_path):
     """How a hardware collection resumes (a replay is impossible there): the missing steps are a new
     segment that starts again from the start pose with a fresh offset, and u goes on along the same walk."""

@@ -274,6 +274,12 @@ def _record_trial(job: TrialJob, settings: _Settings, emit: Emit, stop_requested
         try:
             result = run_wipe(robot, policy, steps, settings.wipe_config, seed=header.seed, on_step=on_step,
                               keep_records=False, surface_path=surface_path)
+        except KeyboardInterrupt:  # a second Ctrl-C (during the lift-off): stop at once, keep every step
+            with contextlib.suppress(Exception):
+                flush()
+                if started:
+                    emit(("end", worker, header.name, STATUS_INTERRUPTED))
+            raise
         except Exception:  # a backend or writer failure: take the pad off the surface, keep what we can
             try:
                 robot.lift_off(settings.wipe_config.safety.lift_off_distance)
