@@ -16,7 +16,8 @@ from ttnpb.config import ConfigError, WipeConfig
 from ttnpb.robot.base import RobotError
 from ttnpb.robot.factory import create_robot
 from ttnpb.robot.mycobot.config import HardwareConfig, MyCobotConfig
-from ttnpb.robot.mycobot.robot import MyCobotRobot, valid_angles
+from ttnpb.robot.mycobot.robot import LinkStats, MyCobotRobot, lifted_target, valid_angles
+from ttnpb.twin.mycobot_serial import SET_FRESH_MODE, frame
 
 START = start_pose(WipeConfig())  # the trials' start pose, above the fake surface
 
@@ -188,3 +189,137 @@ def test_missing_serial_port_is_a_clear_error(rig):
     with pytest.raises(RobotError, match="cannot open serial port /dev/ttyUSB_not_there"):
         robot.connect()
     assert not robot.is_connected and not robot.skin.is_running
+
+
+def _last_command_at(arm, speed, timeout=2.0):
+    """The newest command the fake arm received, once one at ``speed`` is the newest (the fake parses the
+    bytes on its own thread, a moment after they are written)."""
+    deadline = time.monotonic() + timeout
+    while arm.sent[-1][2] != speed and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return arm.sent[-1]
+
+
+def _lifted_by_hand(target, distance):
+    """``target`` moved ``distance`` [mm] back out of the skin, written out: the pad's out-of-skin axis for
+    R = diag(1, -1, -1) Rx(roll) Ry(pitch) is (sin p, sin r cos p, -cos r cos p), pointing at the surface."""
+    r, p = np.deg2rad(target.roll), np.deg2rad(target.pitch)
+    return np.array([target.x - distance * np.sin(p), target.y - distance * np.sin(r) * np.cos(p),
+                     target.z + distance * np.cos(r) * np.cos(p)])
+
+
+@pytest.mark.parametrize("roll, pitch", [(0.0, 0.0), (30.0, 0.0), (0.0, 30.0), (8.0, -12.0)])
+def test_lifted_target_moves_the_pad_back_out_of_the_skin(roll, pitch):
+    target = PoseTarget(200.0, -10.0, 40.0, roll=roll, pitch=pitch)
+    lifted = lifted_target(target, 20.0)
+    np.testing.assert_allclose([lifted.x, lifted.y, lifted.z], _lifted_by_hand(target, 20.0), atol=1e-9)
+    assert (lifted.roll, lifted.pitch) == (roll, pitch)
+    assert lifted.z > target.z + 10.0  # away from the surface below, never into it
+    if roll == pitch == 0.0:
+        assert (lifted.x, lifted.y, lifted.z) == (200.0, -10.0, 60.0)
+
+
+def test_lift_off_raises_the_tilted_pad_along_its_normal_and_refuses_further_motion(rig, robot):
+    _start_unwatched(robot)
+    pressing = START.replace(z=START.z - 3.0, roll=4.0, pitch=10.0)
+    robot.send_action(pressing)
+    robot.lift_off(20.0)
+    _, angles, speed = _last_command_at(rig.arm, robot.config.robot.lift_speed)
+    assert speed == robot.config.robot.lift_speed
+    pose = ArmKinematics().pad_pose(angles)  # (6,) what the joints sent put the pad at
+    np.testing.assert_allclose(pose[:3], _lifted_by_hand(pressing, 20.0), atol=0.2)
+    np.testing.assert_allclose(pose[3:5], [4.0, 10.0], atol=0.1)  # the same orientation
+    assert robot.lifted
+    sent_before = rig.arm.commands_received
+    with pytest.raises(RobotError, match="the pad has been lifted off; start a new trial"):
+        robot.send_action(pressing)
+    time.sleep(0.1)
+    assert rig.arm.commands_received == sent_before  # nothing more reached the arm
+
+
+def test_a_lift_off_is_never_followed_by_an_older_queued_command(rig, robot):
+    _start_unwatched(robot)
+    _wait_for_fresh_reading(robot)
+    rig.arm.reply_delay = 0.4  # the serial thread now waits for each read's reply
+    time.sleep(0.1)  # a read is in flight
+    robot.send_action(START.replace(z=START.z - 5.0))  # queued behind that read
+    robot.lift_off(20.0)  # written at once by this thread
+    time.sleep(0.8)  # the read has returned: the serial thread is free to write again
+    rig.arm.reply_delay = 0.0
+    _wait_for_fresh_reading(robot)
+    speeds = [speed for _, _, speed in rig.arm.sent]
+    assert speeds[-1] == robot.config.robot.lift_speed, speeds[-5:]  # the pad stays lifted
+    pose = ArmKinematics().pad_pose(rig.arm.last_sent())
+    assert pose[2] == pytest.approx(START.z - 5.0 + 20.0, abs=0.2)
+
+
+def test_a_start_pose_out_of_reach_is_refused_before_any_move(rig, robot):
+    _wait_for_fresh_reading(robot)
+    sent_before = rig.arm.commands_received
+    with pytest.raises(RobotError, match=r"start pose .* is out of reach \(IK error \d+\.\d mm"):
+        robot.start_trial(START.replace(x=600.0))
+    assert rig.arm.commands_received == sent_before
+
+
+def test_a_start_move_that_does_not_arrive_in_time_is_a_clear_error():
+    with FakeRig() as own_rig:
+        robot = MyCobotRobot(own_rig.config(robot={"move_speed": 1, "start_timeout": 0.3}))
+        robot.connect()
+        try:
+            started = time.monotonic()
+            with pytest.raises(RobotError, match=r"start pose not reached within 0.3 s \(\d+\.\d deg off; "
+                                                 r"robot.start_tolerance = 2 deg\)"):
+                robot.start_trial(START.replace(z=START.z + 40.0))  # at 10 deg/s: seconds away
+            assert time.monotonic() - started < 1.5
+            assert not robot.watchdog.armed
+        finally:
+            robot.disconnect()
+
+
+def test_disconnecting_during_a_trial_lifts_the_pad_off_first():
+    with FakeRig() as own_rig:
+        robot = MyCobotRobot(own_rig.config())
+        robot.connect()
+        robot.start_trial(START)
+        robot.watchdog.beat()
+        pressing = START.replace(z=START.z - 2.0)
+        robot.send_action(pressing)
+        robot.disconnect()
+        _, angles, speed = _last_command_at(own_rig.arm, robot.config.robot.lift_speed)
+        assert speed == robot.config.robot.lift_speed and robot.lifted and not robot.is_connected
+        lifted = ArmKinematics().pad_pose(angles)[:3]
+        np.testing.assert_allclose(lifted, _lifted_by_hand(pressing, robot.safety.lift_off_distance),
+                                   atol=0.2)
+
+
+def test_an_arm_that_does_not_confirm_fresh_mode_is_refused():
+    with FakeRig() as own_rig:
+        arm = own_rig.arm
+        answer = arm._answer
+
+        def old_firmware(cmd, payload):  # acknowledges SET_FRESH_MODE but stays in queue mode
+            if cmd == SET_FRESH_MODE:
+                arm._reply(frame(SET_FRESH_MODE, bytes([1])))
+            else:
+                answer(cmd, payload)
+
+        arm._answer = old_firmware
+        robot = MyCobotRobot(own_rig.config())
+        with pytest.raises(RobotError, match=r"fresh mode not confirmed \(get_fresh_mode\(\) = 0\)"):
+            robot.connect()
+        assert not robot.is_connected and not robot.skin.is_running
+
+
+def test_an_arm_that_gives_no_joint_angles_at_connect_is_a_clear_error():
+    with FakeRig() as own_rig:
+        own_rig.arm.silent = True
+        robot = MyCobotRobot(own_rig.config())
+        with pytest.raises(RobotError, match=r"no joint angles from .* at 115200 baud; check the cable"):
+            robot.connect()
+        assert not robot.is_connected and not robot.skin.is_running
+
+
+def test_read_rate_counts_the_intervals_between_good_readings():
+    assert LinkStats(reads=11, first_read=5.0, last_read=7.0).read_rate == pytest.approx(5.0)
+    assert LinkStats(reads=1, first_read=5.0, last_read=5.0).read_rate == 0.0
+    assert LinkStats().read_rate == 0.0

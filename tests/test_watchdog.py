@@ -14,7 +14,8 @@ from ttnpb.arm.kinematics import ArmKinematics
 from ttnpb.arm.pose import PoseTarget
 from ttnpb.config import WipeConfig, from_dict
 from ttnpb.control.loop import ConstantInput, run_wipe
-from ttnpb.robot.mycobot.robot import MyCobotRobot, lifted_target
+from ttnpb.robot.base import RobotError
+from ttnpb.robot.mycobot.robot import MyCobotRobot
 from ttnpb.robot.mycobot.watchdog import Watchdog
 from ttnpb.robot.safety import SafetyStop, SafetyViolation
 
@@ -136,17 +137,26 @@ def _assert_lifted_off(rig, robot, result):
     """The last joint command on the wire puts the pad LIFT mm back along its normal from the last pose
     target the loop sent, at the lift speed, and nothing was sent after it."""
     pressing = PoseTarget.from_array(result.records[-1].pose_target)
-    expected = lifted_target(pressing, LIFT)
     deadline = time.monotonic() + 3.0
     while rig.arm.sent[-1][2] != robot.config.robot.lift_speed and time.monotonic() < deadline:
         time.sleep(0.01)
     _, angles, speed = rig.arm.sent[-1]
     assert speed == robot.config.robot.lift_speed
-    d_position, d_angle = ArmKinematics().pose_error(expected, angles)
-    assert d_position < 0.2 and d_angle < 0.1
+    # the pad's out-of-skin axis (towards the surface) for R = diag(1, -1, -1) Rx(roll) Ry(pitch), written
+    # out rather than taken from lifted_target: the lift goes LIFT mm the other way
+    r, p = np.deg2rad(pressing.roll), np.deg2rad(pressing.pitch)
+    normal = np.array([np.sin(p), np.sin(r) * np.cos(p), -np.cos(r) * np.cos(p)])
+    pose = ArmKinematics().pad_pose(angles)  # (6,) where the command on the wire puts the pad
+    np.testing.assert_allclose(pose[:3], [pressing.x, pressing.y, pressing.z] - LIFT * normal, atol=0.2)
+    assert pose[2] > pressing.z + 0.9 * LIFT  # up, away from the surface
+    np.testing.assert_allclose(pose[3:5], [pressing.roll, pressing.pitch], atol=0.1)
     assert robot.lifted
-    with pytest.raises(SafetyStop if robot.watchdog.violation else Exception):
-        robot.send_action(pressing)  # refuses to move until the next trial
+    if robot.watchdog.violation:
+        with pytest.raises(SafetyStop, match=robot.watchdog.violation.limit):
+            robot.send_action(pressing)  # refuses to move until the next trial
+    else:
+        with pytest.raises(RobotError, match="the pad has been lifted off; start a new trial"):
+            robot.send_action(pressing)
 
 
 def _run(robot, policy, steps=12, wipe=WIPE):
