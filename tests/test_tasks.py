@@ -18,6 +18,7 @@ from ttnpb.planning.tasks import (
     e2_shear_spread,
     e3_right_line,
     load_task,
+    normal_force_loss,
     smoothing,
 )
 from ttnpb.sensor.layout import LEFT_MASK, RIGHT_MASK
@@ -26,6 +27,36 @@ from ttnpb.sensor.layout import LEFT_MASK, RIGHT_MASK
 def even_normal_force(forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Even normal force: the variance of F_z over the taxels (a user task, loaded by dotted path)."""
     return (forces[..., 2] / 100.0).var(dim=-1, unbiased=False).mean(-1)
+
+
+def float_loss(forces: torch.Tensor, u: torch.Tensor) -> float:
+    """A loss that returns a Python float, not a tensor of one value per sequence."""
+    return float(forces.sum())
+
+
+def not_a_task() -> int:
+    return 3
+
+
+def failing_factory() -> Task:
+    settings: dict[str, float] = {}
+    return Task("never", normal_force_loss, smoothing_weight=settings["smoothing"])
+
+
+def _nan_evaluation(forces: np.ndarray) -> float:
+    return float("nan")
+
+
+def _raising_evaluation(forces: np.ndarray) -> float:
+    raise KeyError("no such taxel")
+
+
+def _summed(forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    return forces.sum(dim=(1, 2, 3))
+
+
+NAN_EVALUATION = Task("nan_evaluation", _summed, _nan_evaluation)
+RAISING_EVALUATION = Task("raising_evaluation", _summed, _raising_evaluation)
 
 
 def _frames(fz: np.ndarray, fy: np.ndarray | None = None) -> np.ndarray:
@@ -152,3 +183,28 @@ def test_the_relative_shear_loss_is_e2_squared_and_does_not_reward_pressing_less
     loss = TASK2_RELATIVE.objective(forces, torch.zeros(2, 1, 3))
     loss.sum().backward()
     assert loss.shape == (2,) and torch.isfinite(forces.grad).all()
+
+
+@pytest.mark.parametrize("attr, message", [
+    ("float_loss", r"its loss returned float, expected a tensor of shape \(B,\)"),
+    ("not_a_task", r"not_a_task\(\) returned int, expected a Task"),
+    ("failing_factory", r"failing_factory\(\) failed at .*test_tasks.py:\d+ .*: KeyError: 'smoothing'"),
+    ("NAN_EVALUATION", r"its evaluation of a zero frame is nan, expected a finite number"),
+    ("RAISING_EVALUATION", r"a trial evaluation on a zero frame \(24, 3\) failed at .*test_tasks.py:\d+ .*"
+                           r"KeyError: 'no such taxel'"),
+])
+def test_a_task_that_fails_its_trial_call_is_refused_at_loading(attr: str, message: str) -> None:
+    with pytest.raises(TaskError, match=f"^task '{__name__}:{attr}': .*{message}"):
+        load_task(f"{__name__}:{attr}")
+
+
+def test_task_settings_are_checked() -> None:
+    with pytest.raises(TaskError, match="task 'bad': loss must be callable, got int"):
+        Task("bad", 3)  # type: ignore[arg-type]
+    with pytest.raises(TaskError, match="task 'bad': key_input = 3, expected 0, 1 or 2"):
+        Task("bad", normal_force_loss, key_input=3)
+    with pytest.raises(TaskError, match="task 'bad': smoothing_weight = -0.5, expected >= 0"):
+        Task("bad", normal_force_loss, smoothing_weight=-0.5)
+    ramp = torch.arange(12.0, dtype=torch.float64).reshape(1, 4, 3)  # u changes, the forces are on target
+    assert TASK1.with_smoothing(0.0).objective(_batch(_frames(np.full(24, F_REF_Z))), ramp) == 0.0
+    assert TASK1.objective(_batch(_frames(np.full(24, F_REF_Z))), ramp) == pytest.approx(27.0)
