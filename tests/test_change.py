@@ -3,6 +3,8 @@ after an alarm the stale transitions are dropped and the encoder re-initialises 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -142,6 +144,47 @@ def test_newest_errors_for_matches_the_reference_network() -> None:
     pbs = torch.tensor([[0.0, 0.0], [0.3, -0.2]])
     np.testing.assert_allclose(folded_estimator.newest_errors_for(pbs, 10).numpy(),
                                reference.newest_errors_for(pbs, 10).numpy(), rtol=1e-4)
+
+
+@pytest.mark.parametrize("folded", [True, False], ids=["folded", "reference"])
+def test_newest_errors_for_is_the_normalised_error_of_the_newest_prediction_from_the_newest_rows(
+        folded: bool) -> None:
+    """Written out with the network's forward: the newest ``rows`` transitions from the zero state, the
+    last prediction against the last F_{t+1}, in units of each column's force_std (not all the same)."""
+    torch.manual_seed(0)
+    network = TTNPB(replace(SMALL, predict_change=False))
+    with torch.no_grad():
+        network.normalizer.force_mean.fill_(80.0)
+        network.normalizer.force_std.copy_(torch.linspace(5.0, 80.0, 72))
+        network.normalizer.position_std.fill_(20.0)
+        network.normalizer.input_std.fill_(30.0)
+        network.encoder[0].weight[:, -2:] *= 20.0  # a PB that matters
+        for weight in network.lstm.parameters():
+            weight.mul_(3.0)  # a state that remembers: the rows before the newest matter
+    network.eval()
+    estimator = PBEstimator(network, folded=folded)
+    with pytest.raises(ValueError, match="at least one transition"):
+        estimator.newest_errors_for(torch.zeros(1, 2), 10)
+    stream = _stream(15, 80.0, 7)
+    for transition in stream:
+        estimator.add_transition(*transition, update=False)
+    pbs = torch.tensor([[0.0, 0.0], [0.3, -0.2], [-0.5, 0.4]])
+    forces, position, u, next_forces = (torch.tensor(np.stack(column), dtype=torch.float32)
+                                        for column in zip(*stream, strict=True))  # (15, ...)
+    std = network.normalizer.force_std
+    for rows in (4, 10, 15, 40):  # 40: more than held, all 15
+        first = max(0, 15 - rows)
+        expected = []
+        with torch.no_grad():
+            for pb in pbs:
+                predicted, _ = network(forces[None, first:], position[None, first:], u[None, first:],
+                                       pb[None])
+                expected.append(float(((predicted[0, -1] - next_forces[-1]) / std).pow(2).mean()))
+        np.testing.assert_allclose(estimator.newest_errors_for(pbs, rows).numpy(), expected, rtol=1e-4)
+    errors = estimator.newest_errors_for(pbs, 10).numpy()
+    assert np.ptp(errors) > 0.01 * errors.max()  # the PB matters
+    assert not np.allclose(estimator.newest_errors_for(pbs, 4).numpy(),
+                           estimator.newest_errors_for(pbs, 15).numpy(), rtol=5e-3)  # so does the history
 
 
 def test_cli_estimator_options_fail_with_one_line(tmp_path, capsys) -> None:
