@@ -11,7 +11,15 @@ from ttnpb.data.trial import Trial
 from ttnpb.model.checkpoint import TrainedModel, TrialInfo
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import TTNPB, NetworkConfig
-from ttnpb.model.recognition import PBEstimator, PBFitError, RecognitionConfig, fit_pb
+from ttnpb.model.recognition import (
+    PBEstimator,
+    PBFitError,
+    RecognitionConfig,
+    fit_pb,
+    nearest_surface,
+    pb_bounds,
+    surface_distances,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -232,6 +240,49 @@ def test_fit_pb_recovers_the_pb_of_a_recording_and_names_the_nearest_surface() -
     # the same recording as arrays (a run's log.npz) gives the same fit
     log = {"forces": trial.forces, "positions": trial.position, "inputs": trial.inputs}
     np.testing.assert_allclose(fit_pb(model, log).pb, fit.pb, atol=1e-6)
+
+
+def test_surface_distances_take_the_nearest_of_each_surfaces_trained_pbs_and_the_box_widens_the_map() -> None:
+    network = _network()
+    pbs = torch.tensor([[0.0, 0.0], [3.0, 4.0], [1.0, 1.0], [-2.0, 0.0]])  # desk twice, foam twice
+    trials = [TrialInfo(f"trial_{k:03d}", surface, (10.0, 30.0))
+              for k, surface in enumerate(("desk", "desk", "foam", "foam"))]
+    model = TrainedModel(network, pbs, trials, TrainConfig(network=network.config))
+    distances = surface_distances(model, np.array([3.0, 3.0]))
+    assert distances == pytest.approx({"desk": 1.0, "foam": np.hypot(2.0, 2.0)})  # desk's second trial
+    assert nearest_surface(model, np.array([3.0, 3.0])) == "desk"
+    assert nearest_surface(model, np.array([-1.5, 0.2])) == "foam"
+    # the trained PBs' box [-2, 3] x [0, 4], widened by its width on each side, or by `widening` widths
+    np.testing.assert_allclose(pb_bounds(model), [[-7.0, 8.0], [-4.0, 8.0]])
+    np.testing.assert_allclose(pb_bounds(model, widening=0.5), [[-4.5, 5.5], [-2.0, 6.0]])
+    single = TrainedModel(network, pbs[1:2], trials[:1], TrainConfig(network=network.config))
+    np.testing.assert_allclose(pb_bounds(single), [[2.0, 4.0], [3.0, 5.0]])  # zero width: widened by 1
+
+
+def test_a_fit_held_at_the_edge_of_its_box_says_so() -> None:
+    network = _pb_sensitive_network()
+    model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5]})
+    rng = np.random.default_rng(5)
+    steps = 30
+    forces = torch.as_tensor(rng.normal(80, 40, (1, steps, 72)), dtype=torch.float32)
+    position = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
+    inputs = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
+    state = None
+    with torch.no_grad():  # generated with the PB (0.4, -0.3) step by step, then fitted in a box without it
+        for t in range(steps - 1):
+            predicted, state = network(forces[:, t : t + 1], position[:, t : t + 1], inputs[:, t : t + 1],
+                                       torch.tensor([[0.4, -0.3]]), state)
+            forces[:, t + 1] = predicted[:, 0]
+    log = {"forces": forces[0].numpy(), "positions": position[0].numpy(), "inputs": inputs[0].numpy()}
+    free = fit_pb(model, log)
+    assert not free.at_bound and np.linalg.norm(free.pb - [0.4, -0.3]) < 0.1, free.pb
+    held = fit_pb(model, log, bounds=np.array([[-1.0, 0.0], [-1.0, 1.0]]))
+    assert held.at_bound and held.pb[0] == pytest.approx(0.0, abs=1e-6), held.pb
+    assert -1.0 <= held.pb[1] <= 1.0 and held.loss > free.loss
+    # of several starts the lowest loss wins, whichever comes first (one iteration each: neither moves far)
+    for starts in ([[-0.8, 0.7], [0.4, -0.3]], [[0.4, -0.3], [-0.8, 0.7]]):
+        short = fit_pb(model, log, starts=[np.array(s) for s in starts], max_iter=1)
+        assert np.linalg.norm(short.pb - [0.4, -0.3]) < 0.1, (starts, short.pb)
 
 
 def test_fit_pb_rejects_what_it_cannot_fit() -> None:
