@@ -72,6 +72,13 @@ def test_malformed_sensor_entries_name_the_field(entry, field):
 def test_malformed_messages_are_clear_errors():
     with pytest.raises(XelaFrameError, match="not JSON"):
         parse_message("{nope", 1)
+    with pytest.raises(XelaFrameError, match="message: expected a JSON object, got list"):
+        parse_message(json.dumps([1, 2]), 1)
+    with pytest.raises(XelaFrameError, match=r"message\['1'\]: expected an object, got list"):
+        parse_message(json.dumps({"message": 1, "1": [32768] * 72}), 1)
+    for bad, seen in ((65536, "32768..65536"), (-1, "-1..32768")):
+        with pytest.raises(XelaFrameError, match=rf"counts must lie in 0..65535, got {seen}"):
+            parse_message(json.dumps({"message": 1, "1": {"data": [32768] * 71 + [bad]}}), 1)
     with pytest.raises(XelaFrameError, match=r"no sensor '3'.*\['1', '2'\]"):
         parse_message(json.dumps({"message": 1, "1": {}, "2": {}}), 3)
     with pytest.raises(XelaFrameError, match="message.time"):
@@ -191,9 +198,32 @@ def test_no_server_fails_to_connect_with_a_clear_error():
 
 def test_taring_without_frames_fails():
     with FakeXelaServer() as server, _client(server) as client:
-        server.pause(1.0)
-        with pytest.raises(XelaError, match="taring"):
-            client.tare(0.2)
+        server.pause(1.5)
+        time.sleep(0.05)
+        with pytest.raises(XelaError, match=r"uSkin taring: only 1 frames in 0.5 s \(need 5\)"):
+            client.tare(0.5)  # the newest frame counts once, not at each of the ten waits for another
+
+
+def test_taring_averages_every_new_frame_of_its_duration():
+    calls = {1: 0}
+
+    def drifting(sensor_id):  # z of every taxel one count higher at each frame
+        calls[sensor_id] = calls.get(sensor_id, 0) + 1
+        raw = idle_source(sensor_id)
+        raw[:, 2] += calls[sensor_id]
+        return raw
+
+    with FakeXelaServer(source=drifting) as server, _client(server) as client:
+        client.read_latest(0.1)
+        before = calls[1]
+        baseline = client.tare(0.3)  # about 30 frames at 100 Hz
+        after = calls[1]
+    offset = baseline[:, 2] - idle_source(1)[:, 2]
+    assert after - before >= 10
+    assert np.allclose(offset, offset[0])
+    # their mean: half way through the taring (the last frame alone would be at its end)
+    assert abs(offset[0] - (before + after) / 2) < (after - before) / 4, (before, offset[0], after)
+    np.testing.assert_allclose(baseline[:, :2], idle_source(1)[:, :2])
 
 
 def test_config_rejects_bad_values_naming_the_field():
