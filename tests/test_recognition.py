@@ -18,6 +18,7 @@ from ttnpb.model.recognition import (
     fit_pb,
     nearest_surface,
     pb_bounds,
+    recording_arrays,
     surface_distances,
 )
 
@@ -357,3 +358,33 @@ def test_pooled_comparison_joins_the_replicas_runs_and_recomputes_the_summary() 
     alone = pool_comparisons([second])["hybrid"]
     assert alone["switch"]["per_seed"] == [6, 8] and alone["switch"]["median"] == 7.0
     assert alone["false_alarms_total"] == 2
+
+
+def test_recording_arrays_read_the_same_x_from_arrays_and_from_step_records_with_orientation() -> None:
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(11)
+    steps = 6
+    forces = rng.normal(80, 40, (steps, 24, 3))
+    hand = rng.normal(0, 20, (steps, 3))
+    u = rng.normal(0, 30, (steps, 3))
+    sent = np.column_stack([rng.normal(0, 20, (steps, 3)), np.arange(steps) * 1.0, -np.arange(steps) * 2.0])
+    # x_t: the hand position, then the roll and pitch of the target in effect (row t: sent at t - 1)
+    in_effect = np.r_[0.0, np.arange(steps - 1)]  # 0, 0, 1, 2, ...
+    expected_x = np.column_stack([hand, in_effect, -2.0 * in_effect])
+    log = {"forces": forces, "hand_position": hand, "u": u, "pose_targets": sent}
+    records = [SimpleNamespace(forces=forces[k], hand_position=hand[k], u=u[k], pose_target=sent[k])
+               for k in range(steps)]
+    for recording in (log, records):
+        f, x, inputs = recording_arrays(recording, "xyz+orientation")
+        np.testing.assert_allclose(f, forces.reshape(steps, 72), rtol=1e-6)
+        np.testing.assert_allclose(x, expected_x, rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(inputs, u, rtol=1e-6)
+    np.testing.assert_allclose(recording_arrays(records, "xyz")[1], hand, rtol=1e-6)  # no orientation
+    without_pose = [SimpleNamespace(forces=r.forces, hand_position=r.hand_position, u=r.u) for r in records]
+    with pytest.raises(PBFitError, match="need the commanded pose"):
+        recording_arrays(without_pose, "xyz+orientation")
+    with pytest.raises(PBFitError, match="no pose_targets / pose_target array"):
+        recording_arrays({k: v for k, v in log.items() if k != "pose_targets"}, "xyz+orientation")
+    with pytest.raises(PBFitError, match="expected a Trial, a mapping of arrays or step records"):
+        recording_arrays([1, 2, 3])
