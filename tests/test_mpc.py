@@ -46,6 +46,8 @@ def test_step_sizes_are_zero_then_exponentially_spaced_up_to_gamma_max() -> None
         PlannerConfig(horizon=0)
     with pytest.raises(ConfigError, match="planner.gamma_max"):
         PlannerConfig(gamma_max=-1.0)
+    with pytest.raises(ConfigError, match="planner.iterations = 0: expected an integer >= 1"):
+        PlannerConfig(iterations=0)
 
 
 @pytest.mark.parametrize("folded", [True, False], ids=["folded", "reference"])
@@ -231,6 +233,8 @@ def test_policy_needs_exactly_one_source_of_pb() -> None:
         MPCPolicy(network, TASK1)
     with pytest.raises(ValueError, match="exactly one"):
         MPCPolicy(network, TASK1, pb=np.zeros(2), estimator=PBEstimator(network))
+    with pytest.raises(ValueError, match="the estimator must run on the same network as the planner"):
+        MPCPolicy(network, TASK1, estimator=PBEstimator(_network(seed=1)))
 
 
 def test_offset_correction_adds_the_last_one_step_error_to_the_predictions() -> None:
@@ -247,6 +251,11 @@ def test_offset_correction_adds_the_last_one_step_error_to_the_predictions() -> 
     policy(1, second)
     expected = torch.as_tensor(second.forces, dtype=torch.float32).reshape(1, 72) - predicted[:, 0]
     torch.testing.assert_close(policy.offset, expected)
+    half = MPCPolicy(network, TASK1, pb=np.zeros(2), offset_gain=0.5)  # a first-order filter of the error
+    half.reset(first)
+    np.testing.assert_allclose(half(0, first), u0)  # no offset yet: the same first input
+    half(1, second)
+    torch.testing.assert_close(half.offset, 0.5 * expected)
     plain = MPCPolicy(network, TASK1, pb=np.zeros(2))
     plain.reset(first)
     plain(0, first)
