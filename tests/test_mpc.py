@@ -325,3 +325,36 @@ def test_the_folded_adaptive_policy_follows_the_reference_in_float32(task) -> No
         np.testing.assert_allclose(fast.pb, reference.pb, rtol=1e-5, atol=1e-6)
         inputs.append(u_reference)
     assert np.ptp(np.array(inputs), axis=0).max() > 1e-2 and np.abs(reference.pb).max() > 1e-3
+
+
+@pytest.mark.parametrize("folded", [True, False], ids=["folded", "reference"])
+def test_the_planning_loss_is_the_task_on_the_rollout_from_the_observed_forces_and_position(folded) -> None:
+    """Written out: the network rolled out H steps from F_t, with x held at the observed hand position, the
+    current LSTM state and PB, the scaled u unscaled by the collection range; the task's objective of it."""
+    network = _u_sensitive_network(torch.float64)
+    with torch.no_grad():
+        network.encoder[0].weight[:, 72:75] *= 30.0  # the x columns: x moves the predictions too
+    pb = np.array([0.3, -0.2])
+    policy = MPCPolicy(network, TASK3, pb=pb, folded=folded)
+    rng = np.random.default_rng(9)
+    first, second = _observation(rng), _observation(rng)
+    policy.reset(first)
+    policy(0, first)
+    policy(1, second)  # the state now holds two real steps
+    obs = _observation(rng)
+    u = torch.tensor(rng.uniform(-0.9, 0.9, size=(3, 4, 3)))
+    forces = torch.as_tensor(obs.forces).reshape(1, 72).expand(3, -1)
+    positions = torch.as_tensor(obs.hand_position).reshape(1, 1, 3).expand(3, 4, -1)
+    h, c = policy.state
+    with torch.no_grad():
+        predicted, _ = network.rollout(forces, positions, InputScaler().unscale(u),
+                                       torch.as_tensor(pb).reshape(1, 2).expand(3, -1),
+                                       (h.expand(-1, 3, -1), c.expand(-1, 3, -1)))
+        expected = TASK3.objective(predicted.reshape(3, 4, 24, 3), u)
+        actual = policy.sequence_loss(obs)(u)
+    torch.testing.assert_close(actual, expected, rtol=1e-9, atol=1e-12)
+    elsewhere = Observation(obs.forces, obs.joint_angles, obs.hand_position + np.array([0.0, 25.0, -10.0]),
+                            obs.joint_targets, obs.pose_target, obs.time)
+    with torch.no_grad():
+        moved = policy.sequence_loss(elsewhere)(u)
+    assert float((moved - actual).abs().max()) > 2e-4 * float(actual.abs().max())  # x_t matters
