@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,9 +20,9 @@ from ttnpb.cli import main
 from ttnpb.data.collection import collect_dataset
 from ttnpb.data.dataset import read_trials
 from ttnpb.experiments.control import run_control
-from ttnpb.model.checkpoint import load_model
+from ttnpb.model.checkpoint import TrainedModel, TrialInfo, load_model, save_model
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.network import NetworkConfig
+from ttnpb.model.network import TTNPB, NetworkConfig
 from ttnpb.model.recognition import fit_pb, pb_bounds, surface_distances
 from ttnpb.model.training import train
 from ttnpb.planning.tasks import Task, load_task
@@ -39,6 +44,18 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     train(dataset, folder / "model.pt", config, progress=False)
     yield folder / "model.pt"
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def untrained_model(tmp_path: Path) -> Path:
+    """A small untrained TTNPB with PBs for desk and foam: made in no time, for tests of the files a run
+    writes rather than of how well it controls."""
+    torch.manual_seed(0)
+    tiny = NetworkConfig(encoder_units=(48, 32, 24), lstm_units=24, decoder_units=(24, 32, 48))
+    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
+    model = TrainedModel(network=TTNPB(tiny).eval(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]),
+                         trials=trials, config=TrainConfig(network=tiny))
+    return save_model(model, tmp_path / "ttnpb.pt")
 
 
 def even_normal_force(forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -430,3 +447,60 @@ def test_a_pb_far_off_the_trained_map_runs_with_one_warning(small_model: Path, t
     assert warned[0].startswith("--pb 1e+09,0 lies 1e+09 from the nearest trained PB")
     assert "an extrapolation" in warned[0]
     assert (tmp_path / "far" / "log.npz").exists()  # the run was made: a far PB is a choice, not an error
+
+
+def complete_lines(path: Path) -> list[str]:
+    """The lines of ``path`` that end in a newline (a writer may be halfway through the last one)."""
+    text = path.read_text() if path.exists() else ""
+    return text[:text.rfind("\n") + 1].splitlines()
+
+
+def run_and_kill(arguments: list[str], log: Path, rows: int = 5) -> list[str]:
+    """Run ``ttnpb <arguments>`` in a process, SIGKILL it once ``log`` holds ``rows`` complete data rows,
+    and return the complete lines it left (the header first)."""
+    process = subprocess.Popen([sys.executable, "-m", "ttnpb.cli", *arguments], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(complete_lines(log)) < 1 + rows:
+            assert process.poll() is None, f"the run ended before it was killed: {process.communicate()}"
+            assert time.monotonic() < deadline, f"the run never logged {rows} steps"
+            time.sleep(0.02)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == -signal.SIGKILL
+    lines = complete_lines(log)
+    assert len(lines) - 1 >= rows
+    return lines
+
+
+def test_a_control_run_killed_with_sigkill_keeps_every_logged_step(untrained_model: Path, tmp_path: Path
+                                                                   ) -> None:
+    """log.csv is written row by row while the run goes on and control.json says "recording" until the
+    end, so a run killed mid-way leaves its steps and says it did not finish; a finished run's streamed
+    log.csv is the one the whole run gives."""
+    arguments = ["control", "--model", str(untrained_model), "--surface", "foam", "--task", "1",
+                 "--pb", "foam", "--seed", "2", "--iterations", "1", "--no-progress"]
+    killed = tmp_path / "killed"
+    rows = run_and_kill([*arguments, "--steps", "1000", "--out", str(killed)], killed / "log.csv")
+    summary = json.loads((killed / "control.json").read_text())
+    assert summary["stopped"] == "recording" and summary["steps"] is None and summary["e_ave"] is None
+    assert summary["seed"] == 2 and summary["pb"] == "foam"  # the settings of the run are there already
+    assert not (killed / "log.npz").exists()
+    # the same seed's run to the end: the killed run's rows are its first rows, value for value
+    finished = tmp_path / "finished"
+    assert main([*arguments, "--steps", str(len(rows) - 1 + 2), "--out", str(finished)]) == 0
+    expected = (finished / "log.csv").read_text().splitlines()
+    assert rows == expected[:len(rows)] and len(expected) == len(rows) + 2
+    assert json.loads((finished / "control.json").read_text())["stopped"] is None
+    # the streamed file is byte for byte what the run's whole log gives
+    from ttnpb.commands.control import _write_csv
+
+    log = np.load(finished / "log.npz")
+    run = SimpleNamespace(errors=log["errors"], inputs=log["inputs"], positions=log["positions"],
+                          forces=log["forces"], pbs=log["pbs"])
+    _write_csv(run, tmp_path / "whole.csv")
+    assert (tmp_path / "whole.csv").read_bytes() == (finished / "log.csv").read_bytes()
+

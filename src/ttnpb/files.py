@@ -43,3 +43,36 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], object], *, text: 
 def atomic_write_text(path: str | Path, content: str) -> Path:
     """``content`` written to ``path`` as UTF-8 text by :func:`atomic_write`; returns ``path``."""
     return atomic_write(path, lambda handle: handle.write(content), text=True)
+
+
+class StreamedLines:
+    """A text file written a line at a time while a run goes on (a run's per-step log): ``header`` when it
+    opens, then each :meth:`write` appended and flushed at once.
+
+    A flush hands the line to the operating system, which keeps it when the process dies (SIGKILL, a crash
+    of the interpreter), so a killed run leaves every line it wrote. It is no fsync: that would also keep
+    the lines through a power cut, at the cost of a wait for the disk in every control step; the file is
+    fsynced once, when it closes (at the end of the ``with`` block)."""
+
+    def __init__(self, path: str | Path, header: str) -> None:
+        self.path = Path(path)
+        self._file = open(self.path, "w", encoding="utf-8")  # closed by close()
+        self.write(header)
+
+    def write(self, line: str) -> None:
+        """Append ``line`` and its newline, and flush it to the operating system."""
+        self._file.write(line + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            try:
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+
+    def __enter__(self) -> StreamedLines:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

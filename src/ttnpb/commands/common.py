@@ -15,6 +15,11 @@ from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import BACKENDS, create_robot
 from ttnpb.robot.surface import SurfaceRef, surface_ref
 
+# the "stopped" of a single run's summary (control.json, recognition.json) while the run goes on, as a
+# dataset's trial says "recording" while it records; at the end it becomes None (finished), the safety
+# violation or "interrupted" (Ctrl-C), so a summary still saying "recording" is a run that did not end
+RECORDING = "recording"
+
 
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     """--backend, --config (hardware YAML), --sim-config, --wipe-config."""

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 from ttnpb.commands.common import (
+    RECORDING,
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
@@ -31,6 +32,7 @@ from ttnpb.commands.recognize import (
     refuse_settings_the_estimator_does_not_read,
 )
 from ttnpb.config import check_count
+from ttnpb.files import StreamedLines, atomic_write_text
 
 # the flags that only a single run ("single") or only --study ("study") reads: {mode: default there}
 MODE_FLAGS = {"task": {"single": "1"}, "pb": {"single": None}, "wrong_surface": {"study": "desk"},
@@ -50,7 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "'x,y', or 'basic' (no MPC: the constant input τ_ref = 0, f_ref_z = 200); by default the PB "
         "trained for --pb-surface, which is --surface's name unless given (a new material can so run "
         "with any trained PB). Writes the per-step "
-        "log (log.npz, log.csv), E over time, E_ave and the task's most important input over time. "
+        "log (log.csv a row per step as the run goes, log.npz), E over time, E_ave and the task's most "
+        "important input over time; control.json says \"stopped\": \"recording\" until the run ends. "
         "With --study: the paper's experiment (Basic, Correct, Wrong, Adaptive over seeds).")
     parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -183,25 +186,30 @@ def run(args: argparse.Namespace) -> int:
         surface_path = SurfacePath.from_file(args.follow)
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
+    settings = {"surface": surface.name, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
+                "estimator": estimator if online else None,
+                "planner": None if pb is None else vars(planner or PlannerConfig()),  # None: Basic, no MPC
+                "seed": args.seed}
+    # until the run has ended and written its files, control.json says so: a killed run leaves it
+    atomic_write_text(args.out / "control.json", json.dumps(
+        {**settings, "steps": None, "warmup": warmup, "e_ave": None, "stopped": RECORDING}, indent=2))
     bar = _progress_bar(args.steps, f"{task.name} on {surface.name}", not args.no_progress)
-    with robot:
+    # log.csv is written row by row as the steps come (a killed run keeps them), and is complete at the end
+    with robot, StreamedLines(args.out / "log.csv", log_header()) as log:
         run_ = experiment.run_control(model, surface, task, pb_spec, args.steps, args.seed,
                                       pb_surface=pb_surface, warmup=warmup, planner=planner,
                                       recognition=recognition, wipe_config=wipe_config, robot=robot,
                                       progress=bar.update,
+                                      on_step=lambda *step: log.write(step_row(*step)),
                                       surface_path=surface_path, estimator=estimator, encoder=encoder)
     bar.close()
     run_.save(args.out / "log.npz")
-    _write_csv(run_, args.out / "log.csv")
     title = f"{task.name} on {run_.surface}, PB {pb_spec}: E_ave {run_.e_ave:.4g}"
     experiment.plot_errors([run_], args.out / "errors.png", title=title)
     experiment.plot_key_input([run_], args.out / "input.png", title=title)
-    summary = {"surface": run_.surface, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,
-               "estimator": estimator if online else None,
-               "planner": None if pb is None else vars(planner or PlannerConfig()),  # None: Basic, no MPC
-               "seed": args.seed, "steps": len(run_.errors), "warmup": warmup, "e_ave": run_.e_ave,
-               "stopped": run_.stopped}
-    (args.out / "control.json").write_text(json.dumps(summary, indent=2))
+    summary = {**settings, "surface": run_.surface, "steps": len(run_.errors), "warmup": warmup,
+               "e_ave": run_.e_ave, "stopped": run_.stopped}
+    atomic_write_text(args.out / "control.json", json.dumps(summary, indent=2))
     steps = len(run_.errors)
     averaged = (f"steps {warmup}..{steps - 1}" if steps > warmup  # as ControlRun.e_ave averages them
                 else f"all {steps} steps: the run is not longer than the warm-up of {warmup}")
@@ -213,13 +221,30 @@ def run(args: argparse.Namespace) -> int:
     return 1 if run_.stopped else 0
 
 
-def _write_csv(run_, path: Path) -> None:
+def log_header() -> str:
+    """The header line of log.csv."""
     from ttnpb.planning.tasks import INPUT_NAMES
 
-    header = ["step", "E", *INPUT_NAMES, "x_mm", "y_mm", "z_mm", "mean_fz", "pb_1", "pb_2"]
-    lines = [",".join(header)]
+    return ",".join(["step", "E", *INPUT_NAMES, "x_mm", "y_mm", "z_mm", "mean_fz", "pb_1", "pb_2"])
+
+
+def log_row(step: int, error: float, u, position, forces, pb) -> str:
+    """The line of log.csv for one step: its index, E, u (3,), x (3,) [mm], the mean F_z over the taxels of
+    ``forces`` (24, 3) and the PB (2,) the planner used (None: Basic, written as nan)."""
+    pb = pb if pb is not None else (float("nan"), float("nan"))
+    row = [step, error, *u, *position, forces[:, 2].mean(), *pb]
+    return ",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row)
+
+
+def step_row(record, error: float, pb) -> str:
+    """:func:`log_row` of a step as ``run_control`` hands it to its ``on_step``: the loop's record, E, PB."""
+    return log_row(record.step, error, record.u, record.hand_position, record.forces, pb)
+
+
+def _write_csv(run_, path: Path) -> None:
+    """The whole log.csv of a run at once: what the run has streamed into it by its end."""
+    lines = [log_header()]
     for t in range(len(run_.errors)):
-        pb = run_.pbs[t] if run_.pbs is not None else (float("nan"), float("nan"))
-        row = [t, run_.errors[t], *run_.inputs[t], *run_.positions[t], run_.forces[t, :, 2].mean(), *pb]
-        lines.append(",".join(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row))
+        lines.append(log_row(t, run_.errors[t], run_.inputs[t], run_.positions[t], run_.forces[t],
+                             run_.pbs[t] if run_.pbs is not None else None))
     path.write_text("\n".join(lines) + "\n")

@@ -19,7 +19,7 @@ of any run.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,7 +140,8 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
                 planner: PlannerConfig | None = None, recognition: RecognitionConfig | None = None,
                 wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
                 robot: Robot | None = None, progress: Any = None, shape: Any = None,
-                surface_path: Any = None, estimator: str = "paper", encoder: Any = None) -> ControlRun:
+                surface_path: Any = None, estimator: str = "paper", encoder: Any = None,
+                on_step: Callable[[StepRecord, float, np.ndarray | None], None] | None = None) -> ControlRun:
     """One closed-loop run (MPC or Basic → u → P-controller → IK → robot) on ``surface``.
 
     ``model``: a :class:`~ttnpb.model.checkpoint.TrainedModel` or the path of its file. ``controller``
@@ -150,6 +151,9 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     ``shape`` curves the simulated sheet and ``surface_path`` (a
     :class:`ttnpb.control.surface_path.SurfacePath`) wipes along a fitted surface (None: the flat-plane
     path); ``estimator`` and ``encoder``: the online PB estimator of Adaptive (see :func:`make_policy`).
+    ``on_step(record, error, pb)`` is called as soon as each step is recorded, with the loop's
+    :class:`~ttnpb.control.loop.StepRecord`, the step's E and the PB the planner used (None for Basic):
+    the values the returned run holds for that step, so a caller can write them out while the run goes on.
     """
     from ttnpb.model.checkpoint import load_model
     from ttnpb.robot.factory import create_robot
@@ -170,19 +174,21 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     losses: list[float] = []
     pbs: list[np.ndarray] = []
 
-    def on_step(record: StepRecord) -> None:
+    def record_step(record: StepRecord) -> None:
         errors.append(task.evaluate(record.forces))
         losses.append(task.frame_loss(record.forces))
         if isinstance(policy, MPCPolicy):
             pbs.append(policy.pb)
+        if on_step is not None:
+            on_step(record, errors[-1], pbs[-1] if isinstance(policy, MPCPolicy) else None)
 
     own_robot = robot is None
     if own_robot:
         robot = create_robot(backend, surface=ref, sim_config=sim_config, shape=shape)
         robot.connect()
     try:
-        result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=on_step, progress=progress,
-                          surface_path=surface_path)
+        result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=record_step,
+                          progress=progress, surface_path=surface_path)
     finally:
         if own_robot:
             robot.disconnect()
