@@ -504,3 +504,25 @@ def test_a_control_run_killed_with_sigkill_keeps_every_logged_step(untrained_mod
     _write_csv(run, tmp_path / "whole.csv")
     assert (tmp_path / "whole.csv").read_bytes() == (finished / "log.csv").read_bytes()
 
+
+def test_a_recognition_run_killed_with_sigkill_keeps_every_logged_step(untrained_model: Path,
+                                                                       tmp_path: Path) -> None:
+    """pb_trajectory.csv is written row by row and recognition.json says "recording" until the end."""
+    arguments = ["recognize", "--model", str(untrained_model), "--surface", "desk", "--seed", "1",
+                 "--no-progress"]
+    killed = tmp_path / "killed"
+    rows = run_and_kill([*arguments, "--steps", "1000", "--out", str(killed)], killed / "pb_trajectory.csv")
+    summary = json.loads((killed / "recognition.json").read_text())
+    assert summary["stopped"] == "recording" and summary["steps"] is None and summary["seed"] == 1
+    finished = tmp_path / "finished"
+    assert main([*arguments, "--steps", str(len(rows) - 1 + 2), "--out", str(finished)]) == 0
+    expected = (finished / "pb_trajectory.csv").read_text().splitlines()
+    assert len(expected) == len(rows) + 2 and rows[0] == expected[0]
+    for row, whole in zip(rows[1:], expected[1:], strict=False):
+        # the PB and the nearest surface as the finished run's; its map coordinates, projected one step at
+        # a time rather than all at once, to the last printed digit
+        step, pb_1, pb_2, pc_1, pc_2, nearest = row.split(",")
+        assert [step, pb_1, pb_2, nearest] == [whole.split(",")[i] for i in (0, 1, 2, 5)]
+        np.testing.assert_allclose([float(pc_1), float(pc_2)],
+                                   [float(v) for v in whole.split(",")[3:5]], rtol=1e-5)
+    assert json.loads((finished / "recognition.json").read_text())["stopped"] is None

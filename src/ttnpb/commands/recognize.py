@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from ttnpb.commands.common import (
+    RECORDING,
     add_backend_arguments,
     add_executor_arguments,
     check_output_file,
@@ -25,6 +26,7 @@ from ttnpb.commands.common import (
     surface_from_args,
     wipe_config_from_args,
 )
+from ttnpb.files import StreamedLines, atomic_write_text
 
 # hybrid's refinement centres and radii, the change detector's null PBs and what confirms its alarms
 # (ttnpb.model.recognition's REFINE_CENTERS, REFINE_RADII, CHANGE_NULLS and CHANGE_CONFIRMS, which import
@@ -125,7 +127,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Move the pad at random (the data-collection random walk) on --surface while the PB "
         "estimator updates the model's parametric bias from the last 30 steps (weights frozen). Writes "
         "the PB trajectory over the trained PB map (pb_trajectory.png, in the PCA plane of the trained "
-        "PBs) and pb_trajectory.csv with the nearest trained surface at each step. With --study: the "
+        "PBs) and pb_trajectory.csv with the nearest trained surface at each step (a row per step as the "
+        "run goes; recognition.json says \"stopped\": \"recording\" until the run ends). With --study: the "
         "measured-recognition table over several surfaces and seeds, and a change of surface mid-run.")
     parser.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -261,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     from ttnpb.experiments.control import resolve_estimator
+    from ttnpb.experiments.evaluation import pb_pca, project_pbs
 
     refuse_settings_the_estimator_does_not_read(args, "a run")
     surface = surface_from_args(args)
@@ -277,16 +281,31 @@ def run(args: argparse.Namespace) -> int:
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
+    # until the run has ended and written its files, recognition.json says so: a killed run leaves it
+    started = {"surface": surface.name, "seed": args.seed, "steps": None, "stopped": RECORDING,
+               "estimator": estimator}
+    if change_to is not None:
+        started["change"] = {"to": change_to.name, "at": int(change_at)}
+    atomic_write_text(args.out / "recognition.json", json.dumps(started, indent=2))
+    mean, components = pb_pca(model)
+
+    def stream_step(record, pb, nearest) -> None:
+        pc = project_pbs(pb, mean, components)
+        trajectory.write(experiment.trajectory_row(record.step, pb, pc, nearest))
+
     bar = experiment._progress_bar(args.steps, f"recognize on {surface.name}", not args.no_progress)
-    with robot:
+    # pb_trajectory.csv is written row by row as the steps come (a killed run keeps them); at the end it is
+    # rewritten whole from the run, as write_trajectory_csv writes it
+    with robot, StreamedLines(args.out / "pb_trajectory.csv", experiment.TRAJECTORY_HEADER) as trajectory:
         run_ = experiment.run_recognition(
             model, surface, args.steps, args.seed, change_to=change_to,
             change_at=change_at, recognition=config, sigma=args.sigma,
-            wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder)
+            wipe_config=wipe_config, robot=robot, progress=bar.update, estimator=estimator, encoder=encoder,
+            on_step=stream_step)
     bar.close()
+    experiment.write_trajectory_csv(model, run_, args.out / "pb_trajectory.csv")
     experiment.plot_pb_trajectories(model, [run_], args.out / "pb_trajectory.png",
                                     title=f"Online PB on {run_.surface} ({len(run_.nearest)} steps)")
-    experiment.write_trajectory_csv(model, run_, args.out / "pb_trajectory.csv")
     summary = {"surface": run_.surface, "seed": args.seed, "steps": len(run_.nearest),
                "final_pb": run_.final_pb.tolist(), "nearest": run_.final_nearest,
                "distances": run_.distances, "stopped": run_.stopped, "estimator": estimator,
@@ -294,7 +313,7 @@ def run(args: argparse.Namespace) -> int:
     if run_.change is not None:
         experiment.plot_surface_change(model, run_, args.out / "surface_change.png")
         summary["change"] = {**run_.change, "steps_to_switch": run_.steps_to_switch()}
-    (args.out / "recognition.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(args.out / "recognition.json", json.dumps(summary, indent=2))
     distances = ", ".join(f"{k} {v:.3f}" for k, v in sorted(run_.distances.items(), key=lambda kv: kv[1]))
     fired = f"; change detector fired at steps {run_.alarms}" if run_.alarms else ""
     if run_.recentred:  # alarms whose new PB stayed within the encoder's error (--confirm-change disc)

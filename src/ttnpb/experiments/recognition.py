@@ -25,6 +25,7 @@ from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_coun
 from ttnpb.control.loop import StepRecord, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, finished_units
+from ttnpb.files import atomic_write_text
 from ttnpb.model.features import RecordFeatures
 from ttnpb.model.recognition import RecognitionConfig, make_estimator, nearest_surface, surface_distances
 from ttnpb.plotting import pyplot, save_figure
@@ -94,7 +95,8 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
                     recognition: RecognitionConfig | None = None, sigma: str | tuple[float, float] = "large",
                     wipe_config: WipeConfig | None = None, sim_config: Any = None, backend: str = "sim",
                     robot: Robot | None = None, progress: Any = None, estimator: str = "paper",
-                    encoder: Any = None, detector: Any = None) -> RecognitionRun:
+                    encoder: Any = None, detector: Any = None,
+                    on_step: Callable[[StepRecord, np.ndarray, str], None] | None = None) -> RecognitionRun:
     """Random motion for ``steps`` on ``surface`` with the PB estimator fed every step.
 
     ``estimator``: ``paper``, ``encoder`` or ``hybrid`` (:func:`ttnpb.model.recognition.make_estimator`;
@@ -103,11 +105,15 @@ def run_recognition(model, surface: SurfaceLike, steps: int = 100, seed: int = 0
     step from 1 to ``steps`` - 1 (:func:`check_change_step`); ``change_at`` without ``change_to`` is refused.
     ``robot``: an already connected robot (e.g. hardware); otherwise one is made by the factory.
     ``sigma``: the random walk's (σ_θ, σ_z), a name of ``PAPER_SIGMAS`` or a pair.
+    ``on_step(record, pb, nearest)`` is called as soon as each step has been fed to the estimator, with
+    the loop's :class:`~ttnpb.control.loop.StepRecord`, the PB after it and the nearest trained surface:
+    the values the returned run holds for that step, so a caller can write them out while the run goes on.
     """
+    fed = None if on_step is None else lambda record, estimates: on_step(record, *estimates[0])
     return run_recognitions(model, surface, steps, seed, estimators=(estimator,), change_to=change_to,
                             change_at=change_at, recognition=recognition, sigma=sigma,
                             wipe_config=wipe_config, sim_config=sim_config, backend=backend, robot=robot,
-                            progress=progress, encoder=encoder, detector=detector)[0]
+                            progress=progress, encoder=encoder, detector=detector, on_step=fed)[0]
 
 
 def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 0, *,
@@ -115,14 +121,17 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
                      change_at: int | None = None, recognition: RecognitionConfig | None = None,
                      sigma: str | tuple[float, float] = "large", wipe_config: WipeConfig | None = None,
                      sim_config: Any = None, backend: str = "sim", robot: Robot | None = None,
-                     progress: Any = None, encoder: Any = None, detector: Any = None) -> list[RecognitionRun]:
+                     progress: Any = None, encoder: Any = None, detector: Any = None,
+                     on_step: Callable[[StepRecord, list[tuple[np.ndarray, str]]], None] | None = None
+                     ) -> list[RecognitionRun]:
     """:func:`run_recognition` for several estimators at once, on one run of the robot: one
     :class:`RecognitionRun` per name in ``estimators``, in that order.
 
     The motion is open loop with respect to the PB: the random walk draws u from its own seed and the
     P-controller reads the measured forces, never the estimate, so every estimator fed the same steps
     gets what it would have got on a run of its own (an estimator draws no random numbers), for the
-    cost of one run of the simulator (or of the arm) instead of one per estimator.
+    cost of one run of the simulator (or of the arm) instead of one per estimator. ``on_step(record,
+    estimates)``: called each step with (PB, nearest trained surface) of each estimator, in that order.
     """
     from ttnpb.data.exploration import RandomWalkInput
     from ttnpb.robot.factory import create_robot
@@ -149,16 +158,18 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
         robot = create_robot(backend, surface=surface, sim_config=sim_config)
         robot.connect()
 
-    def on_step(record: StepRecord) -> None:
+    def record_step(record: StepRecord) -> None:
         for one in fed:
             one.observe(model, record)
         forces.append(record.forces)
         inputs.append(record.u)
+        if on_step is not None:
+            on_step(record, [(one.history[-1], one.nearest[-1]) for one in fed])
         if change_to is not None and record.step == change_at - 1:
             robot.set_surface(change_to)
 
     try:
-        result = run_wipe(robot, walk, steps, wipe_config, seed=seed, on_step=on_step, keep_records=False,
+        result = run_wipe(robot, walk, steps, wipe_config, seed=seed, on_step=record_step, keep_records=False,
                           progress=progress)
     finally:
         if own_robot:
@@ -266,17 +277,26 @@ def plot_surface_change(model, run: RecognitionRun, path: str | Path) -> Path:
     return save_figure(figure, path)
 
 
+TRAJECTORY_HEADER = "step,pb_1,pb_2,pc_1,pc_2,nearest"  # of pb_trajectory.csv
+
+
+def trajectory_row(step: int, pb: np.ndarray, pc: np.ndarray, nearest: str) -> str:
+    """The line of pb_trajectory.csv for one step: its index, the PB (2,), its coordinates (2,) on the PB
+    map (:func:`ttnpb.experiments.evaluation.project_pbs`) and the nearest trained surface."""
+    return f"{step},{pb[0]:.6g},{pb[1]:.6g},{pc[0]:.6g},{pc[1]:.6g},{nearest}"
+
+
 def write_trajectory_csv(model, run: RecognitionRun, path: str | Path) -> Path:
     """step, pb_1, pb_2, pc_1, pc_2, nearest: the PB trajectory with the nearest surface at each step."""
     from ttnpb.experiments.evaluation import pb_pca, project_pbs
 
     mean, components = pb_pca(model)
     pcs = project_pbs(run.pb_history, mean, components)
-    lines = ["step,pb_1,pb_2,pc_1,pc_2,nearest"]
+    lines = [TRAJECTORY_HEADER]
     for step, (pb, pc, name) in enumerate(zip(run.pb_history, pcs, run.nearest, strict=True)):
-        lines.append(f"{step},{pb[0]:.6g},{pb[1]:.6g},{pc[0]:.6g},{pc[1]:.6g},{name}")
+        lines.append(trajectory_row(step, pb, pc, name))
     path = Path(path)
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
