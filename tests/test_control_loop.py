@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -495,14 +494,13 @@ def test_a_control_run_killed_with_sigkill_keeps_every_logged_step(untrained_mod
     expected = (finished / "log.csv").read_text().splitlines()
     assert rows == expected[:len(rows)] and len(expected) == len(rows) + 2
     assert json.loads((finished / "control.json").read_text())["stopped"] is None
-    # the streamed file is byte for byte what the run's whole log gives
-    from ttnpb.commands.control import _write_csv
+    # the streamed file is byte for byte the rows of the run's whole log (log.npz)
+    from ttnpb.commands.control import log_header, log_row
 
     log = np.load(finished / "log.npz")
-    run = SimpleNamespace(errors=log["errors"], inputs=log["inputs"], positions=log["positions"],
-                          forces=log["forces"], pbs=log["pbs"])
-    _write_csv(run, tmp_path / "whole.csv")
-    assert (tmp_path / "whole.csv").read_bytes() == (finished / "log.csv").read_bytes()
+    whole = [log_header(), *(log_row(t, float(log["errors"][t]), log["inputs"][t], log["positions"][t],
+                                     log["forces"][t], log["pbs"][t]) for t in range(len(log["errors"])))]
+    assert (finished / "log.csv").read_text() == "\n".join(whole) + "\n"
 
 
 def test_a_recognition_run_killed_with_sigkill_keeps_every_logged_step(untrained_model: Path,

@@ -239,12 +239,3 @@ def log_row(step: int, error: float, u, position, forces, pb) -> str:
 def step_row(record, error: float, pb) -> str:
     """:func:`log_row` of a step as ``run_control`` hands it to its ``on_step``: the loop's record, E, PB."""
     return log_row(record.step, error, record.u, record.hand_position, record.forces, pb)
-
-
-def _write_csv(run_, path: Path) -> None:
-    """The whole log.csv of a run at once: what the run has streamed into it by its end."""
-    lines = [log_header()]
-    for t in range(len(run_.errors)):
-        lines.append(log_row(t, run_.errors[t], run_.inputs[t], run_.positions[t], run_.forces[t],
-                             run_.pbs[t] if run_.pbs is not None else None))
-    path.write_text("\n".join(lines) + "\n")
