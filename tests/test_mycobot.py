@@ -237,6 +237,28 @@ def test_lift_off_raises_the_tilted_pad_along_its_normal_and_refuses_further_mot
     assert rig.arm.commands_received == sent_before  # nothing more reached the arm
 
 
+def test_a_lift_off_the_vanished_port_refuses_is_reported_not_claimed(caplog):
+    """The USB cable pulled mid-trial: pymycobot logs the port's write error and returns as if the command
+    had been sent; the driver must say that the lift-off never reached the arm."""
+    with FakeRig() as own_rig:
+        robot = MyCobotRobot(own_rig.config())
+        robot.connect()
+        try:
+            _start_unwatched(robot)
+            robot.send_action(START.replace(z=START.z - 3.0))
+            own_rig.arm.unplug()
+            with caplog.at_level("ERROR", logger="ttnpb.robot.mycobot.robot"):
+                robot.lift_off(20.0)
+            errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"
+                      and r.name == "ttnpb.robot.mycobot.robot"]
+            assert len(errors) == 1, errors
+            assert re.search(r"the lift-off did not reach the arm \(SerialWriteError: .*\); it may still be "
+                             r"pressing: switch it off", errors[0])
+            assert robot.lifted and robot.link.stats.failed_writes >= 1
+        finally:
+            robot.disconnect()  # closing the dead port is no error
+
+
 def test_a_lift_off_is_never_followed_by_an_older_queued_command(rig, robot):
     _start_unwatched(robot)
     _wait_for_fresh_reading(robot)

@@ -149,7 +149,8 @@ def run_check(args: argparse.Namespace) -> int:
         print(f"uSkin: {skin.rate:.1f} frames/s, frame age when read {_milliseconds(sensor_ages)}, "
               f"{skin.malformed} malformed, {skin.reconnects} reconnects")
         print(f"myCobot: {link.read_rate:.1f} joint readings/s, get_angles latency "
-              f"{_milliseconds(list(link.latencies))}, {link.failed_reads} failed reads")
+              f"{_milliseconds(list(link.latencies))}, {link.failed_reads} failed reads, "
+              f"{link.failed_writes} failed writes")
         print(f"watched {elapsed:.1f} s")
     if problems:
         print(f"{len(problems)} problem(s); last: {problems[-1]}", file=sys.stderr)

@@ -9,7 +9,7 @@ Frames are ``FE FE <len> <cmd> <payload> FA`` with ``len = len(payload) + 2`` (p
 
 What the joints do is the :class:`ArmModel`'s business (the twin's MuJoCo arm, or a kinematic stand-in
 in the unit tests). Faults (:class:`~ttnpb.twin.faults.Faults`): ``latency`` delays every reply,
-``serial_stalled`` leaves angle reads unanswered.
+``serial_stalled`` leaves angle reads unanswered; :meth:`MyCobotSerial.unplug` closes the port for good.
 """
 
 from __future__ import annotations
@@ -69,11 +69,29 @@ class MyCobotSerial:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
-        for fd in (self._master, self._slave):
+        self._close_master()
+        if self._slave >= 0:
             try:
-                os.close(fd)
+                os.close(self._slave)
             except OSError:
                 pass
+            self._slave = -1
+
+    def unplug(self) -> None:
+        """The USB cable pulled: the arm stops serving and its end of the port closes, so that every read
+        and write of the client's port fails (EIO), as when the device node vanishes."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self._close_master()
+
+    def _close_master(self) -> None:
+        if self._master >= 0:
+            try:
+                os.close(self._master)
+            except OSError:
+                pass
+            self._master = -1  # never close the number twice: it may belong to another file by then
 
     def __enter__(self) -> MyCobotSerial:
         return self.start()

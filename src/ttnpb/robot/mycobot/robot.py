@@ -60,6 +60,7 @@ class LinkStats:
     reads: int = 0  # good joint readings
     failed_reads: int = 0  # −1, malformed or no reply
     commands: int = 0  # joint commands written
+    failed_writes: int = 0  # joint commands the port refused (cable pulled, device gone)
     last_error: str = ""
     latencies: deque[float] = field(default_factory=lambda: deque(maxlen=READ_LATENCY_WINDOW))  # [s]
     first_read: float | None = None  # monotonic [s]
@@ -78,7 +79,33 @@ class LinkStats:
 class _Command:
     angles: list[float]  # (6,) [deg]
     speed: int
-    written: threading.Event = field(default_factory=threading.Event)
+    written: threading.Event = field(default_factory=threading.Event)  # set once the write was tried
+    error: str = ""  # why the port refused it ("" once it is on the wire)
+
+
+class SerialWriteError(RuntimeError):
+    """The serial port refused a write. Not a ``serial.SerialException``, so that pymycobot's write, which
+    logs and drops those, lets it through to :class:`ArmLink`."""
+
+
+def raise_write_errors(driver: Any) -> None:
+    """Make the driver's writes raise :class:`SerialWriteError` when the port refuses them. pymycobot
+    catches the ``SerialException`` of a vanished port (cable pulled) and returns as if the command had
+    been sent; a lift-off that never reached the arm must not be reported as done."""
+    import serial
+
+    port = getattr(driver, "_serial_port", None)
+    if port is None:  # another pymycobot layout: its writes stay as they are
+        return
+    write = port.write
+
+    def checked_write(data: Any) -> Any:
+        try:
+            return write(data)
+        except serial.SerialException as err:
+            raise SerialWriteError(f"{port.port}: {err}") from None
+
+    port.write = checked_write
 
 
 def valid_angles(reply: Any) -> np.ndarray | None:
@@ -121,6 +148,7 @@ class ArmLink:
             self._driver = MyCobot280(port, str(baud), timeout=self.config.serial_timeout, thread_lock=False)
         except Exception as err:  # pyserial raises SerialException (an OSError subclass) and ValueError
             raise RobotError(f"myCobot: cannot open serial port {port} at {baud} baud ({err})") from None
+        raise_write_errors(self._driver)
         self._driver.set_fresh_mode(1)
         mode = self._driver.get_fresh_mode()
         angles = valid_angles(self._driver.get_angles())
@@ -153,10 +181,11 @@ class ArmLink:
             self._driver = None
 
     # -- used by the control thread (never blocks on the port) ---------------------------------------
-    def command(self, angles: np.ndarray, speed: int, urgent: bool = False) -> threading.Event:
-        """Queue joint targets (6,) [deg]; a newer command replaces one not yet written. Returns an event
-        set once it is on the wire. ``urgent`` (a lift-off) writes it from the calling thread at once,
-        even while the serial thread waits for a reply (the link is full duplex)."""
+    def command(self, angles: np.ndarray, speed: int, urgent: bool = False) -> _Command:
+        """Queue joint targets (6,) [deg]; a newer command replaces one not yet written. Returns the
+        command: its ``written`` event is set once the write was tried, ``error`` says why it failed.
+        ``urgent`` (a lift-off) writes it from the calling thread at once, even while the serial thread
+        waits for a reply (the link is full duplex)."""
         command = _Command([float(a) for a in angles], int(speed))
         with self._cond:
             if urgent:
@@ -166,7 +195,7 @@ class ArmLink:
                 self._cond.notify_all()
         if urgent:
             self._write(command)
-        return command.written
+        return command
 
     def latest(self) -> tuple[np.ndarray | None, float]:
         """(newest good joint reading (6,) [deg] or None, its age [s] (inf if none))."""
@@ -222,7 +251,9 @@ class ArmLink:
                 self._driver.send_angles(command.angles, command.speed, _async=True)
                 self.stats.commands += 1
             except Exception as err:  # noqa: BLE001 - a failed write is reported, the watchdog acts
-                self._note(f"send_angles failed ({type(err).__name__}: {err})")
+                command.error = f"{type(err).__name__}: {err}"
+                self.stats.failed_writes += 1
+                self._note(f"send_angles failed ({command.error})")
         command.written.set()
 
     def _note(self, problem: str) -> None:
@@ -462,15 +493,18 @@ class MyCobotRobot(Robot):
                 return
             lifted = lifted_target(self._target, distance)
             q = self.kinematics.ik(lifted, self._joint_targets)
-            written = self.link.command(q, self.config.robot.lift_speed, urgent=True)
+            command = self.link.command(q, self.config.robot.lift_speed, urgent=True)
             self._lifted = True
             self._joint_targets, self._target = q, lifted
         reason = self.watchdog.violation
         logger.warning("myCobot: lifting the pad %.0f mm off along its normal (to z = %.1f mm) at t=%.2f s%s",
                        distance, lifted.z, self._time(), f" after {reason}" if reason else "")
-        if not written.wait(timeout=2.0):
+        if not command.written.wait(timeout=2.0):
             logger.error("myCobot: the lift-off command was not written within 2 s (%s)",
                          self.link.stats.last_error)
+        elif command.error:
+            logger.error("myCobot: the lift-off did not reach the arm (%s); it may still be pressing: "
+                         "switch it off or lift the pad by hand", command.error)
 
     # -- introspection ---------------------------------------------------------------------------------
     @property
