@@ -1,8 +1,13 @@
 """End to end against the fakes, through the same code paths as the simulator: a random-walk collection
-into HDF5 and a Basic-controller run through run_wipe on ``--backend mycobot``, and ``ttnpb hw check``."""
+into HDF5 and a Basic-controller run through run_wipe on ``--backend mycobot``, ``ttnpb hw check``, and a
+collection ended by SIGTERM."""
 
 import argparse
+import signal
+import subprocess
+import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -92,3 +97,38 @@ def test_hw_check_reports_a_stale_skin(rig, hw_yaml, capsys):
     assert "PROBLEM: newest uSkin frame is" in captured.out
     assert "Fy [sensor unit]" in captured.out
     assert "problem(s)" in captured.err
+
+
+def test_a_terminated_collection_lifts_the_pad_off_and_keeps_its_steps(rig, hw_yaml, tmp_path):
+    """``kill`` (SIGTERM) or a closed terminal (SIGHUP) used to end the process at once, the arm left
+    pressing at its last target; they now stop the run as Ctrl-C does."""
+    wipe_yaml = tmp_path / "wipe.yaml"
+    wipe_yaml.write_text(yaml.safe_dump(to_dict(WIPE)))
+    out = tmp_path / "killed.h5"
+    sent_before = rig.arm.commands_received
+    process = subprocess.Popen([sys.executable, "-m", "ttnpb.cli", "collect", "--backend", "mycobot",
+                                "--config", str(hw_yaml), "--wipe-config", str(wipe_yaml), "--surfaces",
+                                "desk", "--sigmas", "large", "--steps", "500", "--out", str(out), "--yes",
+                                "--no-progress", "--flush-interval", "60"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while rig.arm.commands_received < sent_before + 6:  # the start move and 5 control steps
+            assert process.poll() is None, process.communicate()[1]
+            assert time.monotonic() < deadline, "the collection sent no control steps"
+            time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 130, err
+    assert "ttnpb: interrupted" in err and "--resume" in err
+    lift_speed = rig.config().robot.lift_speed
+    deadline = time.monotonic() + 5  # the fake parses the last bytes on its own thread
+    while rig.arm.sent[-1][2] != lift_speed and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert rig.arm.sent[-1][2] == lift_speed  # the pad lifted off, nothing sent after
+    (trial,) = read_trials(out)
+    assert 5 <= len(trial) < 500 and trial.attrs["status"] == "interrupted"  # kept, not flushed before

@@ -6,7 +6,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
+import threading
+from typing import Any
 
 from ttnpb.commands.common import check_seed_arguments
 from ttnpb.errors import TTNPBError
@@ -36,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    previous = stop_on_termination()
     try:
         check_seed_arguments(args)
         return int(args.func(args) or 0)
@@ -49,6 +53,32 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ttnpb: interrupted", file=sys.stderr)
         return 130
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def stop_on_termination() -> dict[int, Any]:
+    """SIGTERM and SIGHUP (a ``kill``, a closed terminal or SSH session) stop the command as Ctrl-C does,
+    where Python's default ends the process at once: a hardware run would leave the arm pressing the pad
+    on the surface and a collection would lose the steps not yet flushed. Each is passed to the SIGINT
+    handler in force (a collection's first Ctrl-C ends the trials after their step, lifted off), or raised
+    as KeyboardInterrupt. A signal already ignored (``nohup``) stays ignored. Returns the handlers it
+    replaced (none outside the main thread, where Python allows no handler)."""
+    def forward(signum: int, frame: object) -> None:
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler):
+            handler(signal.SIGINT, frame)
+        else:  # SIGINT ignored (a background job of a script): terminating must still stop it
+            raise KeyboardInterrupt
+
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is not threading.main_thread():
+        return previous
+    for signum in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if signum is not None and signal.getsignal(signum) is signal.SIG_DFL:
+            previous[signum] = signal.signal(signum, forward)
+    return previous
 
 
 def describe_os_error(err: OSError) -> str:
