@@ -166,6 +166,42 @@ def test_stale_frame_is_an_error_and_the_stream_recovers_from_a_gap():
         assert client.read_latest(0.1).age < 0.1
 
 
+def _wait_until(condition, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return condition()
+
+
+def test_frames_that_keep_arriving_late_are_stale_by_the_server_time_stamps():
+    """A backlog in the server or the network: frames keep arriving, each stamped longer before it
+    arrives; their arrival time alone made them look fresh."""
+    with FakeXelaServer() as server, _client(server) as client:
+        frame = server.frame
+        backlog = {"s": 0.0}
+
+        def late_frame():  # stamped ``backlog`` seconds before it is sent
+            message = json.loads(frame())
+            message["time"] -= backlog["s"]
+            return json.dumps(message)
+
+        server.frame = late_frame
+        assert _wait_until(lambda: client.stats.frames > 5)
+        assert client.read_latest(0.1).age < 0.1
+        backlog["s"] = 0.3
+        assert _wait_until(lambda: client.stats.lag > 0.25), client.stats.lag
+        with pytest.raises(StaleFrameError, match=r"ms old .*frames arrive later than the server stamped"):
+            client.read_latest(0.1)
+        assert client.stats.frames > 5 and client.age() > 0.25  # they did arrive, each 0.3 s late
+        backlog["s"] = 0.0
+        assert _wait_until(lambda: client.age() < 0.05)
+        assert client.read_latest(0.1).age < 0.1
+        # the clocks' offset cancels: a server whose clock is an hour behind is not late
+        backlog["s"] = 3600.0
+        client.tare(0.2)  # a new reference
+        assert client.read_latest(0.1).age < 0.1
+
+
 def test_client_reconnects_after_a_drop():
     with FakeXelaServer() as server, _client(server) as client:
         server.drop_connections()

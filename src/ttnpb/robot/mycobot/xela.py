@@ -13,6 +13,8 @@ of hexadecimal counts (server 1.7.6) or as a list of integers (1.7.7); raw count
 its arrival time, and reconnects after a drop. :meth:`XelaClient.read_latest` returns that frame in the
 pad frame of :mod:`ttnpb.sensor.layout` and in the project's sensor units, or raises
 :class:`StaleFrameError` when it is older than the allowed age: a stale frame is an error, not a value.
+A frame's age counts from its arrival, plus its lag: how much later than the stream's fastest frame it
+arrived by the server's ``time`` stamps, so that a backlog shows even while frames keep arriving.
 
 Mapping onto the pad (``XelaConfig.rotation``, ``axis_signs``): the server streams taxels row by row from
 the top left. With rotation r the streamed grid is ``numpy.rot90(pad_grid, r)`` (shape (4, 6) for even
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -39,6 +42,7 @@ from ttnpb.sensor.layout import N_AXES, N_COLS, N_ROWS, N_TAXELS
 logger = logging.getLogger(__name__)
 
 RAW_ZERO = 32768  # [raw count] the middle of the 16-bit range, where an unloaded taxel reads
+LATE_FRAME = 0.05  # [s] a frame's lag (see XelaClient._lag) that is named in the stream's problems
 
 
 class XelaError(TTNPBError, RuntimeError):
@@ -199,6 +203,7 @@ class StreamStats:
     malformed: int = 0
     reconnects: int = 0
     last_error: str = ""
+    lag: float = 0.0  # [s] newest frame's delay beyond the stream's fastest, by the server's time stamps
     first_frame: float | None = None  # monotonic [s]
     last_frame: float | None = None  # monotonic [s]
 
@@ -224,6 +229,7 @@ class XelaClient:
         self._raw: np.ndarray | None = None  # (24, 3) newest raw frame, pad order
         self._received: float | None = None  # monotonic time of that frame
         self._sequence: int | None = None
+        self._min_transit: float | None = None  # [s] least (arrival - server time stamp) since connecting
         self._baseline = np.full((N_TAXELS, N_AXES), float(RAW_ZERO))  # (24, 3) [raw count]
         self._tared = False
         self._frame_event = threading.Event()
@@ -314,6 +320,8 @@ class XelaClient:
         """Average the frames of ``duration`` [s] (default ``config.tare_duration``) with nothing touching
         the skin into the new baseline; returns it, (24, 3) [raw count]."""
         duration = self.config.tare_duration if duration is None else duration
+        with self._lock:
+            self._min_transit = None  # a new reference for the lag (a step of the server's clock ends here)
         frames: list[np.ndarray] = []
         last_sequence: object = object()
         last_received: float | None = None
@@ -355,6 +363,8 @@ class XelaClient:
                 with connect(self.config.url, open_timeout=self.config.connect_timeout, proxy=None,
                              max_size=2**22, compression=None) as websocket:
                     self._websocket = websocket
+                    with self._lock:
+                        self._min_transit = None
                     logger.info("uSkin: connected to %s", self.config.url)
                     while not self._stop.is_set():
                         try:
@@ -382,16 +392,35 @@ class XelaClient:
         if parsed is None:
             self.server_welcome = json.loads(text)
             return
-        raw, _server_time, sequence = parsed
+        raw, server_time, sequence = parsed
         pad_raw = to_pad_order(raw, self.config.rotation)  # (24, 3)
         now = time.monotonic()
-        with self._lock:
-            self._raw, self._received, self._sequence = pad_raw, now, sequence
+        lag = self._lag(server_time)
+        with self._lock:  # a frame that arrives late is as old as its delay
+            self._raw, self._received, self._sequence = pad_raw, now - lag, sequence
         self.stats.frames += 1
         if self.stats.first_frame is None:
             self.stats.first_frame = now
         self.stats.last_frame = now
         self._frame_event.set()
+
+    def _lag(self, server_time: float | None) -> float:
+        """[s] how much later than the stream's fastest frame (since connecting or the last taring) this
+        one arrived, by the server's time stamps: a backlog in the server or the network, which frames
+        that keep arriving hide from their arrival time. The offset between the two machines' clocks
+        cancels out; a delay as large since connecting does not show. 0 without a time stamp."""
+        if server_time is None or not math.isfinite(server_time):
+            return 0.0
+        transit = time.time() - server_time  # [s] the delay plus the clocks' offset
+        with self._lock:
+            if self._min_transit is None or transit < self._min_transit:
+                self._min_transit = transit
+            lag = transit - self._min_transit
+        self.stats.lag = lag
+        if lag > LATE_FRAME:
+            self._note("frames arrive later than the server stamped them (a backlog in the server or "
+                       "the network)")
+        return lag
 
     def _note(self, problem: str) -> None:
         if problem != self.stats.last_error:
