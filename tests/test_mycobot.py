@@ -341,6 +341,27 @@ def test_an_arm_that_gives_no_joint_angles_at_connect_is_a_clear_error():
         assert not robot.is_connected and not robot.skin.is_running
 
 
+def test_an_old_joint_reading_is_a_clear_error_before_its_read_has_failed():
+    """The arm stops answering: until pymycobot gives up (~1.5 s) there is no failed read to name, and
+    the message then ends at the age (it used to end in an empty '()')."""
+    with FakeRig() as own_rig:
+        robot = MyCobotRobot(own_rig.config())
+        robot.connect()
+        try:
+            own_rig.arm.silent = True
+            deadline = time.monotonic() + 10.0
+            while robot.link.read_age() <= robot.config.robot.max_read_age and time.monotonic() < deadline:
+                time.sleep(0.01)
+            with pytest.raises(RobotError) as caught:
+                robot.get_observation()
+            assert re.fullmatch(r"myCobot: newest joint reading is \d+\.\d\d s old"
+                                r"( \(get_angles\(\) failed \(reply -1 after \d\.\d\d s\)\))?",
+                                str(caught.value)), str(caught.value)
+        finally:
+            own_rig.arm.silent = False
+            robot.disconnect()
+
+
 def test_read_rate_counts_the_intervals_between_good_readings():
     assert LinkStats(reads=11, first_read=5.0, last_read=7.0).read_rate == pytest.approx(5.0)
     assert LinkStats(reads=1, first_read=5.0, last_read=5.0).read_rate == 0.0

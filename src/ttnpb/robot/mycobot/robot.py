@@ -368,8 +368,8 @@ class MyCobotRobot(Robot):
         self.watchdog.disarm()
         angles, age = self.link.latest()
         if angles is None or age > self.config.robot.max_read_age:
-            raise RobotError(f"myCobot: no recent joint reading ({age:.2f} s old; "
-                             f"{self.link.stats.last_error})")
+            raise RobotError(f"myCobot: no recent joint reading ({age:.2f} s old"
+                             f"{self._link_problem('; ')})")
         q = self._solve_start(start, angles)
         with self._motion_lock:
             self._lifted = False
@@ -434,6 +434,12 @@ class MyCobotRobot(Robot):
                                    self.link.stats.last_error)
         return self._force_monitor.check(self._observe())
 
+    def _link_problem(self, before: str, after: str = "") -> str:
+        """The serial link's last problem between ``before`` and ``after``, or "" when it has none yet (a
+        read still waiting for its reply)."""
+        problem = self.link.stats.last_error
+        return f"{before}{problem}{after}" if problem else ""
+
     def _on_trip(self, violation: SafetyViolation) -> None:
         self.lift_off(self.safety.lift_off_distance)
 
@@ -449,8 +455,8 @@ class MyCobotRobot(Robot):
                 self.skin.read_latest(self.safety.max_sensor_age)  # raises StaleFrameError with the detail
             read_age = self.link.read_age()
             if read_age > self.config.robot.max_read_age:
-                raise RobotError(f"myCobot: newest joint reading is {read_age:.2f} s old "
-                                 f"({self.link.stats.last_error})")
+                raise RobotError(f"myCobot: newest joint reading is {read_age:.2f} s old"
+                                 f"{self._link_problem(' (', ')')}")
         return self._observe()
 
     def send_action(self, target: PoseTarget) -> PoseTarget:
