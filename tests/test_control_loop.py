@@ -524,3 +524,35 @@ def test_a_recognition_run_killed_with_sigkill_keeps_every_logged_step(untrained
         np.testing.assert_allclose([float(pc_1), float(pc_2)],
                                    [float(v) for v in whole.split(",")[3:5]], rtol=1e-5)
     assert json.loads((finished / "recognition.json").read_text())["stopped"] is None
+
+
+@pytest.mark.parametrize("command, summary_file, log_file", [
+    ("control", "control.json", "log.csv"), ("recognize", "recognition.json", "pb_trajectory.csv")])
+def test_a_run_that_fails_midway_says_so_in_its_summary_and_keeps_its_rows(
+        untrained_model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture,
+        command: str, summary_file: str, log_file: str) -> None:
+    """A run ended by an error after its start (here a backend failure at the 4th step) leaves its summary
+    saying "failed: <the error>" rather than "recording", the rows logged before it, and one line."""
+    from ttnpb.control import loop
+    from ttnpb.robot.base import RobotError
+
+    real_apply = loop.WipeSession.apply
+
+    def failing_apply(self, u):  # noqa: ANN001, ANN202
+        if self.steps_done >= 3:
+            raise RobotError("myCobot: the serial port vanished")
+        self.steps_done += 1
+        return real_apply(self, u)
+
+    monkeypatch.setattr(loop.WipeSession, "steps_done", 0, raising=False)
+    monkeypatch.setattr(loop.WipeSession, "apply", failing_apply)
+    out = tmp_path / "run"
+    arguments = [command, "--model", str(untrained_model), "--surface", "desk", "--seed", "0",
+                 "--steps", "20", "--out", str(out), "--no-progress"]
+    if command == "control":
+        arguments += ["--pb", "desk", "--iterations", "1"]
+    assert main(arguments) == 2
+    assert capsys.readouterr().err.strip().splitlines() == ["ttnpb: error: myCobot: the serial port vanished"]
+    summary = json.loads((out / summary_file).read_text())
+    assert summary["stopped"] == "failed: myCobot: the serial port vanished" and summary["seed"] == 0
+    assert len(complete_lines(out / log_file)) == 1 + 3  # the header and the 3 steps recorded

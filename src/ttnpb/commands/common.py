@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -11,14 +12,32 @@ from pathlib import Path
 from ttnpb.config import WipeConfig, check_count, check_seed
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, make_executor, shutdown_executor
+from ttnpb.files import atomic_write_text
 from ttnpb.robot.base import Robot
 from ttnpb.robot.factory import BACKENDS, create_robot
 from ttnpb.robot.surface import SurfaceRef, surface_ref
 
 # the "stopped" of a single run's summary (control.json, recognition.json) while the run goes on, as a
 # dataset's trial says "recording" while it records; at the end it becomes None (finished), the safety
-# violation or "interrupted" (Ctrl-C), so a summary still saying "recording" is a run that did not end
+# violation, "interrupted" (Ctrl-C) or "failed: <the error>", so a summary still saying "recording" is a
+# run that was killed
 RECORDING = "recording"
+
+
+@contextlib.contextmanager
+def recording_summary(path: Path, started: Mapping[str, object]) -> Iterator[None]:
+    """A single run's summary file ``path`` while the run goes on: ``started`` (the run's settings) with
+    ``"stopped": "recording"`` written before it, and, should the run end in an error or a Ctrl-C outside
+    its steps, ``"stopped": "failed: <the error>"`` or ``"interrupted"`` written before the exception goes
+    on, so that a summary still saying ``recording`` is a run that was killed. A run that ends writes its
+    own summary over it."""
+    atomic_write_text(path, json.dumps({**started, "stopped": RECORDING}, indent=2))
+    try:
+        yield
+    except (Exception, KeyboardInterrupt) as err:
+        stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"failed: {err}"
+        atomic_write_text(path, json.dumps({**started, "stopped": stopped}, indent=2))
+        raise
 
 
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:

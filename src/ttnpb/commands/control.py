@@ -11,10 +11,10 @@ import json
 from pathlib import Path
 
 from ttnpb.commands.common import (
-    RECORDING,
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    recording_summary,
     refuse_parallel_flags,
     refuse_unread,
     require_simulator,
@@ -190,12 +190,12 @@ def run(args: argparse.Namespace) -> int:
                 "estimator": estimator if online else None,
                 "planner": None if pb is None else vars(planner or PlannerConfig()),  # None: Basic, no MPC
                 "seed": args.seed}
-    # until the run has ended and written its files, control.json says so: a killed run leaves it
-    atomic_write_text(args.out / "control.json", json.dumps(
-        {**settings, "steps": None, "warmup": warmup, "e_ave": None, "stopped": RECORDING}, indent=2))
     bar = _progress_bar(args.steps, f"{task.name} on {surface.name}", not args.no_progress)
-    # log.csv is written row by row as the steps come (a killed run keeps them), and is complete at the end
-    with robot, StreamedLines(args.out / "log.csv", log_header()) as log:
+    # control.json says "recording" until the run has ended (a killed run leaves it so), and log.csv is
+    # written row by row as the steps come (a killed run keeps them)
+    started = {**settings, "steps": None, "warmup": warmup, "e_ave": None}
+    with (recording_summary(args.out / "control.json", started), robot,
+          StreamedLines(args.out / "log.csv", log_header()) as log):
         run_ = experiment.run_control(model, surface, task, pb_spec, args.steps, args.seed,
                                       pb_surface=pb_surface, warmup=warmup, planner=planner,
                                       recognition=recognition, wipe_config=wipe_config, robot=robot,

@@ -12,11 +12,11 @@ import json
 from pathlib import Path
 
 from ttnpb.commands.common import (
-    RECORDING,
     add_backend_arguments,
     add_executor_arguments,
     check_output_file,
     executor_from_args,
+    recording_summary,
     refuse_parallel_flags,
     refuse_unread,
     require_simulator,
@@ -281,12 +281,10 @@ def run(args: argparse.Namespace) -> int:
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
-    # until the run has ended and written its files, recognition.json says so: a killed run leaves it
-    started = {"surface": surface.name, "seed": args.seed, "steps": None, "stopped": RECORDING,
-               "estimator": estimator}
+    # recognition.json says "recording" until the run has ended (a killed run leaves it so)
+    started = {"surface": surface.name, "seed": args.seed, "steps": None, "estimator": estimator}
     if change_to is not None:
         started["change"] = {"to": change_to.name, "at": int(change_at)}
-    atomic_write_text(args.out / "recognition.json", json.dumps(started, indent=2))
     mean, components = pb_pca(model)
 
     def stream_step(record, pb, nearest) -> None:
@@ -296,7 +294,8 @@ def run(args: argparse.Namespace) -> int:
     bar = experiment._progress_bar(args.steps, f"recognize on {surface.name}", not args.no_progress)
     # pb_trajectory.csv is written row by row as the steps come (a killed run keeps them); at the end it is
     # rewritten whole from the run, as write_trajectory_csv writes it
-    with robot, StreamedLines(args.out / "pb_trajectory.csv", experiment.TRAJECTORY_HEADER) as trajectory:
+    with (recording_summary(args.out / "recognition.json", started), robot,
+          StreamedLines(args.out / "pb_trajectory.csv", experiment.TRAJECTORY_HEADER) as trajectory):
         run_ = experiment.run_recognition(
             model, surface, args.steps, args.seed, change_to=change_to,
             change_at=change_at, recognition=config, sigma=args.sigma,
