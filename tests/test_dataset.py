@@ -428,3 +428,20 @@ def test_the_writer_refuses_malformed_calls(tmp_path):
         writer.set_status("trial_000", 5)
     writer.close()
     assert validate(path) == [] and read_trials(path) == []
+
+
+def test_a_folder_is_refused_as_a_dataset_to_read_or_to_write(tmp_path):
+    folder = tmp_path / "data.h5"
+    folder.mkdir()
+    with pytest.raises(DatasetError, match=r"data\.h5: is a folder, not a dataset file$"):
+        read_trials(folder)
+    with pytest.raises(DatasetError, match=r"data\.h5: is a folder, where the dataset file is to be written"):
+        DatasetWriter.create(folder, [header(0)], ROOT, {"train": ["trial_000"]}, overwrite=True)
+    assert folder.is_dir() and not any(folder.iterdir())  # --overwrite did not delete it either
+
+
+def test_another_programs_hdf5_file_is_one_problem_not_a_list_of_missing_attributes(tmp_path):
+    path = tmp_path / "other.h5"
+    with h5py.File(path, "w") as file:
+        file["x"] = 1
+    assert validate(path) == [f"{path}: missing attribute 'format' (not a ttnpb dataset?)"]

@@ -161,6 +161,8 @@ def open_dataset(path: str | Path) -> Iterator[h5py.File]:
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such file")
+    if path.is_dir():
+        raise DatasetError(f"{path}: is a folder, not a dataset file")
     try:
         file = h5py.File(path, "r")
     except OSError as err:
@@ -188,9 +190,9 @@ def _short(err: BaseException) -> str:
 def _check_root(file: h5py.File, where: str) -> list[str]:
     problems = []
     fmt = file.attrs.get("format")
-    if fmt is None:
-        problems.append(f"{where}: missing attribute 'format' (not a ttnpb dataset?)")
-    elif _text(fmt) != FORMAT_NAME:
+    if fmt is None:  # another program's HDF5 file: the attributes it lacks would only repeat this
+        return [f"{where}: missing attribute 'format' (not a ttnpb dataset?)"]
+    if _text(fmt) != FORMAT_NAME:
         problems.append(f"{where}: attribute 'format' is {_text(fmt)!r}, expected {FORMAT_NAME!r}")
     version = file.attrs.get("format_version")
     if version is not None and not is_integer(version):
@@ -664,6 +666,9 @@ class DatasetWriter:
         """A new file with every trial group and mask in place. An existing file is an error unless
         ``overwrite``: then it is deleted, once this writer holds the lock (never under another writer)."""
         path = Path(path)
+        if path.is_dir():
+            raise DatasetError(f"{path}: is a folder, where the dataset file is to be written; choose "
+                               "another --out")
         if path.exists() and not overwrite:
             raise DatasetError(f"{path}: already exists; use --resume (resume=True) to continue it, "
                                "--overwrite (overwrite=True) to record it afresh, or choose another --out")
