@@ -208,3 +208,26 @@ def test_task_settings_are_checked() -> None:
     ramp = torch.arange(12.0, dtype=torch.float64).reshape(1, 4, 3)  # u changes, the forces are on target
     assert TASK1.with_smoothing(0.0).objective(_batch(_frames(np.full(24, F_REF_Z))), ramp) == 0.0
     assert TASK1.objective(_batch(_frames(np.full(24, F_REF_Z))), ramp) == pytest.approx(27.0)
+
+
+def test_a_task_or_a_loss_given_from_python_passes_the_same_trial_call() -> None:
+    def summed_force(forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Total normal force."""
+        return forces[..., 2].sum(dim=(1, 2))
+
+    task = load_task(summed_force)  # docs/tasks.md: "pass the Task (or the function) directly"
+    assert task.name == "summed_force" and task.description == "Total normal force."
+    assert load_task(task) is task
+    for bad, message in [(Task("t", lambda f, u: 1 / 0), r"a trial call loss\(.*ZeroDivisionError"),
+                         (Task("t", lambda f, u: 1.0), r"its loss returned float, expected a tensor"),
+                         (Task("t", lambda f, u: np.zeros(f.shape[0])), r"its loss returned ndarray"),
+                         (Task("t", lambda f, u: f.sum()), r"loss returned shape \(\), expected \(2,\)"),
+                         (lambda f, u: f.sum((1, 2, 3)) * float("nan"),
+                          r"its loss on zero forces and inputs is \[nan, nan\], expected finite values"),
+                         (Task("t", summed_force, evaluate_fn=lambda f: "x"),
+                          r"a trial evaluation .*ValueError")]:
+        with pytest.raises(TaskError, match=message):
+            load_task(bad)
+    with pytest.raises(TaskError, match=r"task 2.5: expected 1, 2, 3, a dotted path .*, a Task or a loss"):
+        load_task(2.5)  # type: ignore[arg-type]
+    assert load_task(np.int64(2)) is PAPER_TASKS[2]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import numbers
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -203,16 +204,27 @@ TASK2_RELATIVE = Task("task2_relative", relative_shear_loss, e2_shear_spread, ke
                       description="even shear force F_y relative to its mean (E2 itself as the loss)")
 
 
-def load_task(spec: int | str | Task) -> Task:
-    """A task from ``1``/``2``/``3`` (or ``"task1"``...) or a dotted import path.
+def load_task(spec: int | str | Task | LossFn) -> Task:
+    """A task from ``1``/``2``/``3`` (or ``"task1"``...), a dotted import path, a :class:`Task` or a bare
+    loss function.
 
     The path is ``package.module:name`` or ``package.module.name``; ``name`` may be a :class:`Task`, a
     function returning a Task (called with no arguments), or a bare loss function
     ``loss(forces (B, H, 24, 3), u (B, H, 3)) -> (B,)`` (wrapped into a Task named after it, evaluated
-    by its own loss on the measured frame, smoothing added as for the paper's tasks).
+    by its own loss on the measured frame, smoothing added as for the paper's tasks). A Task or a loss
+    given from Python passes the same trial call (:func:`check_task`) as one loaded by its path.
     """
+    if any(spec is task for task in PAPER_TASKS.values()) or spec is TASK2_RELATIVE:
+        return spec  # type: ignore[return-value]
     if isinstance(spec, Task):
-        return spec
+        return check_task(spec)
+    if callable(spec) and not isinstance(spec, type):
+        name = getattr(spec, "__name__", "custom")
+        return check_task(Task(name=name, loss=spec,
+                               description=(getattr(spec, "__doc__", None) or "").strip().split("\n")[0]))
+    if isinstance(spec, bool) or not isinstance(spec, numbers.Integral | str):
+        raise TaskError(f"task {spec!r}: expected 1, 2, 3, a dotted path like 'mypkg.tasks:even_force', "
+                        "a Task or a loss function")
     text = str(spec).strip()
     key = text[4:] if text.lower().startswith("task") else text
     if key.isdigit():
@@ -305,6 +317,9 @@ def check_task(task: Task, spec: object = None) -> Task:
         raise TaskError(f"task {label!r}: its loss returned {type(value).__name__}, expected a tensor of "
                         "shape (B,)")
     task.objective(forces, u)  # checks the shape (B,)
+    if not bool(torch.isfinite(value).all()):
+        raise TaskError(f"task {label!r}: its loss on zero forces and inputs is {value.tolist()}, expected "
+                        "finite values")
     try:
         evaluation = task.evaluate(np.zeros((N_TAXELS, N_AXES)))
     except Exception as err:  # noqa: BLE001
