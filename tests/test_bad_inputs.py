@@ -568,3 +568,26 @@ def test_a_run_refuses_steps_seeds_and_a_warmup_that_are_not_counts_before_the_a
     assert Watched.calls == 0  # refused before the trial started
     # the path of a model file is taken as the model it holds (before: AttributeError on a str)
     assert len(run_control(str(model_file), "foam", 1, steps=2, warmup=0).errors) == 2
+
+
+def test_settings_objects_of_the_wrong_type_are_one_line_before_the_arm_moves(model_file):
+    from ttnpb.config import ConfigError
+    from ttnpb.experiments.control import run_control
+    from ttnpb.planning.policies import ControllerError
+    from ttnpb.robot.factory import create_robot
+
+    for kwargs, error, message in [
+            # {} was taken for the defaults, a dict with fields failed at its first attribute deep in the run
+            ({"wipe_config": {}}, ControllerError, "wipe_config: expected a WipeConfig .*got dict"),
+            ({"planner": {"horizon": 4}}, ConfigError, "planner config: expected a PlannerConfig .*got dict"),
+            ({"controller": "online", "recognition": {"buffer_size": 4}}, ConfigError,
+             "recognition config: expected a RecognitionConfig .*got dict"),
+            ({"sim_config": {"arm": 1}}, ConfigError, "SimRobot config: expected a SimConfig .*got dict")]:
+        with pytest.raises(error, match=f"^{message}"):
+            run_control(model_file, "foam", 1, steps=2, **kwargs)
+    with pytest.raises(ConfigError, match="SimRobot config: expected a SimConfig"):
+        create_robot("sim", surface="foam", sim_config=5)
+    # a bare loss function is a task, as docs/tasks.md says (before: "cannot import module '<function ...'")
+    run = run_control(model_file, "foam", lambda forces, u: forces[..., 2].mean(dim=(1, 2)), steps=2,
+                      warmup=0)
+    assert run.task == "<lambda>" and len(run.errors) == 2

@@ -317,3 +317,45 @@ def test_a_bad_action_is_refused_with_one_line_and_the_episode_goes_on(env, acti
         env.step(action)
     _, reward, terminated, _, info = env.step(basic_agent(env)(observation))  # nothing was sent
     assert np.isfinite(reward) and not terminated and info["step"] == 1
+
+
+def test_bad_settings_and_tasks_are_refused_at_construction():
+    from ttnpb.planning.tasks import TaskError
+    from ttnpb.sim.materials import UnknownSurfaceError
+
+    for kwargs, message in [({"wipe_config": {"gains": 1}}, "WipeEnv wipe_config: expected a WipeConfig"),
+                            ({"wipe_config": {}}, "got dict"),  # not taken for the defaults
+                            ({"sim_config": 5}, "WipeEnv sim_config: expected a SimConfig"),
+                            ({"robot": 5}, "WipeEnv robot: expected a ttnpb Robot"),
+                            ({"flat_observation": "no"}, "flat_observation = 'no': expected True or False")]:
+        with pytest.raises(EnvError, match=message):
+            WipeEnv(**kwargs)
+    with pytest.raises(UnknownSurfaceError, match="unknown surface 'lava'"):  # not at the first reset()
+        WipeEnv(surface="lava")
+    # a loss of the wrong shape or one that is NaN fails its trial call, not at the first step
+    with pytest.raises(TaskError, match=r"loss returned shape \(\), expected \(2,\)"):
+        WipeEnv(task=lambda forces, u: forces.sum())
+    with pytest.raises(TaskError, match="expected finite values"):
+        WipeEnv(task=lambda forces, u: forces.sum(dim=(1, 2, 3)) * float("nan"))
+
+
+def test_bad_reset_options_leave_the_environment_as_it_was(env):
+    from ttnpb.robot.surface import SurfaceRefError
+    from ttnpb.sim.materials import UnknownSurfaceError
+
+    env.reset(seed=0)
+    for options, error, message in [([("surface", "desk")], EnvError, "expected a dict"),
+                                    ("surface", EnvError, "expected a dict"),
+                                    ({"surface": "lava"}, UnknownSurfaceError, "unknown surface 'lava'"),
+                                    ({"surface": None}, SurfaceRefError, "surface None")]:
+        with pytest.raises(error, match=message):
+            env.reset(seed=0, options=options)
+        assert env.surface == "foam" and env.surface_name == "foam"
+    _, info = env.reset(seed=0)  # before: every later reset failed on the refused surface
+    assert info["surface"] == "foam"
+
+
+def test_a_complex_action_is_refused_not_cast_to_its_real_part(env):
+    env.reset(seed=0)
+    with pytest.raises(EnvError, match="is complex; expected 3 real numbers"):
+        env.step(np.array([0.5j, 0.0, 0.0]))

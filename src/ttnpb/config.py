@@ -248,6 +248,18 @@ def check_seed(where: str, value: Any, error: type[TTNPBError] = ConfigError) ->
     return int(value)
 
 
+def config_or_default(where: str, value: Any, cls: type[T], error: type[TTNPBError] = ConfigError) -> T:
+    """``value`` if it is a ``cls``, the defaults ``cls()`` if it is None; else ``error`` naming ``where``
+    (a settings object given from Python: a dict, or an empty one that ``value or cls()`` would take for
+    the defaults, is refused in one line rather than failing at its first attribute deep inside a run)."""
+    if value is None:
+        return cls()
+    if not isinstance(value, cls):
+        raise error(f"{where}: expected a {cls.__name__} (or None for the defaults), got "
+                    f"{type(value).__name__}")
+    return value
+
+
 def check_count(where: str, value: Any, error: type[TTNPBError] = ConfigError) -> int:
     """``value`` if it is a positive integer (a number of seeds, runs, steps); else ``error`` naming
     ``where``."""

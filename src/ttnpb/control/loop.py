@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from ttnpb.arm.pose import start_pose
-from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, check_seed
+from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, check_seed, config_or_default
 from ttnpb.control.proportional import ProportionalController
 from ttnpb.robot.base import Observation, Robot
 from ttnpb.robot.safety import INPUT_NOT_FINITE, SafetyMonitor, SafetyStop, SafetyViolation, first_not_finite
@@ -118,7 +118,7 @@ class WipeSession:
     def __init__(self, robot: Robot, config: WipeConfig | None = None,
                  surface_path: SurfacePath | None = None) -> None:
         self.robot = robot
-        self.config = config or WipeConfig()
+        self.config = config_or_default("wipe config", config, WipeConfig)
         # None: the flat-plane path; otherwise the path, tilt and press direction follow a fitted surface
         self.surface_path = surface_path
         self.controller = self._new_controller()

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, is_integer
+from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, config_or_default, is_integer
 from ttnpb.control.loop import ConstantInput, InputPolicy, WipeSession
 from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
@@ -51,6 +52,7 @@ from ttnpb.planning.tasks import LossFn, Task, load_task
 from ttnpb.robot.base import Observation, Robot
 from ttnpb.robot.surface import SurfaceLike, surface_ref
 from ttnpb.sensor.layout import N_AXES, N_FORCE, N_TAXELS
+from ttnpb.sim.config import SimConfig
 
 OBSERVATION_KEYS = ("forces", "position", "previous_action")
 FORCE_BOUND = 1.0e4  # [sensor unit] observation bound on each force component (the safety limit is 600)
@@ -102,17 +104,23 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise EnvError(f"WipeEnv render_mode = {render_mode!r}: expected one of "
                            f"{self.metadata['render_modes']} or None")
+        if not isinstance(flat_observation, bool | np.bool_):
+            raise EnvError(f"WipeEnv flat_observation = {flat_observation!r}: expected True or False")
+        if robot is not None and not isinstance(robot, Robot):
+            raise EnvError(f"WipeEnv robot: expected a ttnpb Robot (or None for a simulator made here), got "
+                           f"{type(robot).__name__}")
         self.task = self._resolve_task(task)
         self.max_steps = max_steps
         self.flat_observation = bool(flat_observation)
-        self.config = wipe_config or WipeConfig()
-        self.sim_config = sim_config
-        self.surface = surface
+        self.config = config_or_default("WipeEnv wipe_config", wipe_config, WipeConfig, EnvError)
+        self.sim_config = None if sim_config is None else config_or_default("WipeEnv sim_config", sim_config,
+                                                                            SimConfig, EnvError)
+        self._robot = robot
+        self._owns_robot = robot is None
+        self.surface = surface  # checked here: an unknown name fails now, not at the first reset()
         self.violation_penalty = float(violation_penalty)
         self.render_mode = render_mode
         self.render_size = (int(render_size[0]), int(render_size[1]))
-        self._robot = robot
-        self._owns_robot = robot is None
         # the surface the robot is on now: a given robot is taken to be on ``surface`` (a simulator says)
         self._robot_surface: Any = getattr(robot, "surface", surface) if robot is not None else None
         if robot is not None:
@@ -141,10 +149,8 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
     # -- conversions ------------------------------------------------------------------------------
     @staticmethod
     def _resolve_task(task: Any) -> Task:
-        if isinstance(task, (int, str, Task)):
-            return load_task(task)
-        if callable(task):
-            return Task(name=getattr(task, "__name__", "custom"), loss=task)
+        if (isinstance(task, numbers.Integral | str | Task) and not isinstance(task, bool)) or callable(task):
+            return load_task(task)  # a Task or a loss passes its trial call here, before any step
         raise EnvError(f"WipeEnv task = {task!r}: expected 1, 2, 3, a dotted path, a Task or a loss callable")
 
     def input_from_action(self, action: np.ndarray) -> np.ndarray:
@@ -177,8 +183,16 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
 
     @surface.setter
     def surface(self, value: SurfaceLike) -> None:
+        label = self._surface_label_of(value)  # a bad surface is refused before anything changes
         self._surface = value
-        self._surface_label = _surface_name(value)  # once: a YAML path is read here, not every step
+        self._surface_label = label  # once: a YAML path is read here, not every step
+
+    def _surface_label_of(self, surface: SurfaceLike) -> str:
+        """The name of ``surface``, checked as the robot will take it: on a simulator (made here or given)
+        a name must be a preset (or UnknownSurfaceError lists them); a real arm's surface may be a label."""
+        robot = getattr(self, "_robot", None)
+        on_simulator = robot is None or getattr(robot, "backend", None) == "sim"
+        return surface_ref(surface, simulated=on_simulator).name
 
     @property
     def surface_name(self) -> str:
@@ -210,14 +224,18 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
 
     # -- Gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
-        super().reset(seed=seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise EnvError(f"WipeEnv.reset options = {options!r}: expected a dict such as "
+                           "{'surface': 'foam'}, or None")
         options = dict(options or {})
         unknown = sorted(set(options) - {"surface"})
         if unknown:
             raise EnvError(f"WipeEnv.reset options: unknown key(s) {unknown}; valid keys are ['surface']")
-        if "surface" in options:
-            self.surface = options["surface"]
-        robot = self._ensure_robot(self.surface)
+        surface = options.get("surface", self.surface)
+        label = self._surface_label_of(surface)  # a bad surface leaves the environment as it was
+        super().reset(seed=seed)
+        robot = self._ensure_robot(surface)
+        self._surface, self._surface_label = surface, label
         self._session = WipeSession(robot, self.config)
         trial_seed = int(self.np_random.integers(0, 2**31 - 1))
         obs = self._session.start(seed=trial_seed)
@@ -234,6 +252,8 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         if self._episode_over:
             raise EnvError("WipeEnv.step(): the episode has ended (terminated or truncated); call reset()")
         session = self._session
+        if np.iscomplexobj(action):  # numpy would drop the imaginary part with a warning
+            raise EnvError(f"WipeEnv.step(): action {action!r} is complex; expected 3 real numbers")
         try:
             action = np.asarray(action, dtype=np.float32)
         except (TypeError, ValueError):

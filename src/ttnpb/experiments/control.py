@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import WipeConfig, check_count, check_seed, is_integer
+from ttnpb.config import WipeConfig, check_count, check_seed, config_or_default, is_integer
 from ttnpb.control.loop import StepRecord, run_wipe
 from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
@@ -164,7 +164,7 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     if isinstance(model, (str, Path)):
         model = load_model(model)
     task = load_task(task)
-    wipe_config = wipe_config or WipeConfig()
+    wipe_config = config_or_default("wipe_config", wipe_config, WipeConfig, ControllerError)
     on_simulator = robot.backend == "sim" if robot is not None else backend == "sim"
     ref = surface_ref(surface, simulated=on_simulator)
     surface_name = ref.name

@@ -21,7 +21,15 @@ from typing import Any
 
 import numpy as np
 
-from ttnpb.config import PAPER_SIGMAS, ExplorationConfig, WipeConfig, check_count, check_seed, is_integer
+from ttnpb.config import (
+    PAPER_SIGMAS,
+    ExplorationConfig,
+    WipeConfig,
+    check_count,
+    check_seed,
+    config_or_default,
+    is_integer,
+)
 from ttnpb.control.loop import StepRecord, interruption_ends_the_study, run_wipe
 from ttnpb.errors import TTNPBError
 from ttnpb.execution import Executor, finished_units
@@ -146,7 +154,7 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
     surface = surface_ref(surface, simulated=on_simulator)
     change_to = None if change_to is None else surface_ref(change_to, simulated=on_simulator)
     sigmas = PAPER_SIGMAS[sigma] if isinstance(sigma, str) else tuple(sigma)
-    wipe_config = wipe_config or WipeConfig()
+    wipe_config = config_or_default("wipe_config", wipe_config, WipeConfig, RecognitionError)
     walk = RandomWalkInput(ExplorationConfig(sigma_theta=sigmas[0], sigma_z=sigmas[1]),
                            wipe_config.input_range, seed=seed)
     fed = [_FedEstimator(kind, make_estimator(kind, model.network, encoder, recognition, detector),

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ttnpb.config import ConfigError, check_field_types
+from ttnpb.config import ConfigError, check_field_types, config_or_default
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.model.features import PositionFeatureError, sequence_position_features, uses_orientation
@@ -130,7 +130,7 @@ class PBEstimator(_StepFeeder):
                  initial_pb: np.ndarray | None = None, *, folded: bool = True) -> None:
         self.network = network.eval()
         self.folded = FoldedTTNPB(network) if folded else None  # None: the update runs buffer_loss
-        self.config = config or RecognitionConfig()
+        self.config = config_or_default("recognition config", config, RecognitionConfig)
         n = self.config.buffer_size
         self._forces: deque[torch.Tensor] = deque(maxlen=n)  # each (72,) F_t
         # each (N_x,) x_t as the model's position features name it (ttnpb.model.features)

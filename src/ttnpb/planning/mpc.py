@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ttnpb.config import BASIC_INPUT, ConfigError, InputRange, check_field_types
+from ttnpb.config import BASIC_INPUT, ConfigError, InputRange, check_field_types, config_or_default
 from ttnpb.model.features import position_features, uses_orientation
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
@@ -82,7 +82,7 @@ class GradientOptimizer:
     """
 
     def __init__(self, config: PlannerConfig | None = None, lower: float = -1.0, upper: float = 1.0) -> None:
-        self.config = config or PlannerConfig()
+        self.config = config_or_default("planner config", config, PlannerConfig)
         self.lower, self.upper = lower, upper
         self.gammas = self.config.step_sizes()  # (N,)
         self.losses: list[float] = []  # loss of the kept sequence: before, then after each iteration
@@ -190,7 +190,7 @@ class MPCPolicy:
         self.task = task
         self.estimator = estimator
         self.fixed_pb = None if pb is None else torch.as_tensor(np.asarray(pb, np.float64)).reshape(1, 2)
-        self.planner = planner or PlannerConfig()
+        self.planner = config_or_default("planner config", planner, PlannerConfig)
         self.optimizer = GradientOptimizer(self.planner)
         self.scaler = InputScaler(input_range)
         self.initial_input = torch.tensor(initial_input, dtype=torch.float32)

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.distance import pdist
 
-from ttnpb.config import WipeConfig
+from ttnpb.config import WipeConfig, config_or_default
 from ttnpb.control.loop import ConstantInput, InputPolicy
 from ttnpb.errors import TTNPBError
 from ttnpb.model.recognition import RecognitionConfig, make_estimator
@@ -109,7 +109,7 @@ def make_policy(model, task: Task, pb: np.ndarray | str | None, planner: Planner
     """The input policy for a resolved PB (:func:`resolve_pb`). For ``"online"``, ``estimator`` names the
     online PB estimator (paper | encoder | hybrid, :func:`~ttnpb.model.recognition.make_estimator`;
     the last two need ``encoder``, a :class:`~ttnpb.model.encoder.FittedEncoder`)."""
-    wipe_config = wipe_config or WipeConfig()
+    wipe_config = config_or_default("wipe_config", wipe_config, WipeConfig, ControllerError)
     if pb is None:
         return ConstantInput()
     if isinstance(pb, str):

@@ -37,7 +37,7 @@ import numpy as np
 
 from ttnpb.arm.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_rpy
 from ttnpb.arm.pose import PoseTarget, start_pose
-from ttnpb.config import WipeConfig
+from ttnpb.config import WipeConfig, config_or_default
 from ttnpb.robot.base import Observation, Robot
 from ttnpb.robot.surface import SurfaceLike, simulated_spec
 from ttnpb.sensor.layout import N_TAXELS
@@ -63,8 +63,8 @@ class SimRobot(Robot):
     def __init__(self, surface: SurfaceLike = "desk", config: SimConfig | None = None,
                  wipe: WipeConfig | None = None, shape: str | Path | SurfaceShape | None = None) -> None:
         super().__init__()
-        self.config = config or SimConfig()
-        self.wipe = wipe or WipeConfig()
+        self.config = config_or_default("SimRobot config", config, SimConfig)
+        self.wipe = config_or_default("SimRobot wipe", wipe, WipeConfig)
         self.surface = simulated_spec(surface)
         self.shape = get_shape(shape)
         self.placed_shape: PlacedShape | None = None
