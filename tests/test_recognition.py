@@ -216,21 +216,29 @@ def _trained_model(network: TTNPB, surface_pbs: dict[str, list[float]]) -> Train
                         TrainConfig(network=network.config))
 
 
-def test_fit_pb_recovers_the_pb_of_a_recording_and_names_the_nearest_surface() -> None:
-    network = _pb_sensitive_network()
-    model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5], "paper": [0.0, 0.9]})
-    true_pb = torch.tensor([[0.4, -0.3]])
-    rng = np.random.default_rng(3)
-    steps = 41
+def _generated_recording(network: TTNPB, pb: list[float], steps: int, seed: int
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A recording (forces (1, steps, 72), position (1, steps, 3), inputs (1, steps, 3)) that ``network``
+    generates with the PB ``pb``, step by step from a random F_0 under random x and u."""
+    rng = np.random.default_rng(seed)
     forces = torch.as_tensor(rng.normal(80, 40, (1, steps, 72)), dtype=torch.float32)
     position = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
     inputs = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
     state = None
-    with torch.no_grad():  # a recording the model generates with the true PB, step by step from F_0
+    with torch.no_grad():
         for t in range(steps - 1):
             predicted, state = network(forces[:, t : t + 1], position[:, t : t + 1], inputs[:, t : t + 1],
-                                       true_pb, state)  # (1, 1, 72)
+                                       torch.tensor([pb]), state)  # (1, 1, 72)
             forces[:, t + 1] = predicted[:, 0]
+    return forces, position, inputs
+
+
+def test_fit_pb_recovers_the_pb_of_a_recording_and_names_the_nearest_surface() -> None:
+    network = _pb_sensitive_network()
+    model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5], "paper": [0.0, 0.9]})
+    true_pb = torch.tensor([[0.4, -0.3]])
+    steps = 41
+    forces, position, inputs = _generated_recording(network, [0.4, -0.3], steps, seed=3)  # with the true PB
     # forces as the loop records them: (24, 3) per step
     trial = Trial("new", "unknown", (10.0, 30.0), forces[0].numpy().reshape(steps, 24, 3),
                   position[0].numpy(), inputs[0].numpy())
@@ -263,17 +271,8 @@ def test_surface_distances_take_the_nearest_of_each_surfaces_trained_pbs_and_the
 def test_a_fit_held_at_the_edge_of_its_box_says_so() -> None:
     network = _pb_sensitive_network()
     model = _trained_model(network, {"desk": [-0.8, 0.7], "foam": [0.6, -0.5]})
-    rng = np.random.default_rng(5)
-    steps = 30
-    forces = torch.as_tensor(rng.normal(80, 40, (1, steps, 72)), dtype=torch.float32)
-    position = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
-    inputs = torch.as_tensor(rng.normal(0, 1, (1, steps, 3)), dtype=torch.float32)
-    state = None
-    with torch.no_grad():  # generated with the PB (0.4, -0.3) step by step, then fitted in a box without it
-        for t in range(steps - 1):
-            predicted, state = network(forces[:, t : t + 1], position[:, t : t + 1], inputs[:, t : t + 1],
-                                       torch.tensor([[0.4, -0.3]]), state)
-            forces[:, t + 1] = predicted[:, 0]
+    # generated with the PB (0.4, -0.3), then fitted in a box without it
+    forces, position, inputs = _generated_recording(network, [0.4, -0.3], 30, seed=5)
     log = {"forces": forces[0].numpy(), "positions": position[0].numpy(), "inputs": inputs[0].numpy()}
     free = fit_pb(model, log)
     assert not free.at_bound and np.linalg.norm(free.pb - [0.4, -0.3]) < 0.1, free.pb
