@@ -231,11 +231,10 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
         unknown = sorted(set(options) - {"surface"})
         if unknown:
             raise EnvError(f"WipeEnv.reset options: unknown key(s) {unknown}; valid keys are ['surface']")
-        surface = options.get("surface", self.surface)
-        label = self._surface_label_of(surface)  # a bad surface leaves the environment as it was
+        if "surface" in options:
+            self.surface = options["surface"]  # a bad surface is refused and leaves the environment as it was
         super().reset(seed=seed)
-        robot = self._ensure_robot(surface)
-        self._surface, self._surface_label = surface, label
+        robot = self._ensure_robot(self.surface)
         self._session = WipeSession(robot, self.config)
         trial_seed = int(self.np_random.integers(0, 2**31 - 1))
         obs = self._session.start(seed=trial_seed)

@@ -430,7 +430,9 @@ def resume_path(out_path: str | Path) -> Path:
 
 
 def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequence[Sequences],
-                     where: str) -> None:
+                     digest: str, where: str) -> None:
+    """Raise ModelFileError unless the checkpoint ``state`` continues this training: its format, config
+    (but the resumable fields), trials and the :func:`data_digest` ``digest`` of ``sequences``."""
     if state.get("format") != TRAIN_STATE_FORMAT or state.get("version") != TRAIN_STATE_VERSION:
         raise ModelFileError(f"{where}: not a ttnpb training checkpoint of version {TRAIN_STATE_VERSION}")
     current = to_dict(config)
@@ -445,7 +447,7 @@ def _check_resumable(state: dict[str, Any], config: TrainConfig, sequences: Sequ
     if [list(t) for t in state["trials"]] != trials:
         raise ModelFileError(f"{where}: cannot resume: the dataset's trials (names, lengths) differ from "
                              "the checkpoint's")
-    digest = data_digest(sequences)  # a checkpoint written before it was kept has none: names, lengths do
+    # a checkpoint written before the digest was kept has none: its names and lengths are checked above
     if state.get("data_digest", digest) != digest:
         raise ModelFileError(f"{where}: cannot resume: the dataset's recorded steps differ from the ones "
                              "the checkpoint trained on (another dataset with the same trials?)")
@@ -507,7 +509,7 @@ def train_on_trials(
         elapsed = 0.0
         if resume and checkpoint_path.is_file():
             state = read_torch_file(checkpoint_path, what="training checkpoint")
-            _check_resumable(state, config, sequences, str(checkpoint_path))
+            _check_resumable(state, config, sequences, digest, str(checkpoint_path))
             network.load_state_dict(state["network"])
             with torch.no_grad():
                 pbs.copy_(state["pbs"])

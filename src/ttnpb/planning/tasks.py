@@ -214,8 +214,6 @@ def load_task(spec: int | str | Task | LossFn) -> Task:
     by its own loss on the measured frame, smoothing added as for the paper's tasks). A Task or a loss
     given from Python passes the same trial call (:func:`check_task`) as one loaded by its path.
     """
-    if any(spec is task for task in PAPER_TASKS.values()) or spec is TASK2_RELATIVE:
-        return spec  # type: ignore[return-value]
     if isinstance(spec, Task):
         return check_task(spec)
     if callable(spec) and not isinstance(spec, type):
