@@ -5,13 +5,15 @@ other 4 as one batch; 3 iterations) and the LSTM state advance.
     taskset -c 0 .venv/bin/python benchmarks/bench_control_step.py --threads 1 [--steps 100]
         [--model runs/demo/model/ttnpb.pt] [--smoke]
 
-Runs two policies on the same observations, step by step in turn, so that both see the same machine state:
-the reference path (``MPCPolicy(..., folded=False)`` with ``PBEstimator(..., folded=False)``: the network's
-own ``TTNPB.rollout`` and ``forward``) and the default folded path (:mod:`ttnpb.model.folded`). Prints the
-median and p99 [ms] of the whole step and of its two parts for each, and the ratio of the medians
-(folded / reference) and the largest difference of the applied inputs between the two. Without --model
-the paper-size TTNPB with random weights is used (the cost does not depend on the weights). The 5 Hz budget
-is 200 ms; the aim is a median under 10 ms.
+Runs three policies on the same observations, step by step in turn, so that all see the same machine
+state: the reference path (``MPCPolicy(..., folded=False)`` with ``PBEstimator(..., folded=False)``: the
+network's own ``TTNPB.rollout`` and ``forward``), the folded network's PyTorch code alone
+(``FoldedTTNPB(network, compiled=False)``) and the default folded path with its compiled kernels
+(:mod:`ttnpb.model.folded`, :mod:`ttnpb.model.kernels`). Prints the median and p99 [ms] of the whole step
+and of its two parts for each, the ratios of the medians to the reference's and the compiled path's to the
+PyTorch code's, and the largest difference of the applied inputs from the reference's (absolute, and
+relative to |u| there: u is of order 1 to 300). Without --model the paper-size TTNPB with random weights is
+used (the cost does not depend on the weights). The 5 Hz budget is 200 ms; the aim is a median under 10 ms.
 
 It also prints the **arithmetic floor**: the matrix products one control step needs at the least
 (:func:`_products`: the PB update's 3 x (forward + input-gradient backward) over the 30-step buffer at
@@ -20,19 +22,7 @@ rollouts of 4 steps, one at B = 1 with backward, two at B = 4 with the kept cand
 B = 4 without, plus the state advance; no weight gradients) and the time they take at this core's
 measured sgemm speed for each shape (``torch.mm``, one thread).
 
-Measured on one core of a 2-core AMD EPYC VM (Zen 1, torch 2.13, MKL), ``taskset -c 0 ... --model
-runs/demo/model/ttnpb.pt --threads 1 --steps 100``, quiet machine, one run: the folded step took 28.7 ms
-median, 32.2 ms p99, against the reference's 55.4 / 61.7 ms (ratio 0.52; PB update 13.4 vs 15.9 ms, MPC
-15.3 vs 39.5 ms; the largest difference of the applied inputs 9e-5). The floor: 177 MFLOP per step (PB
-update 128, MPC 49); sgemm on this core reaches 37.8 GFLOP/s at the best of these shapes (M = 30) and
-11-22 GFLOP/s at M = 1-4, 21.2 GFLOP/s over the step's products, so the products alone take 8.3 ms (PB
-update 5.2, MPC 3.1): the step is 3.4 times its floor (PB update 2.6, MPC 5.0). A median under 10 ms would
-need nearly all of the rest to vanish: about 1500 tensor operations at 3-5 µs each whatever their size,
-the oneDNN LSTM's 360 sequential cell steps per PB update (~7.3 ms), autograd's nodes for the task's loss.
-With ``--threads 2``: 30.0 ms (reference 59.5 ms). Before this round (5 candidates per iteration, autograd
-through the rollout and through the PB update's encoder and decoder) the folded step took 32.6 ms (PB
-update 13.8, MPC 18.8). Later rounds, the levers tried with their figures and where the time goes:
-benchmarks/README.md (Control step).
+The figures, the levers tried and where the time goes: benchmarks/README.md (Control step).
 """
 
 from __future__ import annotations
@@ -44,6 +34,7 @@ import numpy as np
 import torch
 
 from ttnpb.arm.pose import PoseTarget
+from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.model.recognition import PBEstimator
 from ttnpb.planning.mpc import MPCPolicy
@@ -130,8 +121,10 @@ def _observation(rng: np.random.Generator) -> Observation:
 class _TimedPolicy:
     """An adaptive MPC policy whose PB update is timed apart from the rest of the step."""
 
-    def __init__(self, network: TTNPB, folded: bool) -> None:
+    def __init__(self, network: TTNPB, folded: bool, compiled: bool = True) -> None:
         self.estimator = PBEstimator(network, folded=folded)
+        if folded and not compiled:  # the folded network's PyTorch code alone (the planner shares it)
+            self.estimator.folded = FoldedTTNPB(network, compiled=False)
         self.policy = MPCPolicy(network, TASK1, estimator=self.estimator, folded=folded)
         self.total: list[float] = []
         self.update: list[float] = []
@@ -184,15 +177,23 @@ def main() -> None:
     else:
         torch.manual_seed(0)
         network = TTNPB().eval()
-    runs = {"reference": _TimedPolicy(network, folded=False), "folded": _TimedPolicy(network, folded=True)}
+    runs = {"reference": _TimedPolicy(network, folded=False),
+            "folded, PyTorch": _TimedPolicy(network, folded=True, compiled=False),
+            "folded": _TimedPolicy(network, folded=True)}
     rng = np.random.default_rng(0)
     observations = [_observation(rng) for _ in range(args.steps + WARM_UP)]
     for run in runs.values():
         run.policy.reset(observations[0])
-    largest_difference = 0.0
+    # per path: the largest |u - u_reference| and that difference relative to |u_reference| there
+    differences = {name: (0.0, 0.0) for name in list(runs)[1:]}
     for step, obs in enumerate(observations):
-        inputs = [run(step, obs) for run in runs.values()]  # in turn: the same machine state for both
-        largest_difference = max(largest_difference, float(np.abs(inputs[0] - inputs[1]).max()))
+        inputs = {name: run(step, obs) for name, run in runs.items()}  # in turn: the same machine state
+        for name in differences:
+            gap = np.abs(inputs[name] - inputs["reference"])  # (3,)
+            worst = int(np.argmax(gap))
+            if gap[worst] > differences[name][0]:
+                magnitude = max(abs(float(inputs["reference"][worst])), 1.0)
+                differences[name] = (float(gap[worst]), float(gap[worst]) / magnitude)
 
     planner = runs["folded"].policy.planner
     buffer = runs["folded"].estimator.n_transitions
@@ -206,10 +207,14 @@ def main() -> None:
         print(_summary("  control step (PB + MPC)", total))
         print(_summary("    PB update (3 epochs)", update))
         print(_summary("    MPC + LSTM state", plan))
-    ratios = np.asarray(medians["folded"]) / np.asarray(medians["reference"])
-    print(f"folded / reference (medians): step {ratios[0]:.3f}, PB update {ratios[1]:.3f}, "
-          f"MPC {ratios[2]:.3f}")
-    print(f"largest difference of the applied inputs u between the two paths: {largest_difference:.3g}")
+    for name, (gap, relative) in differences.items():
+        ratios = np.asarray(medians[name]) / np.asarray(medians["reference"])
+        print(f"{name} / reference (medians): step {ratios[0]:.3f}, PB update {ratios[1]:.3f}, "
+              f"MPC {ratios[2]:.3f}; largest difference of the applied inputs u from the reference's "
+              f"{gap:.3g} ({relative:.2g} of |u| there)")
+    ratios = np.asarray(medians["folded"]) / np.asarray(medians["folded, PyTorch"])
+    print(f"folded / folded, PyTorch (medians, what the compiled kernels give): step {ratios[0]:.3f}, "
+          f"PB update {ratios[1]:.3f}, MPC {ratios[2]:.3f}")
     config = runs["folded"].estimator.config
     pb, mpc = _products(network, buffer, config.epochs, planner.horizon, planner.n_step_sizes - 1,
                         planner.iterations)

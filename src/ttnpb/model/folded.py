@@ -19,12 +19,20 @@ than arithmetic. :class:`FoldedTTNPB` computes the same function with:
 For a whole sequence (the PB update's buffer) the LSTM stays the network's own ``nn.LSTM`` call (oneDNN), its
 parameters detached (:meth:`FoldedTTNPB.sequence_hidden`).
 
+**Compiled kernels.** For a float32 network (:attr:`FoldedTTNPB.compiled`) the two hot paths of a control
+step run as compiled loops instead of PyTorch operations (:mod:`ttnpb.model.kernels`, numba): the
+planner's rollout with its written-out backward (:meth:`FoldedTTNPB.rollout_from` without a gradient to
+the start), and the PB update's buffer loss with its gradient to p
+(:meth:`FoldedTTNPB.buffer_loss_function`). They compute the same function, to float32 round-off; the
+PyTorch code below stays for the other cases (float64 networks, gradients to the start, the LSTM state).
+
 **The planner's gradient is written out.** When only the inputs u need a gradient,
 :meth:`FoldedTTNPB.rollout_from` is one autograd node (``_Rollout``): its forward keeps, per step, the
 tanh outputs of every layer and the LSTM gates' factors; its backward (:meth:`FoldedTTNPB._backward`)
 runs the steps in reverse with one product per layer. With a gradient to a tensor of the start (p, F_t,
 the state) or with ``return_state`` the same operations are recorded by autograd instead.
-tests/test_folded.py proves predictions and gradients equal to the reference's to round-off.
+tests/test_folded.py proves predictions and gradients equal to the reference's to round-off, and
+tests/test_kernels.py the compiled kernels equal to the PyTorch code.
 
 The folded weights are detached copies in the network's dtype (folded in float64); gradients flow to the
 inputs (u, p, F), never to the weights. :meth:`FoldedTTNPB.refresh` (called once per control step by its
@@ -40,13 +48,17 @@ units ([mm], [deg]), inputs u in raw units.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from itertools import chain
 
+import numpy as np
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
+from ttnpb.model import kernels
 from ttnpb.model.network import TTNPB, LSTMState
 
 _tanh_backward = torch.ops.aten.tanh_backward  # (grad, tanh(z)) -> grad (1 - tanh(z)^2)
@@ -64,6 +76,24 @@ class RolloutStart:
     recurrent: tuple[torch.Tensor, ...]  # per LSTM layer (Bc, 4U): h_t W_hh + b_ih + b_hh of step 0
     cells: tuple[torch.Tensor, ...]  # per LSTM layer (Bc, U): the cell state c_t
     first_back: torch.Tensor  # (E, 72 + 3) [W_F | input_weight]^T: the first layer's backward to F and u
+
+    @cached_property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The start as the compiled rollout takes it (:mod:`ttnpb.model.kernels`): float32 numpy views,
+        the recurrent terms and cells stacked per layer, (L, Bc, 4U) and (L, Bc, U); built once per plan."""
+        tensors = {"held": self.held_term, "start_forces": self.forces, "forces_term": self.forces_term,
+                   "input_weight": self.input_weight, "recurrent": torch.stack(self.recurrent),
+                   "cells": torch.stack(self.cells), "back_first": self.first_back}
+        return {name: np.ascontiguousarray(t.detach().numpy()) for name, t in tensors.items()}
+
+
+BufferLoss = Callable[..., tuple[torch.Tensor | None, torch.Tensor]]  # p (1, 2) -> loss (), dL/dp (1, 2)
+
+
+def _numpy_views(**tensors: torch.Tensor | list[torch.Tensor]) -> dict:
+    """Each tensor as a numpy view of its data, each list of tensors as a tuple of them."""
+    return {name: tuple(t.numpy() for t in value) if isinstance(value, list) else value.numpy()
+            for name, value in tensors.items()}
 
 
 def _signature(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
@@ -85,11 +115,13 @@ class FoldedTTNPB:
 
     ``step`` equals ``network(forces[:, None], position[:, None], inputs[:, None], pb, state)``,
     ``rollout`` equals ``network.rollout``; ``start`` + ``rollout_from`` split the rollout into the part a
-    plan shares and the part that depends on u.
+    plan shares and the part that depends on u. ``compiled=False``: never the compiled kernels (the
+    PyTorch code alone, which tests and benchmarks compare them with).
     """
 
-    def __init__(self, network: TTNPB) -> None:
+    def __init__(self, network: TTNPB, compiled: bool = True) -> None:
         self.network = network
+        self._compile = compiled  # False: the PyTorch code only (tests and benchmarks compare)
         self._tensors: list[torch.Tensor] = []
         self._signature: tuple[tuple[int, int], ...] = ()
         self.rebuild()
@@ -183,6 +215,33 @@ class FoldedTTNPB:
         ]
         self._back_lstm_input = [w[:, : w.shape[1] - units].contiguous() for w in self._back_lstm]  # (4U, in)
 
+        # the same weights as numpy views (no copies) for the compiled kernels: float32 networks with at
+        # least two encoder layers and one hidden decoder layer (numba takes no empty tuples); else None
+        self._arrays: dict | None = None
+        if self._compile and dtype == torch.float32 and self.encoder and self.decoder:
+            self._back_lstm_recurrent = [w[:, w.shape[1] - units :].contiguous() for w in self._back_lstm]
+            self._arrays = {
+                "encoder_widths": [self.w_force.shape[1]] + [w.shape[1] for w, _ in self.encoder],
+                "decoder_widths": [w.shape[1] for w, _ in self.decoder],
+                **_numpy_views(
+                    encoder_w=[w for w, _ in self.encoder], encoder_b=[b for _, b in self.encoder],
+                    lstm_ih=[w for w, _, _ in self.lstm], lstm_hh=[w for _, w, _ in self.lstm],
+                    lstm_b=[b for _, _, b in self.lstm],
+                    decoder_w=[w for w, _ in self.decoder], decoder_b=[b for _, b in self.decoder],
+                    back_encoder=self._back_encoder, back_lstm=self._back_lstm,
+                    back_lstm_input=self._back_lstm_input, back_lstm_recurrent=self._back_lstm_recurrent,
+                    back_decoder=self._back_decoder,
+                    w_out=self.w_out, b_out=self.b_out, w_force=self.w_force, w_pb=self.w_pb,
+                    back_out=self._back_out),
+            }
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the planner's rollout and the PB update's loss run as compiled kernels
+        (:mod:`ttnpb.model.kernels`): float32 networks with at least two encoder layers and a hidden decoder
+        layer, unless made with ``compiled=False``; else the PyTorch code here."""
+        return self._arrays is not None
+
     # -- pieces -------------------------------------------------------------------------------------------
     def first_layer(self, forces: torch.Tensor, position: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """The first layer's pre-activation without the PB term: W_F F + W_x x + W_u u + b.
@@ -228,6 +287,30 @@ class FoldedTTNPB:
         hidden, _, _ = torch.ops.aten.lstm.input(encoded, [zeros, zeros], self._lstm_parameters, True,
                                                  lstm.num_layers, 0.0, False, False, True)
         return hidden
+
+    def buffer_loss_function(self, fixed: torch.Tensor, forces: torch.Tensor, targets: torch.Tensor,
+                             std: torch.Tensor) -> BufferLoss | None:
+        """The PB update's buffer loss and gradient as one compiled call
+        (:func:`ttnpb.model.kernels.buffer_loss_and_grad`), for the buffer's first-layer term without p
+        ``fixed`` (N, E), forces (N, 72) F_t, targets (N, 72) F_{t+1} and the forces' std (72,): a function
+        of p (1, 2) giving (loss (), dL/dp (1, 2)), with ``with_loss=False`` (None, dL/dp). None where the
+        kernels do not apply (:attr:`compiled`)."""
+        if not self._uses_kernels(fixed):
+            return None
+        w = self._arrays
+        arrays = [np.ascontiguousarray(t.detach().numpy()) for t in (fixed, forces, targets)]
+        inverse_std = (1.0 / std.detach().to(torch.float32)).numpy()
+
+        def loss_and_grad(pb: torch.Tensor, with_loss: bool = True
+                          ) -> tuple[torch.Tensor | None, torch.Tensor]:  # (1, 2) -> (), (1, 2)
+            loss, grad = kernels.buffer_loss_and_grad(
+                arrays[0], pb.detach().reshape(-1).numpy(), w["w_pb"], w["encoder_w"], w["encoder_b"],
+                w["lstm_ih"], w["lstm_hh"], w["lstm_b"], w["decoder_w"], w["decoder_b"], w["w_out"],
+                w["b_out"], self.predict_change, arrays[1], arrays[2], inverse_std, w["back_encoder"],
+                w["back_lstm_input"], w["back_lstm_recurrent"], w["back_decoder"], w["back_out"])
+            return (torch.tensor(loss) if with_loss else None), torch.from_numpy(grad).reshape(1, -1)
+
+        return loss_and_grad
 
     def encode_backward(self, grad: torch.Tensor, outputs: list[torch.Tensor]) -> torch.Tensor:
         """dL/d(the first layer's pre-activation) (B, E) from dL/d(the LSTM input) (B, 100), ``outputs``
@@ -278,14 +361,17 @@ class FoldedTTNPB:
         """Roll out on the model's own predictions from ``start`` with inputs (B, H, 3) u_t..u_{t+H-1};
         returns (B, H, 72) F_{t+1}..F_{t+H} and, with ``return_state``, the LSTM state after the last step.
 
-        Three ways to the same numbers: without a gradient to compute, the plain forward (in inference
-        mode inside); with a gradient to ``inputs`` only (the planner's case), one autograd node whose
-        forward records nothing and whose backward is written out (:class:`_Rollout`, :meth:`_backward`);
-        with a gradient to a tensor of ``start`` (p, F_t, the state) or with ``return_state``, autograd
-        through the same operations."""
+        Three ways to the same numbers: without a gradient to compute, the plain forward; with a gradient
+        to ``inputs`` only (the planner's case), one autograd node whose forward records nothing and whose
+        backward is written out (:class:`_Rollout`); in both, the compiled kernels where :attr:`compiled`
+        (:mod:`ttnpb.model.kernels`), else :meth:`_forward` and :meth:`_backward` in inference mode. With a
+        gradient to a tensor of ``start`` (p, F_t, the state) or with ``return_state``, autograd through
+        :meth:`_forward`'s operations."""
         start_grad = any(t.requires_grad for t in (start.forces, start.held_term, start.input_weight,
                                                     *start.recurrent, *start.cells))
         if not torch.is_grad_enabled() or not (inputs.requires_grad or start_grad):
+            if self._uses_kernels(inputs) and not return_state:
+                return torch.from_numpy(self._compiled_forward(start, inputs)[0]), None
             with torch.inference_mode():
                 predictions, hidden, cells, _ = self._forward(start, inputs, return_state, False)
         elif start_grad or return_state:  # autograd records the same operations
@@ -295,6 +381,47 @@ class FoldedTTNPB:
         # stacked outside inference mode: the results are ordinary tensors
         state = (torch.stack(hidden), torch.stack(cells)) if return_state else None  # (layers, B, U)
         return torch.stack(predictions, dim=1), state  # (B, H, 72)
+
+    def _uses_kernels(self, inputs: torch.Tensor) -> bool:
+        return self._arrays is not None and inputs.dtype == torch.float32
+
+    def _compiled_forward(self, start: RolloutStart, inputs: torch.Tensor) -> tuple[np.ndarray, tuple]:
+        """:meth:`_forward` as one compiled call (:func:`ttnpb.model.kernels.rollout_forward`): the
+        predictions (B, H, 72) and the caches :meth:`_compiled_backward` takes."""
+        w, s = self._arrays, start.arrays
+        u = np.ascontiguousarray(inputs.detach().numpy())  # (B, H, 3)
+        start_batch, n_input = s["start_forces"].shape[0], s["input_weight"].shape[0]
+        held_steps = s["held"].shape[1]
+        if (u.ndim != 3 or u.shape[0] != start_batch != 1 or u.shape[2] != n_input
+                or held_steps not in (1, u.shape[1])):
+            raise ValueError(f"FoldedTTNPB.rollout_from: inputs of shape {tuple(u.shape)} do not fit the "
+                             f"start (batch {start_batch}, {n_input} inputs, positions for {held_steps} "
+                             "steps)")
+        batch, horizon = u.shape[:2]
+        units, n_layers = self.lstm[0][1].shape[0], len(self.lstm)
+        predictions = np.empty((batch, horizon, self.w_force.shape[0]), np.float32)
+        caches = (tuple(np.empty((horizon, batch, n), np.float32) for n in w["encoder_widths"]),
+                  np.empty((n_layers, horizon, batch, 4 * units), np.float32),
+                  np.empty((n_layers, horizon, batch, units), np.float32),
+                  np.empty((n_layers, horizon, batch, units), np.float32),
+                  tuple(np.empty((horizon, batch, n), np.float32) for n in w["decoder_widths"]))
+        kernels.rollout_forward(u, s["input_weight"], s["held"], s["start_forces"], s["forces_term"],
+                                w["w_force"], w["encoder_w"], w["encoder_b"], w["lstm_ih"], w["lstm_hh"],
+                                w["lstm_b"], s["recurrent"], s["cells"], w["decoder_w"], w["decoder_b"],
+                                w["w_out"], w["b_out"], self.predict_change, predictions, *caches)
+        return predictions, caches
+
+    def _compiled_backward(self, start: RolloutStart, caches: tuple, grad: torch.Tensor, rows: list[int]
+                           ) -> torch.Tensor:
+        """dL/du (R, H, 3) of the batch rows ``rows`` from dL/dF of their predictions (R, H, 72), through
+        :func:`ttnpb.model.kernels.rollout_backward` on the caches of :meth:`_compiled_forward`."""
+        w = self._arrays
+        grad_rows = np.ascontiguousarray(grad.numpy(), dtype=np.float32)  # (R, H, 72)
+        grad_inputs = np.empty((len(rows), grad_rows.shape[1], start.input_weight.shape[0]), np.float32)
+        kernels.rollout_backward(grad_rows, np.asarray(rows, np.int64), start.arrays["back_first"],
+                                 w["back_encoder"], w["back_lstm"], w["back_decoder"], w["back_out"],
+                                 self.predict_change, *caches, grad_inputs)
+        return torch.from_numpy(grad_inputs)
 
     def _forward(self, start: RolloutStart, inputs: torch.Tensor, return_state: bool, keep: bool
                  ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list]:
@@ -418,36 +545,45 @@ class FoldedTTNPB:
 
 class _Rollout(torch.autograd.Function):
     """:meth:`FoldedTTNPB.rollout_from` as one autograd node: the forward without recording, the backward
-    written out (:meth:`FoldedTTNPB._backward`); gradients to the inputs only. Both run in inference mode
-    inside (cheaper per op); their results are stacked outside it, so they are ordinary tensors."""
+    written out (compiled where :attr:`FoldedTTNPB.compiled`, else :meth:`FoldedTTNPB._backward`);
+    gradients to the inputs only. The PyTorch forms run in inference mode inside (cheaper per op); their
+    results are stacked outside it, so they are ordinary tensors."""
 
     @staticmethod
     def forward(ctx, inputs: torch.Tensor, model: FoldedTTNPB, start: RolloutStart) -> torch.Tensor:
+        ctx.model, ctx.start = model, start
+        if model._uses_kernels(inputs):
+            predictions, ctx.cache = model._compiled_forward(start, inputs)
+            ctx.compiled = True
+            return torch.from_numpy(predictions)  # (B, H, 72)
         with torch.inference_mode():
             predictions, _, _, cache = model._forward(start, inputs, False, True)
-        ctx.model, ctx.start, ctx.cache = model, start, cache
+        ctx.cache, ctx.compiled = cache, False
         return torch.stack(predictions, dim=1)  # (B, H, 72)
 
     @staticmethod
     @once_differentiable  # a second derivative through it is refused (not written out)
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None]:
         batch, horizon = grad.shape[:2]
-        with torch.inference_mode():
-            rows = grad.flatten(1).any(1).nonzero()[:, 0].tolist() if batch > 1 else [0]
-            if len(rows) != 1:  # all rows (or none: zeros) in one batch
-                grad_inputs = ctx.model._backward(ctx.start, ctx.cache, grad) if rows else None  # H x (B, 3)
-            else:  # rows with a zero output gradient have a zero input gradient (a row's backward depends on
-                # its own row only); the planner backpropagates the kept candidate alone
-                row = rows[0]
-                cache = ctx.cache if batch == 1 else _rows(ctx.cache, row)
-                grad_inputs = ctx.model._backward(ctx.start, cache, grad[row : row + 1])  # H x (1, 3)
-        if grad_inputs is None:
+        # rows with a zero output gradient have a zero input gradient (a row's backward depends on its own
+        # row only): the planner backpropagates the kept candidate alone
+        rows = grad.flatten(1).any(1).nonzero()[:, 0].tolist() if batch > 1 else [0]
+        if not rows:
             return grad.new_zeros(batch, horizon, ctx.start.input_weight.shape[0]), None, None
-        stacked = torch.stack(grad_inputs, dim=1)  # (B or 1, H, 3)
-        if stacked.shape[0] == batch:
-            return stacked, None, None
-        result = grad.new_zeros(batch, horizon, stacked.shape[2])  # (B, H, 3)
-        result[rows[0]] = stacked[0]
+        if ctx.compiled:  # each row on its own
+            grad_rows = ctx.model._compiled_backward(ctx.start, ctx.cache, grad[rows], rows)  # (R, H, 3)
+        else:  # one row alone, or all rows in one batch
+            if len(rows) > 1 or batch == 1:
+                cache, rows = ctx.cache, list(range(batch))
+            else:
+                cache, grad = _rows(ctx.cache, rows[0]), grad[rows[0] : rows[0] + 1]
+            with torch.inference_mode():
+                grad_inputs = ctx.model._backward(ctx.start, cache, grad)  # H x (R, 3)
+            grad_rows = torch.stack(grad_inputs, dim=1)  # (R, H, 3)
+        if len(rows) == batch:
+            return grad_rows, None, None
+        result = grad.new_zeros(batch, horizon, grad_rows.shape[2])  # (B, H, 3)
+        result[rows] = grad_rows
         return result, None, None
 
 

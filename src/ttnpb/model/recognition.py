@@ -198,6 +198,9 @@ class PBEstimator(_StepFeeder):
             # d mean(((F̂ - F) / s)²) / dF̂ = (F̂ - F) · 2 / (N · 72 · s²), per column (72,)
             coefficient = 2.0 / targets.numel() / std / std
             w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
+        compiled = folded.buffer_loss_function(fixed, forces, targets, std)
+        if compiled is not None:
+            return compiled
 
         def loss_and_grad(pb: torch.Tensor, with_loss: bool = True
                           ) -> tuple[torch.Tensor | None, torch.Tensor]:  # (1, 2) -> (), (1, 2)
