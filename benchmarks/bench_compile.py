@@ -1,12 +1,14 @@
 """Whether ``torch.compile`` speeds up the planner's rollout: the MPC's batch-4 rollout of the folded TTNPB
-(``FoldedTTNPB.rollout_from`` without a gradient, what each line-search iteration evaluates) run eagerly,
-compiled by Inductor, and compiled with Inductor's ``freezing`` (weights as constants, pre-packed for
-oneDNN), on one core.
+(``FoldedTTNPB.rollout_from`` without a gradient, what each line-search iteration evaluates) run eagerly
+(the folded network's PyTorch code, ``FoldedTTNPB(network, compiled=False)``), compiled by Inductor, and
+compiled with Inductor's ``freezing`` (weights as constants, pre-packed for oneDNN), on one core; and, as
+the control loop runs it, as the numba kernel of :mod:`ttnpb.model.kernels`.
 
     taskset -c 0 .venv/bin/python benchmarks/bench_compile.py [--model runs/demo/model/ttnpb.pt]
         [--calls 2000] [--smoke]
 
-Prints the eager rollout's median time [µs]; then, for each compiled way, the median time of one rollout
+Prints the eager rollout's median time [µs] and the numba kernel's, timed in turn with it; then, for each
+Inductor way, the median time of one rollout
 and that of the eager rollout timed in turn with it (rounds of 50 calls each, so both see the same drift of
 the machine), their ratio, the compilation's wall time [s] (Inductor keeps a cache on disk: a later run
 compiles faster) and the largest difference of the predicted forces from the eager ones. Without --model
@@ -63,26 +65,35 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     if args.smoke:
-        network = TTNPB(NetworkConfig(encoder_units=(16,), lstm_units=8, decoder_units=(16,))).eval()
+        network = TTNPB(NetworkConfig(encoder_units=(16, 8), lstm_units=8, decoder_units=(16,))).eval()
         args.calls, args.horizon = 20, 1
     else:
         try:
             network = load_model(args.model).network if args.model else TTNPB(NetworkConfig()).eval()
         except ModelFileError as error:
             parser.error(str(error))
-    folded = FoldedTTNPB(network)
+    folded, kernel_folded = FoldedTTNPB(network, compiled=False), FoldedTTNPB(network)
     forces = torch.randn(1, network.config.n_force) * 50.0  # (1, 72) F_t [sensor unit]
     position = torch.randn(1, network.config.x_width)  # (1, N_x)
     start = folded.start(forces, position, torch.zeros(1, network.config.n_pb))
+    kernel_start = kernel_folded.start(forces, position, torch.zeros(1, network.config.n_pb))
     inputs = torch.randn(BATCH, args.horizon, network.config.n_input)  # (B, H, 3)
 
     def eager(u: torch.Tensor) -> torch.Tensor:  # (B, H, 3) -> (B, H, 72)
         return folded.rollout_from(start, u)[0]
 
+    def kernel(u: torch.Tensor) -> torch.Tensor:  # the same, as the numba kernel
+        return kernel_folded.rollout_from(kernel_start, u)[0]
+
     with torch.inference_mode():
         reference = eager(inputs)
+        kernel_difference = float((kernel(inputs) - reference).abs().max())  # compiles it at the first call
     print(f"torch {torch.__version__}, 1 thread, batch {BATCH}, horizon {args.horizon}")
-    print(f"eager rollout: median {_medians_us({'eager': eager}, inputs, args.calls)['eager']:.1f} µs")
+    medians = _medians_us({"eager": eager, "kernel": kernel}, inputs, args.calls)  # in turn
+    print(f"eager rollout: median {medians['eager']:.1f} µs; numba kernel (ttnpb.model.kernels, the control "
+          f"loop's): median {medians['kernel']:.1f} µs, eager / kernel "
+          f"{medians['eager'] / medians['kernel']:.2f}x, largest difference of the forces from eager "
+          f"{kernel_difference:.2g}")
     from torch._inductor import cpp_builder
 
     try:

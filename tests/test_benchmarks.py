@@ -31,6 +31,7 @@ EXPECTED = {
     "bench_curved.py": "| max taxel Fz |",
     "bench_ray.py": "overhead per unit",
     "bench_compile.py": "eager rollout: median",
+    "bench_kernels.py": "tanh of 35000 elements",
 }
 
 

@@ -392,7 +392,7 @@ class FoldedTTNPB:
         u = np.ascontiguousarray(inputs.detach().numpy())  # (B, H, 3)
         start_batch, n_input = s["start_forces"].shape[0], s["input_weight"].shape[0]
         held_steps = s["held"].shape[1]
-        if (u.ndim != 3 or u.shape[0] != start_batch != 1 or u.shape[2] != n_input
+        if (u.ndim != 3 or start_batch not in (1, u.shape[0]) or u.shape[2] != n_input
                 or held_steps not in (1, u.shape[1])):
             raise ValueError(f"FoldedTTNPB.rollout_from: inputs of shape {tuple(u.shape)} do not fit the "
                              f"start (batch {start_batch}, {n_input} inputs, positions for {held_steps} "

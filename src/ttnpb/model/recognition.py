@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +31,7 @@ from ttnpb.config import ConfigError, check_field_types, config_or_default
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
 from ttnpb.model.features import PositionFeatureError, sequence_position_features, uses_orientation
-from ttnpb.model.folded import FoldedTTNPB
+from ttnpb.model.folded import BufferLoss, FoldedTTNPB
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
@@ -178,11 +178,13 @@ class PBEstimator(_StepFeeder):
         std = self.network.normalizer.force_std  # (72,)
         return ((predicted - targets) / std).pow(2).mean()
 
-    def _folded_buffer_loss(self) -> Callable[..., tuple[torch.Tensor | None, torch.Tensor]]:
+    def _folded_buffer_loss(self) -> BufferLoss:
         """:meth:`buffer_loss` and its gradient with respect to p, computed with the folded network for the
         current buffer: the first layer's F, x, u part is computed here, once; the returned function of
         p (1, 2) gives (loss (), dL/dp (1, 2)), with ``with_loss=False`` (None, dL/dp) (the update records
-        the loss of its first epoch only). Autograd runs only through the network's LSTM
+        the loss of its first epoch only). Where the folded network has its compiled kernels, the function
+        is :meth:`FoldedTTNPB.buffer_loss_function`'s single call per epoch; else autograd runs only
+        through the network's LSTM
         (:meth:`FoldedTTNPB.sequence_hidden`: oneDNN, one call per layer, no weight gradient); the encoder,
         decoder and loss are differentiated by hand (batched over the buffer; tests/test_recognition.py
         proves the result equal to autograd's through buffer_loss)."""
