@@ -128,12 +128,15 @@ class _TimedPolicy:
         self.policy = MPCPolicy(network, TASK1, estimator=self.estimator, folded=folded)
         self.total: list[float] = []
         self.update: list[float] = []
+        self.first = self.first_update = 0.0
         original_update = self.estimator.update
 
         def timed_update() -> None:
             start = time.perf_counter()
             original_update()
             self.update.append(time.perf_counter() - start)
+            if len(self.update) == 1:
+                self.first_update = self.update[0]  # [s] the PB update's kernel is compiled (or loaded) here
 
         self.estimator.update = timed_update  # type: ignore[method-assign]
 
@@ -141,6 +144,8 @@ class _TimedPolicy:
         start = time.perf_counter()
         u = self.policy(step, obs)
         elapsed = time.perf_counter() - start
+        if step == 0:
+            self.first = elapsed  # [s] with the kernels: numba compiles them (or loads its cache) here
         if step >= WARM_UP:
             self.total.append(elapsed)
         return u
@@ -212,6 +217,9 @@ def main() -> None:
         print(f"{name} / reference (medians): step {ratios[0]:.3f}, PB update {ratios[1]:.3f}, "
               f"MPC {ratios[2]:.3f}; largest difference of the applied inputs u from the reference's "
               f"{gap:.3g} ({relative:.2g} of |u| there)")
+    print("first control step and first PB update (numba compiles the kernels there, or loads them from its "
+          "cache): " + ", ".join(f"{name} {run.first:.2f} and {run.first_update:.2f} s"
+                                 for name, run in runs.items()))
     ratios = np.asarray(medians["folded"]) / np.asarray(medians["folded, PyTorch"])
     print(f"folded / folded, PyTorch (medians, what the compiled kernels give): step {ratios[0]:.3f}, "
           f"PB update {ratios[1]:.3f}, MPC {ratios[2]:.3f}")

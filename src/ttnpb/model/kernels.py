@@ -5,8 +5,8 @@ to p.
 Why: in a control step the batch is 1-4 and the layers 100-400 wide, so each PyTorch operation costs its
 fixed dispatch (1-5 µs) more than its arithmetic, and a rollout of 4 steps with its backward is ~600 of
 them. Here one call runs a whole rollout, its backward, or one epoch of the PB update as plain loops,
-compiled by numba at the first call and cached on disk (``__pycache__`` next to this file; ~13 s once,
-then a fraction of a second per process), so what is left is the arithmetic. The functions compute the
+compiled by numba at the first call and cached on disk (``__pycache__`` next to this file; the times in
+benchmarks/README.md), so what is left is the arithmetic. The functions compute the
 same function as :class:`~ttnpb.model.folded.FoldedTTNPB`'s PyTorch code, to float32 round-off
 (tests/test_kernels.py; timings in benchmarks/README.md, Control step).
 
