@@ -15,7 +15,7 @@ Conventions (all float32, C-contiguous):
 - products ``x (M, K) @ w (K, N)`` are axpys over w's rows (``_add_product``), which LLVM vectorises over
   N; for the backward, a gradient row times a weight stored (out, in) is the same loop;
 - sigmoid(z) = 1 / (1 + exp(-z)) with exp written out (``_exp_into``: 2^n e^r, |r| <= ln 2 / 2, e^r by
-  its Taylor polynomial to degree 7, relative error below 1e-7), so that it vectorises;
+  its Taylor polynomial to degree 7, truncation error below 1e-8), so that it vectorises;
   tanh(z) = 2 sigmoid(2z) - 1;
 - the LSTM's gate order is i, f, g, o with the g rows of every weight and bias doubled (``FoldedTTNPB``'s
   layout), so all four gates go through one sigmoid and tanh(z_g) = 2 g - 1;
