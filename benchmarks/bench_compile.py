@@ -34,20 +34,20 @@ from ttnpb.model.network import TTNPB, NetworkConfig
 BATCH = 4  # the line search's candidates per iteration (the planner's 5 step sizes, γ = 0 known)
 
 
-def _medians_us(ways: dict[str, Callable[[torch.Tensor], torch.Tensor]], inputs: torch.Tensor,
-                calls: int) -> dict[str, float]:
+def _medians_us(ways: dict[str, Callable[[], object]], calls: int) -> dict[str, float]:
     """Median wall time of one call of each way [µs]: ``calls`` calls each, in rounds of 50 calls per way
-    in turn, so that every way sees the same drift of the machine; 20 untimed calls each first."""
+    in turn, so that every way sees the same drift of the machine; 20 untimed calls each first (numba
+    and Inductor compile at the first). Runs in inference mode."""
     times: dict[str, list[float]] = {name: [] for name in ways}
     with torch.inference_mode():
-        for rollout in ways.values():
+        for way in ways.values():
             for _ in range(20):
-                rollout(inputs)
+                way()
         while len(times[next(iter(ways))]) < calls:
-            for name, rollout in ways.items():
+            for name, way in ways.items():
                 for _ in range(min(50, calls)):
                     started = time.perf_counter()
-                    rollout(inputs)
+                    way()
                     times[name].append(time.perf_counter() - started)
     return {name: statistics.median(values) * 1e6 for name, values in times.items()}
 
@@ -89,7 +89,7 @@ def main() -> None:
         reference = eager(inputs)
         kernel_difference = float((kernel(inputs) - reference).abs().max())  # compiles it at the first call
     print(f"torch {torch.__version__}, 1 thread, batch {BATCH}, horizon {args.horizon}")
-    medians = _medians_us({"eager": eager, "kernel": kernel}, inputs, args.calls)  # in turn
+    medians = _medians_us({"eager": lambda: eager(inputs), "kernel": lambda: kernel(inputs)}, args.calls)
     print(f"eager rollout: median {medians['eager']:.1f} µs; numba kernel (ttnpb.model.kernels, the control "
           f"loop's): median {medians['kernel']:.1f} µs, eager / kernel "
           f"{medians['eager'] / medians['kernel']:.2f}x, largest difference of the forces from eager "
@@ -112,7 +112,8 @@ def main() -> None:
             result = compiled(inputs)  # the compilation happens here
         seconds = time.perf_counter() - started
         difference = float((result - reference).abs().max())
-        medians = _medians_us({"eager": eager, name: compiled}, inputs, args.calls)  # in turn
+        medians = _medians_us({"eager": lambda: eager(inputs), name: lambda f=compiled: f(inputs)},  # in turn
+                              args.calls)
         print(f"{name} rollout: median {medians[name]:.1f} µs against eager's {medians['eager']:.1f} µs in "
               f"turn, eager / {name} {medians['eager'] / medians[name]:.2f}x; compiled in {seconds:.1f} s; "
               f"largest difference of the forces from eager {difference:.2g}")

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 from numba import njit
 
+from bench_compile import _medians_us  # the same timer: rounds of 50 calls per way in turn
 from ttnpb.model import kernels
 
 # (M, K, N): the step's products, batch 1 and 4 (the planner), 30 (the PB update's buffer)
@@ -59,20 +58,6 @@ def _library_sigmoid(z, out):
 def _library_tanh(z, out):
     for i in range(z.size):
         out[i] = math.tanh(z[i])
-
-
-def _medians_us(ways: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
-    """Median wall time of one call of each way [µs], in rounds of 50 calls per way in turn."""
-    times: dict[str, list[float]] = {name: [] for name in ways}
-    for way in ways.values():
-        way()  # compiles at the first call
-    while len(times[next(iter(ways))]) < repeats:
-        for name, way in ways.items():
-            for _ in range(min(50, repeats)):
-                started = time.perf_counter()
-                way()
-                times[name].append(time.perf_counter() - started)
-    return {name: statistics.median(values) * 1e6 for name, values in times.items()}
 
 
 def _report(title: str, ways: dict[str, Callable[[], object]], results: dict[str, Callable[[], np.ndarray]],

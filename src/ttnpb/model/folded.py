@@ -79,8 +79,9 @@ class RolloutStart:
 
     @cached_property
     def arrays(self) -> dict[str, np.ndarray]:
-        """The start as the compiled rollout takes it (:mod:`ttnpb.model.kernels`): float32 numpy views,
-        the recurrent terms and cells stacked per layer, (L, Bc, 4U) and (L, Bc, U); built once per plan."""
+        """The start as the compiled rollout takes it (:mod:`ttnpb.model.kernels`): C-contiguous numpy
+        arrays, the recurrent terms and cells stacked per layer, (L, Bc, 4U) and (L, Bc, U); built once per
+        plan."""
         tensors = {"held": self.held_term, "start_forces": self.forces, "forces_term": self.forces_term,
                    "input_weight": self.input_weight, "recurrent": torch.stack(self.recurrent),
                    "cells": torch.stack(self.cells), "back_first": self.first_back}
@@ -220,20 +221,16 @@ class FoldedTTNPB:
         self._arrays: dict | None = None
         if self._compile and dtype == torch.float32 and self.encoder and self.decoder:
             self._back_lstm_recurrent = [w[:, w.shape[1] - units :].contiguous() for w in self._back_lstm]
-            self._arrays = {
-                "encoder_widths": [self.w_force.shape[1]] + [w.shape[1] for w, _ in self.encoder],
-                "decoder_widths": [w.shape[1] for w, _ in self.decoder],
-                **_numpy_views(
-                    encoder_w=[w for w, _ in self.encoder], encoder_b=[b for _, b in self.encoder],
-                    lstm_ih=[w for w, _, _ in self.lstm], lstm_hh=[w for _, w, _ in self.lstm],
-                    lstm_b=[b for _, _, b in self.lstm],
-                    decoder_w=[w for w, _ in self.decoder], decoder_b=[b for _, b in self.decoder],
-                    back_encoder=self._back_encoder, back_lstm=self._back_lstm,
-                    back_lstm_input=self._back_lstm_input, back_lstm_recurrent=self._back_lstm_recurrent,
-                    back_decoder=self._back_decoder,
-                    w_out=self.w_out, b_out=self.b_out, w_force=self.w_force, w_pb=self.w_pb,
-                    back_out=self._back_out),
-            }
+            self._arrays = _numpy_views(
+                encoder_w=[w for w, _ in self.encoder], encoder_b=[b for _, b in self.encoder],
+                lstm_ih=[w for w, _, _ in self.lstm], lstm_hh=[w for _, w, _ in self.lstm],
+                lstm_b=[b for _, _, b in self.lstm],
+                decoder_w=[w for w, _ in self.decoder], decoder_b=[b for _, b in self.decoder],
+                back_encoder=self._back_encoder, back_lstm=self._back_lstm,
+                back_lstm_input=self._back_lstm_input, back_lstm_recurrent=self._back_lstm_recurrent,
+                back_decoder=self._back_decoder,
+                w_out=self.w_out, b_out=self.b_out, w_force=self.w_force, w_pb=self.w_pb,
+                back_out=self._back_out)
 
     @property
     def compiled(self) -> bool:
@@ -400,11 +397,13 @@ class FoldedTTNPB:
         batch, horizon = u.shape[:2]
         units, n_layers = self.lstm[0][1].shape[0], len(self.lstm)
         predictions = np.empty((batch, horizon, self.w_force.shape[0]), np.float32)
-        caches = (tuple(np.empty((horizon, batch, n), np.float32) for n in w["encoder_widths"]),
+        encoder_widths = (self.w_force.shape[1], *(weight.shape[1] for weight in w["encoder_w"]))
+        caches = (tuple(np.empty((horizon, batch, n), np.float32) for n in encoder_widths),
                   np.empty((n_layers, horizon, batch, 4 * units), np.float32),
                   np.empty((n_layers, horizon, batch, units), np.float32),
                   np.empty((n_layers, horizon, batch, units), np.float32),
-                  tuple(np.empty((horizon, batch, n), np.float32) for n in w["decoder_widths"]))
+                  tuple(np.empty((horizon, batch, weight.shape[1]), np.float32)
+                        for weight in w["decoder_w"]))
         kernels.rollout_forward(u, s["input_weight"], s["held"], s["start_forces"], s["forces_term"],
                                 w["w_force"], w["encoder_w"], w["encoder_b"], w["lstm_ih"], w["lstm_hh"],
                                 w["lstm_b"], s["recurrent"], s["cells"], w["decoder_w"], w["decoder_b"],

@@ -197,12 +197,13 @@ class PBEstimator(_StepFeeder):
         with torch.no_grad():
             fixed = folded.first_layer(forces, torch.stack(tuple(self._positions)),
                                        torch.stack(tuple(self._inputs)))  # (N, E) without p
-            # d mean(((F̂ - F) / s)²) / dF̂ = (F̂ - F) · 2 / (N · 72 · s²), per column (72,)
-            coefficient = 2.0 / targets.numel() / std / std
-            w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
         compiled = folded.buffer_loss_function(fixed, forces, targets, std)
         if compiled is not None:
             return compiled
+        with torch.no_grad():
+            # d mean(((F̂ - F) / s)²) / dF̂ = (F̂ - F) · 2 / (N · 72 · s²), per column (72,)
+            coefficient = 2.0 / targets.numel() / std / std
+            w_pb_t = folded.w_pb.T.contiguous()  # (E, 2)
 
         def loss_and_grad(pb: torch.Tensor, with_loss: bool = True
                           ) -> tuple[torch.Tensor | None, torch.Tensor]:  # (1, 2) -> (), (1, 2)
