@@ -168,3 +168,12 @@ def test_the_sigmoid_is_accurate_over_the_whole_range() -> None:
     tanh = np.empty_like(out)
     kernels._tanh_rows(z.reshape(1, -1), tanh)
     assert np.abs(tanh[0] - np.tanh(z.astype(np.float64))).max() < 5e-7
+
+
+def test_a_kernel_that_cannot_be_cached_is_compiled_without_the_cache() -> None:
+    """numba refuses to cache a function it has no writable place for (here: one without a source file);
+    the kernel runs all the same."""
+    namespace: dict = {}
+    exec("def add_one(x):\n    return x + 1.0\n", namespace)  # noqa: S102 - a function without a file
+    kernel = kernels._compiled(namespace["add_one"])
+    assert kernel(np.float32(1.5)) == 2.5

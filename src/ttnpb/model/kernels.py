@@ -31,7 +31,18 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = {"cache": True, "error_model": "numpy", "boundscheck": False}
+_OPTIONS = {"error_model": "numpy", "boundscheck": False}
+
+
+def _compiled(function):
+    """``numba.njit`` with its on-disk cache. Where numba finds no writable place for the cache (next to
+    the source, or the user's cache directory: a read-only install without a home, say) it refuses to
+    cache at decoration; the kernel is then compiled in each process that calls it instead."""
+    try:
+        return njit(cache=True, **_OPTIONS)(function)
+    except RuntimeError:  # numba's "cannot cache function ...: no locator available"
+        return njit(cache=False, **_OPTIONS)(function)
+
 
 _LOG2E = np.float32(1.4426950408889634)
 _LN2 = np.float32(0.6931471805599453)
@@ -42,7 +53,7 @@ _HALF = np.float32(0.5)
 
 
 # -- elementwise ---------------------------------------------------------------------------------------------
-@njit(**_JIT)
+@_compiled
 def _exp_into(values: np.ndarray, out: np.ndarray, exponent_bits: np.ndarray) -> None:
     """out = exp(values) for 1-D float32 arrays, values clamped to ±87: exp(x) = 2^n e^r with n the nearest
     integer to x / ln 2 and e^r (|r| <= ln 2 / 2) by Horner's scheme on 1/k!, k = 0..7; 2^n built from its
@@ -66,7 +77,7 @@ def _exp_into(values: np.ndarray, out: np.ndarray, exponent_bits: np.ndarray) ->
         out[i] *= scale[i]
 
 
-@njit(**_JIT)
+@_compiled
 def _sigmoid_rows(z: np.ndarray, out: np.ndarray, scale: float) -> None:
     """out = sigmoid(scale z) for 2-D arrays (M, N) (out may be z)."""
     rows, width = z.shape
@@ -82,7 +93,7 @@ def _sigmoid_rows(z: np.ndarray, out: np.ndarray, scale: float) -> None:
             out[m, n] = _ONE / (_ONE + exps[n])
 
 
-@njit(**_JIT)
+@_compiled
 def _tanh_rows(z: np.ndarray, out: np.ndarray) -> None:
     """out = tanh(z) = 2 sigmoid(2 z) - 1 for 2-D arrays (M, N) (out may be z)."""
     _sigmoid_rows(z, out, 2.0)
@@ -93,7 +104,7 @@ def _tanh_rows(z: np.ndarray, out: np.ndarray) -> None:
 
 
 # -- products ------------------------------------------------------------------------------------------------
-@njit(**_JIT)
+@_compiled
 def _add_product(out: np.ndarray, x: np.ndarray, w: np.ndarray) -> None:
     """out (M, N) += x (M, K) @ w (K, N). Eight rows of w at a time, each used for every row of x while it
     is in L1, the eight products summed before the one load and store of out per element."""
@@ -118,7 +129,7 @@ def _add_product(out: np.ndarray, x: np.ndarray, w: np.ndarray) -> None:
                 o[n] += a * wk[n]
 
 
-@njit(**_JIT)
+@_compiled
 def _affine(out: np.ndarray, x: np.ndarray, w: np.ndarray, b: np.ndarray) -> None:
     """out (M, N) = b (N,) + x (M, K) @ w (K, N)."""
     for m in range(out.shape[0]):
@@ -127,7 +138,7 @@ def _affine(out: np.ndarray, x: np.ndarray, w: np.ndarray, b: np.ndarray) -> Non
 
 
 # -- one LSTM step -------------------------------------------------------------------------------------------
-@njit(**_JIT)
+@_compiled
 def _lstm_step(pre_gates, cell, gates, cell_before, tanh_cell, hidden):
     """One LSTM step of B rows from the gates' pre-activation (B, 4U) (input and recurrent terms and bias,
     g rows doubled): fills gates (B, 4U), cell_before (B, U), tanh_cell (B, U) and the output h (B, U);
@@ -145,7 +156,7 @@ def _lstm_step(pre_gates, cell, gates, cell_before, tanh_cell, hidden):
             hidden[b, n] = gates[b, 3 * units + n] * tanh_cell[b, n]
 
 
-@njit(**_JIT)
+@_compiled
 def _lstm_step_backward(grad_hidden, grad_cell, gates, cell_before, tanh_cell, gate_grads):
     """The backward of one LSTM step for one row: from dL/dh (U,) (through the step's output and the next
     step's recurrent term) and dL/dc' (U,) through the next step's f c (``grad_cell``, replaced in place by
@@ -165,7 +176,7 @@ def _lstm_step_backward(grad_hidden, grad_cell, gates, cell_before, tanh_cell, g
         grad_cell[n] = dc * f
 
 
-@njit(**_JIT)
+@_compiled
 def _tanh_layer_backward(g, out, weight):
     """dL/d(a tanh layer's input) (M, in) from dL/d(its output) g (M, out) (overwritten), its outputs
     ``out`` (M, out) and its weight (out, in)."""
@@ -179,7 +190,7 @@ def _tanh_layer_backward(g, out, weight):
 
 
 # -- the rollout ---------------------------------------------------------------------------------------------
-@njit(**_JIT)
+@_compiled
 def rollout_forward(inputs, input_weight, held, start_forces, forces_term, w_force, encoder_w, encoder_b,
                     lstm_ih, lstm_hh, lstm_b, recurrent, cells, decoder_w, decoder_b, w_out, b_out,
                     predict_change, predictions, encoder_cache, gates_cache, cell_cache, tanh_cell_cache,
@@ -253,7 +264,7 @@ def rollout_forward(inputs, input_weight, held, start_forces, forces_term, w_for
         predictions[:, k] = prediction
 
 
-@njit(**_JIT)
+@_compiled
 def rollout_backward(grad, rows, back_first, back_encoder, back_lstm, back_decoder, back_out, predict_change,
                      encoder_cache, gates_cache, cell_cache, tanh_cell_cache, decoder_cache, grad_inputs):
     """dL/du, filling ``grad_inputs`` (R, H, 3), for the batch rows ``rows`` (R,) of a rollout whose caches
@@ -296,7 +307,7 @@ def rollout_backward(grad, rows, back_first, back_encoder, back_lstm, back_decod
 
 
 # -- the PB update's loss and gradient -----------------------------------------------------------------------
-@njit(**_JIT)
+@_compiled
 def _lstm_sequence(x, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_cell_cache):
     """The LSTM over one sequence from the zero state: x (N, in) -> h (N, U) of the top layer, filling each
     step's cache, (L, N, 4U), (L, N, U), (L, N, U). The input terms are one product per layer, the recurrent
@@ -319,7 +330,7 @@ def _lstm_sequence(x, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_ce
     return layer_in
 
 
-@njit(**_JIT)
+@_compiled
 def _lstm_sequence_backward(grad_hidden, back_lstm_input, back_lstm_recurrent, gates_cache, cell_cache,
                             tanh_cell_cache):
     """dL/dx (N, in) of :func:`_lstm_sequence`'s input from dL/dh (N, U) of its output, the weights
@@ -344,7 +355,7 @@ def _lstm_sequence_backward(grad_hidden, back_lstm_input, back_lstm_recurrent, g
     return grad_out
 
 
-@njit(**_JIT)
+@_compiled
 def buffer_loss_and_grad(fixed, pb, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh, lstm_b, decoder_w,
                          decoder_b, w_out, b_out, predict_change, forces, targets, inverse_std,
                          back_encoder, back_lstm_input, back_lstm_recurrent, back_decoder, back_out):
