@@ -10,7 +10,7 @@ CPU time are shown (CPU time is the fairer figure on a shared machine). Pin it t
 
     taskset -c 0 .venv/bin/python benchmarks/bench_sim.py [--steps 150] [--runs 5]
         [--surfaces desk foam cardboard] [--sim-config Y] [--option NAME=VALUE ...] [--profile]
-        [--fidelity] [--smoke]
+        [--fidelity] [--reference-python PY] [--smoke]
 
 ``--option NAME=VALUE`` sets a MuJoCo solver option on the candidate's built model (``cone=pyramidal``,
 ``tolerance=1e-6``, ``solver=CG``, ``noslip_iterations=1``, ``disable=refsafe``, ...): the levers that are
@@ -25,15 +25,28 @@ arm's compliance (``ttnpb compliance``'s rows on the Desk: true pad pose minus F
 every preset's surface proxies (``ttnpb surfaces``) and whether their orderings hold, and where the Basic
 controller settles on the Desk (mean F^ave_z over the last 15 of 45 steps; 200 ± 3), and prints them side
 by side with their differences.
+
+``--reference-python PY`` runs the reference under another Python environment, one with other packages
+(the MuJoCo version the speed work started from, 4.0.1, where this one has today's): a worker process of
+``PY`` with this checkout's ``src`` first on its path runs the reference's trials and fidelity figures when
+asked (one JSON line per request and reply on its stdin and stdout), in turn with the candidate's here,
+so the ratio and the fidelity columns compare the two MuJoCo versions (and settings) in one run. The
+profile's reference stays in this environment. ``--smoke`` runs its reference through such a worker of
+this interpreter, so that the path is tested.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -150,27 +163,37 @@ def time_run(surface: str, setting: Setting, steps: int, seed: int) -> tuple[flo
         return time.perf_counter() - wall, time.process_time() - cpu, result.steps
 
 
-def speed(settings: dict[str, Setting], surfaces: list[str], steps: int, runs: int) -> None:
-    """Print ms per control step and real-time factor of each setting on each surface, and their ratio."""
+# (surface, steps, seed) -> (wall s, cpu s, steps done) of one timed trial, here or in a worker process
+Runner = Callable[[str, int, int], tuple[float, float, int]]
+
+
+def local_runner(setting: Setting) -> Runner:
+    """A runner that times ``setting``'s trials in this process."""
+    return lambda surface, steps, seed: time_run(surface, setting, steps, seed)
+
+
+def speed(runners: dict[str, Runner], periods: dict[str, float], surfaces: list[str], steps: int,
+          runs: int) -> None:
+    """Print ms per control step and real-time factor of each runner ("reference", "candidate") on each
+    surface, and their ratio; ``periods`` [s] the control period of each."""
     print(f"closed 5 Hz loop, {steps} steps x {runs} runs per surface and setting (in turn)")
     print(f"{'surface':<11}{'setting':<11}{'wall ms/step':>13}{'cpu ms/step':>12}{'RTF (wall)':>12}"
           f"{'RTF (cpu)':>11}")
     for surface in surfaces:
-        samples: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in settings}
+        samples: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in runners}
         for run in range(runs):
-            for name, setting in settings.items():
-                wall, cpu, done = time_run(surface, setting, steps, seed=run)
+            for name, runner in runners.items():
+                wall, cpu, done = runner(surface, steps, run)
                 if done < steps:
                     print(f"  note: {surface} ({name}) run {run} stopped early after {done} steps")
                 samples[name][0].append(wall / max(done, 1))
                 samples[name][1].append(cpu / max(done, 1))
         cpu_medians = {}
-        for name, setting in settings.items():
+        for name in runners:
             wall_step, cpu_step = (statistics.median(s) for s in samples[name])
             cpu_medians[name] = cpu_step
-            period = setting.config.control_period
             print(f"{surface:<11}{name:<11}{wall_step * 1e3:>13.2f}{cpu_step * 1e3:>12.2f}"
-                  f"{period / wall_step:>11.1f}x{period / cpu_step:>10.1f}x")
+                  f"{periods[name] / wall_step:>11.1f}x{periods[name] / cpu_step:>10.1f}x")
         pair_ratio = statistics.median(r / c for r, c in zip(samples["reference"][1], samples["candidate"][1],
                                                              strict=True))
         print(f"{surface:<11}{'speed-up':<11}{cpu_medians['reference'] / cpu_medians['candidate']:>36.2f}x "
@@ -272,33 +295,121 @@ def proxy_figures(setting: Setting, surface: str, steps: int) -> Any:
                                 contact_threshold=wipe.safety.contact_threshold, surface_top=top)
 
 
-def fidelity(settings: dict[str, Setting], proxy_steps: int, smoke: bool) -> None:
-    """Print the fidelity figures of each setting side by side (see the module docstring)."""
-    names = list(settings)
-    print("\nfidelity (reference | candidate | difference)")
-    settle = {name: settle_figure(setting) for name, setting in settings.items()}
-    print(f"Basic on the Desk settles at F^ave_z {settle['reference']:.2f} | {settle['candidate']:.2f} | "
-          f"{settle['candidate'] - settle['reference']:+.2f} (aim 200 ± 3)")
+_PROXY_FIELDS = ("friction", "softness", "texture", "commanded_travel", "mean_fz")
+
+
+def fidelity_figures(setting: Setting, proxy_steps: int, smoke: bool) -> dict[str, Any]:
+    """The fidelity figures of ``setting`` as plain numbers (a worker sends them as JSON): ``settle``
+    [sensor unit]; unless ``smoke``, ``compliance`` {row label: [|dxyz| mm, droll, dpitch deg]},
+    ``proxies`` {preset: the _PROXY_FIELDS} and ``failed`` (the orderings that do not hold)."""
+    figures: dict[str, Any] = {"settle": settle_figure(setting)}
     if smoke:
+        return figures
+    figures["compliance"] = {label: row.tolist() for label, row in compliance_figures(setting).items()}
+    proxies = {spec: proxy_figures(setting, spec, proxy_steps) for spec in PRESETS}
+    figures["proxies"] = {spec: [float(getattr(p, f)) for f in _PROXY_FIELDS] for spec, p in proxies.items()}
+    figures["failed"] = [statement for statement, holds in check_orderings(proxies) if not holds]
+    return figures
+
+
+def print_fidelity(figures: dict[str, dict[str, Any]], proxy_steps: int) -> None:
+    """Print the reference's and the candidate's fidelity figures side by side with their differences."""
+    reference, candidate = figures["reference"], figures["candidate"]
+    print("\nfidelity (reference | candidate | difference)")
+    print(f"Basic on the Desk settles at F^ave_z {reference['settle']:.2f} | {candidate['settle']:.2f} | "
+          f"{candidate['settle'] - reference['settle']:+.2f} (aim 200 ± 3)")
+    if "compliance" not in reference:  # smoke
         return
-    rows = {name: compliance_figures(setting) for name, setting in settings.items()}
     print("compliance on the Desk, true pad pose minus FK(measured): |dxyz| [mm], droll, dpitch [deg]")
-    for label in rows["reference"]:
-        values = [rows[name].get(label, np.full(3, np.nan)) for name in names]
+    for label in reference["compliance"]:
+        values = [np.asarray(f["compliance"].get(label, [np.nan] * 3)) for f in (reference, candidate)]
         print(f"  {label:<24}" + " | ".join(" ".join(f"{v:6.2f}" for v in row) for row in values)
               + " | " + " ".join(f"{v:+6.2f}" for v in values[1] - values[0]))
-    proxies = {name: {spec: proxy_figures(setting, spec, proxy_steps) for spec in PRESETS}
-               for name, setting in settings.items()}
-    fields = ("friction", "softness", "texture", "commanded_travel", "mean_fz")
-    print(f"surface proxies ({proxy_steps} steps, seed 0): " + ", ".join(fields))
-    for spec in PRESETS:
-        values = [np.array([getattr(proxies[name][spec], f) for f in fields]) for name in names]
+    print(f"surface proxies ({proxy_steps} steps, seed 0): " + ", ".join(_PROXY_FIELDS))
+    for spec in reference["proxies"]:
+        values = [np.asarray(f["proxies"][spec]) for f in (reference, candidate)]
         print(f"  {spec:<15}" + " | ".join(" ".join(f"{v:7.3f}" for v in row) for row in values)
               + " | " + " ".join(f"{v:+7.3f}" for v in values[1] - values[0]))
-    for name in names:
-        checks = check_orderings(proxies[name])
-        failed = [statement for statement, holds in checks if not holds]
-        print(f"orderings, {name}: " + ("all hold" if not failed else f"do NOT hold: {failed}"))
+    for name, f in figures.items():
+        print(f"orderings, {name}: " + ("all hold" if not f["failed"] else f"do NOT hold: {f['failed']}"))
+
+
+# -- the reference in another Python environment ---------------------------------------------------------
+class ReferenceWorker:
+    """:data:`REFERENCE` run by another Python interpreter (an environment with other packages, such as
+    an older MuJoCo) with this checkout's ``src`` first on its path: one worker process (this script with
+    ``--serve``) that answers one JSON request per line on its stdin with one JSON line on its stdout."""
+
+    def __init__(self, python: str) -> None:
+        self.python = python
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_SRC), env.get("PYTHONPATH", "")) if p)
+        self._stderr = tempfile.TemporaryFile(mode="w+")  # the worker's messages, shown if it fails
+        try:
+            self._process = subprocess.Popen([python, str(Path(__file__).resolve()), "--serve"], env=env,
+                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                             stderr=self._stderr, text=True)
+        except OSError as error:
+            raise SystemExit(f"bench_sim.py: --reference-python {python}: cannot run it "
+                             f"({error.strerror})") from None
+        # {"mujoco": version, "package": where its ttnpb was imported from}
+        self.versions = self.ask({"task": "versions"})
+
+    def ask(self, request: dict[str, Any]) -> Any:
+        """Send one request, return the worker's reply; its last message line if it died."""
+        assert self._process.stdin is not None and self._process.stdout is not None
+        try:
+            self._process.stdin.write(json.dumps(request) + "\n")
+            self._process.stdin.flush()
+        except BrokenPipeError:
+            pass  # it has exited; readline returns "" and the message below says why
+        line = self._process.stdout.readline()
+        if not line:
+            self._process.wait()
+            self._stderr.seek(0)
+            said = [text for text in self._stderr.read().splitlines() if text.strip()]
+            raise SystemExit(f"bench_sim.py: the reference worker ({self.python}) exited with status "
+                             f"{self._process.returncode}: {said[-1] if said else 'no message'}")
+        return json.loads(line)
+
+    def runner(self) -> Runner:
+        def run(surface: str, steps: int, seed: int) -> tuple[float, float, int]:
+            wall, cpu, done = self.ask({"task": "time", "surface": surface, "steps": steps, "seed": seed})
+            return float(wall), float(cpu), int(done)
+        return run
+
+    def fidelity(self, proxy_steps: int, smoke: bool) -> dict[str, Any]:
+        return self.ask({"task": "fidelity", "proxy_steps": proxy_steps, "smoke": smoke})
+
+    def close(self) -> None:
+        if self._process.stdin is not None:
+            self._process.stdin.close()
+        self._process.wait(timeout=60)
+        self._stderr.close()
+
+
+_SRC = Path(__file__).resolve().parent.parent / "src"
+
+
+def serve() -> None:
+    """The worker's loop (``--serve``): answer each JSON request on stdin with one JSON line on stdout,
+    for :data:`REFERENCE`; everything else the process prints goes to stderr."""
+    import ttnpb
+
+    replies, sys.stdout = sys.stdout, sys.stderr
+    for line in sys.stdin:
+        request = json.loads(line)
+        task = request["task"]
+        if task == "versions":
+            reply: Any = {"mujoco": mujoco.__version__, "package": str(Path(ttnpb.__file__).parent)}
+        elif task == "time":
+            reply = time_run(request["surface"], REFERENCE, request["steps"], request["seed"])
+        elif task == "fidelity":
+            reply = fidelity_figures(REFERENCE, request["proxy_steps"], request["smoke"])
+        else:
+            raise ValueError(f"unknown request {task!r}")
+        replies.write(json.dumps(reply) + "\n")
+        replies.flush()
 
 
 def main() -> None:
@@ -317,11 +428,19 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="also print where a control step's time goes")
     parser.add_argument("--fidelity", action="store_true", help="also measure the fidelity figures of both")
     parser.add_argument("--proxy-steps", type=int, default=150, help="steps per surface for the proxies")
+    parser.add_argument("--reference-python", default=None, metavar="PY",
+                        help="run the reference under this Python interpreter (another environment, e.g. "
+                             "with MuJoCo 4.0.1), with this checkout's src first on its path")
     parser.add_argument("--smoke", action="store_true",
                         help="a few steps on one surface, to check the script runs (the tests run it)")
+    parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)  # the reference worker
     args = parser.parse_args()
+    if args.serve:
+        serve()
+        return
     if args.smoke:
         args.steps, args.runs, args.surfaces, args.fidelity, args.profile = 3, 1, ["desk"], True, True
+        args.reference_python = args.reference_python or sys.executable
     for name in ("steps", "runs", "proxy_steps"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} {getattr(args, name)}: expected at least 1")
@@ -339,12 +458,29 @@ def main() -> None:
                                if getattr(config, f.name) != getattr(REFERENCE.config, f.name)}
     changed.update(dict(candidate.options))
     changed["stepping"] = "contact sensors in the sampled physics step only (reference: in every step)"
+    runners = {name: local_runner(setting) for name, setting in settings.items()}
+    worker = ReferenceWorker(args.reference_python) if args.reference_python else None
+    if worker is not None:
+        runners["reference"] = worker.runner()
+        if worker.versions["mujoco"] != mujoco.__version__:
+            changed["MuJoCo"] = f"{mujoco.__version__} (reference: {worker.versions['mujoco']})"
     print(f"cores {cores}; candidate differs from the reference in: {changed}")
-    speed(settings, args.surfaces, args.steps, args.runs)
-    if args.profile:
-        profile(settings, args.surfaces, args.steps)
-    if args.fidelity:
-        fidelity(settings, args.proxy_steps, args.smoke)
+    print(f"candidate: {sys.executable}, MuJoCo {mujoco.__version__}; reference: "
+          + (f"{args.reference_python}, MuJoCo {worker.versions['mujoco']}, ttnpb from "
+             f"{worker.versions['package']}" if worker is not None else "the same"))
+    periods = {name: setting.config.control_period for name, setting in settings.items()}
+    try:
+        speed(runners, periods, args.surfaces, args.steps, args.runs)
+        if args.profile:
+            profile(settings, args.surfaces, args.steps)
+        if args.fidelity:
+            figures = {"reference": worker.fidelity(args.proxy_steps, args.smoke) if worker is not None
+                       else fidelity_figures(REFERENCE, args.proxy_steps, args.smoke),
+                       "candidate": fidelity_figures(candidate, args.proxy_steps, args.smoke)}
+            print_fidelity(figures, args.proxy_steps)
+    finally:
+        if worker is not None:
+            worker.close()
 
 
 if __name__ == "__main__":

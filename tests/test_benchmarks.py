@@ -88,3 +88,46 @@ def test_bench_sim_bad_option_is_a_one_line_error(option: str, message: str) -> 
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     assert message in done.stderr.strip().splitlines()[-1]
+
+
+def test_bench_sim_reference_worker_gives_the_local_figures() -> None:
+    """The reference run by a worker process (``--reference-python``; here this interpreter) gives what it
+    gives in this process: the same trial length and fidelity figure, so the worker's replies are the
+    reference's own and not something else."""
+    bench = _load_script("bench_sim.py")
+    worker = bench.ReferenceWorker(sys.executable)
+    try:
+        import mujoco
+
+        assert worker.versions["mujoco"] == mujoco.__version__
+        assert Path(worker.versions["package"]) == ROOT / "src" / "ttnpb"  # this checkout's code
+        wall, cpu, done = worker.runner()("desk", 2, 0)
+        assert done == 2 and wall > 0 and cpu > 0
+        assert worker.fidelity(proxy_steps=1, smoke=True) == pytest.approx(
+            bench.fidelity_figures(bench.REFERENCE, proxy_steps=1, smoke=True))
+    finally:
+        worker.close()
+
+
+@pytest.mark.parametrize(("python", "message"), [
+    ("/nonexistent/python", "--reference-python /nonexistent/python: cannot run it (No such file"),
+    (None, "the reference worker"),  # an interpreter that dies at once
+])
+def test_bench_sim_bad_reference_python_is_a_one_line_error(python: str | None, message: str,
+                                                            tmp_path: Path) -> None:
+    if python is None:  # a "python" that exits at once with a message, as one without MuJoCo would
+        python = str(tmp_path / "python")
+        Path(python).write_text("#!/bin/sh\necho 'ModuleNotFoundError: No module named mujoco' >&2\nexit 1\n")
+        Path(python).chmod(0o755)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
+    script = ROOT / "benchmarks" / "bench_sim.py"
+    done = subprocess.run([sys.executable, str(script), "--steps", "1", "--runs", "1", "--surfaces", "desk",
+                           "--reference-python", python],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert "Traceback" not in done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert message in last
+    if "worker" in message:
+        assert "exited with status 1: ModuleNotFoundError: No module named mujoco" in last
