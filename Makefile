@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 RUN ?= runs/demo
 
-.PHONY: setup system-deps demo quick test lint bench bench-smoke clean
+.PHONY: setup system-deps demo quick test lint bench bench-smoke bench-sim-mujoco clean
 
 setup: $(STAMP)
 
@@ -57,9 +57,27 @@ bench: setup
 	$(PYTHON) benchmarks/bench_curved.py --out runs/bench_curved
 	$(PYTHON) benchmarks/bench_ray.py
 
+# the simulator against MuJoCo 4.0.1, the version before today's pin, in a second environment with the
+# project's other dependencies (bench_sim runs its reference there, in a worker with this checkout's src)
+MUJOCO_REFERENCE := 4.0.1
+REFERENCE_VENV := .venv-mujoco-$(MUJOCO_REFERENCE)
+$(REFERENCE_VENV)/.installed-stamp: pyproject.toml constraints.txt
+	test -x $(REFERENCE_VENV)/bin/python || python3 -m venv $(REFERENCE_VENV)
+	sed 's/^mujoco==.*/mujoco==$(MUJOCO_REFERENCE)/' constraints.txt > $(REFERENCE_VENV)/constraints.txt
+	$(REFERENCE_VENV)/bin/python -m pip install --quiet --disable-pip-version-check \
+		-c $(REFERENCE_VENV)/constraints.txt mujoco==$(MUJOCO_REFERENCE) $$(python3 -c "import tomllib; \
+		p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+		print(' '.join(r for r in p['dependencies'] + p['optional-dependencies']['sim'] \
+		if not r.startswith('mujoco')))")
+	touch $@
+
+bench-sim-mujoco: setup $(REFERENCE_VENV)/.installed-stamp
+	taskset -c 0 $(PYTHON) benchmarks/bench_sim.py --runs 3 --steps 150 --fidelity \
+		--reference-python $(REFERENCE_VENV)/bin/python
+
 # every benchmark for a few steps (what tests/test_benchmarks.py runs): checks that they still run
 bench-smoke: setup
 	for script in benchmarks/bench_*.py; do PYTHONPATH=tests $(PYTHON) $$script --smoke || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs build *.egg-info src/*.egg-info
+	rm -rf $(VENV) $(REFERENCE_VENV) runs build *.egg-info src/*.egg-info

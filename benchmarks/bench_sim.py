@@ -335,6 +335,9 @@ def print_fidelity(figures: dict[str, dict[str, Any]], proxy_steps: int) -> None
 
 
 # -- the reference in another Python environment ---------------------------------------------------------
+_SRC = Path(__file__).resolve().parent.parent / "src"  # this checkout's package, first on the worker's path
+
+
 class ReferenceWorker:
     """:data:`REFERENCE` run by another Python interpreter (an environment with other packages, such as
     an older MuJoCo) with this checkout's ``src`` first on its path: one worker process (this script with
@@ -386,9 +389,6 @@ class ReferenceWorker:
             self._process.stdin.close()
         self._process.wait(timeout=60)
         self._stderr.close()
-
-
-_SRC = Path(__file__).resolve().parent.parent / "src"
 
 
 def serve() -> None:
