@@ -7,6 +7,7 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     python benchmarks/bench_train.py --smoke    # 2 epochs on a 2-trial set collected on the spot
 
     python benchmarks/bench_train.py --compare-reference DATA.h5 [DATA.h5 ...] [--config train.yaml] [--no-pb]
+    python benchmarks/bench_train.py DATA.h5 --compare-tanh [--epochs 20] [--threads 1]
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
@@ -24,11 +25,19 @@ each the epochs to the early stop, the wall time, the best held-out loss and how
 separate the surfaces (the fraction of trials whose nearest other PB is of the same surface, and the
 silhouette), then the ratio of the wall times and whether the two kept bit for bit the same weights and
 PBs; with ``--no-pb`` the same for the no-PB network.
+
+``--compare-tanh`` times a lever that changes the round-off, so it is measured here and not used: torch's CPU
+tanh is not vectorised (benchmarks/README.md, Training), and the network's tanh written as
+2 sigmoid(2x) - 1 (vectorised; its backward ATen's own tanh_backward) might shorten an epoch. It trains
+``--epochs`` epochs (default 20) with torch.tanh and with the lever, in turn, 3 times, and prints the median
+time per epoch of each, their ratio, the held-out loss each reached, and the lever's largest difference from
+torch.tanh over [-10, 10].
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import statistics
 import sys
@@ -180,6 +189,56 @@ def time_validation(model, sequences, config: TrainConfig, repeats: int,  # noqa
           f"{abs(results['training']['model'] / reference - 1):.1e} relative)")
 
 
+class _TanhFromSigmoid(torch.autograd.Function):
+    """tanh(x) = 2 sigmoid(2x) - 1 in vectorised operations; the backward is ATen's tanh_backward,
+    g (1 - y^2), the same formula torch.tanh's backward uses."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # noqa: ANN001 - autograd's context
+        y = torch.sigmoid(x * 2.0).mul_(2.0).sub_(1.0)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+@contextlib.contextmanager
+def _tanh_from_sigmoid():  # noqa: ANN202 - a context manager
+    """Every nn.Tanh module computes :class:`_TanhFromSigmoid` inside the block (the lever timed here)."""
+    original = torch.nn.Tanh.forward
+    torch.nn.Tanh.forward = lambda self, x: _TanhFromSigmoid.apply(x)  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        torch.nn.Tanh.forward = original  # type: ignore[method-assign]
+
+
+def compare_tanh(trials: list, config: TrainConfig, rounds: int) -> None:
+    """Train ``config.epochs`` epochs with torch.tanh and with :class:`_TanhFromSigmoid`, in turn, ``rounds``
+    times; print the median seconds per epoch of each, their ratio and the held-out loss each reached."""
+    x = torch.linspace(-10.0, 10.0, 200_001)
+    gap = float((_TanhFromSigmoid.apply(x) - torch.tanh(x)).abs().max())
+    seconds: dict[str, list[float]] = {"torch.tanh": [], "2 sigmoid(2x) - 1": []}
+    losses: dict[str, list[float]] = {name: [] for name in seconds}
+    for _ in range(rounds):
+        for name in seconds:
+            lever = _tanh_from_sigmoid() if name != "torch.tanh" else contextlib.nullcontext()
+            with tempfile.TemporaryDirectory() as folder, lever:
+                model = train_on_trials(trials, Path(folder) / "ttnpb.pt", config, progress=False)
+            seconds[name] += model.metadata["history"]["seconds"]
+            losses[name].append(model.metadata["validation_loss"])
+    print(f"{config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); the lever's "
+          f"largest difference from torch.tanh over [-10, 10]: {gap:.1e}")
+    for name in seconds:
+        print(f"  {name:<18} median per epoch {statistics.median(seconds[name]):.3f} s; held-out loss after "
+              f"{config.epochs} epochs: " + ", ".join(f"{v:.4f}" for v in losses[name]))
+    ratio = statistics.median(seconds["torch.tanh"]) / statistics.median(seconds["2 sigmoid(2x) - 1"])
+    print(f"torch.tanh / lever (median per epoch): {ratio:.2f}x")
+
+
 def _smoke_dataset(out: Path) -> Path:
     """A 2-trial set of 40 steps on the Desk (both σ settings), enough for a couple of epochs."""
     from ttnpb.data.collection import collect_dataset
@@ -208,6 +267,9 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None,
                         help="time the validation on this trained model (on the dataset) instead of training "
                              "one first")
+    parser.add_argument("--compare-tanh", action="store_true",
+                        help="time epochs with torch.tanh and with tanh as 2 sigmoid(2x) - 1, in turn "
+                             "(a lever that changes the round-off; see the module docstring)")
     parser.add_argument("--profile", action="store_true",
                         help="profile 3 epochs of training (torch.profiler: the operations by self CPU time) "
                              "and stop")
@@ -241,6 +303,11 @@ def main() -> None:
             compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
             if not args.smoke:
                 return
+    if args.compare_tanh or args.smoke:  # the smoke run checks this path too
+        epochs = 1 if args.smoke else (args.epochs or 20)
+        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else 3)
+        if not args.smoke:
+            return
     if args.profile:  # where an epoch's time goes
         from torch.profiler import profile
 
