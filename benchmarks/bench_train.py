@@ -7,7 +7,8 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     python benchmarks/bench_train.py --smoke    # 2 epochs on a 2-trial set collected on the spot
 
     python benchmarks/bench_train.py --compare-reference DATA.h5 [DATA.h5 ...] [--config train.yaml] [--no-pb]
-    python benchmarks/bench_train.py DATA.h5 --compare-tanh [--epochs 20] [--threads 1]
+    python benchmarks/bench_train.py DATA.h5 --compare-tanh [--epochs 20] [--rounds 3] [--threads 1]
+    python benchmarks/bench_train.py DATA.h5 --compare-tanh --to-early-stop --rounds 1 --threads 1
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
@@ -29,9 +30,10 @@ PBs; with ``--no-pb`` the same for the no-PB network.
 ``--compare-tanh`` times a lever that changes the round-off, so it is measured here and not used: torch's CPU
 tanh is not vectorised (benchmarks/README.md, Training), and the network's tanh written as
 2 sigmoid(2x) - 1 (vectorised; its backward ATen's own tanh_backward) might shorten an epoch. It trains
-``--epochs`` epochs (default 20) with torch.tanh and with the lever, in turn, 3 times, and prints the median
-time per epoch of each, their ratio, the held-out loss each reached, and the lever's largest difference from
-torch.tanh over [-10, 10].
+``--epochs`` epochs (default 20; with ``--to-early-stop`` TrainConfig's limit, so each stops early as
+training does) with torch.tanh and with the lever, in turn, ``--rounds`` times (default 3), and prints the
+median time per epoch of each, their ratio, the epochs run, the wall time of each training, the held-out
+loss each reached, and the lever's largest difference from torch.tanh over [-10, 10].
 """
 
 from __future__ import annotations
@@ -223,18 +225,22 @@ def compare_tanh(trials: list, config: TrainConfig, rounds: int) -> None:
     gap = float((_TanhFromSigmoid.apply(x) - torch.tanh(x)).abs().max())
     seconds: dict[str, list[float]] = {"torch.tanh": [], "2 sigmoid(2x) - 1": []}
     losses: dict[str, list[float]] = {name: [] for name in seconds}
+    runs: dict[str, list[str]] = {name: [] for name in seconds}  # per training: epochs run, wall time
     for _ in range(rounds):
         for name in seconds:
             lever = _tanh_from_sigmoid() if name != "torch.tanh" else contextlib.nullcontext()
             with tempfile.TemporaryDirectory() as folder, lever:
+                started = time.perf_counter()
                 model = train_on_trials(trials, Path(folder) / "ttnpb.pt", config, progress=False)
+                wall = time.perf_counter() - started
             seconds[name] += model.metadata["history"]["seconds"]
             losses[name].append(model.metadata["validation_loss"])
-    print(f"{config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); the lever's "
-          f"largest difference from torch.tanh over [-10, 10]: {gap:.1e}")
+            runs[name].append(f"{model.metadata['epochs_run']} epochs in {wall:.1f} s")
+    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); the "
+          f"lever's largest difference from torch.tanh over [-10, 10]: {gap:.1e}")
     for name in seconds:
-        print(f"  {name:<18} median per epoch {statistics.median(seconds[name]):.3f} s; held-out loss after "
-              f"{config.epochs} epochs: " + ", ".join(f"{v:.4f}" for v in losses[name]))
+        print(f"  {name:<18} median per epoch {statistics.median(seconds[name]):.3f} s; "
+              + "; ".join(runs[name]) + "; held-out loss " + ", ".join(f"{v:.4f}" for v in losses[name]))
     ratio = statistics.median(seconds["torch.tanh"]) / statistics.median(seconds["2 sigmoid(2x) - 1"])
     print(f"torch.tanh / lever (median per epoch): {ratio:.2f}x")
 
@@ -270,6 +276,9 @@ def main() -> None:
     parser.add_argument("--compare-tanh", action="store_true",
                         help="time epochs with torch.tanh and with tanh as 2 sigmoid(2x) - 1, in turn "
                              "(a lever that changes the round-off; see the module docstring)")
+    parser.add_argument("--to-early-stop", action="store_true",
+                        help="with --compare-tanh: train to the early stop (TrainConfig's epoch limit)")
+    parser.add_argument("--rounds", type=int, default=3, help="with --compare-tanh: rounds (default 3)")
     parser.add_argument("--profile", action="store_true",
                         help="profile 3 epochs of training (torch.profiler: the operations by self CPU time) "
                              "and stop")
@@ -287,6 +296,8 @@ def main() -> None:
         warmups = tuple(int(w) for w in args.warmups.split(",") if w.strip())
     except ValueError:
         warmups = (-1,)
+    if args.rounds < 1:
+        parser.error(f"--rounds {args.rounds}: expected at least 1")
     if any(w < 0 for w in warmups):
         parser.error(f"--warmups {args.warmups!r}: expected comma-separated whole numbers of steps, >= 0")
     candidate = TrainConfig.from_yaml(args.config) if args.config else TrainConfig()
@@ -304,8 +315,8 @@ def main() -> None:
             if not args.smoke:
                 return
     if args.compare_tanh or args.smoke:  # the smoke run checks this path too
-        epochs = 1 if args.smoke else (args.epochs or 20)
-        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else 3)
+        epochs = 1 if args.smoke else (args.epochs or (config.epochs if args.to_early_stop else 20))
+        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else args.rounds)
         if not args.smoke:
             return
     if args.profile:  # where an epoch's time goes
