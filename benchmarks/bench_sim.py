@@ -458,12 +458,11 @@ def main() -> None:
                                if getattr(config, f.name) != getattr(REFERENCE.config, f.name)}
     changed.update(dict(candidate.options))
     changed["stepping"] = "contact sensors in the sampled physics step only (reference: in every step)"
-    runners = {name: local_runner(setting) for name, setting in settings.items()}
     worker = ReferenceWorker(args.reference_python) if args.reference_python else None
-    if worker is not None:
-        runners["reference"] = worker.runner()
-        if worker.versions["mujoco"] != mujoco.__version__:
-            changed["MuJoCo"] = f"{mujoco.__version__} (reference: {worker.versions['mujoco']})"
+    runners = {"reference": worker.runner() if worker is not None else local_runner(REFERENCE),
+               "candidate": local_runner(candidate)}
+    if worker is not None and worker.versions["mujoco"] != mujoco.__version__:
+        changed["MuJoCo"] = f"{mujoco.__version__} (reference: {worker.versions['mujoco']})"
     print(f"cores {cores}; candidate differs from the reference in: {changed}")
     print(f"candidate: {sys.executable}, MuJoCo {mujoco.__version__}; reference: "
           + (f"{args.reference_python}, MuJoCo {worker.versions['mujoco']}, ttnpb from "

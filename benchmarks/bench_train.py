@@ -278,7 +278,7 @@ def main() -> None:
                              "(a lever that changes the round-off; see the module docstring)")
     parser.add_argument("--to-early-stop", action="store_true",
                         help="with --compare-tanh: train to the early stop (TrainConfig's epoch limit)")
-    parser.add_argument("--rounds", type=int, default=3, help="with --compare-tanh: rounds (default 3)")
+    parser.add_argument("--rounds", type=int, default=None, help="with --compare-tanh: rounds (default 3)")
     parser.add_argument("--profile", action="store_true",
                         help="profile 3 epochs of training (torch.profiler: the operations by self CPU time) "
                              "and stop")
@@ -296,7 +296,9 @@ def main() -> None:
         warmups = tuple(int(w) for w in args.warmups.split(",") if w.strip())
     except ValueError:
         warmups = (-1,)
-    if args.rounds < 1:
+    if not args.compare_tanh and (args.to_early_stop or args.rounds is not None):
+        parser.error("--to-early-stop and --rounds go with --compare-tanh")
+    if args.rounds is not None and args.rounds < 1:
         parser.error(f"--rounds {args.rounds}: expected at least 1")
     if any(w < 0 for w in warmups):
         parser.error(f"--warmups {args.warmups!r}: expected comma-separated whole numbers of steps, >= 0")
@@ -316,7 +318,7 @@ def main() -> None:
                 return
     if args.compare_tanh or args.smoke:  # the smoke run checks this path too
         epochs = 1 if args.smoke else (args.epochs or (config.epochs if args.to_early_stop else 20))
-        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else args.rounds)
+        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else (args.rounds or 3))
         if not args.smoke:
             return
     if args.profile:  # where an epoch's time goes

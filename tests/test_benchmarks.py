@@ -131,3 +131,20 @@ def test_bench_sim_bad_reference_python_is_a_one_line_error(python: str | None, 
     assert message in last
     if "worker" in message:
         assert "exited with status 1: ModuleNotFoundError: No module named mujoco" in last
+
+
+@pytest.mark.parametrize(("options", "message"), [
+    (["--compare-tanh", "--rounds", "0"], "--rounds 0: expected at least 1"),
+    (["--to-early-stop"], "--to-early-stop and --rounds go with --compare-tanh"),
+    (["--rounds", "2"], "--to-early-stop and --rounds go with --compare-tanh"),
+])
+def test_bench_train_bad_tanh_options_are_a_one_line_error(options: list[str], message: str,
+                                                           tmp_path: Path) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
+    script = ROOT / "benchmarks" / "bench_train.py"
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "absent.h5"), *options],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    assert message in done.stderr.strip().splitlines()[-1]
