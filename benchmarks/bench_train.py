@@ -218,31 +218,53 @@ def _tanh_from_sigmoid():  # noqa: ANN202 - a context manager
         torch.nn.Tanh.forward = original  # type: ignore[method-assign]
 
 
-def compare_tanh(trials: list, config: TrainConfig, rounds: int) -> None:
-    """Train ``config.epochs`` epochs with torch.tanh and with :class:`_TanhFromSigmoid`, in turn, ``rounds``
-    times; print the median seconds per epoch of each, their ratio and the held-out loss each reached."""
-    x = torch.linspace(-10.0, 10.0, 200_001)
-    gap = float((_TanhFromSigmoid.apply(x) - torch.tanh(x)).abs().max())
-    seconds: dict[str, list[float]] = {"torch.tanh": [], "2 sigmoid(2x) - 1": []}
-    losses: dict[str, list[float]] = {name: [] for name in seconds}
-    runs: dict[str, list[str]] = {name: [] for name in seconds}  # per training: epochs run, wall time
+def compare_epochs(trials: list, variants: dict[str, tuple[TrainConfig, Any]], rounds: int
+                   ) -> dict[str, float]:
+    """Train each variant (its TrainConfig, and a context manager factory it trains inside), in turn,
+    ``rounds`` times; print the median seconds per epoch of each, the epochs run, the wall time and the
+    held-out loss of each training, and the ratio of the first variant's median to each other's. Returns
+    the medians [s]."""
+    seconds: dict[str, list[float]] = {name: [] for name in variants}
+    losses: dict[str, list[float]] = {name: [] for name in variants}
+    runs: dict[str, list[str]] = {name: [] for name in variants}  # per training: epochs run, wall time
     for _ in range(rounds):
-        for name in seconds:
-            lever = _tanh_from_sigmoid() if name != "torch.tanh" else contextlib.nullcontext()
-            with tempfile.TemporaryDirectory() as folder, lever:
+        for name, (config, context) in variants.items():
+            with tempfile.TemporaryDirectory() as folder, context():
                 started = time.perf_counter()
                 model = train_on_trials(trials, Path(folder) / "ttnpb.pt", config, progress=False)
                 wall = time.perf_counter() - started
             seconds[name] += model.metadata["history"]["seconds"]
             losses[name].append(model.metadata["validation_loss"])
             runs[name].append(f"{model.metadata['epochs_run']} epochs in {wall:.1f} s")
-    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); the "
-          f"lever's largest difference from torch.tanh over [-10, 10]: {gap:.1e}")
-    for name in seconds:
-        print(f"  {name:<18} median per epoch {statistics.median(seconds[name]):.3f} s; "
-              + "; ".join(runs[name]) + "; held-out loss " + ", ".join(f"{v:.4f}" for v in losses[name]))
-    ratio = statistics.median(seconds["torch.tanh"]) / statistics.median(seconds["2 sigmoid(2x) - 1"])
-    print(f"torch.tanh / lever (median per epoch): {ratio:.2f}x")
+    medians = {name: statistics.median(values) for name, values in seconds.items()}
+    for name in variants:
+        print(f"  {name:<18} median per epoch {medians[name]:.3f} s; " + "; ".join(runs[name])
+              + "; held-out loss " + ", ".join(f"{v:.4f}" for v in losses[name]))
+    first, *others = variants
+    for name in others:
+        print(f"{first} / {name} (median per epoch): {medians[first] / medians[name]:.2f}x")
+    return medians
+
+
+def compare_tanh(trials: list, config: TrainConfig, rounds: int) -> None:
+    """torch.tanh against :class:`_TanhFromSigmoid`, both on ATen's kernels (oneDNN's fuse the tanh)."""
+    x = torch.linspace(-10.0, 10.0, 200_001)
+    gap = float((_TanhFromSigmoid.apply(x) - torch.tanh(x)).abs().max())
+    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s), ATen's "
+          f"kernels; the lever's largest difference from torch.tanh over [-10, 10]: {gap:.1e}")
+    aten = replace(config, mlp_kernels="aten")
+    compare_epochs(trials, {"torch.tanh": (aten, contextlib.nullcontext),
+                            "2 sigmoid(2x) - 1": (aten, _tanh_from_sigmoid)}, rounds)
+
+
+def compare_kernels(trials: list, config: TrainConfig, rounds: int) -> None:
+    """The fully connected layers on ATen's kernels against oneDNN's (``TrainConfig.mlp_kernels``)."""
+    from ttnpb.model.mlp_kernels import onednn_available
+
+    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); oneDNN's "
+          f"fused linear {'available' if onednn_available() else 'missing: both run ATen'}")
+    compare_epochs(trials, {name: (replace(config, mlp_kernels=name), contextlib.nullcontext)
+                            for name in ("aten", "onednn")}, rounds)
 
 
 def _smoke_dataset(out: Path) -> Path:
@@ -276,9 +298,14 @@ def main() -> None:
     parser.add_argument("--compare-tanh", action="store_true",
                         help="time epochs with torch.tanh and with tanh as 2 sigmoid(2x) - 1, in turn "
                              "(a lever that changes the round-off; see the module docstring)")
+    parser.add_argument("--compare-kernels", action="store_true",
+                        help="time epochs with the fully connected layers on ATen's kernels and on oneDNN's "
+                             "(TrainConfig.mlp_kernels), in turn")
     parser.add_argument("--to-early-stop", action="store_true",
-                        help="with --compare-tanh: train to the early stop (TrainConfig's epoch limit)")
-    parser.add_argument("--rounds", type=int, default=None, help="with --compare-tanh: rounds (default 3)")
+                        help="with --compare-tanh or --compare-kernels: train to the early stop "
+                             "(TrainConfig's epoch limit)")
+    parser.add_argument("--rounds", type=int, default=None,
+                        help="with --compare-tanh or --compare-kernels: rounds (default 3)")
     parser.add_argument("--profile", action="store_true",
                         help="profile 3 epochs of training (torch.profiler: the operations by self CPU time) "
                              "and stop")
@@ -296,8 +323,10 @@ def main() -> None:
         warmups = tuple(int(w) for w in args.warmups.split(",") if w.strip())
     except ValueError:
         warmups = (-1,)
-    if not args.compare_tanh and (args.to_early_stop or args.rounds is not None):
-        parser.error("--to-early-stop and --rounds go with --compare-tanh")
+    if args.compare_tanh and args.compare_kernels:
+        parser.error("--compare-tanh and --compare-kernels: one comparison at a time")
+    if not (args.compare_tanh or args.compare_kernels) and (args.to_early_stop or args.rounds is not None):
+        parser.error("--to-early-stop and --rounds go with --compare-tanh or --compare-kernels")
     if args.rounds is not None and args.rounds < 1:
         parser.error(f"--rounds {args.rounds}: expected at least 1")
     if any(w < 0 for w in warmups):
@@ -316,9 +345,12 @@ def main() -> None:
             compare_reference(args.dataset or [dataset], candidate, shared, args.no_pb or args.smoke)
             if not args.smoke:
                 return
-    if args.compare_tanh or args.smoke:  # the smoke run checks this path too
+    if args.compare_tanh or args.compare_kernels or args.smoke:  # the smoke run checks both
         epochs = 1 if args.smoke else (args.epochs or (config.epochs if args.to_early_stop else 20))
-        compare_tanh(trials, replace(config, epochs=epochs), rounds=1 if args.smoke else (args.rounds or 3))
+        rounds = 1 if args.smoke else (args.rounds or 3)
+        for compare, wanted in ((compare_tanh, args.compare_tanh), (compare_kernels, args.compare_kernels)):
+            if wanted or args.smoke:
+                compare(trials, replace(config, epochs=epochs), rounds)
         if not args.smoke:
             return
     if args.profile:  # where an epoch's time goes

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ttnpb.config import check_field_types, check_positive, check_seed, check_value, from_dict, load_yaml
+from ttnpb.model.mlp_kernels import MLP_KERNELS
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
@@ -18,7 +19,7 @@ LR_SCHEDULES = ("plateau", "cosine")  # TrainConfig.lr_schedule's values
 # the values that describe how a model file or training checkpoint written before a field existed was
 # trained (where that differs from today's default): read in place of the default for a missing field
 FIELDS_BEFORE_ADDED = {"summary_weight": 0.0, "summary_axes": "z", "lr_schedule": "plateau",
-                       "weight_average": 0.0, "validation_warmup": None}
+                       "weight_average": 0.0, "validation_warmup": None, "mlp_kernels": "aten"}
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,10 @@ class TrainConfig:
     use_pb: bool = True  # False: the no-PB baseline (p fixed to 0 and not learned)
     num_threads: int = 2  # torch.set_num_threads during training; 0 leaves torch's setting
     checkpoint_interval: float = 20.0  # [s] least time between checkpoint writes (always at the end)
+    # the kernels of the fully connected layers during training (ttnpb.model.mlp_kernels): "onednn" the
+    # matmul with a fused tanh (faster; "aten" where this torch lacks it), "aten" nn.Linear and nn.Tanh;
+    # the same function, other round-off
+    mlp_kernels: str = "onednn"
 
     def __post_init__(self) -> None:
         check_field_types(self, "training")
@@ -100,6 +105,8 @@ class TrainConfig:
                     f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
         check_seed("training.seed", self.seed)
         check_value(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
+        check_value(self.mlp_kernels in MLP_KERNELS, "training.mlp_kernels", self.mlp_kernels,
+                    f"one of {MLP_KERNELS}")
         check_value(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,
                     ">= 0")
 

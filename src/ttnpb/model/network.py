@@ -25,6 +25,7 @@ from torch import nn
 
 from ttnpb.config import check_field_types, check_value
 from ttnpb.model.features import POSITION_FEATURES
+from ttnpb.model.mlp_kernels import kernels_in_effect, onednn_mlp_forward
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
 
@@ -103,13 +104,25 @@ class Normalizer(nn.Module):
         return value * getattr(self, f"{name}_std") + getattr(self, f"{name}_mean")
 
 
-def _mlp(sizes: list[int], last_activation: bool) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """Fully connected layers, nn.Linear each optionally followed by nn.Tanh: an nn.Sequential (the same
+    parameters and state-dict keys) whose forward runs on the kernels :func:`ttnpb.model.mlp_kernels.
+    mlp_kernels` puts in effect: ATen's modules in turn, or oneDNN's fused linear and tanh (training's
+    default; float32 only, other dtypes keep ATen's)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if kernels_in_effect() == "onednn" and x.dtype == torch.float32:
+            return onednn_mlp_forward(self, x)
+        return super().forward(x)
+
+
+def _mlp(sizes: list[int], last_activation: bool) -> MLP:
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
         layers.append(nn.Linear(n_in, n_out))
         if last_activation or i < len(sizes) - 2:
             layers.append(nn.Tanh())
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 class TTNPB(nn.Module):

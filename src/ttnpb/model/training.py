@@ -56,13 +56,15 @@ from ttnpb.model.checkpoint import (
 )
 from ttnpb.model.config import FIELDS_BEFORE_ADDED, TrainConfig
 from ttnpb.model.features import trial_position_features
+from ttnpb.model.mlp_kernels import mlp_kernels
 from ttnpb.model.network import TTNPB, LSTMState
 from ttnpb.sensor.layout import FORCE_SUMMARY, force_modes
 
 TRAIN_STATE_FORMAT = "ttnpb-train-state"
 TRAIN_STATE_VERSION = 1
-# fields of TrainConfig that may differ between a run and its resumption (they only say how long to go on)
-RESUMABLE_CHANGES = ("epochs", "patience", "checkpoint_interval", "num_threads")
+# fields of TrainConfig that may differ between a run and its resumption: they say how long to go on, or
+# (the kernels) only change the round-off of the same function
+RESUMABLE_CHANGES = ("epochs", "patience", "checkpoint_interval", "num_threads", "mlp_kernels")
 
 
 class TrainingDataError(TTNPBError, ValueError):
@@ -483,7 +485,7 @@ def train_on_trials(
     infos = [s.info for s in sequences]
     digest = data_digest(sequences)
 
-    with torch_threads(config.num_threads):
+    with torch_threads(config.num_threads), mlp_kernels(config.mlp_kernels):
         network, pbs = init_model(config, sequences)
         groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr}]
         if config.use_pb:
