@@ -56,6 +56,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.execution import LocalExecutor
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
+from ttnpb.model.network import TTNPB
 from ttnpb.model.training import (
     TrainingLoss,
     heldout_losses,
@@ -257,12 +258,61 @@ def compare_tanh(trials: list, config: TrainConfig, rounds: int) -> None:
                             "2 sigmoid(2x) - 1": (aten, _tanh_from_sigmoid)}, rounds)
 
 
-def compare_kernels(trials: list, config: TrainConfig, rounds: int) -> None:
-    """The fully connected layers on ATen's kernels against oneDNN's (``TrainConfig.mlp_kernels``)."""
+def time_layers(config: TrainConfig, repeats: int) -> None:
+    """The forward of each fully connected layer of the network at the training batch (batch x window
+    rows), alone: ATen's ``addmm`` and ``tanh`` against oneDNN's fused linear and tanh, medians of
+    ``repeats`` calls, and the plain products' speed [GFLOP/s] on each."""
+    from ttnpb.model.mlp_kernels import LinearTanh
+
+    network = TTNPB(config.network)
+    rows = config.batch * config.window
+    for mlp in (network.encoder, network.decoder):
+        modules = list(mlp)
+        for i, linear in enumerate(modules):
+            if not isinstance(linear, torch.nn.Linear):
+                continue
+            activate = i + 1 < len(modules) and isinstance(modules[i + 1], torch.nn.Tanh)
+            x = torch.randn(rows, linear.in_features)
+            w, b = linear.weight.detach(), linear.bias.detach()
+            ways = {"aten": lambda x=x, w=w, b=b: torch.addmm(b, x, w.t()),
+                    "onednn": lambda x=x, w=w, b=b: LinearTanh.apply(x, w, b, False)}
+            if activate:
+                ways["aten tanh"] = lambda x=x, w=w, b=b: torch.tanh(torch.addmm(b, x, w.t()))
+                ways["onednn tanh"] = lambda x=x, w=w, b=b: LinearTanh.apply(x, w, b, True)
+            medians = {}
+            for name, call in ways.items():
+                call()
+                times = []
+                for _ in range(repeats):
+                    started = time.perf_counter()
+                    call()
+                    times.append(time.perf_counter() - started)
+                medians[name] = statistics.median(times)
+            flop = 2.0 * rows * linear.in_features * linear.out_features
+            line = (f"  layer {rows} x {linear.in_features} -> {linear.out_features}: product ATen "
+                    f"{1e6 * medians['aten']:.0f} us ({flop / medians['aten'] / 1e9:.0f} GFLOP/s), oneDNN "
+                    f"{1e6 * medians['onednn']:.0f} us ({flop / medians['onednn'] / 1e9:.0f} GFLOP/s)")
+            if activate:
+                line += (f"; with its tanh ATen {1e6 * medians['aten tanh']:.0f} us, oneDNN fused "
+                         f"{1e6 * medians['onednn tanh']:.0f} us "
+                         f"({medians['aten tanh'] / medians['onednn tanh']:.2f}x)")
+            print(line)
+
+
+def compare_kernels(trials: list, config: TrainConfig, rounds: int, *, layer_repeats: int = 50) -> None:
+    """The fully connected layers on ATen's kernels against oneDNN's (``TrainConfig.mlp_kernels``): each
+    layer's forward alone (:func:`time_layers`), then whole epochs (:func:`compare_epochs`)."""
     from ttnpb.model.mlp_kernels import onednn_available
 
-    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s); oneDNN's "
-          f"fused linear {'available' if onednn_available() else 'missing: both run ATen'}")
+    if not onednn_available():
+        print("oneDNN's fused linear is missing from this torch build: training runs ATen's kernels either "
+              "way")
+        return
+    with torch_threads(config.num_threads):
+        print(f"each layer's forward alone, {config.num_threads} thread(s), medians of {layer_repeats} "
+              "calls:")
+        time_layers(config, layer_repeats)
+    print(f"at most {config.epochs} epochs x {rounds} rounds each, {config.num_threads} thread(s):")
     compare_epochs(trials, {name: (replace(config, mlp_kernels=name), contextlib.nullcontext)
                             for name in ("aten", "onednn")}, rounds)
 
@@ -348,9 +398,11 @@ def main() -> None:
     if args.compare_tanh or args.compare_kernels or args.smoke:  # the smoke run checks both
         epochs = 1 if args.smoke else (args.epochs or (config.epochs if args.to_early_stop else 20))
         rounds = 1 if args.smoke else (args.rounds or 3)
-        for compare, wanted in ((compare_tanh, args.compare_tanh), (compare_kernels, args.compare_kernels)):
-            if wanted or args.smoke:
-                compare(trials, replace(config, epochs=epochs), rounds)
+        if args.compare_tanh or args.smoke:
+            compare_tanh(trials, replace(config, epochs=epochs), rounds)
+        if args.compare_kernels or args.smoke:
+            compare_kernels(trials, replace(config, epochs=epochs), rounds,
+                            layer_repeats=3 if args.smoke else 50)
         if not args.smoke:
             return
     if args.profile:  # where an epoch's time goes

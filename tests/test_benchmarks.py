@@ -135,10 +135,13 @@ def test_bench_sim_bad_reference_python_is_a_one_line_error(python: str | None, 
 
 @pytest.mark.parametrize(("options", "message"), [
     (["--compare-tanh", "--rounds", "0"], "--rounds 0: expected at least 1"),
-    (["--to-early-stop"], "--to-early-stop and --rounds go with --compare-tanh"),
-    (["--rounds", "2"], "--to-early-stop and --rounds go with --compare-tanh"),
+    (["--to-early-stop"], "--to-early-stop and --rounds go with --compare-tanh or --compare-kernels"),
+    (["--rounds", "2"], "--to-early-stop and --rounds go with --compare-tanh or --compare-kernels"),
+    (["--compare-kernels", "--rounds", "-1"], "--rounds -1: expected at least 1"),
+    (["--compare-tanh", "--compare-kernels"],
+     "--compare-tanh and --compare-kernels: one comparison at a time"),
 ])
-def test_bench_train_bad_tanh_options_are_a_one_line_error(options: list[str], message: str,
+def test_bench_train_bad_comparison_options_are_a_one_line_error(options: list[str], message: str,
                                                            tmp_path: Path) -> None:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
