@@ -9,6 +9,7 @@ early stop, on the configured number of CPU threads (default 2). Aim: under 5 mi
     python benchmarks/bench_train.py --compare-reference DATA.h5 [DATA.h5 ...] [--config train.yaml] [--no-pb]
     python benchmarks/bench_train.py DATA.h5 --compare-tanh [--epochs 20] [--rounds 3] [--threads 1]
     python benchmarks/bench_train.py DATA.h5 --compare-tanh --to-early-stop --rounds 1 --threads 1
+    python benchmarks/bench_train.py DATA.h5 --compare-kernels [--epochs 20] [--rounds 3] [--threads 1]
 
 Prints the wall time to the early stop, the number of epochs, the median time per epoch and per
 gradient step, and the held-out loss against persistence. Then, on the trained model, it times the
@@ -20,12 +21,12 @@ here is asserted.
 
 ``--compare-reference`` instead trains, on each data set, the reference training (``REFERENCE``, kept
 here: the TrainConfig defaults of the measurements in benchmarks/README.md, validation from each trial's
-start included) and the candidate (the TrainConfig of ``--config``, a YAML file as ``ttnpb train
---config`` reads, else today's defaults) side by side, in two one-thread processes at once, and prints for
-each the epochs to the early stop, the wall time, the best held-out loss and how well the learned PBs
-separate the surfaces (the fraction of trials whose nearest other PB is of the same surface, and the
-silhouette), then the ratio of the wall times and whether the two kept bit for bit the same weights and
-PBs; with ``--no-pb`` the same for the no-PB network.
+start and ATen's kernels included) and the candidate (the TrainConfig of ``--config``, a YAML file as
+``ttnpb train --config`` reads, else today's defaults) side by side, in two one-thread processes at once,
+and prints for each the epochs to the early stop, the wall time, the best held-out loss and how well the
+learned PBs separate the surfaces (the fraction of trials whose nearest other PB is of the same surface,
+and the silhouette), then the ratio of the wall times and whether the two kept bit for bit the same
+weights and PBs; with ``--no-pb`` the same for the no-PB network.
 
 ``--compare-tanh`` times a lever that changes the round-off, so it is measured here and not used: torch's CPU
 tanh is not vectorised (benchmarks/README.md, Training), and the network's tanh written as
@@ -33,7 +34,13 @@ tanh is not vectorised (benchmarks/README.md, Training), and the network's tanh 
 ``--epochs`` epochs (default 20; with ``--to-early-stop`` TrainConfig's limit, so each stops early as
 training does) with torch.tanh and with the lever, in turn, ``--rounds`` times (default 3), and prints the
 median time per epoch of each, their ratio, the epochs run, the wall time of each training, the held-out
-loss each reached, and the lever's largest difference from torch.tanh over [-10, 10].
+loss each reached, and the lever's largest difference from torch.tanh over [-10, 10]. Both sides run ATen's
+kernels (oneDNN's fuse the tanh into the matmul).
+
+``--compare-kernels`` times the fully connected layers on ATen's kernels (``nn.Linear``, ``nn.Tanh``)
+against oneDNN's fused linear and tanh (``TrainConfig.mlp_kernels``, the default): first each layer's
+forward alone at the training batch (the product and, where the layer has one, with its tanh, medians
+of 50 calls, and the products' GFLOP/s), then whole epochs as ``--compare-tanh`` does.
 """
 
 from __future__ import annotations
@@ -70,7 +77,7 @@ from ttnpb.model.training import (
 # the fields a faster training would change; the others are the candidate's
 REFERENCE = {"window": 32, "segment": 32, "batch": 32, "lr": 1e-3, "pb_lr": 3e-3, "lr_decay_patience": 8,
              "lr_decay_factor": 0.5, "lr_schedule": "plateau", "weight_average": 0.0, "patience": 25,
-             "epochs": 400, "validation_warmup": None}
+             "epochs": 400, "validation_warmup": None, "mlp_kernels": "aten"}
 
 
 def _train_one(unit: tuple[str, str, TrainConfig]) -> dict[str, float]:

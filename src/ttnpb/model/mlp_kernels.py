@@ -2,12 +2,12 @@
 oneDNN's matmul with the tanh as a post-op of the same primitive.
 
 Both compute the same function; only the round-off differs (a few float32 ulps, the order of the sums
-in each matrix product). Why there is a choice: on x86 torch's CPU ``nn.Linear`` calls MKL's sgemm, and
-torch 2.13's CPU tanh is not vectorised on every processor. On the AMD EPYC of benchmarks/README.md
-(*Training*) MKL runs at under half the speed oneDNN's matmul reaches on the same products, and a layer
-of the network (a 1024 x 300 by 300 x 200 product and its tanh) takes 2.8x as long with ATen's kernels.
-Training (``TrainConfig.mlp_kernels``, default ``onednn``) runs its forward and backward passes through
-:class:`LinearTanh`; everything else (inference, the planner, the folded network) keeps ATen's.
+in each matrix product). Why there is a choice: on x86 torch's CPU ``nn.Linear`` calls MKL's sgemm, which
+on AMD processors runs code far slower than oneDNN's matmul on the same products, and torch 2.13's CPU
+tanh is not vectorised on every processor, while oneDNN applies the tanh inside its matmul
+(benchmarks/README.md, *Training*, has the figures). Training (``TrainConfig.mlp_kernels``, default
+``onednn``) runs its forward and backward passes through :class:`LinearTanh`; everything else
+(inference, the planner, the folded network) keeps ATen's.
 
 The kernels in effect are a context variable (:func:`mlp_kernels`), not a module attribute, so that a
 network copied inside the block (the weight average, a snapshot of the best epoch) does not carry the

@@ -17,6 +17,10 @@ on the predicted next-step forces. No labels are used.
   cosine decay instead (:func:`cosine_lr_factor`), and (``weight_average``) validation scores and the
   model file keeps a moving average of the weights and PBs (:class:`WeightAverage`).
 
+Training runs the network's fully connected layers on oneDNN's fused linear and tanh (``mlp_kernels``,
+:mod:`ttnpb.model.mlp_kernels`): the same function as ``nn.Linear`` and ``nn.Tanh``, faster, with other
+round-off; the returned model predicts on ATen's modules, as every other user of the network does.
+
 The no-PB baseline is the same network and training with ``use_pb=False`` (p fixed to 0). The reasons
 for each default, with the measurements behind them, are in ``docs/method.md`` (Training).
 """
