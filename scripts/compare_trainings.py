@@ -39,10 +39,14 @@ def model_files(run: Path) -> list[Path]:
 def training_figures(path: Path) -> dict:
     model = load_model(path)
     meta = model.metadata
-    return {"epochs": meta["epochs_run"], "best": meta["best_epoch"], "wall": meta["train_seconds"],
-            "per_epoch": statistics.median(meta["history"]["seconds"]), "loss": meta["validation_loss"],
-            "digest": meta.get("data_digest"), "seed": model.config.seed, "use_pb": model.config.use_pb,
-            "kernels": model.config.mlp_kernels}
+    try:
+        return {"epochs": meta["epochs_run"], "best": meta["best_epoch"], "wall": meta["train_seconds"],
+                "per_epoch": statistics.median(meta["history"]["seconds"]), "loss": meta["validation_loss"],
+                "digest": meta.get("data_digest"), "seed": model.config.seed, "use_pb": model.config.use_pb,
+                "kernels": model.config.mlp_kernels}
+    except (KeyError, TypeError, statistics.StatisticsError) as error:
+        raise TTNPBError(f"{path}: no training record to compare ({error!r} missing or empty in its "
+                         "metadata; a model file that ttnpb train wrote has it)") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -143,6 +143,12 @@ def test_compare_trainings_pairs_the_model_files_of_two_runs(tmp_path: Path, cap
                     progress=False)
     with pytest.raises(TTNPBError, match="replica0/model/ttnpb.pt: trained on other data"):
         script.main([str(tmp_path / "a"), str(tmp_path / "b")])
+    # a model file without its training record (history, wall time) cannot be compared
+    payload = torch.load(tmp_path / "a" / "replica0" / "model" / "ttnpb.pt", weights_only=False)
+    del payload["metadata"]["history"]
+    torch.save(payload, tmp_path / "a" / "replica0" / "model" / "ttnpb.pt")
+    with pytest.raises(TTNPBError, match="ttnpb.pt: no training record to compare"):
+        script.main([str(tmp_path / "a"), str(tmp_path / "b")])
     with pytest.raises(SystemExit):
         script.main([str(tmp_path / "a"), str(tmp_path / "absent")])
     assert "absent: not a folder" in capsys.readouterr().err
