@@ -481,6 +481,55 @@ def test_row_shared_pb_moments_train_and_resume(small_trials, tmp_path: Path) ->
         TrainConfig(pb_second_moment="column")
 
 
+def test_row_shared_adam_decay_equals_torch_adamw() -> None:
+    # a decaying group of RowSharedAdam without the row flag steps as torch's AdamW does
+    torch.manual_seed(0)
+    weights = [torch.nn.Parameter(torch.randn(3, 4)) for _ in range(2)]
+    reference = torch.optim.AdamW([weights[0]], lr=0.01, weight_decay=0.5)
+    ours = training.RowSharedAdam([{"params": [weights[1]], "lr": 0.01, "weight_decay": 0.5}])
+    with torch.no_grad():
+        weights[1].copy_(weights[0])
+    for _ in range(5):
+        gradient = torch.randn(3, 4)
+        for w, optimizer in zip(weights, (reference, ours), strict=True):
+            w.grad = gradient.clone()
+            optimizer.step()
+    assert torch.allclose(weights[0], weights[1], atol=1e-6)
+    # with no gradient a step only decays: p x (1 - lr x decay)
+    p = torch.nn.Parameter(torch.ones(2, 2))
+    optimizer = training.RowSharedAdam([{"params": [p], "lr": 0.1, "weight_decay": 2.0, "row_shared": True}])
+    p.grad = torch.zeros(2, 2)
+    optimizer.step()
+    assert torch.allclose(p.detach(), torch.full((2, 2), 0.8))
+
+
+@pytest.mark.parametrize("second_moment", ["element", "row"])
+def test_pb_weight_decay_pulls_the_pbs_towards_zero(small_trials, tmp_path: Path, second_moment: str) -> None:
+    config = replace(TINY, epochs=3, pb_second_moment=second_moment)
+    plain = train_on_trials(small_trials, tmp_path / "plain.pt", config, progress=False)
+    decayed = train_on_trials(small_trials, tmp_path / "decayed.pt", replace(config, pb_weight_decay=50.0),
+                              progress=False)
+    assert torch.count_nonzero(decayed.pbs) > 0
+    # the same seed and data: only the pull towards 0 differs, so every trial's PB ends nearer 0
+    assert bool((decayed.pbs.norm(dim=1) < plain.pbs.norm(dim=1)).all())
+    assert load_model(tmp_path / "decayed.pt").config.pb_weight_decay == 50.0
+    # the weights' own decay leaves the PBs' pull alone and shrinks the weights
+    shrunk = train_on_trials(small_trials, tmp_path / "shrunk.pt", replace(config, weight_decay=50.0),
+                             progress=False)
+
+    def weights_norm(model) -> float:
+        return sum(float(w.detach().norm()) for w in model.network.parameters())
+
+    assert weights_norm(shrunk) < weights_norm(plain)
+
+
+def test_weight_decay_fields_refuse_negative_values() -> None:
+    for name in ("weight_decay", "pb_weight_decay"):
+        with pytest.raises(ConfigError, match=f"training.{name} = -0.1.*>= 0"):
+            TrainConfig(**{name: -0.1})
+    assert TrainConfig().weight_decay == TrainConfig().pb_weight_decay == 0.0  # the paper's: none
+
+
 def test_cosine_schedule_warms_up_then_decays_to_its_floor() -> None:
     config = TrainConfig(lr_schedule="cosine", lr_warmup_epochs=2, lr_cosine_epochs=6, lr_final_fraction=0.1)
     factors = [training.cosine_lr_factor(config, epoch) for epoch in range(10)]

@@ -71,9 +71,11 @@ EXPECTED_NEAREST = {"thin_cardboard": "cardboard"}
 # What was measured about a claim where it fails (docs/findings.md has the ablations and their commands).
 # Shown beside a claim that does not hold over the replicas; the verdict itself never reads this.
 MEASURED_CAUSES = {
-    "pb_map_pc2_softness": "seed-dependent: where it fails, the surfaces' centres spread on PC2 only about "
-    "1.4 times as far as one surface's two σ trials (2.8-3.1 where it holds), so PC2's order is noise; the "
-    "summary term of the loss is what flattens the map onto PC1",
+    "pb_map_pc2_softness": "a draw of the training seed (docs/findings.md, section 1): in the documented "
+    "run it held for 7 of the 9 TTNPBs of 3 replicas x 3 training seeds (the claim reads each replica's "
+    "first), and for 12 of 18 over 6 replicas; no tested PB dimension (3, 4), weight decay of the weights "
+    "or the PBs, PB learning rate or loss term changed how often beyond that spread; the order of the three "
+    "rigid surfaces on PC2, which the rule also ranks, is noise",
     "control_task2": "E2 = Std(F_y) / mean |F_y| is a ratio of two small numbers where the stroke reverses "
     "and F_y passes through 0, and those few frames carry much of E_ave (up to 60% of Correct's from a "
     "tenth of the frames, scripts/task2_frames.py); the paper's loss, Variance(F_y), is lowered by "

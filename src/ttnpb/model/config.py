@@ -37,6 +37,11 @@ class TrainConfig:
     # trial's PB, the mean of its squared gradient: the step no longer depends on how PB space is
     # rotated); see training.RowSharedAdam
     pb_second_moment: str = "element"
+    # decoupled weight decay (AdamW: each Adam step also scales a parameter by 1 - rate x decay) of the
+    # weights and of the PBs; 0: none (the paper's training). A regulariser the PB-map ablation tests
+    # (scripts/pb_map_ablation.py), not a default
+    weight_decay: float = 0.0
+    pb_weight_decay: float = 0.0
     validation_fraction: float = 0.2  # the last 20% of each trial is held out
     # [steps] of each trial's history just before its held-out part that warm the LSTM state up from zero
     # for validation (None: the whole training part, from the trial's start); see training.heldout_losses
@@ -97,6 +102,8 @@ class TrainConfig:
                     "a fraction in (0, 1]")
         check_value(self.pb_second_moment in PB_SECOND_MOMENTS, "training.pb_second_moment",
                     self.pb_second_moment, f"one of {PB_SECOND_MOMENTS}")
+        for name in ("weight_decay", "pb_weight_decay"):
+            check_value(getattr(self, name) >= 0, f"training.{name}", getattr(self, name), ">= 0")
         check_value(0.0 <= self.weight_average < 1.0, "training.weight_average", self.weight_average,
                     "a decay in [0, 1)")
         check_value(self.min_improvement >= 0, "training.min_improvement", self.min_improvement, ">= 0")

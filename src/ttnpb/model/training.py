@@ -299,12 +299,14 @@ class RowSharedAdam(torch.optim.Optimizer):
     coordinate whatever the gradient's direction, each PB moves along a diagonal (±1, ±1) of PB space.
     With the second moment shared over the row, a PB's step is its gradient direction scaled by one
     number, so training does not depend on how PB space is rotated (its axes mean nothing: the map is
-    read in its PCA plane). Groups without the flag follow torch's Adam.
+    read in its PCA plane). Groups without the flag follow torch's Adam. A group's ``weight_decay`` is
+    decoupled, as torch's AdamW has it: the parameter is scaled by 1 - lr x weight_decay before the step.
     """
 
     def __init__(self, params: Any, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps, "row_shared": False})
+                 eps: float = 1e-8, weight_decay: float = 0.0) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps, "weight_decay": weight_decay,
+                                  "row_shared": False})
 
     @torch.no_grad()
     def step(self, closure: Any = None) -> Any:
@@ -322,6 +324,9 @@ class RowSharedAdam(torch.optim.Optimizer):
                     shape = (*param.shape[:-1], 1) if group["row_shared"] and param.dim() > 1 else param.shape
                     state["exp_avg_sq"] = torch.zeros(shape, dtype=param.dtype)
                 state["step"] += 1
+                decay = group.get("weight_decay", 0.0)  # absent from checkpoints written before it
+                if decay:
+                    param.mul_(1 - group["lr"] * decay)
                 squared = grad * grad
                 if group["row_shared"] and param.dim() > 1:
                     squared = squared.mean(dim=-1, keepdim=True)  # (K, 1): one per row
@@ -491,13 +496,19 @@ def train_on_trials(
 
     with torch_threads(config.num_threads), mlp_kernels(config.mlp_kernels):
         network, pbs = init_model(config, sequences)
-        groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr}]
+        groups: list[dict[str, Any]] = [{"params": list(network.parameters()), "lr": config.lr,
+                                         "weight_decay": config.weight_decay}]
         if config.use_pb:
             groups.append({"params": [pbs], "lr": config.pb_lr or config.lr,
+                           "weight_decay": config.pb_weight_decay,
                            "row_shared": config.pb_second_moment == "row"})
-        optimizer = (RowSharedAdam(groups) if config.use_pb and config.pb_second_moment == "row"
-                     else torch.optim.Adam([{k: v for k, v in g.items() if k != "row_shared"}
-                                            for g in groups]))
+        torch_groups = [{k: v for k, v in g.items() if k != "row_shared"} for g in groups]
+        if config.use_pb and config.pb_second_moment == "row":
+            optimizer: torch.optim.Optimizer = RowSharedAdam(groups)
+        elif any(g["weight_decay"] for g in groups):
+            optimizer = torch.optim.AdamW(torch_groups)  # decoupled decay, per group
+        else:  # no decay: torch's Adam, as the models before the decay fields were trained
+            optimizer = torch.optim.Adam(torch_groups)
         scheduler = None  # lr_decay_factor 1: constant rates (torch's scheduler refuses a factor of 1)
         if config.lr_schedule == "cosine":
             scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: cosine_lr_factor(config, e))
