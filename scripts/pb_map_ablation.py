@@ -81,8 +81,8 @@ PAPER_SOFTNESS_RANK = {"desk": 0, "paper": 0, "plastic": 0, "foam": 1, "cardboar
 def pc2_paper_order_spearman(metrics: dict[str, Any]) -> float:
     """|Spearman| of the surfaces' PC2 centres against :data:`PAPER_SOFTNESS_RANK` (ties kept): a
     diagnostic of whether PC2 separates the soft surfaces from the rigid ones, whatever the order of the
-    three rigid ones, whose simulated softness differs by a few ms of contact time constant. Not the
-    report's rule, which ranks all five by the simulator's softness."""
+    three rigid ones (their simulated contact time constants, 6, 33 and 37 ms, lie far below Foam's 90 and
+    Cardboard's 150). Not the report's rule, which ranks all five by the simulator's softness."""
     from scipy.stats import spearmanr
 
     by_surface: dict[str, list[float]] = {}
@@ -234,8 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "ablation.json").write_text(json.dumps(results, indent=1))
 
     keys = ("pc1_share", "pc2_softness_spearman", "pc2_paper_order_spearman", "pc2_separation",
-            "pc1_friction_spearman",
-            "nn_same_surface", "diagonality", "validation_vs_persistence", "epochs_run")
+            "pc1_friction_spearman", "nn_same_surface", "diagonality", "validation_vs_persistence",
+            "epochs_run")
     print(f"| variant | PC2 follows softness (|ρ| ≥ {SOFTNESS_SPEARMAN_MIN}) | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))
     for variant, per_model in results.items():
