@@ -452,11 +452,14 @@ def test_row_shared_adam_steps_each_pb_along_its_gradient() -> None:
     assert torch.allclose(p.detach(), steps["row"] @ rotation.T, atol=1e-6)
 
 
-def test_row_shared_adam_equals_torch_adam_on_other_groups() -> None:
+@pytest.mark.parametrize(("reference_optimizer", "decay"),
+                         [(torch.optim.Adam, 0.0), (torch.optim.AdamW, 0.5)])
+def test_row_shared_adam_equals_torch_adam_on_other_groups(reference_optimizer, decay: float) -> None:
+    # a group without the row flag steps as torch's Adam does, and with a decay as torch's AdamW does
     torch.manual_seed(0)
     weights = [torch.nn.Parameter(torch.randn(3, 4)) for _ in range(2)]
-    reference = torch.optim.Adam([weights[0]], lr=0.01)
-    ours = training.RowSharedAdam([{"params": [weights[1]], "lr": 0.01}])
+    reference = reference_optimizer([weights[0]], lr=0.01, weight_decay=decay)
+    ours = training.RowSharedAdam([{"params": [weights[1]], "lr": 0.01, "weight_decay": decay}])
     with torch.no_grad():
         weights[1].copy_(weights[0])
     for _ in range(5):
@@ -481,20 +484,7 @@ def test_row_shared_pb_moments_train_and_resume(small_trials, tmp_path: Path) ->
         TrainConfig(pb_second_moment="column")
 
 
-def test_row_shared_adam_decay_equals_torch_adamw() -> None:
-    # a decaying group of RowSharedAdam without the row flag steps as torch's AdamW does
-    torch.manual_seed(0)
-    weights = [torch.nn.Parameter(torch.randn(3, 4)) for _ in range(2)]
-    reference = torch.optim.AdamW([weights[0]], lr=0.01, weight_decay=0.5)
-    ours = training.RowSharedAdam([{"params": [weights[1]], "lr": 0.01, "weight_decay": 0.5}])
-    with torch.no_grad():
-        weights[1].copy_(weights[0])
-    for _ in range(5):
-        gradient = torch.randn(3, 4)
-        for w, optimizer in zip(weights, (reference, ours), strict=True):
-            w.grad = gradient.clone()
-            optimizer.step()
-    assert torch.allclose(weights[0], weights[1], atol=1e-6)
+def test_row_shared_adam_decay_without_a_gradient_only_scales() -> None:
     # with no gradient a step only decays: p x (1 - lr x decay)
     p = torch.nn.Parameter(torch.ones(2, 2))
     optimizer = training.RowSharedAdam([{"params": [p], "lr": 0.1, "weight_decay": 2.0, "row_shared": True}])
