@@ -31,13 +31,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ttnpb.execution import LocalExecutor
 from ttnpb.experiments.evaluation import pb_map_metrics
 from ttnpb.experiments.report import SOFTNESS_SPEARMAN_MIN
 from ttnpb.model.checkpoint import load_model
@@ -159,8 +159,9 @@ def run_cells(run: Path) -> tuple[list[str], list[list[int]], dict[str, Path]]:
     return datasets, seeds, reuse
 
 
-def train_cell(dataset: str, path: Path, config: TrainConfig) -> Path:
-    """Train one model (a process of the pool with --workers > 1)."""
+def train_cell(cell: tuple[str, Path, TrainConfig]) -> Path:
+    """Train one model (data set, model file, config); with --workers > 1 in a process of the pool."""
+    dataset, path, config = cell
     train(dataset, path, config, resume=True, progress=False)
     return path
 
@@ -220,12 +221,11 @@ def main(argv: list[str] | None = None) -> int:
                 cells.append((variant, index, seed, reuse.get(key, folder / f"{variant}_seed{seed}.pt")))
     missing = [(v, i, s, path) for v, i, s, path in cells if not path.is_file()]
     print(f"{len(missing)} of {len(cells)} models to train", flush=True)
-    with ProcessPoolExecutor(args.workers) as pool:
-        jobs = {pool.submit(train_cell, args.datasets[index], path, config_for(variant, seed, args.epochs)):
-                (variant, index, seed) for variant, index, seed, path in missing}
-        for job in as_completed(jobs):
-            variant, index, seed = jobs[job]
-            print(f"trained {variant} on {args.datasets[index]} seed {seed} -> {job.result()}", flush=True)
+    units = [(args.datasets[index], path, config_for(variant, seed, args.epochs))
+             for variant, index, seed, path in missing]
+    for done, path in LocalExecutor(args.workers).as_completed(train_cell, units):
+        variant, index, seed, _ = missing[done]
+        print(f"trained {variant} on {args.datasets[index]} seed {seed} -> {path}", flush=True)
 
     results: dict[str, dict[str, Any]] = {}
     for variant, index, seed, path in cells:
