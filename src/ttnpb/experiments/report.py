@@ -79,10 +79,13 @@ MEASURED_CAUSES = {
     "control_task2": "E2 = Std(F_y) / mean |F_y| is a ratio of two small numbers where the stroke reverses "
     "and F_y passes through 0, and those few frames carry much of E_ave (up to 60% of Correct's from a "
     "tenth of the frames, scripts/task2_frames.py); the paper's loss, Variance(F_y), is lowered by "
-    "pressing less, which E2 discounts",
+    "pressing less, which E2 discounts; in the documented run it held for 6 of the 9 TTNPBs of 3 replicas "
+    "x 3 training seeds, the claim reading each replica's first (docs/findings.md, section 6)",
     "control_task3": "the loss's ideal force lies outside u's range (τ_roll -53.8, mean F_z 50), so the best "
     "reachable input is the corner (-50, 0, 50) for every PB, in the simulator and in the model; the PB "
-    "only changes τ_ref_pitch, and Correct and Wrong end within about 1% of each other",
+    "only changes τ_ref_pitch, and Correct and Wrong end within about 1% of each other; in the documented "
+    "run it held for 6 of the 9 TTNPBs of 3 replicas x 3 training seeds, the claim reading each replica's "
+    "first (docs/findings.md, section 6)",
     "adaptive": "the paper's update fits the last 30 closed-loop steps rather than the surface: on its own "
     "window the online PB fits better than Foam's trained PB, over the whole run about twice as badly, and "
     "it wanders while the planner acts on it",
