@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.execution import LocalExecutor
-from ttnpb.experiments.evaluation import pb_map_metrics
+from ttnpb.experiments.evaluation import pb_map_metrics, spearman
 from ttnpb.experiments.report import SOFTNESS_SPEARMAN_MIN
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
@@ -78,28 +78,29 @@ def diagonality(pbs: np.ndarray) -> float:
 PAPER_SOFTNESS_RANK = {"desk": 0, "paper": 0, "plastic": 0, "foam": 1, "cardboard": 2}
 
 
+def pc2_by_surface(metrics: dict[str, Any]) -> dict[str, list[float]]:
+    """Each surface's trials' PC2 coordinates, from :func:`pb_map_metrics`' points."""
+    by_surface: dict[str, list[float]] = {}
+    for point in metrics["points"]:
+        by_surface.setdefault(point["surface"], []).append(point["pc"][1])
+    return by_surface
+
+
 def pc2_paper_order_spearman(metrics: dict[str, Any]) -> float:
     """|Spearman| of the surfaces' PC2 centres against :data:`PAPER_SOFTNESS_RANK` (ties kept): a
     diagnostic of whether PC2 separates the soft surfaces from the rigid ones, whatever the order of the
     three rigid ones (their simulated contact time constants, 6, 33 and 37 ms, lie far below Foam's 90 and
     Cardboard's 150). Not the report's rule, which ranks all five by the simulator's softness."""
-    from scipy.stats import spearmanr
-
-    by_surface: dict[str, list[float]] = {}
-    for point in metrics["points"]:
-        by_surface.setdefault(point["surface"], []).append(point["pc"][1])
+    by_surface = pc2_by_surface(metrics)
     names = [s for s in by_surface if s in PAPER_SOFTNESS_RANK]
     if len(names) < 3:
         return math.nan
-    rho = spearmanr([np.mean(by_surface[s]) for s in names], [PAPER_SOFTNESS_RANK[s] for s in names])[0]
-    return abs(float(rho))
+    return abs(spearman([np.mean(by_surface[s]) for s in names], [PAPER_SOFTNESS_RANK[s] for s in names]))
 
 
 def pc2_separation(metrics: dict[str, Any]) -> float:
     """Between-surface std of the PC2 centres / within-surface RMS deviation from them (module docstring)."""
-    by_surface: dict[str, list[float]] = {}
-    for point in metrics["points"]:
-        by_surface.setdefault(point["surface"], []).append(point["pc"][1])
+    by_surface = pc2_by_surface(metrics)
     centres = {s: float(np.mean(v)) for s, v in by_surface.items()}
     within = [(v - centres[s]) ** 2 for s, values in by_surface.items() for v in values]
     return float(np.std(list(centres.values())) / max(math.sqrt(np.mean(within)), 1e-12))
