@@ -45,7 +45,9 @@ def read_study(path: Path) -> dict[str, Any]:
     for task, runs in control.items():
         if not task.startswith("task"):
             continue
-        for controller, entry in (runs.items() if isinstance(runs, dict) else [("", runs)]):
+        if not isinstance(runs, dict):
+            raise ValueError(f"{file}: {task}: expected each controller's results")
+        for controller, entry in runs.items():
             per_seed = entry.get("per_seed") if isinstance(entry, dict) else None
             if not (isinstance(per_seed, list) and per_seed and isinstance(entry.get("mean"), (int, float))
                     and all(isinstance(v, (int, float)) for v in per_seed)):

@@ -47,6 +47,7 @@ def test_consistent_studies_hold_and_a_dissenting_one_is_counted(tmp_path, capsy
 @pytest.mark.parametrize(("content", "message"), [
     ("{not json", "cannot read a control study"),
     (json.dumps({"settings": {}}), "not a control study's results"),
+    (json.dumps({"task2": [0.1, 0.2]}), "task2: expected each controller's results"),
     (json.dumps({"task2": {"correct": {"per_seed": [1.0]}}}),
      "task2.correct: expected a mean and a per_seed"),
     (json.dumps({"task2": {"correct": {"mean": 1.0, "per_seed": [1.0]}}}), "no controller claim to judge"),
