@@ -1,6 +1,6 @@
 """The compiled kernels (ttnpb.model.kernels) compute what FoldedTTNPB's PyTorch code computes: the rollout,
-its gradient to u for one row and for all rows, the PB update's loss and gradient; and where they do not
-apply, the PyTorch code runs."""
+its gradient to u for one row and for all rows, the PB update's loss and gradient, the change detector's
+errors; and where they do not apply, the PyTorch code runs."""
 
 from __future__ import annotations
 
@@ -126,6 +126,36 @@ def test_the_pb_update_gives_the_same_estimates_compiled_and_not() -> None:
     assert travel > 1e-5  # the PB moved
     np.testing.assert_allclose(estimators[0].history, estimators[1].history, rtol=0, atol=0.01 * travel)
     np.testing.assert_allclose(estimators[0].losses, estimators[1].losses, rtol=1e-4)
+
+
+@pytest.mark.parametrize("predict_change", [True, False], ids=["change", "direct"])
+def test_compiled_detector_errors_equal_the_pytorch_code(predict_change: bool) -> None:
+    """The change detector's error of the newest transition for several PBs (PBEstimator.newest_errors_for),
+    compiled and not, over fewer rows than the buffer holds and over all of them."""
+    network = _pb_sensitive_network(predict_change)
+    with torch.no_grad():
+        network.normalizer.force_std.copy_(torch.linspace(2.0, 80.0, 72))  # columns the PB's effect shows in
+        for weight in network.lstm.parameters():
+            weight.mul_(3.0)  # a state that remembers: the rows before the newest matter
+    estimators = [PBEstimator(network), PBEstimator(network)]
+    estimators[1].folded = FoldedTTNPB(network, compiled=False)
+    assert estimators[0].folded.compiled
+    rng = np.random.default_rng(8)
+    for _ in range(15):
+        forces = rng.normal(120.0, 40.0, 72)
+        transition = (forces, np.array([190.0, rng.uniform(-30, 30), -8.0]),
+                      rng.uniform(-1, 1, 3) * 40.0 + 150.0, forces + rng.normal(0.0, 6.0, 72))
+        for estimator in estimators:
+            estimator.add_transition(*transition, update=False)
+    pbs = torch.tensor([[0.0, 0.0], [0.4, -0.7], [-0.3, 0.2]])
+    for rows in (1, 10, 15):
+        new, old = (estimator.newest_errors_for(pbs, rows) for estimator in estimators)
+        assert new.shape == (3,) and new.dtype == torch.float32
+        torch.testing.assert_close(new, old, rtol=1e-5, atol=0.0)
+        # the part of the error that the PB moves, far above float32's round-off of the error itself
+        moved_new, moved_old = new - new[0], old - old[0]  # (3,)
+        assert float(moved_old.abs().max()) > 1000 * float(torch.finfo(torch.float32).eps * old.max())
+        torch.testing.assert_close(moved_new, moved_old, rtol=0, atol=0.02 * float(moved_old.abs().max()))
 
 
 def test_the_planner_and_the_estimator_use_the_kernels_by_default() -> None:

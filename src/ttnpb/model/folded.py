@@ -309,6 +309,26 @@ class FoldedTTNPB:
 
         return loss_and_grad
 
+    def newest_errors(self, fixed: torch.Tensor, pbs: torch.Tensor, newest_forces: torch.Tensor,
+                      newest_target: torch.Tensor, std: torch.Tensor) -> torch.Tensor | None:
+        """The change detector's error of the newest transition for each PB as one compiled call
+        (:func:`ttnpb.model.kernels.newest_errors`): the first-layer term without p ``fixed`` (N, E) of the
+        newest N transitions, pbs (K, 2), the newest F_t (72,) and F_{t+1} (72,), the forces' std (72,) ->
+        (K,) the mean of ((F̂_{t+1} - F_{t+1}) / s)² from the zero LSTM state at the first of the N. None
+        where the kernels do not apply (:attr:`compiled`)."""
+        if not self._uses_kernels(fixed):
+            return None
+        w = self._arrays
+        fixed_array, pb_array, forces_array, target_array = (
+            np.ascontiguousarray(t.detach().to(torch.float32).numpy())
+            for t in (fixed, pbs, newest_forces, newest_target))
+        inverse_std = (1.0 / std.detach().to(torch.float32)).numpy()
+        errors = kernels.newest_errors(
+            fixed_array, pb_array, w["w_pb"], w["encoder_w"], w["encoder_b"], w["lstm_ih"], w["lstm_hh"],
+            w["lstm_b"], w["decoder_w"], w["decoder_b"], w["w_out"], w["b_out"], self.predict_change,
+            forces_array, target_array, inverse_std)
+        return torch.from_numpy(errors)
+
     def encode_backward(self, grad: torch.Tensor, outputs: list[torch.Tensor]) -> torch.Tensor:
         """dL/d(the first layer's pre-activation) (B, E) from dL/d(the LSTM input) (B, 100), ``outputs``
         those :meth:`encode` kept. The weights are constants."""

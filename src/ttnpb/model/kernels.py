@@ -1,10 +1,11 @@
-"""Compiled kernels (numba) for the two parts of a control step that PyTorch runs as many tiny operations:
-the planner's rollout with its written-out gradient to u, and the PB update's buffer loss with its gradient
-to p.
+"""Compiled kernels (numba) for the parts of a control step that PyTorch runs as many tiny operations:
+the planner's rollout with its written-out gradient to u, the PB update's buffer loss with its gradient
+to p, and the change detector's prediction of the newest transition.
 
 Why: in a control step the batch is 1-4 and the layers 100-400 wide, so each PyTorch operation costs its
 fixed dispatch (1-5 µs) more than its arithmetic, and a rollout of 4 steps with its backward is ~600 of
-them. Here one call runs a whole rollout, its backward, or one epoch of the PB update as plain loops,
+them. Here one call runs a whole rollout, its backward, one epoch of the PB update, or the detector's
+prediction for all its PBs as plain loops,
 compiled by numba at the first call and cached on disk (``__pycache__`` next to this file; the times in
 benchmarks/README.md), so what is left is the arithmetic. The functions compute the
 same function as :class:`~ttnpb.model.folded.FoldedTTNPB`'s PyTorch code, to float32 round-off
@@ -425,3 +426,55 @@ def buffer_loss_and_grad(fixed, pb, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh
         for n in range(first):
             grad_pb[i] += column_sums[n] * w_pb[i, n]
     return total / (steps * n_force), grad_pb
+
+
+# -- the change detector's prediction ------------------------------------------------------------------------
+@_compiled
+def newest_errors(fixed, pbs, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh, lstm_b, decoder_w, decoder_b,
+                  w_out, b_out, predict_change, newest_forces, newest_target, inverse_std):
+    """The change detector's error of the newest transition for each of K PBs, in one call: per PB the
+    network's forward over the newest transitions as one sequence from the zero LSTM state (as
+    :func:`buffer_loss_and_grad`'s forward), decoded at the last step only, and the mean over the forces of
+    ((F̂ - F) / s)².
+
+    fixed (N, E) the first layer's pre-activation without the PB term; pbs (K, 2); newest_forces (72,) F_t
+    and newest_target (72,) F_{t+1} of the newest transition [sensor unit]; inverse_std (72,) 1 / s; the
+    weights as :func:`buffer_loss_and_grad` takes them. Returns (K,) float32."""
+    steps, first = fixed.shape
+    n_force = w_out.shape[1]
+    n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
+    gates = np.empty((n_layers, steps, 4 * units), np.float32)  # the LSTM's caches, unused here
+    cells = np.empty((n_layers, steps, units), np.float32)
+    tanh_cells = np.empty((n_layers, steps, units), np.float32)
+    pre = np.empty((steps, first), np.float32)
+    errors = np.empty(pbs.shape[0], np.float32)
+    for k in range(pbs.shape[0]):
+        for t in range(steps):
+            for n in range(first):
+                pre[t, n] = fixed[t, n]
+            for i in range(pbs.shape[1]):
+                for n in range(first):
+                    pre[t, n] += pbs[k, i] * w_pb[i, n]
+        _tanh_rows(pre, pre)
+        layer_in = pre
+        for j in range(len(encoder_w)):
+            layer_out = np.empty((steps, encoder_w[j].shape[1]), np.float32)
+            _affine(layer_out, layer_in, encoder_w[j], encoder_b[j])
+            _tanh_rows(layer_out, layer_out)
+            layer_in = layer_out
+        hidden = _lstm_sequence(layer_in, lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
+        decoded = np.ascontiguousarray(hidden[steps - 1:steps])  # (1, U): the newest step alone
+        for j in range(len(decoder_w)):
+            layer_out = np.empty((1, decoder_w[j].shape[1]), np.float32)
+            _affine(layer_out, decoded, decoder_w[j], decoder_b[j])
+            _tanh_rows(layer_out, layer_out)
+            decoded = layer_out
+        predicted = np.empty((1, n_force), np.float32)
+        _affine(predicted, decoded, w_out, b_out)
+        total = 0.0
+        for n in range(n_force):
+            value = predicted[0, n] + newest_forces[n] if predict_change else predicted[0, n]
+            scaled = (value - newest_target[n]) * inverse_std[n]
+            total += scaled * scaled
+        errors[k] = total / n_force
+    return errors

@@ -251,7 +251,8 @@ class PBEstimator(_StepFeeder):
     def newest_errors_for(self, pbs: torch.Tensor, rows: int) -> torch.Tensor:
         """The newest transition's prediction error for each PB of ``pbs`` (K, 2) -> (K,): the MSE
         (normalised units) of F_{t+1} predicted at the last of the newest ``rows`` transitions, run from
-        the zero LSTM state at the first of them (as the update runs its buffer); one batched forward."""
+        the zero LSTM state at the first of them (as the update runs its buffer); one batched forward, or
+        one compiled call where the folded network has its kernels."""
         if not self._forces:
             raise ValueError("newest_errors_for needs at least one transition in the buffer")
         take = slice(max(0, len(self._forces) - rows), None)
@@ -259,6 +260,7 @@ class PBEstimator(_StepFeeder):
                                                                             self._inputs))  # (N, 72), ...
         pbs = torch.as_tensor(pbs, dtype=forces.dtype).reshape(-1, 1, 2)  # (K, 1, 2)
         k, n = len(pbs), len(forces)
+        std = self.network.normalizer.force_std  # (72,)
         if self.folded is None:
             predicted, _ = self.network(forces.expand(k, n, -1), positions.expand(k, n, -1),
                                         inputs.expand(k, n, -1), pbs[:, 0])
@@ -267,11 +269,13 @@ class PBEstimator(_StepFeeder):
             folded = self.folded
             folded.refresh()
             fixed = folded.first_layer(forces, positions, inputs)  # (N, E) without p
+            compiled = folded.newest_errors(fixed, pbs.reshape(k, 2), forces[-1], self._targets[-1], std)
+            if compiled is not None:
+                return compiled  # (K,)
             pre_activation = fixed[None] + folded.pb_term(pbs.reshape(k, 2))[:, None]  # (K, N, E)
             encoded = folded.encode(pre_activation.reshape(k * n, -1))  # (K N, 100)
             hidden = folded.sequence_hidden(encoded.reshape(k, n, -1))  # (K, N, U)
             newest = folded.decode(hidden[:, -1], forces[-1:].expand(k, -1))  # (K, 72)
-        std = self.network.normalizer.force_std  # (72,)
         return ((newest - self._targets[-1]) / std).pow(2).mean(-1)
 
     def set_pb(self, pb: np.ndarray) -> None:
