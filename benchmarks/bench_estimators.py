@@ -11,15 +11,20 @@ and p90 [ms] of each and the ratio of each median to ``paper``'s. The first ``--
 estimators' buffers filling; the paper's update starts after N_thre = 10) are not timed, so the figures are
 those of the steady state, where the buffer is full. With --refine-center or --refine-radius-from a fourth
 policy, ``hybrid*``, runs the hybrid with those settings (``RecognitionConfig``) beside the default one.
-With --breakdown, where the hybrid's step goes beyond the paper's: its parts timed alone on its final
-buffer (the paper's update, the change detector's batched prediction, the encoder's two passes, the
-projection onto the disc), medians of repeated calls. Without --model the paper-size TTNPB and the encoder
-have random weights (the cost does not depend on the weights). Measured figures: docs/recognition.md.
+With --breakdown, where the hybrid's step goes beyond the paper's, twice: its parts timed inside the
+timed steps (each part's calls wrapped in a clock, in the paper's policy too: the estimator's whole work on
+the new transition, the paper's update, the change detector's batched prediction, the encoder's two
+passes, the projection onto the disc, and the rest; medians over the steps), and the same parts timed alone
+on its final buffer (medians of repeated calls). Alone, a part runs with its data and code in the caches;
+inside the step the planner's work runs between the calls and each part costs more (docs/recognition.md).
+Without --model the paper-size TTNPB and the encoder have random weights (the cost does not depend on the
+weights). Measured figures: docs/recognition.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -71,8 +76,13 @@ def main() -> None:
         encoder = load_encoder_for(args.model, model, args.encoder)
     task = load_task(1)
     names: tuple[str, ...] = ("paper", "hybrid", "encoder")
-    policies = {name: MPCPolicy(network, task, estimator=make_estimator(name, network, encoder))
+    # each policy its own (shallow) copy of the encoder: a clock on one policy's passes times only those
+    policies = {name: MPCPolicy(network, task, estimator=make_estimator(name, network,
+                                                                        dataclasses.replace(encoder)))
                 for name in names}
+    clocks = {name: StepClock() for name in ("paper", "hybrid")} if args.breakdown else {}
+    if args.breakdown:
+        _clock_parts(policies["paper"].estimator, policies["hybrid"].estimator, clocks)
     if args.refine_center or args.refine_radius_from:
         default = RecognitionConfig()
         settings = RecognitionConfig(refine_center=args.refine_center or default.refine_center,
@@ -91,15 +101,74 @@ def main() -> None:
             policy(step, obs)
             if step >= args.warmup:
                 times[name].append(1e3 * (time.perf_counter() - started))
+            if name in clocks:
+                clocks[name].end_step(keep=step >= args.warmup)
     reference = float(np.median(times["paper"]))
     for name in names:
         ms = np.asarray(times[name])
         print(f"{name:<8} median {np.median(ms):6.2f} ms  p90 {np.percentile(ms, 90):6.2f} ms  "
               f"ratio to paper {np.median(ms) / reference:.3f}")
     if args.breakdown:
+        for name, clock in clocks.items():
+            for part, ms in clock.medians().items():
+                print(f"{name} in its step: {part:<44} median {ms:6.3f} ms")
         repeats = 3 if args.smoke else 100
         for part, ms in hybrid_parts(policies["hybrid"].estimator, repeats).items():
             print(f"hybrid part: {part:<52} median {ms:6.3f} ms")
+
+
+ESTIMATOR_STEP = "the estimator's work on the new transition"  # the whole of add_transition
+
+
+class StepClock:
+    """Time [ms] that named parts take within each step of one policy: :meth:`wrap` puts a clock around a
+    method of an object the step reaches (an instance attribute in front of the class's method, so every
+    call the step makes goes through it), and :meth:`end_step` closes the step's totals."""
+
+    def __init__(self) -> None:
+        self._current: dict[str, float] = {}
+        self.steps: list[dict[str, float]] = []  # per kept step: part -> ms
+
+    def wrap(self, owner, method: str, part: str) -> None:
+        original = getattr(owner, method)
+
+        def timed(*args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                self._current[part] = self._current.get(part, 0.0) + 1e3 * (time.perf_counter() - started)
+
+        setattr(owner, method, timed)
+
+    def end_step(self, keep: bool) -> None:
+        if keep:
+            self.steps.append(self._current)
+        self._current = {}
+
+    def medians(self) -> dict[str, float]:
+        """Median over the kept steps of each part's time (0 in a step that did not call it), and of the
+        estimator's work less its timed parts (``the rest``)."""
+        parts = list(dict.fromkeys(part for step in self.steps for part in step))
+        table = np.array([[step.get(part, 0.0) for part in parts] for step in self.steps])  # (steps, parts)
+        medians = dict(zip(parts, np.median(table, axis=0).tolist(), strict=True))
+        if ESTIMATOR_STEP in parts and len(parts) > 1:
+            whole = table[:, parts.index(ESTIMATOR_STEP)]  # (steps,)
+            timed_parts = table.sum(axis=1) - whole  # (steps,) the parts within it
+            medians["the rest"] = float(np.median(whole - timed_parts))
+        return medians
+
+
+def _clock_parts(paper_estimator, hybrid_estimator, clocks: dict[str, StepClock]) -> None:
+    """Clocks on the parts of the paper's and the hybrid's estimator steps (see the module docstring)."""
+    clocks["paper"].wrap(paper_estimator, "add_transition", ESTIMATOR_STEP)
+    clocks["paper"].wrap(paper_estimator, "update", "the paper's update (3 epochs)")
+    hybrid, paper = clocks["hybrid"], hybrid_estimator.paper
+    hybrid.wrap(hybrid_estimator, "add_transition", ESTIMATOR_STEP)
+    hybrid.wrap(paper, "update", "the paper's update (3 epochs)")
+    hybrid.wrap(paper, "newest_errors_for", "detector: prediction for 2 PBs")
+    hybrid.wrap(hybrid_estimator.encoder, "estimate", "encoder: both passes")
+    hybrid.wrap(paper, "limit_to", "projection onto the disc")
 
 
 def hybrid_parts(estimator, repeats: int) -> dict[str, float]:

@@ -345,7 +345,7 @@ class SwitchingEstimator(_StepFeeder):
 
     Each new transition: (1) the CUSUM detector (:class:`~ttnpb.model.change.CusumDetector`) weighs the
     model's prediction error of it with the current PB against that with the encoder's PB of the newest
-    few transitions (:meth:`PBEstimator.newest_errors_for`, one batched forward); on an alarm the buffer
+    few transitions (:meth:`PBEstimator.newest_errors_for`, one compiled call); on an alarm the buffer
     keeps only the transitions after the estimated change point. (2) The estimate: with ``refine=False``
     (``encoder``) it is the encoder's PB from the newest ``encoder.window`` transitions of the buffer,
     every step; with ``refine=True``
