@@ -110,17 +110,28 @@ def test_compiled_buffer_loss_and_gradient_equal_autograd_through_the_network(pr
     assert estimator._folded_buffer_loss()(pb, False)[0] is None  # the loss only where it is recorded
 
 
-def test_the_pb_update_gives_the_same_estimates_compiled_and_not() -> None:
-    network = _pb_sensitive_network(True)
+def _compiled_and_plain_estimators(network: TTNPB) -> list[PBEstimator]:
+    """Two estimators on ``network``: with the compiled kernels, and with the PyTorch code alone."""
     estimators = [PBEstimator(network), PBEstimator(network)]
     estimators[1].folded = FoldedTTNPB(network, compiled=False)
-    rng = np.random.default_rng(6)
-    for _ in range(40):
+    assert estimators[0].folded.compiled and not estimators[1].folded.compiled
+    return estimators
+
+
+def _feed_random_transitions(estimators: list[PBEstimator], count: int, seed: int, update: bool) -> None:
+    """The same ``count`` random transitions of realistic scale to every estimator."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
         forces = rng.normal(120.0, 40.0, 72)
         transition = (forces, np.array([190.0, rng.uniform(-30, 30), -8.0]),
                       rng.uniform(-1, 1, 3) * 40.0 + 150.0, forces + rng.normal(0.0, 6.0, 72))
         for estimator in estimators:
-            estimator.add_transition(*transition)
+            estimator.add_transition(*transition, update=update)
+
+
+def test_the_pb_update_gives_the_same_estimates_compiled_and_not() -> None:
+    estimators = _compiled_and_plain_estimators(_pb_sensitive_network(True))
+    _feed_random_transitions(estimators, 40, seed=6, update=True)
     assert estimators[0].updates == estimators[1].updates == 30
     travel = np.abs(estimators[1].history[-1] - estimators[1].history[0]).max()
     assert travel > 1e-5  # the PB moved
@@ -137,16 +148,8 @@ def test_compiled_detector_errors_equal_the_pytorch_code(predict_change: bool) -
         network.normalizer.force_std.copy_(torch.linspace(2.0, 80.0, 72))  # columns the PB's effect shows in
         for weight in network.lstm.parameters():
             weight.mul_(3.0)  # a state that remembers: the rows before the newest matter
-    estimators = [PBEstimator(network), PBEstimator(network)]
-    estimators[1].folded = FoldedTTNPB(network, compiled=False)
-    assert estimators[0].folded.compiled
-    rng = np.random.default_rng(8)
-    for _ in range(15):
-        forces = rng.normal(120.0, 40.0, 72)
-        transition = (forces, np.array([190.0, rng.uniform(-30, 30), -8.0]),
-                      rng.uniform(-1, 1, 3) * 40.0 + 150.0, forces + rng.normal(0.0, 6.0, 72))
-        for estimator in estimators:
-            estimator.add_transition(*transition, update=False)
+    estimators = _compiled_and_plain_estimators(network)
+    _feed_random_transitions(estimators, 15, seed=8, update=False)
     pbs = torch.tensor([[0.0, 0.0], [0.4, -0.7], [-0.3, 0.2]])
     for rows in (1, 10, 15):
         new, old = (estimator.newest_errors_for(pbs, rows) for estimator in estimators)

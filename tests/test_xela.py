@@ -196,8 +196,12 @@ def test_frames_that_keep_arriving_late_are_stale_by_the_server_time_stamps():
         backlog["s"] = 0.0
         assert _wait_until(lambda: client.age() < 0.05)
         assert client.read_latest(0.1).age < 0.1
-        # the clocks' offset cancels: a server whose clock is an hour behind is not late
+        # the clocks' offset cancels: a server whose clock is an hour behind is not late. Its frames look an
+        # hour late against the reference from before the step until a taring takes a new one; the wait lets
+        # the frames stamped before the step, still in flight, arrive before it (else one of them would set
+        # the new reference and every frame after the step would look late)
         backlog["s"] = 3600.0
+        assert _wait_until(lambda: client.stats.lag > 3000.0), client.stats.lag
         client.tare(0.2)  # a new reference
         assert client.read_latest(0.1).age < 0.1
 
