@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -151,3 +152,32 @@ def test_bench_train_bad_comparison_options_are_a_one_line_error(options: list[s
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     assert message in done.stderr.strip().splitlines()[-1]
+
+
+def test_bench_estimators_clock_times_each_part_inside_the_step_and_the_rest() -> None:
+    """The clock of ``--breakdown``: a wrapped method still returns its result, each kept step sums every
+    call of a part, and ``the rest`` is the estimator's work less its timed parts (sleeps of known length,
+    so only lower bounds are asserted)."""
+    bench = _load_script("bench_estimators.py")
+
+    class Work:
+        def part(self) -> str:
+            time.sleep(0.002)
+            return "done"
+
+        def whole(self) -> str:
+            self.part()
+            time.sleep(0.001)  # the estimator's own work, outside its timed parts
+            return self.part()
+
+    work, clock = Work(), bench.StepClock()
+    clock.wrap(work, "whole", bench.ESTIMATOR_STEP)
+    clock.wrap(work, "part", "two calls of 2 ms")
+    for step in range(4):
+        assert work.whole() == "done"
+        clock.end_step(keep=step >= 1)  # the first step is warm-up
+    assert len(clock.steps) == 3
+    medians = clock.medians()
+    assert medians["two calls of 2 ms"] >= 4.0
+    assert medians[bench.ESTIMATOR_STEP] >= 5.0
+    assert 1.0 <= medians["the rest"] <= medians[bench.ESTIMATOR_STEP] - 4.0
