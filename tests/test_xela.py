@@ -191,7 +191,7 @@ def test_frames_that_keep_arriving_late_are_stale_by_the_server_time_stamps():
         backlog["s"] = 0.3
         assert _wait_until(lambda: client.stats.lag > 0.25), client.stats.lag
         with pytest.raises(StaleFrameError, match=r"ms old .*frames arrive later than the server stamped "
-                           r"them .*a step of the server's clock: taring again takes a new reference"):
+                           r"them .*a step back of the server's clock: taring again takes a new reference"):
             client.read_latest(0.1)
         assert client.stats.frames > 5 and client.age() > 0.25  # they did arrive, each 0.3 s late
         backlog["s"] = 0.0

@@ -419,7 +419,8 @@ class XelaClient:
         self.stats.lag = lag
         if lag > LATE_FRAME:
             self._note("frames arrive later than the server stamped them (a backlog in the server or "
-                       "the network, or a step of the server's clock: taring again takes a new reference)")
+                       "the network, or a step back of the server's clock: taring again takes a new "
+                       "reference)")
         return lag
 
     def _note(self, problem: str) -> None:
