@@ -236,6 +236,31 @@ def test_editing_plotting_reruns_the_figure_stages_of_the_paper(tmp_path):
     assert hash_stage_code(control.run, control.code, package) != after["control"]
 
 
+def test_hashing_a_stage_looks_up_no_source_while_another_thread_parses(monkeypatch) -> None:
+    """CPython 3.11 fails two threads that parse source at once ("AST constructor recursion depth
+    mismatch"), ``inspect.getsource`` parses a class's whole module, and the replicas hash their stages in
+    threads. So every source lookup of the hashing, like every parse, holds one lock: while another thread
+    holds it, hashing looks up nothing."""
+    import inspect
+    import threading
+
+    from ttnpb import pipeline
+
+    looked_up: list[object] = []
+    getsource = inspect.getsource
+    monkeypatch.setattr(inspect, "getsource", lambda item: (looked_up.append(item), getsource(item))[1])
+    stage = next(s for s in replica_stages() if s.name == "control")
+    hashed = threading.Event()
+    worker = threading.Thread(target=lambda: (hash_stage_code(stage.run, stage.code), hashed.set()))
+    with pipeline._PARSE_LOCK:
+        worker.start()
+        assert not hashed.wait(0.5)
+        assert looked_up == []  # it waits for the lock before its first lookup
+    assert hashed.wait(30.0)
+    worker.join()
+    assert stage.run in looked_up
+
+
 def test_a_failing_stage_leaves_a_running_record_and_the_next_run_resumes_it(tmp_path):
     attempts = []
 

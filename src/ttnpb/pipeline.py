@@ -226,7 +226,8 @@ def _imported_modules(tree: ast.AST, module: str, is_package: bool) -> set[str]:
 
 # CPython 3.11's compiler keeps a recursion-depth counter that is not safe across threads: two threads
 # parsing at once (the replicas of a reproduction hashing their stages' code) can fail with "SystemError:
-# AST constructor recursion depth mismatch". Every parse of this module holds this lock.
+# AST constructor recursion depth mismatch". Every parse of this module holds this lock, and so does every
+# ``inspect.getsource``, which parses the whole module to find a class.
 _PARSE_LOCK = threading.Lock()
 
 
@@ -254,9 +255,11 @@ def module_closure(modules: Iterable[str], package_dir: Path = PACKAGE_DIR) -> l
 
 def _function_source(function: Any) -> str | None:
     try:
-        return textwrap.dedent(inspect.getsource(function))
+        with _PARSE_LOCK:
+            source = inspect.getsource(function)
     except (OSError, TypeError):
         return None
+    return textwrap.dedent(source)
 
 
 def code_closure(function: Callable[..., Any],
@@ -328,7 +331,8 @@ def function_fingerprint(function: Callable[..., Any]) -> str:
         return code.co_code.hex() + "|" + "|".join(consts) + "|" + ",".join(code.co_names)
 
     try:
-        text = inspect.getsource(function)
+        with _PARSE_LOCK:
+            text = inspect.getsource(function)
     except (OSError, TypeError):
         code = getattr(function, "__code__", None)
         text = code_text(code) if code is not None else getattr(function, "__qualname__", repr(function))
