@@ -23,7 +23,7 @@ spread of one surface's two σ settings on PC2 (between-surface std / within-sur
 1 or less when PC2 holds no more about the surface than the noise between two trials of one surface, so
 its ordering is a draw. Writes ``ablation.json`` and prints a markdown table (means over the models and
 each model's figures), with the number of models whose PC2 follows softness by the report's rule
-(|Spearman| at least ``SOFTNESS_SPEARMAN_MIN``).
+(:func:`ttnpb.experiments.report.paper_claims`: |Spearman| at least ``SOFTNESS_SPEARMAN_MIN``).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import numpy as np
 
 from ttnpb.execution import LocalExecutor
 from ttnpb.experiments.evaluation import pb_map_metrics, spearman
-from ttnpb.experiments.report import SOFTNESS_SPEARMAN_MIN
+from ttnpb.experiments.report import SOFTNESS_SPEARMAN_MIN, paper_claims
 from ttnpb.model.checkpoint import load_model
 from ttnpb.model.config import TrainConfig
 from ttnpb.model.network import NetworkConfig
@@ -106,6 +106,13 @@ def pc2_separation(metrics: dict[str, Any]) -> float:
     return float(np.std(list(centres.values())) / max(math.sqrt(np.mean(within)), 1e-12))
 
 
+def pc2_follows_softness(metrics: dict[str, Any]) -> bool | None:
+    """The report's verdict on "PC2 follows softness" for one model's PB map (None: it cannot say, as with
+    too few trained surfaces for a rank correlation)."""
+    claim = next((c for c in paper_claims({"pb_map": metrics}) if c.key == "pb_map_pc2_softness"), None)
+    return None if claim is None else claim.holds
+
+
 def figures(path: Path) -> dict[str, Any]:
     model = load_model(path)
     pbs = model.pbs_numpy()
@@ -121,6 +128,7 @@ def figures(path: Path) -> dict[str, Any]:
         "diagonality": diagonality(pbs),
         "pc2_separation": pc2_separation(metrics),
         "pc2_paper_order_spearman": pc2_paper_order_spearman(metrics),
+        "pc2_follows_softness": pc2_follows_softness(metrics),
         "validation_vs_persistence": meta["validation_loss"] / meta["persistence_validation_loss"],
         "epochs_run": meta.get("epochs_run"),
     }
@@ -240,13 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| variant | PC2 follows softness (|ρ| ≥ {SOFTNESS_SPEARMAN_MIN}) | " + " | ".join(keys) + " |")
     print("|---|---|" + "---|" * len(keys))
     for variant, per_model in results.items():
-        rhos = [r["pc2_softness_spearman"] for r in per_model.values()]
-        holds = sum(abs(rho) >= SOFTNESS_SPEARMAN_MIN for rho in rhos if math.isfinite(rho))
+        holds = sum(r["pc2_follows_softness"] is True for r in per_model.values())
         cells_text = []
         for key in keys:
             values = [r[key] for r in per_model.values()]
             cells_text.append(f"{np.mean(values):.3f} ({', '.join(f'{v:.3f}' for v in values)})")
-        print(f"| {variant} | {holds} of {len(rhos)} | " + " | ".join(cells_text) + " |")
+        print(f"| {variant} | {holds} of {len(per_model)} | " + " | ".join(cells_text) + " |")
     return 0
 
 

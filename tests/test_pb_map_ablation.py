@@ -96,3 +96,13 @@ def test_run_takes_a_reproductions_replicas_seeds_and_models(datasets, tmp_path,
     with pytest.raises(SystemExit):
         script.main(["--run", str(tmp_path / "trained"), "--out", str(out)])
     assert "no replica<r> folder in it" in capsys.readouterr().err
+
+
+def test_the_pc2_column_is_the_reports_verdict() -> None:
+    """The "PC2 follows softness" count uses the report's own rule (paper_claims), not a copy of it."""
+    script = load_script("scripts/pb_map_ablation.py")
+    order = ["desk", "paper", "plastic", "foam", "cardboard"]
+    assert script.pc2_follows_softness({"pc2_softness_spearman": -0.8, "pc2_order": order}) is True
+    assert script.pc2_follows_softness({"pc2_softness_spearman": 0.5, "pc2_order": order}) is False
+    assert script.pc2_follows_softness({"pc2_softness_spearman": 0.9, "pc2_order": order[:2]}) is None
+    assert script.pc2_follows_softness({}) is None  # no rank correlation at all
