@@ -307,6 +307,45 @@ def rollout_backward(grad, rows, back_first, back_encoder, back_lstm, back_decod
                 grad_force += g_force
 
 
+# -- a sequence's forward, shared by the PB update and the change detector ---------------------------------
+@_compiled
+def _encode_sequence(fixed, pb, w_pb, encoder_w, encoder_b):
+    """The encoder over a sequence for one PB: tanh(fixed + p W_p), then each Linear + tanh. fixed (N, E)
+    the first layer's pre-activation without the PB term, pb (2,), w_pb (2, E). Returns every layer's tanh
+    output, (N, E) first and the LSTM input (N, 100) last (a backward needs them all)."""
+    steps, first = fixed.shape
+    encoded = [np.empty((steps, first), np.float32)]
+    for j in range(len(encoder_w)):
+        encoded.append(np.empty((steps, encoder_w[j].shape[1]), np.float32))
+    pre = encoded[0]
+    for t in range(steps):
+        for n in range(first):
+            pre[t, n] = fixed[t, n]
+        for i in range(pb.size):
+            for n in range(first):
+                pre[t, n] += pb[i] * w_pb[i, n]
+    _tanh_rows(pre, pre)
+    for j in range(len(encoder_w)):
+        _affine(encoded[j + 1], encoded[j], encoder_w[j], encoder_b[j])
+        _tanh_rows(encoded[j + 1], encoded[j + 1])
+    return encoded
+
+
+@_compiled
+def _decode_rows(hidden, decoder_w, decoder_b):
+    """The decoder's hidden layers (Linear + tanh) over rows of LSTM output hidden (M, U); returns each
+    layer's output, the last (M, U_dec) the input of the de-normalising output layer."""
+    decoded = []
+    out = hidden
+    for j in range(len(decoder_w)):
+        layer_out = np.empty((hidden.shape[0], decoder_w[j].shape[1]), np.float32)
+        _affine(layer_out, out, decoder_w[j], decoder_b[j])
+        _tanh_rows(layer_out, layer_out)
+        decoded.append(layer_out)
+        out = layer_out
+    return decoded
+
+
 # -- the PB update's loss and gradient -----------------------------------------------------------------------
 @_compiled
 def _lstm_sequence(x, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_cell_cache):
@@ -370,34 +409,15 @@ def buffer_loss_and_grad(fixed, pb, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh
     steps, first = fixed.shape
     n_force = w_out.shape[1]
     n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
-    # forward: the encoder's tanh outputs are kept per layer for the backward
-    encoded = [np.empty((steps, first), np.float32)]
-    for j in range(len(encoder_w)):
-        encoded.append(np.empty((steps, encoder_w[j].shape[1]), np.float32))
-    pre = encoded[0]
-    for t in range(steps):
-        for n in range(first):
-            pre[t, n] = fixed[t, n]
-        for i in range(pb.size):
-            for n in range(first):
-                pre[t, n] += pb[i] * w_pb[i, n]
-    _tanh_rows(pre, pre)
-    for j in range(len(encoder_w)):
-        _affine(encoded[j + 1], encoded[j], encoder_w[j], encoder_b[j])
-        _tanh_rows(encoded[j + 1], encoded[j + 1])
+    # forward: the encoder's and decoder's tanh outputs are kept per layer for the backward
+    encoded = _encode_sequence(fixed, pb, w_pb, encoder_w, encoder_b)
     gates = np.empty((n_layers, steps, 4 * units), np.float32)
     cells = np.empty((n_layers, steps, units), np.float32)
     tanh_cells = np.empty((n_layers, steps, units), np.float32)
-    out = _lstm_sequence(encoded[-1], lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
-    decoded = []
-    for j in range(len(decoder_w)):
-        layer_out = np.empty((steps, decoder_w[j].shape[1]), np.float32)
-        _affine(layer_out, out, decoder_w[j], decoder_b[j])
-        _tanh_rows(layer_out, layer_out)
-        decoded.append(layer_out)
-        out = layer_out
+    hidden = _lstm_sequence(encoded[-1], lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
+    decoded = _decode_rows(hidden, decoder_w, decoder_b)
     predicted = np.empty((steps, n_force), np.float32)
-    _affine(predicted, out, w_out, b_out)
+    _affine(predicted, decoded[-1], w_out, b_out)
     # the loss and dL/dF̂ = 2 (F̂ - F) / (N 72 s²)
     total = 0.0
     scale = np.float32(2.0 / (steps * n_force))
@@ -440,37 +460,19 @@ def newest_errors(fixed, pbs, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh, lstm
     fixed (N, E) the first layer's pre-activation without the PB term; pbs (K, 2); newest_forces (72,) F_t
     and newest_target (72,) F_{t+1} of the newest transition [sensor unit]; inverse_std (72,) 1 / s; the
     weights as :func:`buffer_loss_and_grad` takes them. Returns (K,) float32."""
-    steps, first = fixed.shape
+    steps = fixed.shape[0]
     n_force = w_out.shape[1]
     n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
     gates = np.empty((n_layers, steps, 4 * units), np.float32)  # the LSTM's caches, unused here
     cells = np.empty((n_layers, steps, units), np.float32)
     tanh_cells = np.empty((n_layers, steps, units), np.float32)
-    pre = np.empty((steps, first), np.float32)
     errors = np.empty(pbs.shape[0], np.float32)
     for k in range(pbs.shape[0]):
-        for t in range(steps):
-            for n in range(first):
-                pre[t, n] = fixed[t, n]
-            for i in range(pbs.shape[1]):
-                for n in range(first):
-                    pre[t, n] += pbs[k, i] * w_pb[i, n]
-        _tanh_rows(pre, pre)
-        layer_in = pre
-        for j in range(len(encoder_w)):
-            layer_out = np.empty((steps, encoder_w[j].shape[1]), np.float32)
-            _affine(layer_out, layer_in, encoder_w[j], encoder_b[j])
-            _tanh_rows(layer_out, layer_out)
-            layer_in = layer_out
-        hidden = _lstm_sequence(layer_in, lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
-        decoded = np.ascontiguousarray(hidden[steps - 1:steps])  # (1, U): the newest step alone
-        for j in range(len(decoder_w)):
-            layer_out = np.empty((1, decoder_w[j].shape[1]), np.float32)
-            _affine(layer_out, decoded, decoder_w[j], decoder_b[j])
-            _tanh_rows(layer_out, layer_out)
-            decoded = layer_out
+        encoded = _encode_sequence(fixed, pbs[k], w_pb, encoder_w, encoder_b)
+        hidden = _lstm_sequence(encoded[-1], lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
+        newest = np.ascontiguousarray(hidden[steps - 1:steps])  # (1, U): the newest step alone
         predicted = np.empty((1, n_force), np.float32)
-        _affine(predicted, decoded, w_out, b_out)
+        _affine(predicted, _decode_rows(newest, decoder_w, decoder_b)[-1], w_out, b_out)
         total = 0.0
         for n in range(n_force):
             value = predicted[0, n] + newest_forces[n] if predict_change else predicted[0, n]
