@@ -6,7 +6,8 @@ The graph is built by grimp (installed with import-linter) from the source under
 import, including those inside functions. A cycle is a strongly connected component of more than one
 module; a package cycle is one between the top-level packages (``ttnpb.model``, ``ttnpb.sim``, ...). An
 upward import is a direct import from a module to one in a higher layer, where the layers are those of
-docs/architecture.md (the ``[tool.importlinter]`` contract in pyproject.toml enforces the same order).
+docs/architecture.md, read from the ``[tool.importlinter]`` layers contract in pyproject.toml (the order
+``lint-imports`` enforces).
 ``hardware`` (the myCobot's code before it moved under ``robot/``) counts as the robot layer, so that the
 script also measures the tree from before the re-layering.
 """
@@ -14,28 +15,32 @@ script also measures the tree from before the re-layering.
 from __future__ import annotations
 
 import argparse
+import tomllib
+from pathlib import Path
 
 import grimp
 import numpy as np
 from scipy.sparse import csr_array
 from scipy.sparse.csgraph import connected_components
 
-# bottom to top; names on one line share a layer
-LAYERS = [
-    ["errors"],
-    ["config", "plotting", "execution", "array_files", "version"],
-    ["arm", "sensor"],
-    ["sim"],
-    ["robot", "hardware"],
-    ["control"],
-    ["data"],
-    ["model"],
-    ["planning"],
-    ["envs"],
-    ["experiments"],
-    ["commands"],
-    ["cli"],
-]
+PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
+
+
+def contract_layers(pyproject: Path = PYPROJECT) -> list[list[str]]:
+    """The layers of the ``[tool.importlinter]`` layers contract, bottom to top, each a list of top-level
+    package names (``"ttnpb.robot | ttnpb.perception"`` -> ``["robot", "perception"]``): one definition of
+    the order, the one ``lint-imports`` enforces. ``hardware`` joins ``robot``'s layer."""
+    contracts = tomllib.loads(pyproject.read_text())["tool"]["importlinter"]["contracts"]
+    (layers,) = [c["layers"] for c in contracts if c.get("type") == "layers"]
+    bottom_up = [[name.strip().removeprefix("ttnpb.") for name in layer.split("|")]
+                 for layer in reversed(layers)]
+    for names in bottom_up:
+        if "robot" in names:
+            names.append("hardware")
+    return bottom_up
+
+
+LAYERS = contract_layers()
 LAYER_OF = {name: rank for rank, names in enumerate(LAYERS) for name in names}
 COMMAND_LINE = {"commands", "cli"}
 
