@@ -4,7 +4,7 @@
 compiled with Inductor's ``freezing`` (weights as constants, pre-packed for oneDNN), on one core; and, as
 the control loop runs it, as the numba kernel of :mod:`ttnpb.model.kernels`.
 
-    taskset -c 0 .venv/bin/python benchmarks/bench_compile.py [--model runs/demo/model/ttnpb.pt]
+    taskset -c 0 .venv/bin/python benchmarks/bench_compile.py [--model runs/demo/replica0/model/ttnpb.pt]
         [--calls 2000] [--smoke]
 
 Prints the eager rollout's median time [µs] and the numba kernel's, timed in turn with it; then, for each

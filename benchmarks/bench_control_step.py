@@ -3,7 +3,7 @@ buffer (N_max = 30, 3 epochs of MomentumSGD) plus the gradient MPC (N_step = 4, 
 other 4 as one batch; 3 iterations) and the LSTM state advance.
 
     taskset -c 0 .venv/bin/python benchmarks/bench_control_step.py --threads 1 [--steps 100]
-        [--model runs/demo/model/ttnpb.pt] [--smoke]
+        [--model runs/demo/replica0/model/ttnpb.pt] [--smoke]
 
 Runs three policies on the same observations, step by step in turn, so that all see the same machine
 state: the reference path (``MPCPolicy(..., folded=False)`` with ``PBEstimator(..., folded=False)``: the

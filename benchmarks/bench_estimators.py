@@ -1,7 +1,7 @@
 """The time of one Adaptive control step with each online PB estimator, on one core.
 
-    python benchmarks/bench_estimators.py --model runs/demo/model/ttnpb.pt [--encoder FILE] [--steps 100]
-        [--refine-center window] [--refine-radius-from scatter] [--breakdown] [--smoke]
+    python benchmarks/bench_estimators.py --model runs/demo/replica0/model/ttnpb.pt [--encoder FILE]
+        [--steps 100] [--refine-center window] [--refine-radius-from scatter] [--breakdown] [--smoke]
 
 Three MPC policies (task 1, the paper's planner settings) run on the same random observations, step by step
 in turn so that all see the same machine state: Adaptive with the paper's update (``paper``), with the

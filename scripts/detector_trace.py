@@ -1,8 +1,8 @@
 """What the change detector sees, step by step, on one simulated run of random motion.
 
-    PY scripts/detector_trace.py --model runs/demo/model/ttnpb.pt --surface foam --seed 4 --steps 300 \
-        [--encoder FILE] [--estimator hybrid] [--change-to foam --change-at 60] [--from 100 --to 160] \
-        --out trace.png [--json trace.json]
+    PY scripts/detector_trace.py --model runs/demo/replica0/model/ttnpb.pt --surface foam --seed 4 \
+        --steps 300 [--encoder FILE] [--estimator hybrid] [--change-to foam --change-at 60] \
+        [--from 100 --to 160] --out trace.png [--json trace.json]
 
 The run is the recognition experiment's motion (the data-collection random walk with the paper's large
 σ through the closed wiping loop, as ``ttnpb recognize`` drives it); the motion is open loop, so the

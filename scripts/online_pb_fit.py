@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where does an online PB go while controlling, and why? Fit of the PBs to a control run's own data.
 
-    PYTHONPATH=src .venv/bin/python scripts/online_pb_fit.py --model runs/demo/model/ttnpb.pt \\
+    PYTHONPATH=src .venv/bin/python scripts/online_pb_fit.py --model runs/demo/replica0/model/ttnpb.pt \\
         runs/demo/control/runs/task2_adaptive_seed0.npz [more .npz ...]
 
 For each control log (``ttnpb control`` / the control stage: forces, positions, inputs and the PB used

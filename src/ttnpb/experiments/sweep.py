@@ -3,7 +3,7 @@
 A sweep YAML names the training data, the settings to vary (``search``), the objective and how many
 trials to run (see ``examples/sweep.yaml`` and docs/cluster.md)::
 
-    dataset: runs/demo/data/train.h5     # a file every node can read (shared storage)
+    dataset: runs/demo/replica0/data/train.h5     # a file every node can read (shared storage)
     objective: ttnpb_4step               # one of OBJECTIVES
     mode: min                            # min or max
     samples: 1                           # repeats of a grid; random draws for uniform/loguniform
