@@ -100,12 +100,13 @@ PLANNER_FLAGS = ("gamma_max", "horizon", "iterations")  # the MPC's settings: un
 
 
 def run(args: argparse.Namespace) -> int:
+    from ttnpb.control.loop import prepare_policy
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import control as experiment
     from ttnpb.experiments.recognition import _progress_bar
     from ttnpb.model.checkpoint import load_model
     from ttnpb.planning.mpc import PlannerConfig
-    from ttnpb.planning.policies import ControllerError, resolve_pb
+    from ttnpb.planning.policies import ControllerError, make_policy, resolve_pb
     from ttnpb.planning.tasks import load_task
 
     if args.steps < 1:
@@ -184,6 +185,9 @@ def run(args: argparse.Namespace) -> int:
         from ttnpb.control.surface_path import SurfacePath
 
         surface_path = SurfacePath.from_file(args.follow)
+    # before the robot connects: the MPC's first steps would load its compiled kernels, about a second
+    # that a hardware watchdog counts as a missed step and that the skin's reader thread waits through
+    prepare_policy(make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder))
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
     settings = {"surface": surface.name, "task": task.name, "smoothing": task.smoothing_weight, "pb": pb_spec,

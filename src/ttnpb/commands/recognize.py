@@ -265,6 +265,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ttnpb.experiments.control import resolve_estimator
     from ttnpb.experiments.evaluation import pb_pca, project_pbs
+    from ttnpb.model.recognition import make_estimator
 
     refuse_settings_the_estimator_does_not_read(args, "a run")
     surface = surface_from_args(args)
@@ -279,6 +280,8 @@ def run(args: argparse.Namespace) -> int:
                                      "--change-at" if given else "--change-at (by default half of --steps)")
     model = load_model(args.model)
     estimator, encoder = resolve_estimator(args.model, model, args.estimator, args.encoder)
+    # before the robot connects: the estimator's first update would load compiled kernels mid-run
+    make_estimator(estimator, model.network, encoder, config).prepare()
     robot = robot_from_args(args, surface=surface)
     args.out.mkdir(parents=True, exist_ok=True)
     # recognition.json says "recording" until the run has ended (a killed run leaves it so)

@@ -68,11 +68,23 @@ class StepRecord:
 
 
 class InputPolicy(Protocol):
-    """Chooses u_t from the observation; the random walk, a constant u and the MPC all are one."""
+    """Chooses u_t from the observation; the random walk, a constant u and the MPC all are one.
+
+    A policy may also define ``prepare()``, which :func:`run_wipe` calls before the trial starts: the
+    place to load what its first step would otherwise load while the arm moves (the MPC loads its
+    compiled kernels there, about a second on the first trial of a process, which a hardware watchdog
+    would report as a missed control step; :func:`prepare_policy`)."""
 
     def reset(self, obs: Observation) -> None: ...
 
     def __call__(self, step: int, obs: Observation) -> np.ndarray: ...  # (3,)
+
+
+def prepare_policy(policy: InputPolicy) -> None:
+    """Call the policy's ``prepare()``, where it has one (see :class:`InputPolicy`)."""
+    prepare = getattr(policy, "prepare", None)
+    if callable(prepare):
+        prepare()
 
 
 class ConstantInput:
@@ -245,6 +257,7 @@ def run_wipe(
     if seed is not None:
         check_seed("seed", seed)
     session = WipeSession(robot, config, surface_path)
+    prepare_policy(policy)  # before the start move: a hardware watchdog watches every step after it
     obs = session.start(seed=seed)
     policy.reset(obs)
     result = WipeResult(steps=0)

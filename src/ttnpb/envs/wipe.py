@@ -45,7 +45,7 @@ import torch
 from gymnasium import spaces
 
 from ttnpb.config import BASIC_INPUT, WipeConfig, check_count, config_or_default, is_integer
-from ttnpb.control.loop import ConstantInput, InputPolicy, WipeSession
+from ttnpb.control.loop import ConstantInput, InputPolicy, WipeSession, prepare_policy
 from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
 from ttnpb.planning.tasks import LossFn, Task, load_task
@@ -374,7 +374,9 @@ class PolicyAgent:
 
     The policy sees the robot's full :class:`~ttnpb.robot.base.Observation` (what it sees in
     :func:`~ttnpb.control.loop.run_wipe`) and is reset at the first step of each episode; its u is
-    returned scaled to [-1, 1] as the environment's action.
+    returned scaled to [-1, 1] as the environment's action. The policy's ``prepare()`` runs here
+    (:func:`~ttnpb.control.loop.prepare_policy`: the MPC loads its compiled kernels), so on a robot with a
+    watchdog make the agent before ``env.reset``, which starts the trial.
     """
 
     def __init__(self, env: gym.Env, policy: InputPolicy) -> None:
@@ -383,6 +385,7 @@ class PolicyAgent:
             raise EnvError(f"PolicyAgent needs a ttnpb WipeEnv, got {type(base).__name__}")
         self.env = base
         self.policy = policy
+        prepare_policy(policy)
 
     def __call__(self, observation: Any = None) -> np.ndarray:
         obs = self.env.robot_observation

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from ttnpb.config import WipeConfig, check_count, check_seed, config_or_default, is_integer
-from ttnpb.control.loop import StepRecord, run_wipe
+from ttnpb.control.loop import StepRecord, prepare_policy, run_wipe
 from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
@@ -170,6 +170,7 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     surface_name = ref.name
     pb = resolve_pb(model, controller, pb_surface or surface_name, wrong_surface, what="controller")
     policy = make_policy(model, task, pb, planner, recognition, wipe_config, estimator, encoder)
+    prepare_policy(policy)  # before a robot of its own connects (run_wipe would, after)
     errors: list[float] = []
     losses: list[float] = []
     pbs: list[np.ndarray] = []

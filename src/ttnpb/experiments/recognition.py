@@ -159,6 +159,8 @@ def run_recognitions(model, surface: SurfaceLike, steps: int = 100, seed: int = 
                            wipe_config.input_range, seed=seed)
     fed = [_FedEstimator(kind, make_estimator(kind, model.network, encoder, recognition, detector),
                          RecordFeatures(model.network.config)) for kind in estimators]
+    for one in fed:  # before the arm moves: their first updates would load compiled kernels mid-run
+        one.estimator.prepare()
     forces: list[np.ndarray] = []
     inputs: list[np.ndarray] = []
     own_robot = robot is None

@@ -29,6 +29,8 @@ U LSTM units, L LSTM layers, N a sequence's length.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numba import njit
 
@@ -43,6 +45,22 @@ def _compiled(function):
         return njit(cache=True, **_OPTIONS)(function)
     except RuntimeError:  # numba's "cannot cache function ...: no locator available"
         return njit(cache=False, **_OPTIONS)(function)
+
+
+_PREPARED: set[str] = set()  # the users whose kernels :func:`prepare_once` has loaded in this process
+
+
+def prepare_once(user: str, prepare: Callable[[], None]) -> bool:
+    """Run ``prepare``, a throwaway call of the kernels that ``user`` (e.g. ``"planner"``) calls, the first
+    time ``user`` asks in this process; returns whether it ran. The first call of a kernel in a process
+    loads it from numba's on-disk cache (about a second, holding the GIL) or compiles it; a caller that
+    must not stall once the arm moves (a hardware watchdog checks every control step) pays that here,
+    before. The kernels are the process's, so once per user is enough."""
+    if user in _PREPARED:
+        return False
+    prepare()
+    _PREPARED.add(user)
+    return True
 
 
 _LOG2E = np.float32(1.4426950408889634)

@@ -18,6 +18,7 @@ timings are in ``docs/method.md`` (Online recognition).
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -30,6 +31,7 @@ import torch
 from ttnpb.config import ConfigError, check_field_types, config_or_default
 from ttnpb.data.trial import Trial
 from ttnpb.errors import TTNPBError
+from ttnpb.model import kernels
 from ttnpb.model.features import PositionFeatureError, sequence_position_features, uses_orientation
 from ttnpb.model.folded import BufferLoss, FoldedTTNPB
 from ttnpb.model.network import TTNPB
@@ -96,6 +98,9 @@ class _StepFeeder:
 
     _pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last observed step
     network: TTNPB
+    folded: FoldedTTNPB | None  # None: the update and the detector run the network itself
+    config: RecognitionConfig
+    kind: str  # its name among ESTIMATORS
 
     def checked_position(self, position: np.ndarray) -> np.ndarray:
         """x_t as (N_x,) float32; a vector of another width than the model's position features give (e.g.
@@ -111,6 +116,26 @@ class _StepFeeder:
                        next_forces: np.ndarray) -> bool:
         raise NotImplementedError
 
+    def prepare(self) -> None:
+        """Load, before a run, what this estimator's first steps would otherwise load while the arm moves:
+        the compiled kernels of the update and the change detector (:func:`ttnpb.model.kernels.prepare_once`:
+        once per process). A copy of this estimator is fed ``threshold + 2`` transitions at the
+        normaliser's means, enough for its first update; this estimator's state is untouched."""
+
+        def feed_a_copy() -> None:
+            # the copy shares what it only reads: the network, its folded copy, the encoder
+            shared = [self.network, self.folded, getattr(self, "encoder", None)]
+            scratch = copy.deepcopy(self, memo={id(part): part for part in shared if part is not None})
+            scratch.reset()
+            n = self.network.normalizer
+            forces, position, u = (getattr(n, f"{name}_mean").detach().numpy().copy()
+                                   for name in ("force", "position", "input"))
+            for _ in range(scratch.config.threshold + 2):
+                scratch.add_transition(forces, position, u, forces)
+
+        compiled = self.folded is not None and self.folded.compiled
+        kernels.prepare_once(f"estimator {self.kind}{'' if compiled else ' (PyTorch)'}", feed_a_copy)
+
     def observe(self, forces: np.ndarray, position: np.ndarray, u: np.ndarray) -> bool:
         """Feed one control step (F_t (24, 3) or (72,), x_t (N_x,), u_t (3,)). The transition from the
         previous step completes here; returns whether the estimate changed."""
@@ -125,6 +150,8 @@ class _StepFeeder:
 
 class PBEstimator(_StepFeeder):
     """Estimates the PB of the surface under the pad from the newest transitions, weights frozen."""
+
+    kind = "paper"
 
     def __init__(self, network: TTNPB, config: RecognitionConfig | None = None,
                  initial_pb: np.ndarray | None = None, *, folded: bool = True) -> None:
@@ -420,6 +447,10 @@ class SwitchingEstimator(_StepFeeder):
             raise ConfigError(f"refine_radius = {self.refine_radius!r}: expected a positive distance in "
                               "the PB plane")
         self.reset()
+
+    @property
+    def kind(self) -> str:
+        return "hybrid" if self.refine else "encoder"
 
     def reset(self, initial_pb: np.ndarray | None = None) -> None:
         """Start over: empty buffer, a fresh detector, the PB at ``initial_pb`` (default p0) until the

@@ -27,6 +27,7 @@ defaults and their reasons: ``docs/method.md`` (The gradient MPC).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -34,6 +35,7 @@ import numpy as np
 import torch
 
 from ttnpb.config import BASIC_INPUT, ConfigError, InputRange, check_field_types, config_or_default
+from ttnpb.model import kernels
 from ttnpb.model.features import position_features, uses_orientation
 from ttnpb.model.folded import FoldedTTNPB
 from ttnpb.model.network import TTNPB, LSTMState
@@ -215,6 +217,30 @@ class MPCPolicy:
         self.offset = torch.zeros(1, N_FORCE, dtype=self.dtype)
         if self.estimator is not None:
             self.estimator.reset()
+
+    def prepare(self) -> None:
+        """Load, before a run, what the first steps would otherwise load while the arm moves: the
+        planner's compiled rollout and its backward (one plan and one transition on a copy of this
+        policy, at the normaliser's means; once per process, :func:`ttnpb.model.kernels.prepare_once`)
+        and the estimator's (:meth:`PBEstimator.prepare`). :func:`~ttnpb.control.loop.run_wipe` calls it
+        before the trial starts; this policy's state is untouched."""
+
+        def plan_on_a_copy() -> None:
+            # the copy shares what it only reads (the network, its folded copy, the task) and has no
+            # estimator (its own prepare feeds it enough transitions for an update): the PB is held
+            shared = {id(part): part for part in (self.network, self.folded, self.task)}
+            scratch = copy.deepcopy(self, memo={**shared, id(self.estimator): None})
+            scratch.fixed_pb = self._pb().detach().clone()
+            n = self.network.normalizer
+            forces, position, u = (getattr(n, f"{name}_mean").detach().to(self.dtype).reshape(1, -1)
+                                   for name in ("force", "position", "input"))
+            scratch.optimizer.optimize(scratch._loss_fn(forces, position), scratch.plan)
+            scratch._observe_transition(forces, position, u, forces)
+
+        compiled = self.folded is not None and self.folded.compiled
+        kernels.prepare_once("planner" if compiled else "planner (PyTorch)", plan_on_a_copy)
+        if self.estimator is not None:
+            self.estimator.prepare()
 
     def __call__(self, step: int, obs: Observation) -> np.ndarray:
         if self.folded is not None:
