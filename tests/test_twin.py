@@ -5,6 +5,7 @@ another process."""
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -94,6 +95,29 @@ def test_a_control_run_matches_the_simulator_backend(healthy, tmp_path, one_torc
     assert position_error[1] < PATH_LAG_TOLERANCE
     mean_fz = lambda run: run.forces[:, :, 2].mean(axis=1)  # noqa: E731 - (T,) F^ave_z
     assert np.abs(mean_fz(wire)[-10:] - mean_fz(sim)[-10:]).max() < FZ_TOLERANCE
+
+
+def test_the_first_mpc_steps_of_a_fresh_process_are_on_time(healthy, tmp_path):
+    """``ttnpb control --backend mycobot`` in a process of its own, where no kernel was loaded yet: the MPC
+    loads its compiled kernels (about a second) before the robot connects, so the first steps are on time
+    under limits well below that second (without it the run stopped at its first step, on
+    missed_control_step, with the defaults as with these)."""
+    tiny = TrainConfig(network=NetworkConfig(encoder_units=(32, 16), lstm_units=8, decoder_units=(16,)),
+                       window=8, segment=16, batch=8, epochs=1, checkpoint_interval=0.0, num_threads=1)
+    train_on_trials(make_trials(steps=40), tmp_path / "m.pt", tiny, progress=False)
+    (tmp_path / "hw.yaml").write_text(healthy.hw_yaml(**FAST))
+    # well below the kernels' load, well above a busy 2-core host's pauses
+    limits = {"safety": {"max_step_overrun": 0.4, "max_sensor_age": 0.4}}
+    (tmp_path / "wipe.yaml").write_text(yaml.safe_dump(limits))
+    steps = 12
+    run = subprocess.run([sys.executable, "-m", "ttnpb.cli", "control", "--backend", "mycobot", "--config",
+                          str(tmp_path / "hw.yaml"), "--wipe-config", str(tmp_path / "wipe.yaml"),
+                          "--model", str(tmp_path / "m.pt"), "--surface", "desk", "--pb", "0,0", "--steps",
+                          str(steps), "--out", str(tmp_path / "run"), "--no-progress"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads((tmp_path / "run" / "control.json").read_text())
+    assert summary["steps"] == steps and summary["stopped"] is None
 
 
 def _inject_after(step, action):
