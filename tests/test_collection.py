@@ -303,6 +303,15 @@ def test_resume_refuses_a_different_plan_or_config(reference, tmp_path):
         collect_dataset(out, SURFACES[:1], "large", 3, seed=SEED, wipe_config=RELAXED, progress=False)
 
 
+@pytest.mark.parametrize("interval", [float("inf"), float("nan"), 0, -1.0, "5", True])
+def test_a_flush_interval_that_is_not_positive_and_finite_is_refused(tmp_path, interval):
+    out = tmp_path / "never.h5"
+    with pytest.raises(CollectionError, match=r"flush_interval = .*: expected a positive, finite number"):
+        collect_dataset(out, SURFACES[:1], "large", 3, seed=SEED, wipe_config=RELAXED, progress=False,
+                        flush_interval=interval)
+    assert not out.exists()
+
+
 def test_overwrite_records_an_existing_file_afresh(tmp_path):
     out = tmp_path / "again.h5"
     collect_dataset(out, SURFACES[:1], "large", 3, seed=SEED, wipe_config=RELAXED, progress=False)

@@ -86,3 +86,34 @@ def test_path_is_a_triangle_wave_along_y():
     assert max(ys) <= 40.0 + 1e-9 and min(ys) >= -40.0 - 1e-9
     steps = [abs(b - a) for a, b in zip(ys, ys[1:], strict=False)]
     assert max(steps) == pytest.approx(4.0)  # 20 mm/s over 0.2 s
+
+
+def test_an_integer_too_big_for_a_float_is_refused_not_overflowed(tmp_path):
+    path = tmp_path / "wipe.yaml"
+    path.write_text("controller:\n  k_z: " + "1" * 400 + "\n")
+    with pytest.raises(ConfigError, match=r"wipe\.yaml\.controller\.k_z = 1{400}: expected a finite number"):
+        WipeConfig.from_yaml(path)
+    with pytest.raises(ConfigError, match=r"controller\.k_z = 1{400}: expected a finite number"):
+        ControllerConfig(k_z=int("1" * 400))
+
+
+def test_a_key_that_is_not_a_string_is_named_as_unknown(tmp_path):
+    path = tmp_path / "wipe.yaml"
+    path.write_text("1: 2\nfoo: 3\n")
+    with pytest.raises(ConfigError, match=r"wipe\.yaml: unknown key\(s\) \[1, 'foo'\]; valid keys"):
+        WipeConfig.from_yaml(path)
+
+
+@pytest.mark.parametrize("text", ["0\n", "false\n", "[]\n", "just text\n"])
+def test_a_config_file_that_is_not_a_mapping_is_refused(tmp_path, text):
+    path = tmp_path / "wipe.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=r"wipe\.yaml = .*: expected a mapping"):
+        WipeConfig.from_yaml(path)
+
+
+@pytest.mark.parametrize("text", ["", "null\n", "# only a comment\n"])
+def test_an_empty_config_file_means_the_defaults(tmp_path, text):
+    path = tmp_path / "wipe.yaml"
+    path.write_text(text)
+    assert WipeConfig.from_yaml(path) == WipeConfig()

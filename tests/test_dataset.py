@@ -286,6 +286,23 @@ def test_missing_attribute(good_file):
         read_trials(good_file)
 
 
+def test_a_status_the_format_does_not_have_is_reported(good_file):
+    with h5py.File(good_file, "r+") as file:
+        file["data/trial_000/status"][()] = b"garbage"
+        file["data/trial_001/status"][()] = b"stopped: workspace limit"  # a safety stop: a valid status
+    assert validate(good_file) == [
+        f"{good_file}: trial_000/status: 'garbage': expected one of 'pending', 'recording', 'complete', "
+        "'interrupted' or 'stopped: <why>'"]
+    with pytest.raises(DatasetError, match=r"trial_000/status: 'garbage': expected one of"):
+        read_trials(good_file)
+
+
+def test_a_file_without_the_mask_group_is_reported(good_file):
+    with h5py.File(good_file, "r+") as file:
+        del file["mask"]
+    assert validate(good_file) == [f"{good_file}: missing group 'mask'"]
+
+
 def test_wrong_shape(good_file):
     with h5py.File(good_file, "r+") as file:
         del file["data/trial_000/obs/forces"]

@@ -42,6 +42,15 @@ def test_bad_surface_is_one_clean_line(capsys: pytest.CaptureFixture[str]) -> No
     assert len(err) == 1 and "granite" in err[0] and "thin_cardboard" in err[0]
 
 
+def test_surfaces_extra_with_a_preset_name_is_refused(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    fake = tmp_path / "fake.yaml"
+    fake.write_text("name: foam\nfriction: 0.6\ntimeconst: 0.05\ncompliant_depth: 2\n")
+    assert main(["surfaces", "--steps", "5", "--extra", str(fake)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--extra: surfaces ['foam'] appear twice; each surface may appear once" in err[0]
+
+
 def test_compliance_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compliance", "--steps", "30"]) == 0
     out = capsys.readouterr().out

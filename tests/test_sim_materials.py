@@ -110,3 +110,35 @@ def test_thin_cardboard_is_a_thinner_sheet_of_cardboards_material() -> None:
     assert thin.effective_timeconst < thick.effective_timeconst
     with pytest.raises(ConfigError, match="thickness > 0"):
         same_material(PRESETS["desk"], "desk2", thickness=1.0)
+
+
+def test_a_surface_that_is_its_own_base_is_refused(tmp_path: Path) -> None:
+    anchored = tmp_path / "anchored.yaml"
+    anchored.write_text("friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\n"
+                        "base: &a {name: x, friction: 0.5, timeconst: 0.02, compliant_depth: 1, base: *a}\n")
+    with pytest.raises(ConfigError, match=r"anchored\.yaml\.base\.base: the surface is its own base"):
+        load_surface(anchored)
+    itself = tmp_path / "itself.yaml"
+    itself.write_text(f"friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\nbase: {itself}\n")
+    with pytest.raises(ConfigError, match=r"itself\.yaml: the surface is its own base"):
+        load_surface(itself)
+
+
+@pytest.mark.parametrize("amplitude", [1e-300, 1e-6, 0.0009])
+def test_a_texture_below_a_micrometre_is_refused(tmp_path: Path, amplitude: float) -> None:
+    path = tmp_path / "tiny.yaml"
+    path.write_text(f"friction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\ntexture_amplitude: {amplitude}\n")
+    with pytest.raises(ConfigError, match=r"tiny\.yaml: surface 'tiny': texture_amplitude = .*: expected 0 "
+                                          r"\(flat\) or an amplitude in \[0\.001, 5\] mm"):
+        load_surface(path)
+    assert SurfaceSpec("ok", 0.5, 0.02, 1.0, texture_amplitude=0.001).texture_amplitude == 0.001
+
+
+@pytest.mark.parametrize("name", ["a/b", "/", ".", "..", "a\0b"])
+def test_a_surface_name_that_cannot_name_a_dataset_mask_is_refused(tmp_path: Path, name: str) -> None:
+    with pytest.raises(ConfigError, match=r"surface name = .*: expected a name without '/'"):
+        SurfaceSpec(name, 0.5, 0.02, 1.0)
+    path = tmp_path / "named.yaml"
+    path.write_text('name: "a/b"\nfriction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\n')
+    with pytest.raises(ConfigError, match=r"named\.yaml: surface name = 'a/b'"):
+        load_surface(path)

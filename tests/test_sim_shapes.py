@@ -103,6 +103,16 @@ def test_yaml_shapes_and_their_errors(tmp_path: Path) -> None:
         load_shape(tmp_path / "small.yaml")
 
 
+@pytest.mark.parametrize(("heights", "dtype"), [(np.full((5, 5), "a"), "<U1"),
+                                              (np.zeros((5, 5), dtype=complex), "complex128"),
+                                              (np.zeros((5, 5), dtype=bool), "bool")])
+def test_heightfield_of_what_is_not_real_numbers_is_refused(tmp_path: Path, heights, dtype) -> None:
+    np.save(tmp_path / "h.npy", heights)
+    (tmp_path / "h.yaml").write_text("type: heightfield\nfile: h.npy\nspacing: 2\n")
+    with pytest.raises(ShapeError, match=rf"h\.yaml.*heights have dtype {dtype}, expected real numbers"):
+        load_shape(tmp_path / "h.yaml")
+
+
 def test_heightfield_from_an_array_file_reproduces_the_shape(tmp_path: Path) -> None:
     cylinder = Cylinder()
     u = np.arange(-80, 81, 2.0)

@@ -331,6 +331,23 @@ def test_config_from_yaml(tmp_path: Path) -> None:
         TrainConfig.from_yaml(path)
 
 
+@pytest.mark.parametrize(("text", "message"), [
+    ("network: {n_force: 71}\n", r"train\.yaml\.network: network\.n_force = 71: expected 72, the sensor's"),
+    ("network: {n_input: 4}\n", r"train\.yaml\.network: network\.n_input = 4: expected 3, the width of u"),
+    ("network: {encoder_units: []}\n",
+     r"train\.yaml\.network: network\.encoder_units = \(\): expected a list of at least one layer"),
+    ("network: {n_pb: 1}\n", r"train\.yaml\.network: network\.n_pb = 1: expected an integer >= 2"),
+    ("num_threads: 100000\n",
+     r"train\.yaml: training\.num_threads = 100000: expected 0 \(torch's setting\) to"),
+])
+def test_a_network_or_thread_count_the_code_cannot_run_is_refused(tmp_path: Path, text: str,
+                                                                   message: str) -> None:
+    path = tmp_path / "train.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        TrainConfig.from_yaml(path)
+
+
 def test_bad_data_is_named(small_trials, tmp_path: Path) -> None:
     with pytest.raises(TrainingDataError, match="too few"):
         train_on_trials(make_trials(steps=6), tmp_path / "m.pt", TINY, progress=False)

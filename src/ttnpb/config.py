@@ -87,8 +87,12 @@ def convert_value(tp: Any, value: Any, where: str) -> Any:
         return {str(k): convert_value(args[1], v, f"{where}.{k}") for k, v in value.items()}
     if tp is float:
         check_value(isinstance(value, (int, float)) and not isinstance(value, bool), where, value, "a number")
-        check_value(math.isfinite(float(value)), where, value, "a finite number")
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond a float's range (10**400)
+            number = math.inf
+        check_value(math.isfinite(number), where, value, "a finite number")
+        return number
     if tp is int:
         check_value(isinstance(value, int) and not isinstance(value, bool), where, value, "an integer")
         return int(value)
@@ -148,7 +152,11 @@ def type_mismatch(tp: Any, value: Any) -> str | None:
     if tp is float:
         if not isinstance(value, numbers.Real) or isinstance(value, bool):
             return "a number"
-        return None if math.isfinite(value) else "a finite number"  # as from_dict refuses NaN and inf
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:  # an integer beyond a float's range
+            finite = False
+        return None if finite else "a finite number"  # as from_dict refuses NaN and inf
     if tp is str:
         return None if isinstance(value, str) else "a string"
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
@@ -183,7 +191,7 @@ def from_dict(cls: type[T], data: Any, where: str = "config") -> T:
         raise ConfigError(f"{where} = {data!r}: expected a mapping")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=str)  # key=str: a YAML key may be a number (``1: 2``)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys are {sorted(fields)}")
     missing = sorted(name for name, f in fields.items() if f.init and name not in data
@@ -218,11 +226,14 @@ def load_yaml(path: str | Path) -> Any:
     except UnicodeDecodeError as err:
         raise ConfigError(f"{path}: not a YAML text file (byte {err.start} is not UTF-8 text)") from None
     try:
-        return yaml.load(text, Loader=_Loader) or {}  # the safe loader above
+        data = yaml.load(text, Loader=_Loader)  # the safe loader above
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ConfigError(f"{path}: not valid YAML{at}: {getattr(err, 'problem', err)}") from None
+    # An empty file (or a bare ``null``) means the defaults; ``0``, ``false`` or ``[]`` is not a config
+    # and is left for the caller's mapping check to refuse (``or {}`` took them for the defaults).
+    return {} if data is None else data
 
 
 def check_positive(where: str, value: float) -> None:

@@ -287,6 +287,11 @@ def run_surfaces(args: argparse.Namespace) -> int:
     wipe = wipe_config_from_args(args)
     sim_config = _sim_config(args)
     surfaces = [PRESETS[name] for name in PRESETS] + [get_surface(s) for s in args.extra]
+    names = [spec.name for spec in surfaces]
+    repeated = sorted({name for name in names if names.count(name) > 1})
+    if repeated:  # as collect: a second "foam" would replace the preset's row
+        raise TTNPBError(f"--extra: surfaces {repeated} appear twice; each surface may appear once (an "
+                         "--extra surface's name may not be a preset's or another's)")
     proxies = {}
     for spec in tqdm(surfaces, desc="surfaces", unit="surface", leave=False):
         proxies[spec.name] = measure_surface_proxies(spec, args.steps, sim_config=sim_config,

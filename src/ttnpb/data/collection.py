@@ -468,8 +468,11 @@ def collect_dataset(
     check_count("steps", steps, CollectionError)
     check_count("workers", workers, CollectionError)
     check_seed("seed", seed, CollectionError)
-    if not flush_interval > 0:
-        raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive number of seconds")
+    # finite too: with ``inf`` no step would reach the file before the collection ends, and a kill lost all
+    if (isinstance(flush_interval, bool) or not isinstance(flush_interval, (int, float, np.floating))
+            or not 0 < flush_interval < float("inf")):
+        raise CollectionError(f"flush_interval = {flush_interval!r}: expected a positive, finite number of "
+                              "seconds")
     if resume and overwrite:
         raise CollectionError("resume and overwrite exclude each other: continue the file or record afresh")
     if backend != "sim" and (workers > 1 or executor is not None):

@@ -203,8 +203,9 @@ def _check_root(file: h5py.File, where: str) -> list[str]:
     for name in ROOT_ATTRS:
         if name not in file.attrs:
             problems.append(f"{where}: missing attribute '{name}'")
-    if "data" not in file or not isinstance(file["data"], h5py.Group):
-        problems.append(f"{where}: missing group 'data'")
+    for group in ("data", "mask"):  # the writer creates both before the first trial
+        if group not in file or not isinstance(file[group], h5py.Group):
+            problems.append(f"{where}: missing group '{group}'")
     return problems
 
 
@@ -360,7 +361,29 @@ def _check_trial(group: h5py.Group, where: str, load: bool = True) -> tuple[int,
     status = group.get("status")
     if not isinstance(status, h5py.Dataset) or status.shape != ():
         problems.append(f"{where}/status: missing scalar dataset")
+    else:
+        problem = status_problem(status)
+        if problem:
+            problems.append(f"{where}/status: {problem}")
     return length, problems
+
+
+TRIAL_STATUSES = (STATUS_PENDING, STATUS_RECORDING, STATUS_COMPLETE, STATUS_INTERRUPTED)
+
+
+def status_problem(status: h5py.Dataset) -> str | None:
+    """What is wrong with a trial's ``status`` dataset (None: one of the format's values, ``docs/dataset.md``:
+    ``TRIAL_STATUSES`` or ``"stopped: <why>"``)."""
+    if status.dtype.kind not in "OSU":
+        return f"dtype {status.dtype}, expected text"
+    try:
+        value = _text(status[()])
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        return f"cannot read the status ({_short(err)})"
+    if value in TRIAL_STATUSES or value.startswith(f"{STATUS_STOPPED}: "):
+        return None
+    return (f"{value!r}: expected one of {', '.join(map(repr, TRIAL_STATUSES))} or "
+            f"'{STATUS_STOPPED}: <why>'")
 
 
 def landed_segment_starts(starts: h5py.Dataset) -> np.ndarray:

@@ -6,6 +6,7 @@ does not import the training code; the choices behind its defaults are explained
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,9 @@ from ttnpb.model.mlp_kernels import MLP_KERNELS
 from ttnpb.model.network import NetworkConfig
 from ttnpb.sensor.layout import AXIS_NAMES, valid_axes
 
+# the most torch threads a training may ask for: this machine's cores, and at least 256 so that a model file
+# written on a large machine still loads on a small one (100000 failed in OpenMP with an ImportError)
+MAX_THREADS = max(256, os.cpu_count() or 1)
 PB_SECOND_MOMENTS = ("element", "row")  # TrainConfig.pb_second_moment's values
 LR_SCHEDULES = ("plateau", "cosine")  # TrainConfig.lr_schedule's values
 # the values that describe how a model file or training checkpoint written before a field existed was
@@ -111,7 +115,8 @@ class TrainConfig:
         check_value(valid_axes(self.summary_axes), "training.summary_axes", self.summary_axes,
                     f"distinct letters of {AXIS_NAMES!r}, e.g. 'z' or 'xyz'")
         check_seed("training.seed", self.seed)
-        check_value(self.num_threads >= 0, "training.num_threads", self.num_threads, ">= 0")
+        check_value(0 <= self.num_threads <= MAX_THREADS, "training.num_threads", self.num_threads,
+                    f"0 (torch's setting) to {MAX_THREADS} threads")
         check_value(self.mlp_kernels in MLP_KERNELS, "training.mlp_kernels", self.mlp_kernels,
                     f"one of {MLP_KERNELS}")
         check_value(self.checkpoint_interval >= 0, "training.checkpoint_interval", self.checkpoint_interval,

@@ -26,6 +26,9 @@ from torch import nn
 from ttnpb.config import check_field_types, check_value
 from ttnpb.model.features import POSITION_FEATURES
 from ttnpb.model.mlp_kernels import kernels_in_effect, onednn_mlp_forward
+from ttnpb.sensor.layout import N_FORCE, N_TAXELS
+
+N_CONTROL_INPUTS = 3  # N_u: u = (τ_ref_roll, τ_ref_pitch, f_ref_z)
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each (n_lstm_layers, B, lstm_units)
 
@@ -61,6 +64,18 @@ class NetworkConfig:
         for name in ("n_force", "n_position", "n_input", "n_pb", "lstm_units", "lstm_layers"):
             value = getattr(self, name)
             check_value(value >= 1, name, value, "an integer >= 1")  # an integer: check_field_types
+        # the widths the data have: F is the sensor's (24 taxels x 3 axes), u the controller's 3 inputs;
+        # any other width would fail at the first batch with a tensor size mismatch
+        check_value(self.n_force == N_FORCE, "network.n_force", self.n_force,
+                    f"{N_FORCE}, the sensor's {N_TAXELS} taxels x 3 axes")
+        check_value(self.n_input == N_CONTROL_INPUTS, "network.n_input", self.n_input,
+                    f"{N_CONTROL_INPUTS}, the width of u = (tau_ref_roll, tau_ref_pitch, f_ref_z)")
+        # the PB space is read and drawn as a plane at least (the p = (p1, p2) the training prints, the
+        # PB maps); a 3-D or wider PB is an ablation the code runs
+        check_value(self.n_pb >= 2, "network.n_pb", self.n_pb, "an integer >= 2")
+        # the LSTM reads the encoder's last layer: the encoder needs one (the decoder may have none)
+        check_value(len(self.encoder_units) >= 1, "network.encoder_units", self.encoder_units,
+                    "a list of at least one layer width")
         for name in ("encoder_units", "decoder_units"):
             for i, units in enumerate(getattr(self, name)):
                 check_value(units >= 1, f"{name}[{i}]", units, "an integer >= 1")

@@ -31,6 +31,11 @@ from typing import Any
 from ttnpb.config import ConfigError, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
 
+# [mm] the smallest ridge height: the ridges are capsules of radius ~ wavelength^2 / (8 * amplitude), and
+# below a micrometre (far under any compliant depth, so flat to the pad) that radius grows past what
+# MuJoCo's contact frames resolve (1e-300 mm failed with "xaxis of contact frame undefined")
+MIN_TEXTURE_AMPLITUDE = 0.001
+
 
 class UnknownSurfaceError(TTNPBError, ValueError):
     """A surface name that is neither a preset nor a YAML file; the message lists the valid names."""
@@ -58,6 +63,11 @@ class SurfaceSpec:
 
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"surface name = {self.name!r}: expected a non-empty string")
+        if "/" in self.name or "\0" in self.name or self.name in (".", ".."):
+            # the name keys the dataset's HDF5 masks (mask/<name>): a "/" would nest a group (and the file
+            # then fail its own validation), "." and ".." are paths of their own
+            raise ConfigError(f"surface name = {self.name!r}: expected a name without '/' or NUL, not '.' "
+                              "or '..' (it names a mask in the dataset)")
         for name in ("friction", "timeconst", "compliant_depth", "thickness", "texture_amplitude",
                      "texture_wavelength", "dampratio", "base_transmission"):
             value = getattr(self, name)
@@ -71,8 +81,8 @@ class SurfaceSpec:
             raise bad("compliant_depth", "a depth in (0, 50] mm")
         if not 0.0 <= self.thickness <= 100.0:
             raise bad("thickness", "a thickness in [0, 100] mm")
-        if not 0.0 <= self.texture_amplitude <= 5.0:
-            raise bad("texture_amplitude", "an amplitude in [0, 5] mm")
+        if not (self.texture_amplitude == 0.0 or MIN_TEXTURE_AMPLITUDE <= self.texture_amplitude <= 5.0):
+            raise bad("texture_amplitude", f"0 (flat) or an amplitude in [{MIN_TEXTURE_AMPLITUDE}, 5] mm")
         if not 1.0 <= self.texture_wavelength <= 100.0:
             raise bad("texture_wavelength", "a wavelength in [1, 100] mm")
         if self.texture_amplitude > self.texture_wavelength / 2:
@@ -167,10 +177,15 @@ def get_surface(name_or_spec: str | Path | SurfaceSpec) -> SurfaceSpec:
                               "or a path to a surface YAML file")
 
 
-def surface_from_dict(data: Any, where: str = "surface") -> SurfaceSpec:
-    """A spec from a mapping; ``base`` may be a preset name or a nested mapping."""
+def surface_from_dict(data: Any, where: str = "surface", _outer: tuple[int, ...] = ()) -> SurfaceSpec:
+    """A spec from a mapping; ``base`` may be a preset name or a nested mapping (``_outer``: the ids of
+    the mappings this one is the base of, to refuse a YAML anchor that makes a layer its own base)."""
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where} = {data!r}: expected a mapping of surface fields")
+    if id(data) in _outer:
+        raise ConfigError(f"{where}: the surface is its own base (a YAML alias refers back to a layer "
+                          "above it); a stack must end in a layer without a base")
+    outer = (*_outer, id(data))
     data = dict(data)
     base = data.get("base")
     if isinstance(base, str):
@@ -179,17 +194,27 @@ def surface_from_dict(data: Any, where: str = "surface") -> SurfaceSpec:
         except UnknownSurfaceError as err:
             raise ConfigError(f"{where}.base: {err}") from None
     elif isinstance(base, Mapping):
-        data["base"] = surface_from_dict(base, f"{where}.base")
+        data["base"] = surface_from_dict(base, f"{where}.base", outer)
     return from_dict(SurfaceSpec, data, where)
 
 
 def load_surface(path: str | Path) -> SurfaceSpec:
     """Read a surface from YAML: the :class:`SurfaceSpec` fields (``name`` defaults to the file stem)."""
     path = Path(path)
+    key = path.resolve()
+    if key in _LOADING:  # base: this file, directly or through other files
+        raise ConfigError(f"{path}: the surface is its own base (its base files lead back to it)")
     data = load_yaml(path)
     if isinstance(data, Mapping):
         data = {"name": path.stem, **data}
-    return surface_from_dict(data, where=str(path))
+    _LOADING.add(key)
+    try:
+        return surface_from_dict(data, where=str(path))
+    finally:
+        _LOADING.discard(key)
+
+
+_LOADING: set[Path] = set()  # the surface files being read, outermost first (see load_surface)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -254,7 +254,10 @@ class Heightfield(SurfaceShape):
                  where: str = "heightfield") -> None:
         from scipy.interpolate import RectBivariateSpline
 
-        heights = np.asarray(heights, dtype=np.float64)
+        raw = np.asarray(heights)
+        if raw.dtype.kind not in "iuf":  # strings, objects, complex or bools are not heights
+            raise ShapeError(f"{where}: heights have dtype {raw.dtype}, expected real numbers [mm]")
+        heights = raw.astype(np.float64)
         if heights.ndim != 2 or min(heights.shape) < 4:
             raise ShapeError(f"{where}: heights have shape {heights.shape}, expected a 2-D array with at "
                              "least 4 rows and 4 columns")
