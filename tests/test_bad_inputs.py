@@ -4,6 +4,7 @@ clear line through the command line (exit 2, or exit 1 where a check failed) and
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import sys
 import textwrap
@@ -102,9 +103,37 @@ def task_modules(tmp_path, monkeypatch):
         def loss(f, u):
             return f.sum()
         """))
+    (tmp_path / "exits_at_import.py").write_text("import sys\nsys.exit(0)\n")
+    (tmp_path / "bad_task.py").write_text(textwrap.dedent("""\
+        from ttnpb.planning.tasks import Task
+
+        def loss(f, u):
+            return f.sum((1, 2, 3))
+
+        TASK = Task(name="bad", loss=loss, key_input=7)
+        """))
+    (tmp_path / "late_task.py").write_text(textwrap.dedent("""\
+        from ttnpb.planning.tasks import Task
+
+        CALLS = {"frame": 0, "evaluate": 0}
+
+        def loss(f, u):
+            if f.shape[:2] == (1, 1):  # the loss of a measured frame, once per step
+                CALLS["frame"] += 1
+                if CALLS["frame"] > 4:
+                    raise RuntimeError("boom in a late frame")
+            return f.pow(2).mean((1, 2, 3))
+
+        def late_nan(frame):
+            CALLS["evaluate"] += 1  # the trial call, then once per step
+            return float("nan") if CALLS["evaluate"] > 4 else 0.0
+
+        RAISES = Task(name="raises", loss=lambda f, u: f.pow(2).mean((1, 2, 3)) * 0 + loss(f, u))
+        NAN = Task(name="late_nan", loss=lambda f, u: f.pow(2).mean((1, 2, 3)), evaluate_fn=late_nan)
+        """))
     monkeypatch.syspath_prepend(str(tmp_path))
     yield tmp_path
-    for name in ("broken_syntax", "raises_at_import"):
+    for name in ("broken_syntax", "raises_at_import", "exits_at_import", "bad_task", "late_task"):
         sys.modules.pop(name, None)
 
 
@@ -116,6 +145,40 @@ def test_a_task_module_that_fails_to_import_names_the_module_and_the_users_line(
     message = str(raised.value)
     assert "importing module 'raises_at_import' failed at" in message
     assert "raises_at_import.py:2 (SCALE = math.sqrt(-1)): ValueError: math domain error" in message
+
+
+def test_a_task_that_exits_or_builds_a_bad_task_is_a_task_error_at_the_users_line(task_modules):
+    with pytest.raises(TaskError, match=r"task 'sys:exit': exit\(\) failed: SystemExit"):
+        load_task("sys:exit")
+    with pytest.raises(TaskError, match=r"importing module 'exits_at_import' failed at "
+                                        r".*exits_at_import.py:2 \(sys.exit\(0\)\): SystemExit: 0"):
+        load_task("exits_at_import:loss")
+    with pytest.raises(TaskError, match=r"failed at .*bad_task.py:6 \(TASK = Task\(.*key_input = 7"):
+        load_task("bad_task:TASK")
+
+
+def test_sys_exit_as_a_task_is_refused_from_the_command_line(capsys, tmp_path, model_file):
+    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "sys:exit",
+                        "--surface", "desk", "--steps", "3", "--out", tmp_path / "run", "--no-progress")
+    assert code == 2 and err.startswith("ttnpb: error: task 'sys:exit': exit() failed: SystemExit")
+
+
+@pytest.mark.parametrize(("task", "message"), [
+    ("late_task:RAISES", r"task 'raises': its (?:loss|evaluation) failed at .*late_task.py:9 "
+                         r"\(raise RuntimeError\(\"boom in a late frame\"\)\): "
+                         r"RuntimeError: boom in a late frame \(at step (\d+)\)$"),
+    ("late_task:NAN", r"task 'late_nan': its evaluation of the measured frame is nan, expected a finite "
+                      r"number \(at step (\d+)\)$"),
+])
+def test_a_task_that_fails_during_the_run_is_one_line_naming_the_step(capsys, tmp_path, model_file,
+                                                                      task_modules, task, message):
+    out = tmp_path / "run"
+    code, err = run_cli(capsys, "control", "--model", model_file, "--task", task, "--surface", "desk",
+                        "--steps", "5", "--out", out, "--no-progress")
+    match = re.match("ttnpb: error: " + message, err)
+    assert code == 2 and match and int(match[1]) > 0, err  # during the run, not in the trial call
+    summary = json.loads((out / "control.json").read_text())
+    assert summary["stopped"].startswith("failed: ") and re.search(message, summary["stopped"])
 
 
 def test_a_task_module_that_fails_to_import_from_the_command_line(capsys, tmp_path, model_file, task_modules):
@@ -291,6 +354,29 @@ def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(capsys, tmp_pa
     out = tmp_path / "out"
     code, err = run_cli(capsys, *argv, "--model", model_file, "--out", out, "--steps", "2", "--no-progress")
     assert code == 2 and message in err and "drop it" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [("control", "--task", "1", "--pb", "online"), ("recognize",),
+                                  ("recognize", "--estimator", "hybrid"),
+                                  ("control", "--study", "--controllers", "adaptive")])
+def test_an_encoder_file_that_does_not_exist_is_refused(capsys, tmp_path, model_file, argv):
+    out = tmp_path / "out"
+    code, err = run_cli(capsys, *argv, "--encoder", tmp_path / "nope.pt", "--model", model_file, "--out", out,
+                        "--steps", "2", "--no-progress")
+    assert code == 2 and err == f"ttnpb: error: --encoder {tmp_path / 'nope.pt'}: no such file (an encoder " \
+                                "from ttnpb train-encoder)"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [("recognize", "--estimator", "paper"),
+                                  ("control", "--task", "1", "--pb", "online", "--estimator", "paper"),
+                                  ("recognize", "--study")])
+def test_an_encoder_the_paper_estimator_does_not_read_is_refused(capsys, tmp_path, model_file, argv):
+    out = tmp_path / "out"
+    code, err = run_cli(capsys, *argv, "--encoder", model_file, "--model", model_file, "--out", out,
+                        "--steps", "2", "--no-progress")
+    assert code == 2 and f"--encoder {model_file}: " in err and "paper estimator does not read it" in err, err
     assert not out.exists()
 
 
@@ -591,3 +677,12 @@ def test_settings_objects_of_the_wrong_type_are_one_line_before_the_arm_moves(mo
     run = run_control(model_file, "foam", lambda forces, u: forces[..., 2].mean(dim=(1, 2)), steps=2,
                       warmup=0)
     assert run.task == "<lambda>" and len(run.errors) == 2
+
+
+@pytest.mark.parametrize("action", ["twin", "check"])
+@pytest.mark.parametrize("duration", ["nan", "inf", "-1"])
+def test_a_hardware_duration_that_is_not_finite_seconds_is_refused(capsys, tmp_path, action, duration):
+    extra = ("--config", tmp_path / "hw.yaml") if action == "check" else ()
+    code, err = run_cli(capsys, "hw", action, "--duration", duration, *extra)
+    assert code == 2 and err == (f"ttnpb: error: --duration = {float(duration)}: expected seconds >= 0 "
+                                 "(0: until Ctrl-C)")

@@ -149,3 +149,35 @@ def test_cli_trains_the_encoder_beside_the_model_and_rejects_bad_options(trained
     assert "encoder.window = 0" in capsys.readouterr().err
     assert main(["train-encoder", str(tmp_path / "missing.pt"), str(dataset)]) == 2
     assert "no such model file" in capsys.readouterr().err
+
+
+def test_a_window_longer_than_every_run_of_the_data_is_refused(trained, tmp_path, capsys) -> None:
+    model, trials, folder = trained
+    # 150 steps, 80 % for training: 119 training transitions per trial
+    with pytest.raises(EncoderInputError, match=r"^window = 100000: longer than the longest run of training "
+                                                r"transitions in the dataset \(119\); expected <= 119$"):
+        fit_encoder(model, trials, EncoderConfig(window=100_000, iterations=1))
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    assert main(["train-encoder", str(folder / "ttnpb.pt"), str(dataset), "--window", "100000",
+                 "--out", str(tmp_path / "e.pt"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttnpb: error: window = 100000: longer than the longest run")
+    assert not (tmp_path / "e.pt").exists()
+
+
+def test_a_model_trained_without_pb_is_refused(trained, tmp_path, capsys) -> None:
+    import dataclasses
+
+    from ttnpb.model.checkpoint import save_model
+
+    model, trials, _ = trained
+    no_pb = dataclasses.replace(model, config=dataclasses.replace(model.config, use_pb=False),
+                                pbs=torch.zeros_like(model.pbs))
+    with pytest.raises(EncoderInputError, match=r"trained without PB \(ttnpb train --no-pb\)"):
+        fit_encoder(no_pb, trials, QUICK)
+    path = save_model(no_pb, tmp_path / "nopb.pt")
+    dataset = write_dataset(tmp_path / "train.h5", trials)
+    assert main(["train-encoder", str(path), str(dataset), "--iterations", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained without PB" in err[0]
+    assert not encoder_path_for(path).exists()

@@ -271,6 +271,9 @@ def test_evaluate_refuses_a_horizon_no_rollout_completes_before_any_training(tri
         evaluate_trials(tiny_model, trials, out, horizon=held_out + 1, progress=False)
     with pytest.raises(EvaluationError, match=r"short_history = -1: expected an integer >= 0"):
         evaluate_trials(tiny_model, trials, out, short_history=-1, progress=False)
+    with pytest.raises(EvaluationError, match=r"short_history = 81: longer than the longest trial "
+                                              r"\(80 steps\); expected <= 80"):
+        evaluate_trials(tiny_model, trials, out, short_history=81, progress=False)
     assert not out.exists()  # refused before the no-PB baseline is trained into it
 
 
@@ -279,6 +282,7 @@ def test_evaluate_refuses_a_horizon_no_rollout_completes_before_any_training(tri
     (("--horizon", "-3"), "--horizon = -3: expected a positive integer"),
     (("--horizon", "100000"), "horizon = 100000: longer than the longest held-out part of a trial"),
     (("--short-history", "-1"), "--short-history = -1: expected an integer >= 0 steps (0 skips the table)"),
+    (("--short-history", "100000"), "short_history = 100000: longer than the longest trial (80 steps)"),
 ])
 def test_the_command_refuses_a_bad_horizon_in_one_line(trials, tiny_model, tmp_path: Path, capsys, flags,
                                                        message) -> None:

@@ -297,6 +297,10 @@ def test_fit_pb_rejects_what_it_cannot_fit() -> None:
         fit_pb(model, {**good, "forces": np.where(np.arange(5)[:, None] == 3, np.nan, good["forces"])})
     with pytest.raises(PBFitError, match="at least one transition"):
         fit_pb(model, {k: v[:1] for k, v in good.items()})
+    with pytest.raises(PBFitError, match=r"recording: no step recorded; a PB fit needs at least one "
+                                         r"transition"):  # a control log.npz of a run that stopped at once
+        fit_pb(model, {"forces": np.zeros((0, 24, 3)), "positions": np.zeros((0, 3)),
+                       "inputs": np.zeros((0, 3))})
     no_pb = TrainedModel(network, model.pbs, model.trials, TrainConfig(network=network.config, use_pb=False))
     with pytest.raises(PBFitError, match="without PB"):
         fit_pb(no_pb, good)

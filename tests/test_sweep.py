@@ -132,3 +132,48 @@ def test_the_command_prints_one_line_for_a_bad_file(tmp_path, capsys):
     assert main(["sweep", str(binary), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"ttnpb: error: {binary}: not a YAML text file (byte 0 is not UTF-8 text)"]
+
+
+def test_a_missing_or_corrupt_dataset_is_one_line_before_ray_starts(tmp_path, capsys, monkeypatch):
+    import ttnpb.execution
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("Ray started for a bad dataset")
+
+    monkeypatch.setattr(ttnpb.execution, "RayExecutor", no_ray)
+    assert main(["sweep", str(write(tmp_path, GOOD)), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert re.match(r"ttnpb: error: .*sweep.yaml: dataset: .*train.h5: no such file$", err[0])
+    (tmp_path / "train.h5").write_bytes(b"not hdf5")
+    assert main(["sweep", str(write(tmp_path, GOOD)), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a readable HDF5 file" in err[0]
+    assert not (tmp_path / "out" / "tune").exists()
+
+
+def test_a_sweep_folder_of_another_config_is_refused_and_the_same_config_resumes(tmp_path, capsys,
+                                                                                 monkeypatch):
+    import ttnpb.execution
+    from model_data import make_trials, write_dataset
+    from ttnpb.experiments import sweep
+
+    write_dataset(tmp_path / "train.h5", make_trials(steps=20)[:2])
+    started = []
+    monkeypatch.setattr(ttnpb.execution, "RayExecutor", lambda *a, **k: started.append(1) or _NoRay())
+    monkeypatch.setattr(sweep, "run_sweep", lambda config, out: Path(out) / "results.csv")
+    out = tmp_path / "out"
+    config = load_sweep_config(write(tmp_path, GOOD))
+    (out / "tune" / "sweep").mkdir(parents=True)
+    (out / sweep.RECORD).write_text(sweep._record_text(config))
+    assert main(["sweep", str(tmp_path / "sweep.yaml"), "--out", str(out)]) == 0  # the same config resumes
+    changed = {**GOOD, "search": {"train.pb_lr": {"grid": [0.003, 0.03]}}}
+    assert main(["sweep", str(write(tmp_path, changed)), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a sweep started with another config" in err[-1] and "new --out" in err[-1]
+    assert started == [1]
+
+
+class _NoRay:
+    def shutdown(self):
+        pass

@@ -23,7 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("model", type=Path, metavar="MODEL", help="model file from ttnpb train")
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="the dataset the model was trained on")
     parser.add_argument("--out", type=Path, default=None, help="encoder file (default: beside MODEL)")
-    parser.add_argument("--window", type=int, default=None, help="longest history [transitions] (10)")
+    parser.add_argument("--window", type=int, default=None,
+                        help="longest history [transitions] (10; at most the longest run of "
+                        "training transitions in the dataset)")
     parser.add_argument("--iterations", type=int, default=None, help="Adam steps (default 3000)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the init and sampling (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ttnpb.experiments.recognition import _progress_bar
     from ttnpb.model.checkpoint import load_model
-    from ttnpb.model.encoder import EncoderConfig, encoder_path_for, fit_encoder, save_encoder
+    from ttnpb.model.encoder import EncoderConfig, encoder_path_for, fit_encoder, require_pb, save_encoder
     from ttnpb.model.training import read_dataset
 
     changes = {k: v for k, v in (("window", args.window), ("iterations", args.iterations),
@@ -52,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_file("--out", out, args.model, args.dataset)
     torch.set_num_threads(args.threads)
     model = load_model(args.model)
+    require_pb(model)  # before the dataset is read
     trials = read_dataset(args.dataset)
     bar = _progress_bar(config.iterations, "train encoder", not args.no_progress)
     try:

@@ -4,6 +4,7 @@ joint angles, and report rates and latencies. The arm does not move (unless ``--
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import time
@@ -105,10 +106,18 @@ def _milliseconds(values: list[float]) -> str:
             f"max {ordered[-1] * 1e3:.1f} ms")
 
 
+def check_duration(duration: float) -> None:
+    """--duration of hw check and hw twin: finite seconds >= 0 (0 runs until Ctrl-C); a NaN would end the
+    run at once, an inf or a negative run it forever unasked."""
+    if not math.isfinite(duration) or duration < 0:
+        raise TTNPBError(f"--duration = {duration}: expected seconds >= 0 (0: until Ctrl-C)")
+
+
 def run_check(args: argparse.Namespace) -> int:
     from ttnpb.robot.mycobot.robot import MyCobotRobot  # imports pymycobot only now
 
-    if args.refresh <= 0:
+    check_duration(args.duration)
+    if not math.isfinite(args.refresh) or args.refresh <= 0:
         raise TTNPBError(f"--refresh = {args.refresh}: expected a positive rate [Hz]")
     wipe = WipeConfig.from_yaml(args.wipe_config) if args.wipe_config else WipeConfig()
     robot = MyCobotRobot.from_config(args.config)
@@ -179,8 +188,7 @@ def run_twin(args: argparse.Namespace) -> int:
     from ttnpb.twin.faults import Faults, ScheduledFault
     from ttnpb.twin.rig import DigitalTwin
 
-    if args.duration < 0:
-        raise TTNPBError(f"--duration = {args.duration}: expected seconds >= 0")
+    check_duration(args.duration)
     if not 0 <= args.port < 65536:
         raise TTNPBError(f"--port = {args.port}: expected a TCP port in 0..65535")
     faults = Faults(latency=args.latency, drop_rate=args.drop_rate, seed=args.seed)

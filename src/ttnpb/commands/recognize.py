@@ -26,6 +26,7 @@ from ttnpb.commands.common import (
     surface_from_args,
     wipe_config_from_args,
 )
+from ttnpb.errors import TTNPBError
 from ttnpb.files import StreamedLines, atomic_write_text
 
 # hybrid's refinement centres and radii, the change detector's null PBs and what confirms its alarms
@@ -86,12 +87,16 @@ def add_estimator_arguments(parser: argparse.ArgumentParser) -> None:
 def refuse_unread_estimator_settings(args: argparse.Namespace, estimators, what: str) -> None:
     """Refuse hybrid's disc flags where no estimator of ``estimators`` is hybrid, the change detector's
     where none is encoder or hybrid (the paper's update has neither), and the update's learning rate and
-    momentum where none is paper or hybrid (the encoder alone runs no update)."""
+    momentum where none is paper or hybrid (the encoder alone runs no update). A named ``--encoder`` that
+    is not a file is refused first, and ``--encoder`` itself where no estimator reads an encoder."""
+    encoder = getattr(args, "encoder", None)
+    if encoder is not None and not Path(encoder).is_file():
+        raise TTNPBError(f"--encoder {encoder}: no such file (an encoder from ttnpb train-encoder)")
     names = {e.strip() for e in estimators}
     if "hybrid" not in names:
         refuse_unread(args, what, *HYBRID_FLAGS)
     if not names & {"encoder", "hybrid"}:
-        refuse_unread(args, what, *DETECTOR_FLAGS)
+        refuse_unread(args, what, "encoder", *DETECTOR_FLAGS)
     if not names & {"paper", "hybrid"}:
         refuse_unread(args, what, *UPDATE_FLAGS)
 

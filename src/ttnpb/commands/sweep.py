@@ -16,7 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sweep", help="sweep training and planner settings with Ray Tune (results.csv, sweep.png)",
         description="Train and evaluate one model per setting of the sweep CONFIG (YAML: dataset, search, "
         "objective, mode, samples, train, control; see examples/sweep.yaml) with Ray Tune, and write "
-        "results.csv and sweep.png into --out. Running the same command again resumes the sweep.")
+        "results.csv and sweep.png into --out. Running the same command again resumes the sweep; another "
+        "config needs a new --out.")
     parser.add_argument("config", type=Path, metavar="CONFIG", help="the sweep YAML")
     parser.add_argument("--out", type=Path, required=True, help="folder for the results (shared storage)")
     parser.add_argument("--workers", type=int, default=1, metavar="N",
@@ -28,9 +29,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ttnpb.execution import ClusterLost, RayExecutor
-    from ttnpb.experiments.sweep import load_sweep_config, run_sweep
+    from ttnpb.experiments.sweep import check_sweep, load_sweep_config, run_sweep
 
     config = load_sweep_config(args.config)
+    # a bad dataset or another sweep in --out: one line, before Ray starts
+    check_sweep(config, args.out, f"{args.config}: ")
     executor = RayExecutor(None if args.ray is True else str(args.ray),
                            workers=args.workers if args.ray is True else None)
     command = shlex.join(["ttnpb", "sweep", str(args.config), "--out", str(args.out), *ray_arguments(args)])

@@ -19,6 +19,7 @@ of any run.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +33,7 @@ from ttnpb.execution import Executor
 from ttnpb.model.recognition import RecognitionConfig
 from ttnpb.planning.mpc import MPCPolicy, PlannerConfig
 from ttnpb.planning.policies import ControllerError, make_policy, resolve_pb
-from ttnpb.planning.tasks import INPUT_NAMES, Task, load_task
+from ttnpb.planning.tasks import INPUT_NAMES, Task, TaskError, load_task
 from ttnpb.plotting import pyplot, save_figure
 from ttnpb.robot.base import Robot
 from ttnpb.robot.surface import SurfaceLike, surface_ref
@@ -178,6 +179,11 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     def record_step(record: StepRecord) -> None:
         errors.append(task.evaluate(record.forces))
         losses.append(task.frame_loss(record.forces))
+        if not math.isfinite(errors[-1]):  # a NaN E would average into a NaN E_ave and break the plots
+            value = errors.pop()
+            losses.pop()
+            raise TaskError(f"task {task.name!r}: its evaluation of the measured frame is {value}, "
+                            "expected a finite number")
         if isinstance(policy, MPCPolicy):
             pbs.append(policy.pb)
         if on_step is not None:
@@ -190,6 +196,8 @@ def run_control(model, surface: SurfaceLike, task: Task | int | str, controller:
     try:
         result = run_wipe(robot, policy, steps, wipe_config, seed=seed, on_step=record_step,
                           progress=progress, surface_path=surface_path)
+    except TaskError as err:  # the user's task failed during the run: say at which step
+        raise TaskError(f"{err} (at step {len(losses)})") from None
     finally:
         if own_robot:
             robot.disconnect()
@@ -229,6 +237,7 @@ def plot_errors(runs: Sequence[ControlRun], path: str | Path, title: str = "") -
     warmup = runs[0].warmup
     axes.axvline(warmup, color="grey", linestyle=":", linewidth=1)
     tail = np.concatenate([r.errors[warmup:] for r in runs])
+    tail = tail[np.isfinite(tail)]  # a NaN or inf E (a run of another writer) leaves the limits alone
     if len(tail):
         axes.set_ylim(0, float(np.percentile(tail, 99)) * 1.3 + 1e-9)
     axes.set_xlabel("step (5 Hz)")

@@ -568,7 +568,8 @@ def no_pb_baseline(model: TrainedModel, trials: Sequence[Trial], path: str | Pat
 def check_horizons(horizon: Any, short_history: Any, sequences: Sequence[Sequences]) -> None:
     """Raise EvaluationError unless ``horizon`` is a positive integer no longer than the longest held-out
     part of ``sequences`` (beyond it no rollout is complete and the table is all NaN) and
-    ``short_history`` is None or an integer >= 0."""
+    ``short_history`` is None or an integer from 0 to the longest trial's length (a longer history
+    would only reach before the trial's start, at the cost of time and memory)."""
     if not is_integer(horizon) or horizon < 1:
         raise EvaluationError(f"horizon = {horizon!r}: expected a positive integer")
     longest = max(len(seq) - seq.n_train for seq in sequences)
@@ -577,6 +578,10 @@ def check_horizons(horizon: Any, short_history: Any, sequences: Sequence[Sequenc
                               f"({longest} steps), so no rollout of it would be complete")
     if short_history is not None and (not is_integer(short_history) or short_history < 0):
         raise EvaluationError(f"short_history = {short_history!r}: expected an integer >= 0 steps")
+    longest_trial = max(len(seq) for seq in sequences)
+    if short_history is not None and short_history > longest_trial:  # a history before every trial's start
+        raise EvaluationError(f"short_history = {short_history}: longer than the longest trial "
+                              f"({longest_trial} steps); expected <= {longest_trial}")
 
 
 def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,

@@ -22,13 +22,15 @@ given, uses that model), then measures: the PB map's ``nn_same_surface`` and ``s
 must be readable on every node; the models go under the sweep folder, which should be shared storage
 too); the metrics travel back through Ray. Writes ``results.csv`` (one row per trial: its settings and
 metrics), ``sweep.png`` (the objective against each swept setting) and Tune's state under ``tune/``;
-running the same command again resumes the sweep (finished trials are kept, unfinished ones rerun).
+running the same command again resumes the sweep (finished trials are kept, unfinished ones rerun); a
+folder holding a sweep of another config (``sweep_config.json``) is refused: use a new ``--out``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 import typing
 from collections.abc import Mapping
@@ -55,6 +57,7 @@ SECTIONS = ("train", "planner", "task")  # what a ``search`` key may start with
 TUNE_DIR = "tune"
 RESULTS_CSV = "results.csv"
 PLOT = "sweep.png"
+RECORD = "sweep_config.json"  # the config the sweep in a folder was started with
 
 
 class SweepConfigError(TTNPBError, ValueError):
@@ -333,13 +336,50 @@ def _trainable(params: dict[str, Any], config: SweepConfig, models: str) -> None
     tune.report(run_sweep_trial(config, params, Path(models) / f"{trial_id}.pt"))
 
 
+def _record_text(config: SweepConfig) -> str:
+    return json.dumps(dataclasses.asdict(config), sort_keys=True, indent=1, default=str)
+
+
+def check_sweep(config: SweepConfig, out: str | Path, where: str = "") -> None:
+    """Before Ray starts: the dataset is a readable ttnpb dataset with trials, and a sweep already in
+    ``out`` (its tune folder) was started with this same config, so that running again resumes it rather
+    than silently reporting the old trials of another config. Raises :class:`SweepConfigError`, its
+    message begun by ``where`` (e.g. "sweep.yaml: ") for the fields of the file."""
+    from ttnpb.data.dataset import DatasetError, read_trials
+
+    try:
+        if not read_trials(config.dataset):
+            raise SweepConfigError(f"{where}dataset: {config.dataset}: holds no recorded trial")
+    except DatasetError as err:
+        raise SweepConfigError(f"{where}dataset: {err}") from None
+    if not config.trains and not Path(str(config.model)).is_file():
+        raise SweepConfigError(f"{where}model: {config.model}: no such file")
+    _check_record(config, out)
+
+
+def _check_record(config: SweepConfig, out: str | Path) -> None:
+    out = Path(out).resolve()
+    record = out / RECORD
+    if (out / TUNE_DIR / "sweep").exists() and record.is_file():
+        try:
+            same = record.read_text(encoding="utf-8") == _record_text(config)
+        except (OSError, UnicodeDecodeError) as err:
+            raise SweepConfigError(f"{record}: cannot read the config of the sweep in --out: {err}") from None
+        if not same:
+            raise SweepConfigError(f"--out {out} holds a sweep started with another config (see {record}); "
+                                   "running again only resumes the same config: use a new --out")
+
+
 def run_sweep(config: SweepConfig, out: str | Path) -> Path:
     """Run (or resume) the sweep into ``out`` on the Ray instance this process is connected to; returns the
-    results table. Call after starting Ray (a :class:`~ttnpb.execution.RayExecutor`)."""
+    results table. Call after starting Ray (a :class:`~ttnpb.execution.RayExecutor`); a folder holding a
+    sweep of another config is refused (:func:`check_sweep`)."""
     from ray import tune
 
+    _check_record(config, out)
     out = Path(out).resolve()
     (out / "models").mkdir(parents=True, exist_ok=True)
+    (out / RECORD).write_text(_record_text(config), encoding="utf-8")
     trainable = tune.with_resources(
         tune.with_parameters(_trainable, config=config, models=str(out / "models")), {"cpu": 1})
     experiment = out / TUNE_DIR / "sweep"

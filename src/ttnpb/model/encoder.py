@@ -232,6 +232,14 @@ class _Windows:
         return self.windows(last, lengths, window)
 
 
+def require_pb(model: TrainedModel) -> None:
+    """Refuse a model trained without PB (``ttnpb train --no-pb``): its PBs are all 0, so an encoder of
+    them would estimate nothing."""
+    if not model.uses_pb:
+        raise EncoderInputError("the model was trained without PB (ttnpb train --no-pb): every trial's PB "
+                                "is 0 and an encoder would estimate nothing; give a model trained with PB")
+
+
 def fit_encoder(model: TrainedModel, trials: Sequence[Any], config: EncoderConfig | None = None, *,
                 progress: Any = None) -> tuple[FittedEncoder, dict[str, Any]]:
     """Train an encoder on the trials the model was trained on (their training parts), each window's
@@ -239,12 +247,17 @@ def fit_encoder(model: TrainedModel, trials: Sequence[Any], config: EncoderConfi
     on the held-out parts, windows of full length, against the chance level (the RMSE of predicting the
     mean trained PB), and the fraction of held-out windows whose estimate is nearest their own surface."""
     require_xyz(model.network.config, "the PB encoder")
+    require_pb(model)
     config = config or EncoderConfig()
     fraction = model.config.validation_fraction
     network = model.network.eval()
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     train = _Windows(network, model, trials, "train", fraction)
+    longest = int((train.run_end - train.run_start).max())
+    if config.window > longest:  # windows (B, window, 150) of padding that no run fills
+        raise EncoderInputError(f"window = {config.window}: longer than the longest run of training "
+                                f"transitions in the dataset ({longest}); expected <= {longest}")
     held_out = _Windows(network, model, trials, "held_out", fraction)
     encoder = PBEncoder(config, network.config.n_pb)
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr)

@@ -678,7 +678,9 @@ def recording_arrays(recording: Any, position_features: str = "xyz"
         if all(hasattr(r, "pose_target") for r in records):
             pose_targets = np.stack([np.asarray(r.pose_target) for r in records])
     forces = np.asarray(forces, dtype=np.float32)
-    steps = len(forces)
+    steps = len(forces) if forces.ndim else 0
+    if steps == 0:  # e.g. the log.npz of a run that stopped before its first step
+        raise PBFitError("recording: no step recorded; a PB fit needs at least one transition (2 steps)")
     forces = forces.reshape(steps, -1)
     position, inputs = np.asarray(position, np.float32), np.asarray(inputs, np.float32)
     if position.shape != (steps, 3):

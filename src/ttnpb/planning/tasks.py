@@ -18,6 +18,7 @@ scales and the smoothing weight are choices; their measurements are in ``docs/me
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 import numbers
@@ -158,30 +159,58 @@ class Task:
 
     def objective(self, forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """loss + smoothing_weight · smoothing(u). (B, H, 24, 3), (B, H, 3) -> (B,)."""
-        value = self.loss(forces, u)
+        value = self._call_loss(forces, u)
         if value.shape != (forces.shape[0],):
             raise TaskError(f"task {self.name!r}: loss returned shape {tuple(value.shape)}, expected "
                             f"({forces.shape[0]},) (one value per batch element)")
+        if not bool(torch.isfinite(value.detach()).all()):
+            bad = value.detach()[~torch.isfinite(value.detach())][0].item()
+            raise TaskError(f"task {self.name!r}: its loss on the predicted forces is {bad}, expected finite "
+                            "values")
         if self.smoothing_weight:
             value = value + self.smoothing_weight * smoothing(u)
         return value
 
+    def _call_loss(self, forces: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The user's loss; an exception it raises becomes a TaskError naming the task and the user's line."""
+        try:
+            return self.loss(forces, u)
+        except (KeyboardInterrupt, TaskError):
+            raise
+        except BaseException as err:  # noqa: BLE001 - the user's loss failed during a run: one line
+            raise TaskError(f"task {self.name!r}: its loss failed{_user_frame(err)}: "
+                            f"{type(err).__name__}: {err}") from None
+
     def evaluate(self, forces: np.ndarray) -> float:
-        """The evaluation value E of one measured frame (24, 3) [sensor unit]."""
+        """The evaluation value E of one measured frame (24, 3) [sensor unit]; an exception of the user's
+        evaluation or loss becomes a TaskError naming the task and the user's line."""
+        try:
+            return self._evaluate(forces)
+        except (KeyboardInterrupt, TaskError):
+            raise
+        except BaseException as err:  # noqa: BLE001 - the user's evaluation failed during a run
+            raise TaskError(f"task {self.name!r}: its evaluation failed{_user_frame(err)}: "
+                            f"{type(err).__name__}: {err}") from None
+
+    def _evaluate(self, forces: np.ndarray) -> float:
         if self.evaluate_fn is not None:
             forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
             return float(self.evaluate_fn(forces))
-        return self.frame_loss(forces)
+        return self._frame_loss(forces, self.loss)
 
     def frame_loss(self, forces: np.ndarray) -> float:
         """The task's loss (without the smoothing term) on one measured frame (24, 3) [sensor unit]: what
         the planner minimises, measured on the forces it got rather than predicted. Where the paper's
         evaluation E is not the loss (task 2: E2 divides the spread by mean |F_y|, the loss does not),
         the two can disagree."""
+        return self._frame_loss(forces, self._call_loss)
+
+    @staticmethod
+    def _frame_loss(forces: np.ndarray, loss: LossFn) -> float:
         forces = np.asarray(forces, dtype=np.float64).reshape(N_TAXELS, N_AXES)
         with torch.no_grad():
             f = torch.as_tensor(forces, dtype=torch.float32)[None, None]  # (1, 1, 24, 3)
-            return float(self.loss(f, torch.zeros(1, 1, 3))[0])
+            return float(loss(f, torch.zeros(1, 1, 3))[0])
 
     @property
     def key_input_name(self) -> str:
@@ -259,7 +288,9 @@ def _import_task_module(spec: object, module_name: str) -> Any:
         where = f" at {err.filename}:{err.lineno}" if err.filename else ""
         raise TaskError(f"task {spec!r}: module {module_name!r} has a syntax error{where}: "
                         f"{err.msg}") from None
-    except Exception as err:  # noqa: BLE001 - the user's code raised at import: report it, no traceback
+    except KeyboardInterrupt:
+        raise
+    except BaseException as err:  # noqa: BLE001 - the user's code raised at import: report it, no traceback
         raise TaskError(f"task {spec!r}: importing module {module_name!r} failed{_user_frame(err)}: "
                         f"{type(err).__name__}: {err}") from None
 
@@ -268,9 +299,11 @@ _IMPORTLIB_DIR = str(Path(importlib.__file__).parent)
 
 
 def _user_frame(err: BaseException) -> str:
-    """' at FILE:LINE (CODE)' of the innermost frame outside Python's import machinery, or ''."""
-    frames = [f for f in traceback.extract_tb(err.__traceback__) if not f.filename.startswith("<frozen")
-              and f.filename != __file__ and not f.filename.startswith(_IMPORTLIB_DIR)]
+    """' at FILE:LINE (CODE)' of the innermost frame outside Python's import machinery, this module and
+    the code dataclasses generate (a badly built Task is reported at the user's line), or ''."""
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if not f.filename.startswith("<")
+              and f.filename not in (__file__, dataclasses.__file__)
+              and not f.filename.startswith(_IMPORTLIB_DIR)]
     if not frames:
         return ""
     frame = frames[-1]
@@ -292,7 +325,9 @@ def _task_from_object(spec: object, attr: str, obj: Any) -> Task:
     if n_required == 0:
         try:
             task = obj()
-        except Exception as err:  # noqa: BLE001 - the user's factory failed: say so in one line
+        except KeyboardInterrupt:
+            raise
+        except BaseException as err:  # noqa: BLE001 - the user's factory failed: say so in one line
             raise TaskError(f"task {spec!r}: {attr}() failed{_user_frame(err)}: "
                             f"{type(err).__name__}: {err}") from None
         if not isinstance(task, Task):
@@ -308,19 +343,23 @@ def check_task(task: Task, spec: object = None) -> Task:
     forces, u = torch.zeros(2, 3, N_TAXELS, N_AXES), torch.zeros(2, 3, 3)  # (B, H, 24, 3), (B, H, 3)
     try:
         value = task.loss(forces, u)
-    except Exception as err:  # noqa: BLE001 - the user's loss failed on a well-formed call
+    except KeyboardInterrupt:
+        raise
+    except BaseException as err:  # noqa: BLE001 - the user's loss failed on a well-formed call
         raise TaskError(f"task {label!r}: a trial call loss(forces (2, 3, 24, 3), u (2, 3, 3)) failed"
                         f"{_user_frame(err)}: {type(err).__name__}: {err}") from None
     if not isinstance(value, torch.Tensor):
         raise TaskError(f"task {label!r}: its loss returned {type(value).__name__}, expected a tensor of "
                         "shape (B,)")
-    task.objective(forces, u)  # checks the shape (B,)
-    if not bool(torch.isfinite(value).all()):
+    if value.shape == (forces.shape[0],) and not bool(torch.isfinite(value).all()):
         raise TaskError(f"task {label!r}: its loss on zero forces and inputs is {value.tolist()}, expected "
                         "finite values")
+    task.objective(forces, u)  # checks the shape (B,)
     try:
-        evaluation = task.evaluate(np.zeros((N_TAXELS, N_AXES)))
-    except Exception as err:  # noqa: BLE001
+        evaluation = task._evaluate(np.zeros((N_TAXELS, N_AXES)))
+    except KeyboardInterrupt:
+        raise
+    except BaseException as err:  # noqa: BLE001
         raise TaskError(f"task {label!r}: a trial evaluation on a zero frame (24, 3) failed"
                         f"{_user_frame(err)}: {type(err).__name__}: {err}") from None
     if not np.isfinite(evaluation):
