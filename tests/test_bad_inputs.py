@@ -686,3 +686,14 @@ def test_a_hardware_duration_that_is_not_finite_seconds_is_refused(capsys, tmp_p
     code, err = run_cli(capsys, "hw", action, "--duration", duration, *extra)
     assert code == 2 and err == (f"ttnpb: error: --duration = {float(duration)}: expected seconds >= 0 "
                                  "(0: until Ctrl-C)")
+
+
+def test_a_named_encoder_that_does_not_exist_fails_where_it_loads_never_falls_back_to_paper(tmp_path,
+                                                                                               model_file):
+    from ttnpb.experiments.control import estimator_name, resolve_estimator
+    from ttnpb.model.checkpoint import ModelFileError, load_model
+
+    missing = tmp_path / "nope.pt"
+    assert estimator_name(model_file, None, missing) == "hybrid"
+    with pytest.raises(ModelFileError, match="nope.pt: no encoder for"):
+        resolve_estimator(model_file, load_model(model_file), None, missing)

@@ -117,14 +117,15 @@ def resolve_estimator(model_path: str | Path, model, estimator: str | None,
 
 def estimator_name(model_path: str | Path, estimator: str | None, encoder_path: str | Path | None = None
                    ) -> str:
-    """The estimator Adaptive runs: ``estimator``, or for ``None`` ``hybrid`` when the model has an
-    encoder (``encoder_path``, or the file beside the model) and ``paper`` when not. It opens no file, so
-    a command checks its flags against it before it loads anything."""
+    """The estimator Adaptive runs: ``estimator``, or for ``None`` ``hybrid`` when an encoder is named
+    (``encoder_path``: a missing file then fails where it is loaded, never falls back to ``paper``) or lies
+    beside the model, and ``paper`` when not. It opens no file, so a command checks its flags against it
+    before it loads anything."""
     from ttnpb.model.encoder import encoder_path_for
 
     if estimator is not None:
         return estimator
-    return "hybrid" if Path(encoder_path or encoder_path_for(model_path)).is_file() else "paper"
+    return "hybrid" if encoder_path is not None or encoder_path_for(model_path).is_file() else "paper"
 
 
 def check_warmup(warmup: Any, where: str = "warmup") -> int:
