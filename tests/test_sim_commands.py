@@ -92,3 +92,19 @@ def test_ctrl_c_ends_the_compliance_measurement_instead_of_measuring_a_partial_w
     captured = capsys.readouterr()
     assert captured.err.strip().endswith("ttnpb: interrupted")  # after the progress bar
     assert "pose target" not in captured.out  # no table of a partial wipe
+
+
+def test_a_surface_or_shape_the_simulator_cannot_represent_is_one_clean_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ribbed = tmp_path / "ribbed.yaml"
+    ribbed.write_text("friction: 0.3\ntimeconst: 0.15\ncompliant_depth: 4\nthickness: 5\n"
+                      "texture_amplitude: 0.5\ntexture_wavelength: 2\n")
+    ripple = tmp_path / "ripple.yaml"
+    ripple.write_text("type: wave\namplitude: 0.5\nwavelength: 5\n")
+    for flags, expected in [(["--surface", str(ribbed)], "surface 'ribbed': texture_wavelength = 2.0 mm"),
+                            (["--surface", "foam", "--shape", str(ripple)],
+                             "surface 'foam': shape 'ripple' bends concavely with a radius of 2.53 mm")]:
+        assert main(["sim", *flags, "--steps", "5", "--out", str(tmp_path / "run"), "--no-plots"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0]
+        assert not (tmp_path / "run").exists()

@@ -142,3 +142,38 @@ def test_a_surface_name_that_cannot_name_a_dataset_mask_is_refused(tmp_path: Pat
     path.write_text('name: "a/b"\nfriction: 0.5\ntimeconst: 0.02\ncompliant_depth: 1\n')
     with pytest.raises(ConfigError, match=r"named\.yaml: surface name = 'a/b'"):
         load_surface(path)
+
+
+@pytest.mark.parametrize(("wavelength", "amplitude", "depth", "sunk", "needed"),
+                         [(2.0, 0.5, 4.0, "3.75", "3.1"),  # cardboard's softness, fine ridges
+                          (7.2, 0.5, 20.0, "13.1", "9.27")])  # cardboard's ridges, a far softer layer
+def test_a_texture_a_taxel_slips_through_is_refused(tmp_path: Path, wavelength, amplitude, depth, sunk,
+                                                     needed) -> None:
+    """A taxel between two capsule ridges overlaps each by R + r - λ/2; within the contact's compliant
+    depth it sank through them (the run stopped later on the depth limit, or went on under the ridges)."""
+    from ttnpb.sim.config import SimConfig
+    from ttnpb.sim.model_builder import build_xml
+
+    spec = dataclasses.replace(PRESETS["cardboard"], name="ribbed", texture_wavelength=wavelength,
+                               texture_amplitude=amplitude, compliant_depth=depth)
+    with pytest.raises(ConfigError) as err:
+        build_xml(SimConfig(), spec)
+    assert str(err.value) == (
+        f"surface 'ribbed': texture_wavelength = {wavelength!r} mm with texture_amplitude = {amplitude!r} "
+        f"mm: a 3.5 mm taxel slips between two of its ridges after sinking {sunk} mm into them, within the "
+        f"contact's compliant depth of {depth + 0.6:.3g} mm (the stack's compliant_depth and the skin's "
+        f"skin_depth); expected a wavelength above {needed} mm for this amplitude and softness")
+    wide_enough = dataclasses.replace(spec, texture_wavelength=float(needed) + 0.01)
+    assert "ridge" in build_xml(SimConfig(), wide_enough)
+
+
+def test_the_skins_silicone_counts_in_a_textures_depth() -> None:
+    from ttnpb.sim.config import SimConfig
+    from ttnpb.sim.model_builder import build_xml
+
+    for name in ("cardboard", "thin_cardboard"):  # the textured presets: far from the limit
+        build_xml(SimConfig(), PRESETS[name])
+    with pytest.raises(ConfigError, match=r"^surface 'cardboard': texture_wavelength = 7\.2 mm .* "
+                                          r"sinking 13\.1 mm into them, within the contact's compliant "
+                                          r"depth of 14 mm"):
+        build_xml(SimConfig(skin_depth=10.0), PRESETS["cardboard"])

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from ttnpb.config import ConfigError
 from ttnpb.control.loop import ConstantInput, run_wipe
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
@@ -69,11 +71,11 @@ def test_a_hollow_tighter_than_a_taxel_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ShapeError, match="bends concavely"):
         SimRobot("foam", shape=Wave(amplitude=1e6))  # a kilometre-high wave, once accepted
     assert SimRobot("foam", shape=Wave(amplitude=2.0, wavelength=12.0)).shape.name == "wave"
-    # a heightfield's hollow too (a narrow trough along x, 1 mm wide at the bottom)
+    # a heightfield's hollow too (a narrow trough along x, one 2 mm sample deep)
     heights = np.zeros((41, 41))
     heights[:, 20] = -2.0
     np.save(tmp_path / "trough.npy", heights)
-    (tmp_path / "trough.yaml").write_text("type: heightfield\nfile: trough.npy\nspacing: 1.0\n")
+    (tmp_path / "trough.yaml").write_text("type: heightfield\nfile: trough.npy\nspacing: 2.0\n")
     with pytest.raises(ShapeError, match="shape 'trough' bends concavely"):
         SimRobot("foam", shape=load_shape(tmp_path / "trough.yaml"))
 
@@ -170,3 +172,68 @@ def test_curved_contact_does_not_chatter(shape: str) -> None:
 def test_textured_material_on_a_shape() -> None:
     forces, result = _mean_fz("cylinder", steps=60, surface="cardboard")
     assert result.violation is None and forces[-20:].mean() > 100.0
+
+
+@pytest.mark.parametrize("wavelength", [1.0, 2.0, 3.0])
+def test_a_wave_shorter_than_the_grid_can_show_is_refused(wavelength: float) -> None:
+    # gentle enough for the taxel (valleys of radius >= 7.6 mm), but on the 1 mm grid a 1 or 2 mm wave
+    # is sampled at its crests or zero crossings: the curvature check saw a flat sheet and the run went on
+    with pytest.raises(ShapeError) as err:
+        SimRobot("foam", shape=Wave(amplitude=0.03, wavelength=wavelength))
+    assert str(err.value) == (
+        f"surface 'foam': shape 'wave': wavelength = {wavelength!r} mm: its features, {wavelength:g} mm "
+        "long, are shorter than 4 cells of the 1 mm grid the simulator samples a shape on (at least 4 mm), "
+        "which would alias them (so would the heightfield a depth camera sees)")
+    assert SimRobot("foam", shape=Wave(amplitude=0.03, wavelength=4.0)).shape.wavelength == 4.0
+
+
+@pytest.mark.parametrize(("amplitude", "wavelength", "radius"), [(0.5, 5.0, "2.53"), (0.5, 4.0, "1.62"),
+                                                                 (2.0, 8.0, "1.62")])
+def test_a_wave_of_a_few_millimetres_is_refused_by_its_valleys_exact_radius(amplitude, wavelength, radius):
+    # on the 1 mm grid the first slipped through (its valleys fall between the points) and the others were
+    # mis-measured (differenced over a quarter wave: radii of 2.55 and 1.80 mm)
+    with pytest.raises(ShapeError) as err:
+        SimRobot("foam", shape=Wave(amplitude=amplitude, wavelength=wavelength))
+    message = str(err.value)
+    assert "\n" not in message
+    assert message.startswith(f"surface 'foam': shape 'wave' bends concavely with a radius of {radius} mm at "
+                              f"(u, v) = (0, {wavelength / 2:.0f}) mm, tighter than the 3.5 mm taxel (the "
+                              f"valleys of amplitude = {amplitude!r} mm and wavelength = {wavelength!r} mm")
+    # a valley of radius wavelength² / (2π² amplitude) = 3.5 mm passes just above it, and fails just below
+    limit = wavelength**2 / (2 * np.pi**2 * 3.5)
+    SimRobot("foam", shape=Wave(amplitude=0.99 * limit, wavelength=wavelength))
+    with pytest.raises(ShapeError, match="bends concavely"):
+        SimRobot("foam", shape=Wave(amplitude=1.01 * limit, wavelength=wavelength))
+
+
+def test_a_heightfield_finer_than_the_grid_can_show_is_refused(tmp_path: Path) -> None:
+    np.save(tmp_path / "fine.npy", np.zeros((41, 41)))
+    (tmp_path / "fine.yaml").write_text("type: heightfield\nfile: fine.npy\nspacing: 1.0\n")
+    with pytest.raises(ShapeError, match=r"^surface 'foam': shape 'fine': spacing = 1\.0 mm, features two "
+                                         r"samples long: its features, 2 mm long, are shorter than 4 cells"):
+        SimRobot("foam", shape=load_shape(tmp_path / "fine.yaml"))
+    (tmp_path / "fine.yaml").write_text("type: heightfield\nfile: fine.npy\nspacing: [2.0, 1.5]\n")
+    with pytest.raises(ShapeError, match=r"spacing = \(2\.0, 1\.5\) mm, features two samples long: its "
+                                         r"features, 3 mm long"):
+        SimRobot("foam", shape=load_shape(tmp_path / "fine.yaml"))
+
+
+def test_a_texture_on_a_curved_sheet_shorter_than_the_grid_is_refused() -> None:
+    ribbed = dataclasses.replace(PRESETS["foam"], name="ribbed", texture_amplitude=0.2,
+                                 texture_wavelength=3.0)
+    with pytest.raises(ConfigError) as err:
+        SimRobot(ribbed, shape="cylinder")
+    assert str(err.value) == (
+        "surface 'ribbed': texture_wavelength = 3.0 mm is shorter than 4 cells of the 1 mm grid the "
+        "simulator samples a curved sheet on (at least 4 mm), which would alias the ridges")
+    SimRobot(dataclasses.replace(ribbed, texture_wavelength=4.0), shape="cylinder")  # accepted
+    with SimRobot(ribbed) as robot:  # the flat sheet's ridges are capsules, exact at any wavelength
+        assert robot.model.ngeom > 24
+
+
+def test_the_presets_pass_every_check() -> None:
+    for name in PRESETS:
+        for shape in [None, *SHAPE_PRESETS]:
+            build_xml(SimConfig(), PRESETS[name], get_shape(shape))  # the texture's checks and the shape's
+    assert Wave().check_resolution("wave") == 1.0 and Cylinder().check_resolution("cylinder") == 1.0
+    assert Wave(amplitude=0.1, wavelength=4.0).check_resolution("wave") == 0.5  # an eighth of the wavelength

@@ -147,6 +147,7 @@ class WipeSession:
         self.safety = self._new_safety()
         self.violation = None
         self.step_index = 0
+        self.robot.check_path(self.config.path)  # the simulator's patch must cover it
         self.robot.configure_safety(self.config.safety)  # a hardware watchdog needs the same limits
         start = (start_pose(self.config) if self.surface_path is None
                  else self.surface_path.start_pose(self.config))

@@ -8,8 +8,8 @@ from ttnpb.perception.surface_fit import (
     SurfaceFitError,
     fit_errors,
     fit_surface,
-    path_region,
 )
+from ttnpb.sim.config import path_footprint as path_region  # the pad's region on the wiping path
 
 __all__ = [
     "DepthCameraConfig",

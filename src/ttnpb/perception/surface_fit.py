@@ -1,12 +1,12 @@
 """The surface under the wiping path, fitted from a point cloud: height and normal on a grid.
 
-:func:`fit_surface` fits, at each node of a grid over the path's region (:func:`path_region`), a
-polynomial ``z = p(dx, dy)`` of degree 2 or 3 to the points within ``radius`` of the node in x, y (a
-k-d tree finds them, numpy's least squares fits them, residuals beyond ``outlier_sigma`` robust standard
-deviations are dropped and the fit repeated once). The node's height is ``p(0, 0)`` and its gradient
-``(p_x, p_y)(0, 0)``; :class:`FittedSurface` interpolates both between nodes (bilinear) and gives the
-unit normal ``(-p_x, -p_y, 1) / |...|``. Points are in the base frame [mm] (see
-:mod:`ttnpb.perception.point_cloud`); a fitted surface is saved as ``.npz``.
+:func:`fit_surface` fits, at each node of a grid over the path's region
+(:func:`ttnpb.sim.config.path_footprint`), a polynomial ``z = p(dx, dy)`` of degree 2 or 3 to the points
+within ``radius`` of the node in x, y (a k-d tree finds them, numpy's least squares fits them, residuals
+beyond ``outlier_sigma`` robust standard deviations are dropped and the fit repeated once). The node's
+height is ``p(0, 0)`` and its gradient ``(p_x, p_y)(0, 0)``; :class:`FittedSurface` interpolates both
+between nodes (bilinear) and gives the unit normal ``(-p_x, -p_y, 1) / |...|``. Points are in the base
+frame [mm] (see :mod:`ttnpb.perception.point_cloud`); a fitted surface is saved as ``.npz``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from ttnpb.config import ConfigError, PathConfig, check_count, check_field_types
 from ttnpb.errors import TTNPBError
 from ttnpb.files import atomic_write
 from ttnpb.perception.point_cloud import finite_rows, real_array
-from ttnpb.sensor.layout import PAD_SIZE_MM
 
 
 class SurfaceFitError(TTNPBError, ValueError):
@@ -54,13 +53,6 @@ class FitConfig:
             raise ConfigError(f"fit.degree = {self.degree!r}: expected 2 or 3")
         if self.min_points < 10:
             raise ConfigError(f"fit.min_points = {self.min_points!r}: expected at least 10")
-
-
-def path_region(path: PathConfig, margin: float = 10.0) -> tuple[float, float, float, float]:
-    """(x_min, x_max, y_min, y_max) [mm] the pad sweeps on the wiping path, plus ``margin``."""
-    half_x = PAD_SIZE_MM[0] / 2.0 + margin
-    half_y = path.amplitude + PAD_SIZE_MM[1] / 2.0 + margin
-    return (path.center_x - half_x, path.center_x + half_x, path.center_y - half_y, path.center_y + half_y)
 
 
 def _design(dx: np.ndarray, dy: np.ndarray, degree: int) -> np.ndarray:

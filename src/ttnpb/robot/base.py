@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ttnpb.arm.pose import PoseTarget, pad_normal
-from ttnpb.config import SafetyConfig
+from ttnpb.config import PathConfig, SafetyConfig
 from ttnpb.errors import TTNPBError
 from ttnpb.sensor.layout import N_AXES, N_TAXELS
 
@@ -91,6 +91,13 @@ class Robot(abc.ABC):
         A backend with its own watchdog (hardware: sensor age, failed reads, missed steps, force limits
         between steps) uses them; the default ignores them, as the loop's :class:`SafetyMonitor` checks
         every step anyway.
+        """
+        return None
+
+    def check_path(self, path: PathConfig) -> None:
+        """Refuse, before the arm moves, a wiping path this backend cannot wipe (the wiping loop calls
+        this at the start of each trial). The simulator refuses a path its surface patch does not cover;
+        the default accepts every path (a real desk reaches as far as the arm does).
         """
         return None
 

@@ -37,19 +37,29 @@ import numpy as np
 
 from ttnpb.arm.kinematics import READY_POSTURE_DEG, ArmKinematics, rotation_to_rpy
 from ttnpb.arm.pose import PoseTarget, start_pose
-from ttnpb.config import WipeConfig, config_or_default
+from ttnpb.config import PathConfig, WipeConfig, config_or_default
 from ttnpb.robot.base import Observation, Robot
+from ttnpb.robot.safety import SafetyStop, SafetyViolation
 from ttnpb.robot.surface import SurfaceLike, simulated_spec
 from ttnpb.sensor.layout import N_TAXELS
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec
-from ttnpb.sim.model_builder import build_model, place_shape, surface_top, tangent_plane_name
+from ttnpb.sim.model_builder import (
+    build_model,
+    contact_off_patch,
+    place_shape,
+    surface_top,
+    tangent_plane_name,
+)
 from ttnpb.sim.shapes import PlacedShape, SurfaceShape, get_shape
 from ttnpb.sim.skin import BaselineRemoval, SimulatedSkin
 
 # a pose target that IK meets within these is returned as it is; otherwise the reachable pose is returned
 _REACH_TOLERANCE_MM = 0.5
 _REACH_TOLERANCE_DEG = 0.2
+
+
+OFF_PATCH = "off_patch"  # the safety limit of a taxel touching the surface beyond the surface patch [mm]
 
 
 class SimRobot(Robot):
@@ -79,6 +89,7 @@ class SimRobot(Robot):
         self._joint_targets = READY_POSTURE_DEG.copy()  # (6,) [deg]
         self._pose_target = start_pose(self.wipe)
         self._clock_offset = 0.0  # [s] time before the current model's data.time started
+        self._lifting_off = False  # in lift_off: the pad leaves the surface, wherever it touched it
         # physics steps per sensor sample (5 at 100 Hz and 2 ms)
         self._sample_steps = max(1, round(1.0 / (self.config.sensor.sample_rate
                                                  * self.config.physics_timestep)))
@@ -200,6 +211,36 @@ class SimRobot(Robot):
         self._ramp_start = np.deg2rad(q)  # (6,) [rad] servo set points at the start of the next step
         self._joint_targets = q
         self._pose_target = target
+
+    def check_path(self, path: PathConfig) -> None:
+        """Refuse a wiping path whose pad footprint the surface patch does not cover
+        (:meth:`ttnpb.sim.config.SimConfig.check_path_on_patch`): the sheet's contact has no edge, so the
+        pad would wipe beyond the patch as if the sheet were there."""
+        self.config.check_path_on_patch(path)
+
+    def lift_off(self, distance: float, steps: int = 3) -> None:
+        """:meth:`Robot.lift_off`, which must end the trial even where the pad touched down off the patch."""
+        self._lifting_off = True
+        try:
+            super().lift_off(distance, steps)
+        finally:
+            self._lifting_off = False
+
+    def _stop_if_off_patch(self) -> None:
+        """Stop the trial (:class:`~ttnpb.robot.safety.SafetyStop`, limit ``off_patch``) if a taxel touched
+        the surface outside the patch in the last physics step (:func:`contact_off_patch`): a contact the
+        simulated sheet could not give, wherever the pad went (a path on the patch is checked before the
+        trial, :meth:`check_path`; this catches the pad straying off it)."""
+        assert self.data is not None
+        off = None if self._lifting_off else contact_off_patch(self.config, self.data)
+        if off is None:
+            return
+        x, y, distance = off
+        x0, x1, y0, y1 = self.config.patch_bounds
+        raise SafetyStop(SafetyViolation(
+            OFF_PATCH, distance, 0.0, self._clock_offset + float(self.data.time),
+            f"a taxel touched the surface at (x, y) = ({x:.1f}, {y:.1f}) mm, off the patch x {x0:g}..{x1:g}, "
+            f"y {y0:g}..{y1:g} mm (surface_center, surface_size)"))
 
     def start_trial(self, start: PoseTarget, seed: int | None = None) -> Observation:
         self._require_connected()
@@ -326,4 +367,5 @@ class SimRobot(Robot):
             samples[i] = self._true_taxel_forces()
         self.skin.process(samples)
         self._ramp_start = goal
+        self._stop_if_off_patch()
         return 0.0

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ttnpb.arm.kinematics import DEFAULT_TOOL_OFFSET_MM
-from ttnpb.config import ConfigError, check_field_types, from_dict, load_yaml
+from ttnpb.config import ConfigError, PathConfig, check_field_types, from_dict, load_yaml
+from ttnpb.sensor.layout import PAD_SIZE_MM
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -118,6 +119,20 @@ class SensorConfig:
 
 MAX_SUBSTEPS = 10_000  # physics steps per control step (100 at the defaults): beyond, a step takes minutes
 MAX_SETTLE_TIME = 60.0  # [s] of physics before each trial's offset is taken (0.4 by default)
+# [mm] the patch must reach this far beyond the pad's outline on the wiping path: the compliant arm misses
+# its pose targets by a few millimetres, and the tilt loop tilts the pad by up to 5 degrees
+PATCH_MARGIN_MM = 10.0
+
+Bounds = tuple[float, float, float, float]  # (x_min, x_max, y_min, y_max) [mm] in the robot base frame
+
+
+def path_footprint(path: PathConfig, margin: float = PATCH_MARGIN_MM) -> Bounds:
+    """Where the pad's outline goes on the wiping path, ``margin`` [mm] added on every side: its centre
+    sweeps ``path.center_y ± path.amplitude`` at ``path.center_x`` (the region a depth scan of a curved
+    sheet is fitted over too)."""
+    half_x = PAD_SIZE_MM[0] / 2.0 + margin
+    half_y = path.amplitude + PAD_SIZE_MM[1] / 2.0 + margin
+    return (path.center_x - half_x, path.center_x + half_x, path.center_y - half_y, path.center_y + half_y)
 
 
 @dataclass(frozen=True)
@@ -162,6 +177,33 @@ class SimConfig:
     def substeps(self) -> int:
         """Physics steps per control step (100 at 2 ms and 5 Hz)."""
         return round(self.control_period / self.physics_timestep)
+
+    @property
+    def patch_bounds(self) -> Bounds:
+        """(x_min, x_max, y_min, y_max) [mm] of the surface patch: ``surface_size`` about
+        ``surface_center``, the only place the simulated sheet is."""
+        (cx, cy), (sx, sy) = self.surface_center, self.surface_size
+        return (cx - sx / 2.0, cx + sx / 2.0, cy - sy / 2.0, cy + sy / 2.0)
+
+    def check_on_patch(self, region: Bounds, what: str) -> None:
+        """Raise :class:`ConfigError` naming ``surface_center``, ``surface_size`` and their values unless
+        ``region`` (x_min, x_max, y_min, y_max) [mm], where the skin may touch the surface (``what``
+        says which), lies on the patch. The simulated sheet has no edge: a flat one's contact is a
+        plane, which would touch the taxels beyond the patch as well, so nothing may go there."""
+        x0, x1, y0, y1 = self.patch_bounds
+        if region[0] >= x0 and region[1] <= x1 and region[2] >= y0 and region[3] <= y1:
+            return
+        raise ConfigError(
+            f"surface_center = {self.surface_center!r}, surface_size = {self.surface_size!r}: the surface "
+            f"patch spans x {x0:g}..{x1:g}, y {y0:g}..{y1:g} mm, but {what} reaches x {region[0]:g}.."
+            f"{region[1]:g}, y {region[2]:g}..{region[3]:g} mm; move or enlarge the patch to cover it")
+
+    def check_path_on_patch(self, path: PathConfig, margin: float = PATCH_MARGIN_MM) -> None:
+        """:meth:`check_on_patch` of the pad's footprint on the wiping path (:func:`path_footprint`)."""
+        self.check_on_patch(path_footprint(path, margin),
+                            f"the pad on the wiping path (path.center_x = {path.center_x!r}, path.center_y = "
+                            f"{path.center_y!r}, path.amplitude = {path.amplitude!r} mm, {margin:g} mm "
+                            "margin)")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> SimConfig:

@@ -24,14 +24,17 @@ surface (contype 2 / conaffinity 2): the arm links carry inertia and visuals onl
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
 from ttnpb.arm.kinematics import DH_TABLE, JOINT_LIMITS_DEG, PAD_IN_FLANGE, dh_child_frame, fmt, mat_to_quat
+from ttnpb.config import ConfigError
 from ttnpb.sensor.layout import N_TAXELS, PAD_SIZE_MM, TAXEL_XY_MM
 from ttnpb.sim.config import SimConfig
 from ttnpb.sim.materials import SurfaceSpec
-from ttnpb.sim.shapes import PlacedShape, SurfaceShape, Tilted
+from ttnpb.sim.shapes import MIN_FEATURE_CELLS, PlacedShape, SurfaceShape, Tilted
 
 TAXEL_RADIUS_MM = 3.5  # [mm] one collider per taxel
 PAD_THICKNESS_MM = 6.0  # [mm] the rigid plate behind the taxels (visual)
@@ -170,8 +173,50 @@ def contact_softness(config: SimConfig, surface: SurfaceSpec) -> tuple[float, fl
     return timeconst, surface.effective_depth + config.skin_depth
 
 
+def ridge_radius(surface: SurfaceSpec) -> float:
+    """[mm] radius of a textured surface's ridges: circular arcs ``texture_wavelength`` wide whose
+    valleys lie ``texture_amplitude`` below their crests, R - sqrt(R² - (λ/2)²) = A."""
+    half, amplitude = surface.texture_wavelength / 2.0, surface.texture_amplitude
+    return (half**2 + amplitude**2) / (2.0 * amplitude)
+
+
+def check_texture(config: SimConfig, surface: SurfaceSpec, shaped: bool) -> None:
+    """Raise :class:`~ttnpb.config.ConfigError`, naming the setting, if the simulator cannot represent
+    ``surface``'s texture (none: nothing to check).
+
+    On a flat sheet (``shaped`` False) the ridges are capsules of radius R (:func:`ridge_radius`). A
+    taxel midway between two of them, level with their axes, overlaps each by R + r - λ/2 (r the taxel
+    radius); the soft contact lets a taxel sink that far into them where it is within the contact's
+    compliant depth d (the stack's with the skin's, :func:`contact_softness`), and the taxel then slips
+    between the ridges and under them. That needs λ > 2A + 2 sqrt(2A (d - r)) (any λ where d < r).
+    On a curved sheet (``shaped``) the texture is part of the height the simulator samples on its
+    ``SHAPE_GRID_MM`` grid, so its wavelength must span ``MIN_FEATURE_CELLS`` cells, as a shape's must
+    (:meth:`ttnpb.sim.shapes.SurfaceShape.check_resolution`)."""
+    amplitude, wavelength = surface.texture_amplitude, surface.texture_wavelength
+    if amplitude <= 0:
+        return
+    where = f"surface {surface.name!r}: texture_wavelength = {wavelength!r} mm"
+    if shaped:
+        shortest = MIN_FEATURE_CELLS * SHAPE_GRID_MM
+        if wavelength < shortest:
+            raise ConfigError(f"{where} is shorter than {MIN_FEATURE_CELLS} cells of the {SHAPE_GRID_MM:g} "
+                              f"mm grid the simulator samples a curved sheet on (at least {shortest:g} mm), "
+                              "which would alias the ridges")
+        return
+    _, depth = contact_softness(config, surface)  # [mm]
+    overlap = ridge_radius(surface) + TAXEL_RADIUS_MM - wavelength / 2.0  # [mm] to slip between two ridges
+    if overlap <= depth:
+        shortest = 2.0 * amplitude + 2.0 * math.sqrt(2.0 * amplitude * (depth - TAXEL_RADIUS_MM))
+        raise ConfigError(
+            f"{where} with texture_amplitude = {amplitude!r} mm: a {TAXEL_RADIUS_MM:g} mm taxel slips "
+            f"between two of its ridges after sinking {overlap:.3g} mm into them, within the contact's "
+            f"compliant depth of {depth:.3g} mm (the stack's compliant_depth and the skin's skin_depth); "
+            f"expected a wavelength above {shortest:.3g} mm for this amplitude and softness")
+
+
 def _surface_xml(config: SimConfig, surface: SurfaceSpec) -> str:
-    """The surface: visual boxes for its layers and the colliding top (a box, or capsule ridges)."""
+    """The surface: visual boxes for its layers and the colliding top (a plane, or capsule ridges)."""
+    check_texture(config, surface, shaped=False)
     cx, cy = (v / 1000.0 for v in config.surface_center)
     sx, sy = (v / 2000.0 for v in config.surface_size)  # half extents [m]
     timeconst, depth = contact_softness(config, surface)
@@ -216,9 +261,11 @@ def _surface_xml(config: SimConfig, surface: SurfaceSpec) -> str:
 def place_shape(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None) -> PlacedShape:
     """The shape on the desk under ``surface``: its top follows the shape, with the material's texture
     (``shape`` None: the flat sheet, as a level plane)."""
+    if shape is not None:  # a flat sheet's texture is capsules, checked where they are built
+        check_texture(config, surface, shaped=True)
     shape = shape if shape is not None else Tilted(angle=0.0, name="flat")
     half = (config.surface_size[0] / 2.0, config.surface_size[1] / 2.0)
-    shape.check_patch(half, f"surface {surface.name!r}", TAXEL_RADIUS_MM)
+    shape.check_patch(half, f"surface {surface.name!r}", TAXEL_RADIUS_MM, SHAPE_GRID_MM)
     return PlacedShape(shape, config.surface_center, surface_top(config, surface),
                        (surface.texture_amplitude, surface.texture_wavelength))
 
@@ -300,3 +347,21 @@ def build_xml(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | Non
 
 def build_model(config: SimConfig, surface: SurfaceSpec, shape: SurfaceShape | None = None) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(build_xml(config, surface, shape))
+
+
+def contact_off_patch(config: SimConfig, data: mujoco.MjData) -> tuple[float, float, float] | None:
+    """``(x, y, distance)`` [mm] of the contact of the last physics step in ``data`` (of a model
+    :func:`build_model` built: only the taxels and the surface collide) that lies farthest outside the
+    surface patch, and how far outside it lies; None when every contact lies on it. A flat sheet's top is
+    a plane and a curved sheet's contacts are tangent planes, which both reach beyond the patch, where the
+    simulated sheet has no edge: a contact there is one the sheet could not give."""
+    count = data.ncon
+    if count == 0:
+        return None
+    xy = data.contact.pos[:count, :2] * 1000.0  # (n, 2) [mm]
+    x0, x1, y0, y1 = config.patch_bounds
+    outside = np.maximum.reduce([x0 - xy[:, 0], xy[:, 0] - x1, y0 - xy[:, 1], xy[:, 1] - y1])  # (n,) [mm]
+    worst = int(np.argmax(outside))
+    if outside[worst] <= 0:
+        return None
+    return float(xy[worst, 0]), float(xy[worst, 1]), float(outside[worst])

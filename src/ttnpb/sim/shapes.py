@@ -27,8 +27,10 @@ stiffness does not depend on a mesh or grid resolution (a heightfield collider g
 a few dozen prism contacts whose number changes as it slides, and so a stiffness that changes too). The
 approximation holds where the surface's radius of curvature is large against the 3.5 mm taxel, which
 is true for every preset (the wave's smallest radius is 32 mm); at the cusps between a texture's
-ridges it is only approximate. A shape whose hollows are tighter than a taxel is refused
-(:meth:`SurfaceShape.check_patch`).
+ridges it is only approximate. :meth:`SurfaceShape.check_patch` refuses a shape whose hollows are
+tighter than a taxel, and one with features shorter than a few cells of the grid the simulator
+samples it on (the heightfield a camera sees would alias them, and so would a curvature check on
+that grid).
 """
 
 from __future__ import annotations
@@ -47,6 +49,13 @@ from ttnpb.config import ConfigError, from_dict, load_yaml
 from ttnpb.errors import TTNPBError
 
 CHECK_GRID_MM = 1.0  # [mm] spacing of the points at which check_patch tests a shape's curvature
+# a shape's shortest wavelength must span at least this many cells of the grid the simulator samples it on
+# (SHAPE_GRID_MM): two would be the Nyquist limit, at which the grid may still land on the zero crossings
+MIN_FEATURE_CELLS = 4
+# check_patch samples a shape's curvature at least this many times per shortest wavelength where that is
+# finer than the grid (every 0.5 mm for a 4 mm wave): at 4 points a wavelength the grid would difference
+# over half a wave and could miss a valley between its points
+CHECK_SAMPLES_PER_FEATURE = 8
 
 
 class ShapeError(TTNPBError, ValueError):
@@ -72,16 +81,43 @@ class SurfaceShape(abc.ABC):
         n = np.stack([-gu, -gv, np.ones_like(gu)], axis=-1)
         return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
-    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+    def finest_feature(self) -> tuple[float, str] | None:
+        """The shortest wavelength [mm] the shape contains and the setting that sets it, as it is named
+        in a message (``"wavelength = 2.0 mm"``); None for a shape that only bends smoothly (a cylinder,
+        a bowl, a plane), whose curvature the grid samples well whatever its size."""
+        return None
+
+    def check_resolution(self, where: str, grid: float = CHECK_GRID_MM) -> float:
+        """Raise :class:`ShapeError` if the shape has features shorter than ``MIN_FEATURE_CELLS`` cells
+        of ``grid`` [mm], the spacing at which the simulator samples it (the heightfield that shows it
+        to a depth camera); otherwise return the spacing [mm] at which :meth:`check_patch` samples its
+        curvature: ``grid``, or an eighth of the shortest wavelength where that is finer."""
+        feature = self.finest_feature()
+        if feature is None:
+            return grid
+        length, setting = feature
+        shortest = MIN_FEATURE_CELLS * grid
+        if not length >= shortest:
+            raise ShapeError(
+                f"{where}: shape {self.name!r}: {setting}: its features, {length:g} mm long, are shorter "
+                f"than {MIN_FEATURE_CELLS} cells of the {grid:g} mm grid the simulator samples a shape on "
+                f"(at least {shortest:g} mm), which would alias them (so would the heightfield a depth "
+                "camera sees)")
+        return min(grid, length / CHECK_SAMPLES_PER_FEATURE)
+
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float,
+                    grid: float = CHECK_GRID_MM) -> None:
         """Raise :class:`ShapeError` if the simulator cannot represent this shape on the patch (half
-        extents [mm] along u, v): where it bends concavely more tightly than a taxel's sphere
+        extents [mm] along u, v): where it has features shorter than a few cells of ``grid`` [mm]
+        (:meth:`check_resolution`), or where it bends concavely more tightly than a taxel's sphere
         (``taxel_radius`` [mm]). Each taxel touches one tangent plane at its nearest point of the
         surface; in a hollow narrower than the sphere the sphere would touch the surface at more than
-        one point, so that contact would be wrong. Shapes undefined somewhere on the patch override this
-        to say so first, then call it."""
-        step = CHECK_GRID_MM
-        u = np.arange(-half_extent[0], half_extent[0] + step / 2, step)  # (cols,) [mm]
-        v = np.arange(-half_extent[1], half_extent[1] + step / 2, step)  # (rows,) [mm]
+        one point, so that contact would be wrong. The curvature is sampled on points ``grid`` apart, or
+        an eighth of the shortest wavelength where that is finer, symmetric about the patch centre.
+        Shapes undefined somewhere on the patch override this to say so first, then call it."""
+        step = self.check_resolution(where, grid)
+        u = _samples(half_extent[0], step)  # (cols,) [mm]
+        v = _samples(half_extent[1], step)  # (rows,) [mm]
         uu, vv = np.meshgrid(u, v)  # (rows, cols)
         gu, gv = self.gradient(uu, vv)  # (rows, cols) each [-]
         if not (np.all(np.isfinite(gu)) and np.all(np.isfinite(gv))):
@@ -89,17 +125,31 @@ class SurfaceShape(abc.ABC):
         # the height's Hessian by central differences of the gradient [1/mm]; its larger eigenvalue
         # over (1 + |grad h|²)^(3/2) is the sharpest concave (upward-opening) curvature there (exact
         # where that bend runs along the slope or the slope is 0, and close to it for gentle slopes)
-        h_uu, h_uv = np.gradient(gu, step, axis=1), np.gradient(gu, step, axis=0)
-        h_vu, h_vv = np.gradient(gv, step, axis=1), np.gradient(gv, step, axis=0)
+        h_uu, h_uv = np.gradient(gu, u, axis=1), np.gradient(gu, v, axis=0)
+        h_vu, h_vv = np.gradient(gv, u, axis=1), np.gradient(gv, v, axis=0)
         mean, off = 0.5 * (h_uu + h_vv), 0.5 * (h_uv + h_vu)
         concave = (mean + np.hypot(0.5 * (h_uu - h_vv), off)) / (1.0 + gu**2 + gv**2) ** 1.5  # [1/mm]
         worst = np.unravel_index(int(np.argmax(concave)), concave.shape)
         if concave[worst] * taxel_radius >= 1.0:
-            raise ShapeError(
-                f"{where}: shape {self.name!r} bends concavely with a radius of {1.0 / concave[worst]:.3g} "
-                f"mm at (u, v) = ({uu[worst]:.0f}, {vv[worst]:.0f}) mm, tighter than the {taxel_radius:g} "
-                "mm taxel: a taxel would touch it at more than one point, which the simulator's one "
-                "contact per taxel cannot represent")
+            raise _hollow_error(where, self.name, 1.0 / concave[worst], (uu[worst], vv[worst]), taxel_radius)
+
+
+def _samples(half: float, step: float) -> np.ndarray:
+    """(n,) [mm] points from -half to half: multiples of ``step`` (so a shape's features centred on the
+    patch, a wave's crests and valleys, a heightfield's samples, fall on them) and the two ends."""
+    count = int(math.floor(half / step + 1e-9))
+    core = step * np.arange(-count, count + 1)
+    if half - count * step <= 1e-6 * step:  # the ends are multiples already (or within round-off)
+        return core
+    return np.concatenate([[-half], core, [half]])
+
+
+def _hollow_error(where: str, name: str, radius: float, at: tuple[float, float], taxel_radius: float,
+                  because: str = "") -> ShapeError:
+    return ShapeError(
+        f"{where}: shape {name!r} bends concavely with a radius of {radius:.3g} mm at (u, v) = "
+        f"({at[0]:.0f}, {at[1]:.0f}) mm, tighter than the {taxel_radius:g} mm taxel{because}: a taxel would "
+        "touch it at more than one point, which the simulator's one contact per taxel cannot represent")
 
 
 def _uv(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,9 +204,10 @@ class Cylinder(SurfaceShape):
         zero = np.zeros_like(slope)
         return (zero, slope) if self.axis == "x" else (slope, zero)
 
-    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float,
+                    grid: float = CHECK_GRID_MM) -> None:
         _radius_check(self.name, self.radius, half_extent[1 if self.axis == "x" else 0], where)
-        super().check_patch(half_extent, where, taxel_radius)
+        super().check_patch(half_extent, where, taxel_radius, grid)
 
 
 @dataclass(frozen=True)
@@ -180,9 +231,10 @@ class Bowl(SurfaceShape):
         root = np.sqrt(np.maximum(self.radius**2 - u**2 - v**2, 1e-9))
         return u / root, v / root
 
-    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float,
+                    grid: float = CHECK_GRID_MM) -> None:
         _radius_check(self.name, self.radius, float(np.hypot(*half_extent)), where)
-        super().check_patch(half_extent, where, taxel_radius)
+        super().check_patch(half_extent, where, taxel_radius, grid)
 
 
 @dataclass(frozen=True)
@@ -214,6 +266,28 @@ class Wave(SurfaceShape):
         zero = np.zeros_like(slope)
         return (zero, slope) if self.direction == "y" else (slope, zero)
 
+    def finest_feature(self) -> tuple[float, str] | None:
+        return self.wavelength, f"wavelength = {self.wavelength!r} mm"
+
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float,
+                    grid: float = CHECK_GRID_MM) -> None:
+        """As :meth:`SurfaceShape.check_patch`, with the valleys' curvature computed exactly: they are a
+        wave's tightest hollows (slope 0 there), of radius 2 / (amplitude k²), k = 2π / wavelength.
+        A wave longer than the patch may have no valley on it; the sampled check covers that case."""
+        self.check_resolution(where, grid)
+        along = half_extent[1 if self.direction == "y" else 0]
+        if self.wavelength / 2.0 > along:
+            super().check_patch(half_extent, where, taxel_radius, grid)
+            return
+        k = 2.0 * math.pi / self.wavelength
+        radius = 2.0 / (self.amplitude * k * k)  # [mm]
+        if radius <= taxel_radius:
+            valley = self.wavelength / 2.0
+            at = (0.0, valley) if self.direction == "y" else (valley, 0.0)
+            raise _hollow_error(where, self.name, radius, at, taxel_radius,
+                                f" (the valleys of amplitude = {self.amplitude!r} mm and wavelength = "
+                                f"{self.wavelength!r} mm: radius wavelength² / (2π² amplitude))")
+
 
 @dataclass(frozen=True)
 class Tilted(SurfaceShape):
@@ -234,7 +308,8 @@ class Tilted(SurfaceShape):
         u, v = _uv(u, v)
         return math.tan(math.radians(self.angle)) * (v if self.direction == "y" else u)
 
-    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float) -> None:
+    def check_patch(self, half_extent: tuple[float, float], where: str, taxel_radius: float,
+                    grid: float = CHECK_GRID_MM) -> None:
         """A plane does not bend: nothing to check (and the flat sheet is a ``Tilted`` at 0 deg)."""
 
     def gradient(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -291,6 +366,11 @@ class Heightfield(SurfaceShape):
         gu = self._spline.ev(cv, cu, dx=0, dy=1) * inside_u
         gv = self._spline.ev(cv, cu, dx=1, dy=0) * inside_v
         return gu, gv
+
+    def finest_feature(self) -> tuple[float, str] | None:
+        """Two samples: the shortest wavelength the samples can hold (the spline adds none shorter)."""
+        spacing = self.spacing[0] if self.spacing[0] == self.spacing[1] else self.spacing
+        return 2.0 * min(self.spacing), f"spacing = {spacing!r} mm, features two samples long"
 
     def __repr__(self) -> str:
         return f"Heightfield(name={self.name!r}, shape={self.heights.shape}, spacing={self.spacing})"
