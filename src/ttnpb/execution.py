@@ -20,7 +20,9 @@ on one machine, ``ray start --address HEAD:6379`` on the others). Each task asks
 torch to one thread, so a unit computes the same numbers on Ray as in a local worker. A task whose worker
 process dies (killed, out of memory, its node lost) is retried by Ray (``max_retries``); units are pure
 functions of their inputs, so a retry gives the same result. A cluster that stops answering raises
-:class:`ClusterLost`, which callers turn into the command that resumes.
+:class:`ClusterLost`, which callers turn into the command that resumes. An address at which nothing
+answers is refused within seconds (:func:`check_ray_address`), where ``ray.init`` would retry it for
+minutes.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import contextlib
 import contextvars
 import json
 import multiprocessing
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -247,6 +250,80 @@ def _import_ray() -> Any:
     return ray
 
 
+# [s] the TCP connect to a cluster's address before ray.init: enough for a head node across a network
+RAY_CONNECT_TIMEOUT_S = 3.0
+
+
+def _host_port(text: str) -> tuple[str, int] | None:
+    """``(host, port)`` of ``HOST:PORT`` (``[IPv6]:PORT`` too); None for anything else."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip().removeprefix("[").removesuffix("]")
+    if not sep or not host or not port.strip().isdigit():
+        return None
+    return host, int(port)
+
+
+def _ray_dial_target(address: str) -> tuple[str, int, str] | None:
+    """``(host, port, what listens there)`` that ``ray.init(address=address)`` connects to first: the
+    Ray client server of ``ray://HOST:PORT``; the GCS of ``HOST:PORT`` (where Ray dials a loopback host
+    at this machine's own IP, as Ray does); for ``auto`` the cluster Ray finds (``RAY_ADDRESS``, the last
+    ``ray start`` on this machine). None where Ray itself decides at once (``local``, ``auto`` with no
+    cluster found, another protocol, an address Ray will refuse as malformed)."""
+    text = address.strip()
+    if text.startswith("ray://"):
+        target = _host_port(text[len("ray://"):].split("/", 1)[0])
+        return None if target is None else (*target, "the Ray client server")
+    if "://" in text or text == "local":
+        return None
+    try:
+        from ray._private.services import canonicalize_bootstrap_address
+    except ImportError:  # another Ray: dial the address as given
+        canonicalize_bootstrap_address = None
+    if text == "auto":
+        if canonicalize_bootstrap_address is None:
+            return None
+        try:
+            found = canonicalize_bootstrap_address("auto")
+        except Exception:  # no cluster found: ray.init says so at once
+            return None
+        return None if not found or found == "auto" else _ray_dial_target(found)
+    target = _host_port(text)
+    if target is None:
+        return None
+    if canonicalize_bootstrap_address is not None:
+        try:
+            target = _host_port(canonicalize_bootstrap_address(text) or "") or target
+        except Exception:
+            pass
+    return (*target, "a Ray head node's GCS")
+
+
+def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """Refuse, within ``timeout_s`` (plus a name lookup), a cluster address at which nothing accepts a
+    TCP connection, with one line naming it and how to start a cluster. ``ray.init`` would retry such an
+    address for minutes: Ray 2.60 makes 20 attempts of about 40 s each; its own settings
+    (``RAY_gcs_server_port_wait_time_s=1``: one attempt, ``RAY_py_gcs_connect_timeout_s``) bring that
+    down to about 14 s only, for the whole process and before Ray first reads them. Forms: ``HOST:PORT``
+    (the head node's GCS), ``ray://HOST:PORT`` (its Ray client server), ``auto`` (the cluster Ray finds;
+    none found is Ray's own prompt error). Something listening that is not Ray is left to ``ray.init``."""
+    target = _ray_dial_target(address)
+    if target is None:
+        return
+    host, port, what = target
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as err:
+        reason = (f"no answer within {timeout_s:g} s" if isinstance(err, TimeoutError)
+                  else err.strerror or str(err) or type(err).__name__)
+        start = ("start one with `ray start --head` (its Ray client server listens on port 10001) and pass "
+                 "ray://HEAD:10001" if what.startswith("the Ray client")
+                 else "start one with `ray start --head --port 6379` and pass HEAD:6379")
+        raise ExecutionError(f"no Ray cluster answers at {address!r} (a connection to {what} at "
+                             f"{host}:{port}: {reason}): {start}, or give no address for a local Ray "
+                             "instance (docs/cluster.md)") from None
+
+
 def _run_unit(fn: Callable[[Item], Result], item: Item) -> Result:
     """The body of every Ray task: one torch thread, then the unit."""
     pin_torch_to_one_thread()
@@ -259,7 +336,8 @@ class RayExecutor:
     ``address=None`` starts a local instance with ``workers`` CPUs (``ray.init(address="local",
     num_cpus=workers)``: never a cluster that happens to run on this machine); an address (``"auto"``,
     ``"HEAD:6379"``, ``"ray://HEAD:10001"``) connects to that cluster, and ``workers`` defaults to its CPU
-    count. When Ray already runs in this process it is used as it is. :meth:`shutdown` stops only an
+    count; an address at which nothing answers is refused within seconds (:func:`check_ray_address`). When
+    Ray already runs in this process it is used as it is. :meth:`shutdown` stops only an
     instance this executor started. ``max_retries``: how often Ray reruns a unit whose worker died.
     """
 
@@ -279,6 +357,7 @@ class RayExecutor:
                              log_to_driver=False, configure_logging=False)
                     self._owned = True
                 else:
+                    check_ray_address(address)  # nothing answering: one line in seconds, not minutes
                     ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as err:
                 where = "a local Ray instance" if address is None else f"the Ray cluster at {address!r}"

@@ -6,10 +6,12 @@ torch is imported only when one of these commands runs, so ``ttnpb --help`` stay
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import math
 import shlex
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +153,27 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def removed_if_it_fails(out: Path) -> Iterator[None]:
+    """The folder ``out`` and the parents of it that do not exist yet are removed again, deepest first,
+    should the block fail while they are still empty: a refused command creates nothing, and one that
+    fails later loses nothing (a folder holding anything, a cached baseline say, is kept)."""
+    missing = []
+    folder = Path(out)
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    try:
+        yield
+    except BaseException:
+        for folder in missing:
+            try:
+                folder.rmdir()  # only an empty folder: anything written into it stays
+            except OSError:
+                break
+        raise
+
+
 def run_evaluate(args: argparse.Namespace) -> int:
     from ttnpb.experiments.evaluation import evaluate, format_prediction_table, format_seed_table
     from ttnpb.sensor.layout import SUMMARY_NAMES
@@ -159,7 +182,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.short_history < 0:
         raise TTNPBError(f"--short-history = {args.short_history}: expected an integer >= 0 steps (0 skips "
                          "the table)")
-    with executor_from_args(args) as executor:
+    if args.out.exists() and not args.out.is_dir():
+        raise TTNPBError(f"--out {args.out}: is a file, where a folder is needed")
+    # evaluate() checks its inputs before it makes --out or trains a network; a failure after that
+    # removes the folders it made while they are still empty
+    with executor_from_args(args) as executor, removed_if_it_fails(args.out):
         result = evaluate(args.model, args.dataset, args.out, no_pb_model_path=args.no_pb_model,
                           horizon=args.horizon, progress=not args.no_progress,
                           short_history=args.short_history or None, seeds=args.seeds, executor=executor)

@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ttnpb.experiments.reproduce import ReproduceConfig, preset, reproduce
+    from ttnpb.experiments.reproduce import ReproduceConfig, check_reproduce_config, preset, reproduce
 
     name = "quick" if args.quick else (args.preset or "full")
     config = preset(name)
@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             command += [option, str(value)]
     if args.ray is not None:
         command += ["--ray"] if args.ray is True else ["--ray", str(args.ray)]
+    check_reproduce_config(config)  # a bad config: one line, before Ray starts or any stage runs
     print(f"ttnpb reproduce: preset {name}, {config.replicas} replica(s), run folder {args.out}",
           file=sys.stderr)
     from ttnpb.data.collection import CollectionInterrupted

@@ -584,6 +584,29 @@ def check_horizons(horizon: Any, short_history: Any, sequences: Sequence[Sequenc
                               f"({longest_trial} steps); expected <= {longest_trial}")
 
 
+def check_evaluation_inputs(model: TrainedModel, trials: Sequence[Trial], no_pb_model: TrainedModel | None,
+                            horizon: Any, short_history: Any) -> tuple[list[Trial], list[Sequences]]:
+    """Raise :class:`EvaluationError` for what the evaluation cannot use: a model without PB, a dataset
+    without the model's trials, a horizon or history that does not fit (:func:`check_horizons`), a no-PB
+    baseline that has PBs, other trials or another network (None: trained later, nothing to check).
+    Returns the model's trials (matched by name) and their sequences. Called before anything is
+    created or trained, so that a refused evaluation leaves nothing behind."""
+    if not model.uses_pb:
+        raise EvaluationError("the model to evaluate has no PB (it is a no-PB baseline)")
+    matched = _match_trials(model, trials, "dataset")
+    sequences = prepare_trials(matched, model.config.validation_fraction,
+                               position_features=model.network.config.position_features)
+    check_horizons(horizon, short_history, sequences)
+    if no_pb_model is not None:
+        if no_pb_model.uses_pb:
+            raise EvaluationError("the no-PB baseline model was trained with PBs (use_pb is true)")
+        if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
+            raise EvaluationError("the no-PB baseline was trained on other trials than the model")
+        if (mismatch := baseline_mismatch(model.network.config, no_pb_model.network.config)) is not None:
+            raise EvaluationError(mismatch)
+    return matched, sequences
+
+
 def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str | Path,
                     no_pb_model: TrainedModel | None = None, horizon: int = HORIZON,
                     progress: bool = True, short_history: int | None = SHORT_HISTORY,
@@ -594,22 +617,10 @@ def evaluate_trials(model: TrainedModel, trials: Sequence[Trial], out_dir: str |
     result also holds ``prediction_seeds`` (:func:`seed_comparison` over these and the model's own pair).
     """
     out_dir = Path(out_dir)
-    if not model.uses_pb:
-        raise EvaluationError("the model to evaluate has no PB (it is a no-PB baseline)")
-    matched = _match_trials(model, trials, "dataset")
-    sequences = prepare_trials(matched, model.config.validation_fraction,
-                               position_features=model.network.config.position_features)
-    check_horizons(horizon, short_history, sequences)
+    matched, sequences = check_evaluation_inputs(model, trials, no_pb_model, horizon, short_history)
     out_dir.mkdir(parents=True, exist_ok=True)
     if no_pb_model is None:
         no_pb_model = no_pb_baseline(model, matched, out_dir / "no_pb_model.pt", progress=progress)
-    elif no_pb_model.uses_pb:
-        raise EvaluationError("the no-PB baseline model was trained with PBs (use_pb is true)")
-    else:
-        if [t.name for t in no_pb_model.trials] != [t.name for t in model.trials]:
-            raise EvaluationError("the no-PB baseline was trained on other trials than the model")
-        if (mismatch := baseline_mismatch(model.network.config, no_pb_model.network.config)) is not None:
-            raise EvaluationError(mismatch)
     predictors = {"ttnpb": model, "no_pb": no_pb_model, PERSISTENCE.name: PERSISTENCE}
     with torch_threads(model.config.num_threads):
         table = prediction_table(predictors, sequences, horizon, progress=progress)
@@ -680,6 +691,7 @@ def evaluate(model_path: str | Path, dataset_path: str | Path, out_dir: str | Pa
     model = load_model(model_path)
     no_pb_model = load_model(no_pb_model_path) if no_pb_model_path is not None else None
     trials = read_dataset(dataset_path)
+    check_evaluation_inputs(model, trials, no_pb_model, horizon, short_history)  # before seeds train
     other = None
     if seeds > 1:
         first = int(model.config.seed)

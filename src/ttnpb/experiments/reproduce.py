@@ -66,7 +66,7 @@ __all__ = ["PRESETS", "CollectSettings", "ComparisonSettings", "ControlSettings"
            "EncoderSettings",
            "PBValueSettings", "PipelineError",
            "RecognitionSettings", "RenderSettings", "ReproduceConfig", "preset", "replica_config",
-           "replica_stages", "reproduce", "run_replica", "run_stages"]
+           "replica_stages", "reproduce", "check_reproduce_config", "run_replica", "run_stages"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -85,6 +85,41 @@ def _check_names(where: str, values: Sequence[Any], allowed: Sequence[Any] | Non
             raise ConfigError(f"{where} = {list(values)!r}: unknown {bad}; valid values are {list(allowed)}")
 
 
+_YAML = (".yaml", ".yml")
+
+
+def _surface_problem(name: Any, curved: bool = False) -> str | None:
+    """Why the simulator would refuse the surface ``name`` (the message of
+    :func:`ttnpb.sim.materials.get_surface`, and with ``curved`` of :func:`ttnpb.sim.shapes.get_shape` for
+    a ``material@shape``); None for a preset or a YAML file (read, and checked, before the run:
+    :func:`check_surface_files`) and for what is no string (the field's type check reports that)."""
+    from ttnpb.errors import TTNPBError
+    from ttnpb.sim.materials import get_surface
+    from ttnpb.sim.shapes import get_shape
+
+    if not isinstance(name, str):
+        return None
+    text = name.strip()
+    material, _, shape = text.partition("@") if curved else (text, "", "")
+    try:
+        if not material.endswith(_YAML):
+            get_surface(material)
+        if shape and not shape.endswith(_YAML):
+            get_shape(shape)
+    except TTNPBError as err:
+        return f"{err} (in {text!r})" if shape else str(err)
+    return None
+
+
+def _check_surfaces(where: str, values: Sequence[Any] | str, curved: bool = False) -> None:
+    """Refuse an unknown surface in the setting ``where`` (a list of surfaces, or one), naming the value,
+    the key and the known surfaces, before any other check compares it with the trained ones."""
+    for name in [values] if isinstance(values, str) else values:
+        if (problem := _surface_problem(name, curved)) is not None:
+            shown = repr(values) if isinstance(values, str) else repr(list(values))
+            raise ConfigError(f"{where} = {shown}: {problem}")
+
+
 @dataclass(frozen=True)
 class CollectSettings:
     """The training set: every surface with every σ setting (``ttnpb.config.PAPER_SIGMAS``)."""
@@ -99,6 +134,7 @@ class CollectSettings:
         check_field_types(self, "collect")
         check_seed("collect.seed", self.seed)
         _check_names("collect.surfaces", self.surfaces)
+        _check_surfaces("collect.surfaces", self.surfaces, curved=True)  # material@shape: a curved sheet
         _check_names("collect.sigmas", self.sigmas, ("large", "small"))
         check_count("collect.steps", self.steps)
         check_count("collect.workers", self.workers)
@@ -119,6 +155,9 @@ class RecognitionSettings:
     def __post_init__(self) -> None:
         check_field_types(self, "recognition")
         _check_names("recognition.surfaces", self.surfaces)
+        _check_surfaces("recognition.surfaces", self.surfaces)
+        _check_surfaces("recognition.change_from", self.change_from)
+        _check_surfaces("recognition.change_to", self.change_to)
         check_seed("recognition.first_seed", self.first_seed)
         check_count("recognition.seeds", self.seeds)
         check_count("recognition.steps", self.steps)
@@ -160,6 +199,8 @@ class ControlSettings:
         _check_names("control.controllers", self.controllers, CONTROLLERS)
         check_count("control.seeds", self.seeds)
         check_count("control.steps", self.steps)
+        _check_surfaces("control.surface", self.surface)
+        _check_surfaces("control.wrong_surface", self.wrong_surface)
         if self.surface == self.wrong_surface:
             raise ConfigError(f"control.wrong_surface = {self.wrong_surface!r}: must differ from "
                               "control.surface")
@@ -194,6 +235,7 @@ class PBValueSettings:
             raise ConfigError(f"pb_value.fit_fraction = {self.fit_fraction!r}: expected a number in (0, 1)")
         if self.unseen:
             _check_names("pb_value.unseen", self.unseen)
+            _check_surfaces("pb_value.unseen", self.unseen)
 
 
 @dataclass(frozen=True)
@@ -255,11 +297,14 @@ class ComparisonSettings:
             if not getattr(self, name) > COMPARISON_APPROACH_STEPS:
                 raise ConfigError(f"comparison.{name} = {getattr(self, name)!r}: expected more than the "
                                   f"{COMPARISON_APPROACH_STEPS} steps of the approach")
+        _check_surfaces("comparison.change_from", self.change_from)
+        _check_surfaces("comparison.change_to", self.change_to)
         if self.change_from == self.change_to:
             raise ConfigError(f"comparison.change_to = {self.change_to!r}: must differ from "
                               "comparison.change_from")
         if self.unseen:
             _check_names("comparison.unseen", self.unseen)
+            _check_surfaces("comparison.unseen", self.unseen)
 
 
 COMPARISON_APPROACH_STEPS = 20  # [steps] the comparison's alarms before this are the first contact
@@ -694,6 +739,39 @@ def comparison_surfaces(settings: ComparisonSettings) -> list[Any]:
     return surfaces
 
 
+def check_surface_files(config: ReproduceConfig) -> None:
+    """Read every surface YAML file the config's stages will read (and the shape files of collect's
+    ``material@shape``), so that a missing or bad one fails before the first stage, in one line naming its
+    key; the comparison's unseen surfaces are read by :func:`comparison_surfaces`."""
+    from ttnpb.errors import TTNPBError
+    from ttnpb.robot.surface import surface_ref
+    from ttnpb.sim.shapes import get_shape
+
+    keys: list[tuple[str, Sequence[str], bool]] = [
+        ("collect.surfaces", config.collect.surfaces, True),
+        ("recognition.surfaces", config.recognition.surfaces, False),
+        ("recognition.change_from", [config.recognition.change_from], False),
+        ("recognition.change_to", [config.recognition.change_to], False),
+        ("control.surface", [config.control.surface], False),
+        ("control.wrong_surface", [config.control.wrong_surface], False),
+    ]
+    if config.pb_value.enabled:
+        keys.append(("pb_value.unseen", config.pb_value.unseen, False))
+    if config.comparison.enabled:
+        keys += [("comparison.change_from", [config.comparison.change_from], False),
+                 ("comparison.change_to", [config.comparison.change_to], False)]
+    for where, names, curved in keys:
+        for name in names:
+            material, _, shape = name.strip().partition("@") if curved else (name.strip(), "", "")
+            try:
+                if material.endswith(_YAML):
+                    surface_ref(material)
+                if shape.endswith(_YAML):
+                    get_shape(shape)
+            except TTNPBError as err:
+                raise ConfigError(f"{where}: {err}") from None
+
+
 def _comparison(ctx: StageContext) -> dict[str, Any]:
     """The estimators side by side (paper, encoder, hybrid) with the encoder stage's encoder:
     :func:`ttnpb.experiments.recognition.compare_estimators`, the replica's own seeds."""
@@ -946,14 +1024,22 @@ def _replica_outputs(config: ReproduceConfig) -> tuple[str, ...]:
     return tuple(replica_folder(r) for r in range(config.replicas))
 
 
+def check_reproduce_config(config: ReproduceConfig) -> None:
+    """What :func:`reproduce` checks before its first stage, beyond the config's own checks: a bad
+    training field, a missing or bad surface file, a comparison surface that does not exist fail now, in
+    one line, not after the collection."""
+    _train_config(config.train)
+    check_surface_files(config)
+    if config.comparison.enabled:
+        comparison_surfaces(config.comparison)
+
+
 def reproduce(out: str | Path, config: ReproduceConfig | None = None, *, progress: bool = True,
               log: Callable[[str], None] | None = None, executor: Any = None) -> PipelineResult:
     """Run the whole study into ``out`` (cached, resumable): the replicas, the picture, the report.
     ``executor``: where the replicas run (default: ``collect.workers`` local processes)."""
     config = config or PRESETS["full"]
-    _train_config(config.train)  # a bad training field fails now, not after the collection
-    if config.comparison.enabled:
-        comparison_surfaces(config.comparison)  # so does a comparison surface that does not exist
+    check_reproduce_config(config)
     stages = run_stages()
     stages[0] = dataclasses.replace(stages[0], outputs=_replica_outputs(config))
     side_by_side, _ = replica_workers(config)
