@@ -471,7 +471,7 @@ def test_the_control_stage_reads_the_encoder_stage_and_names_the_same_estimators
     from ttnpb.experiments.reproduce import COMPARISON_APPROACH_STEPS, ESTIMATORS
     from ttnpb.model.recognition import ESTIMATORS as MODEL_ESTIMATORS
 
-    assert ESTIMATORS == MODEL_ESTIMATORS and COMPARISON_APPROACH_STEPS == recognition._APPROACH_STEPS
+    assert ESTIMATORS == MODEL_ESTIMATORS and COMPARISON_APPROACH_STEPS == recognition.APPROACH_STEPS
     after = {stage.name: stage.after for stage in replica_stages()}
     assert "encoder" in after["control"] and "encoder" in after["comparison"] and "train" in after["encoder"]
     assert PRESETS["full"].control.estimator == "hybrid"

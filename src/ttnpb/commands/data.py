@@ -85,8 +85,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     imp.set_defaults(func=run_import)
 
 
-def resume_command(args: argparse.Namespace) -> str:
-    """The ``ttnpb collect`` command line that continues the collection ``args`` describe."""
+def resume_command(args: argparse.Namespace, yes: bool = False) -> str:
+    """The ``ttnpb collect`` command line that continues the collection ``args`` describe, as it was run:
+    every option that shapes the file (the plan, the split, the backend and its configs, the workers) and
+    every one that shapes how it runs (``--yes``, ``--flush-interval``, ``--no-progress``), so that the
+    printed command parses to the same settings plus ``--resume`` (``--overwrite`` is left out: it would
+    record the file afresh). ``yes``: add ``--yes`` even where the original lacked it (its prompt found no
+    one to answer). ``--resume`` comes last."""
     parts = ["ttnpb", "collect", "--surfaces", args.surfaces, "--sigmas", args.sigmas,
              "--steps", str(args.steps), "--seed", str(args.seed), "--out", str(args.out)]
     parts += ray_arguments(args)
@@ -98,13 +103,30 @@ def resume_command(args: argparse.Namespace) -> str:
                         ("--wipe-config", args.wipe_config)):
         if value is not None:
             parts += [flag, str(value)]
+    if args.flush_interval != DEFAULT_FLUSH_INTERVAL:
+        parts += ["--flush-interval", repr(float(args.flush_interval))]
+    if args.no_progress:
+        parts.append("--no-progress")
+    if args.yes or yes:  # a hardware collect without it waits for Enter before each trial
+        parts.append("--yes")
     parts.append("--resume")
     return shlex.join(parts)
 
 
+class NoAnswer(TTNPBError):
+    """A hardware collection's prompt before a trial read the end of standard input (no terminal, a
+    closed pipe): no one can confirm that the surface is in place."""
+
+
 def _ask_for_surface(header: TrialHeader) -> None:
-    input(f"{header.name}: put the surface '{header.surface}' under the pad (σ = {header.sigma_name}), "
-          "then press Enter (Ctrl-C stops) ")
+    try:
+        input(f"{header.name}: put the surface '{header.surface}' under the pad (σ = {header.sigma_name}), "
+              "then press Enter (Ctrl-C stops) ")
+    except EOFError:
+        print()  # end the prompt's line
+        raise NoAnswer(f"{header.name}: standard input is closed, so no one can press Enter once the "
+                       f"surface '{header.surface}' is under the pad; put it there and run with --yes, which "
+                       "does not wait (every step recorded so far is kept)") from None
 
 
 def run_collect(args: argparse.Namespace) -> int:
@@ -126,6 +148,10 @@ def run_collect(args: argparse.Namespace) -> int:
         return 130
     except CollectionLost as lost:
         print(f"ttnpb: error: {lost}\nto continue, run:\n  {resume_command(args)}", file=sys.stderr)
+        return 2
+    except NoAnswer as unanswered:
+        print(f"ttnpb: error: {unanswered}\nto continue, run:\n  {resume_command(args, yes=True)}",
+              file=sys.stderr)
         return 2
     rows = summarize(out)
     print(f"{out}: {len(rows)} trials, {sum(r.steps for r in rows)} steps")

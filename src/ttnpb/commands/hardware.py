@@ -184,6 +184,20 @@ def _snapshot(robot: MyCobotRobot, axis: str) -> tuple[str, str]:
     return "\n".join(lines), ""
 
 
+def check_twin_output(args: argparse.Namespace) -> None:
+    """Refuse ``hw twin --out`` where the hw.yaml cannot go, before the twin starts: a folder (--out names
+    the file to write, ``--out twin.yaml``), or a file the twin reads (--sim-config, --wipe-config, a
+    surface YAML), which writing it would destroy."""
+    from ttnpb.commands.common import check_output_file
+
+    if args.out.is_dir():
+        raise TTNPBError(f"--out {args.out}: is a folder, where the hw.yaml file to write is needed (e.g. "
+                         f"--out {args.out / 'twin.yaml'})")
+    surface = Path(args.surface)
+    check_output_file("--out", args.out, args.sim_config, args.wipe_config,
+                      surface if surface.is_file() else None)
+
+
 def run_twin(args: argparse.Namespace) -> int:
     from ttnpb.twin.faults import Faults, ScheduledFault
     from ttnpb.twin.rig import DigitalTwin
@@ -191,6 +205,8 @@ def run_twin(args: argparse.Namespace) -> int:
     check_duration(args.duration)
     if not 0 <= args.port < 65536:
         raise TTNPBError(f"--port = {args.port}: expected a TCP port in 0..65535")
+    if args.out is not None:  # before the twin starts: the file is written once it runs
+        check_twin_output(args)
     faults = Faults(latency=args.latency, drop_rate=args.drop_rate, seed=args.seed)
     schedule = [ScheduledFault(name, after) for name, after in
                 (("stall_serial", args.stall_serial_after), ("unplug_sensor", args.unplug_sensor_after))

@@ -199,12 +199,41 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.set_defaults(func=run_fit_pb)
 
 
+def check_comparison_settings(args: argparse.Namespace) -> None:
+    """Refuse --compare's bad settings all at once, before the model loads, in one line that names each
+    one with its flag and what it must be: every name of --estimators that is not an estimator (or a list
+    that names none), --steps, --seeds and --workers below 1, --constant-steps and --unseen-steps of no
+    more than the approach's steps (whose alarms are not counted), and a --change that is not FROM:TO."""
+    from ttnpb.experiments.recognition import APPROACH_STEPS, RecognitionError
+    from ttnpb.model.recognition import ESTIMATORS
+
+    problems = []
+    names = [s.strip() for s in args.estimators.split(",") if s.strip()]
+    if not names:
+        problems.append(f"--estimators {args.estimators!r} names no estimator ({', '.join(ESTIMATORS)})")
+    problems += [f"{name!r} is not an estimator ({', '.join(ESTIMATORS)})"
+                 for name in dict.fromkeys(names) if name not in ESTIMATORS]
+    for flag, value in (("--steps", args.steps), ("--seeds", args.seeds), ("--workers", args.workers)):
+        if value < 1:
+            problems.append(f"{flag} {value}: expected at least 1")
+    for flag, value in (("--constant-steps", args.constant_steps), ("--unseen-steps", args.unseen_steps)):
+        if value is not None and value <= APPROACH_STEPS:
+            problems.append(f"{flag} {value}: expected more than {APPROACH_STEPS} (a run's first "
+                            f"{APPROACH_STEPS} steps, the approach, count no alarms)")
+    if args.change.lower() != "none":
+        source, sep, target = args.change.partition(":")
+        if not sep or not source or not target:
+            problems.append(f"--change {args.change!r}: expected FROM:TO, e.g. desk:foam")
+    if problems:
+        raise RecognitionError(f"--compare: {'; '.join(problems)}")
+
+
 def run(args: argparse.Namespace) -> int:
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments import recognition as experiment
     from ttnpb.model.checkpoint import load_model
 
-    if args.steps < 1:
+    if args.steps < 1 and not args.compare:  # --compare lists it with its other settings
         raise experiment.RecognitionError(f"--steps = {args.steps}: expected at least 1")
     pin_torch_to_one_thread()  # the estimator's batches are small: one thread is fastest, as in reproduce
     config = recognition_config_from_args(args)
@@ -214,6 +243,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compare:
         settle_mode_flags(args, "compare", "--compare (it runs the estimators of --estimators on the same "
                           "runs)", MODE_FLAGS)
+        check_comparison_settings(args)
         refuse_unread_estimator_settings(args, args.estimators.split(","), f"--compare of {args.estimators}")
     elif args.study:
         settle_mode_flags(args, "study", "--study (it runs each of --surfaces over --seeds seeds)",
@@ -237,9 +267,6 @@ def run(args: argparse.Namespace) -> int:
         if args.ray is not None:
             raise experiment.RecognitionError("--ray: --compare runs its runs in --workers local processes "
                                               "and does not read it; drop it")
-        if args.seeds < 1 or args.workers < 1:
-            raise experiment.RecognitionError(
-                f"--seeds {args.seeds}, --workers {args.workers}: expected >= 1")
         unseen = () if args.unseen.lower() == "none" else tuple(
             s.strip() for s in args.unseen.split(",") if s.strip())
         estimators = tuple(s.strip() for s in args.estimators.split(",") if s.strip())
@@ -371,10 +398,47 @@ def _recordings(path: Path, trials: list[str] | None) -> list[tuple[str, str | N
     if trials:
         missing = sorted(set(trials) - {t.name for t in found})
         if missing:
-            have = ", ".join(t.name for t in found)
-            raise PBFitError(f"{path}: no trial {', '.join(missing)}; it has {have}")
+            raise PBFitError(_missing_trials_message(path, missing, [t.name for t in found]))
         found = [t for t in found if t.name in trials]
     return [(t.name, t.surface, t) for t in found]
+
+
+def _missing_trials_message(path: Path, missing: list[str], recorded: list[str]) -> str:
+    """Why the --trial names ``missing`` are not among the ``recorded`` trials of the dataset ``path``
+    (those with steps, which ``read_trials`` returns): not in the file at all, or in it with no step
+    recorded yet (pending: its collection has not reached it; or a trial whose collection stopped before
+    its first step), with what to do about it and the trials that can be fitted instead."""
+    from ttnpb.data.dataset import (
+        STATUS_INTERRUPTED,
+        STATUS_PENDING,
+        STATUS_RECORDING,
+        STATUS_STOPPED,
+        summarize,
+    )
+
+    status = {row.name: row.status for row in summarize(path)}
+    absent = [name for name in missing if name not in status]
+    unrecorded = [name for name in missing if name in status]
+    parts = [f"no trial {', '.join(absent)}"] if absent else []
+    if not unrecorded:
+        return f"{path}: {parts[0]}; it has {', '.join(recorded) if recorded else 'no recorded trial'}"
+    for name in unrecorded:
+        if status[name] == STATUS_PENDING:
+            parts.append(f"trial {name} is pending: its collection has not recorded it yet")
+        else:
+            parts.append(f"trial {name} has no recorded step (status {status[name]})")
+    unfinished = (STATUS_PENDING, STATUS_RECORDING, STATUS_INTERRUPTED)
+    finished = [name for name in recorded if status.get(name) not in unfinished]
+    in_part = [name for name in recorded if status.get(name) in unfinished]
+    choice = ", ".join(finished) if finished else "none yet"
+    if in_part:
+        choice += f" (recorded in part: {', '.join(in_part)})"
+    resumable = [name for name in unrecorded if not status[name].startswith(STATUS_STOPPED)]
+    if not resumable:  # the safety layer ended them before their first step: a resume skips them
+        return f"{path}: {'; '.join(parts)}; pick a finished trial: {choice}"
+    them = "it" if len(resumable) == 1 else "them"
+    return (f"{path}: {'; '.join(parts)}; resume the collection (ttnpb collect --resume, with the options "
+            f"it was collected with) to record {them}, or pick a finished trial: {choice}")
 
 
 def run_fit_pb(args: argparse.Namespace) -> int:

@@ -710,21 +710,24 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     from ttnpb.model.encoder import load_encoder_for
     from ttnpb.model.recognition import ESTIMATORS
 
-    model = load_model(model_path)
-    for name in estimators:
-        if name not in ESTIMATORS:
-            raise RecognitionError(f"estimator {name!r}: expected one of {', '.join(ESTIMATORS)}")
-    if any(e != "paper" for e in estimators):
-        load_encoder_for(model_path, model, encoder_path)  # fail before any run
     constant_seeds = seeds if constant_seeds is None else constant_seeds
     unseen_steps = constant_steps if unseen_steps is None else unseen_steps
-    if (seeds < 1 or change_at < 1 or change_steps < 1 or min(constant_steps, unseen_steps) <= _APPROACH_STEPS
-            or not 1 <= constant_seeds <= seeds or first_seed < 0):
-        raise RecognitionError(f"seeds {seeds}, change_at {change_at}, change_steps {change_steps}, "
-                               f"constant_steps {constant_steps}, unseen_steps {unseen_steps}, "
-                               f"constant_seeds {constant_seeds}, first_seed {first_seed}: expected >= 1 "
-                               f"each, constant_steps and unseen_steps > {_APPROACH_STEPS}, "
-                               "constant_seeds <= seeds and first_seed >= 0")
+    problems = [f"estimator {name!r}: expected one of {', '.join(ESTIMATORS)}"
+                for name in dict.fromkeys(estimators) if name not in ESTIMATORS]
+    problems += [f"{name} {value}: expected at least 1" for name, value in
+                 (("seeds", seeds), ("change_at", change_at), ("change_steps", change_steps)) if value < 1]
+    problems += [f"{name} {value}: expected more than {APPROACH_STEPS} (the approach's steps count no alarms)"
+                 for name, value in (("constant_steps", constant_steps), ("unseen_steps", unseen_steps))
+                 if value <= APPROACH_STEPS]
+    if seeds >= 1 and not 1 <= constant_seeds <= seeds:
+        problems.append(f"constant_seeds {constant_seeds}: expected 1 to seeds ({seeds})")
+    if first_seed < 0:
+        problems.append(f"first_seed {first_seed}: expected >= 0")
+    if problems:  # every bad setting in one line, before the model loads
+        raise RecognitionError("; ".join(problems))
+    model = load_model(model_path)
+    if any(e != "paper" for e in estimators):
+        load_encoder_for(model_path, model, encoder_path)  # fail before any run
     trained = list(trained_surfaces) if trained_surfaces is not None else list(model.surfaces)
     encoder_file = None if encoder_path is None else str(encoder_path)
     runs = []  # (kind, surface, seed, steps, change_to, change_at): every estimator is fed each run
@@ -765,7 +768,7 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     metrics["settings"] = {"seeds": seeds, "first_seed": first_seed, "constant_seeds": constant_seeds,
                            "change": list(change) if change else None, "change_at": change_at,
                            "change_steps": change_steps, "constant_steps": constant_steps,
-                           "unseen_steps": unseen_steps, "approach_steps": _APPROACH_STEPS,
+                           "unseen_steps": unseen_steps, "approach_steps": APPROACH_STEPS,
                            "estimators": list(estimators),
                            "recognition": vars(recognition or RecognitionConfig())}
     (out / "comparison.json").write_text(json.dumps({**metrics, "runs": records}, default=_json_default))
@@ -774,7 +777,7 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     return metrics
 
 
-_APPROACH_STEPS = 20  # [steps] alarms before this are the first contact, not false (as WARMUP_STEPS)
+APPROACH_STEPS = 20  # [steps] alarms before this are the first contact, not false (as WARMUP_STEPS)
 
 
 def switch_counts(per_seed: Sequence[int | None]) -> dict[str, Any]:
@@ -799,7 +802,7 @@ def summarize_comparison(model, records: Sequence[dict[str, Any]], trained: Sequ
         for surface in dict.fromkeys(r["surface"] for r in mine if r["kind"] == "constant"):
             runs = [r for r in mine if r["kind"] == "constant" and r["surface"] == surface]
             if has_detector:
-                false_alarms[surface] = [sum(a >= _APPROACH_STEPS for a in r["alarms"]) for r in runs]
+                false_alarms[surface] = [sum(a >= APPROACH_STEPS for a in r["alarms"]) for r in runs]
             if surface in trained:
                 final[surface] = {"distance": float(np.mean([r["distances"][surface] for r in runs])),
                                   "nearest_own": sum(r["final_nearest"] == surface for r in runs) / len(runs),
