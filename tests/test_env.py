@@ -197,6 +197,37 @@ def test_a_safety_limit_terminates_lifts_off_and_says_why():
     environment.close()
 
 
+def test_a_stop_by_the_backend_itself_terminates_the_episode_and_lifts_off():
+    """A backend that stops the arm on its own (a hardware watchdog, the simulator's pad off its patch)
+    raises SafetyStop from a step; the episode ends as for a limit the loop found, not with the error."""
+    from ttnpb.robot.safety import SafetyStop, SafetyViolation
+    from ttnpb.robot.sim import SimRobot
+
+    class StopsAtTheThirdStep(SimRobot):
+        steps = 0
+
+        def wait_next_step(self) -> float:
+            lateness = super().wait_next_step()
+            self.steps += 1
+            if self.steps == 3:
+                raise SafetyStop(SafetyViolation("missed_control_step", 0.5, 0.1, 0.6, "a watchdog"))
+            return lateness
+
+    robot = StopsAtTheThirdStep(surface="foam")
+    environment = WipeEnv(robot=robot, max_steps=10)
+    environment.reset(seed=0)
+    press = environment.action_from_input(np.array([0.0, 0.0, 200.0]))
+    outcomes = [environment.step(press) for _ in range(3)]
+    assert [terminated for _, _, terminated, _, _ in outcomes] == [False, False, True]
+    _, reward, _, truncated, info = outcomes[-1]
+    assert not truncated and info["violation"].startswith("safety limit missed_control_step: value 0.5")
+    assert reward < -environment.violation_penalty
+    with pytest.raises(EnvError, match="the episode has ended"):
+        environment.step(press)
+    environment.close()
+    robot.disconnect()
+
+
 def test_a_given_robot_is_used_on_its_own_surface():
     from ttnpb.robot.sim import SimRobot
 

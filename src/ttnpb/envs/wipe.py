@@ -50,6 +50,7 @@ from ttnpb.errors import TTNPBError
 from ttnpb.planning.mpc import InputScaler
 from ttnpb.planning.tasks import LossFn, Task, load_task
 from ttnpb.robot.base import Observation, Robot
+from ttnpb.robot.safety import SafetyStop
 from ttnpb.robot.surface import SurfaceLike, surface_ref
 from ttnpb.sensor.layout import N_AXES, N_FORCE, N_TAXELS
 from ttnpb.sim.config import SimConfig
@@ -265,12 +266,16 @@ class WipeEnv(gym.Env[Any, np.ndarray]):
             raise EnvError(f"WipeEnv.step(): action {np.array2string(action.reshape(-1))} is not finite")
         action = np.clip(action.reshape(3), -1.0, 1.0)  # (3,)
         u = self.input_from_action(action)  # (3,) raw
-        record = session.apply(u)
-        if record is not None:
-            session.wait()
-            obs = session.observe()
-            session.check()
-        else:
+        try:
+            record = session.apply(u)
+            if record is not None:
+                session.wait()
+                obs = session.observe()
+                session.check()
+            else:
+                obs = session.observation
+        except SafetyStop as stop:  # the backend stopped the arm itself (a watchdog; the pad off the patch)
+            session.violation = stop.violation
             obs = session.observation
         terminated = session.violation is not None
         if terminated:
