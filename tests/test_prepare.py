@@ -70,6 +70,9 @@ def test_run_wipe_prepares_the_policy_before_the_trial_starts() -> None:
     class Robot:  # the part of the Robot interface run_wipe reaches before the first step
         control_period = 0.2
 
+        def check_path(self, path) -> None:
+            events.append("check_path")
+
         def configure_safety(self, safety) -> None:
             events.append("configure_safety")
 

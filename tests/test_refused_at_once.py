@@ -319,3 +319,13 @@ def test_only_the_empty_folders_a_failed_command_made_are_removed(tmp_path):
     with pytest.raises(RuntimeError), removed_if_it_fails(existing):
         raise RuntimeError("refused")
     assert existing.is_dir()  # it was there before: never removed
+
+
+def test_a_change_of_surface_to_the_same_surface_is_refused(tmp_path):
+    from ttnpb.experiments.reproduce import PRESETS, ReproduceConfig
+
+    path = tmp_path / "same.yaml"
+    path.write_text("recognition: {change_from: foam, change_to: foam}\n")
+    with pytest.raises(ConfigError) as error:
+        ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
+    assert str(error.value).endswith("recognition.change_to = 'foam': must differ from recognition.change_from")

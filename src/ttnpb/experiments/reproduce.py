@@ -158,6 +158,9 @@ class RecognitionSettings:
         _check_surfaces("recognition.surfaces", self.surfaces)
         _check_surfaces("recognition.change_from", self.change_from)
         _check_surfaces("recognition.change_to", self.change_to)
+        if self.change_from == self.change_to:  # no change for the run to recognise
+            raise ConfigError(f"recognition.change_to = {self.change_to!r}: must differ from "
+                              "recognition.change_from")
         check_seed("recognition.first_seed", self.first_seed)
         check_count("recognition.seeds", self.seeds)
         check_count("recognition.steps", self.steps)
