@@ -16,18 +16,9 @@ import torch
 
 from model_data import make_trials, write_dataset
 from ttnpb import cli
-from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
 from ttnpb.model.config import TrainConfig
-from ttnpb.model.network import TTNPB, NetworkConfig
+from ttnpb.model.network import NetworkConfig
 from ttnpb.planning.tasks import TaskError, load_task
-
-
-def run_cli(capsys, *argv: str) -> tuple[int, str]:
-    """(exit status, stderr) of ``ttnpb ARGV``; stderr must be one line."""
-    code = cli.main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    return code, err
 
 
 @pytest.fixture
@@ -37,57 +28,50 @@ def partial_surface(tmp_path):
     return path
 
 
-def test_a_surface_missing_required_fields_in_sim(capsys, tmp_path, partial_surface):
-    code, err = run_cli(capsys, "sim", "--surface", partial_surface, "--steps", "2", "--out", tmp_path / "r")
+def test_a_surface_missing_required_fields_in_sim(run_cli, tmp_path, partial_surface):
+    code, err = run_cli("sim", "--surface", partial_surface, "--steps", "2", "--out", tmp_path / "r")
     assert code == 2 and f"{partial_surface}: missing required key(s) ['compliant_depth', 'timeconst']" in err
 
 
-def test_a_surface_missing_required_fields_in_surfaces_extra(capsys, partial_surface):
-    code, err = run_cli(capsys, "surfaces", "--extra", partial_surface, "--steps", "2")
+def test_a_surface_missing_required_fields_in_surfaces_extra(run_cli, partial_surface):
+    code, err = run_cli("surfaces", "--extra", partial_surface, "--steps", "2")
     assert code == 2 and "missing required key(s) ['compliant_depth', 'timeconst']" in err
 
 
-def test_a_surface_missing_required_fields_in_collect(capsys, tmp_path, partial_surface):
+def test_a_surface_missing_required_fields_in_collect(run_cli, tmp_path, partial_surface):
     out = tmp_path / "c.h5"
-    code, err = run_cli(capsys, "collect", "--surfaces", partial_surface, "--steps", "2", "--out", out,
+    code, err = run_cli("collect", "--surfaces", partial_surface, "--steps", "2", "--out", out,
                         "--no-progress")
     assert code == 2 and "missing required key(s)" in err and not out.exists()
 
 
-def test_a_network_config_with_a_negative_size(capsys, tmp_path):
+def test_a_network_config_with_a_negative_size(run_cli, tmp_path):
     data = write_dataset(tmp_path / "train.h5", make_trials(steps=20))
     config = tmp_path / "train.yaml"
     config.write_text("network:\n  n_pb: -2\n")
-    code, err = run_cli(capsys, "train", data, "--out", tmp_path / "m.pt", "--config", config)
+    code, err = run_cli("train", data, "--out", tmp_path / "m.pt", "--config", config)
     assert code == 2 and "network: n_pb = -2: expected an integer >= 1" in err
     assert not (tmp_path / "m.pt").exists()
 
 
-def test_collect_on_hardware_without_a_config_leaves_no_file(capsys, tmp_path):
+def test_collect_on_hardware_without_a_config_leaves_no_file(run_cli, tmp_path):
     out = tmp_path / "hw.h5"
-    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+    code, err = run_cli("collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
                         "--out", out, "--yes", "--no-progress")
     assert code == 2 and "needs a hardware config (--config hw.yaml)" in err
     assert not out.exists()  # so the corrected command does not meet "already exists"
     bad = tmp_path / "hw.yaml"
     bad.write_text("robot: {speed: 500}\n")
-    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+    code, err = run_cli("collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
                         "--out", out, "--yes", "--config", bad)
     assert code == 2 and "robot.speed = 500" in err and not out.exists()
 
 
-@pytest.fixture
-def model_file(tmp_path):
-    torch.manual_seed(0)
-    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
-    model = TrainedModel(network=TTNPB(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]), trials=trials,
-                         config=TrainConfig())
-    return save_model(model, tmp_path / "ttnpb.pt")
 
 
-def test_a_task_that_is_not_a_loss_fails_before_the_run(capsys, tmp_path, model_file):
+def test_a_task_that_is_not_a_loss_fails_before_the_run(run_cli, tmp_path, model_file):
     out = tmp_path / "run"
-    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "json:dumps", "--surface", "desk",
+    code, err = run_cli("control", "--model", model_file, "--task", "json:dumps", "--surface", "desk",
                         "--steps", "3", "--out", out, "--no-progress")
     assert code == 2 and "task 'json:dumps': a trial call loss(" in err and "dumps() takes" in err
     assert not out.exists()  # nothing ran
@@ -157,8 +141,8 @@ def test_a_task_that_exits_or_builds_a_bad_task_is_a_task_error_at_the_users_lin
         load_task("bad_task:TASK")
 
 
-def test_sys_exit_as_a_task_is_refused_from_the_command_line(capsys, tmp_path, model_file):
-    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "sys:exit",
+def test_sys_exit_as_a_task_is_refused_from_the_command_line(run_cli, tmp_path, model_file):
+    code, err = run_cli("control", "--model", model_file, "--task", "sys:exit",
                         "--surface", "desk", "--steps", "3", "--out", tmp_path / "run", "--no-progress")
     assert code == 2 and err.startswith("ttnpb: error: task 'sys:exit': exit() failed: SystemExit")
 
@@ -170,10 +154,10 @@ def test_sys_exit_as_a_task_is_refused_from_the_command_line(capsys, tmp_path, m
     ("late_task:NAN", r"task 'late_nan': its evaluation of the measured frame is nan, expected a finite "
                       r"number \(at step (\d+)\)$"),
 ])
-def test_a_task_that_fails_during_the_run_is_one_line_naming_the_step(capsys, tmp_path, model_file,
+def test_a_task_that_fails_during_the_run_is_one_line_naming_the_step(run_cli, tmp_path, model_file,
                                                                       task_modules, task, message):
     out = tmp_path / "run"
-    code, err = run_cli(capsys, "control", "--model", model_file, "--task", task, "--surface", "desk",
+    code, err = run_cli("control", "--model", model_file, "--task", task, "--surface", "desk",
                         "--steps", "5", "--out", out, "--no-progress")
     match = re.match("ttnpb: error: " + message, err)
     assert code == 2 and match and int(match[1]) > 0, err  # during the run, not in the trial call
@@ -181,8 +165,9 @@ def test_a_task_that_fails_during_the_run_is_one_line_naming_the_step(capsys, tm
     assert summary["stopped"].startswith("failed: ") and re.search(message, summary["stopped"])
 
 
-def test_a_task_module_that_fails_to_import_from_the_command_line(capsys, tmp_path, model_file, task_modules):
-    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "raises_at_import:loss",
+def test_a_task_module_that_fails_to_import_from_the_command_line(run_cli, tmp_path, model_file,
+                                                                  task_modules):
+    code, err = run_cli("control", "--model", model_file, "--task", "raises_at_import:loss",
                         "--surface", "desk", "--steps", "3", "--out", tmp_path / "run", "--no-progress")
     assert code == 2 and "raises_at_import.py:2" in err
 
@@ -215,22 +200,22 @@ def test_data_info_reports_a_file_that_fails_validation(capsys, tmp_path, small_
         assert f"ttnpb data validate {path}" in captured.err
 
 
-def test_a_refused_model_file_never_suggests_unsafe_loading(capsys, tmp_path):
+def test_a_refused_model_file_never_suggests_unsafe_loading(run_cli, tmp_path):
     class Payload:
         def __reduce__(self):
             return (print, ("this would run",))
 
     evil = tmp_path / "evil.pt"
     torch.save({"state_dict": Payload()}, evil)
-    code, err = run_cli(capsys, "control", "--model", evil, "--out", tmp_path / "run", "--steps", "1")
+    code, err = run_cli("control", "--model", evil, "--out", tmp_path / "run", "--steps", "1")
     assert code == 2 and "holds Python objects other than tensors" in err and "names print" in err
     assert "weights_only" not in err and "trust" not in err
 
 
-def test_a_scalar_config_error_has_no_index(capsys, tmp_path):
+def test_a_scalar_config_error_has_no_index(run_cli, tmp_path):
     config = tmp_path / "sim.yaml"
     config.write_text("control_period: -0.2\n")
-    code, err = run_cli(capsys, "sim", "--sim-config", config, "--steps", "2", "--out", tmp_path / "r")
+    code, err = run_cli("sim", "--sim-config", config, "--steps", "2", "--out", tmp_path / "r")
     assert code == 2 and "control_period = -0.2: expected a number > 0.0" in err and "[0]" not in err
 
 
@@ -244,53 +229,53 @@ def hw_yaml(tmp_path):
     return path
 
 
-def test_a_hardware_config_with_the_simulator_is_refused_not_ignored(capsys, tmp_path, model_file, hw_yaml):
+def test_a_hardware_config_with_the_simulator_is_refused_not_ignored(run_cli, tmp_path, model_file, hw_yaml):
     out = tmp_path / "c.h5"
-    code, err = run_cli(capsys, "collect", "--surfaces", "desk", "--steps", "2", "--out", out, "--config",
+    code, err = run_cli("collect", "--surfaces", "desk", "--steps", "2", "--out", out, "--config",
                         hw_yaml, "--no-progress")
     assert code == 2 and f"--config {hw_yaml}: a hardware config is read by --backend mycobot only" in err
     assert not out.exists()
     for command in (("control", "--task", "1"), ("recognize",)):
         run = tmp_path / command[0]
-        code, err = run_cli(capsys, *command, "--model", model_file, "--surface", "desk", "--steps", "2",
+        code, err = run_cli(*command, "--model", model_file, "--surface", "desk", "--steps", "2",
                             "--out", run, "--config", hw_yaml, "--no-progress")
         assert code == 2 and "the simulator's parameters go in --sim-config" in err, command
         assert not run.exists()  # nothing ran
 
 
-def test_simulator_parameters_with_the_real_arm_are_refused_before_it_moves(capsys, tmp_path, model_file,
+def test_simulator_parameters_with_the_real_arm_are_refused_before_it_moves(run_cli, tmp_path, model_file,
                                                                               hw_yaml):
     sim_yaml = tmp_path / "sim.yaml"
     sim_yaml.write_text("physics_timestep: 0.002\n")
     run = tmp_path / "run"
-    code, err = run_cli(capsys, "control", "--model", model_file, "--task", "1", "--surface", "desk",
+    code, err = run_cli("control", "--model", model_file, "--task", "1", "--surface", "desk",
                         "--steps", "2", "--out", run, "--backend", "mycobot", "--config", hw_yaml,
                         "--sim-config", sim_yaml, "--no-progress")
     assert code == 2 and f"--sim-config {sim_yaml}: simulator parameters are read by --backend sim" in err
     assert not run.exists()
     out = tmp_path / "hw.h5"
-    code, err = run_cli(capsys, "collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
+    code, err = run_cli("collect", "--backend", "mycobot", "--surfaces", "desk", "--steps", "2",
                         "--out", out, "--yes", "--config", hw_yaml, "--sim-config", sim_yaml)
     assert code == 2 and "--backend mycobot takes its hardware config from --config" in err
     assert not out.exists()
 
 
-def test_a_study_on_the_real_arm_is_refused_not_run_in_simulation(capsys, tmp_path, model_file, hw_yaml):
+def test_a_study_on_the_real_arm_is_refused_not_run_in_simulation(run_cli, tmp_path, model_file, hw_yaml):
     for command in (("control", "--study"), ("recognize", "--study"), ("recognize", "--compare")):
         out = tmp_path / "_".join(c.strip("-") for c in command)
-        code, err = run_cli(capsys, *command, "--model", model_file, "--out", out, "--backend", "mycobot",
+        code, err = run_cli(*command, "--model", model_file, "--out", out, "--backend", "mycobot",
                             "--config", hw_yaml, "--no-progress")
         assert code == 2 and f"{command[1]} runs in the simulator only" in err, command
         assert not out.exists()
 
 
-def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file):
+def test_settings_a_study_does_not_read_are_refused(run_cli, tmp_path, model_file):
     wipe_yaml = tmp_path / "wipe.yaml"
     wipe_yaml.write_text("controller: {}\n")
-    code, err = run_cli(capsys, "recognize", "--compare", "--model", model_file, "--out", tmp_path / "cmp",
+    code, err = run_cli("recognize", "--compare", "--model", model_file, "--out", tmp_path / "cmp",
                         "--wipe-config", wipe_yaml, "--no-progress")
     assert code == 2 and f"--wipe-config {wipe_yaml}: --compare (it runs the simulator's default" in err
-    code, err = run_cli(capsys, "recognize", "--study", "--model", model_file, "--out", tmp_path / "study",
+    code, err = run_cli("recognize", "--study", "--model", model_file, "--out", tmp_path / "study",
                         "--shape", "cylinder", "--no-progress")
     assert code == 2 and "--shape cylinder: --study (it runs on flat surfaces) does not read it" in err
     assert not (tmp_path / "cmp").exists() and not (tmp_path / "study").exists()
@@ -349,10 +334,10 @@ def test_settings_a_study_does_not_read_are_refused(capsys, tmp_path, model_file
     (("recognize", "--study", "--refine-radius-from", "scatter"), "--refine-radius-from scatter: --study "
      "with the paper estimator"),
 ])
-def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(capsys, tmp_path, model_file, argv,
+def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(run_cli, tmp_path, model_file, argv,
                                                                   message):
     out = tmp_path / "out"
-    code, err = run_cli(capsys, *argv, "--model", model_file, "--out", out, "--steps", "2", "--no-progress")
+    code, err = run_cli(*argv, "--model", model_file, "--out", out, "--steps", "2", "--no-progress")
     assert code == 2 and message in err and "drop it" in err, err
     assert not out.exists()
 
@@ -360,9 +345,9 @@ def test_a_flag_the_mode_does_not_read_is_refused_not_left_unread(capsys, tmp_pa
 @pytest.mark.parametrize("argv", [("control", "--task", "1", "--pb", "online"), ("recognize",),
                                   ("recognize", "--estimator", "hybrid"),
                                   ("control", "--study", "--controllers", "adaptive")])
-def test_an_encoder_file_that_does_not_exist_is_refused(capsys, tmp_path, model_file, argv):
+def test_an_encoder_file_that_does_not_exist_is_refused(run_cli, tmp_path, model_file, argv):
     out = tmp_path / "out"
-    code, err = run_cli(capsys, *argv, "--encoder", tmp_path / "nope.pt", "--model", model_file, "--out", out,
+    code, err = run_cli(*argv, "--encoder", tmp_path / "nope.pt", "--model", model_file, "--out", out,
                         "--steps", "2", "--no-progress")
     assert code == 2 and err == f"ttnpb: error: --encoder {tmp_path / 'nope.pt'}: no such file (an encoder " \
                                 "from ttnpb train-encoder)"
@@ -372,9 +357,9 @@ def test_an_encoder_file_that_does_not_exist_is_refused(capsys, tmp_path, model_
 @pytest.mark.parametrize("argv", [("recognize", "--estimator", "paper"),
                                   ("control", "--task", "1", "--pb", "online", "--estimator", "paper"),
                                   ("recognize", "--study")])
-def test_an_encoder_the_paper_estimator_does_not_read_is_refused(capsys, tmp_path, model_file, argv):
+def test_an_encoder_the_paper_estimator_does_not_read_is_refused(run_cli, tmp_path, model_file, argv):
     out = tmp_path / "out"
-    code, err = run_cli(capsys, *argv, "--encoder", model_file, "--model", model_file, "--out", out,
+    code, err = run_cli(*argv, "--encoder", model_file, "--model", model_file, "--out", out,
                         "--steps", "2", "--no-progress")
     assert code == 2 and f"--encoder {model_file}: " in err and "paper estimator does not read it" in err, err
     assert not out.exists()
@@ -385,8 +370,8 @@ def test_an_encoder_the_paper_estimator_does_not_read_is_refused(capsys, tmp_pat
     (("--iterations", "-2"), "--iterations = -2: expected a positive integer"),
     (("--gamma-max", "-1"), "planner.gamma_max = -1.0: expected a positive number"),
 ])
-def test_bad_planner_settings_are_refused_before_the_run(capsys, tmp_path, model_file, flags, message):
-    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--steps", "2",
+def test_bad_planner_settings_are_refused_before_the_run(run_cli, tmp_path, model_file, flags, message):
+    code, err = run_cli("control", "--model", model_file, "--surface", "desk", "--steps", "2",
                         *flags, "--out", tmp_path / "c", "--no-progress")
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "c").exists()
@@ -414,16 +399,16 @@ def test_each_mode_still_runs_with_the_flags_it_reads_left_out(capsys, tmp_path,
     assert code == 0 and '"surface": "thin_cardboard"' in summary and '"seed": 0' in summary
 
 
-def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path, model_file):
+def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(run_cli, tmp_path, model_file):
     in_the_way = tmp_path / "a_file"
     in_the_way.write_text("")
     data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
-    code, err = run_cli(capsys, "train", data, "--out", in_the_way / "m.pt", "--epochs", "1")
+    code, err = run_cli("train", data, "--out", in_the_way / "m.pt", "--epochs", "1")
     assert code == 2 and err.startswith(f"ttnpb: error: {in_the_way}") and "Not a directory" in err
-    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
+    code, err = run_cli("control", "--model", model_file, "--surface", "desk", "--task", "1",
                         "--steps", "2", "--out", in_the_way / "run", "--no-progress")
     assert code == 2 and f"{in_the_way / 'run'}: Not a directory" in err
-    code, err = run_cli(capsys, "control", "--model", model_file, "--surface", "desk", "--task", "1",
+    code, err = run_cli("control", "--model", model_file, "--surface", "desk", "--task", "1",
                         "--steps", "2", "--out", in_the_way, "--no-progress")
     assert code == 2 and err == f"ttnpb: error: {in_the_way}: is a file, where a folder is needed"
 
@@ -433,7 +418,7 @@ def test_an_out_path_that_cannot_be_made_is_one_line_naming_it(capsys, tmp_path,
     ("train-encoder", "MODEL", "DATA", "--iterations", "1", "--no-progress"),
     ("fit-pb", "DATA", "--model", "MODEL"),
 ])
-def test_an_output_file_over_an_input_or_a_folder_is_refused_before_any_work(capsys, tmp_path, model_file,
+def test_an_output_file_over_an_input_or_a_folder_is_refused_before_any_work(run_cli, tmp_path, model_file,
                                                                              command):
     """Written at the end, the output would destroy the file the command read, or fail on a folder after the
     whole training; each is refused first, and the inputs are left as they were."""
@@ -443,12 +428,12 @@ def test_an_output_file_over_an_input_or_a_folder_is_refused_before_any_work(cap
     before = {path: path.read_bytes() for path in inputs.values()}
     for name, path in inputs.items():
         if name in command:
-            code, err = run_cli(capsys, *argv, "--out", path)
+            code, err = run_cli(*argv, "--out", path)
             assert code == 2 and err == (f"ttnpb: error: --out {path}: is the input file {path}, which "
                                          "writing it would destroy; choose another --out")
     folder = tmp_path / "a_folder"
     folder.mkdir()
-    code, err = run_cli(capsys, *argv, "--out", folder)
+    code, err = run_cli(*argv, "--out", folder)
     assert code == 2 and err == f"ttnpb: error: --out {folder}: is a folder, where a file is needed"
     assert {path: path.read_bytes() for path in inputs.values()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a_folder", "train.h5", "ttnpb.pt"]
@@ -481,7 +466,7 @@ SEEDED_COMMANDS = [
 @pytest.mark.parametrize(("command", "seed"), [
     (command, seed) for command in SEEDED_COMMANDS for seed in ("-1", str(2**32))
     if command[0] != "hw" or seed == "-1"])
-def test_a_seed_outside_its_range_is_one_line_before_anything_runs(capsys, tmp_path, model_file, command,
+def test_a_seed_outside_its_range_is_one_line_before_anything_runs(run_cli, tmp_path, model_file, command,
                                                                    seed):
     """numpy refuses a negative seed only once a run has begun (a traceback), and an HDF5 attribute cannot
     hold one beyond int64: every command's --seed is checked first, nothing is written."""
@@ -491,7 +476,7 @@ def test_a_seed_outside_its_range_is_one_line_before_anything_runs(capsys, tmp_p
     names = {"MODEL": model_file, "DATA": data, "POINTS": points}
     out = tmp_path / ("out.h5" if command[0] == "collect" else "out.pt" if command[0] == "train" else "out")
     argv = [names.get(a, a) for a in command]
-    code, err = run_cli(capsys, *argv, "--seed", seed, "--out", out)
+    code, err = run_cli(*argv, "--seed", seed, "--out", out)
     assert code == 2 and err == f"ttnpb: error: --seed = {seed}: expected an integer from 0 to {2**32 - 1}"
     assert not out.exists()
 
@@ -502,11 +487,11 @@ def test_a_seed_outside_its_range_is_one_line_before_anything_runs(capsys, tmp_p
     ("recognize", "--model", "MODEL", "--compare", "--steps", "2", "--no-progress"),
     ("evaluate", "MODEL", "DATA"),
 ])
-def test_a_study_of_no_seeds_is_refused_not_run_into_an_empty_table(capsys, tmp_path, model_file, command):
+def test_a_study_of_no_seeds_is_refused_not_run_into_an_empty_table(run_cli, tmp_path, model_file, command):
     data = write_dataset(tmp_path / "train.h5", make_trials(steps=60)[:2])
     out = tmp_path / "out"
     argv = [{"MODEL": model_file, "DATA": data}.get(a, a) for a in command]
-    code, err = run_cli(capsys, *argv, "--seeds", "0", "--out", out)
+    code, err = run_cli(*argv, "--seeds", "0", "--out", out)
     assert code == 2 and err == "ttnpb: error: --seeds = 0: expected a positive integer"
     assert not out.exists()
 
@@ -532,13 +517,13 @@ def test_the_studies_refuse_no_seeds_from_python_too(model_file, tmp_path):
     (("--change-to", "foam", "--steps", "1"), "--change-at (by default half of --steps) = 0: a change of "
      "surface needs a run of at least 2 steps (this one has 1)"),
 ])
-def test_a_change_of_surface_outside_the_run_is_refused_not_recorded(capsys, tmp_path, model_file, flags,
+def test_a_change_of_surface_outside_the_run_is_refused_not_recorded(run_cli, tmp_path, model_file, flags,
                                                                      message):
     """Before, a change after the run's end (or with no surface to change to) ran and recorded a change of
     surface that never happened."""
     out = tmp_path / "out"
     steps = () if "--steps" in flags else ("--steps", "4")
-    code, err = run_cli(capsys, "recognize", "--model", model_file, "--surface", "desk", *steps, *flags,
+    code, err = run_cli("recognize", "--model", model_file, "--surface", "desk", *steps, *flags,
                         "--out", out, "--no-progress")
     assert code == 2 and message in err, err
     assert not out.exists()
@@ -681,9 +666,9 @@ def test_settings_objects_of_the_wrong_type_are_one_line_before_the_arm_moves(mo
 
 @pytest.mark.parametrize("action", ["twin", "check"])
 @pytest.mark.parametrize("duration", ["nan", "inf", "-1"])
-def test_a_hardware_duration_that_is_not_finite_seconds_is_refused(capsys, tmp_path, action, duration):
+def test_a_hardware_duration_that_is_not_finite_seconds_is_refused(run_cli, tmp_path, action, duration):
     extra = ("--config", tmp_path / "hw.yaml") if action == "check" else ()
-    code, err = run_cli(capsys, "hw", action, "--duration", duration, *extra)
+    code, err = run_cli("hw", action, "--duration", duration, *extra)
     assert code == 2 and err == (f"ttnpb: error: --duration = {float(duration)}: expected seconds >= 0 "
                                  "(0: until Ctrl-C)")
 

@@ -11,34 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from model_data import make_trials
 from ttnpb import cli
 from ttnpb.data.collection import DEFAULT_FLUSH_INTERVAL, CollectionInterrupted
 from ttnpb.data.dataset import DatasetWriter, TrialHeader
-from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
-from ttnpb.model.config import TrainConfig
-from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_TAXELS
-
-
-def run_cli(capsys, *argv) -> tuple[int, str]:
-    """(exit status, stderr) of ``ttnpb ARGV``; stderr must be one line."""
-    code = cli.main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    return code, err
-
-
-@pytest.fixture
-def model_file(tmp_path):
-    torch.manual_seed(0)
-    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
-    model = TrainedModel(network=TTNPB(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]), trials=trials,
-                         config=TrainConfig())
-    return save_model(model, tmp_path / "ttnpb.pt")
-
 
 # --- recognize --compare: every bad setting named, each with its flag ------------------------------------
 
@@ -57,9 +35,9 @@ def model_file(tmp_path):
     # a bad name is named before a flag that only some estimators read
     (("--estimators", "x", "--lr", "0.1"), "--compare: 'x' is not an estimator (paper, encoder, hybrid)"),
 ])
-def test_compare_names_each_bad_setting_in_one_line(capsys, tmp_path, model_file, flags, message):
+def test_compare_names_each_bad_setting_in_one_line(run_cli, tmp_path, model_file, flags, message):
     out = tmp_path / "cmp"
-    code, err = run_cli(capsys, "recognize", "--compare", "--model", model_file, "--out", out,
+    code, err = run_cli("recognize", "--compare", "--model", model_file, "--out", out,
                         "--no-progress", *flags)
     assert code == 2 and err == f"ttnpb: error: {message}"
     assert not out.exists()
@@ -101,30 +79,30 @@ def dataset_with_unrecorded_trials(path, statuses: dict[str, tuple[int, str]]):
     return path
 
 
-def test_fit_pb_says_a_pending_trial_is_pending_not_missing(capsys, tmp_path, model_file):
+def test_fit_pb_says_a_pending_trial_is_pending_not_missing(run_cli, tmp_path, model_file):
     data = dataset_with_unrecorded_trials(tmp_path / "d.h5", {
         "trial_000": (30, "complete"), "trial_001": (30, "complete"), "trial_002": (0, "pending")})
-    code, err = run_cli(capsys, "fit-pb", data, "--model", model_file, "--trial", "trial_002")
+    code, err = run_cli("fit-pb", data, "--model", model_file, "--trial", "trial_002")
     assert code == 2 and err == (
         f"ttnpb: error: {data}: trial trial_002 is pending: its collection has not recorded it yet; resume "
         "the collection (ttnpb collect --resume, with the options it was collected with) to record it, or "
         "pick a finished trial: trial_000, trial_001")
     # a name that is not in the file is still "no trial", beside the pending one
-    code, err = run_cli(capsys, "fit-pb", data, "--model", model_file, "--trial", "trial_002", "--trial",
+    code, err = run_cli("fit-pb", data, "--model", model_file, "--trial", "trial_002", "--trial",
                         "trial_009")
     assert code == 2 and err.startswith(
         f"ttnpb: error: {data}: no trial trial_009; trial trial_002 is pending: its collection has not "
         "recorded it yet; resume the collection")
-    code, err = run_cli(capsys, "fit-pb", data, "--model", model_file, "--trial", "trial_009")
+    code, err = run_cli("fit-pb", data, "--model", model_file, "--trial", "trial_009")
     assert code == 2 and err == f"ttnpb: error: {data}: no trial trial_009; it has trial_000, trial_001"
 
 
-def test_fit_pb_names_the_status_of_an_unrecorded_trial_and_the_ones_recorded_in_part(capsys, tmp_path,
+def test_fit_pb_names_the_status_of_an_unrecorded_trial_and_the_ones_recorded_in_part(run_cli, tmp_path,
                                                                                        model_file):
     data = dataset_with_unrecorded_trials(tmp_path / "d.h5", {
         "trial_000": (30, "complete"), "trial_001": (12, "interrupted"), "trial_002": (0, "interrupted"),
         "trial_003": (0, "pending")})
-    code, err = run_cli(capsys, "fit-pb", data, "--model", model_file, "--trial", "trial_002", "--trial",
+    code, err = run_cli("fit-pb", data, "--model", model_file, "--trial", "trial_002", "--trial",
                         "trial_003")
     assert code == 2 and err == (
         f"ttnpb: error: {data}: trial trial_002 has no recorded step (status interrupted); trial trial_003 "
@@ -133,10 +111,10 @@ def test_fit_pb_names_the_status_of_an_unrecorded_trial_and_the_ones_recorded_in
         "(recorded in part: trial_001)")
 
 
-def test_fit_pb_does_not_offer_a_resume_for_a_trial_the_safety_layer_ended(capsys, tmp_path, model_file):
+def test_fit_pb_does_not_offer_a_resume_for_a_trial_the_safety_layer_ended(run_cli, tmp_path, model_file):
     data = dataset_with_unrecorded_trials(tmp_path / "d.h5", {
         "trial_000": (30, "complete"), "trial_001": (0, "stopped: max_total_force")})
-    code, err = run_cli(capsys, "fit-pb", data, "--model", model_file, "--trial", "trial_001")
+    code, err = run_cli("fit-pb", data, "--model", model_file, "--trial", "trial_001")
     assert code == 2 and err == (
         f"ttnpb: error: {data}: trial trial_001 has no recorded step (status stopped: max_total_force); pick "
         "a finished trial: trial_000")
@@ -155,19 +133,19 @@ def no_twin(monkeypatch):
     monkeypatch.setattr(rig, "DigitalTwin", refuse)
 
 
-def test_hw_twin_out_a_folder_is_refused_by_its_name(capsys, tmp_path, no_twin):
+def test_hw_twin_out_a_folder_is_refused_by_its_name(run_cli, tmp_path, no_twin):
     folder = tmp_path / "twin_dir"
     folder.mkdir()
-    code, err = run_cli(capsys, "hw", "twin", "--out", folder, "--duration", "0.1")
+    code, err = run_cli("hw", "twin", "--out", folder, "--duration", "0.1")
     assert code == 2 and err == (f"ttnpb: error: --out {folder}: is a folder, where the hw.yaml file to "
                                  f"write is needed (e.g. --out {folder / 'twin.yaml'})")
     assert list(folder.iterdir()) == [] and ".tmp" not in err
 
 
-def test_hw_twin_out_onto_its_own_wipe_config_is_refused(capsys, tmp_path, no_twin):
+def test_hw_twin_out_onto_its_own_wipe_config_is_refused(run_cli, tmp_path, no_twin):
     wipe = tmp_path / "wipe.yaml"
     wipe.write_text("controller: {}\n")
-    code, err = run_cli(capsys, "hw", "twin", "--wipe-config", wipe, "--out", wipe, "--duration", "0.1")
+    code, err = run_cli("hw", "twin", "--wipe-config", wipe, "--out", wipe, "--duration", "0.1")
     assert code == 2 and err == (f"ttnpb: error: --out {wipe}: is the input file {wipe}, which writing it "
                                  "would destroy; choose another --out")
     assert wipe.read_text() == "controller: {}\n"

@@ -11,34 +11,15 @@ import threading
 import time
 
 import pytest
-import torch
 
 from model_data import make_trials, write_dataset
-from ttnpb import cli
 from ttnpb.config import ConfigError
 
 KNOWN = "['cardboard', 'desk', 'foam', 'paper', 'plastic', 'thin_cardboard'] or a path to a surface YAML file"
 
 
-def run_cli(capsys, *argv) -> tuple[int, str]:
-    """(exit status, stderr) of ``ttnpb ARGV``; stderr must be one line."""
-    code = cli.main([str(a) for a in argv])
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    return code, err
 
 
-@pytest.fixture
-def model_file(tmp_path):
-    from ttnpb.model.checkpoint import TrainedModel, TrialInfo, save_model
-    from ttnpb.model.config import TrainConfig
-    from ttnpb.model.network import TTNPB
-
-    torch.manual_seed(0)
-    trials = [TrialInfo("trial_000", "desk", (10.0, 30.0)), TrialInfo("trial_001", "foam", (3.0, 10.0))]
-    model = TrainedModel(network=TTNPB(), pbs=torch.tensor([[0.1, 0.2], [-0.3, 0.4]]), trials=trials,
-                         config=TrainConfig(epochs=3))  # should a refusal come late, its trainings are short
-    return save_model(model, tmp_path / "ttnpb.pt")
 
 
 @pytest.fixture
@@ -142,22 +123,22 @@ def test_a_dead_address_times_out_within_the_limit(ray, monkeypatch):
         execution.check_ray_address("head.example:6379")
 
 
-def test_collect_with_a_dead_ray_address_fails_in_one_line_in_seconds(ray_not_running, dead_port, capsys,
+def test_collect_with_a_dead_ray_address_fails_in_one_line_in_seconds(ray_not_running, dead_port, run_cli,
                                                                       tmp_path):
     out = tmp_path / "train.h5"
     start = time.monotonic()
-    code, err = run_cli(capsys, "collect", "--surfaces", "desk", "--steps", "2", "--out", out,
+    code, err = run_cli("collect", "--surfaces", "desk", "--steps", "2", "--out", out,
                         "--no-progress", "--ray", f"127.0.0.1:{dead_port}")
     assert time.monotonic() - start < 15
     assert code == 2 and err.startswith(f"ttnpb: error: no Ray cluster answers at '127.0.0.1:{dead_port}'")
     assert "ray start --head" in err and not out.exists()
 
 
-def test_evaluate_with_a_dead_ray_address_fails_in_one_line_in_seconds(ray_not_running, dead_port, capsys,
+def test_evaluate_with_a_dead_ray_address_fails_in_one_line_in_seconds(ray_not_running, dead_port, run_cli,
                                                                        tmp_path, model_file, dataset):
     out = tmp_path / "eval"
     start = time.monotonic()
-    code, err = run_cli(capsys, "evaluate", model_file, dataset, "--out", out, "--no-progress",
+    code, err = run_cli("evaluate", model_file, dataset, "--out", out, "--no-progress",
                         "--ray", f"ray://127.0.0.1:{dead_port}")
     assert time.monotonic() - start < 15
     assert code == 2 and err.startswith(f"ttnpb: error: no Ray cluster answers at "
@@ -226,18 +207,18 @@ def test_surface_files_and_curved_sheets_pass_the_name_check():
     assert PBValueSettings(unseen=("thin_cardboard", "mat.yml")).unseen[1] == "mat.yml"
 
 
-def test_reproduce_names_the_unknown_surface_in_one_line_and_creates_nothing(tmp_path, capsys):
+def test_reproduce_names_the_unknown_surface_in_one_line_and_creates_nothing(tmp_path, run_cli):
     config = tmp_path / "bad.yaml"
     config.write_text("collect:\n  surfaces: [foam, granite]\n")
     out = tmp_path / "run"
-    code, err = run_cli(capsys, "reproduce", "--out", out, "--preset", "tiny", "--config", config,
+    code, err = run_cli("reproduce", "--out", out, "--preset", "tiny", "--config", config,
                         "--no-progress")
     assert code == 2 and err == (f"ttnpb: error: {config}.collect: collect.surfaces = ['foam', 'granite']: "
                                  f"unknown surface 'granite'; valid names are {KNOWN}")
     assert "wrong_surface" not in err and not out.exists()
 
 
-def test_a_missing_surface_file_fails_before_the_first_stage(tmp_path, capsys):
+def test_a_missing_surface_file_fails_before_the_first_stage(tmp_path, run_cli):
     import dataclasses
 
     from ttnpb.experiments.reproduce import PRESETS, PBValueSettings, reproduce
@@ -249,7 +230,7 @@ def test_a_missing_surface_file_fails_before_the_first_stage(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
     yaml = tmp_path / "config.yaml"
     yaml.write_text(f"pb_value:\n  unseen: ['{missing}']\n")
-    code, err = run_cli(capsys, "reproduce", "--out", tmp_path / "run", "--preset", "tiny", "--config", yaml,
+    code, err = run_cli("reproduce", "--out", tmp_path / "run", "--preset", "tiny", "--config", yaml,
                         "--no-progress")  # one line: no "finished stages are kept" before any stage
     assert code == 2 and err.startswith(f"ttnpb: error: pb_value.unseen: {missing}: cannot read")
     assert not (tmp_path / "run").exists()
@@ -258,20 +239,20 @@ def test_a_missing_surface_file_fails_before_the_first_stage(tmp_path, capsys):
 # --- 3. ttnpb evaluate refused before its run -------------------------------------------------------
 
 
-def test_a_baseline_with_pbs_is_refused_before_out_is_made(capsys, tmp_path, model_file, dataset):
+def test_a_baseline_with_pbs_is_refused_before_out_is_made(run_cli, tmp_path, model_file, dataset):
     out = tmp_path / "new" / "eval"
-    code, err = run_cli(capsys, "evaluate", model_file, dataset, "--no-pb-model", model_file, "--out", out,
+    code, err = run_cli("evaluate", model_file, dataset, "--no-pb-model", model_file, "--out", out,
                         "--no-progress")
     assert code == 2 and err == "ttnpb: error: the no-PB baseline model was trained with PBs (use_pb is true)"
     assert not (tmp_path / "new").exists()
 
 
 @pytest.mark.parametrize("seeds", ["1", "2"])
-def test_a_dataset_of_other_trials_is_refused_before_any_training(capsys, tmp_path, model_file, seeds):
+def test_a_dataset_of_other_trials_is_refused_before_any_training(run_cli, tmp_path, model_file, seeds):
     other = write_dataset(tmp_path / "other.h5", make_trials(steps=60)[2:4])  # trial_002, trial_003
     out = tmp_path / "eval"
     start = time.monotonic()
-    code, err = run_cli(capsys, "evaluate", model_file, other, "--seeds", seeds, "--workers", "1",
+    code, err = run_cli("evaluate", model_file, other, "--seeds", seeds, "--workers", "1",
                         "--out", out, "--no-progress")
     assert code == 2 and err == ("ttnpb: error: dataset: the model was trained on trials ['trial_000', "
                                  "'trial_001'] that the dataset lacks")
@@ -285,19 +266,19 @@ def test_a_dataset_of_other_trials_is_refused_before_any_training(capsys, tmp_pa
     (("MODEL", "DATA", "--horizon", "1000"), "horizon = 1000: longer than the longest held-out part"),
     (("MODEL", "DATA", "--short-history", "1000"), "short_history = 1000: longer than the longest trial"),
 ])
-def test_evaluate_refusals_leave_no_folder(capsys, tmp_path, model_file, dataset, argv, message):
+def test_evaluate_refusals_leave_no_folder(run_cli, tmp_path, model_file, dataset, argv, message):
     missing = tmp_path / "missing.pt"
     names = {"MODEL": model_file, "DATA": dataset, "MISSING": missing}
     out = tmp_path / "a" / "b"
-    code, err = run_cli(capsys, "evaluate", *[names.get(a, a) for a in argv], "--out", out, "--no-progress")
+    code, err = run_cli("evaluate", *[names.get(a, a) for a in argv], "--out", out, "--no-progress")
     assert code == 2 and err.startswith("ttnpb: error: " + message.replace("MISSING", str(missing)))
     assert not (tmp_path / "a").exists()
 
 
-def test_an_out_that_is_a_file_is_refused_and_kept(capsys, tmp_path, model_file, dataset):
+def test_an_out_that_is_a_file_is_refused_and_kept(run_cli, tmp_path, model_file, dataset):
     out = tmp_path / "eval"
     out.write_text("mine")
-    code, err = run_cli(capsys, "evaluate", model_file, dataset, "--out", out, "--no-progress")
+    code, err = run_cli("evaluate", model_file, dataset, "--out", out, "--no-progress")
     assert code == 2 and err == f"ttnpb: error: --out {out}: is a file, where a folder is needed"
     assert out.read_text() == "mine"
 
@@ -328,4 +309,5 @@ def test_a_change_of_surface_to_the_same_surface_is_refused(tmp_path):
     path.write_text("recognition: {change_from: foam, change_to: foam}\n")
     with pytest.raises(ConfigError) as error:
         ReproduceConfig.from_yaml(path, base=PRESETS["tiny"])
-    assert str(error.value).endswith("recognition.change_to = 'foam': must differ from recognition.change_from")
+    assert str(error.value).endswith("recognition.change_to = 'foam': must differ from "
+                                     "recognition.change_from")
