@@ -87,3 +87,13 @@ def test_a_taxel_touching_the_sheet_off_the_patch_stops_the_trial(shape) -> None
     assert message.startswith("safety limit off_patch: value ")
     assert "a taxel touched the surface at (x, y) = (" in message
     assert "off the patch x 110..270, y -20..220 mm (surface_center, surface_size)" in message
+
+
+def test_a_collection_on_a_patch_that_leaves_out_its_path_is_refused_before_its_file_exists(tmp_path) -> None:
+    from ttnpb.data.collection import collect_dataset
+
+    out = tmp_path / "moved.h5"
+    with pytest.raises(ConfigError, match=r"^surface_center = \(190.0, 300.0\), surface_size = "):
+        collect_dataset(out, ["desk"], "large", 5, sim_config=SimConfig(surface_center=(190.0, 300.0)),
+                        progress=False)
+    assert not out.exists()

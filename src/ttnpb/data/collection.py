@@ -481,6 +481,8 @@ def collect_dataset(
         from ttnpb.sim.config import SimConfig
 
         sim_config = SimConfig()
+    if backend == "sim":  # a path the surface patch does not cover fails here, before the file exists
+        sim_config.check_path_on_patch(wipe_config.path)
     if backend != "sim":
         # a missing or bad hardware config fails here, before the output file exists
         create_robot(backend, hardware_config=hardware_config)
