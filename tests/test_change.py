@@ -274,6 +274,9 @@ def test_comparison_rejects_unseen_runs_no_longer_than_the_approach(tmp_path) ->
         compare_estimators(path, tmp_path / "out", estimators=("paper",), constant_steps=300, unseen_steps=20,
                            progress=False)
     assert "\n" not in str(error.value) and not (tmp_path / "out").exists()  # nothing ran
+    with pytest.raises(RecognitionError, match="^estimator 'paper': named 2 times"):
+        compare_estimators(path, tmp_path / "out", estimators=("paper", "paper"), progress=False)
+    assert not (tmp_path / "out").exists()
 
 
 def test_hybrids_buffer_centre_holds_the_refinement_near_the_mean_of_the_encoders_window_pbs() -> None:

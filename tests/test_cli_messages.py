@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import shlex
 from pathlib import Path
 
@@ -32,6 +33,8 @@ from ttnpb.sensor.layout import N_TAXELS
      "--compare: --steps 0: expected at least 1; --workers 0: expected at least 1; --change 'desk': "
      "expected FROM:TO, e.g. desk:foam"),
     (("--estimators", ","), "--compare: --estimators ',' names no estimator (paper, encoder, hybrid)"),
+    (("--estimators", "paper,hybrid,paper"),
+     "--compare: 'paper' is named 2 times (each estimator runs once)"),
     # a bad name is named before a flag that only some estimators read
     (("--estimators", "x", "--lr", "0.1"), "--compare: 'x' is not an estimator (paper, encoder, hybrid)"),
 ])
@@ -120,6 +123,19 @@ def test_fit_pb_does_not_offer_a_resume_for_a_trial_the_safety_layer_ended(run_c
         "a finished trial: trial_000")
 
 
+def test_fit_pb_says_which_fits_come_from_a_trial_recorded_in_part(capsys, tmp_path, model_file):
+    data = dataset_with_unrecorded_trials(tmp_path / "d.h5", {
+        "trial_000": (30, "complete"), "trial_001": (12, "interrupted")})
+    out = tmp_path / "fits.json"
+    assert cli.main(["fit-pb", str(data), "--model", str(model_file), "--out", str(out)]) == 0
+    lines = {line.split(" ")[0]: line for line in capsys.readouterr().out.splitlines()}
+    note = "a partial trial: 12 of its 30 steps recorded (status 'interrupted')"
+    assert "partial" not in lines["trial_000"] and lines["trial_001"].endswith(f"; {note}")
+    fits = {fit["recording"]: fit for fit in json.loads(out.read_text())["fits"]}
+    assert "partial" not in fits["trial_000"] and fits["trial_001"]["transitions"] < 12
+    assert fits["trial_001"]["partial"] == note
+
+
 # --- hw twin --out: a file, never a folder or an input ---------------------------------------------------
 
 @pytest.fixture
@@ -149,6 +165,27 @@ def test_hw_twin_out_onto_its_own_wipe_config_is_refused(run_cli, tmp_path, no_t
     assert code == 2 and err == (f"ttnpb: error: --out {wipe}: is the input file {wipe}, which writing it "
                                  "would destroy; choose another --out")
     assert wipe.read_text() == "controller: {}\n"
+
+
+@pytest.mark.parametrize(("argv", "example"), [
+    (("hw", "twin", "--duration", "0.1"), "twin.yaml"),
+    (("collect", "--backend", "sim", "--surfaces", "desk", "--steps", "5"), "dataset.h5"),
+    (("train", "data.h5"), "ttnpb.pt"),
+    (("train-encoder", "m.pt", "data.h5"), "ttnpb.encoder.pt"),
+    (("fit-pb", "--model", "m.pt", "data.h5"), "fits.json"),
+    (("data", "import", "folder"), "dataset.h5"),
+])
+def test_an_output_file_named_as_a_folder_is_refused_while_parsing(capsys, tmp_path, no_twin, argv, example):
+    """``--out newdir/`` (a trailing separator) names a folder: refused before any work, where Path would
+    have dropped the separator and written a file called ``newdir``."""
+    folder = f"{tmp_path / 'newdir'}/"
+    with pytest.raises(SystemExit) as stop:
+        cli.main([*argv, "--out", folder])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert stop.value.code == 2
+    assert last.endswith(f"argument --out: {folder!r} ends in '/', which names a folder; name the file to "
+                         f"write, e.g. {folder}{example}")
+    assert list(tmp_path.iterdir()) == []
 
 
 # --- collect: the printed resume command runs the same collection ----------------------------------------

@@ -446,6 +446,7 @@ def test_bad_presets_and_configs_name_what_is_wrong(tmp_path):
     ("curved: {pictures: [wave, wave]}", r"curved.pictures = \['wave', 'wave'\]: values repeat"),
     ("curved: {basic_steps: 0}", r"curved.basic_steps = 0: expected a positive integer"),
     ("curved: {surface: plastic}", r"curved.surface = 'plastic': the model must be trained on it"),
+    ("curved: {surface: velvet}", r"curved.surface = 'velvet': unknown surface 'velvet'; valid names are"),
     ("curved: {colour: red}", r"curved.*colour"),
 ])
 def test_bad_encoder_comparison_and_curved_settings_fail_in_one_line(tmp_path, yaml, message):

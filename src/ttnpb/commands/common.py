@@ -6,7 +6,7 @@ import argparse
 import contextlib
 import json
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 from ttnpb.config import WipeConfig, check_count, check_seed
@@ -97,6 +97,21 @@ def make_output_folder(out: Path) -> None:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise TTNPBError(f"--out {out}: cannot create the folder ({err.strerror})") from None
+
+
+def output_file_argument(example: str) -> Callable[[str], Path]:
+    """The argparse ``type`` of a flag that names a file to write (``example``: a file name for the
+    message, e.g. ``ttnpb.pt``). A name that ends in a path separator names a folder: ``Path`` would drop
+    the separator and the command would write a file of the folder's name, so it is refused while the
+    arguments are parsed, before any work."""
+    def parse(text: str) -> Path:
+        if text.endswith(("/", os.sep)):
+            raise argparse.ArgumentTypeError(f"{text!r} ends in {text[-1]!r}, which names a folder; name the "
+                                             f"file to write, e.g. {text}{example}")
+        return Path(text)
+
+    parse.__name__ = "output file"  # argparse names the type by it in its messages
+    return parse
 
 
 def check_output_file(flag: str, out: Path, *inputs: Path | None) -> None:

@@ -11,6 +11,7 @@ from ttnpb.commands.common import (
     add_backend_arguments,
     add_executor_arguments,
     executor_from_args,
+    output_file_argument,
     ray_arguments,
     sim_config_from_args,
     wipe_config_from_args,
@@ -39,7 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--sigmas", default="both", choices=("both", "large", "small"),
                          help="random-walk step sizes (σ_θ, σ_z): large (10, 30), small (3, 10), or both")
     collect.add_argument("--steps", type=int, default=1000, help="control steps per trial (5 Hz)")
-    collect.add_argument("--out", type=Path, required=True, help="the HDF5 file to write")
+    collect.add_argument("--out", type=output_file_argument("dataset.h5"), required=True,
+                         help="the HDF5 file to write")
     collect.add_argument("--seed", type=int, default=0, help="collection seed (each trial's derives from it)")
     collect.add_argument("--resume", action="store_true",
                          help="continue --out to the requested length (after a kill or Ctrl-C)")
@@ -81,7 +83,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "attributes), for training.")
     imp.add_argument("folder", type=Path, metavar="DIR")
     imp.add_argument("--format", choices=("lerobot",), default="lerobot", help="input format")
-    imp.add_argument("--out", type=Path, required=True, metavar="FILE", help="new dataset file")
+    imp.add_argument("--out", type=output_file_argument("dataset.h5"), required=True, metavar="FILE",
+                     help="new dataset file")
     imp.set_defaults(func=run_import)
 
 

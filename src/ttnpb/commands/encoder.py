@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ttnpb.commands.common import check_output_file
+from ttnpb.commands.common import check_output_file, output_file_argument
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Written beside MODEL (ttnpb.pt -> ttnpb.encoder.pt) unless --out is given.")
     parser.add_argument("model", type=Path, metavar="MODEL", help="model file from ttnpb train")
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="the dataset the model was trained on")
-    parser.add_argument("--out", type=Path, default=None, help="encoder file (default: beside MODEL)")
+    parser.add_argument("--out", type=output_file_argument("ttnpb.encoder.pt"), default=None,
+                        help="encoder file (default: beside MODEL)")
     parser.add_argument("--window", type=int, default=None,
                         help="longest history [transitions] (10; at most the longest run of "
                         "training transitions in the dataset)")

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ttnpb.arm.pose import start_pose
+from ttnpb.commands.common import output_file_argument
 from ttnpb.config import WipeConfig
 from ttnpb.errors import TTNPBError
 from ttnpb.files import atomic_write_text
@@ -60,7 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Runs until Ctrl-C or --duration. Faults can be injected to see the watchdog act.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     twin.add_argument("--surface", default="desk", help="preset name or surface YAML")
-    twin.add_argument("--out", type=Path, default=None, metavar="HW_YAML", help="also write the hw.yaml here")
+    twin.add_argument("--out", type=output_file_argument("twin.yaml"), default=None, metavar="HW_YAML",
+                      help="also write the hw.yaml here")
     twin.add_argument("--encoding", choices=("hex", "list"), default="hex",
                       help="XELA data encoding: hex (server 1.7.6) or list (1.7.7)")
     twin.add_argument("--port", type=int, default=0, help="skin server's TCP port; 0 picks a free one")

@@ -15,7 +15,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from ttnpb.commands.common import add_executor_arguments, check_output_file, executor_from_args
+from ttnpb.commands.common import (
+    add_executor_arguments,
+    check_output_file,
+    executor_from_args,
+    output_file_argument,
+)
 from ttnpb.config import check_count
 from ttnpb.errors import TTNPBError
 from ttnpb.model.features import POSITION_FEATURES
@@ -45,7 +50,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the last part of each trial held out for validation and early stopping. The model file is "
         "written atomically; a resume checkpoint beside it lets --resume continue an interrupted run.")
     train.add_argument("dataset", type=Path, metavar="DATASET", help="HDF5 file written by ttnpb collect")
-    train.add_argument("--out", type=Path, required=True, help="model file to write, e.g. models/ttnpb.pt")
+    train.add_argument("--out", type=output_file_argument("ttnpb.pt"), required=True,
+                       help="model file to write, e.g. models/ttnpb.pt")
     train.add_argument("--config", type=Path, default=None, metavar="YAML",
                        help="TrainConfig fields (network: nested); flags below override it")
     for flag, (_, kind, help_text) in _TRAIN_FLAGS.items():

@@ -16,6 +16,7 @@ from ttnpb.commands.common import (
     add_executor_arguments,
     check_output_file,
     executor_from_args,
+    output_file_argument,
     recording_summary,
     refuse_parallel_flags,
     refuse_unread,
@@ -195,15 +196,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.add_argument("--model", type=Path, required=True, help="model file from ttnpb train")
     fit.add_argument("--trial", action="append", default=None, metavar="NAME",
                      help="fit only this trial of a dataset (repeatable)")
-    fit.add_argument("--out", type=Path, default=None, metavar="JSON", help="also write the fits here")
+    fit.add_argument("--out", type=output_file_argument("fits.json"), default=None, metavar="JSON",
+                     help="also write the fits here")
     fit.set_defaults(func=run_fit_pb)
 
 
 def check_comparison_settings(args: argparse.Namespace) -> None:
     """Refuse --compare's bad settings all at once, before the model loads, in one line that names each
-    one with its flag and what it must be: every name of --estimators that is not an estimator (or a list
-    that names none), --steps, --seeds and --workers below 1, --constant-steps and --unseen-steps of no
-    more than the approach's steps (whose alarms are not counted), and a --change that is not FROM:TO."""
+    one with its flag and what it must be: every name of --estimators that is not an estimator or that it
+    names twice (or a list that names none), --steps, --seeds and --workers below 1, --constant-steps and
+    --unseen-steps of no more than the approach's steps (whose alarms are not counted), and a --change that
+    is not FROM:TO."""
     from ttnpb.experiments.recognition import APPROACH_STEPS, RecognitionError
     from ttnpb.model.recognition import ESTIMATORS
 
@@ -213,6 +216,8 @@ def check_comparison_settings(args: argparse.Namespace) -> None:
         problems.append(f"--estimators {args.estimators!r} names no estimator ({', '.join(ESTIMATORS)})")
     problems += [f"{name!r} is not an estimator ({', '.join(ESTIMATORS)})"
                  for name in dict.fromkeys(names) if name not in ESTIMATORS]
+    problems += [f"{name!r} is named {names.count(name)} times (each estimator runs once)"
+                 for name in dict.fromkeys(names) if names.count(name) > 1]
     for flag, value in (("--steps", args.steps), ("--seeds", args.seeds), ("--workers", args.workers)):
         if value < 1:
             problems.append(f"{flag} {value}: expected at least 1")
@@ -441,6 +446,19 @@ def _missing_trials_message(path: Path, missing: list[str], recorded: list[str])
             f"it was collected with) to record {them}, or pick a finished trial: {choice}")
 
 
+def _partial_trial(recording) -> str | None:
+    """What part of a dataset trial was recorded, when its collection did not finish it (interrupted, or
+    stopped on a safety limit): its PB is fitted on those steps, and the printout and the JSON say so. None
+    for a complete trial or a run's log."""
+    from ttnpb.data.dataset import STATUS_COMPLETE
+    from ttnpb.data.trial import Trial
+
+    if not isinstance(recording, Trial) or recording.attrs.get("status") == STATUS_COMPLETE:
+        return None
+    return (f"a partial trial: {len(recording)} of its {recording.attrs.get('steps_requested', '?')} steps "
+            f"recorded (status {recording.attrs.get('status')!r})")
+
+
 def run_fit_pb(args: argparse.Namespace) -> int:
     from ttnpb.execution import pin_torch_to_one_thread
     from ttnpb.experiments.evaluation import pb_pca, project_pbs, surface_positions
@@ -468,11 +486,15 @@ def run_fit_pb(args: argparse.Namespace) -> int:
                      "pc": pc.tolist(), "nearest": fit.nearest, "distances": fit.distances,
                      "loss": fit.loss, "loss_at_zero": fit.loss_at_zero, "transitions": fit.transitions,
                      "at_bound": fit.at_bound})
+        partial = _partial_trial(recording)
+        if partial:
+            fits[-1]["partial"] = partial
         recorded = f" (recorded on {surface})" if surface else ""
         print(f"{name}{recorded}: PB ({fit.pb[0]:.4f}, {fit.pb[1]:.4f}), PC ({pc[0]:+.3f}, {pc[1]:+.3f}), "
               f"nearest {fit.nearest}; loss {fit.loss:.4g} (p = 0: {fit.loss_at_zero:.4g}) over "
               f"{fit.transitions} transitions"
-              + ("; at the edge of the box around the trained PBs" if fit.at_bound else ""))
+              + ("; at the edge of the box around the trained PBs" if fit.at_bound else "")
+              + (f"; {partial}" if partial else ""))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         payload = {"model": str(args.model), "data": str(args.data),

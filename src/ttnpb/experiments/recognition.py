@@ -714,6 +714,8 @@ def compare_estimators(model_path: str | Path, out_dir: str | Path, *, encoder_p
     unseen_steps = constant_steps if unseen_steps is None else unseen_steps
     problems = [f"estimator {name!r}: expected one of {', '.join(ESTIMATORS)}"
                 for name in dict.fromkeys(estimators) if name not in ESTIMATORS]
+    problems += [f"estimator {name!r}: named {list(estimators).count(name)} times (each runs once)"
+                 for name in dict.fromkeys(estimators) if list(estimators).count(name) > 1]
     problems += [f"{name} {value}: expected at least 1" for name, value in
                  (("seeds", seeds), ("change_at", change_at), ("change_steps", change_steps)) if value < 1]
     problems += [f"{name} {value}: expected more than {APPROACH_STEPS} (the approach's steps count no alarms)"

@@ -352,6 +352,7 @@ class ReproduceConfig:
                             ("comparison.change_from", self.comparison.change_from),
                             ("comparison.change_to", self.comparison.change_to),
                             *((("curved.surface", self.curved.surface),) if self.curved.enabled else ())):
+            _check_surfaces(where, name)  # an unknown name is named as such, not as an untrained one
             if name not in trained:
                 raise ConfigError(f"{where} = {name!r}: the model must be trained on it; collect.surfaces "
                                   f"is {list(self.collect.surfaces)}")
