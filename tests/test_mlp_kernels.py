@@ -99,15 +99,27 @@ def test_unknown_kernels_are_a_one_line_config_error() -> None:
 
 
 @needs_onednn
-def test_training_on_either_kernels_learns_alike_and_leaves_aten_in_effect(tmp_path: Path) -> None:
+def test_training_on_either_kernels_learns_alike_and_leaves_aten_in_effect(tmp_path: Path,
+                                                                           monkeypatch) -> None:
+    calls = []
+    onednn_linear = kernels_module._onednn_linear
+
+    def counted(*args):
+        calls.append(args[-1])
+        return onednn_linear(*args)
+
+    monkeypatch.setattr(kernels_module, "_onednn_linear", counted)
     trials = make_trials(steps=120)
     aten = train_on_trials(trials, tmp_path / "aten.pt", replace(TINY, mlp_kernels="aten"), progress=False)
+    assert calls == []  # ATen's training never reaches oneDNN's fused linear
     onednn = train_on_trials(trials, tmp_path / "onednn.pt", TINY, progress=False)
+    assert "tanh" in calls and "none" in calls  # the fused forwards and the backward's products ran
     assert TrainConfig().mlp_kernels == "onednn"
     assert kernels_in_effect() == "aten"  # the returned models predict on ATen's modules
     first, second = aten.metadata["history"]["validation"], onednn.metadata["history"]["validation"]
-    assert first != second  # other round-off ...
-    assert second == pytest.approx(first, rel=1e-3)  # ... the same training, two epochs in
+    # the same training, two epochs in; whether the two round-offs part in the validation's figures at
+    # this size depends on the CPU (on an AVX2 EPYC they agreed to the last digit), so it is not asserted
+    assert second == pytest.approx(first, rel=1e-3)
     assert load_model(tmp_path / "onednn.pt").config.mlp_kernels == "onednn"
 
 
