@@ -22,7 +22,7 @@ from ttnpb.perception import (
     fit_errors,
     fit_surface,
     load_point_cloud,
-    path_region,
+    path_footprint,
     scan_surface,
 )
 from ttnpb.perception.depth_camera import add_depth_noise, depth_to_points
@@ -79,13 +79,13 @@ def test_bad_camera_config(field: str, value: object) -> None:
 
 @pytest.mark.parametrize("shape", ["cylinder", "wave", "tilted", "bowl"])
 def test_fit_meets_the_aims_on_a_noisy_cloud(shape: str) -> None:
-    fitted = fit_surface(_synthetic_cloud(shape, noise=1.0), path_region(PATH))
+    fitted = fit_surface(_synthetic_cloud(shape, noise=1.0), path_footprint(PATH))
     errors = fit_errors(fitted, _truth(shape), PATH)
     assert errors.height_max < 1.0 and errors.normal_max < 2.0
 
 
 def test_fit_of_a_wrong_surface_shows_its_error() -> None:
-    fitted = fit_surface(_synthetic_cloud("cylinder", noise=0.0), path_region(PATH))
+    fitted = fit_surface(_synthetic_cloud("cylinder", noise=0.0), path_footprint(PATH))
     errors = fit_errors(fitted, _truth(None), PATH)  # against the flat sheet: the cylinder's drop
     assert errors.height_max > 4.0 and errors.normal_max > 14.0
 
@@ -93,18 +93,18 @@ def test_fit_of_a_wrong_surface_shows_its_error() -> None:
 def test_fit_needs_points_over_the_whole_path() -> None:
     cloud = _synthetic_cloud("wave", noise=0.5)
     with pytest.raises(SurfaceFitError, match="does not cover the wiping path"):
-        fit_surface(cloud[cloud[:, 1] < -70.0], path_region(PATH))
+        fit_surface(cloud[cloud[:, 1] < -70.0], path_footprint(PATH))
     with pytest.raises(SurfaceFitError, match=r"points have shape \(5, 2\), expected \(N, 3\)"):
-        fit_surface(np.zeros((5, 2)), path_region(PATH))
+        fit_surface(np.zeros((5, 2)), path_footprint(PATH))
     with pytest.raises(SurfaceFitError, match="0 points, where the fit needs at least 40: the camera saw too "
                        "little"):  # e.g. a surface beyond the camera's max_depth
-        fit_surface(np.zeros((0, 3)), path_region(PATH))
+        fit_surface(np.zeros((0, 3)), path_footprint(PATH))
     with pytest.raises(ConfigError, match="degree"):
         FitConfig(degree=5)
 
 
 def test_fitted_surface_file_round_trip_and_bad_file(tmp_path: Path) -> None:
-    fitted = fit_surface(_synthetic_cloud("tilted", noise=0.5), path_region(PATH))
+    fitted = fit_surface(_synthetic_cloud("tilted", noise=0.5), path_footprint(PATH))
     loaded = FittedSurface.load(fitted.save(tmp_path / "surface.npz"))
     assert np.array_equal(loaded.heights, fitted.heights)
     assert np.allclose(loaded.normal(190.0, -50.0), fitted.normal(190.0, -50.0))
@@ -236,15 +236,15 @@ def test_fit_drops_non_finite_rows_as_the_cloud_loader_does() -> None:
     damaged[1::50, 1] = np.inf
     damaged[2::50, 2] = np.nan
     kept = np.all(np.isfinite(damaged), axis=1)
-    fitted = fit_surface(damaged, path_region(PATH))
+    fitted = fit_surface(damaged, path_footprint(PATH))
     assert np.all(np.isfinite(fitted.heights))
-    assert np.array_equal(fitted.heights, fit_surface(cloud[kept], path_region(PATH)).heights)
+    assert np.array_equal(fitted.heights, fit_surface(cloud[kept], path_footprint(PATH)).heights)
     no_heights = np.column_stack([cloud[:, :2], np.full(len(cloud), np.nan)])
     message = ("0 points, where the fit needs at least 40: the camera saw too little of the surface (check "
                "its pose and max_depth, or a cloud's frame and units); "
                f"{len(cloud)} of {len(cloud)} rows had a NaN or infinite coordinate")
     with pytest.raises(SurfaceFitError, match=f"^{re.escape(message)}$"):
-        fit_surface(no_heights, path_region(PATH))
+        fit_surface(no_heights, path_footprint(PATH))
 
 
 _REGION_MESSAGE = ("expected (x_min, x_max, y_min, y_max), four finite numbers [mm] with x_min < x_max and "
@@ -263,10 +263,10 @@ def test_fit_refuses_a_bad_region(region: tuple) -> None:
 def test_fit_refuses_ragged_points_and_a_config_that_is_no_fit_config() -> None:
     with pytest.raises(SurfaceFitError, match=re.escape("points: ragged (rows of different lengths), "
                                                         "expected an array of numbers")):
-        fit_surface([[1.0, 2.0, 3.0], [1.0, 2.0]], path_region(PATH))
+        fit_surface([[1.0, 2.0, 3.0], [1.0, 2.0]], path_footprint(PATH))
     for config in ({"radius": 3.0}, {}):  # {} is falsy: it must not pass for the default
         with pytest.raises(ConfigError, match=re.escape(f"config = {config!r}: expected a FitConfig")):
-            fit_surface(np.zeros((50, 3)), path_region(PATH), config)  # type: ignore[arg-type]
+            fit_surface(np.zeros((50, 3)), path_footprint(PATH), config)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [
@@ -353,7 +353,7 @@ def test_rendered_depth_camera_fit_meets_the_aims(shape: str) -> None:
     camera = DepthCameraConfig()
     assert depth.shape == (camera.height, camera.width)
     assert 0.005 < np.mean(np.isnan(depth)) < 0.02  # the dropout
-    errors = fit_errors(fit_surface(points, path_region(PATH)), _truth(shape), PATH)
+    errors = fit_errors(fit_surface(points, path_footprint(PATH)), _truth(shape), PATH)
     assert errors.height_max < 1.0 and errors.normal_max < 2.0
 
 

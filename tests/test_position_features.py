@@ -264,7 +264,7 @@ def test_the_mpc_reads_the_surface_paths_tilt_on_the_simulated_cylinder(oriented
     from ttnpb.config import PathConfig, WipeConfig
     from ttnpb.control.surface_path import SurfacePath
     from ttnpb.experiments.control import run_control
-    from ttnpb.perception import fit_surface, path_region
+    from ttnpb.perception import fit_surface, path_footprint
     from ttnpb.sim.config import SimConfig
     from ttnpb.sim.materials import get_surface
     from ttnpb.sim.model_builder import place_shape
@@ -274,7 +274,7 @@ def test_the_mpc_reads_the_surface_paths_tilt_on_the_simulated_cylinder(oriented
     truth = place_shape(SimConfig(), get_surface("foam"), get_shape("cylinder"))
     x, y = np.meshgrid(np.arange(150.0, 230.0, 1.0), np.arange(-135.0, 8.0, 1.0))
     path = SurfacePath(fit_surface(np.column_stack([x.ravel(), y.ravel(), truth.height(x, y).ravel()]),
-                                   path_region(PathConfig())))
+                                   path_footprint(PathConfig())))
     seen: list[np.ndarray] = []
     build = mpc_module.position_features
 

@@ -18,7 +18,7 @@ from ttnpb.control.surface_path import (
     normal_offset,
     normal_tilt,
 )
-from ttnpb.perception import fit_surface, path_region
+from ttnpb.perception import fit_surface, path_footprint
 from ttnpb.robot.base import Observation
 from ttnpb.robot.sim import SimRobot
 from ttnpb.sim.config import SimConfig
@@ -32,7 +32,7 @@ def _fitted(shape: str):  # noqa: ANN202 (FittedSurface)
     truth = place_shape(SimConfig(), get_surface("foam"), get_shape(shape))
     x, y = np.meshgrid(np.arange(150.0, 230.0, 1.0), np.arange(-135.0, 8.0, 1.0))
     cloud = np.column_stack([x.ravel(), y.ravel(), truth.height(x, y).ravel()])
-    return fit_surface(cloud, path_region(PathConfig()))
+    return fit_surface(cloud, path_footprint(PathConfig()))
 
 
 @pytest.mark.parametrize("normal", [(0.0, 0.0, 1.0), (0.0, -0.26, 0.97), (0.2, 0.1, 0.97), (-0.3, 0.3, 0.9)])

@@ -114,12 +114,15 @@ def output_file_argument(example: str) -> Callable[[str], Path]:
     return parse
 
 
-def check_output_file(flag: str, out: Path, *inputs: Path | None) -> None:
+def check_output_file(flag: str, out: Path, *inputs: Path | None, needed: str = "a file",
+                      example: str | None = None) -> None:
     """Refuse the output file ``out`` (the command's ``flag``) before any work is done if it is a folder
     (the work would be lost when the file is written at the end) or the same file as one of ``inputs``,
-    the files the command reads (None: not given), which writing it would destroy."""
+    the files the command reads (None: not given), which writing it would destroy. ``needed`` names the
+    file in the message, and ``example`` (a file name) suggests one inside the folder."""
     if out.is_dir():
-        raise TTNPBError(f"{flag} {out}: is a folder, where a file is needed")
+        suggestion = f" (e.g. {flag} {out / example})" if example else ""
+        raise TTNPBError(f"{flag} {out}: is a folder, where {needed} is needed{suggestion}")
     for path in inputs:
         if path is not None and out.exists() and path.exists() and os.path.samefile(out, path):
             raise TTNPBError(f"{flag} {out}: is the input file {path}, which writing it would destroy; "

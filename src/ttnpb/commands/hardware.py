@@ -192,12 +192,10 @@ def check_twin_output(args: argparse.Namespace) -> None:
     surface YAML), which writing it would destroy."""
     from ttnpb.commands.common import check_output_file
 
-    if args.out.is_dir():
-        raise TTNPBError(f"--out {args.out}: is a folder, where the hw.yaml file to write is needed (e.g. "
-                         f"--out {args.out / 'twin.yaml'})")
     surface = Path(args.surface)
     check_output_file("--out", args.out, args.sim_config, args.wipe_config,
-                      surface if surface.is_file() else None)
+                      surface if surface.is_file() else None, needed="the hw.yaml file to write",
+                      example="twin.yaml")
 
 
 def run_twin(args: argparse.Namespace) -> int:

@@ -61,14 +61,14 @@ def run_scan(args: argparse.Namespace) -> int:
         fit_errors,
         fit_surface,
         load_point_cloud,
-        path_region,
+        path_footprint,
         scan_surface,
     )
     from ttnpb.perception.surface_fit import FitConfig
 
     wipe = wipe_config_from_args(args)
     fit_config = FitConfig()
-    report: dict = {"path_region_mm": list(path_region(wipe.path, fit_config.margin))}
+    report: dict = {"path_region_mm": list(path_footprint(wipe.path, fit_config.margin))}
     truth = None
     if args.points is not None:
         points = load_point_cloud(args.points, units=args.units, transform=args.transform)
@@ -88,7 +88,7 @@ def run_scan(args: argparse.Namespace) -> int:
         report.update(source="simulated depth camera", surface=surface.name,
                       shape=None if shape is None else shape.name, seed=args.seed)
     # the fit first: points it refuses (too few, none on the path) leave no output folder behind
-    fitted = fit_surface(points, path_region(wipe.path, fit_config.margin), fit_config)
+    fitted = fit_surface(points, path_footprint(wipe.path, fit_config.margin), fit_config)
     make_output_folder(args.out)
     if depth is not None:
         np.save(args.out / "depth.npy", depth.astype(np.float32))

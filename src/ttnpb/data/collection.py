@@ -105,7 +105,7 @@ def _curved_surface(item: str, sim_config: SimConfig | None, wipe_config: WipeCo
     """``material@shape``: the sheet scanned by the simulated depth camera and fitted over the path."""
     import dataclasses as dc
 
-    from ttnpb.perception import fit_surface, path_region, scan_surface
+    from ttnpb.perception import fit_surface, path_footprint, scan_surface
     from ttnpb.sim.materials import get_surface
     from ttnpb.sim.shapes import get_shape
 
@@ -113,7 +113,7 @@ def _curved_surface(item: str, sim_config: SimConfig | None, wipe_config: WipeCo
     spec, shape = get_surface(material), get_shape(shape_name)
     assert shape is not None
     _, points = scan_surface(spec, shape, sim_config=sim_config, seed=seed)
-    fitted = fit_surface(points, path_region(wipe_config.path))
+    fitted = fit_surface(points, path_footprint(wipe_config.path))
     shape_params = ({f.name: getattr(shape, f.name) for f in dc.fields(shape)} if dc.is_dataclass(shape)
                     else {"heightfield": repr(shape)})
     params = {**to_dict(spec), "shape": {"type": type(shape).kind, **shape_params}}
@@ -477,13 +477,14 @@ def collect_dataset(
         raise CollectionError("resume and overwrite exclude each other: continue the file or record afresh")
     if backend != "sim" and (workers > 1 or executor is not None):
         raise CollectionError(f"workers = {workers}: backend {backend!r} is one real arm; use workers=1")
-    if backend == "sim" and sim_config is None:
-        from ttnpb.sim.config import SimConfig
+    if backend == "sim":
+        if sim_config is None:
+            from ttnpb.sim.config import SimConfig
 
-        sim_config = SimConfig()
-    if backend == "sim":  # a path the surface patch does not cover fails here, before the file exists
+            sim_config = SimConfig()
+        # a path the surface patch does not cover fails here, before the output file exists
         sim_config.check_path_on_patch(wipe_config.path)
-    if backend != "sim":
+    else:
         # a missing or bad hardware config fails here, before the output file exists
         create_robot(backend, hardware_config=hardware_config)
     resolved_surfaces = _resolve_surfaces(surfaces, backend, sim_config, wipe_config, int(seed))

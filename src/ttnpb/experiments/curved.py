@@ -154,7 +154,7 @@ def _shape_unit(job: ShapeJob) -> dict[str, Any]:
     from ttnpb.config import WipeConfig
     from ttnpb.control.loop import ConstantInput, run_wipe
     from ttnpb.control.surface_path import SurfacePath
-    from ttnpb.perception import RenderError, fit_errors, fit_surface, path_region, scan_surface
+    from ttnpb.perception import RenderError, fit_errors, fit_surface, path_footprint, scan_surface
     from ttnpb.robot.sim import SimRobot
     from ttnpb.sim.config import SimConfig
     from ttnpb.sim.materials import get_surface
@@ -173,7 +173,7 @@ def _shape_unit(job: ShapeJob) -> dict[str, Any]:
         return {}
     wipe = WipeConfig()
     threshold = wipe.safety.contact_threshold
-    fitted = fit_surface(points, path_region(wipe.path))
+    fitted = fit_surface(points, path_footprint(wipe.path))
     fitted.save(out / "surface.npz")
     truth = place_shape(SimConfig(), get_surface(job.surface), shape)
     result: dict[str, Any] = {"fit": fit_errors(fitted, truth, wipe.path).as_dict(), "runs": {}}

@@ -88,6 +88,16 @@ def _check_names(where: str, values: Sequence[Any], allowed: Sequence[Any] | Non
 _YAML = (".yaml", ".yml")
 
 
+def _material_and_shape(name: str, curved: bool) -> tuple[str, str]:
+    """(material, shape) of a surface setting: ``material@shape`` where ``curved`` (collect's surfaces,
+    a curved sheet), else the whole name and ""."""
+    text = name.strip()
+    if not curved:
+        return text, ""
+    material, _, shape = text.partition("@")
+    return material, shape
+
+
 def _surface_problem(name: Any, curved: bool = False) -> str | None:
     """Why the simulator would refuse the surface ``name`` (the message of
     :func:`ttnpb.sim.materials.get_surface`, and with ``curved`` of :func:`ttnpb.sim.shapes.get_shape` for
@@ -100,7 +110,7 @@ def _surface_problem(name: Any, curved: bool = False) -> str | None:
     if not isinstance(name, str):
         return None
     text = name.strip()
-    material, _, shape = text.partition("@") if curved else (text, "", "")
+    material, shape = _material_and_shape(text, curved)
     try:
         if not material.endswith(_YAML):
             get_surface(material)
@@ -342,6 +352,8 @@ class ReproduceConfig:
         check_field_types(self, "")
         check_count("prediction_seeds", self.prediction_seeds)
         check_count("replicas", self.replicas)
+        if self.curved.enabled:  # the other sections check their own surfaces; an unknown one is named so
+            _check_surfaces("curved.surface", self.curved.surface)
         trained = set(self.collect.surfaces)
         overlap = sorted(set(self.pb_value.unseen) & trained)
         if overlap:
@@ -352,7 +364,6 @@ class ReproduceConfig:
                             ("comparison.change_from", self.comparison.change_from),
                             ("comparison.change_to", self.comparison.change_to),
                             *((("curved.surface", self.curved.surface),) if self.curved.enabled else ())):
-            _check_surfaces(where, name)  # an unknown name is named as such, not as an untrained one
             if name not in trained:
                 raise ConfigError(f"{where} = {name!r}: the model must be trained on it; collect.surfaces "
                                   f"is {list(self.collect.surfaces)}")
@@ -766,7 +777,7 @@ def check_surface_files(config: ReproduceConfig) -> None:
                  ("comparison.change_to", [config.comparison.change_to], False)]
     for where, names, curved in keys:
         for name in names:
-            material, _, shape = name.strip().partition("@") if curved else (name.strip(), "", "")
+            material, shape = _material_and_shape(name, curved)
             try:
                 if material.endswith(_YAML):
                     surface_ref(material)

@@ -9,7 +9,7 @@ from ttnpb.perception.surface_fit import (
     fit_errors,
     fit_surface,
 )
-from ttnpb.sim.config import path_footprint as path_region  # the pad's region on the wiping path
+from ttnpb.sim.config import path_footprint  # the pad's region on the wiping path, where a fit goes
 
 __all__ = [
     "DepthCameraConfig",
@@ -21,6 +21,6 @@ __all__ = [
     "fit_errors",
     "fit_surface",
     "load_point_cloud",
-    "path_region",
+    "path_footprint",
     "scan_surface",
 ]
