@@ -159,7 +159,8 @@ def test_workers_stop_when_the_collection_process_is_killed(wipe_yaml, tmp_path)
     process = subprocess.Popen([*CLI, *cli_args(out, wipe_yaml, 5000, "--workers", "2")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        wait_for_steps(out, "trial_001", 3, process)  # both workers are simulating
+        for trial in ("trial_000", "trial_001"):  # both workers are simulating, each with steps committed
+            wait_for_steps(out, trial, 3, process)
         workers = [pid for pid in child_processes(process.pid) if "spawn_main" in cmdline(pid)]
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
