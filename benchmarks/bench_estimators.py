@@ -13,8 +13,9 @@ those of the steady state, where the buffer is full. With --refine-center or --r
 policy, ``hybrid*``, runs the hybrid with those settings (``RecognitionConfig``) beside the default one.
 With --breakdown, where the hybrid's step goes beyond the paper's, twice: its parts timed inside the
 timed steps (each part's calls wrapped in a clock, in the paper's policy too: the estimator's whole work on
-the new transition, the paper's update, the change detector's batched prediction, the encoder's two
-passes, the projection onto the disc, and the rest; medians over the steps), and the same parts timed alone
+the new transition, the paper's update, the change detector's batched prediction, the encoder's embedding
+of the new transition and its two PBs from the embeddings kept, the projection onto the disc, and the
+rest; medians over the steps), and the same parts timed alone
 on its final buffer (medians of repeated calls). Alone, a part runs with its data and code in the caches;
 inside the step the planner's work runs between the calls and each part costs more (docs/recognition.md).
 Without --model the paper-size TTNPB and the encoder have random weights (the cost does not depend on the
@@ -167,7 +168,8 @@ def _clock_parts(paper_estimator, hybrid_estimator, clocks: dict[str, StepClock]
     hybrid.wrap(hybrid_estimator, "add_transition", ESTIMATOR_STEP)
     hybrid.wrap(paper, "update", "the paper's update (3 epochs)")
     hybrid.wrap(paper, "newest_errors_for", "detector: prediction for 2 PBs")
-    hybrid.wrap(hybrid_estimator.encoder, "estimate", "encoder: both passes")
+    hybrid.wrap(hybrid_estimator.encoder, "embed", "encoder: the new transition's embedding")
+    hybrid.wrap(hybrid_estimator.encoder, "pb_of", "encoder: both PBs from the embeddings")
     hybrid.wrap(paper, "limit_to", "projection onto the disc")
 
 
@@ -180,10 +182,12 @@ def hybrid_parts(estimator, repeats: int) -> dict[str, float]:
     parts = {
         "the paper's update (3 epochs on the buffer)": paper.update,
         f"detector: prediction for 2 PBs over {rows} steps": lambda: paper.newest_errors_for(pbs, rows),
-        f"encoder: PB of the newest {recent} (the alternative)":
-            lambda: estimator.encoder.estimate(*paper.newest(recent)),
-        f"encoder: PB of the newest {window} (the window)":
-            lambda: estimator.encoder.estimate(*paper.newest(window)),
+        "encoder: the newest transition's embedding":
+            lambda: estimator.encoder.embed(*(part[None] for part in paper.newest_transition())),
+        f"encoder: PB of the newest {recent} from their embeddings (the alternative)":
+            lambda: estimator.encoder.pb_of(estimator._newest_embeddings(recent)),
+        f"encoder: PB of the newest {window} from their embeddings (the window)":
+            lambda: estimator.encoder.pb_of(estimator._newest_embeddings(window)),
         "projection onto the disc":
             lambda: paper.limit_to(estimator.refine_center_pb(), estimator.current_refine_radius()),
     }

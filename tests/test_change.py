@@ -93,18 +93,20 @@ def test_the_encoder_estimate_follows_the_encoder_and_an_alarm_drops_the_stale_b
     estimator = SwitchingEstimator(network, encoder, RecognitionConfig(confirm_change="none"), refine=False)
     for transition in _stream(40, 80.0, 0):
         estimator.add_transition(*transition)
+    # the PB of the embeddings the estimator kept, each made as its transition arrived, is the encoder's
+    # estimate of the buffer's newest window to the last bit (so the kept embeddings are the buffer's)
     buffer = estimator.paper.buffer()
     expected = encoder.estimate(*(buffer[k] for k in ("forces", "position", "u", "next_forces")))
-    np.testing.assert_allclose(estimator.pb, expected, rtol=1e-5)
+    np.testing.assert_array_equal(estimator.pb, expected.astype(np.float32))
     assert estimator.n_transitions == 30  # N_max
     # the next step fires, and the change-point estimate keeps the 4 newest transitions (the 3 and this one)
     _fire_at_the_next_transition(estimator)
     estimator.add_transition(*_stream(1, 80.0, 1)[0])
     assert estimator.alarms == [40]
     assert estimator.n_transitions == 4
-    buffer = estimator.paper.buffer()
+    buffer = estimator.paper.buffer()  # the embeddings kept are those of the 4 transitions kept
     expected = encoder.estimate(*(buffer[k] for k in ("forces", "position", "u", "next_forces")))
-    np.testing.assert_allclose(estimator.pb, expected, rtol=1e-5)
+    np.testing.assert_array_equal(estimator.pb, expected.astype(np.float32))
     assert len(estimator.history) == 42 and len(estimator.evidence) == 41
 
 

@@ -19,6 +19,7 @@ from ttnpb.model.encoder import (
     load_encoder,
     load_encoder_for,
     save_encoder,
+    transition_features,
 )
 from ttnpb.model.network import NetworkConfig
 from ttnpb.model.training import TrainConfig, train_on_trials
@@ -181,3 +182,52 @@ def test_a_model_trained_without_pb_is_refused(trained, tmp_path, capsys) -> Non
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "trained without PB" in err[0]
     assert not encoder_path_for(path).exists()
+
+
+def test_a_transitions_embedding_is_the_same_alone_and_in_a_window(fitted) -> None:
+    """The hybrid estimator embeds each transition once, as it arrives, and keeps it: the embedding of a
+    transition alone must be its row of a window's, and the PB of kept embeddings the window's estimate."""
+    encoder, _ = fitted
+    rng = np.random.default_rng(3)
+    n = QUICK.window
+    f = rng.normal(80, 30, (n, 72))
+    args = (f, rng.normal(0, 10, (n, 3)), rng.normal(0, 30, (n, 3)), f + rng.normal(0, 2, (n, 72)))
+    window = encoder.embed(*args)
+    assert window.shape == (n, QUICK.units) and window.dtype == np.float32
+    alone = np.concatenate([encoder.embed(*(a[i:i + 1] for a in args)) for i in range(n)])
+    np.testing.assert_array_equal(alone, window)
+    np.testing.assert_array_equal(encoder.pb_of(alone), encoder.estimate(*args))
+    # the compiled inference computes the PBEncoder module's function (to float32 round-off)
+    tensors = [torch.as_tensor(np.asarray(a, np.float32)) for a in args]
+    features = transition_features(encoder.network, *tensors)  # (n, 150)
+    with torch.no_grad():
+        expected = encoder.encoder(features[None])[0].double().numpy()
+    np.testing.assert_allclose(encoder.estimate(*args), expected, rtol=0, atol=1e-5)
+    with pytest.raises(EncoderInputError, match=r"embeddings of shape \(0, 32\)"):
+        encoder.pb_of(window[:0])
+
+
+def test_the_compiled_features_are_transition_features_to_the_last_bit(fitted) -> None:
+    encoder, _ = fitted
+    rng = np.random.default_rng(4)
+    f = rng.normal(80, 30, (4, 72)).astype(np.float32)
+    args = (f, rng.normal(0, 10, (4, 3)).astype(np.float32), rng.normal(0, 30, (4, 3)).astype(np.float32),
+            (f + rng.normal(0, 2, (4, 72))).astype(np.float32))
+    features = transition_features(encoder.network, *(torch.from_numpy(a) for a in args)).numpy()
+    encoder.estimate(*args)  # makes the compiled inference's arrays
+    inference = encoder._inference
+    assert inference is not None
+    again = (np.concatenate([*args[:3], args[3] - args[0]], axis=-1) - inference.mean) / inference.std
+    np.testing.assert_array_equal(again, features)
+
+
+def test_a_change_of_the_encoders_weights_is_seen_by_the_next_estimate(trained) -> None:
+    model, trials, _ = trained
+    encoder, _ = fit_encoder(model, trials, EncoderConfig(window=4, units=16, iterations=20, batch=16))
+    rng = np.random.default_rng(5)
+    f = rng.normal(80, 30, (4, 72))
+    args = (f, rng.normal(0, 10, (4, 3)), rng.normal(0, 30, (4, 3)), f + 1.0)
+    before = encoder.estimate(*args)
+    with torch.no_grad():
+        encoder.encoder.head[-1].bias.add_(0.25)  # in place: the compiled copies must be made again
+    np.testing.assert_allclose(encoder.estimate(*args), before + 0.25, rtol=0, atol=1e-5)

@@ -161,6 +161,36 @@ def test_compiled_detector_errors_equal_the_pytorch_code(predict_change: bool) -
         torch.testing.assert_close(moved_new, moved_old, rtol=0, atol=0.02 * float(moved_old.abs().max()))
 
 
+def test_the_detectors_pbs_side_by_side_give_each_the_error_it_gives_alone() -> None:
+    """kernels.newest_errors runs its K sequences side by side; each PB's error is the one it has alone, to
+    the last bit (each row's arithmetic is its own), whatever the PBs beside it."""
+    network = _pb_sensitive_network(True)
+    estimator = _compiled_and_plain_estimators(network)[0]
+    _feed_random_transitions([estimator], 12, seed=9, update=False)
+    pbs = torch.tensor([[0.0, 0.0], [0.4, -0.7], [-0.3, 0.2]])
+    together = estimator.newest_errors_for(pbs, 10)
+    alone = torch.cat([estimator.newest_errors_for(pb[None], 10) for pb in pbs])
+    assert torch.equal(together, alone)
+    assert len(set(together.tolist())) == 3  # three different errors, so no row was read for another
+
+
+def test_tanh_mlp_computes_linear_and_tanh_layers_row_by_row() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 7)).astype(np.float32)
+    weights = (rng.normal(size=(7, 6)).astype(np.float32), rng.normal(size=(6, 3)).astype(np.float32))
+    biases = (rng.normal(size=6).astype(np.float32), rng.normal(size=3).astype(np.float32))
+    hidden = np.tanh(x.astype(np.float64) @ weights[0] + biases[0])
+    expected = hidden @ weights[1] + biases[1]  # (5, 3) float64, the last layer without tanh
+    np.testing.assert_allclose(kernels.tanh_mlp(x, weights, biases, False), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(kernels.tanh_mlp(x, weights, biases, True), np.tanh(expected), rtol=1e-5,
+                               atol=1e-5)
+    whole = kernels.tanh_mlp(x, weights, biases, True)
+    for row in range(len(x)):  # a row alone gives its row of the batch, to the last bit
+        np.testing.assert_array_equal(kernels.tanh_mlp(x[row:row + 1].copy(), weights, biases, True),
+                                      whole[row:row + 1])
+    np.testing.assert_allclose(kernels.mean_of_rows(x), x.mean(0, keepdims=True), rtol=1e-6, atol=1e-7)
+
+
 def test_the_planner_and_the_estimator_use_the_kernels_by_default() -> None:
     network = _network(True)
     estimator = PBEstimator(network)

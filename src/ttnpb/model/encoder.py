@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from torch import nn
 from ttnpb import __version__
 from ttnpb.config import ConfigError, check_field_types, check_seed, from_dict, to_dict
 from ttnpb.errors import TTNPBError
+from ttnpb.model import kernels
 from ttnpb.model.checkpoint import (
     ModelFileError,
     TrainedModel,
@@ -47,6 +48,7 @@ from ttnpb.model.checkpoint import (
     read_torch_file,
 )
 from ttnpb.model.features import require_xyz
+from ttnpb.model.folded import storage_signature
 from ttnpb.model.network import TTNPB
 from ttnpb.sensor.layout import N_FORCE
 
@@ -101,23 +103,80 @@ class PBEncoder(nn.Module):
         return self.head(pooled)  # (B, 2)
 
 
+def _kernel_layers(layers: nn.Sequential) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...], bool]:
+    """The Linear layers of ``layers`` (each but perhaps the last followed by a Tanh) as
+    :func:`ttnpb.model.kernels.tanh_mlp` takes them: weights (in, out) and biases (out,), float32 copies,
+    and whether a Tanh follows the last Linear."""
+    modules = list(layers)
+    linear = [m for m in modules if isinstance(m, nn.Linear)]
+    expected = [kind for _ in linear for kind in (nn.Linear, nn.Tanh)]
+    if [type(m) for m in modules] not in (expected, expected[:-1]):
+        raise TypeError(f"the encoder's layers {[type(m).__name__ for m in modules]}: expected Linear "
+                        "layers each followed by Tanh (the last one perhaps not)")
+    weights = tuple(np.ascontiguousarray(m.weight.detach().float().numpy().T) for m in linear)
+    biases = tuple(np.ascontiguousarray(m.bias.detach().float().numpy()) for m in linear)
+    return weights, biases, isinstance(modules[-1], nn.Tanh)
+
+
+def feature_statistics(network: TTNPB) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean and std (150,) each of :func:`transition_features`' columns is normalised by: the TTNPB
+    normaliser's force, position, input and change statistics side by side."""
+    n = network.normalizer
+    names = ("force", "position", "input", "change")
+    return (torch.cat([getattr(n, f"{name}_mean") for name in names]),
+            torch.cat([getattr(n, f"{name}_std") for name in names]))
+
+
 def transition_features(network: TTNPB, forces: torch.Tensor, positions: torch.Tensor, inputs: torch.Tensor,
                         next_forces: torch.Tensor) -> torch.Tensor:
     """(..., 72) F_t, (..., 3) x_t [mm], (..., 3) u_t, (..., 72) F_{t+1} -> (..., 150), each part in the
-    TTNPB normaliser's units (the change in its ``change`` statistics)."""
-    n = network.normalizer
-    return torch.cat([n.encode("force", forces), n.encode("position", positions), n.encode("input", inputs),
-                      n.encode("change", next_forces - forces)], dim=-1)
+    TTNPB normaliser's units (the change in its ``change`` statistics): (value - mean) / std per column, as
+    the normaliser's ``encode`` computes it. :meth:`FittedEncoder.embed` computes the same float32
+    arithmetic in numpy (tests/test_encoder.py holds the two equal to the last bit)."""
+    mean, std = feature_statistics(network)  # (150,) each
+    return (torch.cat([forces, positions, inputs, next_forces - forces], dim=-1) - mean) / std
 
 
-def _first_non_finite(parts: Sequence[torch.Tensor]) -> str:
+def _float32_array(values: np.ndarray | torch.Tensor) -> np.ndarray:
+    """A float32 numpy array of ``values`` (a view of a float32 tensor's data, no copy)."""
+    if isinstance(values, torch.Tensor):
+        return (values if values.dtype == torch.float32 else values.float()).detach().numpy()
+    return np.asarray(values, np.float32)
+
+
+def _first_non_finite(parts: Sequence[np.ndarray]) -> str:
     """Where the first NaN or inf of the encoder's inputs (forces, positions, inputs, next_forces) lies."""
     for name, part in zip(("forces", "positions", "inputs", "next_forces"), parts, strict=True):
-        bad = (~torch.isfinite(part)).nonzero()
+        bad = np.argwhere(~np.isfinite(part))
         if len(bad):
             row, column = (int(i) for i in bad[0])
             return f"{name} hold NaN or inf (row {row} of the newest {len(part)}, column {column})"
     return "the normalised transitions overflow float32 (values too large)"
+
+
+@dataclass
+class _InferenceArrays:
+    """What :meth:`FittedEncoder.embed` and :meth:`FittedEncoder.pb_of` read: the features' statistics and
+    the two MLPs as :func:`ttnpb.model.kernels.tanh_mlp` takes them, float32 numpy copies, with the
+    storage and version of every tensor they were made from, so that a change of the weights or the
+    normaliser (in place, or new data) makes them again."""
+
+    mean: np.ndarray  # (150,) feature_statistics
+    std: np.ndarray  # (150,)
+    per_step: tuple  # (weights, biases, tanh_last) of PBEncoder.per_step
+    head: tuple  # the same of PBEncoder.head
+    sources: list[torch.Tensor]  # the encoder's parameters and the normaliser's buffers
+    signature: tuple
+
+    @classmethod
+    def of(cls, fitted: FittedEncoder) -> _InferenceArrays:
+        mean, std = (t.detach().float().numpy().copy() for t in feature_statistics(fitted.network))
+        sources = [*fitted.encoder.parameters(), *fitted.network.normalizer.buffers()]
+        return cls(mean, std, _kernel_layers(fitted.encoder.per_step), _kernel_layers(fitted.encoder.head),
+                   sources, storage_signature(sources))
+
+    def current(self) -> bool:
+        return storage_signature(self.sources) == self.signature
 
 
 @dataclass
@@ -128,34 +187,66 @@ class FittedEncoder:
     network: TTNPB  # the frozen TTNPB (its normaliser scales the features)
     trained_pbs: torch.Tensor  # (K, 2) the model's PBs at fitting time (a check against another model)
     metadata: dict[str, Any]
+    # what the compiled inference reads, made at its first use and again whenever the encoder's weights
+    # change (_InferenceArrays)
+    _inference: _InferenceArrays | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def window(self) -> int:
         return self.encoder.config.window
 
-    @torch.no_grad()
     def estimate(self, forces: np.ndarray | torch.Tensor, positions: np.ndarray | torch.Tensor,
                  inputs: np.ndarray | torch.Tensor, next_forces: np.ndarray | torch.Tensor) -> np.ndarray:
         """PB (2,) from the newest ``window`` of the transitions given, oldest first: forces (L, 72),
         positions (L, 3) [mm], inputs (L, 3), next_forces (L, 72); L >= 1 (older rows beyond the window
-        are ignored)."""
-        parts = [a.float() if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, np.float32))
-                 for a in (forces, positions, inputs, next_forces)]
-        # one list comparison (this runs twice in each step of the hybrid estimator): rows that do not
-        # match would be cut to the window below and paired up wrongly, without an error
-        shapes = [tuple(p.shape) for p in parts]
+        are ignored). ``pb_of(embed(...))``: the same PB, to the last bit, as the hybrid estimator's from
+        the embeddings it keeps of the same transitions."""
+        return self.pb_of(self.embed(forces, positions, inputs, next_forces))
+
+    def embed(self, forces: np.ndarray | torch.Tensor, positions: np.ndarray | torch.Tensor,
+              inputs: np.ndarray | torch.Tensor, next_forces: np.ndarray | torch.Tensor) -> np.ndarray:
+        """(n, U) float32: the per-transition MLP's output for each of the newest n = min(L, ``window``) of
+        the transitions given (as :meth:`estimate` takes them). The features are the float32 arithmetic of
+        :func:`transition_features`; the MLP runs as one compiled call
+        (:func:`ttnpb.model.kernels.tanh_mlp`), where each row's arithmetic is its own, so a transition's
+        embedding is the same whether it is computed as it arrives (the hybrid estimator embeds each new
+        transition once and keeps it) or with the others of a window. Why compiled: at one transition the
+        seven PyTorch modules' calls cost several times their arithmetic (docs/recognition.md)."""
+        parts = [_float32_array(a) for a in (forces, positions, inputs, next_forces)]
+        # one list comparison (this runs in each step of the hybrid estimator): rows that do not match
+        # would be cut to the window below and paired up wrongly, without an error
+        shapes = [p.shape for p in parts]
         length, x_width = (shapes[0][0] if len(shapes[0]) == 2 else 0), self.network.config.x_width
         if length == 0 or shapes != [(length, N_FORCE), (length, x_width), (length, 3), (length, N_FORCE)]:
             raise EncoderInputError(f"encoder estimate: forces, positions, inputs, next_forces have shapes "
                                     f"{', '.join(map(str, shapes))}, expected (L, 72), (L, {x_width}), "
                                     "(L, 3), (L, 72) with L >= 1")
         parts = [p[-self.window:] for p in parts]
-        features = transition_features(self.network, *parts)[None]  # (1, L, 150)
-        # on the hot path, one sum (finite unless a value is NaN or inf, or the values overflow): the MLP
-        # would give NaN, or a finite PB from an inf that its tanh saturates, and the planner would act on it
-        if not math.isfinite(float(features.sum())):
+        forces, positions, inputs, next_forces = parts
+        if self._inference is None or not self._inference.current():  # once per call: pb_of trusts it
+            self._inference = _InferenceArrays.of(self)
+        arrays = self._inference
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN and inf are refused below, in one line
+            features = (np.concatenate([forces, positions, inputs, next_forces - forces], axis=-1)
+                        - arrays.mean) / arrays.std  # (n, 150)
+            # on the hot path, one sum (finite unless a value is NaN or inf, or the values overflow): the
+            # MLP would give NaN, or a finite PB from an inf that its tanh saturates, and the planner would
+            # act on it
+            total = float(features.sum())
+        if not math.isfinite(total):
             raise EncoderInputError(f"encoder estimate: {_first_non_finite(parts)}")
-        return self.encoder(features)[0].double().numpy()
+        return kernels.tanh_mlp(features, *arrays.per_step)
+
+    def pb_of(self, embeddings: np.ndarray) -> np.ndarray:
+        """PB (2,) from the embeddings (L, U) of the newest transitions, oldest first (:meth:`embed`'s rows):
+        the head MLP on the mean of the newest ``window`` of them, as :class:`PBEncoder` pools a window."""
+        if embeddings.ndim != 2 or len(embeddings) == 0:
+            raise EncoderInputError(f"encoder estimate: embeddings of shape {embeddings.shape}, expected "
+                                    "(L, U) with L >= 1")
+        if self._inference is None:  # embed made them, and checks them in each call
+            self._inference = _InferenceArrays.of(self)
+        pooled = kernels.mean_of_rows(np.ascontiguousarray(embeddings[-self.window:], np.float32))  # (1, U)
+        return kernels.tanh_mlp(pooled, *self._inference.head)[0].astype(np.float64)
 
     def matches(self, model: TrainedModel) -> bool:
         """Whether this encoder was fitted to ``model`` (same trained PBs)."""

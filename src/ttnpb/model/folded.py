@@ -97,7 +97,7 @@ def _numpy_views(**tensors: torch.Tensor | list[torch.Tensor]) -> dict:
             for name, value in tensors.items()}
 
 
-def _signature(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
+def storage_signature(tensors: list[torch.Tensor]) -> tuple[tuple[int, int], ...]:
     """Storage and version counter of each tensor: changes whenever one of them is written to (in-place
     ops, ``copy_``, optimiser steps, ``load_state_dict``) or given new data (``.data = ...``)."""
     return tuple((t.data_ptr(), t._version) for t in tensors)
@@ -132,7 +132,7 @@ class FoldedTTNPB:
         """Rebuild the folded weights if a parameter or buffer of the network was written to since they were
         built; returns whether it did. A parameter or buffer *replaced* by a new tensor object
         (``module.weight = nn.Parameter(...)``) is not seen: call :meth:`rebuild`."""
-        if _signature(self._tensors) == self._signature:
+        if storage_signature(self._tensors) == self._signature:
             return False
         self.rebuild()
         return True
@@ -141,7 +141,7 @@ class FoldedTTNPB:
         """Fold the network's current weights and normaliser (see the module docstring)."""
         self._tensors = list(chain(self.network.parameters(), self.network.buffers()))
         self._build()
-        self._signature = _signature(self._tensors)
+        self._signature = storage_signature(self._tensors)
 
     @torch.no_grad()
     def _build(self) -> None:

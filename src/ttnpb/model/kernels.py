@@ -1,6 +1,6 @@
 """Compiled kernels (numba) for the parts of a control step that PyTorch runs as many tiny operations:
 the planner's rollout with its written-out gradient to u, the PB update's buffer loss with its gradient
-to p, and the change detector's prediction of the newest transition.
+to p, the change detector's prediction of the newest transition, and the PB encoder's MLPs.
 
 Why: in a control step the batch is 1-4 and the layers 100-400 wide, so each PyTorch operation costs its
 fixed dispatch (1-5 µs) more than its arithmetic, and a rollout of 4 steps with its backward is ~600 of
@@ -327,21 +327,27 @@ def rollout_backward(grad, rows, back_first, back_encoder, back_lstm, back_decod
 
 # -- a sequence's forward, shared by the PB update and the change detector ---------------------------------
 @_compiled
-def _encode_sequence(fixed, pb, w_pb, encoder_w, encoder_b):
-    """The encoder over a sequence for one PB: tanh(fixed + p W_p), then each Linear + tanh. fixed (N, E)
-    the first layer's pre-activation without the PB term, pb (2,), w_pb (2, E). Returns every layer's tanh
-    output, (N, E) first and the LSTM input (N, 100) last (a backward needs them all)."""
+def _encode_sequences(fixed, pbs, w_pb, encoder_w, encoder_b):
+    """The encoder over a sequence for each of K PBs side by side: tanh(fixed + p W_p), then each Linear +
+    tanh. fixed (N, E) the first layer's pre-activation without the PB term, pbs (K, 2), w_pb (2, E).
+    Returns every layer's tanh output, (N K, E) first and the LSTM input (N K, 100) last (a backward needs
+    them all), row t K + k for step t with PB k: the K sequences' step t are adjacent, so one product of K
+    rows serves them all. Each row's arithmetic is the same whatever K is (the products' sums run in one
+    order per row), so a sequence's outputs do not depend on the PBs beside it."""
     steps, first = fixed.shape
-    encoded = [np.empty((steps, first), np.float32)]
+    batch = pbs.shape[0]
+    encoded = [np.empty((steps * batch, first), np.float32)]
     for j in range(len(encoder_w)):
-        encoded.append(np.empty((steps, encoder_w[j].shape[1]), np.float32))
+        encoded.append(np.empty((steps * batch, encoder_w[j].shape[1]), np.float32))
     pre = encoded[0]
     for t in range(steps):
-        for n in range(first):
-            pre[t, n] = fixed[t, n]
-        for i in range(pb.size):
+        for k in range(batch):
+            row = t * batch + k
             for n in range(first):
-                pre[t, n] += pb[i] * w_pb[i, n]
+                pre[row, n] = fixed[t, n]
+            for i in range(pbs.shape[1]):
+                for n in range(first):
+                    pre[row, n] += pbs[k, i] * w_pb[i, n]
     _tanh_rows(pre, pre)
     for j in range(len(encoder_w)):
         _affine(encoded[j + 1], encoded[j], encoder_w[j], encoder_b[j])
@@ -366,24 +372,27 @@ def _decode_rows(hidden, decoder_w, decoder_b):
 
 # -- the PB update's loss and gradient -----------------------------------------------------------------------
 @_compiled
-def _lstm_sequence(x, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_cell_cache):
-    """The LSTM over one sequence from the zero state: x (N, in) -> h (N, U) of the top layer, filling each
-    step's cache, (L, N, 4U), (L, N, U), (L, N, U). The input terms are one product per layer, the recurrent
-    term one row per step."""
-    steps = x.shape[0]
+def _lstm_sequences(x, batch, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_cell_cache):
+    """The LSTM over ``batch`` = K sequences side by side, each from the zero state: x (N K, in) in
+    :func:`_encode_sequences`'s row order -> h (N K, U) of the top layer, filling each step's cache,
+    (L, N K, 4U), (L, N K, U), (L, N K, U). The input terms are one product per layer, the recurrent term
+    one product of K rows per step (a sequence's rows are computed alike whatever K is)."""
+    steps = x.shape[0] // batch
     n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
     layer_in = x
-    cell = np.empty((1, units), np.float32)
+    cell = np.empty((batch, units), np.float32)
     for layer in range(n_layers):
-        pre = np.empty((steps, 4 * units), np.float32)
-        _affine(pre, layer_in, lstm_ih[layer], lstm_b[layer])  # (N, 4U) the input terms and biases
-        hidden = np.empty((steps, units), np.float32)
+        pre = np.empty((steps * batch, 4 * units), np.float32)
+        _affine(pre, layer_in, lstm_ih[layer], lstm_b[layer])  # (N K, 4U) the input terms and biases
+        hidden = np.empty((steps * batch, units), np.float32)
         cell[:] = 0.0
         for t in range(steps):
+            now, before = t * batch, (t - 1) * batch
             if t > 0:  # h_{-1} = 0
-                _add_product(pre[t:t + 1], hidden[t - 1:t], lstm_hh[layer])
-            _lstm_step(pre[t:t + 1], cell, gates_cache[layer, t:t + 1], cell_cache[layer, t:t + 1],
-                       tanh_cell_cache[layer, t:t + 1], hidden[t:t + 1])
+                _add_product(pre[now:now + batch], hidden[before:now], lstm_hh[layer])
+            _lstm_step(pre[now:now + batch], cell, gates_cache[layer, now:now + batch],
+                       cell_cache[layer, now:now + batch], tanh_cell_cache[layer, now:now + batch],
+                       hidden[now:now + batch])
         layer_in = hidden
     return layer_in
 
@@ -391,9 +400,10 @@ def _lstm_sequence(x, lstm_ih, lstm_hh, lstm_b, gates_cache, cell_cache, tanh_ce
 @_compiled
 def _lstm_sequence_backward(grad_hidden, back_lstm_input, back_lstm_recurrent, gates_cache, cell_cache,
                             tanh_cell_cache):
-    """dL/dx (N, in) of :func:`_lstm_sequence`'s input from dL/dh (N, U) of its output, the weights
-    constants; per layer back_lstm_input (4U, in) W_ih and back_lstm_recurrent (4U, U) W_hh, the g rows
-    scaled by 4. The recurrent part runs step by step backwards, the input part is one product per layer."""
+    """dL/dx (N, in) of :func:`_lstm_sequences`'s input (one sequence) from dL/dh (N, U) of its output,
+    the weights constants; per layer back_lstm_input (4U, in) W_ih and back_lstm_recurrent (4U, U) W_hh,
+    the g rows scaled by 4. The recurrent part runs step by step backwards, the input part is one product
+    per layer."""
     steps = grad_hidden.shape[0]
     n_layers, units = len(back_lstm_input), cell_cache.shape[2]
     grad_out = grad_hidden
@@ -428,11 +438,11 @@ def buffer_loss_and_grad(fixed, pb, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh
     n_force = w_out.shape[1]
     n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
     # forward: the encoder's and decoder's tanh outputs are kept per layer for the backward
-    encoded = _encode_sequence(fixed, pb, w_pb, encoder_w, encoder_b)
+    encoded = _encode_sequences(fixed, pb.reshape((1, pb.size)), w_pb, encoder_w, encoder_b)
     gates = np.empty((n_layers, steps, 4 * units), np.float32)
     cells = np.empty((n_layers, steps, units), np.float32)
     tanh_cells = np.empty((n_layers, steps, units), np.float32)
-    hidden = _lstm_sequence(encoded[-1], lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
+    hidden = _lstm_sequences(encoded[-1], 1, lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
     decoded = _decode_rows(hidden, decoder_w, decoder_b)
     predicted = np.empty((steps, n_force), np.float32)
     _affine(predicted, decoded[-1], w_out, b_out)
@@ -473,28 +483,58 @@ def newest_errors(fixed, pbs, w_pb, encoder_w, encoder_b, lstm_ih, lstm_hh, lstm
     """The change detector's error of the newest transition for each of K PBs, in one call: per PB the
     network's forward over the newest transitions as one sequence from the zero LSTM state (as
     :func:`buffer_loss_and_grad`'s forward), decoded at the last step only, and the mean over the forces of
-    ((F̂ - F) / s)².
+    ((F̂ - F) / s)². The K sequences run side by side (:func:`_encode_sequences`), so each weight is read
+    once per step for all of them; each PB's error is the one it would have alone, to the last bit.
 
     fixed (N, E) the first layer's pre-activation without the PB term; pbs (K, 2); newest_forces (72,) F_t
     and newest_target (72,) F_{t+1} of the newest transition [sensor unit]; inverse_std (72,) 1 / s; the
     weights as :func:`buffer_loss_and_grad` takes them. Returns (K,) float32."""
-    steps = fixed.shape[0]
+    steps, batch = fixed.shape[0], pbs.shape[0]
     n_force = w_out.shape[1]
     n_layers, units = len(lstm_hh), lstm_hh[0].shape[0]
-    gates = np.empty((n_layers, steps, 4 * units), np.float32)  # the LSTM's caches, unused here
-    cells = np.empty((n_layers, steps, units), np.float32)
-    tanh_cells = np.empty((n_layers, steps, units), np.float32)
-    errors = np.empty(pbs.shape[0], np.float32)
-    for k in range(pbs.shape[0]):
-        encoded = _encode_sequence(fixed, pbs[k], w_pb, encoder_w, encoder_b)
-        hidden = _lstm_sequence(encoded[-1], lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)  # (N, U)
-        newest = np.ascontiguousarray(hidden[steps - 1:steps])  # (1, U): the newest step alone
-        predicted = np.empty((1, n_force), np.float32)
-        _affine(predicted, _decode_rows(newest, decoder_w, decoder_b)[-1], w_out, b_out)
+    gates = np.empty((n_layers, steps * batch, 4 * units), np.float32)  # the LSTM's caches, unused here
+    cells = np.empty((n_layers, steps * batch, units), np.float32)
+    tanh_cells = np.empty((n_layers, steps * batch, units), np.float32)
+    encoded = _encode_sequences(fixed, pbs, w_pb, encoder_w, encoder_b)  # the K sequences side by side
+    hidden = _lstm_sequences(encoded[-1], batch, lstm_ih, lstm_hh, lstm_b, gates, cells, tanh_cells)
+    newest = np.ascontiguousarray(hidden[(steps - 1) * batch:])  # (K, U): the newest step alone
+    predicted = np.empty((batch, n_force), np.float32)
+    _affine(predicted, _decode_rows(newest, decoder_w, decoder_b)[-1], w_out, b_out)
+    errors = np.empty(batch, np.float32)
+    for k in range(batch):
         total = 0.0
         for n in range(n_force):
-            value = predicted[0, n] + newest_forces[n] if predict_change else predicted[0, n]
+            value = predicted[k, n] + newest_forces[n] if predict_change else predicted[k, n]
             scaled = (value - newest_target[n]) * inverse_std[n]
             total += scaled * scaled
         errors[k] = total / n_force
     return errors
+
+
+# -- the PB encoder's MLPs -----------------------------------------------------------------------------------
+@_compiled
+def mean_of_rows(x):
+    """(M, K) -> (1, K): the mean of x's rows, summed in row order."""
+    rows, width = x.shape
+    out = np.zeros((1, width), np.float32)
+    for m in range(rows):
+        for n in range(width):
+            out[0, n] += x[m, n]
+    for n in range(width):
+        out[0, n] /= np.float32(rows)
+    return out
+
+
+@_compiled
+def tanh_mlp(x, weights, biases, tanh_last):
+    """x (M, K) through Linear layers, weights (in, out) and biases (out,) per layer, each followed by tanh
+    but the last unless ``tanh_last``: (M, K) -> (M, out of the last). Each row's arithmetic is its own
+    (:func:`_add_product`), so a row gives the same output alone or with others."""
+    out = x
+    for j in range(len(weights)):
+        layer_out = np.empty((x.shape[0], weights[j].shape[1]), np.float32)
+        _affine(layer_out, out, weights[j], biases[j])
+        if j < len(weights) - 1 or tanh_last:
+            _tanh_rows(layer_out, layer_out)
+        out = layer_out
+    return out

@@ -19,6 +19,7 @@ timings are in ``docs/method.md`` (Online recognition).
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -282,9 +283,7 @@ class PBEstimator(_StepFeeder):
         one compiled call where the folded network has its kernels."""
         if not self._forces:
             raise ValueError("newest_errors_for needs at least one transition in the buffer")
-        take = slice(max(0, len(self._forces) - rows), None)
-        forces, positions, inputs = (torch.stack(tuple(b)[take]) for b in (self._forces, self._positions,
-                                                                            self._inputs))  # (N, 72), ...
+        forces, positions, inputs = self.newest(rows)[:3]  # (N, 72), (N, N_x), (N, 3)
         pbs = torch.as_tensor(pbs, dtype=forces.dtype).reshape(-1, 1, 2)  # (K, 1, 2)
         k, n = len(pbs), len(forces)
         std = self.network.normalizer.force_std  # (72,)
@@ -324,10 +323,17 @@ class PBEstimator(_StepFeeder):
 
     def newest(self, count: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The newest ``count`` transitions, oldest first, as tensors (no copy to numpy): forces (n, 72),
-        position (n, 3), u (n, 3), next_forces (n, 72), n = min(count, transitions held)."""
+        position (n, N_x), u (n, 3), next_forces (n, 72), n = min(count, transitions held)."""
         buffers = (self._forces, self._positions, self._inputs, self._targets)
-        n = min(count, len(self._forces))
-        return tuple(torch.stack([b[i] for i in range(len(b) - n, len(b))]) for b in buffers)
+        skip = max(0, len(self._forces) - count)
+        return tuple(torch.stack(tuple(itertools.islice(b, skip, None))) for b in buffers)
+
+    def newest_transition(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The newest transition as the buffer holds it: forces (72,), position (N_x,), u (3,),
+        next_forces (72,)."""
+        if not self._forces:
+            raise ValueError("newest_transition needs at least one transition in the buffer")
+        return self._forces[-1], self._positions[-1], self._inputs[-1], self._targets[-1]
 
     def keep_newest(self, count: int) -> None:
         """Drop all but the newest ``count`` transitions from the buffer (the stale part after a change)."""
@@ -458,6 +464,9 @@ class SwitchingEstimator(_StepFeeder):
         from ttnpb.model.change import CusumDetector
 
         self.paper.reset(initial_pb)
+        # (U,) the encoder's embedding of each transition in the paper's buffer, oldest first, kept in step
+        # with it (each transition is embedded once, as it arrives: FittedEncoder.embed)
+        self._embeddings: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
         self.detector = CusumDetector(self.detector_config)
         self._pending = None
         self._history: list[np.ndarray] = [self.pb]
@@ -474,6 +483,7 @@ class SwitchingEstimator(_StepFeeder):
         # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
         # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
         self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
+        self._center: np.ndarray | None = None  # (2,) refine_center_pb() of the window PBs held, once asked
         # (2,) the sum and the count of every window PB since the last reset or alarm (the ``run`` centre)
         self._window_pb_sum, self._window_pb_count = np.zeros(2), 0
 
@@ -483,7 +493,8 @@ class SwitchingEstimator(_StepFeeder):
         paper = self.paper
         refining = self.refine and paper.n_transitions >= paper.config.threshold  # the update runs now
         paper.add_transition(forces, position, u, next_forces, update=False)
-        alternative = self.encoder.estimate(*paper.newest(self.detector_config.recent))  # (2,)
+        self._embeddings.append(self.encoder.embed(*(part[None] for part in paper.newest_transition()))[0])
+        alternative = self.encoder.pb_of(self._newest_embeddings(self.detector_config.recent))  # (2,)
         errors = paper.newest_errors_for(torch.tensor(np.stack([self.null_pb(), alternative])),
                                          self.detector_config.rows)  # (2,) null PB, recent PB
         evidence = float(torch.log(errors.clamp_min(1e-12)).diff().neg())  # log e(null) - log e(recent)
@@ -496,11 +507,15 @@ class SwitchingEstimator(_StepFeeder):
             after_change = None
         if after_change is not None:
             self.alarms.append(self.transitions)
-            paper.keep_newest(min(after_change, self.encoder.window, paper.config.threshold))
+            keep = min(after_change, self.encoder.window, paper.config.threshold)
+            paper.keep_newest(keep)
+            while len(self._embeddings) > keep:
+                self._embeddings.popleft()
             self._forget_window_pbs()
             refining = False
-        window_pb = self.encoder.estimate(*paper.newest(self.encoder.window))  # (2,)
+        window_pb = self.encoder.pb_of(self._newest_embeddings(self.encoder.window))  # (2,)
         self._window_pbs.append(window_pb)
+        self._center = None
         self._window_pb_sum = self._window_pb_sum + window_pb
         self._window_pb_count += 1
         if refining and paper.n_transitions > paper.config.threshold:
@@ -512,17 +527,26 @@ class SwitchingEstimator(_StepFeeder):
         self._history.append(self.pb)
         return True
 
+    def _newest_embeddings(self, count: int) -> np.ndarray:
+        """(n, U) the embeddings of the newest n = min(count, held) transitions, oldest first."""
+        skip = max(0, len(self._embeddings) - count)
+        return np.stack(tuple(itertools.islice(self._embeddings, skip, None)))
+
     def refine_center_pb(self) -> np.ndarray:
         """(2,) the centre of the refinement's disc (``config.refine_center``): the encoder's PB of the
         newest window (``window``), or the mean of its window PBs over the newest ``buffer_size`` steps
-        since the last reset or alarm (``buffer``), or over all of them since then (``run``)."""
+        since the last reset or alarm (``buffer``), or over all of them since then (``run``). Computed
+        once per new window PB (a step asks for it up to three times)."""
         if not self._window_pbs:
             raise ValueError("refine_center_pb needs at least one transition since the last reset")
-        if self.config.refine_center == "buffer":
-            return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
-        if self.config.refine_center == "run":
-            return self._window_pb_sum / self._window_pb_count
-        return self._window_pbs[-1]
+        if self._center is None:
+            if self.config.refine_center == "buffer":
+                self._center = np.mean(np.stack(tuple(self._window_pbs)), axis=0)
+            elif self.config.refine_center == "run":
+                self._center = self._window_pb_sum / self._window_pb_count
+            else:
+                self._center = self._window_pbs[-1]
+        return self._center
 
     def null_pb(self) -> np.ndarray:
         """(2,) the PB of the change detector's "no change" hypothesis (``config.change_null``): the current
