@@ -174,6 +174,7 @@ class PBEstimator(_StepFeeder):
         self._optimizer = torch.optim.SGD([self._pb], lr=self.config.lr, momentum=self.config.momentum)
         for buffer in (self._forces, self._positions, self._inputs, self._targets):
             buffer.clear()
+        self._first_layer: torch.Tensor | None = None  # _buffer_first_layer() of the buffer as it is
         self._pending = None
         self._history: list[np.ndarray] = [self.pb]
         self.losses: list[float] = []  # buffer loss before each update
@@ -188,6 +189,7 @@ class PBEstimator(_StepFeeder):
         self._positions.append(torch.as_tensor(self.checked_position(position)))
         self._inputs.append(torch.as_tensor(np.asarray(u, np.float32).reshape(3)))
         self._targets.append(torch.as_tensor(np.asarray(next_forces, np.float32).reshape(N_FORCE)))
+        self._first_layer = None
         updated = update and len(self._forces) > self.config.threshold
         if updated:
             self.update()
@@ -218,13 +220,10 @@ class PBEstimator(_StepFeeder):
         proves the result equal to autograd's through buffer_loss)."""
         folded = self.folded
         assert folded is not None
-        folded.refresh()  # a no-op unless the network's weights changed
+        fixed = self._buffer_first_layer()  # (N, E) without p
         forces = torch.stack(tuple(self._forces))  # (N, 72)
         targets = torch.stack(tuple(self._targets))  # (N, 72)
         std = self.network.normalizer.force_std  # (72,)
-        with torch.no_grad():
-            fixed = folded.first_layer(forces, torch.stack(tuple(self._positions)),
-                                       torch.stack(tuple(self._inputs)))  # (N, E) without p
         compiled = folded.buffer_loss_function(fixed, forces, targets, std)
         if compiled is not None:
             return compiled
@@ -283,26 +282,40 @@ class PBEstimator(_StepFeeder):
         one compiled call where the folded network has its kernels."""
         if not self._forces:
             raise ValueError("newest_errors_for needs at least one transition in the buffer")
-        forces, positions, inputs = self.newest(rows)[:3]  # (N, 72), (N, N_x), (N, 3)
-        pbs = torch.as_tensor(pbs, dtype=forces.dtype).reshape(-1, 1, 2)  # (K, 1, 2)
-        k, n = len(pbs), len(forces)
+        pbs = torch.as_tensor(pbs, dtype=self._forces[-1].dtype).reshape(-1, 1, 2)  # (K, 1, 2)
         std = self.network.normalizer.force_std  # (72,)
         if self.folded is None:
+            forces, positions, inputs = self.newest(rows)[:3]  # (N, 72), (N, N_x), (N, 3)
+            k, n = len(pbs), len(forces)
             predicted, _ = self.network(forces.expand(k, n, -1), positions.expand(k, n, -1),
                                         inputs.expand(k, n, -1), pbs[:, 0])
             newest = predicted[:, -1]  # (K, 72)
         else:
             folded = self.folded
-            folded.refresh()
-            fixed = folded.first_layer(forces, positions, inputs)  # (N, E) without p
-            compiled = folded.newest_errors(fixed, pbs.reshape(k, 2), forces[-1], self._targets[-1], std)
+            fixed = self._buffer_first_layer()[-rows:]  # (N, E) without p, the newest N
+            k, n = len(pbs), len(fixed)
+            compiled = folded.newest_errors(fixed, pbs.reshape(k, 2), self._forces[-1], self._targets[-1],
+                                            std)
             if compiled is not None:
                 return compiled  # (K,)
             pre_activation = fixed[None] + folded.pb_term(pbs.reshape(k, 2))[:, None]  # (K, N, E)
             encoded = folded.encode(pre_activation.reshape(k * n, -1))  # (K N, 100)
             hidden = folded.sequence_hidden(encoded.reshape(k, n, -1))  # (K, N, U)
-            newest = folded.decode(hidden[:, -1], forces[-1:].expand(k, -1))  # (K, 72)
+            newest = folded.decode(hidden[:, -1], self._forces[-1][None].expand(k, -1))  # (K, 72)
         return ((newest - self._targets[-1]) / std).pow(2).mean(-1)
+
+    @torch.no_grad()
+    def _buffer_first_layer(self) -> torch.Tensor:
+        """(N, E) the folded network's first-layer term without p (:meth:`FoldedTTNPB.first_layer`) of every
+        transition in the buffer, computed once for the buffer as it is: the update and the change
+        detector (its newest rows) both read it. The folded weights are refreshed first; if they changed,
+        the term is computed again."""
+        folded = self.folded
+        assert folded is not None
+        if folded.refresh() or self._first_layer is None:  # refresh: a no-op unless the weights changed
+            self._first_layer = folded.first_layer(
+                *(torch.stack(tuple(b)) for b in (self._forces, self._positions, self._inputs)))
+        return self._first_layer
 
     def set_pb(self, pb: np.ndarray) -> None:
         """Move the estimate to ``pb`` (2,), keeping the buffer; the momentum starts again from 0 (a new
@@ -340,6 +353,7 @@ class PBEstimator(_StepFeeder):
         for buffer in (self._forces, self._positions, self._inputs, self._targets):
             while len(buffer) > count:
                 buffer.popleft()
+        self._first_layer = None
 
     # -- results -------------------------------------------------------------------------------------
     @property
