@@ -11,6 +11,10 @@ Architecture (a set encoder, so any number of transitions from 1 to ``window`` i
 transition (F_t, x_t, u_t, F_{t+1} - F_t), normalised with the TTNPB's own normaliser, goes through a
 per-transition MLP; the mean over the window goes through a second MLP to p (2,). The mean makes the
 estimate defined from the first transition on, which the change detector needs right after a reset.
+Because each transition's embedding depends on that transition alone, the hybrid estimator embeds each
+new transition once, as it arrives, and pools the embeddings it keeps (:meth:`FittedEncoder.embed`,
+:meth:`FittedEncoder.pb_of`); inference runs the two MLPs as compiled calls
+(:func:`ttnpb.model.kernels.tanh_mlp`), training runs the PyTorch modules.
 
 Training (**choice**, measured in docs/recognition.md): regression on each training trial's learned PB
 (MSE in the PB plane), over windows of random length 1..``window`` cut from the training part of every
