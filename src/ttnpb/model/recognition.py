@@ -149,6 +149,17 @@ class _StepFeeder:
         return updated
 
 
+def _newest_of(buffer: deque, count: int) -> tuple:
+    """The newest ``count`` items of ``buffer`` (all, if it holds fewer), oldest first."""
+    return tuple(itertools.islice(buffer, max(0, len(buffer) - count), None))
+
+
+def _keep_newest_of(buffer: deque, count: int) -> None:
+    """Drop all but the newest ``count`` items of ``buffer``."""
+    while len(buffer) > count:
+        buffer.popleft()
+
+
 class PBEstimator(_StepFeeder):
     """Estimates the PB of the surface under the pad from the newest transitions, weights frozen."""
 
@@ -338,8 +349,7 @@ class PBEstimator(_StepFeeder):
         """The newest ``count`` transitions, oldest first, as tensors (no copy to numpy): forces (n, 72),
         position (n, N_x), u (n, 3), next_forces (n, 72), n = min(count, transitions held)."""
         buffers = (self._forces, self._positions, self._inputs, self._targets)
-        skip = max(0, len(self._forces) - count)
-        return tuple(torch.stack(tuple(itertools.islice(b, skip, None))) for b in buffers)
+        return tuple(torch.stack(_newest_of(b, count)) for b in buffers)
 
     def newest_transition(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The newest transition as the buffer holds it: forces (72,), position (N_x,), u (3,),
@@ -351,8 +361,7 @@ class PBEstimator(_StepFeeder):
     def keep_newest(self, count: int) -> None:
         """Drop all but the newest ``count`` transitions from the buffer (the stale part after a change)."""
         for buffer in (self._forces, self._positions, self._inputs, self._targets):
-            while len(buffer) > count:
-                buffer.popleft()
+            _keep_newest_of(buffer, count)
         self._first_layer = None
 
     # -- results -------------------------------------------------------------------------------------
@@ -497,7 +506,6 @@ class SwitchingEstimator(_StepFeeder):
         # (2,) the encoder's PB of the newest window after each transition since the last reset or alarm,
         # the newest ``buffer_size`` of them (the ``buffer`` centre averages these)
         self._window_pbs: deque[np.ndarray] = deque(maxlen=self.config.buffer_size)
-        self._center: np.ndarray | None = None  # (2,) refine_center_pb() of the window PBs held, once asked
         # (2,) the sum and the count of every window PB since the last reset or alarm (the ``run`` centre)
         self._window_pb_sum, self._window_pb_count = np.zeros(2), 0
 
@@ -523,13 +531,11 @@ class SwitchingEstimator(_StepFeeder):
             self.alarms.append(self.transitions)
             keep = min(after_change, self.encoder.window, paper.config.threshold)
             paper.keep_newest(keep)
-            while len(self._embeddings) > keep:
-                self._embeddings.popleft()
+            _keep_newest_of(self._embeddings, keep)
             self._forget_window_pbs()
             refining = False
         window_pb = self.encoder.pb_of(self._newest_embeddings(self.encoder.window))  # (2,)
         self._window_pbs.append(window_pb)
-        self._center = None
         self._window_pb_sum = self._window_pb_sum + window_pb
         self._window_pb_count += 1
         if refining and paper.n_transitions > paper.config.threshold:
@@ -543,24 +549,19 @@ class SwitchingEstimator(_StepFeeder):
 
     def _newest_embeddings(self, count: int) -> np.ndarray:
         """(n, U) the embeddings of the newest n = min(count, held) transitions, oldest first."""
-        skip = max(0, len(self._embeddings) - count)
-        return np.stack(tuple(itertools.islice(self._embeddings, skip, None)))
+        return np.stack(_newest_of(self._embeddings, count))
 
     def refine_center_pb(self) -> np.ndarray:
         """(2,) the centre of the refinement's disc (``config.refine_center``): the encoder's PB of the
         newest window (``window``), or the mean of its window PBs over the newest ``buffer_size`` steps
-        since the last reset or alarm (``buffer``), or over all of them since then (``run``). Computed
-        once per new window PB (a step asks for it up to three times)."""
+        since the last reset or alarm (``buffer``), or over all of them since then (``run``)."""
         if not self._window_pbs:
             raise ValueError("refine_center_pb needs at least one transition since the last reset")
-        if self._center is None:
-            if self.config.refine_center == "buffer":
-                self._center = np.mean(np.stack(tuple(self._window_pbs)), axis=0)
-            elif self.config.refine_center == "run":
-                self._center = self._window_pb_sum / self._window_pb_count
-            else:
-                self._center = self._window_pbs[-1]
-        return self._center
+        if self.config.refine_center == "buffer":
+            return np.mean(np.stack(tuple(self._window_pbs)), axis=0)
+        if self.config.refine_center == "run":
+            return self._window_pb_sum / self._window_pb_count
+        return self._window_pbs[-1]
 
     def null_pb(self) -> np.ndarray:
         """(2,) the PB of the change detector's "no change" hypothesis (``config.change_null``): the current
