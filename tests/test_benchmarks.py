@@ -29,6 +29,7 @@ EXPECTED = {
     "bench_lstm_backward.py": "written out",
     "bench_twin.py": "behind real time",
     "bench_estimators.py": "hybrid part: projection onto the disc",
+    "bench_adaptive_step.py": "after / before, median step, per round",
     "bench_curved.py": "| max taxel Fz |",
     "bench_ray.py": "overhead per unit",
     "bench_compile.py": "eager rollout: median",
