@@ -246,5 +246,7 @@ def test_the_twin_command_serves_hw_check_in_another_process(tmp_path):
         assert "row 3 right" in check.stdout
     finally:
         twin.send_signal(signal.SIGINT)  # as Ctrl-C: it stops and reports what it served
-        _, err = twin.communicate(timeout=20)
+        # with both cores loaded (make demo beside the tests) the twin was seen to take over 20 s to stop,
+        # so the wait allows for a loaded machine
+        _, err = twin.communicate(timeout=90)
     assert twin.returncode == 0 and "angle reads" in err
