@@ -88,7 +88,9 @@ def _run_side(src: Path, estimator: str, args: argparse.Namespace) -> tuple[str,
                "--warmup", str(args.warmup), "--threads", str(args.threads)]
     done = subprocess.run(command, env=env, capture_output=True, text=True)
     if done.returncode != 0:
-        sys.exit(f"bench_adaptive_step: the {estimator} step with {src} failed:\n{done.stderr.strip()}")
+        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        sys.exit(f"bench_adaptive_step: the {estimator} step with {src} failed "
+                 f"(status {done.returncode}): {last}")
     result = json.loads(done.stdout.splitlines()[-1])
     return result["package"], result["times_ms"]
 
@@ -108,6 +110,11 @@ def main() -> None:
                         help="both sides from this checkout, a few steps (checks that it runs)")
     parser.add_argument("--worker", choices=ESTIMATORS, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    for name in ("rounds", "steps", "threads"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} {getattr(args, name)}: expected at least 1")
+    if args.warmup < 0:
+        parser.error(f"--warmup {args.warmup}: expected 0 or more")
     if args.worker is not None:
         package, times = _step_times(args.worker, args.steps, args.warmup, args.threads)
         print(json.dumps({"package": package, "times_ms": times}))

@@ -155,6 +155,30 @@ def test_bench_train_bad_comparison_options_are_a_one_line_error(options: list[s
     assert message in done.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.parametrize(("options", "status", "message"), [
+    ([], 2, "--before-src is required (the older checkout's src folder), or --smoke"),
+    (["--before-src", "EMPTY"], 2, "no ttnpb package there (expected its src folder, holding "
+                                   "ttnpb/__init__.py)"),
+    (["--smoke", "--rounds", "0"], 2, "--rounds 0: expected at least 1"),
+    (["--smoke", "--warmup", "-1"], 2, "--warmup -1: expected 0 or more"),
+    # an older checkout whose package does not import: the worker's last line, no traceback
+    (["--before-src", "BROKEN"], 1, "failed (status 1): ImportError: this ttnpb does not import"),
+])
+def test_bench_adaptive_step_bad_input_is_a_one_line_error(options: list[str], status: int, message: str,
+                                                            tmp_path: Path) -> None:
+    broken = tmp_path / "broken" / "ttnpb"
+    broken.mkdir(parents=True)
+    (broken / "__init__.py").write_text("raise ImportError('this ttnpb does not import')\n")
+    (tmp_path / "empty").mkdir()
+    paths = {"EMPTY": str(tmp_path / "empty"), "BROKEN": str(broken.parent)}
+    script = ROOT / "benchmarks" / "bench_adaptive_step.py"
+    done = subprocess.run([sys.executable, str(script), *(paths.get(o, o) for o in options)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == status
+    assert "Traceback" not in done.stderr
+    assert message in done.stderr.strip().splitlines()[-1]
+
+
 def test_bench_estimators_clock_times_each_part_inside_the_step_and_the_rest() -> None:
     """The clock of ``--breakdown``: a wrapped method still returns its result, each kept step sums every
     call of a part, and ``the rest`` is the estimator's work less its timed parts (sleeps of known length,
