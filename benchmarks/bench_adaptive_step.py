@@ -68,6 +68,7 @@ def _step_times(estimator: str, steps: int, warmup: int, threads: int) -> tuple[
     rng = np.random.default_rng(0)
     times = []
     for step in range(warmup + steps):
+        # bench_estimators.py's _observation, written out: that module imports names an older checkout lacks
         obs = Observation(forces=rng.normal(150.0, 40.0, size=(24, 3)), joint_angles=np.zeros(6),
                           hand_position=np.array([190.0, rng.uniform(-40, 40), -8.0]),
                           joint_targets=np.zeros(6), pose_target=PoseTarget(190.0, 0.0, -8.0), time=0.0)
