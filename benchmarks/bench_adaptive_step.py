@@ -18,7 +18,8 @@ buffer filling). The hybrid's and the encoder's change detector is reset before 
 the buffer short. Prints each round's medians [ms] and the ratio of this checkout's to the older one's;
 the rounds' ratios are the figures, since the machine's speed drifts between rounds. Only APIs both
 checkouts have are used on the older side (``TTNPB``, ``PBEstimator``, ``MPCPolicy``, ``load_task``,
-``Observation``); ``hybrid`` and ``encoder`` need this checkout's (or a later) package. ``--smoke`` runs
+``Observation``); ``hybrid`` and ``encoder`` use this checkout's encoder API, which an older package may
+lack (the worker's error is then printed in one line). ``--smoke`` runs
 both sides from this checkout for a few steps (checks that it runs). Measured figures: docs/recognition.md.
 """
 
