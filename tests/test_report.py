@@ -411,6 +411,24 @@ def test_the_results_page_is_generated_from_metrics_json_alone(tmp_path):
     assert not (tmp_path / "x.md").exists()
 
 
+def test_the_kept_avx2_run_regenerates_its_page_and_compares_with_itself(tmp_path):
+    """docs/results-amd-epyc-avx2.md is generated from the metrics.json kept beside it: its every line
+    from the summary on must be what that file gives today, so the page and the data a user compares a
+    run with (`--same-as`) cannot drift apart."""
+    from ttnpb.experiments.report import write_results_doc
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    kept = docs / "results-amd-epyc-avx2.metrics.json"
+    regenerated = write_results_doc(kept, tmp_path / "page.md").read_text()
+    page = (docs / "results-amd-epyc-avx2.md").read_text()
+    summary = "\nPreset **full**"
+    assert summary in page and summary in regenerated
+    assert page[page.index(summary):] == regenerated[regenerated.index(summary):]
+    metrics = load_metrics(kept)
+    assert metrics["replicas"] == 3 and metrics["resources"]["machine"]["torch_cpu_capability"] == "AVX2"
+    assert metrics_differences(metrics, load_metrics(kept)) == []
+
+
 def test_counts_over_replicas_are_pooled_runs_not_means():
     def replica(index, wins, counts):
         results = _results()
