@@ -411,21 +411,24 @@ def test_the_results_page_is_generated_from_metrics_json_alone(tmp_path):
     assert not (tmp_path / "x.md").exists()
 
 
-def test_the_kept_avx2_run_regenerates_its_page_and_compares_with_itself(tmp_path):
-    """docs/results-amd-epyc-avx2.md is generated from the metrics.json kept beside it: its every line
-    from the summary on must be what that file gives today, so the page and the data a user compares a
-    run with (`--same-as`) cannot drift apart."""
+@pytest.mark.parametrize("page_name, replicas", [("results-amd-epyc-avx2", 3),
+                                                   ("results-6-replicas-amd-epyc-avx2", 6)])
+def test_a_kept_run_regenerates_its_page_and_compares_with_itself(tmp_path, page_name, replicas):
+    """The AVX2 results pages are generated from the metrics.json kept beside each: every line from the
+    summary on must be what that file gives today, so a page and the data a user compares a run with
+    (`--same-as`) cannot drift apart."""
     from ttnpb.experiments.report import write_results_doc
 
     docs = Path(__file__).resolve().parents[1] / "docs"
-    kept = docs / "results-amd-epyc-avx2.metrics.json"
+    kept = docs / f"{page_name}.metrics.json"
     regenerated = write_results_doc(kept, tmp_path / "page.md").read_text()
-    page = (docs / "results-amd-epyc-avx2.md").read_text()
+    page = (docs / f"{page_name}.md").read_text()
     summary = "\nPreset **full**"
     assert summary in page and summary in regenerated
     assert page[page.index(summary):] == regenerated[regenerated.index(summary):]
     metrics = load_metrics(kept)
-    assert metrics["replicas"] == 3 and metrics["resources"]["machine"]["torch_cpu_capability"] == "AVX2"
+    assert metrics["replicas"] == replicas
+    assert metrics["resources"]["machine"]["torch_cpu_capability"] == "AVX2"
     assert metrics_differences(metrics, load_metrics(kept)) == []
 
 
