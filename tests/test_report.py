@@ -35,6 +35,7 @@ from ttnpb.experiments.report import (  # noqa: E402
 )
 from ttnpb.experiments.results import Metrics, metrics_schema  # noqa: E402
 
+REPO = Path(__file__).resolve().parents[1]  # the checkout: its docs, scripts and pyproject.toml
 SURFACES = ["desk", "foam", "plastic", "paper", "cardboard"]
 CONTROLLERS = ["basic", "correct", "wrong", "adaptive"]
 
@@ -287,7 +288,7 @@ def test_same_as_says_when_the_two_runs_ran_on_different_cpu_types(tmp_path):
     assert "note: the two runs ran on different machines (torch_cpu_capability" in result.stdout
 
 
-CHECK_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "check_report_browser.py"
+CHECK_SCRIPT = REPO / "scripts" / "check_report_browser.py"
 needs_chromium = pytest.mark.skipif(shutil.which("chromium") is None,
                                     reason="Debian's chromium is not installed (apt-get install -y chromium)")
 
@@ -371,7 +372,7 @@ def test_report_html_is_rendered_from_the_packaged_template_with_autoescape(tmp_
 
     template = files("ttnpb.experiments") / "templates" / "report.html.j2"
     assert template.is_file()
-    pyproject = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     assert any(fnmatch("experiments/templates/report.html.j2", pattern)
                for pattern in pyproject["tool"]["setuptools"]["package-data"]["ttnpb"])
     paths = write_report(tmp_path, _metrics(), [Figure("x", "<script>alert(1)</script>", "a & b",
@@ -419,7 +420,7 @@ def test_a_kept_run_regenerates_its_page_and_compares_with_itself(tmp_path, page
     (`--same-as`) cannot drift apart."""
     from ttnpb.experiments.report import write_results_doc
 
-    docs = Path(__file__).resolve().parents[1] / "docs"
+    docs = REPO / "docs"
     kept = docs / f"{page_name}.metrics.json"
     regenerated = write_results_doc(kept, tmp_path / "page.md").read_text()
     page = (docs / f"{page_name}.md").read_text()
@@ -430,6 +431,17 @@ def test_a_kept_run_regenerates_its_page_and_compares_with_itself(tmp_path, page
     assert metrics["replicas"] == replicas
     assert metrics["resources"]["machine"]["torch_cpu_capability"] == "AVX2"
     assert metrics_differences(metrics, load_metrics(kept)) == []
+
+
+def test_the_kept_six_replica_run_extends_the_kept_three_replica_run():
+    """The 6-replica AVX2 page says its replicas 0-2 are the 3-replica page's (their stages cached): each
+    of those replicas' figures and verdicts must be the same in the two kept files, and the new replicas
+    must differ from them (other seeds)."""
+    three = load_metrics(REPO / "docs" / "results-amd-epyc-avx2.metrics.json")["per_replica"]
+    six = load_metrics(REPO / "docs" / "results-6-replicas-amd-epyc-avx2.metrics.json")["per_replica"]
+    assert len(three) == 3 and len(six) == 6
+    assert six[:3] == three
+    assert all(new["seeds"] != old["seeds"] for new in six[3:] for old in three)
 
 
 def test_counts_over_replicas_are_pooled_runs_not_means():
