@@ -444,6 +444,25 @@ def test_the_kept_six_replica_run_extends_the_kept_three_replica_run():
     assert all(new["seeds"] != old["seeds"] for new in six[3:] for old in three)
 
 
+def test_the_readme_claims_table_gives_the_kept_runs_verdicts():
+    """The README's claims table quotes the kept AVX2 runs in its last two columns (3 and 6 replicas):
+    each cell must open with the kept file's "k of K", say "does not hold" exactly where the file's
+    verdict is that, and the last row must give the file's count of claims that hold."""
+    readme = (REPO / "README.md").read_text()
+    table = readme[readme.index("| the paper's claim | AVX-512, 3 replicas"):].split("\n\n")[0]
+    rows = [[cell.strip() for cell in line.strip("|").split(" | ")] for line in table.splitlines()[2:]]
+    kept = [load_metrics(REPO / "docs" / name)["claims"] for name in
+            ("results-amd-epyc-avx2.metrics.json", "results-6-replicas-amd-epyc-avx2.metrics.json")]
+    assert len(rows) == 10 and all(len(row) == 5 for row in rows)
+    for row, *claims in zip(rows[:9], *kept, strict=True):
+        for cell, claim in zip(row[3:], claims, strict=True):
+            assert re.match(rf"{claim['holds_in']} of {claim['replicas']}\b", cell), (claim["key"], cell)
+            assert ("does not hold" not in cell) == claim["holds"], (claim["key"], cell)
+    assert rows[9][0] == "claims that hold"
+    for cell, claims in zip(rows[9][3:], kept, strict=True):
+        assert cell == f"**{sum(claim['holds'] for claim in claims)} of {len(claims)}**"
+
+
 def test_counts_over_replicas_are_pooled_runs_not_means():
     def replica(index, wins, counts):
         results = _results()
