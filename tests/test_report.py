@@ -36,6 +36,9 @@ from ttnpb.experiments.report import (  # noqa: E402
 from ttnpb.experiments.results import Metrics, metrics_schema  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]  # the checkout: its docs, scripts and pyproject.toml
+# the AVX2 runs kept in docs/ (each page and its metrics.json side by side), by their number of replicas
+KEPT_AVX2_RUNS = {3: REPO / "docs" / "results-amd-epyc-avx2",
+                  6: REPO / "docs" / "results-6-replicas-amd-epyc-avx2"}
 SURFACES = ["desk", "foam", "plastic", "paper", "cardboard"]
 CONTROLLERS = ["basic", "correct", "wrong", "adaptive"]
 
@@ -412,18 +415,16 @@ def test_the_results_page_is_generated_from_metrics_json_alone(tmp_path):
     assert not (tmp_path / "x.md").exists()
 
 
-@pytest.mark.parametrize("page_name, replicas", [("results-amd-epyc-avx2", 3),
-                                                   ("results-6-replicas-amd-epyc-avx2", 6)])
-def test_a_kept_run_regenerates_its_page_and_compares_with_itself(tmp_path, page_name, replicas):
+@pytest.mark.parametrize("replicas", sorted(KEPT_AVX2_RUNS))
+def test_a_kept_run_regenerates_its_page_and_compares_with_itself(tmp_path, replicas):
     """The AVX2 results pages are generated from the metrics.json kept beside each: every line from the
     summary on must be what that file gives today, so a page and the data a user compares a run with
     (`--same-as`) cannot drift apart."""
     from ttnpb.experiments.report import write_results_doc
 
-    docs = REPO / "docs"
-    kept = docs / f"{page_name}.metrics.json"
+    kept = KEPT_AVX2_RUNS[replicas].with_suffix(".metrics.json")
     regenerated = write_results_doc(kept, tmp_path / "page.md").read_text()
-    page = (docs / f"{page_name}.md").read_text()
+    page = KEPT_AVX2_RUNS[replicas].with_suffix(".md").read_text()
     summary = "\nPreset **full**"
     assert summary in page and summary in regenerated
     assert page[page.index(summary):] == regenerated[regenerated.index(summary):]
@@ -437,8 +438,7 @@ def test_the_kept_six_replica_run_extends_the_kept_three_replica_run():
     """The 6-replica AVX2 page says its replicas 0-2 are the 3-replica page's (their stages cached): each
     of those replicas' figures and verdicts must be the same in the two kept files, and the new replicas
     must differ from them (other seeds)."""
-    three = load_metrics(REPO / "docs" / "results-amd-epyc-avx2.metrics.json")["per_replica"]
-    six = load_metrics(REPO / "docs" / "results-6-replicas-amd-epyc-avx2.metrics.json")["per_replica"]
+    three, six = (load_metrics(KEPT_AVX2_RUNS[k].with_suffix(".metrics.json"))["per_replica"] for k in (3, 6))
     assert len(three) == 3 and len(six) == 6
     assert six[:3] == three
     assert all(new["seeds"] != old["seeds"] for new in six[3:] for old in three)
@@ -451,8 +451,7 @@ def test_the_readme_claims_table_gives_the_kept_runs_verdicts():
     readme = (REPO / "README.md").read_text()
     table = readme[readme.index("| the paper's claim | AVX-512, 3 replicas"):].split("\n\n")[0]
     rows = [[cell.strip() for cell in line.strip("|").split(" | ")] for line in table.splitlines()[2:]]
-    kept = [load_metrics(REPO / "docs" / name)["claims"] for name in
-            ("results-amd-epyc-avx2.metrics.json", "results-6-replicas-amd-epyc-avx2.metrics.json")]
+    kept = [load_metrics(KEPT_AVX2_RUNS[k].with_suffix(".metrics.json"))["claims"] for k in (3, 6)]
     assert len(rows) == 10 and all(len(row) == 5 for row in rows)
     for row, *claims in zip(rows[:9], *kept, strict=True):
         for cell, claim in zip(row[3:], claims, strict=True):
